@@ -1,0 +1,1 @@
+"""The ``lcest`` command line: thin click commands over the library."""

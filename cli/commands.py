@@ -1,0 +1,10 @@
+"""The list of subcommands; each lives in its own module and imports heavy libraries lazily."""
+
+from __future__ import annotations
+
+import click
+
+from lcest.cli.convert import convert
+from lcest.cli.info import info
+
+ALL: tuple[click.Command, ...] = (info, convert)

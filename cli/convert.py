@@ -1,0 +1,26 @@
+"""``lcest convert``: any supported log to the normalised wide CSV."""
+
+from __future__ import annotations
+
+import click
+
+from lcest.cli.options import make_read_options, read_options
+
+
+@click.command(epilog="Example: lcest convert session.bag -o session.csv --joints joint1,joint2")
+@click.argument("log", metavar="LOG")
+@click.option("-o", "--output", required=True, metavar="OUT.csv", help="Output CSV (- for stdout).")
+@click.option("--joints", default=None, metavar="a,b,..", help="Only these joints, in this order.")
+@read_options
+def convert(log: str, output: str, joints: str | None, topic: str | None, time_source: str,
+            angle_unit: str) -> None:
+    """Write LOG as wide CSV: time (s), then one column per joint (rad or m)."""
+    from lcest.atomic import check_output_path
+    from lcest.csvout import write_wide_csv
+    from lcest.formats import read_log
+
+    if output != "-":
+        check_output_path(output, inputs=(log,))
+    joint_log = read_log(log, make_read_options(topic, time_source, angle_unit))
+    selected = None if joints is None else tuple(j.strip() for j in joints.split(",") if j.strip())
+    write_wide_csv(joint_log, output, selected)

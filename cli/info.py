@@ -1,0 +1,26 @@
+"""``lcest info``: what a log holds."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from lcest.cli.options import make_read_options, read_options
+
+
+@click.command(epilog="Example: lcest info session.bag --json")
+@click.argument("logs", nargs=-1, required=True, metavar="LOG...")
+@read_options
+@click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
+def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str,
+         as_json: bool) -> None:
+    """Format, storage, topics, joint names, samples, time span, rate and warnings of each LOG."""
+    from lcest.loginfo import format_summary, summarise
+
+    options = make_read_options(topic, time_source, angle_unit)
+    summaries = [summarise(log, options) for log in logs]
+    if as_json:
+        click.echo(json.dumps({"lcest": 1, "logs": summaries}, indent=2))
+    else:
+        click.echo("\n\n".join(format_summary(s) for s in summaries))

@@ -1,0 +1,121 @@
+"""Entry point: the click group, logging set-up and the one place errors become exit codes.
+
+Exit codes: 0 success; 1 bad input or runtime failure (one ``lcest: error:`` line, no traceback
+unless ``--debug``); 2 usage error (click); 3 the run finished but its quality gate failed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from typing import Any
+
+import click
+
+from lcest import __version__
+from lcest.errors import LcestError
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_QUALITY = 3
+
+
+class QualityGateFailed(Exception):
+    """Raised by a command whose output is written but whose quality gate failed (exit 3)."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class _Formatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        level = record.levelname.lower()
+        return f"lcest: {level}: {record.getMessage()}"
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[
+        min(verbose, 2)
+    ]
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter())
+    root = logging.getLogger("lcest")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+
+
+@click.group(
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json",
+)
+@click.version_option(__version__, prog_name="lcest")
+@click.option("-v", "--verbose", count=True, help="More log output on stderr (-vv for debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
+@click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
+    """Find where a robot's links touch the world from its logged joint angles."""
+    _setup_logging(verbose, quiet)
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+
+
+def _register() -> None:
+    from lcest.cli import commands
+
+    for command in commands.ALL:
+        cli.add_command(command)
+
+
+def _error_line(message: str) -> None:
+    click.echo(f"lcest: error: {message}", err=True)
+
+
+def main(argv: list[str] | None = None) -> Any:
+    """Run the CLI and map every outcome to an exit code (used by the console script)."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args or os.environ.get("LCEST_DEBUG") == "1"
+    _register()
+    try:
+        cli.main(args=args, prog_name="lcest", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return _exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        return _exit(exc.exit_code)
+    except click.exceptions.Abort:
+        _error_line("aborted")
+        return _exit(EXIT_ERROR)
+    except QualityGateFailed as exc:
+        _error_line(f"quality gate failed: {exc.reason}")
+        return _exit(EXIT_QUALITY)
+    except LcestError as exc:
+        if debug:
+            raise
+        _error_line(str(exc))
+        return _exit(EXIT_ERROR)
+    except KeyboardInterrupt:
+        _error_line("interrupted; no partial output was left behind")
+        return _exit(130)
+    except BrokenPipeError:
+        # A closed pipe (`lcest ... | head`) is not an error of ours; keep quiet.
+        sys.stderr.close()
+        return _exit(EXIT_OK)
+    except Exception as exc:  # the last line of defence: one line, never a traceback
+        if debug:
+            raise
+        _error_line(f"internal error: {type(exc).__name__}: {exc}; rerun with --debug and report it")
+        return _exit(EXIT_ERROR)
+    return _exit(EXIT_OK)
+
+
+def _exit(code: int | None) -> Any:
+    sys.exit(code or 0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""The small interface every log reader implements, and helpers they share.
+
+A reader module exposes one class with ``format``, ``sniff`` (magic bytes, then suffix),
+``inspect`` (topics with types and counts, for ``lcest info``) and ``read`` (a `JointLog`).
+Third-party exceptions never leave a reader: they are re-raised as `LogReadError` naming the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar, Literal, Protocol
+
+from lcest.errors import LogReadError, TopicError
+from lcest.jointlog import JointLog, TimeSource
+
+#: The only message types that are joint data (ROS 1 and ROS 2 spellings).
+JOINT_STATE_TYPES = frozenset({"sensor_msgs/JointState", "sensor_msgs/msg/JointState"})
+
+
+def is_joint_state(msgtype: str) -> bool:
+    """True only for sensor_msgs/JointState; MultiDOFJointState and look-alikes are not joint data."""
+    return msgtype in JOINT_STATE_TYPES
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic (or channel) of a log."""
+
+    name: str
+    msgtype: str
+    count: int
+    encoding: str | None = None
+
+    @property
+    def is_joint_state(self) -> bool:
+        return is_joint_state(self.msgtype)
+
+
+@dataclass(frozen=True)
+class LogInfo:
+    """What a log holds, before any joint data is decoded."""
+
+    path: str
+    format: str
+    storage: str | None
+    topics: tuple[TopicInfo, ...]
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """Choices the user makes when reading a log."""
+
+    topic: str | None = None
+    time_source: TimeSource = "auto"
+    angle_unit: Literal["rad", "deg"] = "rad"
+
+
+class Reader(Protocol):
+    """One log format."""
+
+    format: ClassVar[str]
+    suffixes: ClassVar[tuple[str, ...]]
+
+    @staticmethod
+    def sniff(path: Path, head: bytes) -> bool:
+        """True if the first bytes (or, for folders, the contents) say this format."""
+        ...
+
+    def inspect(self, path: Path) -> LogInfo:
+        """Topics with message types and counts."""
+        ...
+
+    def read(self, path: Path, options: ReadOptions) -> JointLog:
+        """The normalised joint log of the chosen JointState topic."""
+        ...
+
+
+def describe_topics(topics: tuple[TopicInfo, ...] | list[TopicInfo]) -> str:
+    """``/a (sensor_msgs/msg/JointState, 10 messages), /b (...)`` for error messages."""
+    if not topics:
+        return "none"
+    return ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in topics)
+
+
+def choose_topic(path: Path | str, topics: tuple[TopicInfo, ...], requested: str | None) -> TopicInfo:
+    """Pick the JointState topic to read, or raise `TopicError` saying what exists.
+
+    With ``requested`` the topic must exist and be JointState.  Without it there must be exactly one
+    JointState topic.
+    """
+    if requested is not None:
+        for topic in topics:
+            if topic.name == requested:
+                if not topic.is_joint_state:
+                    raise TopicError(
+                        path,
+                        f"topic {requested} is {topic.msgtype}, not sensor_msgs/JointState; "
+                        f"JointState topics: {_joint_names(topics)}",
+                    )
+                return topic
+        raise TopicError(
+            path, f"topic {requested} does not exist; topics: {describe_topics(topics)}"
+        )
+    joint = [t for t in topics if t.is_joint_state]
+    if not joint:
+        if not topics or all(t.count == 0 for t in topics):
+            detail = "the log holds no messages" if not topics else (
+                f"topics: {describe_topics(topics)}"
+            )
+            raise LogReadError(path, f"no sensor_msgs/JointState messages; {detail}")
+        raise LogReadError(
+            path, f"no sensor_msgs/JointState topic; topics: {describe_topics(topics)}"
+        )
+    if len(joint) > 1:
+        raise TopicError(
+            path,
+            f"several JointState topics ({_joint_names(topics)}); pick one with --topic",
+        )
+    return joint[0]
+
+
+def _joint_names(topics: tuple[TopicInfo, ...]) -> str:
+    names = [t.name for t in topics if t.is_joint_state]
+    return ", ".join(names) if names else "none"

@@ -1,0 +1,33 @@
+"""lcest: contact location and link-geometry calibration from logged joint angles.
+
+The library is importable without the CLI.  Heavy modules (pinocchio, coal, matplotlib) are
+imported only by the functions that need them.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.1.0"
+
+__all__ = ["JointLog", "LcestError", "__version__", "read_log"]
+
+if TYPE_CHECKING:
+    from lcest.errors import LcestError
+    from lcest.formats import read_log
+    from lcest.jointlog import JointLog
+
+_LAZY = {
+    "JointLog": ("lcest.jointlog", "JointLog"),
+    "LcestError": ("lcest.errors", "LcestError"),
+    "read_log": ("lcest.formats", "read_log"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'lcest' has no attribute {name!r}")

@@ -1,0 +1,114 @@
+"""Atomic output files: write to a temporary file beside the target, rename when complete.
+
+On any error (or KeyboardInterrupt) the temporary file is removed and an existing target is left
+untouched, so a reader of the output folder never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+from lcest.errors import OutputError
+
+
+def check_output_path(path: str | os.PathLike[str], inputs: tuple[str, ...] = ()) -> Path:
+    """Validate an output path before any work is done.
+
+    Refuses a path equal to one of the input logs, a missing or unwritable parent folder, and a
+    path that is an existing directory.
+    """
+    target = Path(path)
+    for log in inputs:
+        if log != "-" and Path(log).exists() and target.exists() and os.path.samefile(log, target):
+            raise OutputError(target, "output path is one of the input logs; choose another name")
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(target, f"output folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(target, f"output folder {parent} is not writable")
+    if target.is_dir():
+        raise OutputError(target, "output path is a directory; give a file name")
+    return target
+
+
+@contextlib.contextmanager
+def atomic_open(
+    path: str | os.PathLike[str], mode: str = "w", **kwargs: Any
+) -> Iterator[IO[Any]]:
+    """Open ``path`` for writing through a temporary file renamed into place on success.
+
+    ``path == "-"`` writes to stdout instead (text or binary following ``mode``).
+    """
+    if os.fspath(path) == "-":
+        stream: IO[Any] = sys.stdout.buffer if "b" in mode else sys.stdout
+        yield stream
+        stream.flush()
+        return
+    target = check_output_path(path)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, mode, **kwargs) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; it is renamed onto ``path`` if the block succeeds.
+
+    For writers that want a file name rather than a handle (matplotlib, bag writers).  The
+    temporary name keeps the target's suffix so format detection by extension still works.
+    """
+    target = check_output_path(path)
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    tmp_path = tmp_dir / target.name
+    try:
+        yield tmp_path
+        if not tmp_path.exists():
+            raise OutputError(target, "the writer produced no output")
+        if target.is_dir() and tmp_path.is_dir():
+            shutil.rmtree(target)
+        os.replace(tmp_path, target)
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Build a whole output folder in a temporary folder and move it into place at the end.
+
+    An existing folder at ``path`` is replaced only once the new one is complete.
+    """
+    target = Path(path)
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(target, f"parent folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(target, f"parent folder {parent} is not writable")
+    if target.exists() and not target.is_dir():
+        raise OutputError(target, "exists and is not a folder")
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    try:
+        yield tmp_dir
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=parent))
+            os.replace(target, old / "x")
+            os.replace(tmp_dir, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp_dir, target)
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)

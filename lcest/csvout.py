@@ -1,0 +1,53 @@
+"""The normalised wide CSV: ``time`` in seconds, then one column per joint (rad or m)."""
+
+from __future__ import annotations
+
+import os
+from typing import IO
+
+import numpy as np
+
+from lcest.atomic import atomic_open
+from lcest.errors import LcestError
+from lcest.jointlog import JointLog
+
+
+def write_wide_csv(
+    joint_log: JointLog,
+    path: str | os.PathLike[str],
+    joints: tuple[str, ...] | None = None,
+) -> None:
+    """Write ``joint_log`` as wide CSV atomically (``-`` for stdout).
+
+    Times are absolute seconds with nanosecond digits, so the CSV reader gets the stamps back
+    exactly; positions use 17 significant digits, so floats round-trip bit for bit.
+    """
+    names = joint_log.joint_names if joints is None else joints
+    missing = [n for n in names if n not in joint_log.joint_names]
+    if missing:
+        raise LcestError(
+            joint_log.source.path,
+            f"joints not in the log: {', '.join(missing)}; it has {', '.join(joint_log.joint_names)}",
+        )
+    columns = [joint_log.joint_names.index(n) for n in names]
+    with atomic_open(path, "w", newline="") as handle:
+        write_rows(handle, joint_log, names, columns)
+
+
+def write_rows(
+    handle: IO[str], joint_log: JointLog, names: tuple[str, ...], columns: list[int]
+) -> None:
+    handle.write(",".join(("time", *names)) + "\n")
+    seconds = joint_log.stamps_ns // 1_000_000_000
+    nanos = joint_log.stamps_ns % 1_000_000_000
+    values = joint_log.position[:, columns]
+    chunk = 100_000
+    for start in range(0, len(joint_log), chunk):
+        stop = start + chunk
+        stamp_text = np.char.add(
+            np.char.add(seconds[start:stop].astype(str), "."),
+            np.char.zfill(nanos[start:stop].astype(str), 9),
+        )
+        value_text = np.char.mod("%.17g", values[start:stop])
+        rows = np.column_stack([stamp_text, value_text]) if value_text.size else stamp_text[:, None]
+        handle.write("\n".join(",".join(row) for row in rows) + "\n")

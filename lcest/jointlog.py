@@ -1,0 +1,377 @@
+"""`JointLog`, the one normalised form of every joint log, and the normalisation that builds it.
+
+Readers (``lcest.formats``) decode messages into :class:`JointBatch` objects, one per joint-name
+layout, and hand them to :func:`normalise`.  Normalisation maps names, picks the time source, merges
+partial name lists, sorts, drops duplicates and non-finite rows, and records a count of each fix so
+that nothing is changed silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest.errors import LogReadError
+
+log = logging.getLogger(__name__)
+
+TimeSource = Literal["auto", "header", "log"]
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class LogSource:
+    """Where a joint log came from."""
+
+    path: str
+    format: str  # "csv", "rosbag1", "rosbag2", "mcap"
+    topic: str | None = None
+    storage: str | None = None  # "sqlite3", "mcap" for ROS 2 bags; chunk compression for others
+    encoding: str | None = None  # "cdr", "ros1", "json", "csv"
+
+
+@dataclass(frozen=True)
+class NormalisationCounts:
+    """How many samples normalisation dropped or fixed, by reason."""
+
+    out_of_order: int = 0  # samples that arrived earlier than their predecessor (sorted)
+    duplicates: int = 0  # exact duplicates (same stamp, same values) dropped
+    conflicting_duplicates: int = 0  # same stamp, different values: later ones dropped
+    non_finite: int = 0  # rows with NaN/inf positions dropped
+    zero_stamps: int = 0  # header stamps of zero replaced by log time
+    merged_messages: int = 0  # partial messages merged onto a common time base
+    malformed: int = 0  # messages whose array lengths disagree with their names, dropped
+    skipped_layout_fallbacks: int = 0  # messages decoded by the slow path (informational)
+
+
+@dataclass(frozen=True)
+class JointLog:
+    """Joint samples of one log, sorted by time, in one consistent joint order.
+
+    ``position`` is in radians for revolute joints and metres for prismatic ones, one column per
+    name in ``joint_names``; ``velocity`` and ``effort`` follow the same layout or are ``None`` when
+    the log does not carry them.
+    """
+
+    stamps_ns: IntArray
+    joint_names: tuple[str, ...]
+    position: FloatArray
+    velocity: FloatArray | None
+    effort: FloatArray | None
+    source: LogSource
+    time_source: Literal["header", "log", "file"] = "header"
+    counts: NormalisationCounts = field(default_factory=NormalisationCounts)
+    warnings: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = self.stamps_ns.shape[0]
+        if self.position.shape != (n, len(self.joint_names)):
+            raise ValueError(
+                f"position shape {self.position.shape} does not match "
+                f"{n} stamps x {len(self.joint_names)} joints"
+            )
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+    @property
+    def times_s(self) -> FloatArray:
+        """Seconds since the first sample."""
+        if len(self) == 0:
+            return np.zeros(0)
+        return (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
+
+    @property
+    def start_s(self) -> float:
+        return float(self.stamps_ns[0]) * 1e-9 if len(self) else math.nan
+
+    @property
+    def end_s(self) -> float:
+        return float(self.stamps_ns[-1]) * 1e-9 if len(self) else math.nan
+
+    @property
+    def duration_s(self) -> float:
+        return (float(self.stamps_ns[-1] - self.stamps_ns[0]) * 1e-9) if len(self) > 1 else 0.0
+
+    @property
+    def rate_hz(self) -> float:
+        """Mean sample rate; NaN for fewer than two samples."""
+        return (len(self) - 1) / self.duration_s if self.duration_s > 0 else math.nan
+
+    def column(self, name: str) -> FloatArray:
+        """Positions of one joint."""
+        try:
+            return self.position[:, self.joint_names.index(name)]
+        except ValueError:
+            raise KeyError(name) from None
+
+    def window(self, start_s: float | None = None, end_s: float | None = None) -> JointLog:
+        """The samples between ``start_s`` and ``end_s`` seconds after the first sample."""
+        if len(self) == 0 or (start_s is None and end_s is None):
+            return self
+        t = self.times_s
+        keep = np.ones(len(self), dtype=bool)
+        if start_s is not None:
+            keep &= t >= start_s
+        if end_s is not None:
+            keep &= t <= end_s
+        return self.take(keep)
+
+    def take(self, index: NDArray[np.bool_] | NDArray[np.intp]) -> JointLog:
+        """A log with only the selected samples (boolean mask or integer index)."""
+        return replace(
+            self,
+            stamps_ns=self.stamps_ns[index],
+            position=self.position[index],
+            velocity=None if self.velocity is None else self.velocity[index],
+            effort=None if self.effort is None else self.effort[index],
+        )
+
+
+@dataclass
+class JointBatch:
+    """Decoded messages that share one joint-name list (what a reader hands to `normalise`).
+
+    ``header_ns`` is the message header stamp (0 where the message has none), ``log_ns`` the time
+    the recorder logged it.  Velocity and effort rows are NaN where a message carried none; the whole
+    array is ``None`` when no message of the batch carried any.
+    """
+
+    names: tuple[str, ...]
+    header_ns: IntArray
+    log_ns: IntArray
+    position: FloatArray
+    velocity: FloatArray | None = None
+    effort: FloatArray | None = None
+
+
+def _drop_all_nan(values: FloatArray | None) -> FloatArray | None:
+    if values is None or values.size == 0 or bool(np.isnan(values).all()):
+        return None
+    return values
+
+
+def _stamps_for(batches: list[JointBatch], time_source: TimeSource) -> tuple[
+    list[IntArray], Literal["header", "log"], int
+]:
+    """Choose header or log time for all batches together (never mix clocks)."""
+    if time_source == "log":
+        return [b.log_ns.astype(np.int64) for b in batches], "log", 0
+    zero = sum(int(np.count_nonzero(b.header_ns == 0)) for b in batches)
+    if zero == 0:
+        return [b.header_ns.astype(np.int64) for b in batches], "header", 0
+    if time_source == "header":
+        total = sum(len(b.header_ns) for b in batches)
+        if zero == total:
+            raise LogReadError(None, "every header stamp is zero; use --time-source log")
+    # Some or all header stamps are zero: header time is unusable, take log time for every sample.
+    return [b.log_ns.astype(np.int64) for b in batches], "log", zero
+
+
+def _merge_partial(
+    batches: list[JointBatch], stamps: list[IntArray]
+) -> tuple[tuple[str, ...], IntArray, FloatArray, FloatArray | None, FloatArray | None, int]:
+    """Merge batches whose name lists differ onto one time base.
+
+    The common time base is the union of all stamps inside the span where every joint has data;
+    each joint is linearly interpolated from its own samples (sorted by time).
+    """
+    names: list[str] = []
+    for batch in batches:
+        names.extend(n for n in batch.names if n not in names)
+    per_joint: dict[str, list[tuple[IntArray, FloatArray, FloatArray | None, FloatArray | None]]]
+    per_joint = {n: [] for n in names}
+    for batch, t in zip(batches, stamps):
+        for col, name in enumerate(batch.names):
+            vel = None if batch.velocity is None else batch.velocity[:, col]
+            eff = None if batch.effort is None else batch.effort[:, col]
+            per_joint[name].append((t, batch.position[:, col], vel, eff))
+    series = {}
+    for name, parts in per_joint.items():
+        t = np.concatenate([p[0] for p in parts])
+        order = np.argsort(t, kind="stable")
+        pos = np.concatenate([p[1] for p in parts])[order]
+        vel = _concat_optional([p[2] for p in parts], [len(p[0]) for p in parts])
+        eff = _concat_optional([p[3] for p in parts], [len(p[0]) for p in parts])
+        series[name] = (
+            t[order],
+            pos,
+            None if vel is None else vel[order],
+            None if eff is None else eff[order],
+        )
+    lo = max(int(s[0][0]) for s in series.values())
+    hi = min(int(s[0][-1]) for s in series.values())
+    all_t = np.unique(np.concatenate(stamps))
+    base = all_t[(all_t >= lo) & (all_t <= hi)]
+    if base.size == 0:
+        raise LogReadError(None, "the publishers' joint name lists never overlap in time")
+    base_f = (base - base[0]).astype(np.float64)
+    out_pos = np.empty((base.size, len(names)))
+    out_vel = np.full((base.size, len(names)), np.nan)
+    out_eff = np.full((base.size, len(names)), np.nan)
+    for col, name in enumerate(names):
+        t, pos, vel, eff = series[name]
+        tf = (t - base[0]).astype(np.float64)
+        out_pos[:, col] = np.interp(base_f, tf, pos)
+        if vel is not None:
+            out_vel[:, col] = np.interp(base_f, tf, vel)
+        if eff is not None:
+            out_eff[:, col] = np.interp(base_f, tf, eff)
+    merged = sum(len(b.header_ns) for b in batches)
+    return tuple(names), base, out_pos, _drop_all_nan(out_vel), _drop_all_nan(out_eff), merged
+
+
+def _concat_optional(parts: list[FloatArray | None], lengths: list[int]) -> FloatArray | None:
+    if all(p is None for p in parts):
+        return None
+    return np.concatenate(
+        [np.full(n, np.nan) if p is None else p for p, n in zip(parts, lengths)]
+    )
+
+
+def _reorder(batch: JointBatch, names: tuple[str, ...]) -> JointBatch:
+    index = [batch.names.index(n) for n in names]
+    return JointBatch(
+        names=names,
+        header_ns=batch.header_ns,
+        log_ns=batch.log_ns,
+        position=batch.position[:, index],
+        velocity=None if batch.velocity is None else batch.velocity[:, index],
+        effort=None if batch.effort is None else batch.effort[:, index],
+    )
+
+
+def _stack(parts: list[FloatArray | None], rows: list[int], k: int) -> FloatArray | None:
+    if all(p is None for p in parts):
+        return None
+    return np.concatenate([np.full((n, k), np.nan) if p is None else p for p, n in zip(parts, rows)])
+
+
+def normalise(
+    batches: list[JointBatch],
+    source: LogSource,
+    *,
+    time_source: TimeSource = "auto",
+    angle_unit: Literal["rad", "deg"] = "rad",
+    file_time: bool = False,
+    counts: NormalisationCounts | None = None,
+    warnings: list[str] | None = None,
+) -> JointLog:
+    """Build a sorted, de-duplicated, finite `JointLog` from decoded batches.
+
+    ``file_time`` marks logs whose only clock is the file's own (CSV): the time source is then
+    reported as ``"file"``.  ``counts`` and ``warnings`` carry what the reader already noticed.
+    Raises `LogReadError` (naming ``source.path``) when nothing usable remains.
+    """
+    notes = list(warnings or [])
+    base_counts = counts or NormalisationCounts()
+    batches = [b for b in batches if len(b.header_ns)]
+    if not batches:
+        raise LogReadError(source.path, _where(source) + "holds no joint samples")
+    try:
+        stamps, chosen, zero = (
+            ([b.log_ns.astype(np.int64) for b in batches], "log", 0)
+            if file_time
+            else _stamps_for(batches, time_source)
+        )
+    except LogReadError as exc:
+        raise LogReadError(source.path, _where(source) + exc.message) from None
+    if zero:
+        notes.append(f"{zero} header stamps were zero: using log time for all samples")
+
+    name_sets = {frozenset(b.names) for b in batches}
+    merged = 0
+    if len(name_sets) == 1:
+        names = batches[0].names
+        ordered = [b if b.names == names else _reorder(b, names) for b in batches]
+        t = np.concatenate(stamps)
+        rows = [len(b.header_ns) for b in ordered]
+        k = len(names)
+        pos = np.concatenate([b.position for b in ordered]).astype(np.float64, copy=False)
+        vel = _stack([b.velocity for b in ordered], rows, k)
+        eff = _stack([b.effort for b in ordered], rows, k)
+        order_known = False
+    else:
+        try:
+            names, t, pos, vel, eff, merged = _merge_partial(batches, stamps)
+        except LogReadError as exc:
+            raise LogReadError(source.path, _where(source) + exc.message) from None
+        notes.append(
+            f"merged {merged} messages with partial joint lists from {len(name_sets)} "
+            "publishers onto a common time base (linear interpolation)"
+        )
+        order_known = True
+
+    if angle_unit == "deg":
+        pos = np.deg2rad(pos)
+        vel = None if vel is None else np.deg2rad(vel)
+
+    finite = np.isfinite(pos).all(axis=1)
+    non_finite = int(finite.size - np.count_nonzero(finite))
+    if non_finite:
+        t, pos = t[finite], pos[finite]
+        vel = None if vel is None else vel[finite]
+        eff = None if eff is None else eff[finite]
+        notes.append(f"dropped {non_finite} samples with NaN/inf positions")
+
+    out_of_order = 0 if order_known else int(np.count_nonzero(np.diff(t) < 0))
+    if out_of_order:
+        order = np.argsort(t, kind="stable")
+        t, pos = t[order], pos[order]
+        vel = None if vel is None else vel[order]
+        eff = None if eff is None else eff[order]
+        notes.append(f"sorted {out_of_order} out-of-order samples by time")
+
+    same_stamp = np.concatenate([[False], np.diff(t) == 0])
+    duplicates = conflicting = 0
+    if same_stamp.any():
+        same_values = np.concatenate([[False], (np.diff(pos, axis=0) == 0).all(axis=1)])
+        duplicates = int(np.count_nonzero(same_stamp & same_values))
+        conflicting = int(np.count_nonzero(same_stamp & ~same_values))
+        keep = ~same_stamp
+        t, pos = t[keep], pos[keep]
+        vel = None if vel is None else vel[keep]
+        eff = None if eff is None else eff[keep]
+        if duplicates:
+            notes.append(f"dropped {duplicates} exact duplicate samples")
+        if conflicting:
+            notes.append(
+                f"dropped {conflicting} samples that repeat an earlier stamp with different values"
+            )
+
+    if t.size == 0:
+        raise LogReadError(
+            source.path, _where(source) + f"no finite samples (dropped {non_finite} NaN/inf rows)"
+        )
+    for note in notes:
+        log.warning("%s: %s", source.path, note)
+    final_counts = replace(
+        base_counts,
+        out_of_order=base_counts.out_of_order + out_of_order,
+        duplicates=base_counts.duplicates + duplicates,
+        conflicting_duplicates=base_counts.conflicting_duplicates + conflicting,
+        non_finite=base_counts.non_finite + non_finite,
+        zero_stamps=base_counts.zero_stamps + zero,
+        merged_messages=base_counts.merged_messages + merged,
+    )
+    return JointLog(
+        stamps_ns=np.ascontiguousarray(t, dtype=np.int64),
+        joint_names=tuple(names),
+        position=np.ascontiguousarray(pos, dtype=np.float64),
+        velocity=_drop_all_nan(vel),
+        effort=_drop_all_nan(eff),
+        source=source,
+        time_source="file" if file_time else chosen,
+        counts=final_counts,
+        warnings=tuple(notes),
+    )
+
+
+def _where(source: LogSource) -> str:
+    return f"topic {source.topic}: " if source.topic else ""

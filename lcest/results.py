@@ -1,0 +1,132 @@
+"""Result dataclasses that flow from the solvers to reports, plots and JSON."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ContactEstimate:
+    """The estimated environment feature of one contact in one log (world frame, metres).
+
+    Exactly one of ``position`` (environment point), ``plane`` (unit normal, offset: n.x = offset)
+    or ``line`` (point, unit direction) is set, following ``environment``.
+
+    ``covariance`` is the covariance of the reported parameters: for a point the 3x3 position
+    covariance; for a plane and a line the covariance of ``parameter_names`` (local tangent-space
+    parameters, see there).  ``std`` is per world axis for a point and per parameter otherwise.
+    ``identifiable`` is decided from the spread of the motion (eigenvalues of the normal matrix
+    against the number of samples), not from the std; ``identifiability`` says why in words.
+    """
+
+    name: str
+    link: str
+    environment: str
+    shape_type: str
+    samples_used: int
+    covariance: FloatArray
+    std: FloatArray
+    parameter_names: tuple[str, ...]
+    rms_residual: float
+    sigma: float
+    sigma_source: str  # "given" | "residuals"
+    condition: float  # lambda_max / lambda_min of the normal matrix
+    eigenvalues: FloatArray  # of the normal matrix, ascending, divided by the samples used
+    weak_direction: FloatArray  # unit world vector (or parameter-space vector) least constrained
+    weak_std: float
+    identifiable: bool
+    identifiability: str  # plain-words verdict
+    position: FloatArray | None = None
+    plane: tuple[FloatArray, float] | None = None
+    line: tuple[FloatArray, FloatArray] | None = None
+    link_point: FloatArray | None = None  # contact point in the link frame (point contacts)
+    downweighted: int = 0  # samples down-weighted by a robust loss
+    converged: bool = True
+    iterations: int = 0
+    covariance_isotropic: FloatArray | None = None  # sigma^2 (J^T J)^-1, for comparison
+    residuals: FloatArray | None = None  # signed per-sample distances (m), when kept
+    message: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict in the contract's layout."""
+        out: dict[str, Any] = {
+            "name": self.name,
+            "link": self.link,
+            "environment": self.environment,
+            "shape": self.shape_type,
+        }
+        if self.position is not None:
+            out["position"] = _list(self.position)
+        if self.plane is not None:
+            out["plane"] = {"normal": _list(self.plane[0]), "offset": float(self.plane[1])}
+        if self.line is not None:
+            out["line"] = {"point": _list(self.line[0]), "direction": _list(self.line[1])}
+        out.update(
+            {
+                "covariance": _list(self.covariance),
+                "std": _list(self.std),
+                "parameters": list(self.parameter_names),
+                "rms_residual": float(self.rms_residual),
+                "sigma": float(self.sigma),
+                "sigma_source": self.sigma_source,
+                "samples_used": int(self.samples_used),
+                "condition": _finite_or_none(self.condition),
+                "eigenvalues": _list(self.eigenvalues),
+                "identifiable": bool(self.identifiable),
+                "identifiability": self.identifiability,
+                "weak_direction": _list(self.weak_direction),
+                "weak_std": _finite_or_none(self.weak_std),
+                "link_point": None if self.link_point is None else _list(self.link_point),
+                "downweighted": int(self.downweighted),
+                "converged": bool(self.converged),
+            }
+        )
+        if self.message:
+            out["message"] = self.message
+        return out
+
+
+@dataclass(frozen=True)
+class LogEstimate:
+    """All contacts estimated from one log."""
+
+    log: str
+    topic: str | None
+    samples_used: int
+    contacts: tuple[ContactEstimate, ...]
+    warnings: tuple[str, ...] = ()
+    error: str | None = None  # set instead of contacts when the log failed (batch runs)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def identifiable(self) -> bool:
+        return all(c.identifiable for c in self.contacts)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "log": self.log,
+            "topic": self.topic,
+            "samples_used": int(self.samples_used),
+            "contacts": [c.to_json() for c in self.contacts],
+            "warnings": list(self.warnings),
+        }
+        if self.error is not None:
+            out["error"] = self.error
+        return out
+
+
+def _list(array: Any) -> Any:
+    arr = np.asarray(array, dtype=np.float64)
+    return [None if not np.isfinite(v) else float(v) for v in arr] if arr.ndim == 1 else [
+        _list(row) for row in arr
+    ]
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
