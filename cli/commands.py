@@ -5,6 +5,11 @@ from __future__ import annotations
 import click
 
 from lcest.cli.convert import convert
+from lcest.cli.estimate import estimate
 from lcest.cli.info import info
 
-ALL: tuple[click.Command, ...] = (info, convert)
+ALL: tuple[click.Command, ...] = (
+    info,
+    convert,
+    estimate,
+)

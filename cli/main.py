@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> Any:
         _error_line("aborted")
         return _exit(EXIT_ERROR)
     except QualityGateFailed as exc:
-        _error_line(f"quality gate failed: {exc.reason}")
+        click.echo(f"lcest: quality gate failed: {exc.reason}", err=True)
         return _exit(EXIT_QUALITY)
     except LcestError as exc:
         if debug:

@@ -1,0 +1,86 @@
+"""``lcest estimate``: contact location per log from stored link geometry."""
+
+from __future__ import annotations
+
+import click
+
+from lcest.cli.options import make_read_options, read_options
+
+
+@click.command(
+    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json -o report.json"
+)
+@click.argument("logs", nargs=-1, required=True, metavar="LOG...")
+@click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
+@click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
+@click.option("--start", type=float, default=None, metavar="S", help="Window start (s from log start).")
+@click.option("--end", type=float, default=None, metavar="S", help="Window end (s from log start).")
+@click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
+              help="Distance noise std in metres (default: from the residuals).")
+@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
+              show_default=True, help="Robust loss against outliers.")
+@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
+              help="Robust loss scale in metres (default: 3 sigma).")
+@click.option("--require-std", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="M", help="Exit 3 when any std exceeds M metres.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
+@click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
+@click.option("-o", "--output", default=None, metavar="REPORT.json", help="Also write the JSON report.")
+@read_options
+def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
+             end: float | None, sigma: float | None, loss: str, f_scale: float | None,
+             require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
+             topic: str | None, time_source: str, angle_unit: str) -> None:
+    """Estimate where each contact of G.yaml touches the world, for each LOG.
+
+    Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
+    solver did not converge, or a std exceeds --require-std.
+    """
+    from lcest.atomic import atomic_open, check_output_path
+    from lcest.cli.main import QualityGateFailed
+    from lcest.errors import LcestError
+    from lcest.estimate import EstimateOptions, estimate_log, quality_failures
+    from lcest.geometry import load_geometry
+    from lcest.report import dumps, estimate_document, format_estimates
+    from lcest.results import LogEstimate
+
+    if as_json and as_jsonl:
+        raise click.UsageError("--json and --jsonl are exclusive")
+    if output is not None and output != "-":
+        check_output_path(output, inputs=logs)
+    geo = load_geometry(geometry)
+    if contact is not None:
+        geo.contact(contact)  # fail early, listing the contacts
+    options = EstimateOptions(
+        read=make_read_options(topic, time_source, angle_unit),
+        contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
+        f_scale=f_scale,
+    )
+    results: list[LogEstimate] = []
+    failed: list[LcestError] = []
+    for log_path in logs:
+        try:
+            result = estimate_log(log_path, geo, options)
+        except LcestError as exc:
+            if len(logs) == 1:
+                raise
+            failed.append(exc)
+            click.echo(f"lcest: error: {exc}", err=True)
+            result = LogEstimate(log=log_path, topic=None, samples_used=0, contacts=(),
+                                 error=str(exc))
+        results.append(result)
+        if as_jsonl:
+            click.echo(dumps(result.to_json(), indent=None))
+    document = estimate_document(results)
+    if as_json:
+        click.echo(dumps(document))
+    elif not as_jsonl:
+        click.echo(format_estimates(results))
+    if output is not None:
+        with atomic_open(output, "w") as handle:
+            handle.write(dumps(document) + "\n")
+    if failed:
+        raise LcestError(None, f"{len(failed)} of {len(logs)} logs failed (see above)")
+    reasons = quality_failures(results, require_std)
+    if reasons:
+        raise QualityGateFailed("; ".join(reasons))
