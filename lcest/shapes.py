@@ -6,9 +6,10 @@ simulator consume them.  Directions and normals are stored unit length.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Union
+from typing import Any, Literal, Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -107,6 +108,9 @@ class ContactSpec:
     sigma: float | None = None  # metres; None: estimate from residuals
     prior: Prior | None = None
     free: tuple[str, ...] | None = None  # shape parameters calibrate may move (None: default set)
+    # Extra keys calibrate writes per contact (std, held_at_prior, provenance), kept verbatim so a
+    # calibrated geometry file is valid input and is written back unchanged.
+    metadata: Mapping[str, Any] = field(default_factory=dict)
 
 
 def unit(vector: NDArray[np.float64]) -> NDArray[np.float64]:
