@@ -10,10 +10,12 @@ from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = ["JointLog", "LcestError", "__version__", "read_log"]
+__all__ = ["JointLog", "LcestError", "__version__", "estimate_log", "load_geometry", "read_log"]
 
 if TYPE_CHECKING:
     from lcest.errors import LcestError
+    from lcest.estimate import estimate_log
+    from lcest.geometry import load_geometry
     from lcest.formats import read_log
     from lcest.jointlog import JointLog
 
@@ -21,6 +23,8 @@ _LAZY = {
     "JointLog": ("lcest.jointlog", "JointLog"),
     "LcestError": ("lcest.errors", "LcestError"),
     "read_log": ("lcest.formats", "read_log"),
+    "estimate_log": ("lcest.estimate", "estimate_log"),
+    "load_geometry": ("lcest.geometry", "load_geometry"),
 }
 
 
