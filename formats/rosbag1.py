@@ -1,0 +1,160 @@
+"""ROS 1 bags (format 2.0, plain or with bz2/lz4-compressed chunks) via rosbags.
+
+rosbags hands us the raw serialized messages of the chosen topic; `decode_joint_states` decodes
+them in bulk.  Every failure of rosbags or of the decompressors (a truncated, bit-flipped or
+unindexed bag) is re-raised as `LogReadError` naming the file and what to do.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar
+
+from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from lcest.formats.jointstate import collect_raw, decode_joint_states
+
+from lcest.errors import LcestError, LogReadError
+from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Reader
+
+log = logging.getLogger(__name__)
+
+#: The first line of every ROS 1 bag; only version 2.0 is readable.
+MAGIC = b"#ROSBAG V"
+MAGIC_V2 = b"#ROSBAG V2.0\n"
+
+# What rosbags and the chunk decompressors raise on damaged input.  rosbags also uses bare
+# ``assert`` on index records, so AssertionError belongs here; lz4 raises RuntimeError.
+_DAMAGE = (
+    KeyError, IndexError, struct.error, ValueError, AssertionError, EOFError, OSError,
+    UnicodeDecodeError, RuntimeError, OverflowError, TypeError, MemoryError,
+)
+
+
+def ros1_type_name(msgtype: str) -> str:
+    """rosbags' ``sensor_msgs/msg/JointState`` as the bag spells it: ``sensor_msgs/JointState``."""
+    parts = msgtype.split("/")
+    if len(parts) == 3 and parts[1] == "msg":
+        return f"{parts[0]}/{parts[2]}"
+    return msgtype
+
+
+def _explain(exc: BaseException) -> str:
+    """One line saying what is wrong with the bag and what to do."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    lowered = text.lower()
+    if "not indexed" in lowered:
+        return (
+            "the ROS 1 bag is not indexed (the recording was probably interrupted); run "
+            "`rosbag reindex` on it and read the reindexed bag"
+        )
+    if "magic" in lowered or "version" in lowered:
+        return f"not a readable ROS 1 bag ({text}); lcest reads bag format 2.0"
+    if isinstance(exc, MemoryError):
+        text = "a record claims an impossible size"
+    return (
+        f"cannot read the ROS 1 bag ({type(exc).__name__}: {text}); the file is truncated or "
+        "corrupt: if the recording was interrupted `rosbag reindex` may recover it, otherwise "
+        "record or copy it again"
+    )
+
+
+@contextmanager
+def _opened(path: Path) -> Iterator[Reader]:
+    """An open rosbags ROS 1 reader; every rosbags failure becomes `LogReadError`."""
+    from rosbags.rosbag1 import Reader, ReaderError
+
+    try:
+        reader = Reader(path)
+        reader.open()
+    except LcestError:
+        raise
+    except (ReaderError, *_DAMAGE) as exc:
+        raise LogReadError(path, _explain(exc)) from None
+    try:
+        yield reader
+    except LcestError:
+        raise
+    except (ReaderError, *_DAMAGE) as exc:
+        raise LogReadError(path, _explain(exc)) from None
+    finally:
+        try:
+            reader.close()
+        except (ReaderError, *_DAMAGE):
+            log.debug("%s: closing the bag failed", path, exc_info=True)
+
+
+def _chunk_compression(reader: Reader) -> str | None:
+    """``none``, ``bz2``, ``lz4`` (or ``bz2+lz4``): how the bag's chunks are compressed."""
+    from rosbags.rosbag1 import reader as rosbag1_reader
+
+    names = {
+        name
+        for chunk in reader.chunks.values()
+        for name, function in rosbag1_reader.decompressors.items()
+        if function is chunk.decompressor
+    }
+    return "+".join(sorted(names)) if names else None
+
+
+def _topics(connections: Iterable[Connection]) -> tuple[TopicInfo, ...]:
+    """One `TopicInfo` per (topic, type), counts summed over publishers, in first-seen order."""
+    counts: dict[tuple[str, str], int] = {}
+    for connection in connections:
+        key = (connection.topic, ros1_type_name(connection.msgtype))
+        counts[key] = counts.get(key, 0) + connection.msgcount
+    return tuple(TopicInfo(name, msgtype, count, "ros1") for (name, msgtype), count in
+                 counts.items())
+
+
+class Rosbag1Reader:
+    """ROS 1 ``.bag`` files (format 2.0; uncompressed, bz2 or lz4 chunks)."""
+
+    format: ClassVar[str] = "rosbag1"
+    suffixes: ClassVar[tuple[str, ...]] = (".bag",)
+
+    @staticmethod
+    def sniff(path: Path, head: bytes) -> bool:
+        """A file starting ``#ROSBAG V`` (other versions are claimed, then refused clearly)."""
+        return head.startswith(MAGIC)
+
+    def inspect(self, path: Path) -> LogInfo:
+        """Topics (ROS 1 type names), message counts from the bag index, chunk compression."""
+        with _opened(path) as reader:
+            topics = _topics(reader.connections)
+            storage = _chunk_compression(reader)
+        return LogInfo(str(path), self.format, storage, topics)
+
+    def read(self, path: Path, options: ReadOptions) -> JointLog:
+        """The normalised joints of the (single, or ``options.topic``) JointState topic."""
+        with _opened(path) as reader:
+            topics = _topics(reader.connections)
+            chosen = choose_topic(path, topics, options.topic)
+            storage = _chunk_compression(reader)
+            connections = [
+                c for c in reader.connections
+                if c.topic == chosen.name and is_joint_state(c.msgtype)
+            ]
+            log_ns, blobs = collect_raw(reader.messages(connections=connections))
+        if len(blobs) != chosen.count:
+            raise LogReadError(
+                path, f"topic {chosen.name}: the bag index lists {chosen.count} messages but "
+                f"{len(blobs)} could be read; the bag is damaged: run `rosbag reindex` on it"
+            )
+        decoded = decode_joint_states(blobs, log_ns, "ros1", str(path), chosen.name)
+        del blobs
+        source = LogSource(str(path), self.format, chosen.name, storage, "ros1")
+        return normalise(
+            decoded.batches,
+            source,
+            time_source=options.time_source,
+            angle_unit=options.angle_unit,
+            counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
+        )

@@ -1,0 +1,354 @@
+"""ROS 2 bags via rosbags: bag directories (sqlite3 or mcap storage) and bare ``.db3`` files.
+
+A bag directory has a ``metadata.yaml`` that lists every topic with its type, QoS profiles and
+message count.  rosbags matches the metadata to the storage files by topic, type *and* QoS; when
+they disagree (the real ``rosbag2_talker_sqlite3`` bag) it silently yields no messages.  So this
+reader always takes topics and counts from the storage files themselves, compares them with the
+metadata, reports every disagreement as a warning in ``inspect`` and refuses to read a JointState
+topic whose metadata disagrees with its data (the metadata may be stale, or the data incomplete:
+rather than guess which, the user is told to read the storage file directly, which ignores the
+metadata, or to repair it).  Bare ``.db3`` files (and sqlite files with another suffix) are opened
+with rosbags' sqlite3 storage plugin, without any metadata; the JointState type comes from the
+typestore, so old bags without stored message definitions read too.  A directory without
+``metadata.yaml`` but with ``.db3`` or ``.mcap`` files is read from those files, with a warning.
+
+Bare ``.mcap`` files belong to ``lcest.formats.mcap``; this reader only claims directories and
+sqlite files.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from lcest.formats.jointstate import collect_raw, decode_joint_states
+
+from lcest.errors import LcestError, LogReadError
+from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+
+log = logging.getLogger(__name__)
+
+#: The first 16 bytes of every sqlite3 database.
+SQLITE_MAGIC = b"SQLite format 3\x00"
+_STORAGE_SUFFIXES = {".db3": "sqlite3", ".mcap": "mcap"}
+
+# What rosbags, apsw, the mcap parser and the decompressors raise on damaged input (apsw errors
+# and zstd errors are added when the modules are imported, see `_damage_errors`).
+_DAMAGE: tuple[type[BaseException], ...] = (
+    KeyError, IndexError, struct.error, ValueError, AssertionError, EOFError, OSError,
+    UnicodeDecodeError, RuntimeError, OverflowError, TypeError, MemoryError, AttributeError,
+)
+
+
+def _damage_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.rosbag2 import ReaderError
+
+    extra: list[type[BaseException]] = [ReaderError]
+    try:
+        import apsw
+
+        extra.append(apsw.Error)
+    except ImportError:  # pragma: no cover - rosbags depends on apsw
+        pass
+    try:
+        import sqlite3
+
+        extra.append(sqlite3.Error)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from backports import zstd  # type: ignore[attr-defined]
+
+        extra.append(zstd.ZstdError)
+    except (ImportError, AttributeError):  # pragma: no cover - python >= 3.14
+        pass
+    return (*extra, *_DAMAGE)
+
+
+def _explain(exc: BaseException) -> str:
+    """One line saying what is wrong with the bag and what to do."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, MemoryError):
+        text = "a record claims an impossible size"
+    return (
+        f"cannot read the ROS 2 bag ({type(exc).__name__}: {text}); the bag is truncated, "
+        "corrupt or not a ROS 2 bag: copy or record it again"
+    )
+
+
+def _storage_files(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.iterdir()
+                  if p.is_file() and p.suffix.lower() in _STORAGE_SUFFIXES)
+
+
+def _is_sqlite(path: Path) -> bool:
+    try:
+        with path.open("rb") as handle:
+            return handle.read(len(SQLITE_MAGIC)) == SQLITE_MAGIC
+    except OSError:
+        return False
+
+
+@dataclass
+class _Bag:
+    """An open ROS 2 bag: its data-level topics, and how its metadata disagrees with them."""
+
+    path: Path
+    storage: str  # "sqlite3" or "mcap"
+    #: (topic, type) -> (message count in the data, serialization format)
+    data_topics: dict[tuple[str, str], tuple[int, str]]
+    #: topic -> why metadata.yaml disagrees with the data for it
+    disagreements: dict[str, str]
+    warnings: list[str]
+    #: rosbags reader whose ``messages(connections=...)`` yields the data
+    reader: Any
+    #: the connections to pass to ``reader.messages`` for each topic
+    connections: dict[str, list[Connection]] = field(default_factory=dict)
+
+    def topics(self) -> tuple[TopicInfo, ...]:
+        return tuple(
+            TopicInfo(name, msgtype, count, encoding)
+            for (name, msgtype), (count, encoding) in self.data_topics.items()
+        )
+
+
+def _summarise(connections: list[Connection]) -> tuple[
+    dict[tuple[str, str], tuple[int, str]], dict[str, list[Connection]]
+]:
+    """Counts per (topic, type), in first-seen order, and the connections of each topic."""
+    topics: dict[tuple[str, str], tuple[int, str]] = {}
+    by_topic: dict[str, list[Connection]] = {}
+    for connection in connections:
+        key = (connection.topic, connection.msgtype)
+        count, _ = topics.get(key, (0, ""))
+        topics[key] = (count + connection.msgcount, _serialization(connection))
+        by_topic.setdefault(connection.topic, []).append(connection)
+    return topics, by_topic
+
+
+def _serialization(connection: Connection) -> str:
+    return str(getattr(connection.ext, "serialization_format", "cdr") or "cdr")
+
+
+def _matches(meta: Connection, data: Connection) -> bool:
+    """rosbags' own rule for pairing a metadata topic with a storage connection."""
+    return (
+        meta.topic == data.topic
+        and meta.msgtype == data.msgtype
+        and meta.ext == data.ext
+        and (not meta.digest or not data.digest or meta.digest == data.digest)
+    )
+
+
+def _audit(meta: list[Connection], data: list[Connection]) -> dict[str, str]:
+    """Topic -> how metadata.yaml disagrees with the storage files (empty when they agree)."""
+    problems: dict[str, list[str]] = {}
+    meta_counts: dict[str, int] = {}
+    data_counts: dict[str, int] = {}
+    for connection in meta:
+        meta_counts[connection.topic] = meta_counts.get(connection.topic, 0) + connection.msgcount
+    for connection in data:
+        data_counts[connection.topic] = data_counts.get(connection.topic, 0) + connection.msgcount
+        if connection.msgcount and not any(_matches(m, connection) for m in meta):
+            same_topic = [m for m in meta if m.topic == connection.topic]
+            if not same_topic:
+                why = "the topic is missing from metadata.yaml"
+            elif all(m.msgtype != connection.msgtype for m in same_topic):
+                why = (f"metadata.yaml gives type {same_topic[0].msgtype}, "
+                       f"the data {connection.msgtype}")
+            elif all(_serialization(m) != _serialization(connection) for m in same_topic):
+                why = "the serialization format differs"
+            else:
+                why = "the QoS profiles in metadata.yaml differ from the database"
+            problems.setdefault(connection.topic, []).append(
+                f"{why}, so a directory read yields 0 of its {connection.msgcount} messages"
+            )
+    for topic in sorted(set(meta_counts) | set(data_counts)):
+        in_meta, in_data = meta_counts.get(topic, 0), data_counts.get(topic, 0)
+        if topic not in data_counts and in_meta:
+            problems.setdefault(topic, []).append(
+                f"metadata.yaml lists {in_meta} messages but the data holds none"
+            )
+        elif in_meta != in_data:
+            problems.setdefault(topic, []).append(
+                f"metadata.yaml says {in_meta} messages, the data holds {in_data}"
+            )
+    return {topic: "; ".join(reasons) for topic, reasons in problems.items()}
+
+
+def _open_storage(path: Path, kind: str) -> Any:
+    from rosbags.rosbag2.storage_mcap import McapReader
+    from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+
+    storage = Sqlite3Reader(path) if kind == "sqlite3" else McapReader(path)
+    storage.open()
+    return storage
+
+
+class _MultiStorage:
+    """Storage files read one after another (a bag directory without metadata.yaml)."""
+
+    def __init__(self, storages: list[Any]) -> None:
+        self.storages = storages
+        self.connections = [c for s in storages for c in s.connections]
+
+    def messages(self, connections: list[Connection]) -> Iterator[tuple[Any, int, bytes]]:
+        for storage in self.storages:
+            mine = [c for c in connections if c.owner is storage]
+            if mine:
+                yield from storage.messages(mine)
+
+
+@contextmanager
+def _opened(path: Path) -> Iterator[_Bag]:
+    """Open a bag directory or a bare storage file; rosbags failures become `LogReadError`."""
+    errors = _damage_errors()
+    with ExitStack() as stack:
+        try:
+            bag = _open(path, stack)
+        except LcestError:
+            raise
+        except errors as exc:
+            raise LogReadError(path, _explain(exc)) from None
+        try:
+            yield bag
+        except LcestError:
+            raise
+        except errors as exc:
+            raise LogReadError(path, _explain(exc)) from None
+
+
+def _open(path: Path, stack: ExitStack) -> _Bag:
+    if path.is_file():
+        kind = "mcap" if path.suffix.lower() == ".mcap" else "sqlite3"
+        storage = _open_storage(path, kind)
+        stack.callback(storage.close)
+        topics, by_topic = _summarise(storage.connections)
+        return _Bag(path, kind, topics, {}, [], storage, by_topic)
+    if not (path / "metadata.yaml").is_file():
+        files = _storage_files(path)
+        if not files:
+            raise LogReadError(path, "directory holds no ROS 2 bag (no metadata.yaml, .db3 or "
+                               ".mcap)")
+        kinds = {_STORAGE_SUFFIXES[f.suffix.lower()] for f in files}
+        if len(kinds) > 1:
+            raise LogReadError(path, "directory has no metadata.yaml and mixes .db3 and .mcap "
+                               "files; read one storage file directly")
+        kind = kinds.pop()
+        storages = []
+        for file in files:
+            storage = _open_storage(file, kind)
+            stack.callback(storage.close)
+            storages.append(storage)
+        multi = _MultiStorage(storages)
+        topics, by_topic = _summarise(multi.connections)
+        note = (f"no metadata.yaml: read {len(files)} storage file(s) "
+                f"({', '.join(f.name for f in files)}) directly")
+        return _Bag(path, kind, topics, {}, [note], multi, by_topic)
+
+    from rosbags.rosbag2 import Reader
+
+    reader = Reader(path)
+    reader.open()
+    stack.callback(reader.close)
+    directory: Any = reader.storage  # DirectoryReader: has the storage plugins
+    data = [c for storage in directory.storages for c in storage.connections]
+    topics, _ = _summarise(data)
+    disagreements = _audit(list(reader.connections), data)
+    meta_by_topic: dict[str, list[Connection]] = {}
+    for connection in reader.connections:
+        meta_by_topic.setdefault(connection.topic, []).append(connection)
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    mcap = all(isinstance(s, McapReader) for s in directory.storages)
+    storage_kind = "mcap" if mcap and directory.storages else "sqlite3"
+    warnings = [
+        f"metadata.yaml disagrees with the data for {topic}: {why} (counts shown are the data's)"
+        for topic, why in disagreements.items()
+    ]
+    return _Bag(path, storage_kind, topics, disagreements, warnings, reader, meta_by_topic)
+
+
+class Rosbag2Reader:
+    """ROS 2 bag directories (sqlite3 or mcap storage) and bare sqlite3 ``.db3`` files."""
+
+    format: ClassVar[str] = "rosbag2"
+    suffixes: ClassVar[tuple[str, ...]] = (".db3",)
+
+    @staticmethod
+    def sniff(path: Path, head: bytes) -> bool:
+        """A directory with metadata.yaml (or .db3/.mcap files), or a file with sqlite magic."""
+        if path.is_dir():
+            try:
+                return (path / "metadata.yaml").is_file() or bool(_storage_files(path))
+            except OSError:
+                return False
+        return head.startswith(SQLITE_MAGIC)
+
+    def inspect(self, path: Path) -> LogInfo:
+        """Topics and counts from the storage files; metadata disagreements as warnings."""
+        with _opened(path) as bag:
+            topics = bag.topics()
+        return LogInfo(str(path), self.format, bag.storage, topics, tuple(bag.warnings))
+
+    def read(self, path: Path, options: ReadOptions) -> JointLog:
+        """The normalised joints of the (single, or ``options.topic``) JointState topic."""
+        with _opened(path) as bag:
+            topics = bag.topics()
+            try:
+                chosen = choose_topic(path, topics, options.topic)
+            except LogReadError as exc:
+                if bag.disagreements:
+                    raise type(exc)(
+                        path, f"{exc.message} (counted in the data itself; metadata.yaml "
+                        "disagrees with it)"
+                    ) from None
+                raise
+            if chosen.encoding != "cdr":
+                raise LogReadError(
+                    path, f"topic {chosen.name} is serialized as {chosen.encoding!r}; "
+                    "lcest reads ROS 2 bags with cdr serialization"
+                )
+            if chosen.name in bag.disagreements:
+                raise LogReadError(
+                    path, f"metadata.yaml disagrees with the data for topic {chosen.name} "
+                    f"({bag.disagreements[chosen.name]}); reading the directory could silently "
+                    "drop messages: read the storage file (.db3/.mcap) inside it directly, or "
+                    "repair metadata.yaml (ros2 bag reindex)"
+                )
+            connections = [
+                c for c in bag.connections.get(chosen.name, []) if is_joint_state(c.msgtype)
+            ]
+            log_ns, blobs = collect_raw(bag.reader.messages(connections=connections))
+        if len(blobs) != chosen.count:
+            raise LogReadError(
+                path, f"topic {chosen.name}: the bag lists {chosen.count} messages but "
+                f"{len(blobs)} could be read; the bag is damaged or its metadata is wrong"
+            )
+        if isinstance(bag.reader, _MultiStorage) and np.any(np.diff(log_ns) < 0):
+            # Split storage files without metadata: put the files' messages in log-time order.
+            order = np.argsort(log_ns, kind="stable")
+            log_ns = log_ns[order]
+            blobs = [blobs[i] for i in order.tolist()]
+        decoded = decode_joint_states(blobs, log_ns, "cdr", str(path), chosen.name)
+        del blobs
+        source = LogSource(str(path), self.format, chosen.name, bag.storage, "cdr")
+        for warning in bag.warnings:  # about the bag as a whole: `inspect` reports them
+            log.info("%s: %s", path, warning)
+        return normalise(
+            decoded.batches,
+            source,
+            time_source=options.time_source,
+            angle_unit=options.angle_unit,
+            counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
+        )
