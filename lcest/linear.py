@@ -1,0 +1,691 @@
+"""Closed-form contact solutions from running sums (the paper's "eigenvalue method").
+
+Every linear shape/environment pair reduces to sums over samples that are updated chunk by chunk
+in one vectorised pass and never grow with the number of samples:
+
+* environment **point** (edge, face or robot point against it): each sample gives ``G_i p ~= h_i``.
+  The normal equations use ``S = sum G^T G`` and ``b = sum G^T h``.  The heteroscedasticity-robust
+  ("sandwich") covariance needs the meat ``sum (Q_i p - g_i)(Q_i p - g_i)^T`` with
+  ``Q_i = G_i^T G_i`` and ``g_i = G_i^T h_i``; it is quadratic in ``p``, so the sums of
+  ``Q_i (x) Q_i``, ``Q_i (x) g_i`` and ``g_i g_i^T`` give it at any ``p`` in O(1).
+* environment **plane** or **line** (robot point or sphere centre swept over it): the fit only
+  needs the first and second moments of the swept points.  The sandwich meat is of fourth order in
+  the points, so the sums of ``x (x) x (x) x (x) x`` over homogeneous points ``x = (X, 1)`` are kept
+  as well (256 numbers).
+
+World coordinates are shifted by the first link origin seen before summing, so the raw moments
+stay of the size of the workspace and the cancellation in ``c - 2 p.b + p.S.p`` costs few digits.
+
+All positions are world frame, metres; rotations map link to world.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest.errors import SolverError
+from lcest.results import ContactEstimate
+from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+#: (shape, environment) pairs solved in closed form here.
+LINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
+    {
+        ("edge", "point"),
+        ("face", "point"),
+        ("point", "point"),
+        ("point", "plane"),
+        ("point", "line"),
+        ("sphere", "plane"),
+    }
+)
+
+#: Smallest angular spread (rad^2, eigenvalue of S/n) a sweep must give an edge direction or a
+#: contact normal in every world direction.  S/n's eigenvalues are the variance of the turning
+#: angle: at rest joint noise alone gives (noise angle)^2, about 1e-7 at 0.02 deg and 1e-5 at
+#: 0.2 deg, while a 10-degree sweep gives ~2.5e-3.  (0.5 deg)^2 = 7.6e-5 sits well above the
+#: jitter of any plausible encoder noise (<= 0.3 deg rms) and well below a deliberate sweep.
+MIN_DIRECTION_SPREAD = float(np.deg2rad(0.5) ** 2)
+
+#: Smallest rms spread (m) of swept contact points across a plane or along a line.  Joint noise of
+#: a robot at rest jitters a point by well under a millimetre, a sensing sweep moves it by
+#: centimetres; this absolute floor matters when sigma is tiny (noise-free simulations).
+MIN_SPATIAL_SPREAD = 1e-3
+
+#: The rms spread of swept points must also exceed this many sigma: at rest the spread equals the
+#: noise, so the ratio is ~1; a sweep that fits a plane reliably gives a ratio in the tens.
+SPREAD_PER_SIGMA = 10.0
+
+#: An axis (or parameter) whose share of an undetermined direction exceeds sin(10 deg) is reported
+#: with an infinite std: a finite number there would be a confident-looking guess.
+UNDETERMINED_COMPONENT = float(np.sin(np.deg2rad(10.0)))
+
+#: A given sigma this many times below the per-component rms residual gets a warning: the model
+#: does not fit the data (wrong geometry, slipping contact), so sigma-based figures mislead.
+SIGMA_WARNING_RATIO = 3.0
+
+#: Samples per chunk when a whole array is fed to an accumulator (bounds temporary memory).
+CHUNK = 65536
+
+
+def is_linear(spec: ContactSpec) -> bool:
+    """True when ``spec``'s shape/environment pair has a closed-form solution here."""
+    return (spec.shape.type, spec.environment) in LINEAR_PAIRS
+
+
+def validate_poses(rotations: object, translations: object) -> tuple[FloatArray, FloatArray]:
+    """Link poses as float arrays (n, 3, 3), (n, 3); `SolverError` on bad shapes or NaN/inf."""
+    try:
+        rot = np.asarray(rotations, dtype=np.float64)
+        trans = np.asarray(translations, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise SolverError(None, f"link poses are not numeric arrays ({exc})") from None
+    if rot.ndim != 3 or rot.shape[1:] != (3, 3) or trans.shape != (len(rot), 3):
+        raise SolverError(
+            None,
+            f"link poses must be rotations (n, 3, 3) and translations (n, 3); got {rot.shape} "
+            f"and {trans.shape}",
+        )
+    finite = np.isfinite(rot).all(axis=(1, 2)) & np.isfinite(trans).all(axis=1)
+    if not finite.all():
+        first = int(np.flatnonzero(~finite)[0])
+        raise SolverError(
+            None,
+            f"{int((~finite).sum())} of {len(rot)} link poses contain NaN or inf (first at sample "
+            f"{first}); drop those samples before solving",
+        )
+    return rot, trans
+
+
+def transform_points(
+    rotations: FloatArray, translations: FloatArray, point: FloatArray
+) -> FloatArray:
+    """World positions ``R_i point + t_i`` (n, 3) of a link-frame point."""
+    return np.einsum("nij,j->ni", rotations, point) + translations
+
+
+def rotate_vectors(rotations: FloatArray, vector: FloatArray) -> FloatArray:
+    """World directions ``R_i vector`` (n, 3) of a link-frame vector."""
+    return np.einsum("nij,j->ni", rotations, vector)
+
+
+def canonical_sign(vector: FloatArray) -> FloatArray:
+    """``vector`` or its negative, whichever has a positive largest-magnitude component."""
+    return vector if vector[int(np.argmax(np.abs(vector)))] >= 0 else -vector
+
+
+def fmt_vec(vector: FloatArray) -> str:
+    """``(0.00, 1.00, 0.00)``: a direction for messages."""
+    return "(" + ", ".join(f"{v:.2f}" for v in vector) + ")"
+
+
+# ----------------------------------------------------------------------------------------------
+# Pieces shared with the nonlinear solvers
+
+
+@dataclass(frozen=True)
+class Spread:
+    """Eigen-decomposition of a normal matrix divided by the (weighted) sample count."""
+
+    values: FloatArray  # ascending
+    vectors: FloatArray  # columns
+
+    @classmethod
+    def of(cls, normal_matrix: FloatArray, count: float) -> Spread:
+        values, vectors = np.linalg.eigh(normal_matrix / max(count, 1e-300))
+        return cls(np.clip(values, 0.0, None), vectors)
+
+    @property
+    def condition(self) -> float:
+        if self.values[0] <= 0.0:
+            return float("inf")
+        return float(self.values[-1] / self.values[0])
+
+
+def pseudo_inverse(matrix: FloatArray) -> FloatArray:
+    """Inverse of a symmetric positive semi-definite matrix, zero on its numerical null space."""
+    values, vectors = np.linalg.eigh(matrix)
+    tol = max(float(values[-1]), 0.0) * 1e-12
+    inv = np.where(values > tol, 1.0 / np.where(values > tol, values, 1.0), 0.0)
+    return (vectors * inv) @ vectors.T
+
+
+def sandwich(
+    bread_inverse: FloatArray, meat: FloatArray, samples: int, parameters: int
+) -> FloatArray:
+    """``B^-1 M B^-1 * n / (n - p)``, symmetrised (the HC1 small-sample correction)."""
+    cov = bread_inverse @ meat @ bread_inverse * (samples / (samples - parameters))
+    return 0.5 * (cov + cov.T)
+
+
+def directional_std(covariance: FloatArray, direction: FloatArray) -> float:
+    """Standard deviation ``sqrt(d^T C d)`` along a unit ``direction``."""
+    return float(np.sqrt(max(float(direction @ covariance @ direction), 0.0)))
+
+
+def mark_undetermined(
+    covariance: FloatArray, weak_vectors: list[FloatArray]
+) -> tuple[FloatArray, FloatArray]:
+    """Covariance and std with every component an undetermined direction reaches set to inf."""
+    cov = covariance.copy()
+    if weak_vectors:
+        reach = np.max(np.abs(np.column_stack(weak_vectors)), axis=1)
+        hit = reach > UNDETERMINED_COMPONENT
+        cov[hit, :] = np.inf
+        cov[:, hit] = np.inf
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return cov, std
+
+
+def resolve_sigma(
+    sigma: float | None, sse: float, dof: float, components: float, name: str
+) -> tuple[float, str]:
+    """The sigma to use (given, or sqrt(sse / dof)) and its source; warn on a misfit.
+
+    ``components`` is the number of scalar residual components (samples times components per
+    sample); the per-component rms residual is compared with a given sigma.
+    """
+    estimated = float(np.sqrt(max(sse, 0.0) / dof)) if dof > 0 else 0.0
+    if sigma is None:
+        return estimated, "residuals"
+    if not (np.isfinite(sigma) and sigma > 0.0):
+        raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
+    rms_component = float(np.sqrt(max(sse, 0.0) / max(components, 1.0)))
+    if rms_component > SIGMA_WARNING_RATIO * sigma:
+        log.warning(
+            "contact %s: the given sigma %.3g mm is far below the rms residual %.3g mm; the "
+            "geometry is probably off or the contact slipped",
+            name,
+            sigma * 1e3,
+            rms_component * 1e3,
+        )
+    return float(sigma), "given"
+
+
+def check_samples(count: int, parameters: int, name: str) -> None:
+    """`SolverError` unless there are more samples than parameters."""
+    if count <= parameters:
+        raise SolverError(
+            None,
+            f"contact {name}: {count} samples cannot determine {parameters} parameters; "
+            f"at least {parameters + 1} are needed",
+        )
+
+
+def plane_normal_side(
+    normal: FloatArray, centroid: FloatArray, link_origin: FloatArray
+) -> FloatArray:
+    """Orient a fitted plane normal towards the robot (the free side of the surface).
+
+    The swept points do not say which side is free, so the mean link origin (inside the robot)
+    decides; when it lies in the plane, the normal with a positive z (else largest component) wins.
+    """
+    side = float(normal @ (link_origin - centroid))
+    if abs(side) > MIN_SPATIAL_SPREAD:
+        return normal if side > 0 else -normal
+    if abs(normal[2]) > UNDETERMINED_COMPONENT:
+        return normal if normal[2] > 0 else -normal
+    return canonical_sign(normal)
+
+
+# ----------------------------------------------------------------------------------------------
+# The accumulator
+
+_COMPONENTS = {"edge": 2, "face": 1, "point": 3}  # residual components per sample, point env
+
+
+class LinearAccumulator:
+    """Running sums for one linear shape/environment pair; constant memory, any chunk size.
+
+    ``update`` takes link poses (world frame, metres) and optional per-sample weights (the robust
+    loss uses them: bread sums are weighted by ``w``, meat sums by ``w^2``).  ``estimate`` solves
+    from the sums alone, so chunked accumulation equals one batch solve up to rounding.
+    """
+
+    def __init__(self, spec: ContactSpec) -> None:
+        if not is_linear(spec):
+            raise SolverError(
+                None,
+                f"contact {spec.name}: {spec.shape.type} against {spec.environment} has no closed "
+                f"form; closed forms exist for "
+                + ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS)),
+            )
+        self.spec = spec
+        self._swept = spec.environment != "point"
+        self._origin: FloatArray | None = None
+        self._count = 0
+        self._weight = 0.0
+        self._link_origin = np.zeros(3)  # sum of shifted link origins
+        self._rot_sum = np.zeros((3, 3))  # sum R_i^T
+        self._rot_trans = np.zeros(3)  # sum R_i^T (t_i - origin)
+        # environment point: normal equations (weighted by w) and plain sums for the rms
+        self._S = np.zeros((3, 3))
+        self._b = np.zeros(3)
+        self._c = 0.0
+        self._S0 = np.zeros((3, 3))
+        self._b0 = np.zeros(3)
+        self._c0 = 0.0
+        self._QQ = np.zeros((3, 3, 3, 3))  # sum w^2 Q[a,j] Q[b,k]
+        self._Qg = np.zeros((3, 3, 3))  # sum w^2 Q[a,j] g[b]
+        self._gg = np.zeros((3, 3))  # sum w^2 g g^T
+        # environment plane/line: moments of homogeneous swept points x = (X, 1)
+        self._M2 = np.zeros((4, 4))  # sum w x x^T
+        self._M2_0 = np.zeros((4, 4))  # sum x x^T
+        self._M4 = np.zeros((4, 4, 4, 4))  # sum w^2 x (x) x (x) x (x) x
+
+    @property
+    def count(self) -> int:
+        """Samples accumulated so far."""
+        return self._count
+
+    def update(
+        self,
+        rotations: FloatArray,
+        translations: FloatArray,
+        weights: FloatArray | None = None,
+    ) -> None:
+        """Add a chunk of link poses (rotations (n, 3, 3), translations (n, 3), world, metres)."""
+        rot, trans = validate_poses(rotations, translations)
+        n = len(rot)
+        if n == 0:
+            return
+        if weights is None:
+            w = np.ones(n)
+        else:
+            w = np.asarray(weights, dtype=np.float64)
+            if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any():
+                raise SolverError(None, "sample weights must be n finite non-negative numbers")
+        if self._origin is None:
+            self._origin = trans[0].copy()
+        shifted = trans - self._origin
+        self._count += n
+        self._weight += float(w.sum())
+        self._link_origin += shifted.sum(axis=0)
+        self._rot_sum += rot.sum(axis=0).T
+        self._rot_trans += np.einsum("nji,nj->i", rot, shifted)
+        if self._swept:
+            self._update_moments(self._swept_points(rot, shifted), w)
+        else:
+            self._update_normal(rot, shifted, w)
+
+    def _swept_points(self, rot: FloatArray, shifted: FloatArray) -> FloatArray:
+        shape = self.spec.shape
+        if isinstance(shape, Point):
+            return transform_points(rot, shifted, shape.point)
+        assert isinstance(shape, Sphere)
+        return transform_points(rot, shifted, shape.center)
+
+    def _update_normal(self, rot: FloatArray, shifted: FloatArray, w: FloatArray) -> None:
+        shape = self.spec.shape
+        n = len(rot)
+        if isinstance(shape, Edge):
+            edge_point = transform_points(rot, shifted, shape.point)
+            edge_dir = rotate_vectors(rot, shape.direction)
+            Q = np.eye(3) - edge_dir[:, :, None] * edge_dir[:, None, :]
+            g = np.einsum("nab,nb->na", Q, edge_point)
+            hh = np.einsum("na,na->n", edge_point, g)  # A^T P A = |P A|^2
+        elif isinstance(shape, Face):
+            face_point = transform_points(rot, shifted, shape.point)
+            normal = rotate_vectors(rot, shape.normal)
+            offset = np.einsum("na,na->n", normal, face_point)
+            Q = normal[:, :, None] * normal[:, None, :]
+            g = normal * offset[:, None]
+            hh = offset**2
+        else:
+            assert isinstance(shape, Point)
+            robot_point = transform_points(rot, shifted, shape.point)
+            Q = np.broadcast_to(np.eye(3), (n, 3, 3))
+            g = robot_point
+            hh = np.einsum("na,na->n", robot_point, robot_point)
+        w2 = w * w
+        self._S += np.einsum("n,nab->ab", w, Q)
+        self._b += w @ g
+        self._c += float(w @ hh)
+        self._S0 += Q.sum(axis=0)
+        self._b0 += g.sum(axis=0)
+        self._c0 += float(hh.sum())
+        Qf = Q.reshape(n, 9)
+        Qw = Qf * w2[:, None]
+        self._QQ += (Qw.T @ Qf).reshape(3, 3, 3, 3)
+        self._Qg += (Qw.T @ g).reshape(3, 3, 3)
+        self._gg += (g * w2[:, None]).T @ g
+
+    def _update_moments(self, points: FloatArray, w: FloatArray) -> None:
+        x = np.hstack([points, np.ones((len(points), 1))])
+        self._M2 += (x * w[:, None]).T @ x
+        self._M2_0 += x.T @ x
+        xx = (x[:, :, None] * x[:, None, :]).reshape(len(x), 16)
+        self._M4 += ((xx * (w * w)[:, None]).T @ xx).reshape(4, 4, 4, 4)
+
+    # ------------------------------------------------------------------------------------------
+
+    def estimate(self, *, sigma: float | None = None) -> ContactEstimate:
+        """Solve from the sums.  ``sigma`` (m): given noise, or None to estimate from residuals."""
+        if self._origin is None or self._count == 0:
+            raise SolverError(None, f"contact {self.spec.name}: no samples to estimate from")
+        if self.spec.environment == "point":
+            return self._estimate_point(sigma)
+        if self.spec.environment == "plane":
+            return self._estimate_plane(sigma)
+        return self._estimate_line(sigma)
+
+    def _mean_link_point(self, world_point_shifted: FloatArray) -> FloatArray:
+        """Mean over samples of ``R_i^T (p - t_i)``: a world point seen from the link frame."""
+        return (self._rot_sum @ world_point_shifted - self._rot_trans) / self._count
+
+    def _estimate_point(self, sigma: float | None) -> ContactEstimate:
+        spec, n, origin = self.spec, self._count, self._origin
+        assert origin is not None
+        check_samples(n, 3, spec.name)
+        S_inv = pseudo_inverse(self._S)
+        p = S_inv @ self._b
+        sse0 = max(float(self._c0 - 2.0 * p @ self._b0 + p @ self._S0 @ p), 0.0)
+        sse_w = max(float(self._c - 2.0 * p @ self._b + p @ self._S @ p), 0.0)
+        k = _COMPONENTS[spec.shape.type]
+        sigma_used, source = resolve_sigma(
+            sigma, sse_w, k * self._weight - 3, k * self._weight, spec.name
+        )
+        cross = np.einsum("ajb,j->ab", self._Qg, p)
+        meat = np.einsum("ajbk,j,k->ab", self._QQ, p, p) - cross - cross.T + self._gg
+        covariance = sandwich(S_inv, meat, n, 3)
+        isotropic = sigma_used**2 * S_inv
+        spread = Spread.of(self._S, self._weight)
+
+        weak: list[FloatArray] = []
+        notes: list[str] = []
+        if spec.shape.type != "point":
+            for value, vector in zip(spread.values, spread.vectors.T, strict=True):
+                if value < MIN_DIRECTION_SPREAD:
+                    weak.append(canonical_sign(vector))
+                    notes.append(_direction_note(spec.shape.type, value, weak[-1]))
+        covariance, std = mark_undetermined(covariance, weak)
+        isotropic, _ = mark_undetermined(isotropic, weak)
+        weak_direction = canonical_sign(spread.vectors[:, 0])
+        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
+        if weak:
+            verdict = "not identifiable: " + "; ".join(notes)
+        elif spec.shape.type == "point":
+            verdict = "identifiable: a robot point pins the environment point directly"
+        else:
+            verdict = (
+                f"identifiable: the motion turned the {_turned(spec.shape.type)} by "
+                f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
+                f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g})"
+            )
+        return ContactEstimate(
+            name=spec.name,
+            link=spec.link,
+            environment=spec.environment,
+            shape_type=spec.shape.type,
+            samples_used=n,
+            covariance=covariance,
+            std=std,
+            parameter_names=("x", "y", "z"),
+            rms_residual=float(np.sqrt(sse0 / n)),
+            sigma=sigma_used,
+            sigma_source=source,
+            condition=spread.condition,
+            eigenvalues=spread.values,
+            weak_direction=weak_direction,
+            weak_std=weak_std,
+            identifiable=not weak,
+            identifiability=verdict,
+            position=p + origin,
+            link_point=self._link_point(p),
+            covariance_isotropic=isotropic,
+        )
+
+    def _link_point(self, p_shifted: FloatArray) -> FloatArray:
+        shape = self.spec.shape
+        seen = self._mean_link_point(p_shifted)
+        if isinstance(shape, Edge):
+            along = float(shape.direction @ (seen - shape.point))
+            return np.asarray(shape.point + along * shape.direction, dtype=np.float64)
+        if isinstance(shape, Face):
+            height = float(shape.normal @ (seen - shape.point))
+            return np.asarray(seen - height * shape.normal, dtype=np.float64)
+        assert isinstance(shape, Point)
+        return np.asarray(shape.point, dtype=np.float64).copy()
+
+    def _centroid_scatter(self) -> tuple[FloatArray, FloatArray]:
+        W = self._M2[3, 3]
+        centroid = self._M2[:3, 3] / W
+        scatter = self._M2[:3, :3] / W - np.outer(centroid, centroid)
+        return centroid, 0.5 * (scatter + scatter.T)
+
+    def _estimate_plane(self, sigma: float | None) -> ContactEstimate:
+        spec, n, origin = self.spec, self._count, self._origin
+        assert origin is not None
+        check_samples(n, 3, spec.name)
+        centroid, scatter = self._centroid_scatter()
+        values, vectors = np.linalg.eigh(scatter)
+        link_origin = self._link_origin / n
+        normal = plane_normal_side(vectors[:, 0], centroid, link_origin)
+        axis_1 = canonical_sign(vectors[:, 2])
+        axis_2 = np.cross(normal, axis_1)
+        radius = spec.shape.radius if isinstance(spec.shape, Sphere) else 0.0
+        # homogeneous linear forms: residual, and the two in-plane coordinates about the centroid
+        residual_form = np.append(normal, -normal @ centroid)
+        form_1 = np.append(axis_1, -axis_1 @ centroid)
+        form_2 = np.append(axis_2, -axis_2 @ centroid)
+        unit_form = np.array([0.0, 0.0, 0.0, 1.0])
+        sse0 = max(float(residual_form @ self._M2_0 @ residual_form), 0.0)
+        sse_w = max(float(residual_form @ self._M2 @ residual_form), 0.0)
+        sigma_used, source = resolve_sigma(sigma, sse_w, self._weight - 3, self._weight, spec.name)
+        # parameters (tilt_1, tilt_2, offset): d = x.residual + a x.form_1 + b x.form_2 - offset
+        jac_forms = np.array([form_1, form_2, -unit_form])
+        bread = jac_forms @ self._M2 @ jac_forms.T
+        score_forms = np.array(
+            [
+                np.outer(form_1, residual_form),
+                np.outer(form_2, residual_form),
+                -np.outer(residual_form, unit_form),
+            ]
+        )
+        meat = np.einsum("ajk,blm,jklm->ab", score_forms, score_forms, self._M4)
+        bread_inv = pseudo_inverse(bread)
+        covariance = sandwich(bread_inv, meat, n, 3)
+        isotropic = sigma_used**2 * bread_inv
+        spread = Spread.of(bread, self._weight)
+
+        in_plane = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]  # rms along axis_1, axis_2
+        needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+        weak: list[FloatArray] = []
+        notes: list[str] = []
+        what = "sphere centres" if radius else "swept points"
+        for index, (extent, axis) in enumerate(zip(in_plane, (axis_1, axis_2), strict=True)):
+            if extent < needed:
+                vec = np.zeros(3)
+                vec[index] = 1.0  # spread along axis_k is what fixes tilt_k
+                weak.append(vec)
+                notes.append(
+                    f"the {what} spread only {extent * 1e3:.3g} mm (rms) along world direction "
+                    f"{fmt_vec(axis)}; the plane's tilt towards it is undetermined (sweep the "
+                    f"contact over at least {needed * 1e3:.3g} mm in that direction)"
+                )
+        covariance, std = mark_undetermined(covariance, weak)
+        isotropic, _ = mark_undetermined(isotropic, weak)
+        weak_direction = canonical_sign(spread.vectors[:, 0])
+        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
+        if weak:
+            verdict = "not identifiable: " + "; ".join(notes)
+        else:
+            verdict = (
+                f"identifiable: the {what} spread {in_plane[1] * 1e3:.3g} mm (rms) in their "
+                f"narrowest in-plane direction (needs {needed * 1e3:.3g} mm)"
+            )
+        world_centroid = centroid + origin
+        offset = float(normal @ world_centroid) - radius
+        return ContactEstimate(
+            name=spec.name,
+            link=spec.link,
+            environment="plane",
+            shape_type=spec.shape.type,
+            samples_used=n,
+            covariance=covariance,
+            std=std,
+            parameter_names=("tilt_1", "tilt_2", "offset"),
+            rms_residual=float(np.sqrt(sse0 / n)),
+            sigma=sigma_used,
+            sigma_source=source,
+            condition=spread.condition,
+            eigenvalues=spread.values,
+            weak_direction=weak_direction,
+            weak_std=weak_std,
+            identifiable=not weak,
+            identifiability=verdict,
+            plane=(normal, offset),
+            link_point=(
+                np.asarray(spec.shape.point, dtype=np.float64).copy()
+                if isinstance(spec.shape, Point)
+                else None
+            ),
+            covariance_isotropic=isotropic,
+            message=plane_parameter_note(axis_1, axis_2, world_centroid),
+        )
+
+    def _estimate_line(self, sigma: float | None) -> ContactEstimate:
+        spec, n, origin = self.spec, self._count, self._origin
+        assert origin is not None
+        check_samples(n, 4, spec.name)
+        centroid, scatter = self._centroid_scatter()
+        values, vectors = np.linalg.eigh(scatter)
+        direction = canonical_sign(vectors[:, 2])
+        axis_1 = canonical_sign(vectors[:, 1])
+        axis_2 = np.cross(direction, axis_1)
+        along = np.append(direction, -direction @ centroid)
+        form_1 = np.append(axis_1, -axis_1 @ centroid)
+        form_2 = np.append(axis_2, -axis_2 @ centroid)
+        unit_form = np.array([0.0, 0.0, 0.0, 1.0])
+        sse0 = max(float(form_1 @ self._M2_0 @ form_1 + form_2 @ self._M2_0 @ form_2), 0.0)
+        sse_w = max(float(form_1 @ self._M2 @ form_1 + form_2 @ self._M2 @ form_2), 0.0)
+        sigma_used, source = resolve_sigma(
+            sigma, sse_w, 2 * self._weight - 4, 2 * self._weight, spec.name
+        )
+        # parameters (tilt_1, tilt_2, shift_1, shift_2); residual k: r_k - t_k tau - s_k
+        zero = np.zeros(4)
+        jac_1 = np.array([-along, zero, -unit_form, zero])  # forms of dr_1/dtheta
+        jac_2 = np.array([zero, -along, zero, -unit_form])
+        bread = jac_1 @ self._M2 @ jac_1.T + jac_2 @ self._M2 @ jac_2.T
+        score = np.array(
+            [
+                -np.outer(along, form_1),
+                -np.outer(along, form_2),
+                -np.outer(form_1, unit_form),
+                -np.outer(form_2, unit_form),
+            ]
+        )
+        meat = np.einsum("ajk,blm,jklm->ab", score, score, self._M4)
+        bread_inv = pseudo_inverse(bread)
+        covariance = sandwich(bread_inv, meat, n, 4)
+        isotropic = sigma_used**2 * bread_inv
+        spread = Spread.of(bread, self._weight)
+
+        extent = float(np.sqrt(max(values[2], 0.0)))
+        needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+        weak: list[FloatArray] = []
+        if extent < needed:
+            weak = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
+            verdict = (
+                f"not identifiable: the swept points spread only {extent * 1e3:.3g} mm (rms) "
+                f"along world direction {fmt_vec(direction)}; the line's direction is "
+                f"undetermined (slide the contact at least {needed * 1e3:.3g} mm along the line)"
+            )
+        else:
+            verdict = (
+                f"identifiable: the swept points spread {extent * 1e3:.3g} mm (rms) along the "
+                f"line (needs {needed * 1e3:.3g} mm)"
+            )
+        covariance, std = mark_undetermined(covariance, weak)
+        isotropic, _ = mark_undetermined(isotropic, weak)
+        weak_direction = canonical_sign(spread.vectors[:, 0])
+        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
+        world_centroid = centroid + origin
+        return ContactEstimate(
+            name=spec.name,
+            link=spec.link,
+            environment="line",
+            shape_type=spec.shape.type,
+            samples_used=n,
+            covariance=covariance,
+            std=std,
+            parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+            rms_residual=float(np.sqrt(sse0 / n)),
+            sigma=sigma_used,
+            sigma_source=source,
+            condition=spread.condition,
+            eigenvalues=spread.values,
+            weak_direction=weak_direction,
+            weak_std=weak_std,
+            identifiable=not weak,
+            identifiability=verdict,
+            line=(world_centroid, direction),
+            link_point=np.asarray(spec.shape.point, dtype=np.float64).copy()
+            if isinstance(spec.shape, Point)
+            else None,
+            covariance_isotropic=isotropic,
+            message=line_parameter_note(axis_1, axis_2, world_centroid),
+        )
+
+
+def plane_parameter_note(axis_1: FloatArray, axis_2: FloatArray, pivot: FloatArray) -> str:
+    """What the plane's tangent-space parameters mean (for the report)."""
+    return (
+        f"plane parameters: tilt_1, tilt_2 (rad) turn the normal towards world {fmt_vec(axis_1)} "
+        f"and {fmt_vec(axis_2)} about the point ({', '.join(f'{v:.4f}' for v in pivot)}); "
+        f"offset (m) moves the plane along its normal there"
+    )
+
+
+def line_parameter_note(axis_1: FloatArray, axis_2: FloatArray, pivot: FloatArray) -> str:
+    """What the line's tangent-space parameters mean (for the report)."""
+    return (
+        f"line parameters: tilt_1, tilt_2 (rad) turn the direction towards world "
+        f"{fmt_vec(axis_1)} and {fmt_vec(axis_2)} about the line point "
+        f"({', '.join(f'{v:.4f}' for v in pivot)}); shift_1, shift_2 (m) move it along them"
+    )
+
+
+def _turned(shape_type: str) -> str:
+    return {"edge": "edge", "face": "face normal"}.get(shape_type, "contact normal")
+
+
+def _direction_note(shape_type: str, spread: float, direction: FloatArray) -> str:
+    degrees = np.rad2deg(np.sqrt(max(spread, 0.0)))
+    needed = np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD))
+    if shape_type == "edge":
+        return (
+            f"the motion turned the edge by only {degrees:.2g} deg (rms) away from world "
+            f"direction {fmt_vec(direction)}; the contact position along it is undetermined "
+            f"(move the link through a larger angle, at least {needed:.2g} deg rms)"
+        )
+    return (
+        f"the {_turned(shape_type)} tilted by only {degrees:.2g} deg (rms) towards world "
+        f"direction {fmt_vec(direction)}; the contact position along it is undetermined "
+        f"(tilt the link further, at least {needed:.2g} deg rms)"
+    )
+
+
+def accumulate(
+    spec: ContactSpec,
+    rotations: FloatArray,
+    translations: FloatArray,
+    weights: FloatArray | None = None,
+) -> LinearAccumulator:
+    """A `LinearAccumulator` fed with all poses in chunks of `CHUNK` samples."""
+    acc = LinearAccumulator(spec)
+    for start in range(0, len(rotations), CHUNK):
+        stop = start + CHUNK
+        acc.update(
+            rotations[start:stop],
+            translations[start:stop],
+            None if weights is None else weights[start:stop],
+        )
+    return acc
