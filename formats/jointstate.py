@@ -79,8 +79,8 @@ class _Layout:
     nsec_offset: int
     # (offset, count) of the position, velocity and effort arrays; offset -1 when empty.
     arrays: tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
-    # Byte positions whose values must match for another message to share this layout.
-    invariant: NDArray[np.intp]
+    # Byte ranges [start, stop) whose values must match for another message to share this layout.
+    invariant: tuple[tuple[int, int], ...]
 
 
 class _LayoutError(Exception):
@@ -170,14 +170,19 @@ def _parse_layout(message: bytes, encoding: Encoding) -> _Layout:
     trailing = size - pos
     if trailing < 0 or trailing > (3 if encoding == "cdr" else 0):
         raise _LayoutError("size mismatch")
-    inv = np.fromiter((i for r in invariant for i in r), dtype=np.intp)
+    merged: list[tuple[int, int]] = []
+    for span in invariant:
+        if merged and merged[-1][1] == span.start:
+            merged[-1] = (merged[-1][0], span.stop)
+        elif span.stop > span.start:
+            merged.append((span.start, span.stop))
     return _Layout(
         names=tuple(names),
         big_endian=big_endian,
         sec_offset=sec_offset,
         nsec_offset=nsec_offset,
         arrays=(arrays[0], arrays[1], arrays[2]),
-        invariant=inv,
+        invariant=tuple(merged),
     )
 
 
@@ -251,13 +256,16 @@ def _decode_group(rows: NDArray[np.uint8], layout: _Layout, index: NDArray[np.in
 def _matching_rows(rows: NDArray[np.uint8], candidates: NDArray[np.int64],
                    layout: _Layout) -> NDArray[np.bool_]:
     """Which candidate rows have the same invariant bytes as the layout's first message."""
-    reference = rows[candidates[0], layout.invariant]
+    reference = rows[candidates[0]]
+    every_row = candidates.size == rows.shape[0]
     same = np.empty(candidates.size, dtype=bool)
     for start in range(0, candidates.size, _CHECK_ROWS):
-        chunk = candidates[start : start + _CHECK_ROWS]
-        same[start : start + chunk.size] = (
-            rows[chunk[:, None], layout.invariant[None, :]] == reference
-        ).all(axis=1)
+        stop = min(start + _CHECK_ROWS, candidates.size)
+        block = rows[start:stop] if every_row else rows[candidates[start:stop]]
+        ok = np.ones(stop - start, dtype=bool)
+        for lo, hi in layout.invariant:
+            ok &= (block[:, lo:hi] == reference[lo:hi]).all(axis=1)
+        same[start:stop] = ok
     return same
 
 
@@ -319,18 +327,24 @@ def _join_by_names(pieces: list[_Piece], log_ns: NDArray[np.int64]) -> list[Join
     batches: list[tuple[int, JointBatch]] = []
     for names, parts in by_names.items():
         index = np.concatenate([p.index for p in parts])
-        order = np.argsort(index, kind="stable")
         rows = [p.index.size for p in parts]
         k = len(names)
+        position = np.concatenate([p.position for p in parts])
+        header_ns = np.concatenate([p.header_ns for p in parts])
         velocity = _stack_optional([p.velocity for p in parts], rows, k)
         effort = _stack_optional([p.effort for p in parts], rows, k)
-        batches.append((int(index[order[0]]), JointBatch(
+        if index.size > 1 and not bool(np.all(index[1:] > index[:-1])):
+            order = np.argsort(index, kind="stable")
+            index, position, header_ns = index[order], position[order], header_ns[order]
+            velocity = None if velocity is None else velocity[order]
+            effort = None if effort is None else effort[order]
+        batches.append((int(index[0]), JointBatch(
             names=names,
-            header_ns=np.concatenate([p.header_ns for p in parts])[order],
-            log_ns=log_ns[index[order]],
-            position=np.concatenate([p.position for p in parts])[order],
-            velocity=None if velocity is None else velocity[order],
-            effort=None if effort is None else effort[order],
+            header_ns=header_ns,
+            log_ns=log_ns[index],
+            position=position,
+            velocity=velocity,
+            effort=effort,
         )))
     # Batches in order of their first message: the output does not depend on how rows grouped.
     batches.sort(key=lambda item: item[0])
@@ -389,6 +403,11 @@ def decode_joint_states(
             counts = (layout.arrays[0][1], layout.arrays[1][1], layout.arrays[2][1])
             _check_shapes(layout.names, counts, path, where, int(group[first]))
             same = _matching_rows(rows, remaining, layout)
+            if remaining.size == group.size and bool(same.all()):
+                # The common case: the whole length group shares one layout (no row copy).
+                pieces.append(_decode_group(rows, layout, group))
+                remaining = remaining[:0]
+                break
             members = remaining[same]
             pieces.append(_decode_group(rows[members], layout, group[members]))
             remaining = remaining[~same]

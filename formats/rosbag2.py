@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import sys
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
 from lcest.formats.jointstate import collect_raw, decode_joint_states
+from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
 from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
@@ -101,25 +103,123 @@ def _is_sqlite(path: Path) -> bool:
 
 @dataclass
 class _Bag:
-    """An open ROS 2 bag: its data-level topics, and how its metadata disagrees with them."""
+    """An open ROS 2 bag: its storage files, data-level topics, and metadata disagreements."""
 
     path: Path
     storage: str  # "sqlite3" or "mcap"
+    #: rosbags storage plugins (Sqlite3Reader / McapReader), one per storage file, in order
+    storages: list[Any]
     #: (topic, type) -> (message count in the data, serialization format)
     data_topics: dict[tuple[str, str], tuple[int, str]]
     #: topic -> why metadata.yaml disagrees with the data for it
-    disagreements: dict[str, str]
-    warnings: list[str]
-    #: rosbags reader whose ``messages(connections=...)`` yields the data
-    reader: Any
-    #: the connections to pass to ``reader.messages`` for each topic
-    connections: dict[str, list[Connection]] = field(default_factory=dict)
+    disagreements: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    #: every message is zstd-compressed on its own (metadata compression_mode "message")
+    message_compression: bool = False
 
     def topics(self) -> tuple[TopicInfo, ...]:
         return tuple(
             TopicInfo(name, msgtype, count, encoding)
             for (name, msgtype), (count, encoding) in self.data_topics.items()
         )
+
+    def raw_messages(self, topic: str) -> tuple[NDArray[np.int64], list[bytes | memoryview]]:
+        """Log times and raw bytes of the JointState messages of ``topic``, in log-time order."""
+        times: list[NDArray[np.int64]] = []
+        blobs: list[bytes | memoryview] = []
+        for storage in self.storages:
+            connections = [
+                c for c in storage.connections if c.topic == topic and is_joint_state(c.msgtype)
+            ]
+            if not connections:
+                continue
+            if not self.message_compression and getattr(storage, "chunks", None):
+                part_ns, part = _mcap_chunk_messages(storage, connections)
+            else:
+                messages = storage.messages(connections)
+                if self.message_compression:
+                    messages = _decompressed(messages)
+                part_ns, part = collect_raw(messages)
+            times.append(part_ns)
+            blobs.extend(part)
+        log_ns = np.concatenate(times) if times else np.zeros(0, dtype=np.int64)
+        if log_ns.size > 1 and bool(np.any(log_ns[1:] < log_ns[:-1])):
+            # Chunks (or split storage files) overlap in time: merge them by log time, as
+            # rosbags does; stable, so equal times keep file order.
+            order = np.argsort(log_ns, kind="stable")
+            log_ns = log_ns[order]
+            blobs = [blobs[i] for i in order.tolist()]
+        return log_ns, blobs
+
+
+def _decompressed(
+    messages: Iterator[tuple[Any, int, bytes]],
+) -> Iterator[tuple[Any, int, bytes]]:
+    if sys.version_info >= (3, 14):  # pragma: no cover
+        from compression import zstd
+    else:
+        from backports import zstd
+    for connection, timestamp, data in messages:
+        yield connection, timestamp, zstd.decompress(data)
+
+
+_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_OP_MESSAGE = 0x05
+
+
+def _mcap_chunk_messages(
+    storage: Any, connections: list[Connection]
+) -> tuple[NDArray[np.int64], list[bytes]]:
+    """Raw messages of ``connections`` from an indexed mcap storage file, chunk by chunk.
+
+    Same result as rosbags' ``McapReader.messages`` (each chunk's size and CRC are checked by
+    rosbags' own ``decompress``), but scanning the records of a decompressed chunk with
+    ``struct.unpack_from`` instead of file-like reads: rosbags' per-message generator is most of
+    the read time of a large mcap bag.  Messages come in file order; the caller merges by time.
+    """
+    from rosbags.rosbag2.errors import ReaderError
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    wanted = {c.id for c in connections}
+    bio = storage.bio
+    times: list[int] = []
+    blobs: list[bytes] = []
+    add_time, add_blob = times.append, blobs.append
+    unpack_record, unpack_message = _RECORD_HEADER.unpack_from, _MESSAGE_HEADER.unpack_from
+    for chunk in sorted(storage.chunks, key=lambda c: c.chunk_start_offset):
+        if not any(chunk.channel_count.get(cid, 0) for cid in wanted):
+            continue
+        # Chunk record: opcode (1), length (8), start/end time (16), uncompressed size (8),
+        # CRC (4), compression string (4 + n), compressed size (8), then the records.
+        bio.seek(chunk.chunk_start_offset + 9 + 24)
+        (crc,) = struct.unpack("<I", bio.read(4))
+        bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+        compressed = bio.read(chunk.compressed_size)
+        if len(compressed) != chunk.compressed_size:
+            raise ReaderError("chunk data is truncated")
+        data = decompress(compressed, chunk.compression, chunk.uncompressed_size, crc)
+        del compressed
+        view = memoryview(data)
+        end = len(data)
+        pos = 0
+        while pos < end:
+            if pos + 9 > end:
+                raise ReaderError(f"record header truncated at chunk offset {pos}")
+            opcode, length = unpack_record(view, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                raise ReaderError(f"record at chunk offset {body - 9} overruns its chunk")
+            if opcode == _OP_MESSAGE:
+                if length < 22:
+                    raise ReaderError(f"invalid message record length {length}")
+                channel, _, log_time, _ = unpack_message(view, body)
+                if channel in wanted:
+                    add_time(log_time)
+                    add_blob(data[body + 22 : pos])
+        del view, data
+    return np.array(times, dtype=np.int64), blobs
 
 
 def _summarise(connections: list[Connection]) -> tuple[
@@ -195,20 +295,6 @@ def _open_storage(path: Path, kind: str) -> Any:
     return storage
 
 
-class _MultiStorage:
-    """Storage files read one after another (a bag directory without metadata.yaml)."""
-
-    def __init__(self, storages: list[Any]) -> None:
-        self.storages = storages
-        self.connections = [c for s in storages for c in s.connections]
-
-    def messages(self, connections: list[Connection]) -> Iterator[tuple[Any, int, bytes]]:
-        for storage in self.storages:
-            mine = [c for c in connections if c.owner is storage]
-            if mine:
-                yield from storage.messages(mine)
-
-
 @contextmanager
 def _opened(path: Path) -> Iterator[_Bag]:
     """Open a bag directory or a bare storage file; rosbags failures become `LogReadError`."""
@@ -233,8 +319,8 @@ def _open(path: Path, stack: ExitStack) -> _Bag:
         kind = "mcap" if path.suffix.lower() == ".mcap" else "sqlite3"
         storage = _open_storage(path, kind)
         stack.callback(storage.close)
-        topics, by_topic = _summarise(storage.connections)
-        return _Bag(path, kind, topics, {}, [], storage, by_topic)
+        topics, _ = _summarise(storage.connections)
+        return _Bag(path, kind, [storage], topics)
     if not (path / "metadata.yaml").is_file():
         files = _storage_files(path)
         if not files:
@@ -250,33 +336,31 @@ def _open(path: Path, stack: ExitStack) -> _Bag:
             storage = _open_storage(file, kind)
             stack.callback(storage.close)
             storages.append(storage)
-        multi = _MultiStorage(storages)
-        topics, by_topic = _summarise(multi.connections)
+        topics, _ = _summarise([c for s in storages for c in s.connections])
         note = (f"no metadata.yaml: read {len(files)} storage file(s) "
                 f"({', '.join(f.name for f in files)}) directly")
-        return _Bag(path, kind, topics, {}, [note], multi, by_topic)
+        return _Bag(path, kind, storages, topics, warnings=[note])
 
     from rosbags.rosbag2 import Reader
+    from rosbags.rosbag2.storage_mcap import McapReader
 
     reader = Reader(path)
     reader.open()
     stack.callback(reader.close)
-    directory: Any = reader.storage  # DirectoryReader: has the storage plugins
-    data = [c for storage in directory.storages for c in storage.connections]
+    directory: Any = reader.storage  # DirectoryReader: holds the storage plugins
+    storages = list(directory.storages)
+    data = [c for storage in storages for c in storage.connections]
     topics, _ = _summarise(data)
     disagreements = _audit(list(reader.connections), data)
-    meta_by_topic: dict[str, list[Connection]] = {}
-    for connection in reader.connections:
-        meta_by_topic.setdefault(connection.topic, []).append(connection)
-    from rosbags.rosbag2.storage_mcap import McapReader
-
-    mcap = all(isinstance(s, McapReader) for s in directory.storages)
-    storage_kind = "mcap" if mcap and directory.storages else "sqlite3"
+    mcap = bool(storages) and all(isinstance(s, McapReader) for s in storages)
     warnings = [
         f"metadata.yaml disagrees with the data for {topic}: {why} (counts shown are the data's)"
         for topic, why in disagreements.items()
     ]
-    return _Bag(path, storage_kind, topics, disagreements, warnings, reader, meta_by_topic)
+    return _Bag(
+        path, "mcap" if mcap else "sqlite3", storages, topics, disagreements, warnings,
+        message_compression=reader.compression_mode == "message",
+    )
 
 
 class Rosbag2Reader:
@@ -326,20 +410,12 @@ class Rosbag2Reader:
                     "drop messages: read the storage file (.db3/.mcap) inside it directly, or "
                     "repair metadata.yaml (ros2 bag reindex)"
                 )
-            connections = [
-                c for c in bag.connections.get(chosen.name, []) if is_joint_state(c.msgtype)
-            ]
-            log_ns, blobs = collect_raw(bag.reader.messages(connections=connections))
+            log_ns, blobs = bag.raw_messages(chosen.name)
         if len(blobs) != chosen.count:
             raise LogReadError(
                 path, f"topic {chosen.name}: the bag lists {chosen.count} messages but "
                 f"{len(blobs)} could be read; the bag is damaged or its metadata is wrong"
             )
-        if isinstance(bag.reader, _MultiStorage) and np.any(np.diff(log_ns) < 0):
-            # Split storage files without metadata: put the files' messages in log-time order.
-            order = np.argsort(log_ns, kind="stable")
-            log_ns = log_ns[order]
-            blobs = [blobs[i] for i in order.tolist()]
         decoded = decode_joint_states(blobs, log_ns, "cdr", str(path), chosen.name)
         del blobs
         source = LogSource(str(path), self.format, chosen.name, bag.storage, "cdr")
