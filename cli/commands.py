@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import click
-
 from lcest.cli.convert import convert
 from lcest.cli.estimate import estimate
 from lcest.cli.info import info

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import click
-
 from lcest.cli.options import make_read_options, read_options
 
 
@@ -15,9 +14,10 @@ from lcest.cli.options import make_read_options, read_options
 def convert(log: str, output: str, joints: str | None, topic: str | None, time_source: str,
             angle_unit: str) -> None:
     """Write LOG as wide CSV: time (s), then one column per joint (rad or m)."""
+    from lcest.formats import read_log
+
     from lcest.atomic import check_output_path
     from lcest.csvout import write_wide_csv
-    from lcest.formats import read_log
 
     if output != "-":
         check_output_path(output, inputs=(log,))

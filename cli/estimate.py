@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import click
-
 from lcest.cli.options import make_read_options, read_options
 
 
@@ -13,7 +12,8 @@ from lcest.cli.options import make_read_options, read_options
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
-@click.option("--start", type=float, default=None, metavar="S", help="Window start (s from log start).")
+@click.option("--start", type=float, default=None, metavar="S",
+              help="Window start (s from log start).")
 @click.option("--end", type=float, default=None, metavar="S", help="Window end (s from log start).")
 @click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
               help="Distance noise std in metres (default: from the residuals).")
@@ -25,21 +25,25 @@ from lcest.cli.options import make_read_options, read_options
               metavar="M", help="Exit 3 when any std exceeds M metres.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
-@click.option("-o", "--output", default=None, metavar="REPORT.json", help="Also write the JSON report.")
+@click.option("-o", "--output", default=None, metavar="REPORT.json",
+              help="Also write the JSON report.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Logs estimated in parallel (process pool); output order is input order.")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
-             topic: str | None, time_source: str, angle_unit: str) -> None:
+             jobs: int, topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
     solver did not converge, or a std exceeds --require-std.
     """
-    from lcest.atomic import atomic_open, check_output_path
     from lcest.cli.main import QualityGateFailed
+
+    from lcest.atomic import atomic_open, check_output_path
     from lcest.errors import LcestError
-    from lcest.estimate import EstimateOptions, estimate_log, quality_failures
+    from lcest.estimate import EstimateOptions, estimate_many, quality_failures
     from lcest.geometry import load_geometry
     from lcest.report import dumps, estimate_document, format_estimates
     from lcest.results import LogEstimate
@@ -57,17 +61,11 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         f_scale=f_scale,
     )
     results: list[LogEstimate] = []
-    failed: list[LcestError] = []
-    for log_path in logs:
-        try:
-            result = estimate_log(log_path, geo, options)
-        except LcestError as exc:
+    for result in estimate_many(logs, geo, options, jobs=jobs):
+        if result.error is not None:
             if len(logs) == 1:
-                raise
-            failed.append(exc)
-            click.echo(f"lcest: error: {exc}", err=True)
-            result = LogEstimate(log=log_path, topic=None, samples_used=0, contacts=(),
-                                 error=str(exc))
+                raise LcestError(None, result.error)
+            click.echo(f"lcest: error: {result.error}", err=True)
         results.append(result)
         if as_jsonl:
             click.echo(dumps(result.to_json(), indent=None))
@@ -79,8 +77,9 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     if output is not None:
         with atomic_open(output, "w") as handle:
             handle.write(dumps(document) + "\n")
+    failed = sum(1 for r in results if r.error is not None)
     if failed:
-        raise LcestError(None, f"{len(failed)} of {len(logs)} logs failed (see above)")
+        raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")
     reasons = quality_failures(results, require_std)
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

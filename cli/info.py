@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import click
-
 from lcest.cli.options import make_read_options, read_options
 
 

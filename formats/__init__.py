@@ -9,9 +9,10 @@ import importlib
 import os
 from pathlib import Path
 
+from lcest.formats.base import LogInfo, Reader, ReadOptions, TopicInfo
+
 from lcest.errors import LogReadError
 from lcest.jointlog import JointLog
-from lcest.formats.base import LogInfo, Reader, ReadOptions, TopicInfo
 
 __all__ = ["LogInfo", "ReadOptions", "TopicInfo", "detect_reader", "inspect_log", "read_log"]
 

@@ -15,8 +15,8 @@ __all__ = ["JointLog", "LcestError", "__version__", "estimate_log", "load_geomet
 if TYPE_CHECKING:
     from lcest.errors import LcestError
     from lcest.estimate import estimate_log
-    from lcest.geometry import load_geometry
     from lcest.formats import read_log
+    from lcest.geometry import load_geometry
     from lcest.jointlog import JointLog
 
 _LAZY = {

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -195,3 +195,56 @@ def quality_failures(
                         f"{require_std * 1000:.3g} mm"
                     )
     return reasons
+
+
+# --- many logs -----------------------------------------------------------------------------------
+
+_WORKER_GEOMETRY: dict[str, Geometry] = {}
+
+
+def _worker_estimate(job: tuple[str, str, EstimateOptions]) -> LogEstimate:
+    """Process-pool task: load the geometry once per worker, estimate one log, never raise."""
+    from lcest.geometry import load_geometry
+
+    path, geometry_path, options = job
+    try:
+        geometry = _WORKER_GEOMETRY.get(geometry_path)
+        if geometry is None:
+            geometry = _WORKER_GEOMETRY[geometry_path] = load_geometry(geometry_path)
+        return estimate_log(path, geometry, options)
+    except LcestError as exc:
+        return failed_estimate(path, exc)
+
+
+def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
+    """The error record that stands for a log that could not be estimated."""
+    return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
+
+
+def estimate_many(
+    paths: Sequence[str],
+    geometry: Geometry,
+    options: EstimateOptions | None = None,
+    *,
+    jobs: int = 1,
+) -> Iterator[LogEstimate]:
+    """Estimate each log, yielding results in input order as soon as each is ready.
+
+    A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
+    others.  ``jobs > 1`` uses a process pool; results are identical to ``jobs == 1``.
+    """
+    options = options or EstimateOptions()
+    if jobs <= 1 or len(paths) <= 1:
+        for path in paths:
+            try:
+                yield estimate_log(path, geometry, options)
+            except LcestError as exc:
+                yield failed_estimate(path, exc)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn" if os.name == "nt" else "forkserver")
+    tasks = [(os.fspath(p), os.fspath(geometry.path), options) for p in paths]
+    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context) as pool:
+        yield from pool.map(_worker_estimate, tasks)

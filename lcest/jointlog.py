@@ -275,11 +275,12 @@ def normalise(
     if not batches:
         raise LogReadError(source.path, _where(source) + "holds no joint samples")
     try:
-        stamps, chosen, zero = (
-            ([b.log_ns.astype(np.int64) for b in batches], "log", 0)
-            if file_time
-            else _stamps_for(batches, time_source)
-        )
+        if file_time:
+            stamps = [b.log_ns.astype(np.int64) for b in batches]
+            chosen: Literal["header", "log"] = "log"
+            zero = 0
+        else:
+            stamps, chosen, zero = _stamps_for(batches, time_source)
     except LogReadError as exc:
         raise LogReadError(source.path, _where(source) + exc.message) from None
     if zero:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from typing import Any
 
 from lcest.formats import ReadOptions, detect_reader
 from lcest.formats.base import LogInfo
 from lcest.jointlog import JointLog
-from pathlib import Path
 
 
 def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) -> dict[str, Any]:
