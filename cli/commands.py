@@ -6,9 +6,11 @@ import click
 from lcest.cli.convert import convert
 from lcest.cli.estimate import estimate
 from lcest.cli.info import info
+from lcest.cli.simulate import simulate
 
 ALL: tuple[click.Command, ...] = (
     info,
     convert,
     estimate,
+    simulate,
 )

@@ -1,0 +1,86 @@
+"""``lcest simulate``: a synthetic active-sensing log from a geometry file and a truth file."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command(
+    epilog="Example: lcest simulate --geometry robot.yaml --truth truth.yaml -o session.mcap "
+    "--samples 2000 --noise-deg 0.02 --seed 1"
+)
+@click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
+@click.option("--truth", "-t", required=True, metavar="TRUTH.yaml",
+              help="True shape, environment feature and motion (see lcest.simulate).")
+@click.option("-o", "--output", required=True, metavar="LOG",
+              help="Output log: .csv, .bag, .mcap, or a folder name without suffix (ROS 2 bag).")
+@click.option("--format", "log_format", type=click.Choice(["csv", "bag", "ros2", "mcap"]),
+              default=None, help="Log format (default: from the output suffix).")
+@click.option("--samples", type=click.IntRange(min=2), default=1000, show_default=True,
+              help="Samples in contact (the approach phase adds more).")
+@click.option("--noise-deg", type=click.FloatRange(min=0), default=0.02, show_default=True,
+              help="Joint noise std: degrees for revolute joints, millimetres for prismatic.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--session", default=None, metavar="NAME", help="Session of the truth file.")
+@click.option("--contact", default=None, metavar="NAME",
+              help="Simulate the session of this contact.")
+@click.option("--approach", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              metavar="S", help="Seconds of approach (not in contact) before the contact phase.")
+@click.option("--outliers", type=click.FloatRange(min=0, max=1, max_open=True), default=0.0,
+              show_default=True, metavar="FRACTION",
+              help="Fraction of contact samples with a large joint jump.")
+@click.option("--ros2-storage", type=click.Choice(["sqlite3", "mcap"]), default="mcap",
+              show_default=True, help="Storage of a ROS 2 bag.")
+@click.option("--topic", default="/joint_states", show_default=True, help="JointState topic.")
+def simulate(geometry: str, truth: str, output: str, log_format: str | None, samples: int,
+             noise_deg: float, seed: int, session: str | None, contact: str | None,
+             approach: float, outliers: float, ros2_storage: str, topic: str) -> None:
+    """Write a synthetic log of a robot keeping a contact while it sweeps its free joints.
+
+    The contact is solved for every sample (no faking), then joint noise is added.  The truth
+    file says the true shape, the true environment point, plane or line, and the motion.
+    """
+    from pathlib import Path
+
+    from lcest.formats.writers import format_for_path
+
+    from lcest.atomic import check_output_path
+    from lcest.errors import OutputError
+    from lcest.geometry import load_geometry
+    from lcest.simulate import SimulationOptions, load_truth, write_simulated
+    from lcest.simulate import simulate as run_simulation
+
+    fmt = format_for_path(output, log_format)
+    if fmt == "ros2":
+        parent = Path(output).parent
+        if not parent.is_dir():
+            raise OutputError(output, f"output folder {parent} does not exist; create it first")
+        if Path(output).exists():
+            raise OutputError(output, "already exists; remove it or choose another bag folder")
+    else:
+        check_output_path(output, inputs=(geometry, truth))
+    geo = load_geometry(geometry)
+    if contact is not None:
+        geo.contact(contact)  # fail early, listing the contacts there are
+    truth_file = load_truth(truth)
+    options = SimulationOptions(samples=samples, noise_deg=noise_deg, seed=seed,
+                                approach_s=approach, outliers=outliers)
+    simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)
+    written = write_simulated(simulated, output, format=fmt, topic=topic,
+                              ros2_storage=ros2_storage)
+    feature = simulated.environment.to_yaml()
+    (kind, value), = feature.items()
+    click.echo(
+        f"{written}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
+        f"contact, {int(simulated.outlier.sum())} outliers) of session {simulated.session}; "
+        f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
+        f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m"
+    )
+
+
+def _fmt(value: object) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(f"{float(v):.6f}" for v in value) + "]"
+    return f"{float(value):.6f}"  # type: ignore[arg-type]
