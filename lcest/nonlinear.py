@@ -1,0 +1,946 @@
+"""Curved and polyhedral contact shapes: trust-region least squares from a linear start.
+
+Pairs solved here (shape against environment):
+
+* capsule, sphere, box, mesh against a **point**: the environment point ``p`` (world, metres) seen
+  from the link, ``q_i = R_i^T (p - t_i)``, must lie on the shape surface.  Residual: the signed
+  distance of ``q_i`` to the shape (positive outside); its gradient is the unit surface normal.
+* capsule, box, mesh against a **plane** ``n.x = offset``: the lowest point of the shape along
+  ``-n`` (its support point) touches the plane.  Residual: ``n . X*_i - offset`` with the support
+  point ``X*_i`` in the world (minus the capsule radius).  Exact for the mesh's convex hull.
+* edge against a **line**: two lines touching; residual the distance between them.
+
+Each problem is started from the nearest linear solution (a capsule's axis as an edge, the sphere
+fit ``|p - c|^2 = r^2``, a box's faces and edges, a mesh's bounding box, a plane fitted to support
+points, the Pluecker-coordinate line through all edges) and refined with scipy's ``least_squares``
+(trf, analytic Jacobians).  The covariance is the sandwich ``B^-1 M B^-1 n/(n-p)`` with the
+Jacobian at the optimum, as in `lcest.linear`.
+
+Mesh distances come from coal (a BVH of the triangles against a tiny sphere per sample).  coal
+treats the mesh as a triangle soup, so its distance is positive inside too; the sign comes from the
+generalised winding number of the (closed) mesh computed with numpy.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest.errors import GeometryError, SolverError
+from lcest.linear import (
+    MIN_DIRECTION_SPREAD,
+    MIN_SPATIAL_SPREAD,
+    SPREAD_PER_SIGMA,
+    FloatArray,
+    Spread,
+    accumulate,
+    canonical_sign,
+    check_samples,
+    directional_std,
+    fmt_vec,
+    line_parameter_note,
+    mark_undetermined,
+    plane_parameter_note,
+    pseudo_inverse,
+    resolve_sigma,
+    rotate_vectors,
+    sandwich,
+    transform_points,
+)
+from lcest.results import ContactEstimate
+from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Shape, Sphere
+
+log = logging.getLogger(__name__)
+
+Loss = Literal["linear", "huber", "cauchy"]
+
+#: (shape, environment) pairs solved by nonlinear least squares here.
+NONLINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
+    {
+        ("sphere", "point"),
+        ("capsule", "point"),
+        ("box", "point"),
+        ("mesh", "point"),
+        ("capsule", "plane"),
+        ("box", "plane"),
+        ("mesh", "plane"),
+        ("edge", "line"),
+    }
+)
+
+#: Radius (m) of the probe sphere coal measures mesh distances with; far below any contact noise.
+PROBE_RADIUS = 1e-9
+
+#: Weight below which a robust loss counts a sample as down-weighted.
+DOWNWEIGHT_LIMIT = 0.5
+
+#: Default robust scale, in sigmas: residuals beyond it lose weight.
+F_SCALE_SIGMAS = 3.0
+
+#: 1 / Phi^-1(3/4): median absolute deviation to standard deviation for Gaussian residuals.
+MAD_TO_SIGMA = 1.4826
+
+_EPS = 1e-12
+
+
+# ----------------------------------------------------------------------------------------------
+# Shape geometry in the link frame (vectorised over query points)
+
+
+def _safe_unit(vectors: FloatArray) -> tuple[FloatArray, FloatArray]:
+    norms = np.linalg.norm(vectors, axis=-1)
+    safe = np.where(norms > _EPS, norms, 1.0)
+    return vectors / safe[..., None], norms
+
+
+def sphere_distance(shape: Sphere, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance (m), unit outward gradient and nearest surface point of link points ``q``."""
+    unit_v, norm = _safe_unit(q - shape.center)
+    return norm - shape.radius, unit_v, shape.center + shape.radius * unit_v
+
+
+def capsule_distance(shape: Capsule, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance, gradient and nearest point for a capsule (link frame, metres)."""
+    along = np.clip((q - shape.point) @ shape.direction, 0.0, shape.length)
+    foot = shape.point + along[:, None] * shape.direction
+    unit_v, norm = _safe_unit(q - foot)
+    return norm - shape.radius, unit_v, foot + shape.radius * unit_v
+
+
+def box_distance(shape: Box, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance, gradient and nearest point for a box (link frame, metres)."""
+    half = 0.5 * np.asarray(shape.size, dtype=np.float64)
+    local = (q - shape.translation) @ shape.rotation  # box frame
+    excess = np.abs(local) - half
+    outside = np.maximum(excess, 0.0)
+    out_dist = np.linalg.norm(outside, axis=1)
+    inside = out_dist <= 0.0
+    sign = np.where(local >= 0.0, 1.0, -1.0)
+    grad_local = sign * outside / np.where(out_dist > 0, out_dist, 1.0)[:, None]
+    nearest_local = np.clip(local, -half, half)
+    if inside.any():
+        deepest = np.argmax(excess[inside], axis=1)
+        rows = np.flatnonzero(inside)
+        grad_in = np.zeros((len(rows), 3))
+        grad_in[np.arange(len(rows)), deepest] = sign[rows, deepest]
+        grad_local[rows] = grad_in
+        nearest_local[rows, deepest] = sign[rows, deepest] * half[deepest]
+    distance = np.where(inside, np.max(excess, axis=1), out_dist)
+    grad = grad_local @ shape.rotation.T
+    return distance, grad, nearest_local @ shape.rotation.T + shape.translation
+
+
+@dataclass(frozen=True)
+class MeshData:
+    """A loaded mesh: coal BVH, vertices (V, 3), triangles (T, 3), convex-hull vertices."""
+
+    bvh: object
+    vertices: FloatArray
+    triangles: NDArray[np.int64]
+    hull: FloatArray
+
+
+@lru_cache(maxsize=8)
+def _load_mesh_cached(path: str, scale: tuple[float, float, float]) -> MeshData:
+    import coal
+    from scipy.spatial import ConvexHull, QhullError
+
+    if not os.path.isfile(path):
+        raise GeometryError(path, "mesh file not found")
+    try:
+        bvh = coal.MeshLoader().load(path, np.asarray(scale, dtype=np.float64))
+        vertices = np.array(bvh.vertices(), dtype=np.float64)
+        triangles = np.array(
+            [[int(tri[k]) for k in range(3)] for tri in map(bvh.tri_indices, range(bvh.num_tris))],
+            dtype=np.int64,
+        ).reshape(-1, 3)
+    except (RuntimeError, ValueError, IndexError) as exc:
+        raise GeometryError(path, f"coal could not load the mesh ({exc})") from None
+    if len(triangles) == 0 or not np.isfinite(vertices).all():
+        raise GeometryError(path, "the mesh has no triangles or non-finite vertices")
+    try:
+        hull = vertices[ConvexHull(vertices).vertices]
+    except (QhullError, ValueError) as exc:
+        raise GeometryError(path, f"the mesh is flat or degenerate ({exc})") from None
+    return MeshData(bvh, vertices, triangles, hull)
+
+
+def load_mesh(shape: Mesh) -> MeshData:
+    """The mesh of ``shape`` loaded with coal (cached by file and scale)."""
+    scale = tuple(float(v) for v in np.broadcast_to(np.asarray(shape.scale, dtype=np.float64), 3))
+    return _load_mesh_cached(os.fspath(shape.file), (scale[0], scale[1], scale[2]))
+
+
+def winding_number(mesh: MeshData, q: FloatArray, chunk_cells: int = 2_000_000) -> FloatArray:
+    """Generalised winding number of a closed mesh at points ``q`` (1 inside, 0 outside).
+
+    Sum of the triangles' signed solid angles (Van Oosterom and Strackee) over 4 pi.
+    """
+    tri = mesh.vertices[mesh.triangles]  # (T, 3, 3)
+    out = np.empty(len(q))
+    step = max(1, chunk_cells // max(len(tri), 1))
+    for start in range(0, len(q), step):
+        rel = tri[None, :, :, :] - q[start : start + step, None, None, :]  # (m, T, 3, 3)
+        a, b, c = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        det = np.einsum("mti,mti->mt", a, np.cross(b, c))
+        den = (
+            la * lb * lc
+            + np.einsum("mti,mti->mt", a, b) * lc
+            + np.einsum("mti,mti->mt", b, c) * la
+            + np.einsum("mti,mti->mt", c, a) * lb
+        )
+        out[start : start + step] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
+    return out
+
+
+def mesh_distance(shape: Mesh, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance, gradient and nearest point for a mesh (coal distance, winding-number sign).
+
+    One coal call per point: coal has no batched point query; acceptable on the mesh path only.
+    """
+    import coal
+
+    mesh = load_mesh(shape)
+    probe = coal.Sphere(PROBE_RADIUS)
+    request = coal.DistanceRequest()
+    identity = coal.Transform3s()
+    place = coal.Transform3s()
+    nearest = np.empty_like(q)
+    for index, point in enumerate(q):
+        place.setTranslation(point)
+        result = coal.DistanceResult()
+        coal.distance(mesh.bvh, identity, probe, place, request, result)
+        nearest[index] = result.getNearestPoint1()
+    unit_v, unsigned = _safe_unit(q - nearest)
+    inside = winding_number(mesh, q) > 0.5
+    sign = np.where(inside, -1.0, 1.0)
+    # outside the gradient points away from the surface; inside towards it (distance rises there)
+    return sign * unsigned, sign[:, None] * unit_v, nearest
+
+
+def shape_distance(shape: Shape, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Signed distance of link-frame points ``q`` to a solid shape, gradient, nearest point."""
+    if isinstance(shape, Sphere):
+        return sphere_distance(shape, q)
+    if isinstance(shape, Capsule):
+        return capsule_distance(shape, q)
+    if isinstance(shape, Box):
+        return box_distance(shape, q)
+    if isinstance(shape, Mesh):
+        return mesh_distance(shape, q)
+    raise SolverError(None, f"{shape.type} is not a solid shape")
+
+
+def support_points(shape: Shape, normals: FloatArray) -> FloatArray:
+    """Per row of link-frame unit ``normals``: the shape's point furthest along ``-normal``."""
+    if isinstance(shape, Capsule):
+        ends = np.stack([shape.point, shape.point + shape.length * shape.direction])
+        lower = np.argmin(normals @ ends.T, axis=1)
+        return ends[lower] - shape.radius * normals
+    if isinstance(shape, Sphere):
+        return shape.center - shape.radius * normals
+    if isinstance(shape, Box):
+        half = 0.5 * np.asarray(shape.size, dtype=np.float64)
+        local = normals @ shape.rotation
+        corner = -np.where(local >= 0.0, 1.0, -1.0) * half
+        return corner @ shape.rotation.T + shape.translation
+    if isinstance(shape, Mesh):
+        hull = load_mesh(shape).hull
+        out = np.empty_like(normals)
+        step = max(1, 4_000_000 // len(hull))
+        for start in range(0, len(normals), step):
+            part = normals[start : start + step]
+            out[start : start + step] = hull[np.argmin(part @ hull.T, axis=1)]
+        return out
+    raise SolverError(None, f"{shape.type} has no support function")
+
+
+def shape_centre(shape: Shape) -> FloatArray:
+    """A point inside the shape (link frame): orients fitted plane normals away from it."""
+    if isinstance(shape, Capsule):
+        return np.asarray(shape.point + 0.5 * shape.length * shape.direction, dtype=np.float64)
+    if isinstance(shape, Sphere):
+        return np.asarray(shape.center, dtype=np.float64)
+    if isinstance(shape, Box):
+        return np.asarray(shape.translation, dtype=np.float64)
+    if isinstance(shape, Mesh):
+        return np.asarray(load_mesh(shape).hull.mean(axis=0), dtype=np.float64)
+    raise SolverError(None, f"{shape.type} has no centre")
+
+
+# ----------------------------------------------------------------------------------------------
+# Robust loss
+
+
+def robust_weights(residuals: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
+    """IRLS weights rho'(z), z = (r / f_scale)^2, matching scipy's huber and cauchy losses."""
+    if loss == "linear":
+        return np.ones_like(residuals)
+    z = (residuals / f_scale) ** 2
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    return 1.0 / (1.0 + z)
+
+
+def robust_scale(residuals: FloatArray) -> float:
+    """Noise estimate (m) insensitive to outliers: 1.4826 times the median absolute residual."""
+    return float(MAD_TO_SIGMA * np.median(np.abs(residuals)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Environment parameterisations: local coordinates about a reference, re-centred at the optimum
+
+
+def _tangent_basis(vector: FloatArray) -> tuple[FloatArray, FloatArray]:
+    helper = np.eye(3)[int(np.argmin(np.abs(vector)))]
+    first = np.cross(vector, helper)
+    first /= np.linalg.norm(first)
+    return canonical_sign(first), np.cross(vector, canonical_sign(first))
+
+
+@dataclass
+class _Problem:
+    """Residuals r(theta) (n,) and Jacobian (n, p) of one contact in local parameters."""
+
+    evaluate: Callable[[FloatArray], tuple[FloatArray, FloatArray]]
+    size: int
+
+    def __post_init__(self) -> None:
+        self._cache: tuple[bytes, tuple[FloatArray, FloatArray]] | None = None
+
+    def _get(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = np.asarray(theta, dtype=np.float64).tobytes()
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, self.evaluate(np.asarray(theta, dtype=np.float64)))
+        return self._cache[1]
+
+    def residuals(self, theta: FloatArray) -> FloatArray:
+        return self._get(theta)[0]
+
+    def jacobian(self, theta: FloatArray) -> FloatArray:
+        return self._get(theta)[1]
+
+
+@dataclass(frozen=True)
+class _Fit:
+    theta: FloatArray
+    residuals: FloatArray
+    jacobian: FloatArray
+    weights: FloatArray
+    converged: bool
+    iterations: int
+    message: str
+    f_scale: float
+
+
+def _run(
+    problem: _Problem, start: FloatArray, loss: Loss, f_scale: float | None, sigma: float | None
+) -> _Fit:
+    """least_squares (trf) from ``start``; a robust loss is run after a plain fit sets its scale."""
+    from scipy.optimize import least_squares
+
+    def fit(theta0: FloatArray, kind: Loss, scale: float) -> tuple[FloatArray, bool, int, str]:
+        result = least_squares(
+            problem.residuals,
+            theta0,
+            jac=problem.jacobian,
+            method="trf",
+            loss=kind,
+            f_scale=scale,
+            x_scale="jac",
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=200,
+        )
+        return np.asarray(result.x), bool(result.status > 0), int(result.nfev), str(result.message)
+
+    theta, converged, iterations, message = fit(start, "linear", 1.0)
+    scale = 1.0
+    if loss != "linear":
+        if f_scale is None:
+            noise = sigma if sigma is not None else robust_scale(problem.residuals(theta))
+            scale = F_SCALE_SIGMAS * max(noise, 1e-12)
+        else:
+            scale = float(f_scale)
+        theta, converged, more, message = fit(theta, loss, scale)
+        iterations += more
+    residuals, jacobian = problem.evaluate(theta)
+    weights = robust_weights(residuals, loss, scale)
+    return _Fit(theta, residuals, jacobian, weights, converged, iterations, message, scale)
+
+
+def _uncertainty(
+    fit: _Fit, sigma: float | None, name: str
+) -> tuple[FloatArray, FloatArray, float, str, FloatArray, float]:
+    """Sandwich and isotropic covariance, sigma and its source, bread, weight sum."""
+    w, r, J = fit.weights, fit.residuals, fit.jacobian
+    n, size = J.shape
+    bread = J.T @ (J * w[:, None])
+    score = J * (w * r)[:, None]
+    meat = score.T @ score
+    bread_inv = pseudo_inverse(bread)
+    covariance = sandwich(bread_inv, meat, n, size)
+    weight = float(w.sum())
+    sigma_used, source = resolve_sigma(sigma, float(w @ r**2), weight - size, weight, name)
+    return covariance, sigma_used**2 * bread_inv, sigma_used, source, bread, weight
+
+
+# ----------------------------------------------------------------------------------------------
+# Solid shape against an environment point
+
+
+def _point_problem(shape: Shape, rot: FloatArray, shifted: FloatArray, reference: FloatArray) -> _Problem:
+    def evaluate(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        q = np.einsum("nji,nj->ni", rot, reference + theta - shifted)
+        distance, grad_link, _ = shape_distance(shape, q)
+        return distance, rotate_batch(rot, grad_link)
+
+    return _Problem(evaluate, 3)
+
+
+def rotate_batch(rot: FloatArray, vectors: FloatArray) -> FloatArray:
+    """``R_i v_i`` for rows ``v_i``."""
+    return np.einsum("nij,nj->ni", rot, vectors)
+
+
+def _point_starts(spec: ContactSpec, rot: FloatArray, shifted: FloatArray) -> list[FloatArray]:
+    """Initial environment points (shifted world frame) from the nearest linear problems."""
+    shape = spec.shape
+    if isinstance(shape, Sphere):
+        # |p - c_i|^2 = r^2 for all i; differences between samples are linear in p
+        centres = transform_points(rot, shifted, shape.center)
+        mean = centres.mean(axis=0)
+        lhs = 2.0 * (centres - mean)
+        rhs = np.einsum("na,na->n", centres, centres) - np.mean(np.sum(centres**2, axis=1))
+        solution, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+        return [solution]
+    if isinstance(shape, Capsule):
+        axis = Edge(shape.point, shape.direction)
+        centre = _linear_point(spec, axis, rot, shifted)
+        offsets = [np.zeros(3)] + [s * shape.radius * e for e in np.eye(3) for s in (1.0, -1.0)]
+        return [centre + offset for offset in offsets]
+    if isinstance(shape, Box):
+        return _box_starts(spec, shape, rot, shifted)
+    assert isinstance(shape, Mesh)
+    vertices = load_mesh(shape).vertices
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    proxy = Box(size=high - low, rotation=np.eye(3), translation=0.5 * (low + high))
+    return _box_starts(spec, proxy, rot, shifted)
+
+
+def _linear_point(spec: ContactSpec, shape: Edge | Face, rot: FloatArray, shifted: FloatArray) -> FloatArray:
+    """Closed-form environment point for a linear stand-in shape (shifted world frame)."""
+    proxy = ContactSpec(name=spec.name, link=spec.link, shape=shape, environment="point")
+    estimate = accumulate(proxy, rot, shifted).estimate()
+    assert estimate.position is not None
+    return estimate.position
+
+
+def _box_starts(spec: ContactSpec, box: Box, rot: FloatArray, shifted: FloatArray) -> list[FloatArray]:
+    """Points from each face of the box (as a face-point problem) and each of its edges."""
+    half = 0.5 * np.asarray(box.size, dtype=np.float64)
+    starts = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            local_normal = np.zeros(3)
+            local_normal[axis] = sign
+            normal = box.rotation @ local_normal
+            point = box.translation + box.rotation @ (local_normal * half)
+            starts.append(_linear_point(spec, Face(point, normal), rot, shifted))
+    for axis in range(3):
+        others = [k for k in range(3) if k != axis]
+        for s1 in (1.0, -1.0):
+            for s2 in (1.0, -1.0):
+                corner = np.zeros(3)
+                corner[others[0]] = s1 * half[others[0]]
+                corner[others[1]] = s2 * half[others[1]]
+                direction = box.rotation[:, axis]
+                point = box.translation + box.rotation @ corner
+                starts.append(_linear_point(spec, Edge(point, direction), rot, shifted))
+    return starts
+
+
+def _best_start(problem: _Problem, starts: list[FloatArray]) -> FloatArray:
+    costs = [float(np.sum(problem.residuals(s) ** 2)) for s in starts]
+    return starts[int(np.argmin(costs))]
+
+
+def _solve_point(
+    spec: ContactSpec,
+    rot: FloatArray,
+    trans: FloatArray,
+    sigma: float | None,
+    loss: Loss,
+    f_scale: float | None,
+) -> ContactEstimate:
+    origin = trans[0].copy()
+    shifted = trans - origin
+    n = len(rot)
+    check_samples(n, 3, spec.name)
+    problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
+    starts = _point_starts(spec, rot, shifted)
+    if len(starts) > 1:
+        # polish each candidate briefly, keep the best: curved shapes have local minima
+        polished = []
+        for start in starts:
+            fit = _run(problem, start, "linear", None, sigma)
+            polished.append((float(np.sum(fit.residuals**2)), fit.theta))
+        start = min(polished, key=lambda item: item[0])[1]
+    else:
+        start = starts[0]
+    fit = _run(problem, start, loss, f_scale, sigma)
+    covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(fit, sigma, spec.name)
+    spread = Spread.of(bread, weight)
+    weak: list[FloatArray] = []
+    notes: list[str] = []
+    needed = np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD))
+    for value, vector in zip(spread.values, spread.vectors.T, strict=True):
+        if value < MIN_DIRECTION_SPREAD:
+            direction = canonical_sign(vector)
+            weak.append(direction)
+            notes.append(
+                f"the contact normal on the {spec.shape.type} tilted by only "
+                f"{np.rad2deg(np.sqrt(value)):.2g} deg (rms) towards world direction "
+                f"{fmt_vec(direction)}; the contact position along it is undetermined (roll or "
+                f"tilt the link further, at least {needed:.2g} deg rms)"
+            )
+    covariance, std = mark_undetermined(covariance, weak)
+    isotropic, _ = mark_undetermined(isotropic, weak)
+    weak_direction = canonical_sign(spread.vectors[:, 0])
+    position = fit.theta + origin
+    q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
+    _, _, nearest = shape_distance(spec.shape, q)
+    return ContactEstimate(
+        name=spec.name,
+        link=spec.link,
+        environment="point",
+        shape_type=spec.shape.type,
+        samples_used=n,
+        covariance=covariance,
+        std=std,
+        parameter_names=("x", "y", "z"),
+        rms_residual=float(np.sqrt(np.mean(fit.residuals**2))),
+        sigma=sigma_used,
+        sigma_source=source,
+        condition=spread.condition,
+        eigenvalues=spread.values,
+        weak_direction=weak_direction,
+        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
+        identifiable=not weak,
+        identifiability=(
+            "not identifiable: " + "; ".join(notes)
+            if weak
+            else f"identifiable: the contact normal turned by "
+            f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
+            f"direction (needs {needed:.2g})"
+        ),
+        position=position,
+        link_point=nearest.mean(axis=0),
+        downweighted=int(np.sum(fit.weights < DOWNWEIGHT_LIMIT)),
+        converged=fit.converged,
+        iterations=fit.iterations,
+        covariance_isotropic=isotropic,
+        message="" if fit.converged else fit.message,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Solid shape against an environment plane
+
+
+def _plane_problem(
+    shape: Shape,
+    rot: FloatArray,
+    shifted: FloatArray,
+    normal: FloatArray,
+    axes: tuple[FloatArray, FloatArray],
+    pivot: FloatArray,
+) -> _Problem:
+    """Parameters (tilt_1, tilt_2, offset): normal unit(n0 + a e1 + b e2), plane through pivot."""
+
+    def evaluate(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        raw = normal + theta[0] * axes[0] + theta[1] * axes[1]
+        length = float(np.linalg.norm(raw))
+        current = raw / length
+        support = transform_points_batch(
+            rot, shifted, support_points(shape, np.einsum("nji,j->ni", rot, current))
+        )
+        rel = support - pivot
+        jac = np.empty((len(rot), 3))
+        for k in range(2):
+            tangent = (axes[k] - current * (current @ axes[k])) / length
+            jac[:, k] = rel @ tangent
+        jac[:, 2] = -1.0
+        return rel @ current - theta[2], jac
+
+    return _Problem(evaluate, 3)
+
+
+def transform_points_batch(rot: FloatArray, shifted: FloatArray, points: FloatArray) -> FloatArray:
+    """World positions ``R_i x_i + t_i`` of per-sample link-frame points ``x_i``."""
+    return np.einsum("nij,nj->ni", rot, points) + shifted
+
+
+def _fit_plane(points: FloatArray, inside: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Unit normal (pointing to ``inside`` points) and centroid of a plane fitted to ``points``."""
+    centroid = points.mean(axis=0)
+    _, vectors = np.linalg.eigh(np.cov((points - centroid).T))
+    normal = vectors[:, 0]
+    if float(np.mean((inside - points) @ normal)) < 0:
+        normal = -normal
+    return normal, centroid
+
+
+def _plane_start(shape: Shape, rot: FloatArray, shifted: FloatArray) -> FloatArray:
+    """Plane normal from alternating support-point plane fits, over several starting normals."""
+    centres = transform_points(rot, shifted, shape_centre(shape))
+    candidates = [np.eye(3)[k] * s for k in range(3) for s in (1.0, -1.0)]
+    if len(centres) >= 3:
+        candidates.append(_fit_plane(centres, centres + 1.0)[0])
+    best: tuple[float, FloatArray] | None = None
+    for candidate in candidates:
+        normal = candidate
+        for _ in range(6):
+            support = transform_points_batch(
+                rot, shifted, support_points(shape, np.einsum("nji,j->ni", rot, normal))
+            )
+            normal, centroid = _fit_plane(support, centres)
+        cost = float(np.sum(((support - centroid) @ normal) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, normal)
+    assert best is not None
+    return best[1]
+
+
+def _solve_plane(
+    spec: ContactSpec,
+    rot: FloatArray,
+    trans: FloatArray,
+    sigma: float | None,
+    loss: Loss,
+    f_scale: float | None,
+) -> ContactEstimate:
+    origin = trans[0].copy()
+    shifted = trans - origin
+    n = len(rot)
+    check_samples(n, 3, spec.name)
+    shape = spec.shape
+    normal = _plane_start(shape, rot, shifted)
+    axes = _tangent_basis(normal)
+    support = transform_points_batch(rot, shifted, support_points(shape, np.einsum("nji,j->ni", rot, normal)))
+    pivot = support.mean(axis=0)
+    fit = _run(_plane_problem(shape, rot, shifted, normal, axes, pivot), np.zeros(3), loss, f_scale, sigma)
+    # re-centre the parameters at the optimum so the covariance is about the reported plane:
+    # new normal, pivot at the mean support point projected onto the fitted plane
+    raw = normal + fit.theta[0] * axes[0] + fit.theta[1] * axes[1]
+    normal = raw / np.linalg.norm(raw)
+    on_plane = pivot + fit.theta[2] * normal
+    support = transform_points_batch(rot, shifted, support_points(shape, np.einsum("nji,j->ni", rot, normal)))
+    mean_support = support.mean(axis=0)
+    pivot_plane = mean_support - normal * float(normal @ (mean_support - on_plane))
+    in_plane = support - mean_support
+    in_plane -= np.outer(in_plane @ normal, normal)
+    values, vectors = np.linalg.eigh(in_plane.T @ in_plane / n)
+    axis_1 = canonical_sign(vectors[:, 2])
+    axes = (axis_1, np.cross(normal, axis_1))
+    problem = _plane_problem(shape, rot, shifted, normal, axes, pivot_plane)
+    residuals, jacobian = problem.evaluate(np.zeros(3))
+    final = _Fit(
+        np.zeros(3),
+        residuals,
+        jacobian,
+        robust_weights(residuals, loss, fit.f_scale),
+        fit.converged,
+        fit.iterations,
+        fit.message,
+        fit.f_scale,
+    )
+    covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
+    spread = Spread.of(bread, weight)
+    extents = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]
+    needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    weak: list[FloatArray] = []
+    notes: list[str] = []
+    for index, (extent, axis) in enumerate(zip(extents, axes, strict=True)):
+        if extent < needed:
+            vec = np.zeros(3)
+            vec[index] = 1.0
+            weak.append(vec)
+            notes.append(
+                f"the contact points on the {shape.type} spread only {extent * 1e3:.3g} mm (rms) "
+                f"along world direction {fmt_vec(axis)}; the plane's tilt towards it is "
+                f"undetermined (roll the {shape.type} over at least {needed * 1e3:.3g} mm)"
+            )
+    covariance, std = mark_undetermined(covariance, weak)
+    isotropic, _ = mark_undetermined(isotropic, weak)
+    weak_direction = canonical_sign(spread.vectors[:, 0])
+    world_pivot = pivot_plane + origin
+    return ContactEstimate(
+        name=spec.name,
+        link=spec.link,
+        environment="plane",
+        shape_type=shape.type,
+        samples_used=n,
+        covariance=covariance,
+        std=std,
+        parameter_names=("tilt_1", "tilt_2", "offset"),
+        rms_residual=float(np.sqrt(np.mean(residuals**2))),
+        sigma=sigma_used,
+        sigma_source=source,
+        condition=spread.condition,
+        eigenvalues=spread.values,
+        weak_direction=weak_direction,
+        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
+        identifiable=not weak,
+        identifiability=(
+            "not identifiable: " + "; ".join(notes)
+            if weak
+            else f"identifiable: the contact points spread {extents[1] * 1e3:.3g} mm (rms) in "
+            f"their narrowest in-plane direction (needs {needed * 1e3:.3g} mm)"
+        ),
+        plane=(normal, float(normal @ world_pivot)),
+        downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
+        converged=fit.converged,
+        iterations=fit.iterations,
+        covariance_isotropic=isotropic,
+        message=plane_parameter_note(axes[0], axes[1], world_pivot)
+        + ("" if fit.converged else f"; {fit.message}"),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Edge against an environment line
+
+
+def _line_problem(
+    edge_point: FloatArray,
+    edge_dir: FloatArray,
+    direction: FloatArray,
+    axes: tuple[FloatArray, FloatArray],
+    pivot: FloatArray,
+) -> _Problem:
+    """Parameters (tilt_1, tilt_2, shift_1, shift_2); residual: distance between the lines."""
+
+    def evaluate(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        raw = direction + theta[0] * axes[0] + theta[1] * axes[1]
+        length = float(np.linalg.norm(raw))
+        current = raw / length
+        point = pivot + theta[2] * axes[0] + theta[3] * axes[1]
+        common = np.cross(edge_dir, current)  # common normal of the two lines
+        unit_c, norm_c = _safe_unit(common)
+        rel = edge_point - point
+        distance = np.einsum("ni,ni->n", rel, unit_c)
+        jac = np.empty((len(rel), 4))
+        safe_norm = np.where(norm_c > _EPS, norm_c, 1.0)
+        for k in range(2):
+            tangent = (axes[k] - current * (current @ axes[k])) / length
+            d_common = np.cross(edge_dir, tangent)
+            d_unit = (d_common - unit_c * np.einsum("ni,ni->n", unit_c, d_common)[:, None]) / safe_norm[
+                :, None
+            ]
+            jac[:, k] = np.einsum("ni,ni->n", rel, d_unit)
+            jac[:, 2 + k] = -(unit_c @ axes[k])
+        return distance, jac
+
+    return _Problem(evaluate, 4)
+
+
+def _line_start(edge_point: FloatArray, edge_dir: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The line meeting all edge lines, from their Pluecker coordinates (linear, then projected).
+
+    Lines (u, m) and (U_i, M_i) meet when ``U_i . m + u . M_i = 0``: linear and homogeneous in the
+    unknown (u, m); the smallest right singular vector solves it, then ``u . m = 0`` is enforced.
+    """
+    moments = np.cross(edge_point, edge_dir)
+    system = np.hstack([moments, edge_dir])
+    _, _, vt = np.linalg.svd(system, full_matrices=False)
+    direction, moment = vt[-1, :3], vt[-1, 3:]
+    scale = float(np.linalg.norm(direction))
+    if scale < _EPS:
+        raise SolverError(None, "the edges are all parallel: no line through them is determined")
+    direction, moment = direction / scale, moment / scale
+    moment = moment - direction * float(direction @ moment)
+    return canonical_sign(direction), np.cross(direction, moment)
+
+
+def _solve_edge_line(
+    spec: ContactSpec,
+    rot: FloatArray,
+    trans: FloatArray,
+    sigma: float | None,
+    loss: Loss,
+    f_scale: float | None,
+) -> ContactEstimate:
+    shape = spec.shape
+    assert isinstance(shape, Edge)
+    origin = trans[0].copy()
+    n = len(rot)
+    check_samples(n, 4, spec.name)
+    edge_point = transform_points(rot, trans - origin, shape.point)
+    edge_dir = rotate_vectors(rot, shape.direction)
+    direction, point = _line_start(edge_point, edge_dir)
+    axes = _tangent_basis(direction)
+    fit = _run(_line_problem(edge_point, edge_dir, direction, axes, point), np.zeros(4), loss, f_scale, sigma)
+    raw = direction + fit.theta[0] * axes[0] + fit.theta[1] * axes[1]
+    direction = canonical_sign(raw / np.linalg.norm(raw))
+    point = point + fit.theta[2] * axes[0] + fit.theta[3] * axes[1]
+    # contact points on the line: where the common normal meets it
+    common = np.cross(edge_dir, direction)
+    denom = np.einsum("ni,ni->n", common, common)
+    rel = edge_point - point
+    along = np.einsum("ni,ni->n", np.cross(rel, edge_dir), common) / np.where(denom > _EPS, denom, 1.0)
+    pivot = point + direction * float(along.mean())
+    along = along - along.mean()
+    reach = float(np.sqrt(np.mean(along**2)))
+    axis_1 = _tangent_basis(direction)[0]
+    axes = (axis_1, np.cross(direction, axis_1))
+    residuals, jacobian = _line_problem(edge_point, edge_dir, direction, axes, pivot).evaluate(np.zeros(4))
+    final = _Fit(
+        np.zeros(4),
+        residuals,
+        jacobian,
+        robust_weights(residuals, loss, fit.f_scale),
+        fit.converged,
+        fit.iterations,
+        fit.message,
+        fit.f_scale,
+    )
+    covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
+    # tilts scaled by the reach of the contact along the line: every column is then a unit-like
+    # normal component, so the spread threshold of point contacts applies
+    scale = np.array([max(reach, _EPS), max(reach, _EPS), 1.0, 1.0])
+    spread = Spread.of(bread / np.outer(scale, scale), weight)
+    needed_mm = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    weak: list[FloatArray] = []
+    notes: list[str] = []
+    if reach < needed_mm:
+        weak = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
+        notes.append(
+            f"the contact moved only {reach * 1e3:.3g} mm (rms) along the line; its direction is "
+            f"undetermined (slide the edge at least {needed_mm * 1e3:.3g} mm along the line)"
+        )
+    for value, vector in zip(spread.values, spread.vectors.T, strict=True):
+        if value < MIN_DIRECTION_SPREAD and not weak:
+            weak.append(canonical_sign(vector))
+            notes.append(
+                f"the edge never turned out of one plane (spread {value:.2g}, needs "
+                f"{MIN_DIRECTION_SPREAD:.2g}); every line in that plane fits (turn the edge about "
+                f"the line as well as along it)"
+            )
+    covariance, std = mark_undetermined(covariance, weak)
+    isotropic, _ = mark_undetermined(isotropic, weak)
+    weak_direction = canonical_sign(spread.vectors[:, 0] / scale)
+    weak_direction /= np.linalg.norm(weak_direction)
+    world_pivot = pivot + origin
+    return ContactEstimate(
+        name=spec.name,
+        link=spec.link,
+        environment="line",
+        shape_type="edge",
+        samples_used=n,
+        covariance=covariance,
+        std=std,
+        parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+        rms_residual=float(np.sqrt(np.mean(residuals**2))),
+        sigma=sigma_used,
+        sigma_source=source,
+        condition=spread.condition,
+        eigenvalues=spread.values,
+        weak_direction=weak_direction,
+        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
+        identifiable=not weak,
+        identifiability=(
+            "not identifiable: " + "; ".join(notes)
+            if weak
+            else f"identifiable: the contact moved {reach * 1e3:.3g} mm (rms) along the line and "
+            f"the edge turned out of plane (spread {spread.values[0]:.2g})"
+        ),
+        line=(world_pivot, direction),
+        downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
+        converged=fit.converged,
+        iterations=fit.iterations,
+        covariance_isotropic=isotropic,
+        message=line_parameter_note(axes[0], axes[1], world_pivot)
+        + ("" if fit.converged else f"; {fit.message}"),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Entry points
+
+
+def is_nonlinear(spec: ContactSpec) -> bool:
+    """True when ``spec``'s pair is solved by nonlinear least squares here."""
+    return (spec.shape.type, spec.environment) in NONLINEAR_PAIRS
+
+
+def solve_nonlinear(
+    spec: ContactSpec,
+    rotations: FloatArray,
+    translations: FloatArray,
+    *,
+    sigma: float | None = None,
+    loss: Loss = "linear",
+    f_scale: float | None = None,
+) -> ContactEstimate:
+    """Estimate the environment feature of a curved/polyhedral contact (validated poses)."""
+    if spec.environment == "point":
+        return _solve_point(spec, rotations, translations, sigma, loss, f_scale)
+    if spec.environment == "plane":
+        return _solve_plane(spec, rotations, translations, sigma, loss, f_scale)
+    if spec.shape.type == "edge" and spec.environment == "line":
+        return _solve_edge_line(spec, rotations, translations, sigma, loss, f_scale)
+    raise SolverError(None, f"{spec.shape.type} against {spec.environment} is not solved here")
+
+
+def point_distances(shape: Shape, rot: FloatArray, trans: FloatArray, point: FloatArray) -> FloatArray:
+    """Signed distance (m) of a world point to the shape, per link pose."""
+    q = np.einsum("nji,nj->ni", rot, point - trans)
+    if isinstance(shape, Edge):
+        rel = q - shape.point
+        return np.linalg.norm(rel - np.outer(rel @ shape.direction, shape.direction), axis=1)
+    if isinstance(shape, Face):
+        return (q - shape.point) @ shape.normal
+    if isinstance(shape, Point):
+        return np.linalg.norm(q - shape.point, axis=1)
+    return shape_distance(shape, q)[0]
+
+
+def plane_distances(
+    shape: Shape, rot: FloatArray, trans: FloatArray, normal: FloatArray, offset: float
+) -> FloatArray:
+    """Signed distance (m) of the shape to the plane ``normal . x = offset``, per link pose."""
+    if isinstance(shape, Point):
+        return transform_points(rot, trans, shape.point) @ normal - offset
+    support = transform_points_batch(rot, trans, support_points(shape, np.einsum("nji,j->ni", rot, normal)))
+    return support @ normal - offset
+
+
+def line_distances(
+    shape: Shape, rot: FloatArray, trans: FloatArray, point: FloatArray, direction: FloatArray
+) -> FloatArray:
+    """Distance (m) of the shape to the line through ``point`` along ``direction``, per pose."""
+    if isinstance(shape, Point):
+        rel = transform_points(rot, trans, shape.point) - point
+        return np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1)
+    if isinstance(shape, Edge):
+        edge_point = transform_points(rot, trans, shape.point)
+        edge_dir = rotate_vectors(rot, shape.direction)
+        unit_c, norm_c = _safe_unit(np.cross(edge_dir, direction))
+        rel = edge_point - point
+        parallel = norm_c <= _EPS
+        out = np.abs(np.einsum("ni,ni->n", rel, unit_c))
+        if parallel.any():
+            off = rel[parallel] - np.outer(rel[parallel] @ direction, direction)
+            out[parallel] = np.linalg.norm(off, axis=1)
+        return out
+    raise SolverError(None, f"{shape.type} against line is not supported")
