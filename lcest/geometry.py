@@ -267,7 +267,8 @@ class Geometry:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Geometry):
             return NotImplemented
-        return _same(_document(self, self.path.parent), _document(other, other.path.parent))
+        # compared by meaning: paths absolute, wherever each file lives
+        return _same(_document(self, None), _document(other, None))
 
     __hash__ = None  # type: ignore[assignment]  # mutable-looking contents (arrays): unhashable
 
@@ -643,15 +644,20 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _relative(target: Path, base_dir: Path) -> str:
-    """``target`` relative to ``base_dir`` where possible (so the folder can move as a whole)."""
+def _relative(target: Path, base_dir: Path | None) -> str:
+    """``target`` relative to ``base_dir`` where possible (so the folder can move as a whole).
+
+    ``base_dir`` None: the absolute path.
+    """
+    if base_dir is None:
+        return str(target.resolve())
     try:
         return os.path.relpath(target.resolve(), base_dir.resolve())
     except ValueError:  # another drive on Windows
         return str(target.resolve())
 
 
-def _shape_document(shape: Shape, base_dir: Path) -> dict[str, Any]:
+def _shape_document(shape: Shape, base_dir: Path | None) -> dict[str, Any]:
     if isinstance(shape, Edge):
         return {"type": "edge", "point": shape.point, "direction": shape.direction}
     if isinstance(shape, Face):
@@ -671,8 +677,8 @@ def _shape_document(shape: Shape, base_dir: Path) -> dict[str, Any]:
             "scale": float(scale[0]) if bool(np.all(scale == scale[0])) else scale}
 
 
-def _document(geometry: Geometry, base_dir: Path) -> dict[str, Any]:
-    """The geometry as plain YAML data, paths relative to ``base_dir``."""
+def _document(geometry: Geometry, base_dir: Path | None) -> dict[str, Any]:
+    """The geometry as plain YAML data, paths relative to ``base_dir`` (None: absolute)."""
     document: dict[str, Any] = {"lcest": FORMAT_VERSION}
     robot_path = geometry.robot_path
     document["robot"] = (
