@@ -1,0 +1,629 @@
+"""CSV joint logs: wide tables and ``rostopic echo -p`` exports.
+
+Two layouts are read:
+
+* **wide**: one time column, then one column per joint (positions, rad or m; ``--angle-unit deg``
+  for degrees).  The time column is ``time``, ``t``, ``timestamp`` or ``stamp`` in seconds, or
+  ``%time`` in integer nanoseconds.  This is what ``lcest convert`` writes.
+* **rostopic-echo**: ``rostopic echo -p /joint_states`` of ``sensor_msgs/JointState``: ``%time``
+  (the recorder's time, ns), optional ``field.header.stamp`` (ns), ``field.name0..``,
+  ``field.position0..`` and optionally ``field.velocity0..`` / ``field.effort0..``.
+
+Times are parsed exactly from their decimal text into integer nanoseconds (integer and fraction
+parts separately), so the ``sec.nnnnnnnnn`` stamps ``lcest convert`` writes come back bit for bit.
+
+Parsing works on the raw bytes with numpy (delimiter positions, fixed-width cell views, one
+vectorised float conversion per column) because per-cell Python work makes million-row files take
+tens of seconds.  Files with quoted cells fall back to the ``csv`` module.  Every problem is a
+`LogReadError` naming the file and, for cell and row problems, the line (1-based, as an editor
+shows it) and the column.
+"""
+
+from __future__ import annotations
+
+import csv as csv_module
+import io
+import logging
+import re
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+from lcest.formats.base import LogInfo, ReadOptions
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from lcest.errors import LogReadError
+from lcest.jointlog import JointBatch, JointLog, LogSource, normalise
+
+log = logging.getLogger(__name__)
+
+#: Names of a wide CSV's time column in seconds (compared case-insensitively).
+SECONDS_TIME_COLUMNS = ("time", "t", "timestamp", "stamp")
+#: ``rostopic echo -p``'s receive-time column, integer nanoseconds.
+NS_TIME_COLUMN = "%time"
+ECHO_STAMP_COLUMN = "field.header.stamp"
+_ECHO_FIELD = re.compile(r"^field\.(name|position|velocity|effort)(\d+)$")
+
+STDIN_NAME = "<stdin>"
+_INT64_MAX = np.uint64(2**63 - 1)
+# Rows per block when cells are turned into fixed-width byte matrices: bounds temporary memory.
+_BLOCK_CELLS_BYTES = 32 * 2**20
+# Longest cell accepted in a numeric column; anything longer is not a number a logger wrote.
+_MAX_NUMBER_WIDTH = 400
+
+BytesArray = NDArray[np.bytes_]
+IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class _Table:
+    """The data rows of a CSV as byte cells, without per-cell Python objects.
+
+    ``columns`` maps a column index to its cells as a fixed-width ``S`` array (surrounding
+    whitespace kept); ``lines`` holds the 1-based file line number of each row.
+    """
+
+    name: str
+    header: list[str]
+    lines: IntArray
+    column: Callable[[int], BytesArray]
+
+    @property
+    def rows(self) -> int:
+        return int(self.lines.size)
+
+
+class CsvReader:
+    """Wide and ``rostopic echo -p`` CSV files; ``-`` reads standard input."""
+
+    format: ClassVar[str] = "csv"
+    suffixes: ClassVar[tuple[str, ...]] = (".csv", ".txt")
+
+    @staticmethod
+    def sniff(path: Path, head: bytes) -> bool:
+        """Text (no NUL or control bytes, valid UTF-8) whose suffix is CSV-like, or whose first
+        line names a time column (so a CSV with an unusual suffix is still recognised)."""
+        text = _head_text(head)
+        if text is None:
+            return False
+        if path.suffix.lower() in CsvReader.suffixes:
+            return True
+        first = text.lstrip("\ufeff").split("\n", 1)
+        complete = len(first) > 1
+        line = first[0].rstrip("\r")
+        delimiter = _delimiter(line)
+        cells = line.split(delimiter)
+        if not complete:
+            cells = cells[:-1]  # the last cell may be cut off by the head size
+        names = {c.strip().strip('"').lower() for c in cells}
+        return bool(names & {*SECONDS_TIME_COLUMNS, NS_TIME_COLUMN})
+
+    def inspect(self, path: Path) -> LogInfo:
+        """Format and layout (``wide`` or ``rostopic-echo``); a CSV has no topics."""
+        if str(path) == "-":
+            return LogInfo(STDIN_NAME, "csv", None, ())
+        name = str(path)
+        try:
+            with path.open("rb") as handle:
+                head = handle.read(1 << 16)
+        except OSError as exc:
+            raise LogReadError(name, f"cannot open: {exc.strerror or exc}") from None
+        data = _normalise_newlines(head)
+        if b"\n" not in data:
+            data += b"\n"
+        header, _, _, _ = _split_header(name, data)
+        return LogInfo(name, "csv", _layout(header), ())
+
+    def read(self, path: Path, options: ReadOptions) -> JointLog:
+        """The joint log; ``options.topic`` does not apply to CSV and is ignored with a warning."""
+        name, data = _load(path)
+        notes: list[str] = []
+        if options.topic is not None:
+            notes.append(f"CSV files have no topics: --topic {options.topic} was ignored")
+        table = _table(name, data)
+        if _layout(table.header) == "rostopic-echo":
+            batches, has_stamp = _echo_batches(table)
+            storage = "rostopic-echo"
+        else:
+            batches, has_stamp = [_wide_batch(table)], False
+            storage = "wide"
+        source = LogSource(path=name, format="csv", topic=None, storage=storage, encoding="csv")
+        return normalise(
+            batches,
+            source,
+            time_source=options.time_source,
+            angle_unit=options.angle_unit,
+            file_time=not has_stamp,
+            warnings=notes,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and splitting
+
+
+def _head_text(head: bytes) -> str | None:
+    """``head`` as text if it looks like text, else None."""
+    if not head or b"\x00" in head:
+        return None
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        # A multi-byte character cut off by the head size is fine; anything else is binary.
+        if exc.start < len(head) - 3 or exc.reason != "unexpected end of data":
+            return None
+        text = head[: exc.start].decode("utf-8")
+    if any(ord(c) < 0x20 and c not in "\t\n\r" for c in text) or "\x7f" in text:
+        return None
+    return text
+
+
+def _load(path: Path) -> tuple[str, bytes]:
+    """Display name and raw bytes of a file, or of standard input for ``-``."""
+    if str(path) == "-":
+        stream = sys.stdin
+        try:
+            raw = stream.buffer.read() if hasattr(stream, "buffer") else stream.read().encode()
+        except (OSError, UnicodeError) as exc:
+            raise LogReadError(STDIN_NAME, f"cannot read standard input: {exc}") from None
+        return STDIN_NAME, raw
+    try:
+        return str(path), path.read_bytes()
+    except OSError as exc:
+        raise LogReadError(path, f"cannot read: {exc.strerror or exc}") from None
+
+
+def _normalise_newlines(data: bytes) -> bytes:
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    return data
+
+
+def _delimiter(header: str) -> str:
+    """Comma, tab or semicolon: whichever the header line uses most (comma when none)."""
+    counts = {d: header.count(d) for d in (",", "\t", ";")}
+    best = max(counts, key=lambda d: counts[d])
+    return best if counts[best] else ","
+
+
+def _split_header(name: str, data: bytes) -> tuple[list[str], int, int, str]:
+    """Column names, the header's line number, the byte offset where data rows start and the
+    delimiter.
+
+    Blank lines and ``#`` comment lines before the header are skipped.
+    """
+    pos, line_no = 0, 0
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise LogReadError(name, "the file is empty (no header line)")
+        line_no += 1
+        raw = data[pos:end]
+        pos = end + 1
+        if raw.strip() and not raw.lstrip().startswith(b"#"):
+            break
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise LogReadError(name, f"line {line_no}: the header is not UTF-8 text") from None
+    delimiter = _delimiter(text)
+    try:
+        cells = next(csv_module.reader([text], delimiter=delimiter))
+    except csv_module.Error as exc:
+        raise LogReadError(name, f"line {line_no}: cannot parse the header: {exc}") from None
+    header = [c.strip() for c in cells]
+    for index, column in enumerate(header):
+        if not column:
+            raise LogReadError(
+                name, f"line {line_no}: column {index + 1} of the header has no name"
+            )
+    seen: set[str] = set()
+    duplicated: list[str] = []
+    for column in header:
+        if column in seen:
+            duplicated.append(column)
+        seen.add(column)
+    if duplicated:
+        listed = ", ".join(dict.fromkeys(duplicated))
+        raise LogReadError(
+            name,
+            f"line {line_no}: duplicate column name(s) {listed}; every column needs a unique name",
+        )
+    return header, line_no, pos, delimiter
+
+
+def _layout(header: list[str]) -> str:
+    lowered = [c.lower() for c in header]
+    if NS_TIME_COLUMN in lowered and any(c.startswith("field.") for c in lowered):
+        return "rostopic-echo"
+    return "wide"
+
+
+def _table(name: str, data: bytes) -> _Table:
+    """Split ``data`` into header and cells, checking every row has as many cells as the header."""
+    if b"\x00" in data:
+        raise LogReadError(name, "contains NUL bytes: this is a binary file, not a CSV")
+    data = _normalise_newlines(data)
+    if not data.strip():
+        raise LogReadError(name, "the file is empty")
+    if not data.endswith(b"\n"):
+        data += b"\n"
+    header, header_line, offset, delimiter = _split_header(name, data)
+    body = data[offset:]
+    if b'"' in body:
+        return _quoted_table(name, header, header_line, body, delimiter)
+    return _byte_table(name, header, header_line, body, delimiter)
+
+
+def _byte_table(name: str, header: list[str], header_line: int, body: bytes,
+                delimiter: str) -> _Table:
+    """Cells located with numpy on the raw bytes (no quoting in the body)."""
+    ncols = len(header)
+    buf = np.frombuffer(body, dtype=np.uint8)
+    newlines = np.flatnonzero(buf == 10)
+    line_start = np.empty_like(newlines)
+    if newlines.size:
+        line_start[0] = 0
+        line_start[1:] = newlines[:-1] + 1
+    delims = np.flatnonzero(buf == ord(delimiter))
+    per_line = np.diff(np.searchsorted(delims, newlines), prepend=0)
+    line_numbers = header_line + 1 + np.arange(newlines.size, dtype=np.int64)
+    blank = (newlines - line_start) == 0
+    # Whitespace-only lines are blank too; they are rare, so only look when a line is that short.
+    short = np.flatnonzero(~blank & (per_line == 0) & ((newlines - line_start) < 16))
+    for index in short.tolist():
+        if not body[line_start[index] : newlines[index]].strip():
+            blank[index] = True
+    keep = ~blank
+    bad = np.flatnonzero(keep & (per_line != ncols - 1))
+    if bad.size:
+        index = int(bad[0])
+        raise LogReadError(
+            name,
+            f"line {line_numbers[index]}: {per_line[index] + 1} cells but the header has "
+            f"{ncols} columns ({_count_rows(bad.size)} with the wrong number of cells)",
+        )
+    lines = line_numbers[keep]
+    ends = np.empty((lines.size, ncols), dtype=np.int64)
+    starts = np.empty((lines.size, ncols), dtype=np.int64)
+    if lines.size:
+        inner = delims.reshape(lines.size, ncols - 1)  # blank lines hold no delimiters
+        ends[:, : ncols - 1] = inner
+        ends[:, ncols - 1] = newlines[keep]
+        starts[:, 0] = line_start[keep]
+        starts[:, 1:] = inner + 1
+    widths = ends - starts
+    max_width = int(widths.max()) if widths.size else 0
+    padded = np.concatenate([buf, np.zeros(max(max_width, 1), dtype=np.uint8)])
+
+    def column(index: int) -> BytesArray:
+        return _cells(padded, starts[:, index], widths[:, index])
+
+    return _Table(name=name, header=header, lines=lines, column=column)
+
+
+def _count_rows(n: int) -> str:
+    return "1 row" if n == 1 else f"{n} rows"
+
+
+def _cells(padded: NDArray[np.uint8], starts: IntArray, widths: IntArray) -> BytesArray:
+    """Fixed-width ``S`` array of the cells ``padded[start:start + width]``."""
+    n = starts.size
+    width = max(int(widths.max()) if n else 0, 1)
+    out = np.empty(n, dtype=f"S{width}")
+    window = sliding_window_view(padded, width)
+    block = max(1, _BLOCK_CELLS_BYTES // width)
+    col = np.arange(width)
+    for lo in range(0, n, block):
+        hi = min(n, lo + block)
+        matrix = window[starts[lo:hi]]  # fancy indexing copies: (rows, width) bytes
+        matrix[col[None, :] >= widths[lo:hi, None]] = 0
+        out[lo:hi] = matrix.view(f"S{width}").reshape(-1)
+    return out
+
+
+def _quoted_table(name: str, header: list[str], header_line: int, body: bytes,
+                  delimiter: str) -> _Table:
+    """Cells through the ``csv`` module, for bodies with quoted cells (slower, but exact)."""
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = header_line + 1 + body.count(b"\n", 0, exc.start)
+        raise LogReadError(name, f"line {line}: not UTF-8 text") from None
+    ncols = len(header)
+    rows: list[list[str]] = []
+    line_numbers: list[int] = []
+    reader = csv_module.reader(io.StringIO(text, newline=""), delimiter=delimiter, strict=True)
+    try:
+        for row in reader:
+            line = header_line + reader.line_num
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue
+            if len(row) != ncols:
+                raise LogReadError(
+                    name, f"line {line}: {len(row)} cells but the header has {ncols} columns"
+                )
+            rows.append(row)
+            line_numbers.append(line)
+    except csv_module.Error as exc:
+        line = header_line + reader.line_num
+        raise LogReadError(name, f"line {line}: cannot parse: {exc}") from None
+    columns = list(zip(*rows)) if rows else [() for _ in header]
+
+    def column(index: int) -> BytesArray:
+        return np.array([c.encode("utf-8") for c in columns[index]], dtype=np.bytes_)
+
+    return _Table(
+        name=name, header=header, lines=np.array(line_numbers, dtype=np.int64), column=column
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Cell conversion
+
+
+def _floats(table: _Table, index: int) -> FloatArray:
+    """A numeric column as float64; empty cells become NaN (normalise drops and counts them)."""
+    cells = table.column(index)
+    if cells.size == 0:
+        return np.zeros(0)
+    if cells.dtype.itemsize > _MAX_NUMBER_WIDTH:
+        row = int(np.argmax(np.char.str_len(cells) > _MAX_NUMBER_WIDTH))
+        _bad_cell(table, index, row, cells[row], "is not a number")
+    try:
+        return cells.astype(np.float64)
+    except ValueError:
+        pass
+    stripped = np.char.strip(cells)
+    empty = stripped == b""
+    if empty.any():
+        stripped = np.where(empty, np.bytes_(b"nan"), stripped)
+        try:
+            return stripped.astype(np.float64)
+        except ValueError:
+            pass
+    # Find the first offending cell: bisect by blocks, then cell by cell.
+    block = 4096
+    for lo in range(0, cells.size, block):
+        part = stripped[lo : lo + block]
+        try:
+            part.astype(np.float64)
+        except ValueError:
+            for offset, cell in enumerate(part):
+                try:
+                    np.array([cell]).astype(np.float64)
+                except ValueError:
+                    _bad_cell(table, index, lo + offset, cells[lo + offset], "is not a number")
+    raise AssertionError("unreachable: a conversion failed but no cell fails alone")
+
+
+def _bad_cell(table: _Table, index: int, row: int, cell: bytes, what: str) -> None:
+    text = cell.decode("utf-8", errors="replace").strip()
+    if len(text) > 40:
+        text = text[:37] + "..."
+    raise LogReadError(
+        table.name, f"line {table.lines[row]}, column {table.header[index]!r}: {text!r} {what}"
+    )
+
+
+def _exact_ns(table: _Table, index: int, scale: int, unit: str) -> IntArray:
+    """A time column as integer nanoseconds, parsed exactly from its decimal text.
+
+    ``scale`` is 9 for seconds and 0 for nanoseconds.  Plain decimals (``[+-]digits[.digits]``)
+    are parsed with numpy one character column at a time; anything else (exponents, spaces) goes
+    through `decimal.Decimal`.  Digits past nanoseconds are rounded half up.
+    """
+    cells = table.column(index)
+    n = cells.size
+    width = cells.dtype.itemsize
+    matrix = cells.view(np.uint8).reshape(n, width)
+    integer = np.zeros(n, dtype=np.uint64)
+    fraction = np.zeros(n, dtype=np.uint64)
+    int_digits = np.zeros(n, dtype=np.int64)
+    frac_digits = np.zeros(n, dtype=np.int64)
+    seen_dot = np.zeros(n, dtype=bool)
+    round_up = np.zeros(n, dtype=bool)
+    ok = np.ones(n, dtype=bool)
+    negative = np.zeros(n, dtype=bool)
+    ten = np.uint64(10)
+    for j in range(width):
+        char = matrix[:, j]
+        digit = (char >= 48) & (char <= 57)
+        value = (char - 48).astype(np.uint64)
+        dot = char == 46
+        sign = ((char == 45) | (char == 43)) if j == 0 else np.zeros(n, dtype=bool)
+        if j == 0:
+            negative = char == 45
+        ok &= digit | dot | (char == 0) | sign
+        ok &= ~(dot & seen_dot)
+        in_int = digit & ~seen_dot
+        integer = np.where(in_int, integer * ten + value, integer)
+        int_digits += in_int
+        in_frac = digit & seen_dot
+        kept = in_frac & (frac_digits < scale)
+        fraction = np.where(kept, fraction * ten + value, fraction)
+        round_up |= in_frac & (frac_digits == scale) & (value >= 5)
+        frac_digits += in_frac
+        seen_dot |= dot
+    ok &= (int_digits + frac_digits) > 0
+    ok &= int_digits <= 19 - scale  # keeps integer * 10**scale inside uint64
+    pad = scale - np.minimum(frac_digits, scale)
+    powers = np.array([10**k for k in range(20)], dtype=np.uint64)
+    magnitude = (
+        integer * powers[scale] + fraction * powers[pad] + round_up.astype(np.uint64)
+    )
+    ok &= magnitude <= _INT64_MAX
+    result = np.where(ok, magnitude, 0).astype(np.int64)
+    result = np.where(negative, -result, result)
+    for row in np.flatnonzero(~ok).tolist():
+        result[row] = _decimal_ns(table, index, row, cells[row], scale, unit)
+    return result
+
+
+def _decimal_ns(table: _Table, index: int, row: int, cell: bytes, scale: int, unit: str) -> int:
+    what = f"is not a time in {unit}"
+    try:
+        number = Decimal(cell.decode("ascii").strip())
+    except (UnicodeDecodeError, InvalidOperation, ValueError):
+        _bad_cell(table, index, row, cell, what)
+    if not number.is_finite():
+        _bad_cell(table, index, row, cell, what)
+    ns = int(number.scaleb(scale).to_integral_value(rounding=ROUND_HALF_UP))
+    if not -(2**63) <= ns < 2**63:
+        _bad_cell(table, index, row, cell, "is out of range for a time")
+    return ns
+
+
+def _names(table: _Table, index: int) -> tuple[list[str], IntArray]:
+    """A text column: its distinct values (stripped) and each row's code into them."""
+    cells = table.column(index)
+    uniques, codes = np.unique(cells, return_inverse=True)
+    texts: list[str] = []
+    for value in uniques:
+        try:
+            text = bytes(value).decode("utf-8").strip()
+        except UnicodeDecodeError:
+            row = int(np.argmax(cells == value))
+            _bad_cell(table, index, row, bytes(value), "is not UTF-8 text")
+        if not text:
+            row = int(np.argmax(cells == value))
+            _bad_cell(table, index, row, bytes(value), "is an empty joint name")
+        texts.append(text)
+    return texts, codes.reshape(-1).astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Layouts
+
+
+def _no_rows(table: _Table) -> None:
+    if table.rows == 0:
+        raise LogReadError(table.name, "has a header but no data rows")
+
+
+def _wide_batch(table: _Table) -> JointBatch:
+    """Time column plus one position column per joint."""
+    lowered = [c.lower() for c in table.header]
+    time_columns = [
+        i for i, c in enumerate(lowered) if c in SECONDS_TIME_COLUMNS or c == NS_TIME_COLUMN
+    ]
+    if not time_columns:
+        raise LogReadError(
+            table.name,
+            "no time column; name it one of time, t, timestamp, stamp (seconds) or %time "
+            f"(nanoseconds); columns: {', '.join(table.header)}",
+        )
+    if len(time_columns) > 1:
+        listed = ", ".join(table.header[i] for i in time_columns)
+        raise LogReadError(table.name, f"several time columns ({listed}); keep exactly one")
+    time_index = time_columns[0]
+    joints = [i for i in range(len(table.header)) if i != time_index]
+    if not joints:
+        raise LogReadError(table.name, "no joint columns: only a time column")
+    _no_rows(table)
+    if lowered[time_index] == NS_TIME_COLUMN:
+        stamps = _exact_ns(table, time_index, 0, "nanoseconds")
+    else:
+        stamps = _exact_ns(table, time_index, 9, "seconds")
+    position = np.column_stack([_floats(table, i) for i in joints])
+    return JointBatch(
+        names=tuple(table.header[i] for i in joints),
+        header_ns=np.zeros(stamps.size, dtype=np.int64),
+        log_ns=stamps,
+        position=position,
+    )
+
+
+def _echo_batches(table: _Table) -> tuple[list[JointBatch], bool]:
+    """``rostopic echo -p`` of JointState: one batch per distinct list of joint names.
+
+    Returns the batches and whether they carry header stamps.
+    """
+    lowered = [c.lower() for c in table.header]
+    fields: dict[str, dict[int, int]] = {"name": {}, "position": {}, "velocity": {}, "effort": {}}
+    for column, text in enumerate(lowered):
+        match = _ECHO_FIELD.match(text)
+        if match:
+            fields[match.group(1)][int(match.group(2))] = column
+    count = len(fields["position"])
+    if count == 0:
+        raise LogReadError(
+            table.name,
+            "rostopic echo CSV without field.position0.. columns: not a sensor_msgs/JointState "
+            "export",
+        )
+    for kind, columns in fields.items():
+        if sorted(columns) != list(range(len(columns))):
+            raise LogReadError(
+                table.name, f"field.{kind}<i> columns are not numbered 0..{len(columns) - 1}"
+            )
+    if len(fields["name"]) != count:
+        raise LogReadError(
+            table.name,
+            f"{len(fields['name'])} field.name<i> columns but {count} field.position<i> columns: "
+            "every position needs its joint name",
+        )
+    for kind in ("velocity", "effort"):
+        if len(fields[kind]) not in (0, count):
+            raise LogReadError(
+                table.name,
+                f"{len(fields[kind])} field.{kind}<i> columns for {count} joints "
+                "(must be none or one per joint)",
+            )
+    _no_rows(table)
+    log_ns = _exact_ns(table, lowered.index(NS_TIME_COLUMN), 0, "nanoseconds")
+    has_stamp = ECHO_STAMP_COLUMN in lowered
+    header_ns = (
+        _exact_ns(table, lowered.index(ECHO_STAMP_COLUMN), 0, "nanoseconds")
+        if has_stamp
+        else np.zeros(log_ns.size, dtype=np.int64)
+    )
+
+    def block(kind: str) -> FloatArray | None:
+        columns = fields[kind]
+        if not columns:
+            return None
+        return np.column_stack([_floats(table, columns[i]) for i in range(count)])
+
+    position = block("position")
+    assert position is not None
+    velocity, effort = block("velocity"), block("effort")
+
+    vocabularies: list[list[str]] = []
+    codes = np.empty((table.rows, count), dtype=np.int64)
+    for i in range(count):
+        texts, codes[:, i] = _names(table, fields["name"][i])
+        vocabularies.append(texts)
+    if (codes == codes[0]).all():
+        groups, inverse = codes[:1], np.zeros(table.rows, dtype=np.int64)
+    else:
+        groups, inverse = np.unique(codes, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+    batches = []
+    for g, row_codes in enumerate(groups):
+        names = tuple(vocabularies[i][int(c)] for i, c in enumerate(row_codes))
+        rows = np.flatnonzero(inverse == g)
+        if len(set(names)) != len(names):
+            twice = next(n for n in names if names.count(n) > 1)
+            raise LogReadError(
+                table.name, f"line {table.lines[rows[0]]}: joint name {twice!r} appears twice"
+            )
+        batches.append(
+            JointBatch(
+                names=names,
+                header_ns=header_ns[rows],
+                log_ns=log_ns[rows],
+                position=position[rows],
+                velocity=None if velocity is None else velocity[rows],
+                effort=None if effort is None else effort[rows],
+            )
+        )
+    return batches, has_stamp

@@ -1,0 +1,700 @@
+"""Bare ``.mcap`` files holding ``sensor_msgs/JointState`` (cdr, ros1 or json encoded).
+
+Records are parsed with the ``mcap`` library's record classes; the file walk around them is ours so
+that every failure can be told apart and reported:
+
+* With an intact summary section (its CRC checked) the reader seeks straight to the chunks that
+  hold the chosen topic and takes message counts from the statistics record.
+* Without one (a file still being written, a truncated copy, a corrupt summary) it streams the data
+  section from the start.  A file cut off mid-way is read up to its last complete record, with a
+  warning saying it is truncated and how many messages were read; a record that runs past the end
+  of a file that does end in the mcap magic is corruption, and an error.
+* Chunk CRCs are checked (and the data section CRC when streaming and the writer recorded one);
+  a mismatch, a chunk that does not decompress or a malformed record is a `LogReadError`.
+
+Channels whose encoding lcest cannot decode (protobuf, flatbuffer, ...) or whose schema does not
+parse are listed with a warning and skipped; they only make the read fail when they are the topic
+asked for.  CDR and ROS 1 JointState go through the shared bulk decoder in
+:mod:`lcest.formats.jointstate`; JSON messages are parsed one by one (the format gives no shortcut).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, ClassVar, Literal
+
+import numpy as np
+from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from numpy.typing import NDArray
+
+from lcest.errors import LogReadError
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, normalise
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+
+# Record opcodes (mcap spec; the same values as mcap.opcode.Opcode).
+_HEADER, _FOOTER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_CHUNK_INDEX, _STATISTICS, _DATA_END = 0x08, 0x0B, 0x0F
+_RECORD_PREFIX = struct.Struct("<BQ")  # opcode, body length
+_MESSAGE_PREFIX = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, crc
+
+#: Message encodings this reader decodes, with the schema encodings each accepts.
+_SCHEMA_ENCODINGS: dict[str, tuple[str, ...]] = {
+    "cdr": ("ros2msg",),
+    "ros1": ("ros1msg",),
+    "json": ("jsonschema", ""),
+}
+_JOINT_STATE_FIELDS = ("header", "name", "position", "velocity", "effort")
+
+
+class _Corrupt(Exception):
+    """A record that cannot be parsed (turned into `LogReadError` with the file name)."""
+
+
+@dataclass
+class _Channel:
+    """One mcap channel and what lcest can do with it."""
+
+    id: int
+    topic: str
+    encoding: str
+    msgtype: str
+    problem: str | None = None  # why it cannot be decoded; None if it can
+    count: int = 0
+
+
+@dataclass
+class _Contents:
+    """Schemas, channels and per-channel counts of a file, and how they were obtained."""
+
+    channels: dict[int, _Channel]
+    chunk_offsets: list[tuple[int, frozenset[int]]] | None  # None: stream the data section
+    counts_known: bool
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Messages:
+    """Raw messages of the wanted channels, in file order."""
+
+    channel: list[int] = field(default_factory=list)
+    log_ns: list[int] = field(default_factory=list)
+    data: list[bytes] = field(default_factory=list)
+
+
+class McapReader:
+    """Bare mcap files (ROS 2 bag folders with mcap storage belong to the rosbag2 reader)."""
+
+    format: ClassVar[str] = "mcap"
+    suffixes: ClassVar[tuple[str, ...]] = (".mcap",)
+
+    @staticmethod
+    def sniff(path: Path, head: bytes) -> bool:
+        """A file (not a folder) starting with the mcap magic."""
+        return head.startswith(MAGIC) and path.is_file()
+
+    def inspect(self, path: Path) -> LogInfo:
+        """Channels grouped by topic, with schema names, encodings and message counts."""
+        with _Open(path) as handle:
+            contents = _McapFile(path, handle).contents()
+        return LogInfo(
+            path=str(path),
+            format="mcap",
+            storage=None,
+            topics=_topics(contents),
+            warnings=tuple(contents.notes),
+        )
+
+    def read(self, path: Path, options: ReadOptions) -> JointLog:
+        """The normalised joint log of the chosen JointState topic."""
+        with _Open(path) as handle:
+            scan = _McapFile(path, handle)
+            contents = scan.contents()
+            topics = _topics(contents)
+            chosen = choose_topic(path, topics, options.topic)
+            channels = [c for c in contents.channels.values() if c.topic == chosen.name]
+            usable = [c for c in channels if c.problem is None]
+            if not usable:
+                problems = "; ".join(sorted({c.problem or "" for c in channels}))
+                raise LogReadError(path, f"topic {chosen.name} cannot be decoded: {problems}")
+            messages, notes = scan.messages({c.id for c in usable})
+        notes = list(contents.notes) + notes
+        expected = sum(c.count for c in usable)
+        got = len(messages.log_ns)
+        if contents.counts_known and got != expected:
+            notes.append(
+                f"the summary lists {expected} messages on {chosen.name} but the data holds {got}"
+            )
+        batches, slow = _decode(path, chosen.name, usable, messages)
+        encodings = sorted({c.encoding for c in usable})
+        source = LogSource(
+            path=str(path), format="mcap", topic=chosen.name, storage=None,
+            encoding=",".join(encodings),
+        )
+        return normalise(
+            batches,
+            source,
+            time_source=options.time_source,
+            angle_unit=options.angle_unit,
+            counts=NormalisationCounts(skipped_layout_fallbacks=slow),
+            warnings=notes,
+        )
+
+
+class _Open:
+    """Open a file for reading, turning OS errors into `LogReadError`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.handle: IO[bytes] | None = None
+
+    def __enter__(self) -> IO[bytes]:
+        try:
+            self.handle = self.path.open("rb")
+        except OSError as exc:
+            raise LogReadError(self.path, f"cannot open: {exc.strerror or exc}") from None
+        return self.handle
+
+    def __exit__(self, *exc: object) -> None:
+        if self.handle is not None:
+            self.handle.close()
+
+
+def _topics(contents: _Contents) -> tuple[TopicInfo, ...]:
+    """One TopicInfo per topic name (several channels may share a topic)."""
+    by_topic: dict[str, list[_Channel]] = {}
+    for channel in contents.channels.values():
+        by_topic.setdefault(channel.topic, []).append(channel)
+    topics = []
+    for name, channels in by_topic.items():
+        joint = [c for c in channels if is_joint_state(c.msgtype)]
+        first = joint[0] if joint else channels[0]
+        topics.append(TopicInfo(name, first.msgtype, sum(c.count for c in channels), first.encoding))
+    return tuple(topics)
+
+
+# --------------------------------------------------------------------------------------------
+# Walking the file
+
+
+class _StrictStream:
+    """A `mcap.data_stream.ReadDataStream` that refuses short reads (the library's returns them)."""
+
+    def __new__(cls, body: bytes) -> Any:
+        from mcap.data_stream import ReadDataStream
+        from mcap.exceptions import EndOfFile
+
+        class Strict(ReadDataStream):
+            def read(self, length: int) -> bytes:
+                data = super().read(length)
+                if len(data) != length:
+                    raise EndOfFile()
+                return data
+
+        return Strict(io.BytesIO(body))
+
+
+def _parse(record_class: Any, body: bytes, what: str) -> Any:
+    """A record body parsed by the mcap library's record class; any failure is `_Corrupt`."""
+    from mcap.exceptions import McapError
+
+    try:
+        return record_class.read(_StrictStream(body))
+    except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
+        raise _Corrupt(f"malformed {what} record ({type(exc).__name__})") from None
+
+
+class _McapFile:
+    """One open mcap file: finds its summary, channels and messages."""
+
+    def __init__(self, path: Path, handle: IO[bytes]) -> None:
+        self.path = path
+        self.handle = handle
+        handle.seek(0, io.SEEK_END)
+        self.size = handle.tell()
+        handle.seek(0)
+        if handle.read(len(MAGIC)) != MAGIC:
+            raise LogReadError(path, "not an mcap file (wrong magic bytes)")
+        handle.seek(self.size - len(MAGIC))
+        self.ends_with_magic = self.size >= 2 * len(MAGIC) and handle.read(len(MAGIC)) == MAGIC
+        self.schemas: dict[int, Any] = {}
+        self.raw_channels: dict[int, Any] = {}
+        # (offset, channel ids per its message index) of every chunk; None: stream the file.
+        self.chunks: list[tuple[int, frozenset[int]]] | None = None
+        self.first: dict[int, bytes] = {}  # first message per channel, seen while streaming
+
+    # -- summary ---------------------------------------------------------------------------
+
+    def contents(self) -> _Contents:
+        """Channels with counts: from the summary when it is intact, else by streaming."""
+        try:
+            counts, why = self._summary()
+            notes: list[str] = []
+            if counts is not None:
+                return _Contents(self._describe(counts, notes), self.chunks, True, notes)
+            if why:
+                notes.append(f"{why}; reading by scanning the data section")
+                log.info("%s: %s", self.path, notes[-1])
+            self.chunks = None
+            tally: dict[int, int] = {}
+            end_note = self._stream(None, tally, _Messages())
+            if end_note:
+                notes.append(end_note)
+                log.warning("%s: %s", self.path, end_note)
+            return _Contents(self._describe(tally, notes), None, True, notes)
+        except _Corrupt as exc:
+            raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
+
+    def _summary(self) -> tuple[dict[int, int] | None, str | None]:
+        """Per-channel counts from an intact summary (chunks noted in ``self.chunks``), or
+        (None, why the summary cannot be used; None when the file simply has none)."""
+        from mcap.records import Channel, ChunkIndex, Schema, Statistics
+
+        if not self.ends_with_magic or self.size < len(MAGIC) * 2 + _FOOTER_SIZE:
+            return None, "no end magic (truncated, or still being written)"
+        footer_at = self.size - len(MAGIC) - _FOOTER_SIZE
+        self.handle.seek(footer_at)
+        footer = self.handle.read(_FOOTER_SIZE)
+        opcode, length, start, _offsets, crc = struct.unpack("<BQQQI", footer)
+        if opcode != _FOOTER or length != _FOOTER_SIZE - 9:
+            return None, "no footer record before the end magic"
+        if start == 0:
+            return None, None  # a valid file without a summary: streaming is the normal path
+        if not len(MAGIC) <= start <= footer_at:
+            return None, "the footer points outside the file (corrupt footer)"
+        self.handle.seek(start)
+        section = self.handle.read(footer_at - start)
+        if crc and zlib.crc32(footer[:-4], zlib.crc32(section)) != crc:
+            return None, "the summary section is corrupt (CRC mismatch)"
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
+        chunks: list[tuple[int, frozenset[int]]] = []
+        counts: dict[int, int] | None = None
+        try:
+            for opcode, body, _at in _records(section, start):
+                if opcode == _SCHEMA:
+                    schema = _parse(Schema, body, "schema")
+                    schemas[schema.id] = schema
+                elif opcode == _CHANNEL:
+                    channel = _parse(Channel, body, "channel")
+                    channels[channel.id] = channel
+                elif opcode == _CHUNK_INDEX:
+                    index = _parse(ChunkIndex, body, "chunk index")
+                    chunks.append(
+                        (index.chunk_start_offset, frozenset(index.message_index_offsets))
+                    )
+                elif opcode == _STATISTICS:
+                    counts = dict(_parse(Statistics, body, "statistics").channel_message_counts)
+        except _Corrupt as exc:
+            return None, f"the summary section is unreadable ({exc})"
+        if not chunks:
+            return None, None  # messages outside chunks: only streaming finds them
+        self.schemas.update(schemas)
+        self.raw_channels.update(channels)
+        self.chunks = sorted(chunks)
+        if counts is None:
+            counts = {}
+            for offset, _ids in self.chunks:
+                self._chunk_at(offset, None, counts, _Messages())
+        return counts, None
+
+    def _describe(self, counts: dict[int, int], notes: list[str]) -> dict[int, _Channel]:
+        """Classify every channel; a note for each one that cannot be decoded."""
+        described = {}
+        for channel_id, raw in self.raw_channels.items():
+            schema = self.schemas.get(raw.schema_id) if raw.schema_id else None
+            msgtype, problem = _classify(raw, schema, raw.schema_id)
+            if msgtype == "" and problem is None:
+                msgtype = self._peek_json_type(channel_id)
+            described[channel_id] = _Channel(
+                id=channel_id, topic=raw.topic, encoding=raw.message_encoding, msgtype=msgtype,
+                problem=problem, count=int(counts.get(channel_id, 0)),
+            )
+            if problem is not None:
+                notes.append(f"skipped channel {raw.topic} ({msgtype or 'no schema'}): {problem}")
+                log.warning("%s: %s", self.path, notes[-1])
+        return described
+
+    def _peek_json_type(self, channel_id: int) -> str:
+        """A schemaless JSON channel is JointState if its first message looks like one."""
+        blob = self.first.get(channel_id)
+        if blob is None and self.chunks is not None:
+            out, _ = self.messages({channel_id}, limit=1)
+            blob = out.data[0] if out.data else None
+        if blob is None:
+            return ""
+        try:
+            message = json.loads(blob)
+        except (ValueError, UnicodeDecodeError):
+            return ""
+        if (
+            isinstance(message, dict)
+            and isinstance(message.get("name"), list)
+            and isinstance(message.get("position"), list)
+        ):
+            return "sensor_msgs/msg/JointState"
+        return ""
+
+    # -- messages --------------------------------------------------------------------------
+
+    def messages(self, wanted: set[int], limit: int | None = None) -> tuple[_Messages, list[str]]:
+        """Raw messages of the ``wanted`` channels (file order), and a note if truncated."""
+        out = _Messages()
+        try:
+            if self.chunks is None:
+                note = self._stream(wanted, None, out, limit)
+                return out, [note] if note else []
+            for offset, ids in self.chunks:
+                if ids and not ids & wanted:
+                    continue  # the chunk's message index says it holds none of them
+                self._chunk_at(offset, wanted, None, out)
+                if limit is not None and len(out.data) >= limit:
+                    break
+            return out, []
+        except _Corrupt as exc:
+            raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
+
+    def _chunk_at(self, offset: int, wanted: set[int] | None, tally: dict[int, int] | None,
+                  out: _Messages) -> None:
+        """Read the chunk record at ``offset`` (from a chunk index)."""
+        if not len(MAGIC) <= offset <= self.size - 9:
+            raise _Corrupt(f"a chunk index points outside the file (byte {offset})")
+        self.handle.seek(offset)
+        opcode, length = _RECORD_PREFIX.unpack(self.handle.read(9))
+        if opcode != _CHUNK or offset + 9 + length > self.size:
+            raise _Corrupt(f"no chunk record at byte {offset} where the chunk index points")
+        self._chunk(self.handle.read(length), offset, wanted, tally, out)
+
+    def _chunk(self, body: bytes, offset: int, wanted: set[int] | None,
+               tally: dict[int, int] | None, out: _Messages) -> None:
+        from mcap.records import Chunk
+
+        chunk = _parse(Chunk, body, "chunk")
+        data = _decompress(chunk, offset)
+        for opcode, record, _at in _records(data, 0):
+            if opcode == _MESSAGE:
+                self._message(record, wanted, tally, out)
+            else:
+                self._definition(opcode, record)
+
+    def _definition(self, opcode: int, body: bytes) -> None:
+        """Remember schema and channel records met in the data section."""
+        from mcap.records import Channel, Schema
+
+        if opcode == _SCHEMA:
+            schema = _parse(Schema, body, "schema")
+            self.schemas.setdefault(schema.id, schema)
+        elif opcode == _CHANNEL:
+            channel = _parse(Channel, body, "channel")
+            self.raw_channels.setdefault(channel.id, channel)
+
+    def _message(self, body: bytes, wanted: set[int] | None, tally: dict[int, int] | None,
+                 out: _Messages) -> None:
+        if len(body) < _MESSAGE_PREFIX.size:
+            raise _Corrupt("a message record is shorter than its fixed fields")
+        channel_id, _sequence, log_time, _publish = _MESSAGE_PREFIX.unpack_from(body)
+        if tally is not None:
+            if channel_id not in tally:
+                self.first[channel_id] = body[_MESSAGE_PREFIX.size :]
+            tally[channel_id] = tally.get(channel_id, 0) + 1
+        if wanted is not None and channel_id in wanted:
+            out.channel.append(channel_id)
+            out.log_ns.append(log_time)
+            out.data.append(body[_MESSAGE_PREFIX.size :])
+
+    def _stream(self, wanted: set[int] | None, tally: dict[int, int] | None, out: _Messages,
+                limit: int | None = None) -> str | None:
+        """Read the data section from the start; returns a note if the file is truncated."""
+        from mcap.records import DataEnd
+
+        self.handle.seek(len(MAGIC))
+        pos = len(MAGIC)
+        crc = zlib.crc32(MAGIC)
+        complete = False
+        while pos < self.size:
+            prefix = self.handle.read(9)
+            if len(prefix) < 9:
+                break
+            opcode, length = _RECORD_PREFIX.unpack(prefix)
+            if opcode == 0:
+                raise _Corrupt(f"invalid record opcode 0 at byte {pos}")
+            if pos + 9 + length > self.size:
+                if self.ends_with_magic:
+                    raise _Corrupt(
+                        f"the record at byte {pos} claims {length} bytes, past the end of the file"
+                    )
+                break
+            body = self.handle.read(length)
+            if opcode == _DATA_END:
+                stored = _parse(DataEnd, body, "data end").data_section_crc
+                if stored and stored != crc:
+                    raise _Corrupt("the data section CRC does not match")
+                complete = True
+                break
+            if opcode == _FOOTER:
+                complete = True
+                break
+            crc = zlib.crc32(body, zlib.crc32(prefix, crc))
+            if opcode == _MESSAGE:
+                self._message(body, wanted, tally, out)
+            elif opcode == _CHUNK:
+                self._chunk(body, pos, wanted, tally, out)
+            else:
+                self._definition(opcode, body)
+            pos += 9 + length
+            if limit is not None and len(out.data) >= limit:
+                return None
+        if complete:
+            return None
+        messages = sum(tally.values()) if tally is not None else len(out.log_ns)
+        return (
+            f"the file is truncated: it ends at byte {self.size} without a complete data "
+            f"section; read the {messages} messages of its complete records up to byte {pos}, "
+            "anything written after that is lost"
+        )
+
+
+def _records(data: bytes, base: int) -> Iterator[tuple[int, bytes, int]]:
+    """(opcode, body, offset) of each record in ``data``; a record past the end is `_Corrupt`."""
+    pos, size = 0, len(data)
+    unpack = _RECORD_PREFIX.unpack_from
+    while pos < size:
+        if pos + 9 > size:
+            raise _Corrupt(f"a record header is cut off at byte {base + pos}")
+        opcode, length = unpack(data, pos)
+        end = pos + 9 + length
+        if end > size:
+            raise _Corrupt(f"the record at byte {base + pos} runs past its enclosing section")
+        yield opcode, data[pos + 9 : end], base + pos
+        pos = end
+
+
+def _decompress(chunk: Any, offset: int) -> bytes:
+    """The chunk's records, decompressed and checked against its CRC."""
+    compression = chunk.compression
+    try:
+        if compression == "":
+            data = chunk.data
+        elif compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size
+            )
+        elif compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(chunk.data)
+        else:
+            raise _Corrupt(f"the chunk at byte {offset} uses unsupported compression {compression!r}")
+    except _Corrupt:
+        raise
+    except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4: undecodable bytes
+        raise _Corrupt(f"the chunk at byte {offset} does not decompress ({exc})") from None
+    if len(data) != chunk.uncompressed_size:
+        raise _Corrupt(f"the chunk at byte {offset} decompresses to the wrong size")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Corrupt(f"the chunk at byte {offset} fails its CRC check")
+    return bytes(data)
+
+
+# --------------------------------------------------------------------------------------------
+# Channels and schemas
+
+
+def _classify(channel: Any, schema: Any, schema_id: int) -> tuple[str, str | None]:
+    """(message type name, problem or None) for one channel."""
+    encoding = channel.message_encoding
+    if schema_id and schema is None:
+        return "", f"its schema (id {schema_id}) is missing from the file"
+    msgtype = schema.name if schema is not None else ""
+    if encoding not in _SCHEMA_ENCODINGS:
+        return msgtype, (
+            f"message encoding {encoding or 'none'!r} is not supported "
+            "(lcest reads cdr, ros1 and json)"
+        )
+    if schema is None:
+        if encoding != "json":
+            return msgtype, f"{encoding} messages without a schema cannot be decoded"
+        return msgtype, None
+    if schema.encoding not in _SCHEMA_ENCODINGS[encoding]:
+        return msgtype, (
+            f"schema encoding {schema.encoding!r} does not go with message encoding {encoding!r}"
+        )
+    if encoding == "json":
+        if schema.encoding == "jsonschema":
+            try:
+                json.loads(schema.data)
+            except (ValueError, UnicodeDecodeError):
+                return msgtype, "its JSON schema does not parse"
+        return msgtype, None
+    return msgtype, _check_msg_schema(schema, encoding)
+
+
+def _check_msg_schema(schema: Any, encoding: str) -> str | None:
+    """None if a ros1msg/ros2msg schema parses and all its types resolve, else the problem."""
+    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys.base import TypesysError
+    from rosbags.typesys.msg import normalize_msgtype
+
+    try:
+        name = normalize_msgtype(schema.name)
+        types = get_types_from_msg(schema.data.decode("utf-8"), name)
+    except (TypesysError, UnicodeDecodeError, ValueError, TypeError, IndexError) as exc:
+        return f"its {schema.encoding} schema does not parse ({type(exc).__name__})"
+    known = set(types) | _builtin_types()
+    for _consts, fields in types.values():
+        for field_name, desc in fields:
+            missing = _unresolved(desc, known)
+            if missing:
+                return f"its schema does not parse: field {field_name} has unknown type {missing}"
+    if is_joint_state(schema.name):
+        field_names = [str(entry[0]) for entry in types.get(name, ([], []))[1]]
+        if tuple(field_names) != _JOINT_STATE_FIELDS:
+            return (
+                "its schema is not the standard sensor_msgs/JointState (fields "
+                f"{', '.join(field_names) or 'none'})"
+            )
+    return None
+
+
+def _unresolved(desc: Any, known: set[str]) -> str | None:
+    """The first type name a rosbags field descriptor refers to that is not defined."""
+    kind, detail = desc
+    if kind.name == "NAME":
+        return None if detail in known else str(detail)
+    if kind.name in ("ARRAY", "SEQUENCE"):
+        return _unresolved(detail[0], known)
+    return None
+
+
+def _builtin_types() -> set[str]:
+    """Types a schema may use without defining them (time, duration, std headers)."""
+    return {
+        "builtin_interfaces/msg/Time",
+        "builtin_interfaces/msg/Duration",
+        "std_msgs/msg/Header",
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding
+
+
+def _decode(path: Path, topic: str, channels: list[_Channel],
+            messages: _Messages) -> tuple[list[JointBatch], int]:
+    """Batches of the topic's messages, decoded per encoding, each in log-time order."""
+    from lcest.formats.jointstate import decode_joint_states
+
+    if not messages.data:
+        return [], 0
+    channel_ids = np.array(messages.channel, dtype=np.int64)
+    log_ns = _as_int64(messages.log_ns)
+    batches: list[JointBatch] = []
+    slow = 0
+    by_encoding: dict[str, list[int]] = {}
+    for channel in channels:
+        by_encoding.setdefault(channel.encoding, []).append(channel.id)
+    for encoding, ids in sorted(by_encoding.items()):
+        rows = np.flatnonzero(np.isin(channel_ids, ids))
+        rows = rows[np.argsort(log_ns[rows], kind="stable")]
+        blobs = [messages.data[i] for i in rows.tolist()]
+        if encoding == "json":
+            batches.extend(_decode_json(path, topic, blobs, log_ns[rows]))
+            continue
+        enc: Literal["cdr", "ros1"] = "cdr" if encoding == "cdr" else "ros1"
+        decoded = decode_joint_states(blobs, log_ns[rows], enc, str(path), topic)
+        batches.extend(decoded.batches)
+        slow += decoded.slow_path
+    return batches, slow
+
+
+def _as_int64(values: list[int]) -> NDArray[np.int64]:
+    """mcap log times are uint64; anything past int64 is not a real time."""
+    array = np.array(values, dtype=np.uint64)
+    if array.size and int(array.max()) > 2**63 - 1:
+        raise LogReadError(None, "a message log time is beyond year 2262 (corrupt)")
+    return array.astype(np.int64)
+
+
+def _json_stamp(message: dict[str, Any]) -> int:
+    header = message.get("header")
+    if not isinstance(header, dict):
+        return 0
+    stamp = header.get("stamp")
+    if not isinstance(stamp, dict):
+        return 0
+    sec = stamp.get("sec", stamp.get("secs", 0))
+    nsec = stamp.get("nanosec", stamp.get("nsecs", stamp.get("nsec", 0)))
+    if not isinstance(sec, int) or not isinstance(nsec, int) or isinstance(sec, bool):
+        raise ValueError("header.stamp sec/nanosec must be integers")
+    return sec * 1_000_000_000 + nsec
+
+
+def _decode_json(path: Path, topic: str, blobs: list[bytes],
+                 log_ns: NDArray[np.int64]) -> list[JointBatch]:
+    """JSON JointState objects, grouped by joint-name list."""
+    groups: dict[tuple[str, ...], list[int]] = {}
+    stamps: NDArray[np.int64] = np.zeros(len(blobs), dtype=np.int64)
+    rows: list[tuple[list[float], list[float], list[float]]] = []
+    for index, blob in enumerate(blobs):
+        where = f"topic {topic}: message {index}"
+        try:
+            message = json.loads(blob)
+            if not isinstance(message, dict):
+                raise ValueError("not a JSON object")
+            names = message.get("name")
+            position = message.get("position")
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise ValueError("'name' is not a list of strings")
+            if not isinstance(position, list) or len(position) != len(names):
+                raise ValueError(f"'position' does not have one value per name ({len(names)})")
+            extra = []
+            for key in ("velocity", "effort"):
+                values = message.get(key) or []
+                if not isinstance(values, list) or len(values) not in (0, len(names)):
+                    raise ValueError(f"'{key}' is neither empty nor one value per name")
+                extra.append(values)
+            stamps[index] = _json_stamp(message)
+        except (ValueError, UnicodeDecodeError, OverflowError) as exc:
+            raise LogReadError(path, f"{where} is not a JSON JointState: {exc}") from None
+        groups.setdefault(tuple(names), []).append(index)
+        rows.append((position, extra[0], extra[1]))
+    batches = []
+    for names, members in groups.items():
+        k = len(names)
+        try:
+            position = np.array([rows[i][0] for i in members], dtype=np.float64).reshape(-1, k)
+            velocity = _optional([rows[i][1] for i in members], k)
+            effort = _optional([rows[i][2] for i in members], k)
+        except (ValueError, TypeError) as exc:
+            raise LogReadError(
+                path, f"topic {topic}: a JSON JointState holds a non-numeric value ({exc})"
+            ) from None
+        member_rows = np.array(members, dtype=np.int64)
+        batches.append(JointBatch(
+            names=names, header_ns=stamps[member_rows], log_ns=log_ns[member_rows], position=position,
+            velocity=velocity, effort=effort,
+        ))
+    return batches
+
+
+def _optional(values: list[list[float]], k: int) -> NDArray[np.float64] | None:
+    """Rows of per-joint values, NaN where a message carried none; None if none carried any."""
+    if not any(values):
+        return None
+    out = np.full((len(values), k), math.nan)
+    full = [i for i, v in enumerate(values) if v]
+    out[full] = np.array([values[i] for i in full], dtype=np.float64).reshape(-1, k)
+    return out
