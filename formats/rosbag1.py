@@ -104,6 +104,24 @@ def _chunk_compression(reader: Reader) -> str | None:
     return "+".join(sorted(names)) if names else None
 
 
+def _index_disagreement(reader: Reader, connections: list[Connection]) -> str | None:
+    """How the chunk infos and the message index disagree on these connections, if they do.
+
+    Each chunk info counts the messages of every connection in its chunk; the index records list
+    them one by one.  A damaged index record (for example a flipped connection id) silently drops
+    messages from rosbags' view, so the two counts are compared.
+    """
+    wanted = {c.id for c in connections}
+    in_chunks = sum(
+        count for info in reader.chunk_infos for conn, count in info.connection_counts.items()
+        if conn in wanted
+    )
+    indexed = sum(len(reader.indexes.get(c.id, ())) for c in connections)
+    if in_chunks == indexed:
+        return None
+    return f"the chunk infos count {in_chunks} messages but the index lists {indexed}"
+
+
 def _topics(connections: Iterable[Connection]) -> tuple[TopicInfo, ...]:
     """One `TopicInfo` per (topic, type), counts summed over publishers, in first-seen order."""
     counts: dict[tuple[str, str], int] = {}
@@ -127,10 +145,17 @@ class Rosbag1Reader:
 
     def inspect(self, path: Path) -> LogInfo:
         """Topics (ROS 1 type names), message counts from the bag index, chunk compression."""
+        warnings = []
         with _opened(path) as reader:
             topics = _topics(reader.connections)
             storage = _chunk_compression(reader)
-        return LogInfo(str(path), self.format, storage, topics)
+            for topic in topics:
+                connections = [c for c in reader.connections if c.topic == topic.name]
+                problem = _index_disagreement(reader, connections)
+                if problem:
+                    warnings.append(f"topic {topic.name}: the bag index is damaged ({problem}); "
+                                    "run `rosbag reindex` on it")
+        return LogInfo(str(path), self.format, storage, topics, tuple(warnings))
 
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The normalised joints of the (single, or ``options.topic``) JointState topic."""
@@ -142,6 +167,12 @@ class Rosbag1Reader:
                 c for c in reader.connections
                 if c.topic == chosen.name and is_joint_state(c.msgtype)
             ]
+            problem = _index_disagreement(reader, connections)
+            if problem:
+                raise LogReadError(
+                    path, f"topic {chosen.name}: the bag index is damaged ({problem}); run "
+                    "`rosbag reindex` on it and read the reindexed bag"
+                )
             log_ns, blobs = collect_raw(reader.messages(connections=connections))
         if len(blobs) != chosen.count:
             raise LogReadError(
