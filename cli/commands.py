@@ -6,6 +6,7 @@ import click
 from lcest.cli.convert import convert
 from lcest.cli.estimate import estimate
 from lcest.cli.info import info
+from lcest.cli.plot import plot
 from lcest.cli.simulate import simulate
 
 ALL: tuple[click.Command, ...] = (
@@ -13,4 +14,5 @@ ALL: tuple[click.Command, ...] = (
     convert,
     estimate,
     simulate,
+    plot,
 )

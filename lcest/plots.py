@@ -5,7 +5,7 @@ Two layers, as in evo:
 * pure numpy helpers that turn poses and results into things to draw -- `sweep_geometry`
   (world-frame poses of the contact shape), `view_plane` (the best plane of motion, from a PCA of
   the swept geometry), `projected_ellipse` (the 95 % covariance ellipsoid seen in that plane) and
-  `outlier_mask`;
+  `downweighted_mask`;
 * drawing functions that take a matplotlib ``Axes`` (``draw_*``) or a ``Figure`` for multi-panel
   layouts (``*_figure``).  They never create windows or pick a backend: the CLI and the report
   writer build a bare `matplotlib.figure.Figure` (no pyplot state, so always headless) and save it
@@ -23,7 +23,7 @@ import logging
 import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -167,11 +167,12 @@ class ContactTrace:
 
 @dataclass(frozen=True)
 class FigureOptions:
-    """Output settings: size in inches (width, height) or None for a layout default, dots/inch."""
+    """Output settings: size in inches (width, height) or None for a layout default, dots per
+    inch, and the format when writing to stdout (files take it from their extension)."""
 
     size: tuple[float, float] | None = None
     dpi: int = 150
-    extra: dict[str, Any] = field(default_factory=dict)
+    format: str | None = None
 
 
 def fmt_vector(vector: Any, digits: int = 2) -> str:
@@ -353,24 +354,33 @@ def projected_ellipse(
     return EllipseSpec(view.project(center), semi, angle, vectors)
 
 
-def outlier_mask(
-    residuals: FloatArray, loss: str, f_scale: float | None, sigma: float
-) -> BoolArray:
-    """Samples a robust loss down-weighted to less than half weight.
+def downweighted_mask(residuals: FloatArray, count: int) -> BoolArray:
+    """The ``count`` samples with the largest absolute residuals.
 
-    IRLS weights for a residual r with scale f: Huber ``min(1, f/|r|)`` (< 0.5 when |r| > 2f),
-    Cauchy ``1 / (1 + (r/f)^2)`` (< 0.5 when |r| > f).  The default scale is 3 sigma, as in the
-    solver.  The plain least-squares loss down-weights nothing.
+    Robust-loss weights fall monotonically with the residual, so the samples the solver counted
+    as down-weighted (`ContactEstimate.downweighted`) are exactly the ``count`` largest ones;
+    taking the solver's count keeps the figure in step with its scale and weight threshold.
     """
     r = np.abs(np.asarray(residuals, dtype=np.float64))
-    if loss == "linear":
-        return np.zeros(r.shape, dtype=bool)
-    scale = 3.0 * sigma if f_scale is None else float(f_scale)
-    if loss == "huber":
-        return np.asarray(r > 2.0 * scale)
-    if loss == "cauchy":
-        return np.asarray(r > scale)
-    raise ValueError(f"unknown loss {loss!r}")
+    mask = np.zeros(r.shape, dtype=bool)
+    if count > 0:
+        mask[np.argsort(-r, kind="stable")[: min(count, r.size)]] = True
+    return mask
+
+
+def residual_components(spec: ContactSpec) -> int:
+    """Residual components per sample (k): the distance of a k-D Gaussian error vector.
+
+    An edge against a point misses it in the 2-D normal plane of the edge, a robot point misses
+    an environment point in 3-D and a line in 2-D; those distances are unsigned and follow a chi
+    distribution with k degrees of freedom scaled by sigma (sigma is per component).  Every other
+    pair has one signed component.
+    """
+    if spec.environment == "point":
+        return {"edge": 2, "point": 3}.get(spec.shape.type, 1)
+    if spec.environment == "line" and spec.shape.type == "point":
+        return 2
+    return 1
 
 
 def thin_indices(n: int, limit: int = MAX_DRAWN_POSES) -> NDArray[np.intp]:
@@ -570,28 +580,52 @@ def _draw_weak_line(
             label="undetermined direction", scalex=False, scaley=False)
 
 
+def residual_bounds(sigma: float, components: int) -> list[tuple[str, float, float]]:
+    """Reference lines (label, low, high) in metres for residuals of ``components`` components.
+
+    Signed residuals: +-sigma and +-3 sigma.  Unsigned distances (k > 1): the chi(k) * sigma
+    quantiles holding the same share of samples (68.3 % and 99.7 %), from zero.
+    """
+    if components <= 1:
+        return [(f"±1 sigma ({sigma * 1000:.3g} mm)", -sigma, sigma),
+                (f"±3 sigma ({3 * sigma * 1000:.3g} mm)", -3 * sigma, 3 * sigma)]
+    from scipy.stats import chi
+
+    bounds = []
+    for share in (0.6827, 0.9973):
+        high = float(chi.ppf(share, components)) * sigma
+        bounds.append((f"{share:.1%} of samples below ({high * 1000:.3g} mm)".replace("%", " %"),
+                       0.0, high))
+    return bounds
+
+
 def draw_residuals_time(
     ax: Axes,
     times_s: FloatArray,
     residuals: FloatArray,
     sigma: float,
     *,
+    components: int = 1,
     outliers: BoolArray | None = None,
 ) -> None:
-    """Signed distance (mm) per sample against time (s), with +-sigma and +-3 sigma lines."""
+    """Distance (mm) per sample against time (s), with the sigma reference lines.
+
+    ``components`` > 1 means unsigned distances (see `residual_components`).
+    """
     r_mm = np.asarray(residuals, dtype=np.float64) * 1000.0
     ax.plot(times_s, r_mm, color="#1f77b4", linewidth=0.5, marker=".", markersize=2,
-            label="signed distance")
-    for k, style in ((1, "--"), (3, ":")):
-        label = f"±{k} sigma ({k * sigma * 1000:.3g} mm)" if k == 1 or sigma > 0 else None
-        ax.axhline(k * sigma * 1000, color="0.3", linestyle=style, linewidth=0.9, label=label)
-        ax.axhline(-k * sigma * 1000, color="0.3", linestyle=style, linewidth=0.9)
+            label="signed distance" if components == 1 else "distance (unsigned)")
+    for (label, low, high), style in zip(residual_bounds(sigma, components), ("--", ":"),
+                                         strict=True):
+        ax.axhline(high * 1000, color="0.3", linestyle=style, linewidth=0.9, label=label)
+        if low < 0:
+            ax.axhline(low * 1000, color="0.3", linestyle=style, linewidth=0.9)
     if outliers is not None and np.any(outliers):
         ax.plot(np.asarray(times_s)[outliers], r_mm[outliers], linestyle="none", marker="x",
                 color=_EST_COLOR, markersize=5,
-                label=f"down-weighted ({int(np.count_nonzero(outliers))})")
+                label=f"down-weighted by the robust loss ({int(np.count_nonzero(outliers))})")
     ax.set_xlabel("time since log start (s)")
-    ax.set_ylabel("signed distance (mm)")
+    ax.set_ylabel("signed distance (mm)" if components == 1 else "distance (mm)")
 
 
 def draw_residual_histogram(
@@ -599,22 +633,34 @@ def draw_residual_histogram(
     residuals: FloatArray,
     sigma: float,
     *,
+    components: int = 1,
     outliers: BoolArray | None = None,
 ) -> None:
-    """Horizontal histogram of the residuals (mm) with the N(0, sigma) density it should follow."""
+    """Horizontal histogram (density, 1/mm) of the residuals with the law they should follow.
+
+    Signed residuals: N(0, sigma).  Unsigned distances of k components: sigma * chi(k).
+    Residuals beyond the axis range are piled into the outermost bins.
+    """
+    from scipy.stats import chi, norm
+
     r_mm = np.asarray(residuals, dtype=np.float64) * 1000.0
     s_mm = sigma * 1000.0
     inliers = r_mm if outliers is None else r_mm[~outliers]
-    limit = max(4 * s_mm, float(np.max(np.abs(inliers))) if inliers.size else 0.0, 1e-6)
-    bins = [float(b) for b in np.linspace(-limit, limit, 41)]
-    ax.hist(np.clip(r_mm, -limit, limit), bins=bins, orientation="horizontal", density=True,
+    reach = max(4 * s_mm * math.sqrt(components), float(np.max(np.abs(inliers)))
+                if inliers.size else 0.0, 1e-6)
+    low = -reach if components == 1 else 0.0
+    bins = [float(b) for b in np.linspace(low, reach, 41)]
+    ax.hist(np.clip(r_mm, low, reach), bins=bins, orientation="horizontal", density=True,
             color="#1f77b4", alpha=0.6, label="residuals")
     if s_mm > 0:
-        y = np.linspace(-limit, limit, 200)
-        density = np.exp(-0.5 * (y / s_mm) ** 2) / (s_mm * math.sqrt(2 * math.pi))
-        ax.plot(density, y, color="0.2", linewidth=1.0, label=f"N(0, {s_mm:.3g} mm)")
+        y = np.linspace(low, reach, 200)
+        if components == 1:
+            density, law = norm.pdf(y, scale=s_mm), f"N(0, {s_mm:.3g} mm)"
+        else:
+            density, law = chi.pdf(y, components, scale=s_mm), f"{s_mm:.3g} mm × chi({components})"
+        ax.plot(density, y, color="0.2", linewidth=1.0, label=law)
     ax.set_xlabel("density (1/mm)")
-    ax.set_ylabel("signed distance (mm)")
+    ax.set_ylabel("signed distance (mm)" if components == 1 else "distance (mm)")
 
 
 def observability_ylabel(estimates: Sequence[ContactEstimate]) -> str:
@@ -805,14 +851,16 @@ def residuals_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:
     for row, trace in enumerate(traces):
         est = trace.estimate
         ax_t = figure.add_subplot(grid[row, 0])
-        draw_residuals_time(ax_t, trace.times_s, trace.residuals, est.sigma,
+        k = residual_components(trace.contact)
+        draw_residuals_time(ax_t, trace.times_s, trace.residuals, est.sigma, components=k,
                             outliers=trace.outliers)
         ax_t.set_title(f"{trace.title}\nrms {est.rms_residual * 1000:.3g} mm, sigma "
                        f"{est.sigma * 1000:.3g} mm ({est.sigma_source}), "
                        f"{est.samples_used} samples", fontsize=9)
         ax_t.legend(loc="upper right", framealpha=0.85)
         ax_h = figure.add_subplot(grid[row, 1], sharey=ax_t)
-        draw_residual_histogram(ax_h, trace.residuals, est.sigma, outliers=trace.outliers)
+        draw_residual_histogram(ax_h, trace.residuals, est.sigma, components=k,
+                                outliers=trace.outliers)
         ax_h.set_title("distribution", fontsize=9)
         ax_h.legend(loc="upper right", framealpha=0.85)
     figure.suptitle("Signed distance between robot shape and environment at the estimate")
@@ -908,10 +956,26 @@ def _metadata(fmt: str) -> dict[str, Any]:
     return {"Software": "lcest"}
 
 
-def save_figure(figure: Figure, path: str | os.PathLike[str], *, dpi: int | None = None) -> Path:
-    """Write ``figure`` to ``path`` atomically, format from the extension, without timestamps."""
-    from lcest.atomic import atomic_path
+def save_figure(
+    figure: Figure,
+    path: str | os.PathLike[str],
+    *,
+    dpi: int | None = None,
+    fmt: str | None = None,
+) -> Path:
+    """Write ``figure`` to ``path`` atomically, format from the extension, without timestamps.
 
+    ``path == "-"`` writes to stdout in ``fmt`` (default png).
+    """
+    from lcest.atomic import atomic_open, atomic_path
+
+    if os.fspath(path) == "-":
+        fmt = fmt or "png"
+        if fmt not in FORMATS:
+            raise OutputError("-", f"unknown figure format {fmt!r}; use one of {', '.join(FORMATS)}")
+        with atomic_open("-", "wb") as handle, plot_style():
+            figure.savefig(handle, format=fmt, dpi=dpi or figure.dpi, metadata=_metadata(fmt))
+        return Path("-")
     fmt = figure_format(path)
     with atomic_path(path) as tmp, plot_style():
         figure.savefig(tmp, format=fmt, dpi=dpi or figure.dpi, metadata=_metadata(fmt))
@@ -927,10 +991,11 @@ def render(
 ) -> Path:
     """Build the ``kind`` figure of ``traces`` and save it to ``path`` (estimate kinds)."""
     options = options or FigureOptions()
-    figure_format(path)
+    if os.fspath(path) != "-":
+        figure_format(path)
     with plot_style():
         figure = build_figure(kind, traces, options)
-    return save_figure(figure, path, dpi=options.dpi)
+    return save_figure(figure, path, dpi=options.dpi, fmt=options.format)
 
 
 def default_size(kind: str, rows: int) -> tuple[float, float]:
@@ -984,8 +1049,6 @@ def make_trace(
     times_s: FloatArray,
     rotations: FloatArray,
     translations: FloatArray,
-    loss: str = "linear",
-    f_scale: float | None = None,
     truth: FloatArray | None = None,
 ) -> ContactTrace:
     """A `ContactTrace`, taking residuals from the estimate or recomputing them from the poses."""
@@ -998,7 +1061,7 @@ def make_trace(
             signed_distances(spec, rotations, translations, environment_params(estimate)),
             dtype=np.float64,
         )
-    outliers = outlier_mask(residuals, loss, f_scale, estimate.sigma)
+    outliers = downweighted_mask(residuals, estimate.downweighted)
     return ContactTrace(log=log_path, contact=spec, estimate=estimate, times_s=times_s,
                         rotations=rotations, translations=translations, residuals=residuals,
                         outliers=outliers, truth=truth)
@@ -1029,8 +1092,7 @@ def traces_for_results(
             rotations, translations = link_poses(joint_log, geometry, spec)
             truth = None if truths is None else truths.get((result.log, estimate.name))
             traces.append(make_trace(result.log, spec, estimate, times_s=joint_log.times_s,
-                                     rotations=rotations, translations=translations,
-                                     loss=options.loss, f_scale=options.f_scale, truth=truth))
+                                     rotations=rotations, translations=translations, truth=truth))
     return traces
 
 
@@ -1061,6 +1123,39 @@ def traces_for_logs(
             rotations, translations = link_poses(joint_log, geometry, spec)
             truth = None if truths is None else truths.get((path, estimate.name))
             traces.append(make_trace(path, spec, estimate, times_s=joint_log.times_s,
-                                     rotations=rotations, translations=translations,
-                                     loss=options.loss, f_scale=options.f_scale, truth=truth))
+                                     rotations=rotations, translations=translations, truth=truth))
     return results, traces
+
+
+def truth_points(
+    truth_path: str | os.PathLike[str], logs: Sequence[str], geometry: Any
+) -> dict[tuple[str, str], FloatArray]:
+    """True environment points per (log, contact) from a `lcest simulate` truth file.
+
+    A log gets the session named like its file (``armrest_a.csv`` -> session ``armrest_a``); a
+    truth file with a single session applies to every log.  Sessions whose feature is a
+    ``touch`` (placed at the start configuration) are resolved by simulating two noise-free
+    samples.  Plane and line truths are not drawn (only points have a marker).
+    """
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    truth = load_truth(truth_path)
+    by_name = {s.name: s for s in truth.sessions}
+    found: dict[tuple[str, str], FloatArray] = {}
+    for log_path in logs:
+        stem = Path(log_path).name.split(".")[0]
+        session = by_name.get(stem)
+        if session is None and len(truth.sessions) == 1:
+            session = truth.sessions[0]
+        if session is None:
+            log.warning("%s: no session named %r in %s (sessions: %s); no truth drawn",
+                        log_path, stem, truth_path, ", ".join(by_name))
+            continue
+        contact = session.contact or geometry.contacts[0].name
+        environment = session.environment
+        if environment is None:
+            environment = simulate(geometry, truth, SimulationOptions(samples=2, noise_deg=0.0),
+                                   session=session.name).environment
+        if environment.kind == "point" and environment.point is not None:
+            found[(log_path, contact)] = np.asarray(environment.point, dtype=np.float64)
+    return found

@@ -237,35 +237,44 @@ def test_residual_figure_plots_the_residuals_and_marks_outliers(trace):
 
     residuals = trace.residuals.copy()
     residuals[[10, 200]] = 0.05
-    outliers = plots.outlier_mask(residuals, "huber", None, trace.estimate.sigma)
-    assert set(np.flatnonzero(outliers)) == {10, 200}
-    marked = replace(trace, residuals=residuals, outliers=outliers)
+    # The solver counted two down-weighted samples: the figure marks the two largest.
+    estimate = replace(trace.estimate, downweighted=2, residuals=residuals)
+    marked = plots.make_trace(trace.log, trace.contact, estimate, times_s=trace.times_s,
+                              rotations=trace.rotations, translations=trace.translations)
+    assert set(np.flatnonzero(marked.outliers)) == {10, 200}
     figure = _figure("residuals", [marked])
     ax_time, ax_hist = figure.axes[:2]
     lines = {line.get_label(): line for line in ax_time.get_lines()}
-    np.testing.assert_allclose(lines["signed distance"].get_ydata(), residuals * 1000)
-    np.testing.assert_allclose(lines["signed distance"].get_xdata(), trace.times_s)
+    drawn = lines["distance (unsigned)"]
+    np.testing.assert_allclose(drawn.get_ydata(), residuals * 1000)
+    np.testing.assert_allclose(drawn.get_xdata(), trace.times_s)
     flagged = next(v for k, v in lines.items() if k.startswith("down-weighted"))
     np.testing.assert_allclose(flagged.get_xdata(), trace.times_s[[10, 200]])
-    sigma_lines = [v for k, v in lines.items() if k.startswith("±1 sigma")]
-    assert sigma_lines[0].get_ydata()[0] == pytest.approx(trace.estimate.sigma * 1000)
-    assert ax_time.get_ylabel() == "signed distance (mm)" and "(s)" in ax_time.get_xlabel()
-    # The histogram's total area is one (a density), its Gaussian uses the same sigma.
+    # Edge against point: unsigned 2-component distances; the 68.3 % line is sigma * chi(2).
+    bound = next(v for k, v in lines.items() if k.startswith("68.3 %"))
+    assert bound.get_ydata()[0] == pytest.approx(
+        trace.estimate.sigma * 1000 * math.sqrt(-2 * math.log(1 - 0.6827)), rel=1e-6)
+    assert ax_time.get_ylabel() == "distance (mm)" and "(s)" in ax_time.get_xlabel()
+    # The histogram's total area is one (a density).
     heights = np.array([p.get_width() for p in ax_hist.patches])
     widths = np.array([p.get_height() for p in ax_hist.patches])
     assert float(np.sum(heights * widths)) == pytest.approx(1.0, rel=1e-9)
 
 
-def test_outlier_mask_follows_the_robust_weights():
-    r = np.array([0.0, 0.9, 2.5, 3.5, 7.0]) * 1e-3
-    np.testing.assert_array_equal(plots.outlier_mask(r, "linear", None, 1e-3), False)
-    # Huber weight f/|r| < 0.5 beyond 2 f; Cauchy 1/(1+(r/f)^2) < 0.5 beyond f.
-    np.testing.assert_array_equal(plots.outlier_mask(r, "huber", 3e-3, 1e-3),
-                                  [False, False, False, False, True])
-    np.testing.assert_array_equal(plots.outlier_mask(r, "cauchy", 3e-3, 1e-3),
-                                  [False, False, False, True, True])
-    np.testing.assert_array_equal(plots.outlier_mask(r, "cauchy", None, 1e-3 / 3),
-                                  [False, False, True, True, True])
+def test_signed_residuals_get_symmetric_sigma_lines():
+    bounds = plots.residual_bounds(0.002, 1)
+    assert [(lo, hi) for _, lo, hi in bounds] == [(-0.002, 0.002), (-0.006, 0.006)]
+    face = ContactSpec("pad", "link3", Face(np.zeros(3), np.array([0, 0, 1.0])), "point")
+    assert plots.residual_components(face) == 1
+    edge = ContactSpec("e", "link3", EDGE, "point")
+    assert plots.residual_components(edge) == 2
+
+
+def test_downweighted_mask_takes_the_largest_residuals():
+    r = np.array([0.1, -0.9, 0.3, 0.8, -0.2])
+    np.testing.assert_array_equal(plots.downweighted_mask(r, 0), False)
+    np.testing.assert_array_equal(plots.downweighted_mask(r, 2), [False, True, False, True, False])
+    assert plots.downweighted_mask(r, 10).all()
 
 
 def test_observability_figure_draws_the_eigenvalues_and_threshold(trace):

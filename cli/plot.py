@@ -1,0 +1,104 @@
+"""``lcest plot``: figures of an estimate (or a calibration), written headless to PNG, SVG or PDF."""
+
+from __future__ import annotations
+
+import re
+
+import click
+
+from lcest.cli.options import make_read_options, read_options
+
+KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
+
+
+def _parse_size(
+    ctx: click.Context, param: click.Parameter, value: str | None
+) -> tuple[float, float] | None:
+    """``WxH`` in inches (``12x5``, ``6.5x4``) -> (width, height)."""
+    if value is None:
+        return None
+    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*[xX]\s*(\d+(?:\.\d*)?)\s*", value)
+    if not match:
+        raise click.BadParameter(f"expected WxH in inches, e.g. 12x5; got {value!r}")
+    width, height = float(match.group(1)), float(match.group(2))
+    if not (0.5 <= width <= 100 and 0.5 <= height <= 100):
+        raise click.BadParameter(f"width and height must be 0.5 to 100 inches; got {value!r}")
+    return width, height
+
+
+@click.command(
+    epilog="Example: lcest plot session.mcap --geometry robot.yaml --kind sensing -o sensing.png"
+)
+@click.argument("logs", nargs=-1, required=True, metavar="LOG...")
+@click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
+@click.option("--kind", type=click.Choice(KIND_CHOICES), default="sensing", show_default=True,
+              help="sensing: poses of the contact shape and the estimate (the paper's Fig. 5); "
+                   "residuals: distances per sample; observability: eigenvalues and the weakest "
+                   "direction; calibration: before/after a calibration (needs --calibrated).")
+@click.option("-o", "--output", required=True, metavar="FIG.png|svg|pdf",
+              help="Figure file; the format follows the extension ('-': PNG on stdout).")
+@click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
+@click.option("--truth", default=None, metavar="TRUTH.yaml",
+              help="Truth file of `lcest simulate`: draw the true contact points.")
+@click.option("--calibrated", default=None, metavar="C.yaml",
+              help="Calibrated geometry (output of `lcest calibrate`) for --kind calibration.")
+@click.option("--reference", default=None, metavar="REF.yaml",
+              help="Reference points to draw with --kind calibration.")
+@click.option("--dpi", type=click.IntRange(20, 1200), default=150, show_default=True,
+              help="Resolution of PNG output (dots per inch).")
+@click.option("--size", callback=_parse_size, default=None, metavar="WxH",
+              help="Figure size in inches, e.g. 12x5 (default: fits the panels).")
+@click.option("--format", "stdout_format", type=click.Choice(["png", "svg", "pdf"]),
+              default=None, help="Format when writing to stdout (-o -).")
+@click.option("--start", type=float, default=None, metavar="S", help="Window start (s from log start).")
+@click.option("--end", type=float, default=None, metavar="S", help="Window end (s from log start).")
+@click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
+              help="Distance noise std in metres (default: from the residuals).")
+@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
+              show_default=True, help="Robust loss; down-weighted samples are marked.")
+@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
+              help="Robust loss scale in metres (default: 3 sigma).")
+@read_options
+def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: str | None,
+         truth: str | None, calibrated: str | None, reference: str | None, dpi: int,
+         size: tuple[float, float] | None, stdout_format: str | None, start: float | None,
+         end: float | None, sigma: float | None, loss: str, f_scale: float | None,
+         topic: str | None, time_source: str, angle_unit: str) -> None:
+    """Draw a figure of the contact estimate of each LOG with the geometry G.yaml.
+
+    The figure is written headless (no display needed) and deterministically: the same inputs
+    give the same bytes for SVG and PDF.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    from lcest import plots
+    from lcest.atomic import check_output_path
+    from lcest.estimate import EstimateOptions
+    from lcest.geometry import load_geometry
+
+    if output != "-":
+        check_output_path(output, inputs=logs)
+        plots.figure_format(output)
+    elif stdout_format is None:
+        stdout_format = "png"
+    if kind == "calibration" and calibrated is None:
+        raise click.UsageError("--kind calibration needs --calibrated C.yaml (from lcest calibrate)")
+    geo = load_geometry(geometry)
+    if contact is not None:
+        geo.contact(contact)  # fail early, listing the contacts
+    options = EstimateOptions(
+        read=make_read_options(topic, time_source, angle_unit),
+        contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
+        f_scale=f_scale, keep_residuals=True,
+    )
+    figure_options = plots.FigureOptions(size=size, dpi=dpi, format=stdout_format)
+    if kind == "calibration":
+        assert calibrated is not None
+        plots.render_calibration(logs, geo, calibrated, output, options=options,
+                           figure_options=figure_options, reference=reference)
+        return
+    truths = plots.truth_points(truth, logs, geo) if truth is not None else None
+    _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
+    plots.render(kind, traces, output, options=figure_options)
