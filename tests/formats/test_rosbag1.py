@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -31,7 +32,7 @@ def joint_state(stamp_ns: int, names: tuple[str, ...], position: np.ndarray,
     return bytes(ROS1.serialize_ros1(message, TYPE))
 
 
-def write_bag(path: Path, topics: dict[str, list[tuple[int, bytes]]], *,
+def write_bag(path: Path, topics: dict[str, list[tuple[Any, ...]]], *,
               compression: str | None = None, msgtype: str = TYPE,
               chunk_threshold: int | None = None) -> Path:
     """Write ``{topic: [(log time, raw message), ...]}`` with rosbags' ROS 1 writer."""
@@ -224,7 +225,7 @@ def test_unindexed_bag_gives_a_reindex_hint(tmp_path: Path, reader: Rosbag1Reade
     messages = [(int(t), joint_state(int(t), NAMES, pos[i])) for i, t in enumerate(stamps)]
     path = _unindex(write_bag(tmp_path / "ok.bag", {"/js": messages}))
     for call in (reader.inspect, lambda p: reader.read(p, ReadOptions())):
-        with pytest.raises(LogReadError, match="not indexed.*rosbag reindex") as info:
+        with pytest.raises(LogReadError, match=r"not indexed.*rosbag reindex") as info:
             call(path)
         assert info.value.path == str(path)
 
@@ -233,7 +234,7 @@ def test_other_bag_versions_are_refused(tmp_path: Path, reader: Rosbag1Reader) -
     path = tmp_path / "old.bag"
     path.write_bytes(b"#ROSBAG V1.2\n" + bytes(100))
     assert Rosbag1Reader.sniff(path, path.read_bytes()[:64])
-    with pytest.raises(LogReadError, match="bag format 2.0"):
+    with pytest.raises(LogReadError, match=r"bag format 2\.0"):
         reader.inspect(path)
 
 
