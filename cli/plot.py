@@ -5,7 +5,6 @@ from __future__ import annotations
 import re
 
 import click
-
 from lcest.cli.options import make_read_options, read_options
 
 KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
@@ -95,10 +94,10 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     )
     figure_options = plots.FigureOptions(size=size, dpi=dpi, format=stdout_format)
     if kind == "calibration":
-        assert calibrated is not None
-        plots.render_calibration(logs, geo, calibrated, output, options=options,
-                           figure_options=figure_options, reference=reference)
-        return
+        from lcest.errors import LcestError
+
+        raise LcestError(calibrated, "calibration figures are not available in this build yet; "
+                                     "use --kind sensing, residuals or observability")
     truths = plots.truth_points(truth, logs, geo) if truth is not None else None
     _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
     plots.render(kind, traces, output, options=figure_options)
