@@ -80,8 +80,21 @@ class _JointStep:
     offset: float = 0.0
 
 
-def _skew(v: FloatArray) -> FloatArray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+def _unaligned_axis(joint: Any, kind: _Kind) -> FloatArray:
+    """The unit axis of an unaligned joint, from pinocchio's motion subspace S (joint frame).
+
+    The Python binding does not expose ``axis`` on every unaligned joint model (not on
+    RevoluteUnboundedUnaligned), but S = [linear; angular] is the axis for all of them and does
+    not depend on q.
+    """
+    q = np.zeros(int(joint.idx_q) + int(joint.nq))
+    if kind == "continuous":
+        q[joint.idx_q] = 1.0  # (cos, sin) = (1, 0): a valid configuration
+    data = joint.createData()
+    joint.calc(data, q)
+    subspace = np.asarray(data.S, dtype=np.float64).reshape(6)
+    axis = subspace[:3] if kind == "prismatic" else subspace[3:]
+    return axis / np.linalg.norm(axis)
 
 
 class RobotModel:
@@ -168,7 +181,7 @@ class RobotModel:
         axis = (
             np.array(fixed_axis, dtype=np.float64)
             if fixed_axis is not None
-            else np.asarray(joint.extract().axis, dtype=np.float64).reshape(3)
+            else _unaligned_axis(joint, kind)
         )
         placement = self._model.jointPlacements[jid]
         return _JointStep(

@@ -61,6 +61,54 @@ TEST_URDF = """<?xml version="1.0"?>
 </robot>
 """
 
+# Two branches covering the remaining pinocchio joint models: continuous about a skew axis
+# (RevoluteUnboundedUnaligned) and about x (RUBX), aligned prismatic (PY) and revolute (RY, RX),
+# a prismatic mimic joint (scaled and offset) and a fixed joint at the end of each branch.
+BRANCH_URDF = """<?xml version="1.0"?>
+<robot name="branches">
+  <link name="root"/>
+  <link name="a1"/><link name="a2"/><link name="a3"/><link name="a4"/><link name="a_tip"/>
+  <link name="b1"/><link name="b2"/><link name="b_tip"/>
+  <joint name="a_cont" type="continuous">
+    <parent link="root"/><child link="a1"/>
+    <origin xyz="0.1 0.2 0.3" rpy="0.3 -0.2 0.1"/><axis xyz="0.3 -0.4 0.866"/>
+  </joint>
+  <joint name="a_slide" type="prismatic">
+    <parent link="a1"/><child link="a2"/>
+    <origin xyz="0 0 0.2" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-0.3" upper="0.3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="a_mimic_slide" type="prismatic">
+    <parent link="a2"/><child link="a3"/>
+    <origin xyz="0 0 0.1" rpy="0 0 1.0"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/>
+    <mimic joint="a_slide" multiplier="1.5" offset="-0.05"/>
+  </joint>
+  <joint name="a_pitch" type="revolute">
+    <parent link="a3"/><child link="a4"/>
+    <origin xyz="0.05 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="a_fixed" type="fixed">
+    <parent link="a4"/><child link="a_tip"/>
+    <origin xyz="0 0 0.12" rpy="0.5 0 0"/>
+  </joint>
+  <joint name="b_roll" type="continuous">
+    <parent link="root"/><child link="b1"/>
+    <origin xyz="-0.2 0 0.1" rpy="0 0 0"/><axis xyz="1 0 0"/>
+  </joint>
+  <joint name="b_twist" type="revolute">
+    <parent link="b1"/><child link="b2"/>
+    <origin xyz="0 0 0.3" rpy="0 0 0"/><axis xyz="-1 0 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/>
+  </joint>
+  <joint name="b_fixed" type="fixed">
+    <parent link="b2"/><child link="b_tip"/>
+    <origin xyz="0 0.1 0" rpy="0 0 0"/>
+  </joint>
+</robot>
+"""
+
 
 def dh_frames(q: np.ndarray) -> list[np.ndarray]:
     """World poses (4x4) of DH frames 1..6 by the textbook product, base at BASE_HEIGHT."""
@@ -245,6 +293,23 @@ def test_mimic_joint_follows_its_master(kinds: RobotModel, tmp_path: Path) -> No
     assert kinds.joints_moving("finger") == ("j_cont", "j_pris", "j_rev")
     assert kinds.joints_moving("slider") == ("j_cont", "j_pris")
     assert kinds.joints_moving("camera") == ()
+
+
+def test_batch_poses_equal_pinocchio_for_remaining_joint_models(tmp_path: Path) -> None:
+    (tmp_path / "branches.urdf").write_text(BRANCH_URDF)
+    robot = load_robot("branches.urdf", tmp_path)
+    shortnames = {j.shortname() for j in robot.model.joints}
+    assert {"JointModelRevoluteUnboundedUnaligned", "JointModelRUBX", "JointModelPY",
+            "JointModelRY", "JointModelMimic"} <= shortnames
+    assert "a_mimic_slide" not in robot.joint_names
+    assert robot.joints_moving("a_tip") == ("a_cont", "a_slide", "a_pitch")
+    assert robot.joints_moving("b_tip") == ("b_roll", "b_twist")
+    q = np.array([pin.randomConfiguration(robot.model) for _ in range(300)])
+    for frame in robot.frame_names():
+        R, t = robot.frame_poses(frame, q)
+        R_ref, t_ref = pinocchio_poses(robot, frame, q)
+        np.testing.assert_allclose(R, R_ref, atol=1e-12, err_msg=frame)
+        np.testing.assert_allclose(t, t_ref, atol=1e-12, err_msg=frame)
 
 
 def test_reference_path_equals_batch_path(kinds: RobotModel) -> None:
