@@ -55,6 +55,7 @@ _SCHEMA_ENCODINGS: dict[str, tuple[str, ...]] = {
     "ros1": ("ros1msg",),
     "json": ("jsonschema", ""),
 }
+_NO_END_MAGIC = "no end magic (truncated, or still being written)"
 _JOINT_STATE_FIELDS = ("header", "name", "position", "velocity", "effort")
 
 
@@ -129,7 +130,7 @@ class McapReader:
                 problems = "; ".join(sorted({c.problem or "" for c in channels}))
                 raise LogReadError(path, f"topic {chosen.name} cannot be decoded: {problems}")
             messages, notes = scan.messages({c.id for c in usable})
-        notes = list(contents.notes) + notes
+        notes = list(dict.fromkeys(contents.notes + notes))  # a truncation is seen by both scans
         expected = sum(c.count for c in usable)
         got = len(messages.log_ns)
         if contents.counts_known and got != expected:
@@ -243,9 +244,12 @@ class _McapFile:
             notes: list[str] = []
             if counts is not None:
                 return _Contents(self._describe(counts, notes), self.chunks, True, notes)
-            if why:
+            if why == _NO_END_MAGIC:
+                # Expected for a file still being written; the scan says if data is missing.
+                log.info("%s: %s; reading by scanning the data section", self.path, why)
+            elif why:
                 notes.append(f"{why}; reading by scanning the data section")
-                log.info("%s: %s", self.path, notes[-1])
+                log.warning("%s: %s", self.path, notes[-1])
             self.chunks = None
             tally: dict[int, int] = {}
             end_note = self._stream(None, tally, _Messages())
@@ -262,7 +266,7 @@ class _McapFile:
         from mcap.records import Channel, ChunkIndex, Schema, Statistics
 
         if not self.ends_with_magic or self.size < len(MAGIC) * 2 + _FOOTER_SIZE:
-            return None, "no end magic (truncated, or still being written)"
+            return None, _NO_END_MAGIC
         footer_at = self.size - len(MAGIC) - _FOOTER_SIZE
         self.handle.seek(footer_at)
         footer = self.handle.read(_FOOTER_SIZE)
