@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from lcest.formats import ReadOptions, detect_reader, inspect_log, read_log
+from lcest.formats.mcap import McapReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -17,8 +19,6 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 
 from lcest.errors import LogReadError, TopicError
-from lcest.formats import ReadOptions, detect_reader, inspect_log, read_log
-from lcest.formats.mcap import McapReader
 
 JOINT_STATE_2 = "sensor_msgs/msg/JointState"
 JOINT_STATE_1 = "sensor_msgs/JointState"
@@ -364,7 +364,7 @@ def check_partial(joint_log: Any, truth: Truth) -> int:
 
 
 def test_truncated_copies_read_their_complete_part_with_a_warning(tmp_path: Path) -> None:
-    path, truth, data = good_file(tmp_path)
+    _path, truth, data = good_file(tmp_path)
     cut_path = tmp_path / "cut.mcap"
     lengths = sorted({*np.linspace(9, len(data) - 1, 40).astype(int).tolist(), len(data) - 1})
     partial_reads = 0
@@ -384,14 +384,14 @@ def test_truncated_copies_read_their_complete_part_with_a_warning(tmp_path: Path
 
 
 def test_truncated_inside_summary_reads_everything(tmp_path: Path) -> None:
-    path, truth, data = good_file(tmp_path)
+    _path, truth, data = good_file(tmp_path)
     cut_path = tmp_path / "cut.mcap"
     cut_path.write_bytes(data[:-20])  # footer and end magic gone, data section complete
     assert_same(read_log(cut_path), truth)
 
 
 def test_bit_flips_give_the_right_data_or_an_error(tmp_path: Path) -> None:
-    path, truth, data = good_file(tmp_path, n=40, chunk_size=900)
+    _path, truth, data = good_file(tmp_path, n=40, chunk_size=900)
     rng = np.random.default_rng(15)
     flipped = tmp_path / "flipped.mcap"
     errors = 0
