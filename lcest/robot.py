@@ -161,6 +161,7 @@ class RobotModel:
                 upper.append(float(model.upperPositionLimit[joint.idx_q]))
         self.joint_names: tuple[str, ...] = tuple(names)
         self._q_slots = tuple(q_slots)
+        self._one_value_per_q = all(idx == col and nq == 1 for col, (idx, nq) in enumerate(q_slots))
         self._joint_ids = {n: int(model.getJointId(n)) for n in names}
         self.lower_limits: FloatArray = np.array(lower, dtype=np.float64)
         self.upper_limits: FloatArray = np.array(upper, dtype=np.float64)
@@ -305,8 +306,10 @@ class RobotModel:
                 f"has {', '.join(joint_log.joint_names) or 'no joints'}; map log names to model "
                 "names with joint_names: in the geometry file",
             )
-        values = joint_log.position[:, [column_of[n] for n in self.joint_names]]
-        return self.q_from_joint_values(values)
+        columns = [column_of[n] for n in self.joint_names]
+        if self._one_value_per_q:  # one copy, straight from the log's columns
+            return np.ascontiguousarray(joint_log.position[:, columns], dtype=np.float64)
+        return self.q_from_joint_values(joint_log.position[:, columns])
 
     def q_from_joint_values(self, values: FloatArray) -> FloatArray:
         """``(n, len(joint_names))`` joint values (rad, m) -> ``(n, nq)`` pinocchio q."""
@@ -315,6 +318,8 @@ class RobotModel:
             raise ValueError(
                 f"joint values of shape {values.shape}, expected (n, {len(self.joint_names)})"
             )
+        if self._one_value_per_q:  # no continuous joint: q is the values in joint order
+            return np.array(values, dtype=np.float64, order="C", copy=True)
         q = np.empty((values.shape[0], self.nq), dtype=np.float64)
         for col, (idx, nq) in enumerate(self._q_slots):
             if nq == 2:

@@ -416,3 +416,17 @@ def test_bad_urdf_is_a_model_error_naming_the_file(
 def test_package_dir_must_be_a_folder(tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="not a folder"):
         load_robot("puma560", tmp_path, package_dirs=[tmp_path / "missing"])
+
+
+def test_batch_path_makes_no_per_sample_pinocchio_calls(
+    puma: RobotModel, kinds: RobotModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The throughput of frame_poses rests on never calling pinocchio per sample.
+    def refuse(*args: object) -> None:
+        raise AssertionError("per-sample pinocchio call on the batch path")
+
+    for name in ("forwardKinematics", "framesForwardKinematics", "updateFramePlacement"):
+        monkeypatch.setattr(pin, name, refuse)
+    q = puma.q_from_joint_values(np.zeros((5, 6)))
+    assert puma.frame_poses("flange", q)[1].shape == (5, 3)
+    assert kinds.frame_poses("tool", np.tile(pin.neutral(kinds.model), (5, 1)))[1].shape == (5, 3)
