@@ -118,7 +118,7 @@ def write_raw(path: Path, channels: list[dict[str, Any]], **options: Any) -> Non
     with path.open("wb") as handle:
         writer = McapWriter(handle, **options)
         writer.start(profile="", library="lcest-tests")
-        events = []
+        events: list[tuple[int, int, bytes]] = []
         for spec in channels:
             schema_id = 0
             if spec.get("schema") is not None:
