@@ -430,3 +430,21 @@ def test_batch_path_makes_no_per_sample_pinocchio_calls(
     q = puma.q_from_joint_values(np.zeros((5, 6)))
     assert puma.frame_poses("flange", q)[1].shape == (5, 3)
     assert kinds.frame_poses("tool", np.tile(pin.neutral(kinds.model), (5, 1)))[1].shape == (5, 3)
+
+
+def test_continuous_mimic_falls_back_to_pinocchio_per_sample(tmp_path: Path) -> None:
+    # pinocchio maps a continuous mimic of a continuous joint through its (cos, sin) Lie group,
+    # which the batch path does not compose: such chains take the per-sample pinocchio path.
+    urdf = TEST_URDF.replace(
+        '<joint name="j_mimic" type="revolute">', '<joint name="j_mimic" type="continuous">'
+    ).replace('<mimic joint="j_rev"', '<mimic joint="j_cont"')
+    (tmp_path / "cc.urdf").write_text(urdf)
+    robot = load_robot("cc.urdf", tmp_path)
+    assert robot.joint_names == ("j_cont", "j_pris", "j_rev")
+    assert robot.joints_moving("finger") == ("j_cont", "j_pris", "j_rev")
+    q = np.array([pin.randomConfiguration(robot.model) for _ in range(30)])
+    for frame in ("tool", "arm"):  # "arm" is before the mimic joint: still the batch path
+        R, t = robot.frame_poses(frame, q)
+        R_ref, t_ref = pinocchio_poses(robot, frame, q)
+        np.testing.assert_allclose(R, R_ref, atol=1e-12)
+        np.testing.assert_allclose(t, t_ref, atol=1e-12)
