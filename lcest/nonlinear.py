@@ -518,6 +518,7 @@ def _solve_point(
     weak_direction = canonical_sign(spread.vectors[:, 0])
     position = fit.theta + origin
     q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
+    # a rolling contact wanders over the surface: report the surface point nearest its mean
     _, _, nearest = shape_distance(spec.shape, q)
     return ContactEstimate(
         name=spec.name,
@@ -544,7 +545,7 @@ def _solve_point(
             f"direction (needs {needed:.2g})"
         ),
         position=position,
-        link_point=nearest.mean(axis=0),
+        link_point=shape_distance(spec.shape, nearest.mean(axis=0)[None, :])[2][0],
         downweighted=int(np.sum(fit.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
