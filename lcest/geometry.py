@@ -162,7 +162,7 @@ def load_yaml_file(path: str | os.PathLike[str], kind: str) -> dict[str, Any]:
             raise GeometryError(file, f"is a folder, expected a {kind} YAML file")
         if file.stat().st_size > _MAX_FILE_BYTES:
             raise GeometryError(file, f"too large for a {kind} file (over 16 MB)")
-        text = file.read_bytes().decode("utf-8")
+        text = file.read_bytes().decode("utf-8-sig")  # editors on Windows may add a BOM
     except FileNotFoundError:
         raise GeometryError(file, f"{kind} file not found") from None
     except UnicodeDecodeError as exc:
@@ -723,6 +723,8 @@ def _same(a: Any, b: Any) -> bool:
     numeric = (int, float)
     if (isinstance(a, numeric) and isinstance(b, numeric)
             and not isinstance(a, bool) and not isinstance(b, bool)):
+        if math.isnan(a) or math.isnan(b):  # calibrate may record NaN/inf stds in metadata
+            return math.isnan(a) and math.isnan(b)
         return math.isclose(a, b, rel_tol=_ROUND_TRIP_RTOL, abs_tol=_ROUND_TRIP_RTOL)
     return bool(a == b)
 

@@ -472,3 +472,15 @@ def test_geometry_is_unhashable_but_comparable(tmp_path: Path) -> None:
         hash(geometry)
     assert geometry != "geometry"
     assert isinstance(geometry, Geometry)
+
+
+def test_byte_order_mark_and_non_finite_metadata(tmp_path: Path) -> None:
+    # calibrate may record an infinite or NaN std for a parameter the data could not determine
+    text = PUMA_EXAMPLE_YAML + "    std: {point: [.inf, .nan, 0.001]}\n"
+    path = tmp_path / "bom.yaml"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    geometry = load_geometry(path)
+    assert np.isinf(geometry.contacts[0].metadata["std"]["point"][0])
+    again = load_geometry(write(tmp_path, geometry_to_yaml(geometry), "again.yaml"))
+    assert again == geometry
+    assert np.isnan(again.contacts[0].metadata["std"]["point"][1])
