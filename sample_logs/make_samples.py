@@ -145,11 +145,12 @@ def make_samples(out: Path) -> list[Path]:
          "motion": {"start": start, "sweep": SWEEP, "solve": ["joint3"]}}
         for name, start, along, _files in SESSIONS
     ]})
-    points = {
-        session.name: simulate(geometry, design, SimulationOptions(samples=2, noise_deg=0.0),
-                               session=session.name).environment.point
-        for session in design.sessions
-    }
+    points: dict[str, np.ndarray] = {}
+    for session in design.sessions:
+        touching = simulate(geometry, design, SimulationOptions(samples=2, noise_deg=0.0),
+                            session=session.name)
+        assert touching.environment.point is not None
+        points[session.name] = touching.environment.point
     (out / "puma_truth.yaml").write_text(_truth_text(points))
 
     # The logs come from the written truth file itself, so it is exactly what made them.
