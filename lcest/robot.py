@@ -205,7 +205,8 @@ class RobotModel:
         plain = plain_model.joints[plain_model.getJointId(jname)]
         kind_axis = _JOINT_KINDS.get(plain.shortname())
         if kind_axis is None or kind_axis[0] == "continuous":
-            # pinocchio's mimic is linear in one q entry: a (cos, sin) joint cannot be composed so
+            # a continuous mimic is mapped through pinocchio's (cos, sin) Lie group, not as
+            # scaling * angle + offset: leave it to the per-sample pinocchio path
             return None
         kind, axis = kind_axis
         return self._step(
