@@ -31,6 +31,7 @@ Truth file (YAML)
                                                 # (default: the joints moving the link, not swept)
           cycles: 1                             # optional: back-and-forth sweeps per log
         extra_joints: {gripper: 0.0}           # optional: constant log joints the model lacks
+        logs: [armrest_a.csv]                  # optional: the logs simulated from this session
 
 Joint names may be model names or the log names of the geometry file's ``joint_names:`` map.
 
@@ -187,6 +188,7 @@ class SessionTruth:
     touch: Touch | None
     motion: Motion
     extra_joints: Mapping[str, float] = field(default_factory=dict)
+    logs: tuple[str, ...] = ()  # file names of the logs made from this session (informative)
 
 
 @dataclass(frozen=True)
@@ -268,7 +270,7 @@ def _plain(vector: FloatArray) -> list[float]:
 
 # ------------------------------------------------------------------------- truth file parsing
 _TOP_KEYS = ("lcest", "rate_hz", "start_time", "sessions")
-_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints")
+_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs")
 _MOTION_KEYS = ("start", "sweep", "solve", "cycles")
 _ENV_KEYS = ("point", "plane", "line", "touch")
 _TOUCH_KEYS = ("along", "link_point", "normal", "direction")
@@ -450,7 +452,10 @@ def _parse_session(parser: _Parser, value: object, key: str, index: int,
     environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
     motion = _parse_motion(parser, body["motion"], f"{key}.motion")
     extra = _joint_values(parser, body.get("extra_joints", {}), f"{key}.extra_joints")
-    return SessionTruth(name, contact, shape, environment, touch, motion, extra)
+    logs = body.get("logs", [])
+    if not isinstance(logs, list) or not all(isinstance(name, str) for name in logs):
+        raise parser.fail(f"{key}.logs", f"expected a list of file names, got {_kind(logs)}")
+    return SessionTruth(name, contact, shape, environment, touch, motion, extra, tuple(logs))
 
 
 def _parse_environment(parser: _Parser, value: object,

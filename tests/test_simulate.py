@@ -357,3 +357,49 @@ def test_true_shape_overrides_the_geometry_file(puma):
     simulated = simulate(puma, _truth(**session), SimulationOptions(samples=50, noise_deg=0))
     np.testing.assert_array_equal(simulated.spec.shape.point, [0.08, -0.045, 0.0])
     assert np.abs(_distances(puma, simulated)).max() < 1e-9
+
+
+# ------------------------------------------------------------------ the bundled sample logs
+def _sample_dir() -> Path:
+    from importlib.resources import files
+
+    return Path(str(files("lcest.sample_logs")))
+
+
+def test_make_samples_reproduces_the_bundled_files(tmp_path):
+    from lcest.sample_logs import make_samples
+
+    make_samples.make_samples(tmp_path)
+    shipped = _sample_dir()
+    made = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    assert len(made) == 13  # 4 YAML files, 2 CSV, 2 ROS 1 bags, 1 mcap, 2 ROS 2 bags (2 files each)
+    for relative in made:
+        assert (tmp_path / relative).read_bytes() == (shipped / relative).read_bytes(), relative
+    total = sum(p.stat().st_size for p in shipped.rglob("*") if p.is_file())
+    assert total < 5_000_000
+
+
+def test_sample_logs_give_the_paper_picture():
+    """True geometry: sub-millimetre; ruler geometry: centimetres off (the paper's 3.4 cm)."""
+    from lcest.estimate import estimate_log
+
+    folder = _sample_dir()
+    truth = load_truth(folder / "puma_truth.yaml")
+    true_geometry = load_geometry(folder / "puma_true.yaml")
+    ruler = load_geometry(folder / "puma_ruler.yaml")
+    assert len(truth.sessions) >= 4
+    formats = set()
+    for session in truth.sessions:
+        point = session.environment.point
+        for log_name in session.logs:
+            formats.add(Path(log_name).suffix)
+            good = estimate_log(folder / log_name, true_geometry).contacts[0]
+            assert good.identifiable
+            assert np.linalg.norm(good.position - point) < 2e-4, log_name
+            off = estimate_log(folder / log_name, ruler).contacts[0]
+            assert 0.02 < np.linalg.norm(off.position - point) < 0.06, log_name
+    assert formats == {".csv", ".bag", ".mcap", ""}
+    reference = yaml.safe_load((folder / "puma_reference.yaml").read_text())["references"][0]
+    ref_point = truth.session("ref").environment.point
+    assert reference["log"] in truth.session("ref").logs
+    assert np.linalg.norm(np.array(reference["point"]) - ref_point) < 3 * reference["std"]
