@@ -413,6 +413,7 @@ def draw_sweep_3d(
     estimate: ContactEstimate | None = None,
     truth: FloatArray | None = None,
     max_drawn: int = MAX_DRAWN_POSES,
+    alpha: float = 0.7,
 ) -> Any:
     """Draw every (thinned) pose of the contact shape in a 3-D ``ax``, coloured by time.
 
@@ -426,12 +427,12 @@ def draw_sweep_3d(
     colours = _cmap()(norm(sweep.times_s[idx]))
     artist: Any
     if sweep.kind == "segments":
-        artist = Line3DCollection(sweep.outline[idx], colors=colours, linewidths=0.8, alpha=0.7,
+        artist = Line3DCollection(sweep.outline[idx], colors=colours, linewidths=0.8, alpha=alpha,
                                   label=_drawn_label(sweep, len(idx)))
         ax.add_collection3d(artist)  # type: ignore[attr-defined]
     elif sweep.kind == "patches":
         artist = Poly3DCollection(sweep.outline[idx], facecolors=colours, edgecolors=colours,
-                                  linewidths=0.3, alpha=0.35,
+                                  linewidths=0.3, alpha=alpha / 2,
                                   label=_drawn_label(sweep, len(idx)))
         ax.add_collection3d(artist)  # type: ignore[attr-defined]
     else:
@@ -459,6 +460,10 @@ def _equal_3d(ax: Axes, points: FloatArray) -> None:
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)  # type: ignore[attr-defined]
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):  # type: ignore[attr-defined]
+        axis.set_major_locator(MaxNLocator(4))
     # Shrink the cube a little: a 3-D axes' z label otherwise spills into its neighbour.
     ax.set_box_aspect((1, 1, 1), zoom=0.85)  # type: ignore[arg-type, call-arg]
 
@@ -657,7 +662,8 @@ def draw_residual_histogram(
         if components == 1:
             density, law = norm.pdf(y, scale=s_mm), f"N(0, {s_mm:.3g} mm)"
         else:
-            density, law = chi.pdf(y, components, scale=s_mm), f"{s_mm:.3g} mm × chi({components})"
+            density = chi.pdf(y, components, scale=s_mm)
+            law = f"{s_mm:.3g} mm × chi({components}) (isotropic noise)"
         ax.plot(density, y, color="0.2", linewidth=1.0, label=law)
     ax.set_xlabel("density (1/mm)")
     ax.set_ylabel("signed distance (mm)" if components == 1 else "distance (mm)")
@@ -735,12 +741,14 @@ def draw_directions_3d(
     ``length`` defaults to a third of the sweep's extent (metres).  Only for point environments:
     for planes and lines the weak direction is a parameter combination, named in the title.
     """
-    draw_sweep_3d(ax, sweep, estimate=estimate)
+    draw_sweep_3d(ax, sweep, estimate=estimate, alpha=0.25)
+    # Draw in call order: mplot3d's depth sorting would hide the arrow behind the edges.
+    ax.computed_zorder = False  # type: ignore[attr-defined]
     center = estimate_center(estimate)
     if center is None:
         center = sweep.anchors.mean(axis=0)
     extent = float(np.max(np.ptp(sweep.points, axis=0))) if len(sweep) else 0.1
-    reach = extent / 3 if length is None else length
+    reach = extent / 2 if length is None else length
     weak = np.asarray(estimate.weak_direction, dtype=np.float64)
     # For planes and lines the weak direction lives in parameter space, not in the world.
     if estimate.environment == "point" and weak.shape == (3,) and np.linalg.norm(weak) > 0:
@@ -863,7 +871,7 @@ def residuals_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:
                                 outliers=trace.outliers)
         ax_h.set_title("distribution", fontsize=9)
         ax_h.legend(loc="upper right", framealpha=0.85)
-    figure.suptitle("Signed distance between robot shape and environment at the estimate")
+    figure.suptitle("Distance between robot shape and environment at the estimate, per sample")
 
 
 def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:

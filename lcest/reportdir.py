@@ -1,0 +1,353 @@
+"""Report folders: ``report.json``, ``report.md`` (tables), PNG figures and a self-contained
+``report.html`` (figures embedded as base64, inline CSS, no network) that a CI artifact viewer
+can open as is.
+
+The folder is built in a temporary folder and moved into place when complete
+(`lcest.atomic.atomic_directory`), so a reader never sees half a report.  The same tables feed
+the Markdown and the HTML, so the two never disagree.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import logging
+import math
+import os
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lcest.results import ContactEstimate, LogEstimate
+
+if TYPE_CHECKING:
+    from lcest.estimate import EstimateOptions
+    from lcest.geometry import Geometry
+    from lcest.plots import ContactTrace
+
+log = logging.getLogger(__name__)
+
+#: Resolution of report figures: legible on screen, a few hundred kB per figure.
+REPORT_DPI = 110
+
+
+# --------------------------------------------------------------------------------------------
+# Document model shared by the Markdown and HTML renderings
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Table:
+    """A table: column headers and rows of already formatted cells."""
+
+    headers: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]
+
+
+@dataclass(frozen=True)
+class FigureRef:
+    """A figure file of the report folder and its caption."""
+
+    file: str
+    caption: str
+
+
+@dataclass
+class Section:
+    """A heading with paragraphs, tables and figures, in that order."""
+
+    title: str
+    paragraphs: list[str] = field(default_factory=list)
+    tables: list[Table] = field(default_factory=list)
+    figures: list[FigureRef] = field(default_factory=list)
+
+
+@dataclass
+class Document:
+    """A whole report."""
+
+    title: str
+    summary: list[str]
+    sections: list[Section]
+
+
+def _md_cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def render_markdown(document: Document) -> str:
+    """The report as GitHub-flavoured Markdown (figures linked by relative path)."""
+    lines = [f"# {document.title}", ""]
+    lines.extend(f"{p}\n" for p in document.summary)
+    for section in document.sections:
+        lines.extend([f"## {section.title}", ""])
+        lines.extend(f"{p}\n" for p in section.paragraphs)
+        for table in section.tables:
+            lines.append("| " + " | ".join(_md_cell(h) for h in table.headers) + " |")
+            lines.append("|" + "|".join("---" for _ in table.headers) + "|")
+            lines.extend("| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows)
+            lines.append("")
+        for figure in section.figures:
+            lines.extend([f"![{figure.caption}]({figure.file})", "", f"*{figure.caption}*", ""])
+    return "\n".join(lines).rstrip() + "\n"
+
+
+_CSS = """
+body { font-family: 'DejaVu Sans', Arial, sans-serif; margin: 2em auto; max-width: 1500px;
+       color: #222; padding: 0 1em; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.2em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: 0.6em 0 1.2em; font-size: 0.85em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.55em; text-align: left; vertical-align: top; }
+th { background: #eee; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+tr.bad td { background: #fde8e8; }
+figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { font-size: 0.85em; color: #555; }
+"""
+
+_NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s))?$|^∞$|^n/a$")
+
+
+def render_html(document: Document, images: Mapping[str, bytes]) -> str:
+    """A self-contained HTML page: ``images`` (file name -> PNG bytes) are embedded as base64."""
+    esc = html.escape
+    out = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{esc(document.title)}</title>",
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>{esc(document.title)}</h1>",
+    ]
+    out.extend(f"<p>{esc(p)}</p>" for p in document.summary)
+    for section in document.sections:
+        out.append(f"<h2>{esc(section.title)}</h2>")
+        out.extend(f"<p>{esc(p)}</p>" for p in section.paragraphs)
+        for table in section.tables:
+            out.append("<table><thead><tr>"
+                       + "".join(f"<th>{esc(h)}</th>" for h in table.headers)
+                       + "</tr></thead><tbody>")
+            for row in table.rows:
+                bad = any(c.startswith(("NO", "error")) for c in row)
+                cells = "".join(
+                    f'<td class="num">{esc(c)}</td>' if _NUMERIC.match(c) else f"<td>{esc(c)}</td>"
+                    for c in row
+                )
+                out.append(f'<tr class="bad">{cells}</tr>' if bad else f"<tr>{cells}</tr>")
+            out.append("</tbody></table>")
+        for figure in section.figures:
+            data = images.get(figure.file)
+            if data is None:
+                continue
+            encoded = base64.b64encode(data).decode("ascii")
+            out.append(f'<figure><img alt="{esc(figure.caption)}" '
+                       f'src="data:image/png;base64,{encoded}">'
+                       f"<figcaption>{esc(figure.caption)}</figcaption></figure>")
+    out.append("</body></html>")
+    return "\n".join(out) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# Formatting
+# --------------------------------------------------------------------------------------------
+
+
+def _mm(value: float) -> str:
+    return "∞" if not math.isfinite(value) else f"{value * 1000:.3g} mm"
+
+
+def _m(value: float) -> str:
+    return "n/a" if not math.isfinite(value) else f"{value:+.4f}"
+
+
+def _vec(values: Any, digits: int = 4) -> str:
+    arr = np.round(np.asarray(values, dtype=np.float64), digits) + 0.0
+    return "(" + ", ".join("n/a" if not math.isfinite(v) else f"{v:+.{digits}f}" for v in arr) + ")"
+
+
+def _slug(text: str) -> str:
+    """A file-name-safe version of a log name."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(text).name).strip("._")
+    return stem or "log"
+
+
+def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...]:
+    """One table row: log, contact, estimate, std, residual, identifiability."""
+    if contact.position is not None:
+        where = _vec(contact.position) + " m"
+        std = ", ".join(_mm(s) for s in contact.std)
+    elif contact.plane is not None:
+        where = f"plane n={_vec(contact.plane[0], 3)}, offset {contact.plane[1]:+.4f} m"
+        std = ", ".join(f"{n} {s:.3g}" for n, s in zip(contact.parameter_names, contact.std,
+                                                       strict=True))
+    elif contact.line is not None:
+        where = f"line through {_vec(contact.line[0], 3)} m along {_vec(contact.line[1], 2)}"
+        std = ", ".join(f"{n} {s:.3g}" for n, s in zip(contact.parameter_names, contact.std,
+                                                       strict=True))
+    else:
+        where, std = "n/a", "n/a"
+    verdict = ("yes" if contact.identifiable else "NO") + (
+        "" if contact.converged else " (did not converge)")
+    return (
+        Path(result.log).name,
+        contact.name,
+        f"{contact.shape_type} on {contact.link} / {contact.environment}",
+        where,
+        std,
+        _mm(contact.rms_residual),
+        str(contact.samples_used) + (f" ({contact.downweighted} down-weighted)"
+                                     if contact.downweighted else ""),
+        verdict,
+    )
+
+
+ESTIMATE_HEADERS = ("log", "contact", "shape / environment", "estimate (world)",
+                    "std (per world axis or parameter)", "rms residual", "samples",
+                    "identifiable")
+
+
+def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
+    """Summary table, per-contact identifiability details, warnings and errors."""
+    rows: list[tuple[str, ...]] = []
+    details: list[tuple[str, ...]] = []
+    problems: list[str] = []
+    for result in results:
+        if result.error is not None:
+            rows.append((Path(result.log).name, "", "", "", "", "", "0", f"error: {result.error}"))
+            continue
+        for contact in result.contacts:
+            rows.append(contact_row(result, contact))
+            condition = "∞" if not math.isfinite(contact.condition) else f"{contact.condition:.3g}"
+            details.append((
+                Path(result.log).name, contact.name, condition,
+                _vec(contact.eigenvalues, 6) if contact.eigenvalues.size <= 4 else "...",
+                _vec(contact.weak_direction, 2), _mm(contact.weak_std),
+                contact.identifiability,
+            ))
+        problems.extend(f"{Path(result.log).name}: {w}" for w in result.warnings)
+    overview = Section("Contacts", tables=[Table(ESTIMATE_HEADERS, tuple(rows))])
+    observability = Section(
+        "Observability",
+        paragraphs=["Identifiability is decided from the spread of the motion (the eigenvalues "
+                    "of the normal matrix S divided by the sample count), not from the standard "
+                    "deviations: a robot at rest still prints a small std."],
+        tables=[Table(("log", "contact", "condition of S", "eigenvalues of S / n",
+                       "weakest direction", "std along it", "verdict"), tuple(details))],
+    )
+    sections = [overview, observability]
+    if problems:
+        sections.append(Section("Warnings", paragraphs=problems))
+    return sections
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+
+def _write_figures(
+    folder: Path, traces: Sequence[ContactTrace], dpi: int
+) -> tuple[list[Section], dict[str, bytes]]:
+    """Sensing and residual figures per log, one observability figure; their sections."""
+    from lcest import plots
+
+    images: dict[str, bytes] = {}
+    sections: list[Section] = []
+    by_log: dict[str, list[ContactTrace]] = {}
+    for trace in traces:
+        by_log.setdefault(trace.log, []).append(trace)
+    options = plots.FigureOptions(dpi=dpi)
+    used: set[str] = set()
+    for index, (log_path, group) in enumerate(by_log.items(), start=1):
+        slug = _slug(log_path)
+        if slug in used:
+            slug = f"{index:02d}_{slug}"
+        used.add(slug)
+        section = Section(f"Figures: {Path(log_path).name}")
+        for kind, caption in (
+            ("sensing", "Poses of the contact shape during the log (3-D, projected onto the "
+                        "plane of motion, zoom on the estimate with its 95 % ellipsoid)."),
+            ("residuals", "Distance between robot shape and environment per sample, and its "
+                          "distribution against the noise model."),
+        ):
+            name = f"{kind}_{slug}.png"
+            plots.render(kind, group, folder / name, options=options)
+            images[name] = (folder / name).read_bytes()
+            section.figures.append(FigureRef(name, f"{Path(log_path).name}: {caption}"))
+        sections.append(section)
+    if traces:
+        name = "observability.png"
+        plots.render("observability", traces, folder / name, options=options)
+        images[name] = (folder / name).read_bytes()
+        sections.append(Section("Figures: observability", figures=[FigureRef(
+            name, "Eigenvalues of each log's normal matrix against the identifiability "
+                  "threshold, and the least constrained world direction.")]))
+    return sections, images
+
+
+def write_report_folder(
+    directory: str | os.PathLike[str],
+    document: Document,
+    data: Any,
+    *,
+    writer: Any = None,
+) -> Path:
+    """Write ``report.json`` (``data``), ``report.md`` and ``report.html`` into ``directory``.
+
+    ``writer(folder) -> (sections, images)``, when given, is called inside the temporary folder
+    to write figure files first; its sections are appended to the document.
+    """
+    from lcest.atomic import atomic_directory
+    from lcest.report import dumps
+
+    with atomic_directory(directory) as folder:
+        # The temporary folder is created private (0700); a report is meant to be shared.
+        umask = os.umask(0)
+        os.umask(umask)
+        folder.chmod(0o777 & ~umask)
+        images: dict[str, bytes] = {}
+        if writer is not None:
+            sections, written = writer(folder)
+            document.sections.extend(sections)
+            images.update(written)
+        (folder / "report.json").write_text(dumps(data) + "\n", encoding="utf-8")
+        (folder / "report.md").write_text(render_markdown(document), encoding="utf-8")
+        (folder / "report.html").write_text(render_html(document, images), encoding="utf-8")
+    log.info("report written to %s", directory)
+    return Path(directory)
+
+
+def write_estimate_report(
+    directory: str | os.PathLike[str],
+    results: Sequence[LogEstimate],
+    geometry: Geometry,
+    options: EstimateOptions,
+    *,
+    truths: Mapping[tuple[str, str], Any] | None = None,
+    dpi: int = REPORT_DPI,
+) -> Path:
+    """The report folder of an ``lcest estimate`` run.
+
+    ``results`` are the run's `LogEstimate` objects (failed logs included, they are listed);
+    ``geometry`` and ``options`` are those the estimate used: the logs are read again to rebuild
+    the poses and residuals the figures need.  ``truths`` optionally maps (log, contact) to a
+    true environment point.
+    """
+    from lcest import plots
+    from lcest.report import estimate_document
+
+    traces = plots.traces_for_results(results, geometry, options, truths=truths)
+    ok = sum(1 for r in results if r.error is None)
+    contacts = [c for r in results for c in r.contacts]
+    summary = [
+        f"{len(results)} log(s), {ok} estimated; {len(contacts)} contact estimate(s), "
+        f"{sum(1 for c in contacts if c.identifiable)} identifiable. Geometry: "
+        f"{geometry.path}. Positions are world-frame metres; std per world axis.",
+    ]
+    document = Document("lcest estimate report", summary, estimate_sections(results))
+    return write_report_folder(
+        directory, document, estimate_document(results),
+        writer=lambda folder: _write_figures(folder, traces, dpi),
+    )
