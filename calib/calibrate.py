@@ -1,0 +1,516 @@
+"""The calibration driver: linear start, joint MAP refinement, hold what the data cannot see.
+
+1. Each log's environment feature is solved with the nominal (ruler) geometry (the paper's start).
+2. Shape parameters, environment features (and joint offsets) are refined jointly by scipy's
+   trust-region reflective ``least_squares`` with the analytic Jacobian, bounds from the priors
+   (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors.
+3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the shared combinations
+   the motion does not determine; the parameter leading each is held at its prior (the nominal
+   value) and the problem re-solved without it, so nothing is fitted to noise.
+4. Without a given sigma, the noise is re-estimated from the residuals and steps 2-3 repeated
+   until it settles (it sets the weight of the data against the priors).
+5. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
+   products of residual gradients plus the prior/reference information), as for estimate.
+6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from lcest.calib.identifiability import (
+    Confound,
+    EnvironmentGap,
+    Identifiability,
+    analyse,
+    correlated_pairs,
+)
+from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, shape_model
+from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
+from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
+from lcest.calib.start import nominal_environment
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from lcest.errors import SolverError
+from lcest.shapes import ContactSpec
+
+FloatArray = NDArray[np.float64]
+Loss = Literal["linear", "huber", "cauchy"]
+log = logging.getLogger(__name__)
+
+#: Bounds are the prior mean +- this many prior stds: "how far the ruler can be off", with room.
+PRIOR_BOUND = 5.0
+#: Sigma re-estimation stops when it changes by less than this fraction.
+SIGMA_TOLERANCE = 0.1
+SIGMA_PASSES = 4
+#: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
+JOINT_OFFSET_PRIOR_DEG = 0.5
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """How to calibrate.  ``f_scale`` is in units of sigma."""
+
+    free: tuple[str, ...] | None = None  # parameter names/groups; qualified "contact.name" too
+    loss: Loss = "linear"
+    f_scale: float = 3.0
+    sigma: float | None = None  # metres; overrides every contact's sigma
+    joint_offsets: bool = False
+    joint_offset_prior_deg: float = JOINT_OFFSET_PRIOR_DEG
+    jacobian: Literal["analytic", "2-point"] = "analytic"
+    max_nfev: int = 200
+    hold_undetermined: bool = True
+    leave_one_out: bool = True
+    explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
+
+
+@dataclass(frozen=True)
+class ParameterResult:
+    """One shared parameter after calibration (offset from nominal, and its std)."""
+
+    label: str
+    contact: str | None
+    name: str
+    kind: str  # "length" (m) | "angle" (rad, tangent tilt)
+    offset: float
+    std: float  # inf when neither data nor prior determine it
+    prior_std: float | None
+    free: bool
+    held: bool = False
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class LogResult:
+    """One contact in one log: its environment before and after, residuals, leave-one-out."""
+
+    log: str
+    contact: str
+    environment: str
+    samples: int
+    before: FloatArray  # environment point (or plane [n, h] / line [q, m]) with nominal geometry
+    after: FloatArray
+    after_std: FloatArray
+    rms_before: float  # metres
+    rms_after: float
+    downweighted: int
+    reference: FloatArray | None = None
+    loo: FloatArray | None = None  # environment from geometry calibrated on the other logs
+    loo_rms: float | None = None
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Everything calibrate found; ``contacts`` are the refined specs, ready to write."""
+
+    contacts: tuple[ContactSpec, ...]
+    shapes: tuple[ShapeModel, ...]
+    parameters: tuple[ParameterResult, ...]
+    logs: tuple[LogResult, ...]
+    identifiability: Identifiability
+    confounds: tuple[Confound, ...]
+    environment_gaps: tuple[EnvironmentGap, ...]
+    correlations: tuple[tuple[str, str, float], ...]
+    sigmas: Mapping[str, float]
+    sigma_source: str  # "given" | "residuals"
+    converged: bool
+    status: int
+    message: str
+    nfev: int
+    cost: float
+    joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    undetermined_explicit: tuple[str, ...] = ()
+
+    def parameter(self, label: str) -> ParameterResult:
+        return next(p for p in self.parameters if p.label == label)
+
+
+@dataclass
+class _Fit:
+    theta: FloatArray
+    status: int
+    message: str
+    nfev: int
+    cost: float
+    jac_columns: NDArray[np.int64]
+
+
+def _free_for(
+    spec: ContactSpec, free: tuple[str, ...] | None, contacts: set[str]
+) -> tuple[str, ...] | None:
+    """The ``--free`` names that apply to ``spec``: ``contact.name`` for it, or bare names."""
+    if free is None:
+        return None
+    mine = []
+    for name in free:
+        head, _, rest = name.partition(".")
+        if head in contacts:
+            if head == spec.name:
+                mine.append(rest or "all")
+        else:
+            mine.append(name)
+    return tuple(mine)
+
+
+def build_shapes(
+    specs: Sequence[ContactSpec], free: tuple[str, ...] | None, source: str | None
+) -> list[ShapeModel]:
+    """Shape parametrisations of every contact, with ``--free`` applied."""
+    names = {s.name for s in specs}
+    return [shape_model(spec, _free_for(spec, free, names), source=source) for spec in specs]
+
+
+def _sigma_of(problem: CalibrationProblem, theta: FloatArray, columns: int) -> list[float]:
+    """Per contact noise std from the residuals (per independent component, dof-corrected)."""
+    residuals = problem.block_residuals(theta)
+    out = []
+    for c, shape in enumerate(problem.shapes):
+        total, count = 0.0, 0
+        for b, r in zip(problem.blocks, residuals):
+            if b.contact != c:
+                continue
+            env = problem.environments[(b.contact, b.session)]
+            info = PAIRS[(shape.type, env.kind)][1]
+            total += float(np.sum(r * r))
+            count += r.shape[0] * info
+        dof = max(count - columns, 1)
+        out.append(math.sqrt(total / dof) if total > 0 else 1e-9)
+    return out
+
+
+def _loss_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
+    """Robust-loss weight rho'(z) of each sample, z = (distance / (f_scale sigma))^2."""
+    z = (distance / f_scale) ** 2
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    return np.ones_like(z)
+
+
+def _run(
+    problem: CalibrationProblem,
+    start: FloatArray,
+    columns: NDArray[np.int64],
+    options: CalibrationOptions,
+) -> _Fit:
+    """One trust-region solve over ``columns`` of theta, the rest held at ``start``."""
+    base = start.copy()
+
+    def theta_of(z: FloatArray) -> FloatArray:
+        theta = base.copy()
+        theta[columns] = z
+        return theta
+
+    def fun(z: FloatArray) -> FloatArray:
+        return problem.residuals(theta_of(z))
+
+    def jac(z: FloatArray) -> FloatArray:
+        return problem.jacobian(theta_of(z), columns)
+
+    params = [problem.slots[i].parameter for i in columns]
+    lower = np.array([-PRIOR_BOUND * p.prior_std if p.prior_std else -np.inf for p in params])
+    upper = -lower
+    scale = np.array([p.scale for p in params])
+    z0 = np.clip(base[columns], lower + 1e-12 * scale, upper - 1e-12 * scale)
+    if columns.size == 0:
+        r = fun(z0)
+        return _Fit(base, 1, "nothing to refine", 1, 0.5 * float(r @ r), columns)
+    fit = least_squares(
+        fun,
+        z0,
+        jac=jac if options.jacobian == "analytic" else "2-point",
+        bounds=(lower, upper),
+        method="trf",
+        x_scale=scale,
+        loss=options.loss,
+        f_scale=options.f_scale,
+        max_nfev=options.max_nfev,
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-10,
+    )
+    return _Fit(theta_of(fit.x), int(fit.status), str(fit.message), int(fit.nfev),
+                float(fit.cost), columns)
+
+
+def _sandwich(
+    problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
+    f_scale: float,
+) -> FloatArray:
+    """Sandwich covariance of ``theta[columns]`` (units of the parameters)."""
+    jac = problem.jacobian(theta, columns)
+    residuals = problem.residuals(theta)
+    p = columns.size
+    bread = np.zeros((p, p))
+    meat = np.zeros((p, p))
+    samples = 0
+    for b, rows in zip(problem.blocks, problem.block_jacobian_rows(jac)):
+        r = residuals[b.rows].reshape(b.poses.count, b.components)
+        weight = _loss_weights(np.linalg.norm(r, axis=1), loss, f_scale)
+        flat = rows.reshape(-1, p) * np.repeat(np.sqrt(weight), b.components)[:, None]
+        bread += flat.T @ flat
+        gradients = np.einsum("nk,nkp->np", r * weight[:, None], rows)
+        meat += gradients.T @ gradients
+        samples += b.poses.count
+    extra = jac[problem.sample_rows :]
+    bread += extra.T @ extra
+    meat += extra.T @ extra
+    inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
+    correction = samples / max(samples - p, 1)
+    return np.asarray(inverse @ meat @ inverse * correction, dtype=np.float64)
+
+
+def calibrate(
+    specs: Sequence[ContactSpec],
+    sessions: Sequence[Session],
+    references: Sequence[ReferencePoint] = (),
+    options: CalibrationOptions | None = None,
+    *,
+    source: str | None = None,
+    joint_names: Sequence[str] = (),
+) -> CalibrationResult:
+    """Refine the shapes of ``specs`` and every log's environment jointly (see module docstring).
+
+    ``sessions`` carry the link poses per contact (world frame); ``joint_names`` lists the joints
+    whose encoder offsets are calibrated when ``options.joint_offsets`` is on (then every session
+    needs its ``kinematics``).  Raises SolverError for an unsupported shape/environment pair or
+    too few samples; non-convergence is reported in the result, not raised.
+    """
+    options = options or CalibrationOptions()
+    if not sessions:
+        raise SolverError(source, "calibrate needs at least one log")
+    shapes = build_shapes(specs, options.free, source)
+    for spec in specs:
+        check_pair(spec.shape.type, spec.environment, spec.name, source)
+    offsets: list[Parameter] = []
+    if options.joint_offsets:
+        if any(s.kinematics is None for s in sessions):
+            raise SolverError(source, "--joint-offsets needs the robot kinematics of every log")
+        prior = math.radians(options.joint_offset_prior_deg)
+        offsets = [Parameter(name, "angle", prior) for name in joint_names]
+    # 1. the paper's start: each log solved with the nominal geometry
+    environments: dict[tuple[int, int], EnvironmentModel] = {}
+    for c, (spec, shape) in enumerate(zip(specs, shapes)):
+        for j, session in enumerate(sessions):
+            if spec.name not in session.poses:
+                raise SolverError(session.log, f"no link poses for contact {spec.name}")
+            poses = BlockPoses.from_poses(*session.poses[spec.name])
+            if poses.count < 3:
+                raise SolverError(session.log, f"contact {spec.name}: {poses.count} samples; need more")
+            environments[(c, j)] = nominal_environment(shape, spec.environment, poses, log=session.log)
+    given = options.sigma
+    sigmas = [given if given is not None else spec.sigma for spec in specs]
+    sigma_source = "given" if all(s is not None for s in sigmas) else "residuals"
+    start_problem = CalibrationProblem(shapes, sessions, environments, [1.0] * len(specs))
+    theta0 = np.zeros(start_problem.size)
+    estimated = _sigma_of(start_problem, theta0, 0)
+    current = [s if s is not None else e for s, e in zip(sigmas, estimated)]
+    free_mask = _free_mask(start_problem, shapes)
+    before = start_problem.block_residuals(theta0)
+
+    columns = np.flatnonzero(free_mask)
+
+    def make_problem(noise: list[float]) -> CalibrationProblem:
+        return CalibrationProblem(
+            shapes, sessions, environments, noise, references, offsets, free_mask
+        )
+
+    # 2. the joint MAP fit; the noise estimate (it weighs the data against the priors) settles
+    # over a few warm-started passes.
+    problem = make_problem(current)
+    fit = _run(problem, theta0, columns, options)
+    for _ in range(SIGMA_PASSES if sigma_source == "residuals" else 0):
+        fresh = _sigma_of(problem, fit.theta, columns.size)
+        updated = [s if s is not None else f for s, f in zip(sigmas, fresh)]
+        change = max(abs(u / c - 1.0) for u, c in zip(updated, current))
+        current = updated
+        problem = make_problem(current)
+        if change < SIGMA_TOLERANCE:
+            break
+        fit = _run(problem, fit.theta, columns, options)
+    # 3. what the motion cannot see: blind the samples to it and re-solve, so references and
+    # priors alone set it (held at the prior when there is no reference), twice to follow the
+    # anchor of the blinding.
+    ident = analyse(problem, fit.theta, columns)
+    if options.hold_undetermined and ident.blind.shape[1]:
+        projection = ident.projection(problem.size)
+        for _ in range(2):
+            problem.blind(projection, fit.theta)
+            fit = _run(problem, fit.theta, columns, options)
+    held = list(ident.hold) if options.hold_undetermined else []
+    final_ident = ident
+    covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale)
+    std_of = dict(zip(columns.tolist(), np.sqrt(np.clip(np.diag(covariance), 0.0, None))))
+    reasons = dict(zip(ident.hold, ident.confounds))
+    params = []
+    for slot in problem.slots:
+        if slot.group == "environment":
+            continue
+        i = slot.index
+        prior = slot.parameter.prior_std
+        if i in held:
+            confound = reasons[i]
+            reason = f"{confound.words}; {confound.recommendation}"
+            std = prior if prior is not None else math.inf
+        else:
+            reason = ""
+            std = float(std_of[i]) if i in std_of else 0.0
+        params.append(
+            ParameterResult(
+                slot.label, slot.contact, slot.parameter.name, slot.parameter.kind,
+                float(fit.theta[i]), std, prior, bool(free_mask[i]), i in held, reason,
+            )
+        )
+    labels = [problem.slots[int(i)].label for i in columns]
+    correlations = tuple(correlated_pairs(covariance, labels))
+    logs = _log_results(problem, fit.theta, before, std_of, references, options)
+    if options.leave_one_out and len(sessions) >= 2:
+        logs = _leave_one_out(specs, sessions, references, options, logs, source, joint_names)
+    refined = tuple(
+        replace(spec, shape=shape.shape_at(fit.theta[problem.shape_slices[c]]))
+        for c, (spec, shape) in enumerate(zip(specs, shapes))
+    )
+    explicit = _explicit_undetermined(problem, held, options.explicit_free)
+    joint_result = {
+        problem.slots[i].parameter.name: (float(fit.theta[i]), float(std_of.get(i, math.inf)))
+        for i in range(problem.offset_slice.start, problem.offset_slice.stop)
+    }
+    return CalibrationResult(
+        contacts=refined,
+        shapes=tuple(shapes),
+        parameters=tuple(params),
+        logs=tuple(logs),
+        identifiability=final_ident,
+        confounds=ident.confounds,
+        environment_gaps=final_ident.environment_gaps,
+        correlations=correlations,
+        sigmas={spec.name: float(s) for spec, s in zip(specs, current)},
+        sigma_source=sigma_source,
+        converged=fit.status > 0,
+        status=fit.status,
+        message=fit.message,
+        nfev=fit.nfev,
+        cost=fit.cost,
+        joint_offsets=joint_result,
+        undetermined_explicit=explicit,
+    )
+
+
+def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:
+    mask = np.ones(problem.size, dtype=bool)
+    for shape, where in zip(shapes, problem.shape_slices):
+        mask[where] = shape.free
+    return mask
+
+
+def _explicit_undetermined(
+    problem: CalibrationProblem, held: list[int], explicit: tuple[str, ...]
+) -> tuple[str, ...]:
+    """Held parameters the user named explicitly with --free (they want them determined)."""
+    out = []
+    for i in held:
+        slot = problem.slots[i]
+        name = slot.parameter.name
+        for want in explicit:
+            bare = want.split(".", 1)[1] if want.startswith(f"{slot.contact}.") else want
+            if bare in ("all", name) or name.split(".")[0] == bare:
+                out.append(slot.label)
+                break
+    return tuple(out)
+
+
+def _env_vector(env: EnvironmentModel, y: FloatArray) -> FloatArray:
+    point, direction, offset = env.value(y)
+    if env.kind == "point":
+        return point
+    if env.kind == "plane":
+        return np.concatenate([direction, [offset]])
+    return np.concatenate([point, direction])
+
+
+def _rms(r: FloatArray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+
+def _log_results(
+    problem: CalibrationProblem,
+    theta: FloatArray,
+    before: list[FloatArray],
+    std_of: Mapping[int, float],
+    references: Sequence[ReferencePoint],
+    options: CalibrationOptions,
+) -> list[LogResult]:
+    after = problem.block_residuals(theta)
+    refs = {(r.log, r.contact): r.point for r in references}
+    out = []
+    for b, r0, r1 in zip(problem.blocks, before, after):
+        shape = problem.shapes[b.contact]
+        session = problem.sessions[b.session]
+        env = problem.environments[(b.contact, b.session)]
+        distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
+        weights = _loss_weights(distance, options.loss, options.f_scale)
+        std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
+        out.append(
+            LogResult(
+                log=session.log,
+                contact=shape.contact,
+                environment=env.kind,
+                samples=b.poses.count,
+                before=_env_vector(env, np.zeros(env.size)),
+                after=_env_vector(env, theta[b.env_slice]),
+                after_std=std,
+                rms_before=_rms(r0),
+                rms_after=_rms(r1),
+                downweighted=int(np.count_nonzero(weights < 0.5)),
+                reference=refs.get((session.log, shape.contact)),
+            )
+        )
+    return out
+
+
+def _leave_one_out(
+    specs: Sequence[ContactSpec],
+    sessions: Sequence[Session],
+    references: Sequence[ReferencePoint],
+    options: CalibrationOptions,
+    logs: list[LogResult],
+    source: str | None,
+    joint_names: Sequence[str],
+) -> list[LogResult]:
+    """Each log's environment re-estimated with geometry calibrated on the other logs."""
+
+    sub_options = replace(options, leave_one_out=False, explicit_free=())
+    out = list(logs)
+    for j, session in enumerate(sessions):
+        others = [s for k, s in enumerate(sessions) if k != j]
+        refs = [r for r in references if r.log != session.log]
+        try:
+            sub = calibrate(specs, others, refs, sub_options, source=source, joint_names=joint_names)
+        except SolverError as exc:
+            log.info("leave-one-out without %s failed: %s", session.log, exc)
+            continue
+        for c, spec in enumerate(sub.contacts):
+            nominal = shape_model(spec, source=source)
+            if sub.joint_offsets and session.kinematics is not None:
+                values = np.array([v for v, _ in sub.joint_offsets.values()])
+                poses = BlockPoses.from_poses(*session.kinematics.poses(spec.link, values))
+            else:
+                poses = BlockPoses.from_poses(*session.poses[spec.name])
+            env = nominal_environment(nominal, spec.environment, poses, log=session.log)
+            r = block_residual(
+                nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses, jacobian=False
+            ).residuals
+            index = next(
+                k for k, item in enumerate(out) if item.log == session.log and item.contact == specs[c].name
+            )
+            out[index] = replace(
+                out[index], loo=_env_vector(env, np.zeros(env.size)), loo_rms=_rms(r)
+            )
+    return out

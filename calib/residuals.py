@@ -1,0 +1,297 @@
+"""Per-sample residuals of one contact in one log, and their Jacobians.
+
+The residual of sample i is the model's distance d(r, s, q_i) between robot shape and environment,
+as a vector where the distance is the length of a perpendicular (edge against a point, a point
+against a line: the 3-vector whose norm is the distance, smooth where the scalar distance is not)
+and as a scalar otherwise (signed).  Everything is vectorised over samples.
+
+Edge, face and point shapes against points work in the link frame: the environment point seen from
+the link, ``y_i = R_i^T (s - t_i)``, so the shape parameters enter without any per-sample rotation.
+Jacobians are analytic for every pair except the capsule, whose clamped segment makes a central
+difference the honest choice.
+
+Units: metres; tilts in radians (tangents, see :mod:`lcest.calib.params`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from lcest.calib.params import EnvironmentModel, ShapeModel
+from numpy.typing import NDArray
+
+from lcest.errors import SolverError
+
+FloatArray = NDArray[np.float64]
+
+#: Supported (shape, environment) pairs and the number of residual components per sample, with
+#: the number of those components that carry independent information (for the noise estimate).
+PAIRS: dict[tuple[str, str], tuple[int, int]] = {
+    ("edge", "point"): (3, 2),
+    ("face", "point"): (1, 1),
+    ("point", "point"): (3, 3),
+    ("point", "plane"): (1, 1),
+    ("point", "line"): (3, 2),
+    ("sphere", "point"): (1, 1),
+    ("sphere", "plane"): (1, 1),
+    ("capsule", "point"): (1, 1),
+    ("capsule", "plane"): (1, 1),
+}
+
+#: Central-difference step for the capsule pairs (metres or radians): small against millimetre
+#: geometry, large against float64 rounding of metre-scale coordinates.
+NUMERIC_STEP = 1e-7
+
+
+def check_pair(shape_type: str, environment: str, contact: str, source: str | None) -> None:
+    """Refuse a pair calibration has no residual for, listing the supported ones."""
+    if (shape_type, environment) not in PAIRS:
+        supported = ", ".join(f"{s}-{e}" for s, e in PAIRS)
+        raise SolverError(
+            source,
+            f"contact {contact}: calibrate does not support a {shape_type} against a "
+            f"{environment}; supported: {supported}",
+        )
+
+
+@dataclass(frozen=True)
+class BlockPoses:
+    """Link poses of one contact in one log, with the products every residual evaluation reuses."""
+
+    rotations: FloatArray  # (n, 3, 3) link -> world
+    translations: FloatArray  # (n, 3) world, metres
+    rotations_t: FloatArray  # (n, 3, 3) R_i^T, contiguous
+    local_origin: FloatArray  # (n, 3) R_i^T t_i
+
+    @classmethod
+    def from_poses(cls, rotations: FloatArray, translations: FloatArray) -> BlockPoses:
+        rotations = np.ascontiguousarray(rotations, dtype=np.float64)
+        translations = np.ascontiguousarray(translations, dtype=np.float64)
+        rotations_t = np.ascontiguousarray(np.swapaxes(rotations, 1, 2))
+        local_origin = np.einsum("nij,nj->ni", rotations_t, translations)
+        return cls(rotations, translations, rotations_t, local_origin)
+
+    @property
+    def count(self) -> int:
+        return int(self.translations.shape[0])
+
+
+@dataclass(frozen=True)
+class BlockResidual:
+    """Residuals (n, k) of one block and, when asked, d/d(shape offsets) and d/d(env offsets)."""
+
+    residuals: FloatArray
+    d_shape: FloatArray | None  # (n, k, n_shape)
+    d_env: FloatArray | None  # (n, k, n_env)
+
+
+def block_residual(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    *,
+    jacobian: bool,
+) -> BlockResidual:
+    """Residuals of ``shape`` at offsets ``x`` against ``env`` at offsets ``y`` for every sample."""
+    key = (shape.type, env.kind)
+    if key[0] == "capsule":
+        return _numeric(shape, x, env, y, poses, jacobian=jacobian)
+    return _ANALYTIC[key](shape, x, env, y, poses, jacobian)
+
+
+def _local_env_point(env: EnvironmentModel, y: FloatArray, poses: BlockPoses) -> FloatArray:
+    point, _, _ = env.value(y)
+    return np.einsum("nij,j->ni", poses.rotations_t, point) - poses.local_origin
+
+
+def _edge_point(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    u = f.direction
+    w = _local_env_point(env, y, poses) - f.point  # (n, 3) env point relative to the edge point
+    along = w @ u
+    r = w - along[:, None] * u
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    projector = np.eye(3) - np.outer(u, u)
+    # r = P(u) w: d/dp = -P; d/du = -(u w^T + (u.w) I); d/ds = P R^T.
+    d_shape = np.broadcast_to(-(projector @ f.d_point), (poses.count, 3, shape.size)).copy()
+    du = f.d_direction
+    d_shape -= u[None, :, None] * (w @ du)[:, None, :] + along[:, None, None] * du[None, :, :]
+    d_env = np.einsum("ij,njk->nik", projector, poses.rotations_t)
+    return BlockResidual(r, d_shape, d_env)
+
+
+def _face_point(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    n = f.direction
+    w = _local_env_point(env, y, poses) - f.point
+    r = (w @ n)[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    # r = n.(y - p): d/dp = -n^T; d/dn = (y - p)^T; d/ds = n^T R^T = (R n)^T.
+    d_shape = (w @ f.d_direction - (n @ f.d_point)[None, :])[:, None, :]
+    d_env = np.einsum("nij,j->ni", poses.rotations, n)[:, None, :]
+    return BlockResidual(r, d_shape, d_env)
+
+
+def _point_point(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    r = f.point - _local_env_point(env, y, poses)
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    d_shape = np.broadcast_to(f.d_point, (poses.count, 3, shape.size)).copy()
+    return BlockResidual(r, d_shape, -poses.rotations_t)
+
+
+def _world_points(point: FloatArray, poses: BlockPoses) -> FloatArray:
+    return np.einsum("nij,j->ni", poses.rotations, point) + poses.translations
+
+
+def _point_plane(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    _, normal, offset = env.value(y)
+    radius = f.radius  # zero for a point; the sphere's centres sit one radius off the plane
+    world = _world_points(f.point, poses)
+    r = (world @ normal - offset - radius)[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    # d/dp = N^T R; d/dradius = -1; d/dh = -1; d/dN = X^T.
+    d_shape = np.einsum("j,njk->nk", normal, poses.rotations) @ f.d_point - f.d_radius[None, :]
+    d_env = np.empty((poses.count, 3))
+    d_env[:, 0] = -1.0
+    d_env[:, 1:3] = world @ env.direction_jacobian(y)
+    return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
+
+
+def _point_line(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    line_point, m, _ = env.value(y)
+    w = _world_points(f.point, poses) - line_point
+    along = w @ m
+    r = w - along[:, None] * m
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    projector = np.eye(3) - np.outer(m, m)
+    d_shape = np.einsum("ij,njk->nik", projector, poses.rotations) @ f.d_point
+    dm = env.direction_jacobian(y)
+    d_env = np.empty((poses.count, 3, 4))
+    d_env[:, :, 0:2] = -(projector @ np.column_stack([env.e1, env.e2]))[None]
+    d_env[:, :, 2:4] = -(m[None, :, None] * (w @ dm)[:, None, :] + along[:, None, None] * dm[None])
+    return BlockResidual(r, d_shape, d_env)
+
+
+def _sphere_point(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    jacobian: bool,
+) -> BlockResidual:
+    f = shape.features(x)
+    v = _local_env_point(env, y, poses) - f.point
+    distance = np.linalg.norm(v, axis=1)
+    r = (distance - f.radius)[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    if np.any(distance == 0.0):
+        raise SolverError(None, "an environment point sits exactly at a sphere centre")
+    v_hat = v / distance[:, None]
+    d_shape = -(v_hat @ f.d_point) - f.d_radius[None, :]
+    d_env = np.einsum("nij,nj->ni", poses.rotations, v_hat)
+    return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
+
+
+def _capsule_distance(
+    shape: ShapeModel, x: FloatArray, env: EnvironmentModel, y: FloatArray, poses: BlockPoses
+) -> FloatArray:
+    f = shape.features(x)
+    if env.kind == "point":
+        local = _local_env_point(env, y, poses) - f.point
+        along = np.clip(local @ f.direction, 0.0, f.length)
+        gap = np.linalg.norm(local - along[:, None] * f.direction, axis=1)
+        return gap - f.radius
+    _, normal, offset = env.value(y)
+    ends = [f.point, f.point + f.length * f.direction]
+    heights = np.stack([_world_points(end, poses) @ normal - offset for end in ends])
+    return np.asarray(heights.min(axis=0) - f.radius)
+
+
+def _numeric(
+    shape: ShapeModel,
+    x: FloatArray,
+    env: EnvironmentModel,
+    y: FloatArray,
+    poses: BlockPoses,
+    *,
+    jacobian: bool,
+) -> BlockResidual:
+    r = _capsule_distance(shape, x, env, y, poses)[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+
+    def column(vector: FloatArray, k: int, plus: bool) -> FloatArray:
+        step = np.zeros_like(vector)
+        step[k] = NUMERIC_STEP if plus else -NUMERIC_STEP
+        return vector + step
+
+    d_shape = np.empty((poses.count, 1, shape.size))
+    for k in range(shape.size):  # loop over parameters, each evaluation vectorised over samples
+        high = _capsule_distance(shape, column(x, k, True), env, y, poses)
+        low = _capsule_distance(shape, column(x, k, False), env, y, poses)
+        d_shape[:, 0, k] = (high - low) / (2 * NUMERIC_STEP)
+    d_env = np.empty((poses.count, 1, env.size))
+    for k in range(env.size):
+        high = _capsule_distance(shape, x, env, column(y, k, True), poses)
+        low = _capsule_distance(shape, x, env, column(y, k, False), poses)
+        d_env[:, 0, k] = (high - low) / (2 * NUMERIC_STEP)
+    return BlockResidual(r, d_shape, d_env)
+
+
+_ANALYTIC = {
+    ("edge", "point"): _edge_point,
+    ("face", "point"): _face_point,
+    ("point", "point"): _point_point,
+    ("point", "plane"): _point_plane,
+    ("point", "line"): _point_line,
+    ("sphere", "point"): _sphere_point,
+    ("sphere", "plane"): _point_plane,
+}
