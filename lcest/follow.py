@@ -1,0 +1,1118 @@
+"""Online estimation: follow a growing joint log and keep linear contact estimates current.
+
+``lcest estimate --follow`` reads a CSV file that is being appended to, CSV rows on standard input,
+or an mcap file that is still being written, and updates the closed-form (linear) estimates of
+`lcest.linear` from their running sums.  Nothing per sample is kept: memory is the sums, the
+per-joint motion ranges and the unparsed tail of the input (at most one partial line or record), so
+memory and work per sample are constant however long the robot keeps sensing.
+
+What arrives is handled like this:
+
+* Only complete lines (CSV) and complete records (mcap) are parsed; a partially written last
+  line or record waits for the rest.  On standard input the last line may lack its newline: EOF
+  completes it.  A file source that times out with a partial last line ignores it, with a warning.
+* Samples must come in time order.  Batch reading sorts and de-duplicates the whole log; a stream
+  cannot sort what it has already summed, so a sample whose stamp is not newer than the newest
+  sample accepted so far (out of order, or a duplicate stamp) is dropped and counted.  On clean
+  in-order data the final answer therefore equals batch ``lcest estimate`` on the same samples.
+  Rows with NaN/inf positions are dropped and counted, as in batch reading.
+* Time source (rostopic-echo CSV, mcap): ``--time-source header`` or ``log`` as asked; ``auto``
+  takes header stamps unless the first sample's header stamp is zero, then log time for all
+  samples.  Later samples whose header stamp is zero while header time is in use are dropped and
+  counted (batch reading would switch the whole log to log time; a stream cannot).
+* The writer truncating the file (it shrinks, or its first bytes change) or replacing it (another
+  file at the path: log rotation) is an error: the sums cannot be un-added.
+* Every selected contact must have a closed-form solution (`lcest.linear.is_linear`).
+
+Updates are emitted every ``every_n`` samples or every ``every_s`` seconds of log time (a chunk is
+split exactly at the update point, so an update reports the same samples whatever the read sizes
+were), plus one final update.  ``until_std`` is checked at every update: the follow stops at the
+first update where every contact is identifiable and its largest std is at most ``until_std``
+(the same test as ``lcest estimate --require-std``).
+
+Positions are world frame, metres; stds per world axis for environment points, per parameter for
+planes and lines (see `lcest.results.ContactEstimate`).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import os
+import select
+import struct
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest.errors import LcestError, LogReadError, SolverError, TopicError
+from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
+from lcest.linear import LINEAR_PAIRS, LinearAccumulator, is_linear
+from lcest.results import ContactEstimate, LogEstimate
+
+if TYPE_CHECKING:
+    from lcest.geometry import Geometry
+    from lcest.robot import RobotModel
+    from lcest.shapes import ContactSpec
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Bytes read per poll.  About 12k CSV rows of six joints: large enough for numpy to amortise its
+#: per-call cost, small enough that an update is never far behind the writer.
+READ_BYTES = 1 << 20
+#: A CSV line longer than this is not a joint sample; refusing it bounds the buffered tail.
+MAX_LINE_BYTES = 1 << 20
+#: Updates every this many samples when neither ``every_n`` nor ``every_s`` is given.
+DEFAULT_EVERY_N = 1000
+#: Seconds between polls of a file that has no new data.
+DEFAULT_POLL_S = 0.1
+#: Name of standard input in messages.
+STDIN_NAME = "<stdin>"
+
+StopReason = Literal["target", "eof", "timeout", "end"]
+
+
+@dataclass(frozen=True)
+class FollowOptions:
+    """How to follow: which contacts, update cadence, stop rule, waiting, and how to read.
+
+    ``every_n`` (samples) and ``every_s`` (seconds of log time) are exclusive; with neither,
+    updates come every `DEFAULT_EVERY_N` samples.  ``until_std`` (m, or rad for plane/line tilt
+    parameters, as ``--require-std``) stops at the first update that meets it.  ``timeout_s`` ends
+    the follow after that many seconds of wall time without new data (None: wait for EOF or the
+    end of the mcap data section).  ``sigma`` (m) overrides the geometry file's sigma.
+    """
+
+    contact: str | None = None
+    every_n: int | None = None
+    every_s: float | None = None
+    until_std: float | None = None
+    timeout_s: float | None = None
+    poll_s: float = DEFAULT_POLL_S
+    sigma: float | None = None
+    topic: str | None = None
+    time_source: TimeSource = "auto"
+    angle_unit: Literal["rad", "deg"] = "rad"
+
+    def __post_init__(self) -> None:
+        if self.every_n is not None and self.every_s is not None:
+            raise ValueError("every_n and every_s are exclusive")
+        if self.every_n is not None and self.every_n < 1:
+            raise ValueError(f"every_n must be at least 1, got {self.every_n}")
+        for name in ("every_s", "until_std", "timeout_s", "poll_s", "sigma"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class DropCounts:
+    """Samples the follow dropped, by reason (see the module docstring)."""
+
+    stale: int = 0  # stamp not newer than the newest accepted sample: out of order or duplicate
+    non_finite: int = 0  # NaN/inf positions
+    zero_stamps: int = 0  # header stamp zero while header time is in use
+
+    def to_json(self) -> dict[str, int]:
+        return {"stale": self.stale, "non_finite": self.non_finite, "zero_stamps": self.zero_stamps}
+
+
+@dataclass(frozen=True)
+class ContactUpdate:
+    """One contact at one update: its estimate, or why there is none yet (too few samples)."""
+
+    name: str
+    estimate: ContactEstimate | None
+    note: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"name", "position" | "plane" | "line", "std", "identifiable"}`` (plus ``note``)."""
+        if self.estimate is None:
+            return {"name": self.name, "std": None, "identifiable": False, "note": self.note}
+        full = self.estimate.to_json()
+        out = {"name": self.name}
+        for key in ("position", "plane", "line"):
+            if key in full:
+                out[key] = full[key]
+        out["std"] = full["std"]
+        out["identifiable"] = full["identifiable"]
+        return out
+
+
+@dataclass(frozen=True)
+class FollowUpdate:
+    """The estimates after ``samples`` accepted samples; ``time_s`` is the last one's stamp (s)."""
+
+    time_s: float | None
+    samples: int
+    contacts: tuple[ContactUpdate, ...]
+    final: bool = False
+    stopped: StopReason | None = None
+    dropped: DropCounts = field(default_factory=DropCounts)
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON line ``lcest estimate --follow`` prints."""
+        out: dict[str, Any] = {
+            "time": self.time_s,
+            "samples": self.samples,
+            "contacts": [c.to_json() for c in self.contacts],
+            "final": self.final,
+        }
+        if self.final:
+            out["stopped"] = self.stopped
+            out["dropped"] = self.dropped.to_json()
+        return out
+
+
+@dataclass(frozen=True)
+class FollowResult:
+    """How a follow ended: the final update, why it stopped, and the estimate as a `LogEstimate`."""
+
+    final: FollowUpdate
+    stopped: StopReason
+    estimate: LogEstimate
+
+    @property
+    def reached_target(self) -> bool:
+        return self.stopped == "target"
+
+
+# ----------------------------------------------------------------------------------------------
+# The running estimate
+
+
+class OnlineEstimator:
+    """Running linear estimates of some contacts from joint samples fed in time order.
+
+    ``add`` takes joint samples (log joint names, rad or m); `estimates` solves from the sums.
+    Per-joint minima and maxima are kept so that a robot at rest is called unidentifiable exactly
+    as batch `lcest.estimate.estimate_joint_log` does.
+    """
+
+    def __init__(
+        self,
+        geometry: Geometry,
+        contacts: Sequence[ContactSpec],
+        *,
+        sigma: float | None = None,
+        source: LogSource | None = None,
+    ) -> None:
+        unsupported = [c for c in contacts if not is_linear(c)]
+        if unsupported:
+            pairs = ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS))
+            listed = ", ".join(
+                f"{c.name} ({c.shape.type} against {c.environment})" for c in unsupported
+            )
+            raise SolverError(
+                geometry.path,
+                f"--follow needs contacts with a closed-form solution ({pairs}); {listed} "
+                "needs the iterative solver: pick a linear contact with --contact, or run "
+                "lcest estimate on the finished log",
+            )
+        self.geometry = geometry
+        self.contacts = tuple(contacts)
+        self.sigma = sigma
+        self.source = source or LogSource(path=STDIN_NAME, format="csv")
+        self._robot: RobotModel = geometry.require_robot()
+        self._accumulators = {c.name: LinearAccumulator(c) for c in self.contacts}
+        self._links = tuple(dict.fromkeys(c.link for c in self.contacts))
+        self._names: tuple[str, ...] | None = None
+        self._low: FloatArray | None = None
+        self._high: FloatArray | None = None
+        self.samples = 0
+        self.last_ns: int | None = None
+
+    @property
+    def joint_names(self) -> tuple[str, ...] | None:
+        return self._names
+
+    def add(self, joint_names: tuple[str, ...], stamps_ns: IntArray, position: FloatArray) -> None:
+        """Add samples (in time order, finite) of the log joints ``joint_names``."""
+        n = int(stamps_ns.shape[0])
+        if n == 0:
+            return
+        if self._names is None:
+            self._names = joint_names
+        elif joint_names != self._names:
+            raise LogReadError(
+                self.source.path,
+                f"the joint names changed from {', '.join(self._names)} to "
+                f"{', '.join(joint_names)}; --follow needs every sample to carry the same joints",
+            )
+        chunk = JointLog(
+            stamps_ns=stamps_ns,
+            joint_names=joint_names,
+            position=position,
+            velocity=None,
+            effort=None,
+            source=self.source,
+        )
+        q = self._robot.configurations(chunk, self.geometry.joint_names)
+        poses = {link: self._robot.frame_poses(link, q) for link in self._links}
+        for contact in self.contacts:
+            rotations, translations = poses[contact.link]
+            try:
+                self._accumulators[contact.name].update(rotations, translations)
+            except SolverError as exc:
+                raise SolverError(
+                    self.source.path, f"contact {contact.name}: {exc.message}"
+                ) from None
+        low, high = position.min(axis=0), position.max(axis=0)
+        self._low = low if self._low is None else np.minimum(self._low, low)
+        self._high = high if self._high is None else np.maximum(self._high, high)
+        self.samples += n
+        self.last_ns = int(stamps_ns[-1])
+
+    def _range_log(self) -> JointLog:
+        """Two samples holding each joint's minimum and maximum so far.
+
+        `lcest.estimate.motion_note` only looks at each joint's range (max - min), so this gives
+        it exactly what it would compute from the whole log.
+        """
+        assert self._names is not None and self._low is not None and self._high is not None
+        return JointLog(
+            stamps_ns=np.array([0, 1], dtype=np.int64),
+            joint_names=self._names,
+            position=np.vstack([self._low, self._high]),
+            velocity=None,
+            effort=None,
+            source=self.source,
+        )
+
+    def estimates(self, *, strict: bool) -> tuple[ContactUpdate, ...]:
+        """Solve every contact from the sums.
+
+        With ``strict`` a contact that cannot be solved yet (too few samples) raises
+        `SolverError` naming the source, as batch estimation does; otherwise it is reported
+        with a note.
+        """
+        from lcest.estimate import _not_identifiable, motion_note
+
+        out = []
+        for contact in self.contacts:
+            sigma = self.sigma if self.sigma is not None else contact.sigma
+            try:
+                estimate = self._accumulators[contact.name].estimate(sigma=sigma)
+            except SolverError as exc:
+                if strict:
+                    raise SolverError(
+                        self.source.path, f"contact {contact.name}: {exc.message}"
+                    ) from None
+                out.append(ContactUpdate(contact.name, None, exc.message))
+                continue
+            note = motion_note(self._range_log(), self.geometry, contact)
+            if note is not None and estimate.identifiable:
+                estimate = _not_identifiable(estimate, note)
+            out.append(ContactUpdate(contact.name, estimate))
+        return tuple(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# Where the bytes come from
+
+
+class _FileFeed:
+    """New bytes of a file being appended to; truncation and replacement are errors."""
+
+    is_file = True
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self._fd = os.open(path, os.O_RDONLY)
+            st = os.fstat(self._fd)
+        except OSError as exc:
+            raise LogReadError(path, f"cannot open: {exc.strerror or exc}") from None
+        self._identity = (st.st_dev, st.st_ino)
+        self._offset = 0
+        self._head = b""  # the first bytes read, re-checked on every poll
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+    def read(self, wait_s: float) -> bytes | None:
+        """Bytes appended since the last call (b'' if none yet); never None (files do not end)."""
+        del wait_s  # files are polled by the caller; reading never blocks
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            raise LogReadError(
+                self.path, "the file was removed or renamed while being followed (log rotation?)"
+            ) from None
+        except OSError as exc:
+            raise LogReadError(self.path, f"cannot stat: {exc.strerror or exc}") from None
+        if (st.st_dev, st.st_ino) != self._identity:
+            raise LogReadError(
+                self.path,
+                "the file was replaced by another one while being followed (log rotation?); the "
+                "estimate so far cannot continue into a new file: follow the new file afresh",
+            )
+        if st.st_size < self._offset:
+            raise LogReadError(
+                self.path,
+                f"the file shrank from {self._offset} to {st.st_size} bytes while being followed "
+                "(truncated by its writer?); the samples already summed cannot be taken back: "
+                "follow it afresh",
+            )
+        try:
+            if self._head and os.pread(self._fd, len(self._head), 0) != self._head:
+                raise LogReadError(
+                    self.path,
+                    "the file was rewritten from its start while being followed (truncated and "
+                    "written again?); follow it afresh",
+                )
+            data = os.pread(self._fd, READ_BYTES, self._offset) if st.st_size > self._offset else b""
+        except OSError as exc:
+            raise LogReadError(self.path, f"cannot read: {exc.strerror or exc}") from None
+        if len(self._head) < 64 and data and self._offset < 64:
+            self._head = (self._head + data)[:64]
+        self._offset += len(data)
+        return data
+
+
+class _StreamFeed:
+    """Bytes from a pipe (standard input); None at EOF."""
+
+    is_file = False
+
+    def __init__(self, stream: BinaryIO, name: str = STDIN_NAME) -> None:
+        self.path = name
+        self._stream = stream
+        self._fd: int | None
+        try:
+            self._fd = stream.fileno()
+        except (OSError, AttributeError, io.UnsupportedOperation, ValueError):
+            self._fd = None  # an in-memory stream (tests): plain blocking reads
+
+    def close(self) -> None:
+        """Standard input belongs to the process; it is not closed here."""
+
+    def read(self, wait_s: float) -> bytes | None:
+        """Up to `READ_BYTES` available bytes, b'' if none arrived within ``wait_s``, None at EOF."""
+        try:
+            if self._fd is None:
+                reader = getattr(self._stream, "read1", self._stream.read)
+                data = reader(READ_BYTES)
+            else:
+                ready, _, _ = select.select([self._fd], [], [], wait_s)
+                if not ready:
+                    return b""
+                data = os.read(self._fd, READ_BYTES)
+        except OSError as exc:
+            raise LogReadError(self.path, f"cannot read: {exc.strerror or exc}") from None
+        return data or None
+
+
+# ----------------------------------------------------------------------------------------------
+# Parsers: complete lines / records -> JointBatch
+
+
+class _CsvParser:
+    """Incremental CSV: wide (time + joints) and ``rostopic echo -p`` layouts.
+
+    The header and row parsing are `lcest.formats.csv`'s, applied block by block to complete
+    lines.  Wide tables without quotes take a faster path for the numbers (one `numpy.fromstring`
+    over the block); its times still go through the CSV reader's exact decimal parser, and any
+    block it cannot take whole goes to the CSV reader's row parser, which names the bad line.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.finished = False
+        self.file_time = True  # a wide CSV's time column is the file's clock
+        self._tail = b""
+        self._header: list[str] | None = None
+        self._delimiter = ","
+        self._line = 0  # file lines consumed so far (the next block starts at line + 1)
+        self._echo = False
+        self._time_index = -1
+        self._time_scale = 9
+        self._joints: tuple[str, ...] = ()
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._tail)
+
+    def feed(self, data: bytes) -> list[JointBatch]:
+        """Batches from the complete lines in ``data`` (plus what was left over before)."""
+        buffer = self._tail + data if self._tail else data
+        cut = buffer.rfind(b"\n")
+        if cut < 0:
+            self._tail = buffer
+            if len(buffer) > MAX_LINE_BYTES:
+                raise LogReadError(
+                    self.name,
+                    f"line {self._line + 1} is longer than {MAX_LINE_BYTES} bytes without a "
+                    "newline: not a CSV joint log",
+                )
+            return []
+        self._tail = buffer[cut + 1 :]
+        return self._parse(buffer[: cut + 1])
+
+    def finish(self) -> list[JointBatch]:
+        """At EOF: the last line is complete even without its newline."""
+        tail, self._tail = self._tail, b""
+        if not tail.strip():
+            return []
+        return self._parse(tail + b"\n")
+
+    def _parse(self, block: bytes) -> list[JointBatch]:
+        from lcest.formats import csv as csv_format
+
+        if b"\x00" in block:
+            raise LogReadError(self.name, "contains NUL bytes: this is a binary file, not a CSV")
+        if b"\r" in block:
+            block = block.replace(b"\r\n", b"\n")
+        if self._header is None:
+            if self._line == 0 and block.startswith(b"\xef\xbb\xbf"):
+                block = block[3:]
+            try:
+                header, header_line, offset, delimiter = csv_format._split_header(
+                    self.name, block
+                )
+            except LogReadError:
+                if block.strip() and not all(
+                    line.lstrip().startswith(b"#") or not line.strip()
+                    for line in block.split(b"\n")
+                ):
+                    raise
+                self._line += block.count(b"\n")  # only blank or comment lines so far
+                return []
+            self._set_header(header, delimiter)
+            self._line += header_line
+            block = block[offset:]
+        first_line = self._line
+        self._line += block.count(b"\n")
+        if not block.strip():
+            return []
+        if not self._echo and b'"' not in block:
+            fast = self._fast_wide(block, first_line)
+            if fast is not None:
+                return [fast]
+        return self._rows(block, first_line)
+
+    def _set_header(self, header: list[str], delimiter: str) -> None:
+        from lcest.formats import csv as csv_format
+
+        self._header = header
+        self._delimiter = delimiter
+        self._echo = csv_format._layout(header) == "rostopic-echo"
+        if self._echo:
+            # Without header stamps the file's own %time is the only clock (as batch reading).
+            self.file_time = csv_format.ECHO_STAMP_COLUMN not in [c.lower() for c in header]
+            return
+        lowered = [c.lower() for c in header]
+        times = [
+            i
+            for i, c in enumerate(lowered)
+            if c in csv_format.SECONDS_TIME_COLUMNS or c == csv_format.NS_TIME_COLUMN
+        ]
+        if len(times) == 1:  # otherwise the row parser raises its own clear error
+            self._time_index = times[0]
+            self._time_scale = 0 if lowered[times[0]] == csv_format.NS_TIME_COLUMN else 9
+            self._joints = tuple(c for i, c in enumerate(header) if i != times[0])
+
+    def _rows(self, block: bytes, first_line: int) -> list[JointBatch]:
+        """The CSV reader's own row parsing (exact, names bad lines and cells)."""
+        from lcest.formats import csv as csv_format
+
+        assert self._header is not None
+        if b'"' in block:
+            table = csv_format._quoted_table(
+                self.name, self._header, first_line, block, self._delimiter
+            )
+        else:
+            table = csv_format._byte_table(
+                self.name, self._header, first_line, block, self._delimiter
+            )
+        if table.rows == 0:
+            return []
+        if self._echo:
+            batches, _ = csv_format._echo_batches(table)
+            return batches
+        return [csv_format._wide_batch(table)]
+
+    def _fast_wide(self, block: bytes, first_line: int) -> JointBatch | None:
+        """A block of a wide CSV with plain cells, or None when it needs the row parser."""
+        from lcest.formats import csv as csv_format
+
+        if self._time_index < 0 or self._delimiter != ",":
+            return None
+        assert self._header is not None
+        ncols = len(self._header)
+        buf = np.frombuffer(block, dtype=np.uint8)
+        newlines = np.flatnonzero(buf == 10)
+        starts = np.empty_like(newlines)
+        starts[0] = 0
+        starts[1:] = newlines[:-1] + 1
+        if bool(((newlines - starts) == 0).any()):
+            return None  # blank lines: the row parser skips them and keeps line numbers
+        commas = np.flatnonzero(buf == 44)
+        first_comma = np.searchsorted(commas, starts)
+        per_line = np.diff(np.append(first_comma, commas.size))
+        if bool((per_line != ncols - 1).any()):
+            return None
+        try:
+            values = np.fromstring(block.replace(b"\n", b","), dtype=np.float64, sep=",")  # type: ignore[call-overload]
+        except (ValueError, DeprecationWarning):
+            return None
+        n = newlines.size
+        if values.size != n * ncols:
+            return None
+        table = values.reshape(n, ncols)
+        t = self._time_index
+        cell_start = starts if t == 0 else commas[first_comma + t - 1] + 1
+        cell_end = newlines if t == ncols - 1 else commas[first_comma + t]
+        widths = cell_end - cell_start
+        padded = np.concatenate([buf, np.zeros(max(int(widths.max()), 1), dtype=np.uint8)])
+        cells = csv_format._cells(padded, cell_start, widths)
+        lines = first_line + 1 + np.arange(n, dtype=np.int64)
+        time_table = csv_format._Table(self.name, self._header, lines, lambda _index: cells)
+        unit = "nanoseconds" if self._time_scale == 0 else "seconds"
+        stamps = csv_format._exact_ns(time_table, t, self._time_scale, unit)
+        joints = [i for i in range(ncols) if i != t]
+        return JointBatch(
+            names=self._joints,
+            header_ns=np.zeros(n, dtype=np.int64),
+            log_ns=stamps,
+            position=np.ascontiguousarray(table[:, joints]),
+        )
+
+
+_MCAP_PREFIX = struct.Struct("<BQ")  # opcode, record body length
+
+
+class _McapParser:
+    """Complete records of an mcap file being written; the file's own reader decodes them.
+
+    Schemas and channels are remembered as they appear; messages of the chosen JointState topic
+    are decoded per poll with `lcest.formats.mcap`'s decoder (cdr, ros1, json).  The data section
+    ends with the DataEnd record: then the follow ends.
+    """
+
+    def __init__(self, name: str, topic: str | None) -> None:
+        self.name = name
+        self.finished = False
+        self.file_time = False
+        self._topic = topic
+        self._buffer = bytearray()
+        self._offset = 0  # file offset of _buffer[0]
+        self._started = False
+        self._schemas: dict[int, Any] = {}
+        self._channels: dict[int, Any] = {}  # id -> lcest.formats.mcap._Channel
+        self._chosen: str | None = None
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._buffer)
+
+    @property
+    def topics(self) -> str:
+        from lcest.formats.base import describe_topics
+
+        return describe_topics(self._topic_infos())
+
+    def _topic_infos(self) -> list[Any]:
+        from lcest.formats.base import TopicInfo
+
+        seen: dict[str, Any] = {}
+        for channel in self._channels.values():
+            seen.setdefault(channel.topic, TopicInfo(channel.topic, channel.msgtype, channel.count))
+        return list(seen.values())
+
+    def feed(self, data: bytes) -> list[JointBatch]:
+        from lcest.formats import mcap as mcap_format
+
+        if self.finished:
+            return []
+        self._buffer += data
+        if not self._started:
+            if len(self._buffer) < len(mcap_format.MAGIC):
+                return []
+            if bytes(self._buffer[:8]) != mcap_format.MAGIC:
+                raise LogReadError(self.name, "does not start with the mcap magic")
+            del self._buffer[:8]
+            self._offset = 8
+            self._started = True
+        messages = mcap_format._Messages()
+        pos, size = 0, len(self._buffer)
+        view = bytes(self._buffer)
+        try:
+            while pos + 9 <= size:
+                opcode, length = _MCAP_PREFIX.unpack_from(view, pos)
+                end = pos + 9 + length
+                if end > size:
+                    break  # the writer has not finished this record yet
+                self._record(opcode, view[pos + 9 : end], self._offset + pos, messages)
+                pos = end
+                if opcode == mcap_format._DATA_END:
+                    self.finished = True
+                    break
+        except mcap_format._Corrupt as exc:
+            raise LogReadError(self.name, str(exc)) from None
+        del self._buffer[:pos]
+        self._offset += pos
+        return self._decode(messages)
+
+    def finish(self) -> list[JointBatch]:
+        return []
+
+    def _record(self, opcode: int, body: bytes, offset: int, messages: Any) -> None:
+        from mcap.records import Channel, Chunk, Schema
+
+        from lcest.formats import mcap as mcap_format
+
+        if opcode == mcap_format._SCHEMA:
+            schema = mcap_format._parse(Schema, body, "schema")
+            self._schemas[schema.id] = schema
+        elif opcode == mcap_format._CHANNEL:
+            raw = mcap_format._parse(Channel, body, "channel")
+            schema = self._schemas.get(raw.schema_id)
+            msgtype, problem = mcap_format._classify(raw, schema, raw.schema_id)
+            self._channels[raw.id] = mcap_format._Channel(
+                raw.id, raw.topic, raw.message_encoding, msgtype, problem
+            )
+        elif opcode == mcap_format._MESSAGE:
+            if len(body) < mcap_format._MESSAGE_PREFIX.size:
+                raise mcap_format._Corrupt(f"the message record at byte {offset} is too short")
+            channel_id, _seq, log_time, _pub = mcap_format._MESSAGE_PREFIX.unpack_from(body, 0)
+            if self._wanted(channel_id, offset):
+                messages.channel.append(channel_id)
+                messages.log_ns.append(log_time)
+                messages.data.append(body[mcap_format._MESSAGE_PREFIX.size :])
+        elif opcode == mcap_format._CHUNK:
+            chunk = mcap_format._parse(Chunk, body, "chunk")
+            inner = mcap_format._decompress(chunk, offset)
+            for inner_opcode, inner_body, inner_offset in mcap_format._records(inner, offset):
+                if inner_opcode in (mcap_format._SCHEMA, mcap_format._CHANNEL, mcap_format._MESSAGE):
+                    self._record(inner_opcode, inner_body, inner_offset, messages)
+
+    def _wanted(self, channel_id: int, offset: int) -> bool:
+        """Whether a message on ``channel_id`` is joint data to follow (picks the topic)."""
+        from lcest.formats.base import is_joint_state
+
+        channel = self._channels.get(channel_id)
+        if channel is None:
+            raise LogReadError(
+                self.name, f"the message at byte {offset} refers to undefined channel {channel_id}"
+            )
+        channel.count += 1
+        if self._topic is not None:
+            if channel.topic != self._topic:
+                return False
+            if not is_joint_state(channel.msgtype):
+                raise TopicError(
+                    self.name,
+                    f"topic {self._topic} is {channel.msgtype or 'untyped'}, not "
+                    "sensor_msgs/JointState",
+                )
+        elif not is_joint_state(channel.msgtype):
+            return False
+        elif self._chosen is not None and channel.topic != self._chosen:
+            raise TopicError(
+                self.name,
+                f"several JointState topics ({self._chosen}, {channel.topic}); pick one with "
+                "--topic",
+            )
+        if channel.problem is not None:
+            raise LogReadError(
+                self.name, f"topic {channel.topic} cannot be decoded: {channel.problem}"
+            )
+        self._chosen = channel.topic
+        return True
+
+    def _decode(self, messages: Any) -> list[JointBatch]:
+        from lcest.formats import mcap as mcap_format
+
+        if not messages.data or self._chosen is None:
+            return []
+        channels = [
+            self._channels[i] for i in dict.fromkeys(messages.channel)
+        ]
+        try:
+            batches, _slow = mcap_format._decode(Path(self.name), self._chosen, channels, messages)
+        except LogReadError as exc:
+            raise LogReadError(self.name, exc.message) from None
+        return batches
+
+
+class _SourceParser:
+    """Picks the CSV or mcap parser from the first bytes of a file (it may start out empty)."""
+
+    def __init__(self, path: Path, options: FollowOptions) -> None:
+        self.name = str(path)
+        self._path = path
+        self._options = options
+        self._inner: _CsvParser | _McapParser | None = None
+        self._head = b""
+
+    @property
+    def finished(self) -> bool:
+        return self._inner is not None and self._inner.finished
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._head) if self._inner is None else self._inner.pending_bytes
+
+    @property
+    def file_time(self) -> bool:
+        return self._inner is not None and self._inner.file_time
+
+    @property
+    def inner(self) -> _CsvParser | _McapParser | None:
+        return self._inner
+
+    def feed(self, data: bytes) -> list[JointBatch]:
+        if self._inner is None:
+            self._head += data
+            if not self._decide():
+                return []
+            data, self._head = self._head, b""
+        assert self._inner is not None
+        return self._inner.feed(data)
+
+    def finish(self) -> list[JointBatch]:
+        return [] if self._inner is None else self._inner.finish()
+
+    def _decide(self) -> bool:
+        from lcest.formats import csv as csv_format
+        from lcest.formats import mcap as mcap_format
+
+        head = self._head
+        magic = mcap_format.MAGIC
+        if head.startswith(magic):
+            self._inner = _McapParser(self.name, self._options.topic)
+            return True
+        if len(head) < len(magic) and magic.startswith(head):
+            return False  # could still become an mcap file
+        if csv_format.CsvReader.sniff(self._path, head[:4096]):
+            self._inner = _CsvParser(self.name)
+            return True
+        what = "a binary file"
+        try:
+            from lcest.formats import detect_reader
+
+            what = f"a {detect_reader(self._path).format} log"
+        except LcestError:
+            pass
+        raise LogReadError(
+            self.name,
+            f"is {what}; --follow reads a growing CSV file, CSV on standard input (-) or a "
+            "growing mcap file; estimate a finished log without --follow",
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# From batches to accepted samples
+
+
+class _Intake:
+    """Time-source choice, angle units and the in-order / finite filter, with counts."""
+
+    def __init__(self, options: FollowOptions, name: str) -> None:
+        self._options = options
+        self._name = name
+        self._use_header: bool | None = None
+        self._newest: int | None = None
+        self._names: tuple[str, ...] | None = None
+        self.stale = 0
+        self.non_finite = 0
+        self.zero_stamps = 0
+
+    @property
+    def counts(self) -> DropCounts:
+        return DropCounts(self.stale, self.non_finite, self.zero_stamps)
+
+    def accept(self, batches: list[JointBatch], file_time: bool) -> Iterator[
+        tuple[tuple[str, ...], IntArray, FloatArray]
+    ]:
+        """(names, stamps ns, positions rad/m) of the accepted samples of each batch."""
+        for batch in batches:
+            if len(batch.log_ns) == 0:
+                continue
+            names, position = batch.names, batch.position
+            if self._names is None:
+                self._names = names
+            elif names != self._names and sorted(names) == sorted(self._names):
+                order = [names.index(n) for n in self._names]
+                names, position = self._names, position[:, order]
+            stamps = self._stamps(batch, file_time)
+            position = np.asarray(position, dtype=np.float64)
+            if self._options.angle_unit == "deg":
+                position = np.deg2rad(position)
+            keep = np.ones(stamps.size, dtype=bool)
+            if self._use_header and not file_time:
+                zero = batch.header_ns == 0
+                self.zero_stamps += int(np.count_nonzero(zero))
+                keep &= ~zero
+            finite = np.isfinite(position).all(axis=1)
+            self.non_finite += int(np.count_nonzero(keep & ~finite))
+            keep &= finite
+            stamps, position = stamps[keep], position[keep]
+            if stamps.size == 0:
+                continue
+            # Newest stamp before each sample (including earlier polls): in order iff newer.
+            before = np.maximum.accumulate(stamps)
+            previous = np.empty_like(before)
+            previous[0] = np.iinfo(np.int64).min if self._newest is None else self._newest
+            previous[1:] = np.maximum(before[:-1], previous[0])
+            newer = stamps > previous
+            stale = int(stamps.size - np.count_nonzero(newer))
+            if stale:
+                if self.stale == 0:
+                    log.warning(
+                        "%s: dropping samples whose stamp is not newer than the newest one so "
+                        "far (out of order or duplicate); --follow cannot sort a stream",
+                        self._name,
+                    )
+                self.stale += stale
+                stamps, position = stamps[newer], position[newer]
+            self._newest = int(stamps[-1]) if self._newest is None else max(
+                self._newest, int(stamps[-1])
+            )
+            yield names, stamps, np.ascontiguousarray(position)
+
+    def _stamps(self, batch: JointBatch, file_time: bool) -> IntArray:
+        if file_time:
+            return np.asarray(batch.log_ns, dtype=np.int64)
+        if self._use_header is None:
+            source = self._options.time_source
+            if source == "auto":
+                self._use_header = bool(batch.header_ns[0] != 0)
+            else:
+                self._use_header = source == "header"
+            if not self._use_header and source == "auto":
+                log.warning("%s: the first header stamp is zero: using log time", self._name)
+        chosen = batch.header_ns if self._use_header else batch.log_ns
+        return np.asarray(chosen, dtype=np.int64)
+
+
+class _Cadence:
+    """Where updates fall: after every N samples, or at the first sample T seconds on."""
+
+    def __init__(self, every_n: int | None, every_s: float | None) -> None:
+        self._every_n = every_n if every_n is not None or every_s is not None else DEFAULT_EVERY_N
+        self._every_ns = None if every_s is None else max(round(every_s * 1e9), 1)
+        self._grid_start: int | None = None
+        self._next_ns: int | None = None
+
+    def cuts(self, stamps: IntArray, samples_before: int) -> list[int]:
+        """Indices ``i`` such that an update falls right after sample ``stamps[i]``."""
+        n = int(stamps.size)
+        if self._every_ns is None:
+            assert self._every_n is not None
+            step = self._every_n
+            first = step - samples_before % step - 1
+            return list(range(first, n, step))
+        if self._grid_start is None:
+            self._grid_start = int(stamps[0])
+            self._next_ns = self._grid_start + self._every_ns
+        assert self._next_ns is not None
+        out: list[int] = []
+        lo = 0
+        while lo < n:
+            index = int(np.searchsorted(stamps[lo:], self._next_ns, side="left")) + lo
+            if index >= n:
+                break
+            out.append(index)
+            elapsed = int(stamps[index]) - self._grid_start
+            self._next_ns = self._grid_start + (elapsed // self._every_ns + 1) * self._every_ns
+            lo = index + 1
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+
+
+def _open(
+    source: str | os.PathLike[str], options: FollowOptions, stdin: BinaryIO | None
+) -> tuple[_FileFeed | _StreamFeed, _SourceParser | _CsvParser]:
+    text = os.fspath(source)
+    if text == "-":
+        stream = stdin if stdin is not None else sys.stdin.buffer
+        return _StreamFeed(stream), _CsvParser(STDIN_NAME)
+    path = Path(text)
+    if not path.exists():
+        raise LogReadError(path, "no such file (start the writer first, or follow - for a pipe)")
+    if path.is_dir():
+        raise LogReadError(
+            path,
+            "is a folder; --follow reads a growing CSV or mcap file, or CSV on standard input (-)",
+        )
+    return _FileFeed(path), _SourceParser(path, options)
+
+
+def follow(
+    source: str | os.PathLike[str],
+    geometry: Geometry,
+    options: FollowOptions | None = None,
+    emit: Callable[[FollowUpdate], None] | None = None,
+    *,
+    stdin: BinaryIO | None = None,
+) -> FollowResult:
+    """Follow ``source`` (a growing CSV or mcap file, or ``-`` for CSV on ``stdin``).
+
+    ``emit`` receives every update, the final one included (``final=True``).  Returns when the
+    target std is met, at EOF of a stream, at the end of an mcap data section, or after
+    ``timeout_s`` seconds without new data.  Raises `LcestError` subclasses naming the source for
+    bad input, truncation or replacement of the file, and for too few samples at the end.
+    """
+    from lcest.estimate import selected_contacts
+
+    options = options or FollowOptions()
+    contacts = selected_contacts(geometry, options.contact)
+    feed, parser = _open(source, options, stdin)
+    name = feed.path if isinstance(feed.path, str) else str(feed.path)
+    try:
+        return _run(feed, parser, name, geometry, contacts, options, emit or (lambda _u: None))
+    finally:
+        feed.close()
+
+
+def _run(
+    feed: _FileFeed | _StreamFeed,
+    parser: _SourceParser | _CsvParser,
+    name: str,
+    geometry: Geometry,
+    contacts: tuple[ContactSpec, ...],
+    options: FollowOptions,
+    emit: Callable[[FollowUpdate], None],
+) -> FollowResult:
+    estimator = OnlineEstimator(
+        geometry, contacts, sigma=options.sigma, source=LogSource(path=name, format="csv")
+    )
+    intake = _Intake(options, name)
+    cadence = _Cadence(options.every_n, options.every_s)
+    stopped: StopReason | None = None
+    last_update: FollowUpdate | None = None
+
+    def update(final: bool, reason: StopReason | None) -> FollowUpdate:
+        return FollowUpdate(
+            time_s=_seconds(estimator.last_ns),
+            samples=estimator.samples,
+            contacts=estimator.estimates(strict=final),
+            final=final,
+            stopped=reason,
+            dropped=intake.counts,
+        )
+
+    def take(batches: list[JointBatch]) -> bool:
+        """Add batches; True when an update met the target (the follow stops there)."""
+        nonlocal last_update
+        for names, stamps, position in intake.accept(batches, parser.file_time):
+            start = 0
+            for cut in cadence.cuts(stamps, estimator.samples):
+                estimator.add(names, stamps[start : cut + 1], position[start : cut + 1])
+                start = cut + 1
+                last_update = update(False, None)
+                if _meets(last_update, options.until_std, name):
+                    last_update = FollowUpdate(
+                        last_update.time_s, last_update.samples, last_update.contacts,
+                        final=True, stopped="target", dropped=intake.counts,
+                    )
+                    return True
+                emit(last_update)
+            estimator.add(names, stamps[start:], position[start:])
+        return False
+
+    last_data = time.monotonic()
+    while stopped is None:
+        data = feed.read(options.poll_s)
+        if data is None:
+            stopped = "target" if take(parser.finish()) else "eof"
+            break
+        if data:
+            last_data = time.monotonic()
+            if take(parser.feed(data)):
+                stopped = "target"
+            elif parser.finished:
+                stopped = "end"
+            continue
+        if options.timeout_s is not None and time.monotonic() - last_data >= options.timeout_s:
+            stopped = "timeout"
+            break
+        if feed.is_file:
+            time.sleep(options.poll_s)
+
+    if stopped == "timeout" and parser.pending_bytes:
+        log.warning(
+            "%s: ignored %d bytes of an incomplete last line or record at the timeout",
+            name,
+            parser.pending_bytes,
+        )
+    if estimator.samples == 0:
+        where = _topics_note(parser)
+        raise LogReadError(
+            name, f"no joint samples arrived before {_ended_words(stopped, options)}{where}"
+        )
+    counts = intake.counts
+    for what, count in (
+        ("out-of-order or duplicate samples", counts.stale),
+        ("samples with NaN/inf positions", counts.non_finite),
+        ("samples with a zero header stamp", counts.zero_stamps),
+    ):
+        if count:
+            log.warning("%s: dropped %d %s", name, count, what)
+    reached = stopped == "target" and last_update is not None
+    final = last_update if reached and last_update is not None else update(True, stopped)
+    emit(final)
+    return FollowResult(final=final, stopped=stopped, estimate=_log_estimate(final, name, parser))
+
+
+def _seconds(stamp_ns: int | None) -> float | None:
+    """Stamp in seconds, via its decimal text so that JSON shows ``...49.99``, not ``...49.9900002``."""
+    if stamp_ns is None:
+        return None
+    seconds, nanos = divmod(stamp_ns, 1_000_000_000)
+    return float(f"{seconds}.{nanos:09d}")
+
+
+def _meets(update: FollowUpdate, until_std: float | None, name: str) -> bool:
+    if until_std is None or any(c.estimate is None for c in update.contacts):
+        return False
+    from lcest.estimate import quality_failures
+
+    return not quality_failures([_as_log_estimate(update, name, None)], until_std)
+
+
+def _as_log_estimate(update: FollowUpdate, name: str, topic: str | None) -> LogEstimate:
+    return LogEstimate(
+        log=name,
+        topic=topic,
+        samples_used=update.samples,
+        contacts=tuple(c.estimate for c in update.contacts if c.estimate is not None),
+    )
+
+
+def _log_estimate(
+    update: FollowUpdate, name: str, parser: _SourceParser | _CsvParser
+) -> LogEstimate:
+    inner = parser.inner if isinstance(parser, _SourceParser) else parser
+    topic = inner._chosen if isinstance(inner, _McapParser) else None
+    return _as_log_estimate(update, name, topic)
+
+
+def _ended_words(stopped: StopReason, options: FollowOptions) -> str:
+    if stopped == "timeout":
+        return f"the timeout ({options.timeout_s:g} s without new data)"
+    if stopped == "end":
+        return "the end of the mcap data section"
+    return "the end of the input"
+
+
+def _topics_note(parser: _SourceParser | _CsvParser) -> str:
+    inner = parser.inner if isinstance(parser, _SourceParser) else parser
+    if isinstance(inner, _McapParser) and inner._chosen is None:
+        return f" (no sensor_msgs/JointState messages; topics: {inner.topics})"
+    return ""
