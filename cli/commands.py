@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 from lcest.cli.convert import convert
+from lcest.cli.demo import demo
 from lcest.cli.estimate import estimate
 from lcest.cli.info import info
 from lcest.cli.plot import plot
@@ -15,4 +16,5 @@ ALL: tuple[click.Command, ...] = (
     estimate,
     simulate,
     plot,
+    demo,
 )

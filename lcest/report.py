@@ -71,8 +71,7 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     )
     if contact.link_point is not None:
         lines.append(f"    link point    {_vec(contact.link_point)} m in {contact.link}")
-    verdict = "yes" if contact.identifiable else "NO"
-    lines.append(f"    identifiable  {verdict}: {contact.identifiability}")
+    lines.append(f"    verdict       {contact.identifiability}")
     if not contact.converged:
         lines.append(f"    converged     NO: {contact.message}")
     return lines

@@ -1,0 +1,15 @@
+"""``lcest demo``: the bundled PUMA 560 example, from any folder."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command(epilog="Example: lcest demo -o demo-out")
+@click.option("-o", "--output", "output_dir", default=None, metavar="DIR",
+              help="Also write the reports and the calibrated geometry into DIR.")
+def demo(output_dir: str | None) -> None:
+    """Estimate and calibrate on the bundled sample logs and compare with the truth."""
+    from lcest.demo import format_demo, run_demo
+
+    click.echo(format_demo(run_demo(output_dir)))

@@ -1,0 +1,185 @@
+"""The bundled example: the paper's PUMA 560 forearm-edge experiment on simulated sample logs.
+
+`run_demo` estimates every sample session with the ruler-measured geometry and with the true
+geometry, calibrates the ruler geometry over the sessions (with the reference session), and
+compares every contact point with the truth file.  The CLI prints `format_demo` of the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SAMPLES_PACKAGE = "lcest.sample_logs"
+
+
+@dataclass(frozen=True)
+class SessionComparison:
+    """One sample log: its true point and the error of each estimate (metres)."""
+
+    session: str
+    log: str
+    truth: np.ndarray
+    ruler_error: float
+    true_error: float
+    ruler_std: float
+    true_std: float
+    calibrated_error: float | None = None
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo found."""
+
+    sessions: tuple[SessionComparison, ...]
+    calibration_notes: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def samples_dir() -> Path:
+    """The folder of the bundled sample logs (installed package data)."""
+    return Path(str(resources.files(SAMPLES_PACKAGE)))
+
+
+def _error(position: np.ndarray | None, truth: np.ndarray) -> float:
+    return float("nan") if position is None else float(np.linalg.norm(position - truth))
+
+
+def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
+    """Run estimate (ruler and true geometry) and calibrate on the bundled samples.
+
+    With ``output_dir`` the estimate reports, the calibrated geometry and the calibration report
+    are written there (the folder is created if its parent exists).
+    """
+    from lcest.estimate import estimate_log
+    from lcest.geometry import load_geometry
+    from lcest.report import dumps, estimate_document
+    from lcest.simulate import load_truth
+
+    folder = samples_dir()
+    truth = load_truth(folder / "puma_truth.yaml")
+    ruler = load_geometry(folder / "puma_ruler.yaml")
+    true = load_geometry(folder / "puma_true.yaml")
+    logs: list[tuple[str, str, np.ndarray]] = []
+    for session in truth.sessions:
+        assert session.environment is not None and session.environment.point is not None
+        for name in session.logs:
+            logs.append((session.name, name, np.asarray(session.environment.point, dtype=float)))
+    ruler_results = [estimate_log(folder / name, ruler) for _, name, _ in logs]
+    true_results = [estimate_log(folder / name, true) for _, name, _ in logs]
+
+    calibrated_points: dict[str, np.ndarray] = {}
+    notes: list[str] = []
+    outputs: list[str] = []
+    calibration = _calibrate(folder, ruler, logs, output_dir, notes, outputs)
+    if calibration is not None:
+        calibrated_points = calibration
+
+    comparisons = []
+    for (session, name, point), r, t in zip(logs, ruler_results, true_results):
+        rc, tc = r.contacts[0], t.contacts[0]
+        after = calibrated_points.get(name)
+        comparisons.append(
+            SessionComparison(
+                session=session,
+                log=name,
+                truth=point,
+                ruler_error=_error(rc.position, point),
+                true_error=_error(tc.position, point),
+                ruler_std=float(np.max(rc.std)),
+                true_std=float(np.max(tc.std)),
+                calibrated_error=None if after is None else _error(after, point),
+            )
+        )
+    if output_dir is not None:
+        from lcest.atomic import atomic_open
+
+        out = Path(output_dir)
+        out.mkdir(exist_ok=True)
+        for label, results in (("ruler", ruler_results), ("true", true_results)):
+            target = out / f"estimate_{label}.json"
+            with atomic_open(target) as handle:
+                handle.write(dumps(estimate_document(results)) + "\n")
+            outputs.append(str(target))
+    return DemoResult(sessions=tuple(comparisons), calibration_notes=tuple(notes),
+                      outputs=tuple(outputs))
+
+
+def _calibrate(
+    folder: Path,
+    ruler: Any,
+    logs: list[tuple[str, str, np.ndarray]],
+    output_dir: str | os.PathLike[str] | None,
+    notes: list[str],
+    outputs: list[str],
+) -> dict[str, np.ndarray] | None:
+    """Calibrate the ruler geometry over one log per session plus the reference file."""
+    try:
+        from lcest.calib.run import calibrate_logs  # lands with `lcest calibrate`
+    except ImportError:
+        notes.append("calibrate is not available in this build")
+        return None
+    seen: set[str] = set()
+    chosen = []
+    for session, name, _ in logs:
+        if session not in seen:
+            seen.add(session)
+            chosen.append(folder / name)
+    output = None if output_dir is None else Path(output_dir) / "puma_calibrated.yaml"
+    if output is not None:
+        Path(output_dir).mkdir(exist_ok=True)  # type: ignore[arg-type]
+    result = calibrate_logs(
+        [str(p) for p in chosen], ruler, reference=folder / "puma_reference.yaml", output=output
+    )
+    if output is not None:
+        outputs.append(str(output))
+    points: dict[str, np.ndarray] = {}
+    for entry in result.logs:
+        points[Path(entry.log).name] = np.asarray(entry.after[:3], dtype=float)
+    for param in result.parameters:
+        if param.held:
+            notes.append(f"held at prior: {param.label}: {param.reason}")
+    return points
+
+
+def format_demo(result: DemoResult) -> str:
+    """The demo's table: error of every estimate against the truth."""
+    lines = [
+        "lcest demo: a PUMA 560 rests its forearm edge (link 3) on an arm rest and rolls it over",
+        "the contact (simulated as in Petrovskaya et al., ICRA 2007). Contact point error against",
+        "the truth, with the ruler-measured edge, the true edge, and after `lcest calibrate`:",
+        "",
+        f"  {'session':8} {'log':16} {'ruler geometry':>15} {'true geometry':>15} {'calibrated':>12}",
+    ]
+    for c in result.sessions:
+        calibrated = "n/a" if c.calibrated_error is None else f"{c.calibrated_error * 1000:.1f} mm"
+        lines.append(
+            f"  {c.session:8} {c.log:16} {c.ruler_error * 100:12.1f} cm "
+            f"{c.true_error * 1000:12.3f} mm {calibrated:>12}"
+        )
+    ruler = [c.ruler_error for c in result.sessions]
+    true = [c.true_error for c in result.sessions]
+    lines += [
+        "",
+        f"  ruler geometry: off by {min(ruler) * 100:.1f}-{max(ruler) * 100:.1f} cm "
+        "(the paper measured 3.4 cm)",
+        f"  true geometry:  within {max(true) * 1000:.2f} mm; the reported std is "
+        f"{max(c.true_std for c in result.sessions) * 1000:.3f} mm at most",
+    ]
+    calibrated = [c.calibrated_error for c in result.sessions if c.calibrated_error is not None]
+    if calibrated:
+        lines.append(
+            f"  calibrated:     within {max(calibrated) * 1000:.1f} mm (the paper reached 4 mm)"
+        )
+    lines.extend(f"  note: {n}" for n in result.calibration_notes)
+    lines.extend(f"  wrote {o}" for o in result.outputs)
+    return "\n".join(lines)
