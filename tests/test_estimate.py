@@ -100,9 +100,8 @@ def test_robot_at_rest_is_not_identifiable(puma):
     assert not np.all(np.isfinite(contact.std))  # no confident number for the weak direction
 
 
-def test_link2_contact_cannot_be_estimated(tmp_path, puma):
+def test_link2_contact_cannot_be_estimated(tmp_path):
     """PUMA link 2 (the paper's example): joints 1-2 cannot slide it over a point."""
-    _, _, truth = puma
     geometry_file = tmp_path / "link2.yaml"
     geometry_file.write_text(
         "lcest: 1\nrobot: puma560\ncontacts:\n  - name: upper_arm\n    link: link2\n"
