@@ -87,18 +87,19 @@ class CsvReader:
 
     @staticmethod
     def sniff(path: Path, head: bytes) -> bool:
-        """Text (no NUL or control bytes, valid UTF-8) whose suffix is CSV-like, or whose first
-        line names a time column (so a CSV with an unusual suffix is still recognised)."""
-        text = _head_text(head)
-        if text is None:
+        """Text (no NUL or control bytes) with a CSV-like suffix, or UTF-8 text whose first line
+        names a time column (so a CSV with an unusual suffix is still recognised)."""
+        if not _textual(head):
             return False
         if path.suffix.lower() in CsvReader.suffixes:
-            return True
+            return True  # read() explains what is wrong with it, if anything
+        text = _utf8_head(head)
+        if text is None:
+            return False
         first = text.lstrip("\ufeff").split("\n", 1)
         complete = len(first) > 1
         line = first[0].rstrip("\r")
-        delimiter = _delimiter(line)
-        cells = line.split(delimiter)
+        cells = line.split(_delimiter(line))
         if not complete:
             cells = cells[:-1]  # the last cell may be cut off by the head size
         names = {c.strip().strip('"').lower() for c in cells}
@@ -148,20 +149,22 @@ class CsvReader:
 # Loading and splitting
 
 
-def _head_text(head: bytes) -> str | None:
-    """``head`` as text if it looks like text, else None."""
-    if not head or b"\x00" in head:
-        return None
+_CONTROL_BYTES = bytes([*range(9), 11, 12, *range(14, 32), 127])
+
+
+def _textual(head: bytes) -> bool:
+    """No NUL or control bytes other than tab and line breaks: not a binary file."""
+    return bool(head) and not any(b in _CONTROL_BYTES for b in head)
+
+
+def _utf8_head(head: bytes) -> str | None:
+    """``head`` decoded as UTF-8, allowing a multi-byte character cut off at its end."""
     try:
-        text = head.decode("utf-8")
+        return head.decode("utf-8")
     except UnicodeDecodeError as exc:
-        # A multi-byte character cut off by the head size is fine; anything else is binary.
         if exc.start < len(head) - 3 or exc.reason != "unexpected end of data":
             return None
-        text = head[: exc.start].decode("utf-8")
-    if any(ord(c) < 0x20 and c not in "\t\n\r" for c in text) or "\x7f" in text:
-        return None
-    return text
+        return head[: exc.start].decode("utf-8")
 
 
 def _load(path: Path) -> tuple[str, bytes]:
