@@ -29,16 +29,47 @@ from lcest.cli.options import make_read_options, read_options
               help="Also write the JSON report.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Logs estimated in parallel (process pool); output order is input order.")
+@click.option("--follow", is_flag=True,
+              help="Follow one growing CSV/mcap file or - (CSV on stdin); print JSON lines.")
+@click.option("--every", type=click.IntRange(min=1), default=None, metavar="N",
+              help="With --follow: an update every N samples (default 1000).")
+@click.option("--every-s", type=click.FloatRange(min=0, min_open=True), default=None, metavar="T",
+              help="With --follow: an update every T seconds of log time.")
+@click.option("--until-std", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="M", help="With --follow: stop (exit 0) once every largest std <= M; exit 3 "
+              "if the source ends first.")
+@click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
+              help="With --follow: stop after S seconds without new data.")
+@click.option("--poll", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
+              help="With --follow: seconds between checks of a file for new data (default 0.1).")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
-             jobs: int, topic: str | None, time_source: str, angle_unit: str) -> None:
+             jobs: int, follow: bool, every: int | None, every_s: float | None,
+             until_std: float | None, timeout: float | None, poll: float | None,
+             topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
     solver did not converge, or a std exceeds --require-std.
+
+    With --follow, LOG is one growing CSV or mcap file (or - for CSV on stdin); the linear
+    estimates are updated from running sums and printed as one JSON line per update.
     """
+    if follow or any(v is not None for v in (every, every_s, until_std, timeout, poll)):
+        from lcest.cli.follow import run_follow
+
+        run_follow(
+            logs, geometry, follow=follow, contact=contact, every=every, every_s=every_s,
+            until_std=until_std, timeout=timeout, poll=poll, sigma=sigma, topic=topic,
+            time_source=time_source, angle_unit=angle_unit,
+            unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
+                         "--loss": None if loss == "linear" else loss,
+                         "--require-std": require_std, "--json": as_json, "-o": output,
+                         "--jobs": None if jobs == 1 else jobs},
+        )
+        return
     from lcest.cli.main import QualityGateFailed
 
     from lcest.atomic import atomic_open, check_output_path
