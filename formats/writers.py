@@ -76,7 +76,7 @@ def format_for_path(path: str | os.PathLike[str], fmt: str | None = None) -> Log
     return by_suffix[suffix]
 
 
-def write_log(  # noqa: PLR0917 -- the documented call shape mirrors JointLog's fields
+def write_log(
     path: str | os.PathLike[str],
     stamps_ns: NDArray[np.int64],
     joint_names: tuple[str, ...] | list[str],
@@ -130,7 +130,7 @@ def write_log(  # noqa: PLR0917 -- the documented call shape mirrors JointLog's 
     return target
 
 
-def _validated(  # noqa: PLR0917 -- private twin of write_log's signature
+def _validated(
     path: str | os.PathLike[str],
     stamps_ns: NDArray[np.int64],
     joint_names: tuple[str, ...] | list[str],

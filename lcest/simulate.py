@@ -968,7 +968,7 @@ def _contact_phase(plan: _Plan, samples: int, path: Path | None,
         solved, remaining = constraint.project(knots[i:i + 1])
         if remaining[0] > CONTACT_TOLERANCE:
             raise SolverError(
-                path, f"session {session}: the contact cannot be kept at {100 * knots_tau[i]:.0f} "
+                path, f"session {session}: the contact cannot be kept at {100 * knots_tau[i]:.1f} "
                 f"% of the sweep (still {remaining[0]:.3g} m away): the sweep leaves the reach of "
                 "the solve joints; reduce the sweep range or solve more joints")
         knots[i] = solved[0]

@@ -39,6 +39,14 @@ contacts:
     link: link6
     shape: {type: sphere, center: [0.0, 0.0, 0.1], radius: 0.03}
     environment: point
+  - name: forearm_bar
+    link: link3
+    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
+    environment: line
+  - name: probe_rail
+    link: link6
+    shape: {type: point, point: [0.0, 0.0, 0.1]}
+    environment: line
   - name: forearm_capsule
     link: link3
     shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
@@ -126,6 +134,13 @@ CASES = {
                          "environment": {"touch": {"link_point": [0.0, 0.0, 0.2]}},
                          "motion": {"start": PROBE_START, "sweep": {"joint5": [-0.3, 0.3]},
                                  "solve": ["joint2", "joint3"]}},
+    "edge-line": {"contact": "forearm_bar",
+                  "environment": {"touch": {"along": 0.25, "direction": [0, 1, 0]}},
+                  "motion": {"start": FOREARM_START, "sweep": {"joint2": [-0.15, 0.15]},
+                             "solve": ["joint3"]}},
+    "point-line": {"contact": "probe_rail", "environment": {"touch": {"direction": [0, 1, 0]}},
+                   "motion": {"start": PROBE_START, "sweep": {"joint1": [-0.2, 0.2]},
+                              "solve": ["joint2", "joint3"]}},
     "capsule-point": {"contact": "forearm_capsule",
                           "environment": {"touch": {"link_point": [0.1, 0.0, 0.2]}},
                           "motion": {"start": FOREARM_START, "sweep": {"joint2": [-0.1, 0.1]}}},

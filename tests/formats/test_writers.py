@@ -26,7 +26,7 @@ def _log(n: int = 50, seed: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return stamps, position, rng.normal(size=(n, len(NAMES))), rng.normal(size=(n, len(NAMES)))
 
 
-def _reference(store_name: Stores, encoding: str, stamps, position, velocity, effort):  # noqa: PLR0917
+def _reference(store_name: Stores, encoding: str, stamps, position, velocity, effort):
     store = get_typestore(store_name)
     types = store.types
     out = []
