@@ -27,6 +27,8 @@ from lcest.cli.options import make_read_options, read_options
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
 @click.option("-o", "--output", default=None, metavar="REPORT.json",
               help="Also write the JSON report.")
+@click.option("--report", "report_dir", default=None, metavar="DIR",
+              help="Also write a report folder: report.json, report.md, figures, report.html.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Logs estimated in parallel (process pool); output order is input order.")
 @click.option("--follow", is_flag=True,
@@ -46,7 +48,7 @@ from lcest.cli.options import make_read_options, read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
-             jobs: int, follow: bool, every: int | None, every_s: float | None,
+             report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
@@ -67,7 +69,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
                          "--loss": None if loss == "linear" else loss,
                          "--require-std": require_std, "--json": as_json, "-o": output,
-                         "--jobs": None if jobs == 1 else jobs},
+                         "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
         )
         return
     from lcest.cli.main import QualityGateFailed
@@ -108,6 +110,10 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     if output is not None:
         with atomic_open(output, "w") as handle:
             handle.write(dumps(document) + "\n")
+    if report_dir is not None:
+        from lcest.reportdir import write_estimate_report
+
+        write_estimate_report(report_dir, results, geo, options)
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")
