@@ -13,7 +13,8 @@ import click
 @click.option("--truth", "-t", required=True, metavar="TRUTH.yaml",
               help="True shape, environment feature and motion (see lcest.simulate).")
 @click.option("-o", "--output", required=True, metavar="LOG",
-              help="Output log: .csv, .bag, .mcap, or a folder name without suffix (ROS 2 bag).")
+              help="Output log: .csv, .bag, .mcap, a folder name without suffix (ROS 2 bag), "
+              "or - (CSV on stdout).")
 @click.option("--format", "log_format", type=click.Choice(["csv", "bag", "ros2", "mcap"]),
               default=None, help="Log format (default: from the output suffix).")
 @click.option("--samples", type=click.IntRange(min=2), default=1000, show_default=True,
@@ -51,7 +52,9 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     from lcest.simulate import simulate as run_simulation
 
     fmt = format_for_path(output, log_format)
-    if fmt == "ros2":
+    if output == "-":
+        pass  # CSV on stdout; the summary then goes to stderr
+    elif fmt == "ros2":
         parent = Path(output).parent
         if not parent.is_dir():
             raise OutputError(output, f"output folder {parent} does not exist; create it first")
@@ -71,10 +74,11 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     feature = simulated.environment.to_yaml()
     (kind, value), = feature.items()
     click.echo(
-        f"{written}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
+        f"{'stdout' if output == '-' else written}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
         f"contact, {int(simulated.outlier.sum())} outliers) of session {simulated.session}; "
         f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
-        f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m"
+        f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m",
+        err=output == "-",
     )
 
 

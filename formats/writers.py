@@ -58,8 +58,13 @@ _MARK_BASE = {"position": 1.0e-300, "velocity": 2.0e-300, "effort": 3.0e-300}
 def format_for_path(path: str | os.PathLike[str], fmt: str | None = None) -> LogFormat:
     """The log format for ``path``: ``fmt`` when given, else from the suffix.
 
-    ``.csv`` -> csv, ``.bag`` -> ROS 1 bag, ``.mcap`` -> bare mcap, no suffix -> ROS 2 bag folder.
+    ``.csv`` -> csv, ``.bag`` -> ROS 1 bag, ``.mcap`` -> bare mcap, no suffix -> ROS 2 bag folder,
+    ``-`` -> CSV on stdout.
     """
+    if os.fspath(path) == "-":
+        if fmt not in (None, "csv"):
+            raise OutputError(path, f"only CSV can be written to stdout, not {fmt}")
+        return "csv"
     if fmt is not None:
         if fmt not in LOG_FORMATS:
             raise OutputError(path, f"unknown log format {fmt!r}; expected one of "
@@ -106,11 +111,11 @@ def write_log(
         if target.exists():
             # Like `ros2 bag record`: never replace an existing folder (it may be someone's data).
             raise OutputError(path, "already exists; remove it or choose another bag folder name")
-    else:
+    elif os.fspath(path) != "-":
         check_output_path(target)
     try:
         if fmt == "csv":
-            _write_csv(target, payload)
+            _write_csv(os.fspath(path) if os.fspath(path) == "-" else target, payload)
         else:
             with atomic_path(target) as tmp:
                 if fmt == "bag":
@@ -162,7 +167,7 @@ def _validated(
     return _Payload(stamps, names, arrays)
 
 
-def _write_csv(path: Path, payload: _Payload) -> None:
+def _write_csv(path: Path | str, payload: _Payload) -> None:
     from lcest.csvout import write_wide_csv
 
     position = payload.arrays["position"]

@@ -121,6 +121,9 @@ _FD_STEP = 1e-7
 _MAX_ITERATIONS = 40
 _MAX_STEP = 0.2
 _POLISH_BLOCK = 50_000
+# Between neighbouring knots the solve joints move by milliradians; a larger correction from the
+# extrapolated guess means Newton left the branch it was following (or passed a singular pose).
+_MAX_BRANCH_JUMP = 0.1
 
 _PRISMATIC_MODELS = frozenset(
     {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
@@ -971,6 +974,12 @@ def _contact_phase(plan: _Plan, samples: int, path: Path | None,
                 path, f"session {session}: the contact cannot be kept at {100 * knots_tau[i]:.1f} "
                 f"% of the sweep (still {remaining[0]:.3g} m away): the sweep leaves the reach of "
                 "the solve joints; reduce the sweep range or solve more joints")
+        jump = float(np.abs(solved[0, solve] - knots[i, solve]).max())
+        if jump > _MAX_BRANCH_JUMP:
+            raise SolverError(
+                path, f"session {session}: at {100 * knots_tau[i]:.1f} % of the sweep the "
+                f"contact solution jumps by {jump:.2f} rad from the continued one (a singular "
+                "pose or another solution branch); reduce the sweep range or change the start")
         knots[i] = solved[0]
         previous = [previous[-1], solved[0, solve]]
     if knots_tau.size == samples:

@@ -130,3 +130,12 @@ def test_help_has_an_example(run_cli):
     result = run_cli("simulate", "--help")
     assert result.exit_code == 0
     assert "Example: lcest simulate --geometry" in result.stdout
+
+
+def test_csv_to_stdout(run_cli, files):
+    result = run_cli(*_args(files, "-", "--samples", "50", "--noise-deg", "0"))
+    assert result.exit_code == 0, result
+    lines = result.stdout.splitlines()
+    assert lines[0] == "time,joint1,joint2,joint3,joint4,joint5,joint6" and len(lines) == 51
+    assert "stdout: 50 samples" in result.stderr
+    _one_error_line(run_cli(*_args(files, "-", "--format", "bag")), "only CSV can be written")
