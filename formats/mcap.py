@@ -13,7 +13,9 @@ that every failure can be told apart and reported:
   a mismatch, a chunk that does not decompress or a malformed record is a `LogReadError`.
 
 Channels whose encoding lcest cannot decode (protobuf, flatbuffer, ...) or whose schema does not
-parse are listed with a warning and skipped; they only make the read fail when they are the topic
+parse are listed with a warning (in `LogInfo.warnings` and `JointLog.warnings`, which `normalise`
+logs; the reader itself logs only at debug level so a failing read prints nothing but its error)
+and skipped; they only make the read fail when they are the topic
 asked for.  CDR and ROS 1 JointState go through the shared bulk decoder in
 :mod:`lcest.formats.jointstate`; JSON messages are parsed one by one (the format gives no shortcut).
 """
@@ -123,7 +125,16 @@ class McapReader:
             scan = _McapFile(path, handle)
             contents = scan.contents()
             topics = _topics(contents)
-            chosen = choose_topic(path, topics, options.topic)
+            try:
+                chosen = choose_topic(path, topics, options.topic)
+            except LogReadError as exc:
+                # Say why the topic may be missing: undecodable channels, a truncated file.
+                skipped = [c.topic for c in contents.channels.values() if c.problem]
+                extra = [f"skipped as undecodable: {', '.join(skipped)}"] if skipped else []
+                extra += [n for n in contents.notes if "truncated" in n]
+                if not extra:
+                    raise
+                raise type(exc)(path, f"{exc.message} ({'; '.join(extra)})") from None
             channels = [c for c in contents.channels.values() if c.topic == chosen.name]
             usable = [c for c in channels if c.problem is None]
             if not usable:
@@ -249,13 +260,13 @@ class _McapFile:
                 log.info("%s: %s; reading by scanning the data section", self.path, why)
             elif why:
                 notes.append(f"{why}; reading by scanning the data section")
-                log.warning("%s: %s", self.path, notes[-1])
+                log.debug("%s: %s", self.path, notes[-1])
             self.chunks = None
             tally: dict[int, int] = {}
             end_note = self._stream(None, tally, _Messages())
             if end_note:
                 notes.append(end_note)
-                log.warning("%s: %s", self.path, end_note)
+                log.debug("%s: %s", self.path, end_note)
             return _Contents(self._describe(tally, notes), None, True, notes)
         except _Corrupt as exc:
             raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
@@ -327,7 +338,7 @@ class _McapFile:
             )
             if problem is not None:
                 notes.append(f"skipped channel {raw.topic} ({msgtype or 'no schema'}): {problem}")
-                log.warning("%s: %s", self.path, notes[-1])
+                log.debug("%s: %s", self.path, notes[-1])
         return described
 
     def _peek_json_type(self, channel_id: int) -> str:
