@@ -73,8 +73,9 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
                               ros2_storage=ros2_storage)
     feature = simulated.environment.to_yaml()
     (kind, value), = feature.items()
+    where = "stdout" if output == "-" else written
     click.echo(
-        f"{'stdout' if output == '-' else written}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
+        f"{where}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
         f"contact, {int(simulated.outlier.sum())} outliers) of session {simulated.session}; "
         f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
         f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m",

@@ -274,7 +274,7 @@ def test_unreachable_sweep_is_a_solver_error(puma):
     session = dict(CASES["point-plane"],
                    motion={"start": PROBE_START, "sweep": {"joint2": [-0.5, 0.5]},
                            "solve": ["joint5"]})
-    with pytest.raises(SolverError, match="cannot be kept|solution jumps"):
+    with pytest.raises(SolverError, match=r"cannot be kept|solution jumps"):
         simulate(puma, _truth(**session), SimulationOptions(samples=100, noise_deg=0))
 
 
