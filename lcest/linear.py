@@ -75,6 +75,27 @@ SIGMA_WARNING_RATIO = 3.0
 CHUNK = 65536
 
 
+def _pair_index(dim: int) -> tuple[list[tuple[int, int]], NDArray[np.intp]]:
+    """Unique index pairs (j <= k) of a symmetric dim x dim matrix and the map back to them."""
+    pairs = [(j, k) for j in range(dim) for k in range(j, dim)]
+    index = np.empty((dim, dim), dtype=np.intp)
+    for m, (j, k) in enumerate(pairs):
+        index[j, k] = index[k, j] = m
+    return pairs, index
+
+
+_PAIRS3, _INDEX3 = _pair_index(3)
+_PAIRS4, _INDEX4 = _pair_index(4)
+
+
+def _products(vectors: FloatArray, pairs: list[tuple[int, int]]) -> FloatArray:
+    """Per row, the unique products ``v_j v_k`` (n, len(pairs)): the entries of ``v v^T``."""
+    out = np.empty((len(vectors), len(pairs)))
+    for m, (j, k) in enumerate(pairs):
+        np.multiply(vectors[:, j], vectors[:, k], out=out[:, m])
+    return out
+
+
 def is_linear(spec: ContactSpec) -> bool:
     """True when ``spec``'s shape/environment pair has a closed-form solution here."""
     return (spec.shape.type, spec.environment) in LINEAR_PAIRS
@@ -104,16 +125,16 @@ def validate_poses(rotations: object, translations: object) -> tuple[FloatArray,
     return rot, trans
 
 
-def transform_points(
-    rotations: FloatArray, translations: FloatArray, point: FloatArray
-) -> FloatArray:
+def transform_points(rotations: FloatArray, translations: FloatArray, point: FloatArray) -> FloatArray:
     """World positions ``R_i point + t_i`` (n, 3) of a link-frame point."""
-    return np.einsum("nij,j->ni", rotations, point) + translations
+    return rotate_vectors(rotations, point) + translations
 
 
 def rotate_vectors(rotations: FloatArray, vector: FloatArray) -> FloatArray:
     """World directions ``R_i vector`` (n, 3) of a link-frame vector."""
-    return np.einsum("nij,j->ni", rotations, vector)
+    # one matrix-vector product over the stacked rows: far faster than a batched matmul
+    stacked = np.ascontiguousarray(rotations).reshape(-1, 3)
+    return (stacked @ np.asarray(vector, dtype=np.float64)).reshape(-1, 3)
 
 
 def canonical_sign(vector: FloatArray) -> FloatArray:
@@ -157,9 +178,7 @@ def pseudo_inverse(matrix: FloatArray) -> FloatArray:
     return (vectors * inv) @ vectors.T
 
 
-def sandwich(
-    bread_inverse: FloatArray, meat: FloatArray, samples: int, parameters: int
-) -> FloatArray:
+def sandwich(bread_inverse: FloatArray, meat: FloatArray, samples: int, parameters: int) -> FloatArray:
     """``B^-1 M B^-1 * n / (n - p)``, symmetrised (the HC1 small-sample correction)."""
     cov = bread_inverse @ meat @ bread_inverse * (samples / (samples - parameters))
     return 0.5 * (cov + cov.T)
@@ -219,9 +238,7 @@ def check_samples(count: int, parameters: int, name: str) -> None:
         )
 
 
-def plane_normal_side(
-    normal: FloatArray, centroid: FloatArray, link_origin: FloatArray
-) -> FloatArray:
+def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
     """Orient a fitted plane normal towards the robot (the free side of the surface).
 
     The swept points do not say which side is free, so the mean link origin (inside the robot)
@@ -254,8 +271,7 @@ class LinearAccumulator:
             raise SolverError(
                 None,
                 f"contact {spec.name}: {spec.shape.type} against {spec.environment} has no closed "
-                f"form; closed forms exist for "
-                + ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS)),
+                f"form; closed forms exist for " + ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS)),
             )
         self.spec = spec
         self._swept = spec.environment != "point"
@@ -272,13 +288,19 @@ class LinearAccumulator:
         self._S0 = np.zeros((3, 3))
         self._b0 = np.zeros(3)
         self._c0 = 0.0
-        self._QQ = np.zeros((3, 3, 3, 3))  # sum w^2 Q[a,j] Q[b,k]
-        self._Qg = np.zeros((3, 3, 3))  # sum w^2 Q[a,j] g[b]
+        # meat sums, as moments of the unique products v6 of the edge direction / face normal:
+        # Q = I - U U^T (edge), N N^T (face) or I (point) is rebuilt from them in `_meat_terms`
+        self._m0 = 0.0  # sum w^2
+        self._g1 = np.zeros(3)  # sum w^2 g
+        self._v2 = np.zeros(6)  # sum w^2 v6
+        self._v4 = np.zeros((6, 6))  # sum w^2 v6 v6^T
+        self._vg = np.zeros((6, 3))  # sum w^2 v6 g^T
         self._gg = np.zeros((3, 3))  # sum w^2 g g^T
-        # environment plane/line: moments of homogeneous swept points x = (X, 1)
-        self._M2 = np.zeros((4, 4))  # sum w x x^T
-        self._M2_0 = np.zeros((4, 4))  # sum x x^T
-        self._M4 = np.zeros((4, 4, 4, 4))  # sum w^2 x (x) x (x) x (x) x
+        # environment plane/line: moments of homogeneous swept points x = (X, 1), kept as sums of
+        # their 10 unique products x_j x_k
+        self._p1w = np.zeros(10)  # sum w x_j x_k
+        self._p1 = np.zeros(10)  # sum x_j x_k
+        self._p2 = np.zeros((10, 10))  # sum w^2 (x_j x_k)(x_l x_m)
 
     @property
     def count(self) -> int:
@@ -293,6 +315,10 @@ class LinearAccumulator:
     ) -> None:
         """Add a chunk of link poses (rotations (n, 3, 3), translations (n, 3), world, metres)."""
         rot, trans = validate_poses(rotations, translations)
+        self._add(rot, trans, weights)
+
+    def _add(self, rot: FloatArray, trans: FloatArray, weights: FloatArray | None) -> None:
+        """`update` on poses already validated."""
         n = len(rot)
         if n == 0:
             return
@@ -309,7 +335,7 @@ class LinearAccumulator:
         self._weight += float(w.sum())
         self._link_origin += shifted.sum(axis=0)
         self._rot_sum += rot.sum(axis=0).T
-        self._rot_trans += np.einsum("nji,nj->i", rot, shifted)
+        self._rot_trans += shifted.reshape(-1) @ rot.reshape(-1, 3)  # sum R_i^T t_i
         if self._swept:
             self._update_moments(self._swept_points(rot, shifted), w)
         else:
@@ -325,44 +351,93 @@ class LinearAccumulator:
     def _update_normal(self, rot: FloatArray, shifted: FloatArray, w: FloatArray) -> None:
         shape = self.spec.shape
         n = len(rot)
+        unit = bool(np.all(w == 1.0))  # the common unweighted case skips the weight products
+        # per sample: g = G^T h, hh = h^T h and the direction whose products build Q; S from
+        # closed forms (Q is never materialised per sample)
+        w2 = w if unit else w * w
         if isinstance(shape, Edge):
             edge_point = transform_points(rot, shifted, shape.point)
-            edge_dir = rotate_vectors(rot, shape.direction)
-            Q = np.eye(3) - edge_dir[:, :, None] * edge_dir[:, None, :]
-            g = np.einsum("nab,nb->na", Q, edge_point)
-            hh = np.einsum("na,na->n", edge_point, g)  # A^T P A = |P A|^2
+            direction = rotate_vectors(rot, shape.direction)
+            along = np.einsum("na,na->n", direction, edge_point)
+            g = edge_point - direction * along[:, None]  # P A
+            hh = np.einsum("na,na->n", edge_point, edge_point) - along**2  # A^T P A
+            weighted = direction if unit else direction * w[:, None]
+            self._S += float(w.sum()) * np.eye(3) - weighted.T @ direction
+            self._S0 += n * np.eye(3) - direction.T @ direction
         elif isinstance(shape, Face):
             face_point = transform_points(rot, shifted, shape.point)
-            normal = rotate_vectors(rot, shape.normal)
-            offset = np.einsum("na,na->n", normal, face_point)
-            Q = normal[:, :, None] * normal[:, None, :]
-            g = normal * offset[:, None]
+            direction = rotate_vectors(rot, shape.normal)
+            offset = np.einsum("na,na->n", direction, face_point)
+            g = direction * offset[:, None]
             hh = offset**2
+            weighted = direction if unit else direction * w[:, None]
+            self._S += weighted.T @ direction
+            self._S0 += direction.T @ direction
         else:
             assert isinstance(shape, Point)
-            robot_point = transform_points(rot, shifted, shape.point)
-            Q = np.broadcast_to(np.eye(3), (n, 3, 3))
-            g = robot_point
-            hh = np.einsum("na,na->n", robot_point, robot_point)
-        w2 = w * w
-        self._S += np.einsum("n,nab->ab", w, Q)
+            g = transform_points(rot, shifted, shape.point)
+            hh = np.einsum("na,na->n", g, g)
+            direction = None
+            self._S += float(w.sum()) * np.eye(3)
+            self._S0 += n * np.eye(3)
         self._b += w @ g
         self._c += float(w @ hh)
-        self._S0 += Q.sum(axis=0)
         self._b0 += g.sum(axis=0)
         self._c0 += float(hh.sum())
-        Qf = Q.reshape(n, 9)
-        Qw = Qf * w2[:, None]
-        self._QQ += (Qw.T @ Qf).reshape(3, 3, 3, 3)
-        self._Qg += (Qw.T @ g).reshape(3, 3, 3)
-        self._gg += (g * w2[:, None]).T @ g
+        gw = g if unit else g * w2[:, None]
+        self._m0 += float(w2.sum())
+        self._g1 += gw.sum(axis=0)
+        self._gg += gw.T @ g
+        if direction is not None:
+            v6 = _products(direction, _PAIRS3)
+            vw = v6 if unit else v6 * w2[:, None]
+            self._v2 += vw.sum(axis=0)
+            self._v4 += vw.T @ v6
+            self._vg += vw.T @ g
+
+    def _meat_terms(self) -> tuple[FloatArray, FloatArray]:
+        """``sum w^2 Q (x) Q`` as [a,j,b,k] and ``sum w^2 Q (x) g`` as [a,j,b]."""
+        eye = np.eye(3)
+        kind = self.spec.shape.type
+        if kind == "point":
+            QQ = self._m0 * np.einsum("aj,bk->ajbk", eye, eye)
+            return QQ, np.einsum("aj,b->ajb", eye, self._g1)
+        uu = self._v2[_INDEX3]  # sum w^2 d d^T
+        uuuu = self._v4[_INDEX3[:, :, None, None], _INDEX3[None, None, :, :]]
+        uug = self._vg[_INDEX3]  # [a,j,b] = sum w^2 d_a d_j g_b
+        if kind == "face":
+            return uuuu, uug
+        QQ = (
+            self._m0 * np.einsum("aj,bk->ajbk", eye, eye)
+            - np.einsum("aj,bk->ajbk", eye, uu)
+            - np.einsum("aj,bk->ajbk", uu, eye)
+            + uuuu
+        )
+        return QQ, np.einsum("aj,b->ajb", eye, self._g1) - uug
 
     def _update_moments(self, points: FloatArray, w: FloatArray) -> None:
         x = np.hstack([points, np.ones((len(points), 1))])
-        self._M2 += (x * w[:, None]).T @ x
-        self._M2_0 += x.T @ x
-        xx = (x[:, :, None] * x[:, None, :]).reshape(len(x), 16)
-        self._M4 += ((xx * (w * w)[:, None]).T @ xx).reshape(4, 4, 4, 4)
+        products = _products(x, _PAIRS4)
+        unit = bool(np.all(w == 1.0))
+        self._p1w += w @ products
+        self._p1 += products.sum(axis=0)
+        weighted = products if unit else products * (w * w)[:, None]
+        self._p2 += weighted.T @ products
+
+    @property
+    def _moment2(self) -> FloatArray:
+        """sum w x x^T of homogeneous swept points (4, 4)."""
+        return self._p1w[_INDEX4]
+
+    @property
+    def _moment2_plain(self) -> FloatArray:
+        """sum x x^T (4, 4), unweighted."""
+        return self._p1[_INDEX4]
+
+    @property
+    def _moment4(self) -> FloatArray:
+        """sum w^2 x (x) x (x) x (x) x (4, 4, 4, 4)."""
+        return self._p2[_INDEX4[:, :, None, None], _INDEX4[None, None, :, :]]
 
     # ------------------------------------------------------------------------------------------
 
@@ -389,11 +464,10 @@ class LinearAccumulator:
         sse0 = max(float(self._c0 - 2.0 * p @ self._b0 + p @ self._S0 @ p), 0.0)
         sse_w = max(float(self._c - 2.0 * p @ self._b + p @ self._S @ p), 0.0)
         k = _COMPONENTS[spec.shape.type]
-        sigma_used, source = resolve_sigma(
-            sigma, sse_w, k * self._weight - 3, k * self._weight, spec.name
-        )
-        cross = np.einsum("ajb,j->ab", self._Qg, p)
-        meat = np.einsum("ajbk,j,k->ab", self._QQ, p, p) - cross - cross.T + self._gg
+        sigma_used, source = resolve_sigma(sigma, sse_w, k * self._weight - 3, k * self._weight, spec.name)
+        QQ, Qg = self._meat_terms()
+        cross = np.einsum("ajb,j->ab", Qg, p)
+        meat = np.einsum("ajbk,j,k->ab", QQ, p, p) - cross - cross.T + self._gg
         covariance = sandwich(S_inv, meat, n, 3)
         isotropic = sigma_used**2 * S_inv
         spread = Spread.of(self._S, self._weight)
@@ -455,9 +529,9 @@ class LinearAccumulator:
         return np.asarray(shape.point, dtype=np.float64).copy()
 
     def _centroid_scatter(self) -> tuple[FloatArray, FloatArray]:
-        W = self._M2[3, 3]
-        centroid = self._M2[:3, 3] / W
-        scatter = self._M2[:3, :3] / W - np.outer(centroid, centroid)
+        W = self._moment2[3, 3]
+        centroid = self._moment2[:3, 3] / W
+        scatter = self._moment2[:3, :3] / W - np.outer(centroid, centroid)
         return centroid, 0.5 * (scatter + scatter.T)
 
     def _estimate_plane(self, sigma: float | None) -> ContactEstimate:
@@ -476,12 +550,12 @@ class LinearAccumulator:
         form_1 = np.append(axis_1, -axis_1 @ centroid)
         form_2 = np.append(axis_2, -axis_2 @ centroid)
         unit_form = np.array([0.0, 0.0, 0.0, 1.0])
-        sse0 = max(float(residual_form @ self._M2_0 @ residual_form), 0.0)
-        sse_w = max(float(residual_form @ self._M2 @ residual_form), 0.0)
+        sse0 = max(float(residual_form @ self._moment2_plain @ residual_form), 0.0)
+        sse_w = max(float(residual_form @ self._moment2 @ residual_form), 0.0)
         sigma_used, source = resolve_sigma(sigma, sse_w, self._weight - 3, self._weight, spec.name)
         # parameters (tilt_1, tilt_2, offset): d = x.residual + a x.form_1 + b x.form_2 - offset
         jac_forms = np.array([form_1, form_2, -unit_form])
-        bread = jac_forms @ self._M2 @ jac_forms.T
+        bread = jac_forms @ self._moment2 @ jac_forms.T
         score_forms = np.array(
             [
                 np.outer(form_1, residual_form),
@@ -489,7 +563,7 @@ class LinearAccumulator:
                 -np.outer(residual_form, unit_form),
             ]
         )
-        meat = np.einsum("ajk,blm,jklm->ab", score_forms, score_forms, self._M4)
+        meat = np.einsum("ajk,blm,jklm->ab", score_forms, score_forms, self._moment4)
         bread_inv = pseudo_inverse(bread)
         covariance = sandwich(bread_inv, meat, n, 3)
         isotropic = sigma_used**2 * bread_inv
@@ -564,16 +638,14 @@ class LinearAccumulator:
         form_1 = np.append(axis_1, -axis_1 @ centroid)
         form_2 = np.append(axis_2, -axis_2 @ centroid)
         unit_form = np.array([0.0, 0.0, 0.0, 1.0])
-        sse0 = max(float(form_1 @ self._M2_0 @ form_1 + form_2 @ self._M2_0 @ form_2), 0.0)
-        sse_w = max(float(form_1 @ self._M2 @ form_1 + form_2 @ self._M2 @ form_2), 0.0)
-        sigma_used, source = resolve_sigma(
-            sigma, sse_w, 2 * self._weight - 4, 2 * self._weight, spec.name
-        )
+        sse0 = max(float(form_1 @ self._moment2_plain @ form_1 + form_2 @ self._moment2_plain @ form_2), 0.0)
+        sse_w = max(float(form_1 @ self._moment2 @ form_1 + form_2 @ self._moment2 @ form_2), 0.0)
+        sigma_used, source = resolve_sigma(sigma, sse_w, 2 * self._weight - 4, 2 * self._weight, spec.name)
         # parameters (tilt_1, tilt_2, shift_1, shift_2); residual k: r_k - t_k tau - s_k
         zero = np.zeros(4)
         jac_1 = np.array([-along, zero, -unit_form, zero])  # forms of dr_1/dtheta
         jac_2 = np.array([zero, -along, zero, -unit_form])
-        bread = jac_1 @ self._M2 @ jac_1.T + jac_2 @ self._M2 @ jac_2.T
+        bread = jac_1 @ self._moment2 @ jac_1.T + jac_2 @ self._moment2 @ jac_2.T
         score = np.array(
             [
                 -np.outer(along, form_1),
@@ -582,7 +654,7 @@ class LinearAccumulator:
                 -np.outer(form_2, unit_form),
             ]
         )
-        meat = np.einsum("ajk,blm,jklm->ab", score, score, self._M4)
+        meat = np.einsum("ajk,blm,jklm->ab", score, score, self._moment4)
         bread_inv = pseudo_inverse(bread)
         covariance = sandwich(bread_inv, meat, n, 4)
         isotropic = sigma_used**2 * bread_inv
@@ -679,13 +751,10 @@ def accumulate(
     translations: FloatArray,
     weights: FloatArray | None = None,
 ) -> LinearAccumulator:
-    """A `LinearAccumulator` fed with all poses in chunks of `CHUNK` samples."""
+    """A `LinearAccumulator` fed with all poses in chunks of `CHUNK` samples (validated once)."""
+    rot, trans = validate_poses(rotations, translations)
     acc = LinearAccumulator(spec)
-    for start in range(0, len(rotations), CHUNK):
+    for start in range(0, len(rot), CHUNK):
         stop = start + CHUNK
-        acc.update(
-            rotations[start:stop],
-            translations[start:stop],
-            None if weights is None else weights[start:stop],
-        )
+        acc._add(rot[start:stop], trans[start:stop], None if weights is None else weights[start:stop])
     return acc
