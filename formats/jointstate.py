@@ -30,7 +30,7 @@ import logging
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,8 +51,9 @@ _ROSBAGS_TYPE = "sensor_msgs/msg/JointState"
 #: At most this many layouts are tried per message length before the rest of that length goes to
 #: the full deserializer: bounds the work when many messages share a length but not a layout.
 _MAX_LAYOUTS_PER_LENGTH = 8
-#: Rows compared at a time when checking invariant bytes (bounds the temporary boolean array).
-_CHECK_ROWS = 1 << 16
+#: Messages joined and decoded at a time: a block (a few MB) stays in the CPU cache while its
+#: invariant bytes are checked and its fields extracted, and bounds the extra memory.
+_BLOCK_ROWS = 1 << 13
 #: rosbags' default maximum sequence length (typestore.max_sequence_length).
 _MAX_SEQUENCE = 2**32 - 1
 
@@ -81,6 +82,8 @@ class _Layout:
     arrays: tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
     # Byte ranges [start, stop) whose values must match for another message to share this layout.
     invariant: tuple[tuple[int, int], ...]
+    # The message the layout was found in (its invariant bytes are the reference).
+    reference: NDArray[np.uint8]
 
 
 class _LayoutError(Exception):
@@ -183,6 +186,7 @@ def _parse_layout(message: bytes, encoding: Encoding) -> _Layout:
         nsec_offset=nsec_offset,
         arrays=(arrays[0], arrays[1], arrays[2]),
         invariant=tuple(merged),
+        reference=np.frombuffer(message, dtype=np.uint8),
     )
 
 
@@ -253,19 +257,11 @@ def _decode_group(rows: NDArray[np.uint8], layout: _Layout, index: NDArray[np.in
     )
 
 
-def _matching_rows(rows: NDArray[np.uint8], candidates: NDArray[np.int64],
-                   layout: _Layout) -> NDArray[np.bool_]:
-    """Which candidate rows have the same invariant bytes as the layout's first message."""
-    reference = rows[candidates[0]]
-    every_row = candidates.size == rows.shape[0]
-    same = np.empty(candidates.size, dtype=bool)
-    for start in range(0, candidates.size, _CHECK_ROWS):
-        stop = min(start + _CHECK_ROWS, candidates.size)
-        block = rows[start:stop] if every_row else rows[candidates[start:stop]]
-        ok = np.ones(stop - start, dtype=bool)
-        for lo, hi in layout.invariant:
-            ok &= (block[:, lo:hi] == reference[lo:hi]).all(axis=1)
-        same[start:stop] = ok
+def _matching_rows(rows: NDArray[np.uint8], layout: _Layout) -> NDArray[np.bool_]:
+    """Which rows have the same invariant bytes as the layout's reference message."""
+    same = np.ones(rows.shape[0], dtype=bool)
+    for lo, hi in layout.invariant:
+        same &= (rows[:, lo:hi] == layout.reference[lo:hi]).all(axis=1)
     return same
 
 
@@ -314,9 +310,15 @@ def _stack_optional(parts: list[NDArray[np.float64] | None], rows: list[int],
                     k: int) -> NDArray[np.float64] | None:
     if all(p is None for p in parts):
         return None
+    if len(parts) == 1:
+        return parts[0]
     return np.concatenate(
         [np.full((n, k), np.nan) if p is None else p for p, n in zip(parts, rows, strict=True)]
     )
+
+
+def _concat(parts: list[NDArray[Any]]) -> NDArray[Any]:
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def _join_by_names(pieces: list[_Piece], log_ns: NDArray[np.int64]) -> list[JointBatch]:
@@ -329,8 +331,8 @@ def _join_by_names(pieces: list[_Piece], log_ns: NDArray[np.int64]) -> list[Join
         index = np.concatenate([p.index for p in parts])
         rows = [p.index.size for p in parts]
         k = len(names)
-        position = np.concatenate([p.position for p in parts])
-        header_ns = np.concatenate([p.header_ns for p in parts])
+        position = _concat([p.position for p in parts])
+        header_ns = _concat([p.header_ns for p in parts])
         velocity = _stack_optional([p.velocity for p in parts], rows, k)
         effort = _stack_optional([p.effort for p in parts], rows, k)
         if index.size > 1 and not bool(np.all(index[1:] > index[:-1])):
@@ -384,35 +386,47 @@ def decode_joint_states(
         if length == 0:
             slow.extend(group.tolist())
             continue
-        if group.size == n:
-            joined = b"".join(blobs)
-        else:
-            joined = b"".join([blobs[i] for i in group.tolist()])
-        rows = np.frombuffer(joined, dtype=np.uint8).reshape(group.size, length)
-        remaining = np.arange(group.size, dtype=np.int64)
-        for _ in range(_MAX_LAYOUTS_PER_LENGTH):
-            if remaining.size == 0:
-                break
-            first = int(remaining[0])
-            try:
-                layout = _parse_layout(rows[first].tobytes(), encoding)
-            except _LayoutError:
-                slow.append(int(group[first]))
-                remaining = remaining[1:]
-                continue
-            counts = (layout.arrays[0][1], layout.arrays[1][1], layout.arrays[2][1])
-            _check_shapes(layout.names, counts, path, where, int(group[first]))
-            same = _matching_rows(rows, remaining, layout)
-            if remaining.size == group.size and bool(same.all()):
-                # The common case: the whole length group shares one layout (no row copy).
-                pieces.append(_decode_group(rows, layout, group))
-                remaining = remaining[:0]
-                break
-            members = remaining[same]
-            pieces.append(_decode_group(rows[members], layout, group[members]))
-            remaining = remaining[~same]
-        slow.extend(group[remaining].tolist())
-        del rows, joined
+        layouts: list[_Layout] = []
+        attempts = 0
+        for start in range(0, group.size, _BLOCK_ROWS):
+            index = group[start : start + _BLOCK_ROWS]
+            if group.size == n:  # one length for the whole input: blocks are plain slices
+                joined = b"".join(blobs[start : start + index.size])
+            else:
+                joined = b"".join([blobs[i] for i in index.tolist()])
+            rows = np.frombuffer(joined, dtype=np.uint8).reshape(index.size, length)
+            remaining = np.arange(index.size)
+            known = iter(layouts)
+            while remaining.size:
+                layout = next(known, None)
+                if layout is None:
+                    if attempts >= _MAX_LAYOUTS_PER_LENGTH:
+                        break
+                    attempts += 1
+                    first = int(remaining[0])
+                    try:
+                        layout = _parse_layout(rows[first].tobytes(), encoding)
+                    except _LayoutError:
+                        slow.append(int(index[first]))
+                        remaining = remaining[1:]
+                        continue
+                    counts = (layout.arrays[0][1], layout.arrays[1][1], layout.arrays[2][1])
+                    _check_shapes(layout.names, counts, path, where, int(index[first]))
+                    layouts.append(layout)
+                if remaining.size == index.size:
+                    same = _matching_rows(rows, layout)
+                    if bool(same.all()):  # the common case: no row copy
+                        pieces.append(_decode_group(rows, layout, index))
+                        remaining = remaining[:0]
+                        break
+                    same_at = remaining[same]
+                else:
+                    same_at = remaining[_matching_rows(rows[remaining], layout)]
+                if same_at.size:
+                    pieces.append(_decode_group(rows[same_at], layout, index[same_at]))
+                    remaining = np.setdiff1d(remaining, same_at, assume_unique=True)
+            slow.extend(index[remaining].tolist())
+            del rows, joined
     if slow:
         log.debug("%s: %s%d of %d messages need the full deserializer", path, where,
                   len(slow), n)
