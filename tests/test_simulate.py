@@ -47,6 +47,10 @@ contacts:
     link: link6
     shape: {type: point, point: [0.0, 0.0, 0.1]}
     environment: line
+  - name: forearm_box
+    link: link3
+    shape: {type: box, size: [0.12, 0.09, 0.43], origin: {xyz: [0, 0, 0.215]}}
+    environment: point
   - name: forearm_capsule
     link: link3
     shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
@@ -141,6 +145,11 @@ CASES = {
     "point-line": {"contact": "probe_rail", "environment": {"touch": {"direction": [0, 1, 0]}},
                    "motion": {"start": PROBE_START, "sweep": {"joint1": [-0.2, 0.2]},
                               "solve": ["joint2", "joint3"]}},
+    # Box: solved through lcest.solve.signed_distances (simulate's generic path).
+    "box-point": {"contact": "forearm_box",
+                  "environment": {"touch": {"link_point": [0.1, 0.0, 0.25]}},
+                  "motion": {"start": FOREARM_START, "sweep": {"joint2": [-0.1, 0.1]},
+                             "solve": ["joint3"]}},
     "capsule-point": {"contact": "forearm_capsule",
                           "environment": {"touch": {"link_point": [0.1, 0.0, 0.2]}},
                           "motion": {"start": FOREARM_START, "sweep": {"joint2": [-0.1, 0.1]}}},
