@@ -93,14 +93,6 @@ def _storage_files(directory: Path) -> list[Path]:
                   if p.is_file() and p.suffix.lower() in _STORAGE_SUFFIXES)
 
 
-def _is_sqlite(path: Path) -> bool:
-    try:
-        with path.open("rb") as handle:
-            return handle.read(len(SQLITE_MAGIC)) == SQLITE_MAGIC
-    except OSError:
-        return False
-
-
 @dataclass
 class _Bag:
     """An open ROS 2 bag: its storage files, data-level topics, and metadata disagreements."""

@@ -351,3 +351,34 @@ def test_truncated_and_bit_flipped_storage_files(tmp_path: Path, reader: Rosbag2
                 keep = np.isin(stamps, joint_log.stamps_ns)
                 np.testing.assert_array_equal(joint_log.position, pos[keep])
     assert errors >= len(cuts)
+
+
+@pytest.mark.parametrize("compression", [None, CompressionMode.STORAGE])
+def test_mcap_chunk_scan_matches_rosbags_across_overlapping_chunks(
+        tmp_path: Path, compression: CompressionMode | None) -> None:
+    # ~10k messages: several 1 MiB chunks; log times jitter, so chunks overlap in time and the
+    # chunk-by-chunk scan must merge them by log time exactly like rosbags' heap merge.
+    rng = np.random.default_rng(41)
+    n = 10_000
+    slots = np.arange(n, dtype=np.int64)
+    for start in range(0, n, 6000):  # shuffle within windows wider than one chunk
+        rng.shuffle(slots[start : start + 6000])
+    log_times = 10**18 + slots * 1000
+    template = joint_state(1, NAMES, np.arange(4.0), np.arange(4.0), np.arange(4.0))
+    topics: dict[str, list[tuple[int, bytes]]] = {"/a": [], "/b": []}
+    for i, t in enumerate(log_times):
+        raw = bytearray(template)
+        raw[-8:] = np.float64(i).tobytes()  # the last effort value tells messages apart
+        topics["/a" if i % 3 else "/b"].append((int(t), bytes(raw)))
+    bag = write_bag(tmp_path / "bag", "mcap", topics, compression=compression)
+    from lcest.formats.rosbag2 import _opened
+
+    with _opened(bag) as opened:
+        assert len(opened.storages[0].chunks) >= 3
+        for topic in ("/a", "/b"):
+            log_ns, blobs = opened.raw_messages(topic)
+            with Reader(bag) as rosbags_reader:
+                connections = [c for c in rosbags_reader.connections if c.topic == topic]
+                expected = [(t, bytes(raw)) for _, t, raw
+                            in rosbags_reader.messages(connections=connections)]
+            assert list(zip(log_ns.tolist(), map(bytes, blobs), strict=True)) == expected
