@@ -18,6 +18,12 @@ from typing import IO, Any
 from lcest.errors import OutputError
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def check_output_path(path: str | os.PathLike[str], inputs: tuple[str, ...] = ()) -> Path:
     """Validate an output path before any work is done.
 
@@ -54,6 +60,9 @@ def atomic_open(
     target = check_output_path(path)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        # mkstemp creates the file private (0600); an output is meant to be shared like any
+        # file the user writes, so give it the permissions the umask allows.
+        os.chmod(fd, 0o666 & ~_current_umask())
         with os.fdopen(fd, mode, **kwargs) as handle:
             yield handle
             handle.flush()
@@ -101,6 +110,7 @@ def atomic_directory(path: str | os.PathLike[str]) -> Iterator[Path]:
     if target.exists() and not target.is_dir():
         raise OutputError(target, "exists and is not a folder")
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    tmp_dir.chmod(0o777 & ~_current_umask())
     try:
         yield tmp_dir
         if target.exists():

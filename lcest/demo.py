@@ -85,12 +85,12 @@ def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
         calibrated_points = calibration
 
     comparisons = []
-    for (session, name, point), r, t in zip(logs, ruler_results, true_results):
+    for (session_name, name, point), r, t in zip(logs, ruler_results, true_results):
         rc, tc = r.contacts[0], t.contacts[0]
         after = calibrated_points.get(name)
         comparisons.append(
             SessionComparison(
-                session=session,
+                session=session_name,
                 log=name,
                 truth=point,
                 ruler_error=_error(rc.position, point),
@@ -130,9 +130,9 @@ def _calibrate(
         return None
     seen: set[str] = set()
     chosen = []
-    for session, name, _ in logs:
-        if session not in seen:
-            seen.add(session)
+    for session_name, name, _ in logs:
+        if session_name not in seen:
+            seen.add(session_name)
             chosen.append(folder / name)
     output = None if output_dir is None else Path(output_dir) / "puma_calibrated.yaml"
     if output is not None:
@@ -166,20 +166,18 @@ def format_demo(result: DemoResult) -> str:
             f"  {c.session:8} {c.log:16} {c.ruler_error * 100:12.1f} cm "
             f"{c.true_error * 1000:12.3f} mm {calibrated:>12}"
         )
-    ruler = [c.ruler_error for c in result.sessions]
-    true = [c.true_error for c in result.sessions]
+    ruler_errors = [c.ruler_error for c in result.sessions]
+    true_errors = [c.true_error for c in result.sessions]
     lines += [
         "",
-        f"  ruler geometry: off by {min(ruler) * 100:.1f}-{max(ruler) * 100:.1f} cm "
+        f"  ruler geometry: off by {min(ruler_errors) * 100:.1f}-{max(ruler_errors) * 100:.1f} cm "
         "(the paper measured 3.4 cm)",
-        f"  true geometry:  within {max(true) * 1000:.2f} mm; the reported std is "
+        f"  true geometry:  within {max(true_errors) * 1000:.2f} mm; the reported std is "
         f"{max(c.true_std for c in result.sessions) * 1000:.3f} mm at most",
     ]
-    calibrated = [c.calibrated_error for c in result.sessions if c.calibrated_error is not None]
-    if calibrated:
-        lines.append(
-            f"  calibrated:     within {max(calibrated) * 1000:.1f} mm (the paper reached 4 mm)"
-        )
+    after = [c.calibrated_error for c in result.sessions if c.calibrated_error is not None]
+    if after:
+        lines.append(f"  calibrated:     within {max(after) * 1000:.1f} mm (the paper reached 4 mm)")
     lines.extend(f"  note: {n}" for n in result.calibration_notes)
     lines.extend(f"  wrote {o}" for o in result.outputs)
     return "\n".join(lines)

@@ -57,3 +57,16 @@ def test_atomic_directory_replaces_only_when_complete(tmp_path):
         (work / "new.txt").write_text("new")
     assert [p.name for p in target.iterdir()] == ["new.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+
+
+def test_outputs_get_umask_permissions_not_private(tmp_path):
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        target = tmp_path / "shared.csv"
+        with atomic_open(target) as handle:
+            handle.write("x\n")
+        assert target.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(mask)

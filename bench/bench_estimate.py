@@ -1,0 +1,143 @@
+"""End-to-end estimate speed: lcest against a naive per-message pipeline, in the same run.
+
+Generates (once, cached under ``bench/out/``) a simulated PUMA 560 forearm-edge session of N
+samples (default 1 000 000, `lcest.simulate` with the bundled sample geometry) written as a ROS 2
+bag with mcap storage.  Then times, each in a fresh interpreter:
+
+(a) baseline: rosbags ``AnyReader`` + ``deserialize`` per message, one pinocchio
+    ``framesForwardKinematics`` call per sample, and per-sample numpy accumulation of the
+    edge-point normal equations (S += I - u u^T, b += (I - u u^T) a), then p = S^-1 b;
+(b) ``lcest.estimate_log`` (bulk decode, batch link poses, running sums, sandwich covariance);
+(c) ``lcest.read_log`` alone, to show how much of the estimate is reading.
+
+Prints seconds, samples/s, the speed-up (a)/(b) and the ratio (b)/(c), and checks that both
+pipelines find the same contact point (to 1e-9 m).  Targets (issue 4): (a)/(b) >= 5 and
+(b)/(c) <= 1.5.
+
+    python bench/bench_estimate.py                  # 1M samples
+    python bench/bench_estimate.py --samples 100000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+BASELINE = r"""
+import json, sys, time
+import numpy as np
+import pinocchio as pin
+from rosbags.highlevel import AnyReader
+from lcest.geometry import load_geometry
+path, geometry_path = sys.argv[1], sys.argv[2]
+start = time.perf_counter()
+geometry = load_geometry(geometry_path)
+robot = geometry.robot
+model = robot.model
+data = model.createData()
+frame = model.getFrameId("link3")
+spec = geometry.contacts[0]
+point, direction = spec.shape.point, spec.shape.direction
+S = np.zeros((3, 3)); b = np.zeros(3); count = 0
+order = None
+with AnyReader([__import__("pathlib").Path(path)]) as reader:
+    for connection, _, raw in reader.messages():
+        msg = reader.deserialize(raw, connection.msgtype)
+        if order is None:
+            order = [list(msg.name).index(j) for j in robot.joint_names]
+        q = np.asarray(msg.position)[order]
+        pin.framesForwardKinematics(model, data, q)
+        placement = data.oMf[frame]
+        a = placement.rotation @ point + placement.translation
+        u = placement.rotation @ direction
+        projector = np.eye(3) - np.outer(u, u)
+        S += projector
+        b += projector @ a
+        count += 1
+position = np.linalg.solve(S, b)
+print(json.dumps({"seconds": time.perf_counter() - start, "samples": count,
+                  "position": position.tolist()}))
+"""
+
+LCEST = r"""
+import json, sys, time
+start = time.perf_counter()
+import lcest
+result = lcest.estimate_log(sys.argv[1], lcest.load_geometry(sys.argv[2]))
+contact = result.contacts[0]
+print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samples_used,
+                  "position": contact.position.tolist()}))
+"""
+
+READ = r"""
+import json, sys, time
+start = time.perf_counter()
+import lcest
+joint_log = lcest.read_log(sys.argv[1])
+print(json.dumps({"seconds": time.perf_counter() - start, "samples": len(joint_log)}))
+"""
+
+
+def _generate(out: Path, samples: int) -> tuple[Path, Path]:
+    from lcest.demo import samples_dir
+    from lcest.formats.writers import write_log
+    from lcest.geometry import load_geometry
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    geometry_path = samples_dir() / "puma_true.yaml"
+    path = out / f"puma_edge_{samples}_ros2_mcap"
+    if not path.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"simulating {samples} samples into {path} ...", file=sys.stderr, flush=True)
+        geometry = load_geometry(geometry_path)
+        truth = load_truth(samples_dir() / "puma_truth.yaml")
+        sim = simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=0.02, seed=4),
+                       session="ref")
+        write_log(path, sim.stamps_ns, sim.joint_names, sim.position, format="ros2",
+                  ros2_storage="mcap")
+    return path, geometry_path
+
+
+def _run(script: str, *args: str) -> dict[str, float]:
+    done = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
+                          check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"benchmark child failed:\n{done.stderr}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    parser.add_argument("--repeat", type=int, default=2, help="best of N runs for lcest and read")
+    parser.add_argument("--out", type=Path, default=HERE / "out")
+    args = parser.parse_args()
+    path, geometry_path = _generate(args.out, args.samples)
+    baseline = _run(BASELINE, str(path), str(geometry_path))
+    ours = min((_run(LCEST, str(path), str(geometry_path)) for _ in range(args.repeat)),
+               key=lambda r: r["seconds"])
+    read = min((_run(READ, str(path)) for _ in range(args.repeat)), key=lambda r: r["seconds"])
+    gap = max(abs(a - b) for a, b in zip(baseline["position"], ours["position"]))
+    n = ours["samples"]
+    print(f"machine: {platform.machine()} {platform.processor() or ''}, python "
+          f"{platform.python_version()}; {n} samples, ROS 2 bag (mcap storage)")
+    print(f"baseline (AnyReader + deserialize + per-sample pinocchio + numpy): "
+          f"{baseline['seconds']:.2f} s, {baseline['samples'] / baseline['seconds']:,.0f} samples/s")
+    print(f"lcest estimate_log: {ours['seconds']:.2f} s, {n / ours['seconds']:,.0f} samples/s")
+    print(f"lcest read_log only: {read['seconds']:.2f} s")
+    print(f"speed-up vs baseline: {baseline['seconds'] / ours['seconds']:.1f}x (target >= 5)")
+    print(f"estimate / read: {ours['seconds'] / read['seconds']:.2f} (target <= 1.5)")
+    print(f"largest difference between the two contact points: {gap:.2e} m")
+    if gap > 1e-9:
+        raise SystemExit("the pipelines disagree on the contact point")
+
+
+if __name__ == "__main__":
+    main()
