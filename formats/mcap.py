@@ -397,11 +397,64 @@ class _McapFile:
 
         chunk = _parse(Chunk, body, "chunk")
         data = _decompress(chunk, offset)
-        for opcode, record, _at in _records(data, 0):
+        if self._uniform_chunk(data, wanted, tally, out):
+            return
+        size = len(data)
+        pos = 0
+        unpack = _RECORD_PREFIX.unpack_from
+        while pos < size:
+            if pos + 9 > size:
+                raise _Corrupt(f"a record header is cut off inside the chunk at byte {offset}")
+            opcode, length = unpack(data, pos)
+            end = pos + 9 + length
+            if end > size:
+                raise _Corrupt(f"a record runs past the end of the chunk at byte {offset}")
             if opcode == _MESSAGE:
-                self._message(record, wanted, tally, out)
+                self._message(data[pos + 9 : end], wanted, tally, out)
             else:
-                self._definition(opcode, record)
+                self._definition(opcode, data[pos + 9 : end])
+            pos = end
+
+    def _uniform_chunk(self, data: bytes, wanted: set[int] | None,
+                       tally: dict[int, int] | None, out: _Messages) -> bool:
+        """Fast path for a chunk of equal-length message records only (one JointState publisher
+        with a fixed joint list): fields located with numpy instead of a walk record by record.
+
+        Returns False (nothing done) when the chunk is not like that.
+        """
+        size = len(data)
+        if size < 9 + _MESSAGE_PREFIX.size:
+            return False
+        opcode, length = _RECORD_PREFIX.unpack_from(data, 0)
+        stride = 9 + length
+        if opcode != _MESSAGE or length < _MESSAGE_PREFIX.size or size % stride:
+            return False
+        rows = np.frombuffer(data, dtype=np.uint8).reshape(size // stride, stride)
+        # Each record's length fixes where the next starts, so if every strided slot holds a
+        # message opcode and the same length, these slots are exactly the chunk's records.
+        if not (rows[:, 0] == _MESSAGE).all():
+            return False
+        if not (np.ascontiguousarray(rows[:, 1:9]).view("<u8").reshape(-1) == length).all():
+            return False
+        channels = np.ascontiguousarray(rows[:, 9:11]).view("<u2").reshape(-1).astype(np.int64)
+        log_times = np.ascontiguousarray(rows[:, 15:23]).view("<u8").reshape(-1)
+        payload = 9 + _MESSAGE_PREFIX.size
+        if tally is not None:
+            ids, first_rows, counts = np.unique(channels, return_index=True, return_counts=True)
+            for channel_id, first, count in zip(ids.tolist(), first_rows.tolist(),
+                                                counts.tolist()):
+                if channel_id not in tally:
+                    self.first[channel_id] = data[first * stride + payload : (first + 1) * stride]
+                tally[channel_id] = tally.get(channel_id, 0) + count
+        if wanted:
+            selected = np.flatnonzero(np.isin(channels, sorted(wanted)))
+            out.channel.extend(channels[selected].tolist())
+            out.log_ns.extend(log_times[selected].tolist())
+            # bytes slices, not memoryviews: memoryviews are tracked by the garbage collector,
+            # and a million of them make every collection crawl.
+            out.data.extend([data[i * stride + payload : (i + 1) * stride]
+                             for i in selected.tolist()])
+        return True
 
     def _definition(self, opcode: int, body: bytes) -> None:
         """Remember schema and channel records met in the data section."""
@@ -624,7 +677,10 @@ def _decode(path: Path, topic: str, channels: list[_Channel],
     for encoding, ids in sorted(by_encoding.items()):
         rows = np.flatnonzero(np.isin(channel_ids, ids))
         rows = rows[np.argsort(log_ns[rows], kind="stable")]
-        blobs = [messages.data[i] for i in rows.tolist()]
+        if rows.size == len(messages.data) and (rows[1:] > rows[:-1]).all():
+            blobs = messages.data  # one channel, already in log-time order: no copy of the list
+        else:
+            blobs = [messages.data[i] for i in rows.tolist()]
         if encoding == "json":
             batches.extend(_decode_json(path, topic, blobs, log_ns[rows]))
             continue
