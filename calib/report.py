@@ -1,0 +1,332 @@
+"""What calibrate writes: the calibrated geometry file, the JSON document, tables, a URDF.
+
+Calibrated geometry: the input geometry with refined shapes, and per contact
+
+- ``std``: per-parameter standard deviation, grouped like the shape keys (metres; ``*_deg``
+  groups in degrees), e.g. ``{point: {x: 0.0004, y: 0.03}, direction_deg: {x: 0.05, y: 0.01}}``;
+- ``held_at_prior``: ``[{parameter, reason}]`` for what the data could not determine;
+- ``provenance``: ``{logs, references, date, lcest_version, sigma, converged}``.
+
+It is a valid ``--geometry`` input for ``lcest estimate``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest import __version__
+from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
+from lcest.errors import ModelError, OutputError
+from lcest.geometry import Geometry
+
+FloatArray = NDArray[np.float64]
+
+
+def _deg(tangent_std: float) -> float:
+    return math.degrees(math.atan(tangent_std)) if math.isfinite(tangent_std) else math.inf
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def std_document(parameters: Sequence[ParameterResult]) -> dict[str, Any]:
+    """Per-parameter std grouped by shape key: metres, and degrees for ``*_deg`` groups."""
+    out: dict[str, Any] = {}
+    for p in parameters:
+        head, _, axis = p.name.partition(".")
+        value = p.std if p.kind == "length" else _deg(p.std)
+        key = head if p.kind == "length" else f"{head}_deg"
+        if axis:
+            out.setdefault(key, {})[axis] = _finite(value)
+        else:
+            out[key] = _finite(value)
+    return out
+
+
+def calibrated_geometry(
+    geometry: Geometry,
+    result: CalibrationResult,
+    *,
+    output: Path,
+    logs: Sequence[str],
+    references: str | None = None,
+    robot_spec: str | None = None,
+) -> Geometry:
+    """The geometry to write: refined contacts with std, held_at_prior and provenance."""
+    refined = {spec.name: spec for spec in result.contacts}
+    date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+    contacts = []
+    for spec in geometry.contacts:
+        if spec.name not in refined:
+            contacts.append(spec)
+            continue
+        mine = [p for p in result.parameters if p.contact == spec.name and p.free]
+        metadata = dict(spec.metadata)
+        metadata["std"] = std_document(mine)
+        metadata["held_at_prior"] = [
+            {"parameter": p.name, "reason": p.reason} for p in mine if p.held
+        ]
+        provenance: dict[str, Any] = {
+            "logs": list(logs),
+            "date": date,
+            "lcest_version": __version__,
+            "sigma": float(result.sigmas[spec.name]),
+            "sigma_source": result.sigma_source,
+            "converged": bool(result.converged),
+        }
+        if references:
+            provenance["references"] = references
+        if result.joint_offsets:
+            provenance["joint_offsets_deg"] = {
+                name: math.degrees(value) for name, (value, _) in result.joint_offsets.items()
+            }
+        metadata["provenance"] = provenance
+        contacts.append(replace(refined[spec.name], metadata=metadata))
+    robot = geometry.robot_spec if robot_spec is None else robot_spec
+    return replace(geometry, path=output, robot_spec=robot, contacts=tuple(contacts))
+
+
+def _vector(v: FloatArray | None) -> list[float | None] | None:
+    if v is None:
+        return None
+    return [_finite(float(x)) for x in np.asarray(v, dtype=np.float64)]
+
+
+def log_document(item: LogResult) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "log": item.log,
+        "contact": item.contact,
+        "environment": item.environment,
+        "samples": item.samples,
+        "before": _vector(item.before),
+        "after": _vector(item.after),
+        "after_std": _vector(item.after_std),
+        "shift": _finite(float(np.linalg.norm(item.after - item.before))),
+        "rms_before": item.rms_before,
+        "rms_after": item.rms_after,
+        "downweighted": item.downweighted,
+    }
+    if item.reference is not None:
+        out["reference"] = _vector(item.reference)
+        out["reference_error"] = _finite(float(np.linalg.norm(item.after[:3] - item.reference)))
+    if item.loo is not None:
+        out["leave_one_out"] = {
+            "environment": _vector(item.loo),
+            "distance_to_calibrated": _finite(float(np.linalg.norm(item.loo - item.after))),
+            "rms": item.loo_rms,
+        }
+    return out
+
+
+def result_document(result: CalibrationResult, output: str | None = None) -> dict[str, Any]:
+    """The JSON document of a calibration (``lcest calibrate --json`` and report.json)."""
+    ident = result.identifiability
+    parameters = []
+    for p in result.parameters:
+        entry: dict[str, Any] = {
+            "parameter": p.label,
+            "contact": p.contact,
+            "name": p.name,
+            "unit": "m" if p.kind == "length" else "rad (tangent of the tilt)",
+            "offset": p.offset,
+            "std": _finite(p.std),
+            "prior_std": p.prior_std,
+            "free": p.free,
+            "held_at_prior": p.held,
+        }
+        if p.reason:
+            entry["reason"] = p.reason
+        parameters.append(entry)
+    return {
+        "lcest": 1,
+        "calibration": {
+            "output": output,
+            "converged": result.converged,
+            "status": result.status,
+            "message": result.message,
+            "evaluations": result.nfev,
+            "cost": result.cost,
+            "sigma": dict(result.sigmas),
+            "sigma_source": result.sigma_source,
+            "contacts": [
+                {"name": s.name, "link": s.link, "shape": _shape_json(s.shape)}
+                for s in result.contacts
+            ],
+            "parameters": parameters,
+            "held_at_prior": [p.label for p in result.parameters if p.held],
+            "undetermined": [
+                {
+                    "parameters": list(c.parameters),
+                    "weights": list(c.weights),
+                    "data_std_in_prior_stds": _finite(c.data_std),
+                    "words": c.words,
+                    "recommendation": c.recommendation,
+                }
+                for c in result.confounds
+            ],
+            "environment_gaps": [g.words for g in result.environment_gaps],
+            "singular_values": _vector(ident.singular_values),
+            "motion_information": _vector(ident.motion_information),
+            "correlations": [
+                {"a": a, "b": b, "rho": rho} for a, b, rho in result.correlations
+            ],
+            "joint_offsets": {
+                name: {"offset": value, "std": _finite(std)}
+                for name, (value, std) in result.joint_offsets.items()
+            },
+        },
+        "logs": [log_document(item) for item in result.logs],
+    }
+
+
+def _shape_json(shape: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": shape.type}
+    for key in ("point", "direction", "normal", "center", "length", "radius"):
+        if hasattr(shape, key):
+            value = getattr(shape, key)
+            out[key] = float(value) if np.ndim(value) == 0 else _vector(value)
+    return out
+
+
+def _mm(value: float) -> str:
+    return f"{value * 1000:.2f}" if math.isfinite(value) else "-"
+
+
+def _value(p: ParameterResult) -> str:
+    if p.kind == "length":
+        return f"{p.offset * 1000:+.2f} mm +- {_mm(p.std)}"
+    return f"{math.degrees(math.atan(p.offset)):+.3f} deg +- {_deg(p.std):.3f}"
+
+
+def render_text(result: CalibrationResult, output: str | None = None) -> str:
+    """The human summary printed on stdout."""
+    lines = []
+    state = "converged" if result.converged else f"did NOT converge ({result.message})"
+    lines.append(f"calibration {state} in {result.nfev} evaluations")
+    for name, sigma in result.sigmas.items():
+        lines.append(f"  {name}: sigma {sigma * 1000:.3f} mm ({result.sigma_source})")
+    lines.append("")
+    lines.append(f"{'parameter':<34} {'change from nominal':>28}  status")
+    for p in result.parameters:
+        if not p.free:
+            continue
+        status = "held at prior" if p.held else "refined"
+        lines.append(f"{p.label:<34} {_value(p):>28}  {status}")
+    lines.append("")
+    lines.append(
+        f"{'log':<28} {'contact':<14} {'moved mm':>9} {'rms before':>11} {'rms after':>10} "
+        f"{'LOO mm':>7}"
+    )
+    for item in result.logs:
+        shift = float(np.linalg.norm(item.after - item.before))
+        loo = "-" if item.loo is None else _mm(float(np.linalg.norm(item.loo - item.after)))
+        lines.append(
+            f"{Path(item.log).name:<28} {item.contact:<14} {_mm(shift):>9} "
+            f"{_mm(item.rms_before):>11} {_mm(item.rms_after):>10} {loo:>7}"
+        )
+    for confound in result.confounds:
+        lines.append("")
+        lines.append(f"not determined: {confound.words}")
+        lines.append(f"  held at its prior; {confound.recommendation}")
+    for gap in result.environment_gaps:
+        lines.append(f"not determined: {gap.words}")
+    if result.correlations:
+        lines.append("")
+        lines.append("strong correlations (|rho| > 0.9):")
+        for a, b, rho in result.correlations[:10]:
+            lines.append(f"  {a} ~ {b}: {rho:+.3f}")
+    if output:
+        lines.append("")
+        lines.append(f"wrote {output}")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(directory: Path, result: CalibrationResult, output: str | None) -> None:
+    """Fill an (already temporary, see atomic_directory) report folder."""
+    (directory / "report.json").write_text(
+        json.dumps(result_document(result, output), indent=2, allow_nan=False) + "\n"
+    )
+    (directory / "report.txt").write_text(render_text(result, output))
+
+
+# ----------------------------------------------------------------------------------- URDF
+
+
+def _rpy_matrix(rpy: Sequence[float]) -> FloatArray:
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def _matrix_rpy(m: FloatArray) -> tuple[float, float, float]:
+    pitch = math.atan2(-m[2, 0], math.hypot(m[0, 0], m[1, 0]))
+    if abs(math.cos(pitch)) < 1e-12:  # gimbal lock: put everything in yaw
+        return 0.0, pitch, math.atan2(-m[0, 1], m[1, 1])
+    return math.atan2(m[2, 1], m[2, 2]), pitch, math.atan2(m[1, 0], m[0, 0])
+
+
+def _axis_rotation(axis: FloatArray, angle: float) -> FloatArray:
+    a = axis / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.asarray(np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k))
+
+
+def corrected_urdf(source: Path, offsets: Mapping[str, float]) -> str:
+    """URDF text with each offset folded into its joint's origin.
+
+    The true angle is the logged one plus the offset, so ``origin * Rot(axis, q + o)`` becomes
+    ``(origin * Rot(axis, o)) * Rot(axis, q)``: the origin's rotation gains ``Rot(axis, o)``.
+    Prismatic offsets move the origin along the axis instead.
+    """
+    try:
+        tree = ET.parse(source)
+    except (ET.ParseError, OSError) as exc:
+        raise ModelError(source, f"cannot read the robot's URDF to correct it: {exc}") from None
+    joints = {j.get("name"): j for j in tree.getroot().iter("joint")}
+    for name, offset in offsets.items():
+        joint = joints.get(name)
+        if joint is None:
+            raise ModelError(source, f"joint {name} is not in the URDF")
+        origin = joint.find("origin")
+        if origin is None:
+            origin = ET.SubElement(joint, "origin")
+        xyz = np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
+        rotation = _rpy_matrix([float(v) for v in (origin.get("rpy") or "0 0 0").split()])
+        axis_el = joint.find("axis")
+        axis = np.array([float(v) for v in ((axis_el.get("xyz") if axis_el is not None else None)
+                                            or "1 0 0").split()])
+        if joint.get("type") == "prismatic":
+            xyz = xyz + rotation @ (axis / np.linalg.norm(axis)) * offset
+        else:
+            rotation = rotation @ _axis_rotation(axis, offset)
+        origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
+        origin.set("rpy", " ".join(repr(float(v)) for v in _matrix_rpy(rotation)))
+    return ET.tostring(tree.getroot(), encoding="unicode", xml_declaration=True) + "\n"
+
+
+def robot_urdf_path(geometry: Geometry) -> Path:
+    """The URDF of the geometry's robot (the packaged file for a built-in robot)."""
+    path = geometry.robot_path
+    if path is not None:
+        return path
+    from importlib.resources import files
+
+    packaged = Path(str(files("lcest") / "data" / f"{geometry.robot_spec}.urdf"))
+    if not packaged.is_file():
+        raise OutputError(None, f"no URDF for the built-in robot {geometry.robot_spec}")
+    return packaged

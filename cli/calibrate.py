@@ -1,0 +1,152 @@
+"""``lcest calibrate``: joint refinement of link geometry and contact points over many logs."""
+
+from __future__ import annotations
+
+import click
+from lcest.cli.options import make_read_options, read_options
+
+
+@click.command(
+    epilog="Example: lcest calibrate s1.csv s2.bag s3.mcap ref.csv --geometry ruler.yaml "
+    "--reference ref.yaml -o calibrated.yaml --report calib_report"
+)
+@click.argument("logs", nargs=-1, required=True, metavar="LOG...")
+@click.option("--geometry", "-g", required=True, metavar="NOMINAL.yaml",
+              help="Nominal (ruler) geometry file, with priors.")
+@click.option("-o", "--output", required=True, metavar="CALIBRATED.yaml",
+              help="Calibrated geometry file (a valid --geometry for estimate).")
+@click.option("--reference", default=None, metavar="REF.yaml",
+              help="Independently measured contact points for some logs.")
+@click.option("--report", "report_dir", default=None, metavar="DIR",
+              help="Also write a report folder (report.json, report.txt).")
+@click.option("--free", default=None, metavar="PARAMS",
+              help="Comma-separated shape parameters to refine (point, direction, point.y, "
+              "radius, contact.point, all; default: the geometry file's free: or all).")
+@click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
+@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
+              show_default=True, help="Robust loss against outlier samples.")
+@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=3.0,
+              show_default=True, metavar="K", help="Robust loss scale in sigmas.")
+@click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
+              help="Distance noise std in metres (default: the file's, else from residuals).")
+@click.option("--start", type=float, default=None, metavar="S", help="Window start (s).")
+@click.option("--end", type=float, default=None, metavar="S", help="Window end (s).")
+@click.option("--joint-offsets", is_flag=True,
+              help="Also calibrate per-joint encoder offsets shared across logs.")
+@click.option("--joint-offset-prior", type=click.FloatRange(min=0, min_open=True), default=0.5,
+              show_default=True, metavar="DEG", help="Prior std of each joint offset (deg).")
+@click.option("--urdf-out", default=None, metavar="FILE.urdf",
+              help="With --joint-offsets: write the URDF with corrected joint origins (the "
+              "calibrated geometry then uses it).")
+@click.option("--no-leave-one-out", is_flag=True, help="Skip the leave-one-log-out check.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
+@read_options
+def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str | None,
+              report_dir: str | None, free: str | None, contact: str | None, loss: str,
+              f_scale: float, sigma: float | None, start: float | None, end: float | None,
+              joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
+              no_leave_one_out: bool, as_json: bool, topic: str | None, time_source: str,
+              angle_unit: str) -> None:
+    """Refine the link geometry of NOMINAL.yaml and every LOG's contact point jointly.
+
+    Starts from each log solved with the nominal geometry, then optimises shape parameters and
+    contact points together (priors from the geometry file, references from --reference).
+    Combinations the motion cannot determine are named, held at their prior, and the report says
+    what would resolve them.  Exits 3 (after writing everything) when the fit did not converge or
+    a parameter named in --free could not be determined.
+    """
+    from pathlib import Path
+
+    from lcest.cli.main import QualityGateFailed
+
+    from lcest.atomic import atomic_directory, atomic_open, check_output_path
+    from lcest.calib.calibrate import CalibrationOptions, calibrate as run_calibration
+    from lcest.calib.reference import load_references
+    from lcest.calib.report import (
+        calibrated_geometry,
+        corrected_urdf,
+        render_text,
+        result_document,
+        robot_urdf_path,
+        write_report,
+    )
+    from lcest.calib.sessions import load_sessions, offset_joints_for
+    from lcest.errors import LcestError
+    from lcest.estimate import EstimateOptions
+    from lcest.geometry import geometry_to_yaml, load_geometry
+    from lcest.report import dumps
+
+    if urdf_out is not None and not joint_offsets:
+        raise click.UsageError("--urdf-out needs --joint-offsets")
+    if output == "-" and as_json:
+        raise click.UsageError("-o - and --json would both write to stdout; pick one")
+    if output != "-":
+        check_output_path(output, inputs=logs)
+    if urdf_out is not None:
+        check_output_path(urdf_out, inputs=logs)
+    geo = load_geometry(geometry)
+    contacts = None
+    if contact is not None:
+        contacts = (geo.contact(contact).name,)
+    specs = [c for c in geo.contacts if contacts is None or c.name in contacts]
+    free_names = None if free is None else tuple(n.strip() for n in free.split(",") if n.strip())
+    if free_names is not None and not free_names:
+        raise click.UsageError("--free needs at least one parameter name")
+    offset_joints = offset_joints_for(geo, contacts) if joint_offsets else ()
+    read = EstimateOptions(
+        read=make_read_options(topic, time_source, angle_unit), start_s=start, end_s=end
+    )
+    sessions = load_sessions(logs, geo, read, offset_joints=offset_joints, contacts=contacts)
+    references = (
+        load_references(reference, list(logs), [s.name for s in specs]) if reference else []
+    )
+    options = CalibrationOptions(
+        free=free_names,
+        loss=loss,  # type: ignore[arg-type]
+        f_scale=f_scale,
+        sigma=sigma,
+        joint_offsets=joint_offsets,
+        joint_offset_prior_deg=joint_offset_prior,
+        leave_one_out=not no_leave_one_out,
+        explicit_free=free_names or (),
+    )
+    result = run_calibration(
+        specs, sessions, references, options, source=geometry, joint_names=offset_joints
+    )
+    robot_spec = None
+    if urdf_out is not None:
+        offsets = {name: value for name, (value, _) in result.joint_offsets.items()}
+        text = corrected_urdf(robot_urdf_path(geo), offsets)
+        with atomic_open(urdf_out, "w") as handle:
+            handle.write(text)
+        robot_spec = str(Path(urdf_out).resolve())
+    target = Path(output) if output != "-" else Path.cwd() / "calibrated.yaml"
+    calibrated = calibrated_geometry(
+        geo, result, output=target.resolve(), logs=list(logs), references=reference,
+        robot_spec=robot_spec,
+    )
+    text = geometry_to_yaml(
+        calibrated, target.resolve(), comment=f"calibrated by lcest calibrate from {geometry}"
+    )
+    try:
+        with atomic_open(output, "w") as handle:
+            handle.write(text)
+    except OSError as exc:
+        raise LcestError(output, f"cannot write: {exc.strerror or exc}") from None
+    if report_dir is not None:
+        with atomic_directory(report_dir) as folder:
+            write_report(folder, result, None if output == "-" else output)
+    if as_json:
+        click.echo(dumps(result_document(result, output)))
+    elif output != "-":
+        click.echo(render_text(result, output), nl=False)
+    reasons = []
+    if not result.converged:
+        reasons.append(f"the fit did not converge ({result.message})")
+    if result.undetermined_explicit:
+        reasons.append(
+            "parameters named in --free are not determined by the data and were held at their "
+            f"prior: {', '.join(result.undetermined_explicit)}"
+        )
+    if reasons:
+        raise QualityGateFailed("; ".join(reasons))
