@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.calibrate import calibrate
 from lcest.cli.convert import convert
 from lcest.cli.demo import demo
 from lcest.cli.estimate import estimate
@@ -17,4 +18,5 @@ ALL: tuple[click.Command, ...] = (
     simulate,
     plot,
     demo,
+    calibrate,
 )
