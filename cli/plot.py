@@ -33,16 +33,18 @@ def _parse_size(
 @click.option("--kind", type=click.Choice(KIND_CHOICES), default="sensing", show_default=True,
               help="sensing: poses of the contact shape and the estimate (the paper's Fig. 5); "
                    "residuals: distances per sample; observability: eigenvalues and the weakest "
-                   "direction; calibration: before/after a calibration (needs --calibrated).")
+                   "direction; calibration: calibrates G.yaml on the logs (as lcest calibrate) and shows "
+                   "contacts before/after, parameter changes and identifiability.")
 @click.option("-o", "--output", required=True, metavar="FIG.png|svg|pdf",
               help="Figure file; the format follows the extension ('-': PNG on stdout).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
 @click.option("--truth", default=None, metavar="TRUTH.yaml",
               help="Truth file of `lcest simulate`: draw the true contact points.")
 @click.option("--calibrated", default=None, metavar="C.yaml",
-              help="Calibrated geometry (output of `lcest calibrate`) for --kind calibration.")
+              help="--kind calibration: also show each log's estimate with this calibrated "
+                   "geometry (a check that it reproduces the calibrated points).")
 @click.option("--reference", default=None, metavar="REF.yaml",
-              help="Reference points to draw with --kind calibration.")
+              help="--kind calibration: reference points (as for lcest calibrate).")
 @click.option("--dpi", type=click.IntRange(20, 1200), default=150, show_default=True,
               help="Resolution of PNG output (dots per inch).")
 @click.option("--size", callback=_parse_size, default=None, metavar="WxH",
@@ -82,8 +84,6 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
         plots.figure_format(output)
     elif stdout_format is None:
         stdout_format = "png"
-    if kind == "calibration" and calibrated is None:
-        raise click.UsageError("--kind calibration needs --calibrated C.yaml (from lcest calibrate)")
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
@@ -93,11 +93,11 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
         f_scale=f_scale, keep_residuals=True,
     )
     figure_options = plots.FigureOptions(size=size, dpi=dpi, format=stdout_format)
-    if kind == "calibration":
-        from lcest.errors import LcestError
-
-        raise LcestError(calibrated, "calibration figures are not available in this build yet; "
-                                     "use --kind sensing, residuals or observability")
     truths = plots.truth_points(truth, logs, geo) if truth is not None else None
+    if kind == "calibration":
+        plots.render_calibration(logs, geo, output, options=options,
+                                 figure_options=figure_options, reference=reference,
+                                 calibrated=calibrated, truths=truths)
+        return
     _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
     plots.render(kind, traces, output, options=figure_options)

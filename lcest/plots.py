@@ -720,8 +720,9 @@ def draw_eigenvalues(
         if floor is None:
             continue
         ax.plot([x - 0.45, x + 0.45], [floor, floor], color="black", linestyle="--",
-                linewidth=1.2, label=None if labelled else f"identifiability threshold "
-                f"({floor:.2g})")
+            linewidth=1.2,
+            label=None if labelled else f"identifiability threshold ({floor:.2g})",
+        )
         labelled = True
     ax.set_yscale("log")
     ax.set_xticks(groups)
@@ -823,9 +824,7 @@ def sensing_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:
     95 % ellipsoid projected onto that plane, and the truth when known.  Each row is a subfigure
     titled with its log, contact and estimate.
     """
-    rows: list[Any] = (
-        list(figure.subfigures(len(traces), 1, squeeze=False)[:, 0]) if traces else []
-    )
+    rows: list[Any] = list(figure.subfigures(len(traces), 1, squeeze=False)[:, 0]) if traces else []
     for subfigure, trace in zip(rows, traces, strict=True):
         sweep = trace_sweep(trace)
         view = trace_view(trace, sweep)
@@ -889,17 +888,23 @@ def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None
                      thresholds=[identifiability_threshold(e) for e in estimates],
                      ylabel=observability_ylabel(estimates))
     ax.legend(loc="best", framealpha=0.85)
-    ax.set_title("How well the motion constrains each world direction (bars below the dashed "
-                 "line: not identifiable)", fontsize=9)
+    ax.set_title(
+        "How well the motion constrains each world direction (bars below the dashed line: not identifiable)",
+        fontsize=9,
+    )
     for col, trace in enumerate(traces):
         ax3 = figure.add_subplot(grid[1, col], projection="3d")
         draw_directions_3d(ax3, trace_sweep(trace), trace.estimate)
         verdict = "identifiable" if trace.estimate.identifiable else "NOT identifiable"
         weak = fmt_vector(trace.estimate.weak_direction)
-        what = "world direction" if trace.estimate.environment == "point" else (
-            "parameters " + ", ".join(trace.estimate.parameter_names))
-        ax3.set_title(f"{Path(trace.log).name}: {trace.contact.name}, {verdict}\n"
-                      f"weakest {what} {weak}", fontsize=8)
+        what = (
+            "world direction"
+            if trace.estimate.environment == "point"
+            else ("parameters " + ", ".join(trace.estimate.parameter_names))
+        )
+        ax3.set_title(
+            f"{Path(trace.log).name}: {trace.contact.name}, {verdict}\nweakest {what} {weak}", fontsize=8
+        )
         ax3.legend(loc="upper left", fontsize=7, framealpha=0.85)
     figure.suptitle("Observability of the contact from the logged motion")
 
@@ -933,8 +938,9 @@ def figure_format(path: str | os.PathLike[str]) -> str:
     """The output format from the file name's extension; OutputError for anything else."""
     suffix = Path(path).suffix.lower().lstrip(".")
     if suffix not in FORMATS:
-        raise OutputError(path, f"unknown figure format {suffix or '(no extension)'!r}; "
-                                f"use one of .{', .'.join(FORMATS)}")
+        raise OutputError(
+            path, f"unknown figure format {suffix or '(no extension)'!r}; use one of .{', .'.join(FORMATS)}"
+        )
     return suffix
 
 
@@ -1028,8 +1034,9 @@ def build_figure(kind: str, traces: Sequence[ContactTrace], options: FigureOptio
     elif kind == "observability":
         observability_figure(figure, traces)
     else:
-        raise ValueError(f"kind {kind!r} is not an estimate figure; expected sensing, residuals "
-                         "or observability")
+        raise ValueError(
+            f"kind {kind!r} is not an estimate figure; expected sensing, residuals or observability"
+        )
     return figure
 
 
@@ -1140,8 +1147,9 @@ def truth_points(
 ) -> dict[tuple[str, str], FloatArray]:
     """True environment points per (log, contact) from a `lcest simulate` truth file.
 
-    A log gets the session named like its file (``armrest_a.csv`` -> session ``armrest_a``); a
-    truth file with a single session applies to every log.  Sessions whose feature is a
+    A log gets the session that lists its file name under ``logs:``, else the session named like
+    its file (``armrest_a.csv`` -> session ``armrest_a``); a truth file with a single session
+    applies to every log.  Sessions whose feature is a
     ``touch`` (placed at the start configuration) are resolved by simulating two noise-free
     samples.  Plane and line truths are not drawn (only points have a marker).
     """
@@ -1149,10 +1157,12 @@ def truth_points(
 
     truth = load_truth(truth_path)
     by_name = {s.name: s for s in truth.sessions}
+    by_file = {Path(f).name.rstrip("/"): s for s in truth.sessions for f in s.logs}
     found: dict[tuple[str, str], FloatArray] = {}
     for log_path in logs:
-        stem = Path(log_path).name.split(".")[0]
-        session = by_name.get(stem)
+        file_name = Path(log_path).name
+        stem = file_name.split(".")[0]
+        session = by_file.get(file_name) or by_name.get(stem)
         if session is None and len(truth.sessions) == 1:
             session = truth.sessions[0]
         if session is None:
@@ -1167,3 +1177,364 @@ def truth_points(
         if environment.kind == "point" and environment.point is not None:
             found[(log_path, contact)] = np.asarray(environment.point, dtype=np.float64)
     return found
+
+
+# --------------------------------------------------------------------------------------------
+# Calibration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CalibrationPoint:
+    """One contact in one log: environment point with the nominal (``before``) and calibrated
+    (``after``, with per-axis ``after_std``) geometry, plus an independent reference, the truth,
+    and the estimate from a calibrated geometry file (``check``) when known.  World, metres."""
+
+    log: str
+    contact: str
+    before: FloatArray
+    after: FloatArray
+    after_std: FloatArray
+    reference: FloatArray | None = None
+    truth: FloatArray | None = None
+    check: FloatArray | None = None
+
+
+@dataclass(frozen=True)
+class CalibrationParameterBar:
+    """One shared parameter: change from nominal (m or rad), its std, prior std, held or not."""
+
+    label: str
+    kind: str  # "length" | "angle"
+    offset: float
+    std: float
+    prior_std: float | None
+    held: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class CalibrationPlotData:
+    """What the calibration figure shows (built from a `CalibrationResult`)."""
+
+    points: tuple[CalibrationPoint, ...]
+    parameters: tuple[CalibrationParameterBar, ...]
+    singular_values: FloatArray
+    singular_threshold: float
+    motion_information: FloatArray
+    motion_threshold: float
+    converged: bool
+    confounds: tuple[str, ...]
+
+
+def calibration_data(
+    result: Any,
+    *,
+    truths: Mapping[tuple[str, str], FloatArray] | None = None,
+    checks: Mapping[tuple[str, str], FloatArray] | None = None,
+) -> CalibrationPlotData:
+    """Plot data from a `lcest.calib.calibrate.CalibrationResult` (point environments drawn)."""
+    from lcest.calib import identifiability
+
+    points = []
+    for entry in result.logs:
+        if entry.environment != "point":
+            continue
+        key = (entry.log, entry.contact)
+        points.append(
+            CalibrationPoint(
+                log=entry.log,
+                contact=entry.contact,
+                before=np.asarray(entry.before, dtype=np.float64)[:3],
+                after=np.asarray(entry.after, dtype=np.float64)[:3],
+                after_std=np.asarray(entry.after_std, dtype=np.float64)[:3],
+                reference=None if entry.reference is None else np.asarray(entry.reference)[:3],
+                truth=None if truths is None else truths.get(key),
+                check=None if checks is None else checks.get(key),
+            )
+        )
+    parameters = tuple(
+        CalibrationParameterBar(
+            p.label,
+            p.kind,
+            float(p.offset),
+            float(p.std),
+            None if p.prior_std is None else float(p.prior_std),
+            bool(p.held),
+            p.reason,
+        )
+        for p in result.parameters
+    )
+    ident = result.identifiability
+    return CalibrationPlotData(
+        points=tuple(points),
+        parameters=parameters,
+        singular_values=np.asarray(ident.singular_values, dtype=np.float64),
+        singular_threshold=math.sqrt(float(identifiability.DETERMINED)),
+        motion_information=np.asarray(ident.motion_information, dtype=np.float64),
+        motion_threshold=float(identifiability.MOTION_FLOOR),
+        converged=bool(result.converged),
+        confounds=tuple(c.words for c in result.confounds),
+    )
+
+
+def draw_point_shifts(ax: Axes, points: Sequence[CalibrationPoint]) -> None:
+    """Per log and world axis: the nominal-geometry point, the reference and the truth relative
+    to the calibrated point (mm), with the calibrated point's 95 % interval as an error bar."""
+    k95 = 1.959963984540054
+    offsets = np.array([-0.27, 0.0, 0.27])
+    labels = []
+    for i, point in enumerate(points):
+        labels.append(f"{Path(point.log).name}\n{point.contact}")
+        xs = i + offsets
+        ax.errorbar(
+            xs,
+            np.zeros(3),
+            yerr=k95 * point.after_std * 1000,
+            fmt="*",
+            color=_EST_COLOR,
+            markersize=9,
+            capsize=3,
+            label="calibrated ± 95 %" if i == 0 else None,
+        )
+        ax.plot(
+            xs,
+            (point.before - point.after) * 1000,
+            "o",
+            color="0.45",
+            markersize=6,
+            label="with nominal (ruler) geometry" if i == 0 else None,
+        )
+        for value, marker, colour, label in (
+            (point.reference, "X", _TRUTH_COLOR, "reference point"),
+            (point.truth, "P", "#17becf", "truth"),
+            (point.check, "d", "#ff7f0e", "estimate with the calibrated file"),
+        ):
+            if value is not None:
+                ax.plot(
+                    xs,
+                    (value - point.after) * 1000,
+                    marker,
+                    color=colour,
+                    markersize=7,
+                    linestyle="none",
+                    label=label if not ax.get_legend_handles_labels()[1].count(label) else None,
+                )
+    ax.axhline(0.0, color="0.6", linewidth=0.8)
+    # Major ticks name the world axis of each marker column, minor ticks (lower) the log.
+    ax.set_xticks(
+        (np.arange(len(points))[:, None] + offsets[None, :]).ravel(), labels=list("xyz") * len(points)
+    )
+    ax.set_xticks(np.arange(len(points)), labels=labels, minor=True)
+    ax.tick_params(axis="x", which="minor", length=0, pad=16)
+    ax.xaxis.remove_overlapping_locs = False  # the log label sits at the middle (y) column
+    ax.grid(False, axis="x", which="both")
+    ax.set_ylabel("offset from the calibrated point (mm), per world axis")
+
+
+def draw_parameter_changes(ax: Axes, parameters: Sequence[CalibrationParameterBar]) -> None:
+    """Change of each shape parameter from nominal (mm or deg) with 95 % bars; the prior's 95 %
+    range as a light band; parameters held at their prior greyed out with the reason."""
+    k95 = 1.959963984540054
+    rows = list(parameters)[::-1]  # first parameter at the top
+    for y, p in enumerate(rows):
+        scale = 1000.0 if p.kind == "length" else 180.0 / math.pi
+        colour = "0.7" if p.held else "#1f77b4"
+        if p.prior_std is not None and math.isfinite(p.prior_std):
+            ax.barh(
+                y,
+                2 * k95 * p.prior_std * scale,
+                left=-k95 * p.prior_std * scale,
+                height=0.6,
+                color="0.92",
+                edgecolor="0.85",
+                label="prior 95 %" if y == 0 else None,
+            )
+        err = k95 * p.std * scale if math.isfinite(p.std) else 0.0
+        ax.errorbar(
+            p.offset * scale,
+            y,
+            xerr=err,
+            fmt="o",
+            color=colour,
+            capsize=3,
+            label=("held at prior" if p.held else "calibrated ± 95 %")
+            if not ax.get_legend_handles_labels()[1].count("held at prior" if p.held else "calibrated ± 95 %")
+            else None,
+        )
+        if p.held:
+            # The reason is a sentence (named in the figure title); keep the label short.
+            ax.annotate(
+                "held at prior",
+                (p.offset * scale, y),
+                xytext=(6, 5),
+                textcoords="offset points",
+                fontsize=7,
+                color="0.4",
+            )
+    ax.set_yticks(np.arange(len(rows)))
+    ax.set_yticklabels([f"{p.label} ({'mm' if p.kind == 'length' else 'deg'})" for p in rows])
+    ax.axvline(0.0, color="0.5", linewidth=0.8)
+    ax.set_xlabel("change from nominal (mm for lengths, deg for angles)")
+
+
+def draw_singular_values(
+    ax: Axes, values: FloatArray, threshold: float, *, label: str, colour: str = "#1f77b4"
+) -> None:
+    """Values (descending) on a log scale as markers with the threshold below which the
+    direction counts as undetermined; values below it are drawn hollow."""
+    v = np.asarray(values, dtype=np.float64)
+    x = np.arange(1, v.size + 1)
+    positive = np.where(v > 0, v, np.nan)
+    good = positive >= threshold
+    ax.plot(x[good], positive[good], "o", color=colour, label=label)
+    ax.plot(
+        x[~good],
+        positive[~good],
+        "o",
+        markerfacecolor="none",
+        color=colour,
+        label=f"{label}: below threshold" if np.any(~good) else None,
+    )
+    ax.axhline(threshold, color=colour, linestyle="--", linewidth=1.0, label=f"threshold ({threshold:.2g})")
+    ax.set_yscale("log")
+    ax.set_xlabel("combination (strongest first)")
+
+
+def calibration_figure(figure: Figure, data: CalibrationPlotData, *, title: str = "") -> None:
+    """Three panels: contact points per log, parameter changes, identifiability spectrum."""
+    grid = figure.add_gridspec(2, 2, height_ratios=[1.0, 1.0])
+    ax_points = figure.add_subplot(grid[0, :])
+    if data.points:
+        draw_point_shifts(ax_points, data.points)
+        ax_points.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.9)
+    ax_points.set_title(
+        "Contact point of each log: nominal geometry, reference and truth relative to the calibrated estimate"
+    )
+    ax_params = figure.add_subplot(grid[1, 0])
+    draw_parameter_changes(ax_params, data.parameters)
+    ax_params.legend(loc="best", framealpha=0.9)
+    ax_params.set_title("Shape parameters: change from nominal")
+    ax_sv = figure.add_subplot(grid[1, 1])
+    draw_singular_values(
+        ax_sv,
+        data.singular_values,
+        data.singular_threshold,
+        label="singular values (prior-whitened Jacobian)",
+    )
+    if data.motion_information.size:
+        draw_singular_values(
+            ax_sv,
+            data.motion_information,
+            data.motion_threshold,
+            label="information per sample",
+            colour="#ff7f0e",
+        )
+    ax_sv.set_ylabel("value (1 = as informative as the prior)")
+    ax_sv.legend(loc="best", framealpha=0.9, fontsize=7)
+    ax_sv.set_title("Identifiability of the shape parameters")
+    words = "converged" if data.converged else "DID NOT CONVERGE"
+    head = title or "Calibration"
+    if data.confounds:
+        import textwrap
+
+        head += "\n" + textwrap.shorten("; ".join(data.confounds), 220)
+    figure.suptitle(f"{head} ({words})", fontsize=10)
+
+
+def render_calibration_data(
+    data: CalibrationPlotData,
+    path: str | os.PathLike[str],
+    *,
+    options: FigureOptions | None = None,
+    title: str = "",
+) -> Path:
+    """Draw and save the calibration figure."""
+    options = options or FigureOptions()
+    if os.fspath(path) != "-":
+        figure_format(path)
+    with plot_style():
+        figure = new_figure(options.size or (12.0, 9.0), options.dpi)
+        calibration_figure(figure, data, title=title)
+    return save_figure(figure, path, dpi=options.dpi, fmt=options.format)
+
+
+def load_references(path: str | os.PathLike[str]) -> list[Any]:
+    """`ReferencePoint` objects of a reference file (cli-contract.md "Reference file")."""
+    from lcest.calib.problem import ReferencePoint
+    from lcest.errors import GeometryError
+    from lcest.geometry import load_yaml_file
+
+    data = load_yaml_file(path, "reference")
+    entries = data.get("references")
+    if not isinstance(entries, list):
+        raise GeometryError(path, "references: expected a list of {log, contact, point, std}")
+    found = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict) or not {"log", "contact", "point", "std"} <= set(entry):
+            raise GeometryError(path, f"references[{i}]: needs log, contact, point and std")
+        try:
+            point = np.asarray(entry["point"], dtype=np.float64).reshape(3)
+            std = float(entry["std"])
+        except (TypeError, ValueError):
+            raise GeometryError(
+                path, f"references[{i}]: point must be 3 numbers (m), std a number (m)"
+            ) from None
+        if not (np.all(np.isfinite(point)) and std > 0):
+            raise GeometryError(path, f"references[{i}]: point must be finite, std positive")
+        found.append(ReferencePoint(str(entry["log"]), str(entry["contact"]), point, std))
+    return found
+
+
+def render_calibration(
+    logs: Sequence[str],
+    geometry: Any,
+    path: str | os.PathLike[str],
+    *,
+    options: Any,
+    figure_options: FigureOptions | None = None,
+    reference: str | None = None,
+    calibrated: str | None = None,
+    truths: Mapping[tuple[str, str], FloatArray] | None = None,
+) -> Path:
+    """Calibrate ``logs`` from the nominal ``geometry`` (as ``lcest calibrate`` does) and draw it.
+
+    ``reference`` adds the reference points of a reference file (matched to logs by path or
+    file name); ``calibrated`` (a geometry file from ``lcest calibrate``) adds each log's
+    estimate with that geometry, a check that the file reproduces the calibrated points.
+    """
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+    from lcest.calib.problem import ReferencePoint, Session
+    from lcest.estimate import estimate_log, link_poses, load_window, selected_contacts
+    from lcest.geometry import load_geometry
+
+    specs = selected_contacts(geometry, options.contact)
+    sessions = []
+    for log_path in logs:
+        joint_log = load_window(log_path, options)
+        sessions.append(Session(log_path, {s.name: link_poses(joint_log, geometry, s) for s in specs}))
+    references: list[Any] = []
+    if reference is not None:
+        by_name = {Path(p).name: p for p in logs}
+        for ref in load_references(reference):
+            matched = ref.log if ref.log in logs else by_name.get(Path(ref.log).name)
+            if matched is not None:
+                references.append(ReferencePoint(matched, ref.contact, ref.point, ref.std))
+    result = calibrate(
+        specs,
+        sessions,
+        references,
+        # leave-one-log-out is not drawn: skip its refits
+        CalibrationOptions(loss=options.loss, sigma=options.sigma, leave_one_out=False),
+        source=str(geometry.path),
+    )
+    checks: dict[tuple[str, str], FloatArray] = {}
+    if calibrated is not None:
+        refined = load_geometry(calibrated)
+        for log_path in logs:
+            for estimate in estimate_log(log_path, refined, options).contacts:
+                if estimate.position is not None:
+                    checks[(log_path, estimate.name)] = estimate.position
+    data = calibration_data(result, truths=truths, checks=checks)
+    title = f"Calibration of {Path(str(geometry.path)).name} from {len(logs)} log(s)"
+    return render_calibration_data(data, path, options=figure_options, title=title)

@@ -64,6 +64,7 @@ class Section:
     paragraphs: list[str] = field(default_factory=list)
     tables: list[Table] = field(default_factory=list)
     figures: list[FigureRef] = field(default_factory=list)
+    code: list[str] = field(default_factory=list)  # preformatted blocks (YAML), after tables
 
 
 @dataclass
@@ -91,6 +92,8 @@ def render_markdown(document: Document) -> str:
             lines.append("|" + "|".join("---" for _ in table.headers) + "|")
             lines.extend("| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows)
             lines.append("")
+        for block in section.code:
+            lines.extend(["```yaml", block.rstrip("\n"), "```", ""])
         for figure in section.figures:
             lines.extend([f"![{figure.caption}]({figure.file})", "", f"*{figure.caption}*", ""])
     return "\n".join(lines).rstrip() + "\n"
@@ -106,6 +109,7 @@ th { background: #eee; } td.num { text-align: right; font-variant-numeric: tabul
 tr.bad td { background: #fde8e8; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.85em; color: #555; }
+pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto; }
 """
 
 _NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s))?$|^∞$|^n/a$")
@@ -137,6 +141,7 @@ def render_html(document: Document, images: Mapping[str, bytes]) -> str:
                 )
                 out.append(f'<tr class="bad">{cells}</tr>' if bad else f"<tr>{cells}</tr>")
             out.append("</tbody></table>")
+        out.extend(f"<pre>{esc(block)}</pre>" for block in section.code)
         for figure in section.figures:
             data = images.get(figure.file)
             if data is None:
@@ -351,3 +356,205 @@ def write_estimate_report(
         directory, document, estimate_document(results),
         writer=lambda folder: _write_figures(folder, traces, dpi),
     )
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe copy: arrays to lists, non-finite numbers to None."""
+    if value is None:
+        return None
+    if isinstance(value, (float, int, np.floating, np.integer)):
+        number = float(value)
+        return number if math.isfinite(number) else None
+    arr = np.asarray(value, dtype=np.float64)
+    return [_finite(v) for v in arr.tolist()] if arr.ndim else _finite(float(arr))
+
+
+def calibration_document(result: Any) -> dict[str, Any]:
+    """The ``report.json`` of a calibration: parameters, per-log points, identifiability."""
+    return {
+        "lcest": 1,
+        "converged": bool(result.converged),
+        "message": result.message,
+        "nfev": int(result.nfev),
+        "cost": _finite(result.cost),
+        "sigma_source": result.sigma_source,
+        "sigmas": {k: _finite(v) for k, v in result.sigmas.items()},
+        "parameters": [
+            {
+                "label": p.label,
+                "contact": p.contact,
+                "name": p.name,
+                "kind": p.kind,
+                "offset": _finite(p.offset),
+                "std": _finite(p.std),
+                "prior_std": _finite(p.prior_std),
+                "free": bool(p.free),
+                "held": bool(p.held),
+                "reason": p.reason,
+            }
+            for p in result.parameters
+        ],
+        "logs": [
+            {
+                "log": e.log,
+                "contact": e.contact,
+                "environment": e.environment,
+                "samples": int(e.samples),
+                "before": _finite(e.before),
+                "after": _finite(e.after),
+                "after_std": _finite(e.after_std),
+                "rms_before": _finite(e.rms_before),
+                "rms_after": _finite(e.rms_after),
+                "downweighted": int(e.downweighted),
+                "reference": _finite(e.reference),
+                "leave_one_out": _finite(e.loo),
+                "leave_one_out_rms": _finite(e.loo_rms),
+            }
+            for e in result.logs
+        ],
+        "confounds": [
+            {"parameters": list(c.parameters), "words": c.words, "recommendation": c.recommendation}
+            for c in result.confounds
+        ],
+        "environment_gaps": [
+            {"log": g.log, "contact": g.contact, "words": g.words} for g in result.environment_gaps
+        ],
+        "singular_values": _finite(result.identifiability.singular_values),
+        "correlations": [{"a": a, "b": b, "correlation": _finite(r)} for a, b, r in result.correlations],
+    }
+
+
+def calibration_sections(result: Any) -> list[Section]:
+    """Parameter and per-log tables, and the identifiability findings in words."""
+    params = []
+    for p in result.parameters:
+        scale, unit = (1000.0, "mm") if p.kind == "length" else (180.0 / math.pi, "deg")
+
+        def fmt(value: float | None, scale: float = scale, unit: str = unit) -> str:
+            if value is None or not math.isfinite(value):
+                return "∞" if value is not None else "n/a"
+            return f"{value * scale:+.3g} {unit}".lstrip("+")
+
+        status = "held at prior" if p.held else ("free" if p.free else "fixed")
+        params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std), status, p.reason))
+    logs = []
+    for e in result.logs:
+        shift = (
+            float(np.linalg.norm(np.asarray(e.after)[:3] - np.asarray(e.before)[:3]))
+            if e.environment == "point"
+            else float("nan")
+        )
+        ref = (
+            "n/a"
+            if e.reference is None or e.environment != "point"
+            else _mm(float(np.linalg.norm(np.asarray(e.after)[:3] - np.asarray(e.reference)[:3])))
+        )
+        logs.append(
+            (
+                Path(e.log).name,
+                e.contact,
+                _vec(np.asarray(e.before)[:3]) + " m",
+                _vec(np.asarray(e.after)[:3]) + " m",
+                ", ".join(_mm(s) for s in np.asarray(e.after_std)[:3]),
+                _mm(shift),
+                ref,
+                _mm(e.rms_before),
+                _mm(e.rms_after),
+            )
+        )
+    findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
+    findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
+    if not findings:
+        findings = ["Every shape parameter combination is determined by the logs."]
+    verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
+    return [
+        Section(
+            "Shape parameters",
+            paragraphs=[
+                f"Joint refinement {verdict} ({result.nfev} evaluations). Offsets are changes from "
+                "the nominal geometry; parameters held at their prior were not determined by the "
+                "data and keep their nominal value."
+            ],
+            tables=[Table(("parameter", "change", "std", "prior std", "status", "why"), tuple(params))],
+        ),
+        Section(
+            "Contact points per log",
+            paragraphs=[
+                "Environment point with the nominal geometry and after calibration (world frame), "
+                "how far calibration moved it, and its distance from an independent reference."
+            ],
+            tables=[
+                Table(
+                    (
+                        "log",
+                        "contact",
+                        "nominal geometry",
+                        "calibrated",
+                        "std",
+                        "moved by",
+                        "from reference",
+                        "rms residual before",
+                        "rms residual after",
+                    ),
+                    tuple(logs),
+                )
+            ],
+        ),
+        Section("Identifiability", paragraphs=findings),
+    ]
+
+
+def write_calibration_report(
+    directory: str | os.PathLike[str],
+    result: Any,
+    *,
+    title: str = "lcest calibrate report",
+    calibrated_yaml: str | None = None,
+    truths: Mapping[tuple[str, str], Any] | None = None,
+    dpi: int = REPORT_DPI,
+) -> Path:
+    """The report folder of an ``lcest calibrate`` run from its `CalibrationResult`.
+
+    ``calibrated_yaml`` (the text of the written geometry file) is included verbatim;
+    ``truths`` maps (log, contact) to true environment points for the figure.
+    """
+    from lcest import plots
+
+    document = Document(
+        title,
+        [
+            f"{len({e.log for e in result.logs})} log(s), {len(result.parameters)} shape "
+            f"parameter(s), {sum(1 for p in result.parameters if p.held)} held at their prior. "
+            "Positions are world-frame metres."
+        ],
+        calibration_sections(result),
+    )
+    if calibrated_yaml is not None:
+        document.sections.append(Section("Calibrated geometry file", code=[calibrated_yaml]))
+
+    def figures(folder: Path) -> tuple[list[Section], dict[str, bytes]]:
+        name = "calibration.png"
+        plots.render_calibration_data(
+            plots.calibration_data(result, truths=truths),
+            folder / name,
+            options=plots.FigureOptions(dpi=dpi),
+            title=title,
+        )
+        return (
+            [
+                Section(
+                    "Figures",
+                    figures=[
+                        FigureRef(
+                            name,
+                            "Contact points per log relative to the calibrated estimate, parameter "
+                            "changes with 95 % intervals (grey: held at prior), identifiability "
+                            "spectrum.",
+                        )
+                    ],
+                )
+            ],
+            {name: (folder / name).read_bytes()},
+        )
+
+    return write_report_folder(directory, document, calibration_document(result), writer=figures)

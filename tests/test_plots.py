@@ -339,3 +339,69 @@ def test_each_file_type_opens_and_is_deterministic(trace, tmp_path: Path, suffix
 def test_unknown_extension_is_refused(tmp_path: Path):
     with pytest.raises(OutputError, match=r"\.png, \.svg, \.pdf"):
         plots.figure_format(tmp_path / "fig.jpeg")
+
+
+def _calibration_data() -> plots.CalibrationPlotData:
+    after = np.array([0.66, -0.19, 0.71])
+    points = (
+        plots.CalibrationPoint("ref.csv", "forearm_edge", before=after + np.array([0.01, 0.0, -0.04]),
+                               after=after, after_std=np.array([0.001, 0.02, 0.0005]),
+                               reference=after + np.array([0.001, -0.001, 0.0]),
+                               truth=after + np.array([0.0005, 0.0, 0.0])),
+        plots.CalibrationPoint("b.bag", "forearm_edge", before=after + np.array([-0.02, 0.003, -0.03]),
+                               after=after + 0.1, after_std=np.array([0.001, 0.03, 0.001])),
+    )
+    parameters = (
+        plots.CalibrationParameterBar("forearm_edge.point.x", "length", -0.025, 0.0004, 0.03,
+                                      held=False),
+        plots.CalibrationParameterBar("forearm_edge.point.y", "length", 0.0, 0.03, 0.03,
+                                      held=True, reason="confounded with the contact points"),
+        plots.CalibrationParameterBar("forearm_edge.direction.x", "angle", math.radians(-2.5),
+                                      math.radians(0.1), math.radians(5), held=False),
+    )
+    return plots.CalibrationPlotData(
+        points=points, parameters=parameters, singular_values=np.array([1e4, 30.0, 0.2]),
+        singular_threshold=1.0, motion_information=np.array([1e5, 2.0, 0.01]),
+        motion_threshold=0.1, converged=True,
+        confounds=("link3 edge offset along y is confounded with each log's contact point",))
+
+
+def test_calibration_figure_shows_points_parameters_and_spectrum():
+    data = _calibration_data()
+    with plots.plot_style():
+        figure = plots.new_figure((12, 9), 60)
+        plots.calibration_figure(figure, data, title="Calibration of ruler.yaml")
+    ax_points = titled(figure, "Contact point of each log")
+    lines = [line for line in ax_points.get_lines() if line.get_label() != "_nolegend_"]
+    before = np.concatenate([line.get_ydata() for line in ax_points.get_lines()
+                             if line.get_color() == "0.45"])
+    expected = np.concatenate([(p.before - p.after) * 1000 for p in data.points])
+    np.testing.assert_allclose(before, expected)
+    reference = next(line for line in lines if line.get_label() == "reference point")
+    np.testing.assert_allclose(reference.get_ydata(), [1.0, -1.0, 0.0], atol=1e-9)
+    # 95 % bars of the calibrated point: +-1.96 std (mm) per axis.
+    bars = [c for c in ax_points.collections if c.get_segments()]
+    half = sorted(abs(s[1][1] - s[0][1]) / 2 for c in bars for s in c.get_segments())
+    want = sorted(1.959963984540054 * np.concatenate([p.after_std for p in data.points]) * 1000)
+    np.testing.assert_allclose(half, want, rtol=1e-9)
+    # Parameters: mm and deg, the held one grey and labelled.
+    ax_params = titled(figure, "Shape parameters")
+    labels = [t.get_text() for t in ax_params.get_yticklabels()]
+    assert labels == ["forearm_edge.direction.x (deg)", "forearm_edge.point.y (mm)",
+                      "forearm_edge.point.x (mm)"]
+    markers = {line.get_ydata()[0]: line for line in ax_params.get_lines()
+               if line.get_marker() == "o"}
+    assert markers[2].get_xdata()[0] == pytest.approx(-25.0)
+    assert markers[0].get_xdata()[0] == pytest.approx(-2.5)
+    assert markers[1].get_color() == "0.7"
+    assert any(t.get_text() == "held at prior" for t in ax_params.texts)
+    # Spectrum: threshold lines, values below them hollow.
+    ax_sv = titled(figure, "Identifiability")
+    assert ax_sv.get_yscale() == "log"
+    thresholds = sorted(line.get_ydata()[0] for line in ax_sv.get_lines()
+                        if str(line.get_label()).startswith("threshold"))
+    assert thresholds == [0.1, 1.0]
+    hollow = [line for line in ax_sv.get_lines() if line.get_markerfacecolor() == "none"
+              and len(line.get_ydata())]
+    assert sorted(float(v) for line in hollow for v in line.get_ydata()) == [0.01, 0.2]
+    assert "confounded" in figure._suptitle.get_text()

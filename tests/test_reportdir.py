@@ -140,3 +140,43 @@ def test_report_folder_needs_an_existing_parent(estimated, tmp_path: Path):
     _, geometry, options, result, _ = estimated
     with pytest.raises(LcestError, match="does not exist"):
         write_estimate_report(tmp_path / "a" / "b", [result], geometry, options)
+
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+
+
+@pytest.mark.slow
+def test_calibration_report_from_the_sample_sessions(tmp_path):
+    """Ruler geometry, two sample sessions (5 s each) and the reference: a full report."""
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+    from lcest.calib.problem import Session
+
+    from lcest.estimate import EstimateOptions, link_poses, load_window
+    from lcest.geometry import load_geometry
+    from lcest.plots import load_references
+    from lcest.reportdir import write_calibration_report
+
+    if not (SAMPLES / "puma_ruler.yaml").exists():
+        pytest.skip("sample logs not generated")
+    geometry = load_geometry(SAMPLES / "puma_ruler.yaml")
+    spec = geometry.contacts[0]
+    options = EstimateOptions(end_s=5.0)
+    logs = [str(SAMPLES / "puma_ref.csv"), str(SAMPLES / "puma_d.csv")]
+    sessions = [Session(p, {spec.name: link_poses(load_window(p, options), geometry, spec)})
+                for p in logs]
+    # The reference file names puma_ref.csv; the sessions carry full paths.
+    refs = [type(r)(logs[0], r.contact, r.point, r.std)
+            for r in load_references(SAMPLES / "puma_reference.yaml")]
+    result = calibrate([spec], sessions, refs, CalibrationOptions(leave_one_out=False))
+    out = tmp_path / "calib_report"
+    write_calibration_report(out, result, calibrated_yaml="lcest: 1\nrobot: puma560\n")
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.png", "report.html",
+                                                      "report.json", "report.md"]
+    document = json.loads((out / "report.json").read_text())
+    assert [p["label"] for p in document["parameters"]] == [p.label for p in result.parameters]
+    assert len(document["logs"]) == 2 and document["logs"][0]["reference"] is not None
+    md = (out / "report.md").read_text()
+    assert "## Shape parameters" in md and "```yaml\nlcest: 1\nrobot: puma560\n```" in md
+    page = (out / "report.html").read_text()
+    png = (out / "calibration.png").read_bytes()
+    assert base64.b64encode(png).decode() in page

@@ -126,10 +126,26 @@ def test_usage_errors_exit_2(run_cli, session, tmp_path):
             tmp_path / "f.png")
     assert run_cli(*base, "--kind", "pixels").exit_code == 2
     assert run_cli(*base, "--size", "big").exit_code == 2
-    assert run_cli(*base, "--kind", "calibration").exit_code == 2
 
 
 def test_help_has_an_example(run_cli):
     result = run_cli("plot", "--help")
     assert result.exit_code == 0
     assert "Example: lcest plot" in result.stdout
+
+
+SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
+
+
+@pytest.mark.slow
+def test_calibration_kind_on_the_sample_sessions(run_cli, tmp_path):
+    if not (SAMPLES / "puma_ruler.yaml").exists():
+        pytest.skip("sample logs not generated")
+    out = tmp_path / "calibration.svg"
+    result = run_cli("plot", SAMPLES / "puma_ref.csv", SAMPLES / "puma_d.csv",
+                     "-g", SAMPLES / "puma_ruler.yaml", "--kind", "calibration",
+                     "--reference", SAMPLES / "puma_reference.yaml",
+                     "--truth", SAMPLES / "puma_truth.yaml", "--end", "4", "-o", out)
+    assert result.exit_code == 0, result
+    svg = out.read_text()
+    assert ET.fromstring(svg).tag.endswith("svg")
