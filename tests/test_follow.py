@@ -1,0 +1,568 @@
+"""lcest.follow: online estimates equal batch estimates; partial input waits; bad streams fail."""
+
+from __future__ import annotations
+
+import io
+import itertools
+import math
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+from lcest.formats.writers import write_log
+
+from lcest.errors import LogReadError, ModelError, SolverError
+from lcest.estimate import estimate_joint_log, estimate_log
+from lcest.follow import (
+    FollowOptions,
+    FollowUpdate,
+    OnlineEstimator,
+    _CsvParser,
+    _FileFeed,
+    _McapParser,
+    follow,
+)
+from lcest.geometry import load_geometry
+from lcest.jointlog import JointLog, LogSource
+from lcest.simulate import SimulationOptions, simulate, truth_from_dict
+
+GEOMETRY = """\
+lcest: 1
+robot: puma560
+contacts:
+  - name: forearm_edge
+    link: link3
+    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
+    environment: point
+  - name: forearm_face
+    link: link3
+    shape: {type: face, point: [0.06, 0.0, 0.0], normal: [1, 0, 0]}
+    environment: point
+  - name: probe
+    link: link6
+    shape: {type: point, point: [0.0, 0.0, 0.1]}
+    environment: plane
+"""
+CAPSULE = """\
+  - name: forearm_capsule
+    link: link3
+    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
+    environment: point
+"""
+EDGE_TRUTH = {
+    "lcest": 1,
+    "sessions": [{
+        "contact": "forearm_edge",
+        "environment": {"touch": {"along": 0.25}},
+        "motion": {"start": {"joint1": 0.2, "joint2": 0.3, "joint3": -1.9},
+                   "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint3"]},
+    }],
+}
+SAMPLES = 3000
+NOISE_DEG = 0.05
+LINEAR = ("forearm_edge", "forearm_face", "probe")
+
+
+@pytest.fixture(scope="module")
+def geometry(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("follow_geometry")
+    (folder / "geometry.yaml").write_text(GEOMETRY)
+    return load_geometry(folder / "geometry.yaml")
+
+
+@pytest.fixture(scope="module")
+def simulated(geometry):
+    return simulate(geometry, truth_from_dict(EDGE_TRUTH),
+                    SimulationOptions(samples=SAMPLES, noise_deg=NOISE_DEG, seed=3))
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory, simulated):
+    """The simulated sweep as a wide CSV and a bare mcap file (the writers' own output)."""
+    folder = tmp_path_factory.mktemp("follow_logs")
+    out = {}
+    for fmt in ("csv", "mcap"):
+        path = folder / f"sweep.{fmt}"
+        write_log(path, simulated.stamps_ns, simulated.joint_names, simulated.position,
+                  format=fmt)
+        out[fmt] = path
+    return out
+
+
+def _options(**kwargs) -> FollowOptions:
+    kwargs.setdefault("timeout_s", 0.2)
+    kwargs.setdefault("poll_s", 0.01)
+    return FollowOptions(**kwargs)
+
+
+def _assert_same(online, batch):
+    """The same contact: positions to 1e-9 m, figures from cancelling sums to 1e-6 relative.
+
+    Chunked and one-shot sums differ in rounding only; the covariance and the std come from the
+    meat ``c - 2 p.b + p.S.p`` whose terms cancel to the residual size, so they keep fewer digits.
+    When the contact is not identifiable the position is whatever rounding makes of a near-zero
+    eigenvalue: then only the verdict, the eigenvalues and which stds are infinite are compared.
+    """
+    assert online.name == batch.name
+    assert online.samples_used == batch.samples_used
+    assert online.identifiable == batch.identifiable
+    assert online.identifiability == batch.identifiability
+    np.testing.assert_allclose(online.eigenvalues, batch.eigenvalues, rtol=1e-9, atol=1e-15)
+    determined = np.isfinite(batch.std)
+    np.testing.assert_array_equal(np.isfinite(online.std), determined)
+    if not batch.identifiable:
+        return  # e.g. a robot at rest: the figures are rounding noise of a near-singular matrix
+    if batch.position is not None:
+        np.testing.assert_allclose(online.position, batch.position, rtol=0, atol=1e-9)
+    if batch.plane is not None:
+        np.testing.assert_allclose(online.plane[0], batch.plane[0], rtol=0, atol=1e-9)
+        assert online.plane[1] == pytest.approx(batch.plane[1], abs=1e-9)
+    if batch.link_point is not None:
+        np.testing.assert_allclose(online.link_point, batch.link_point, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(online.std, batch.std, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(online.covariance, batch.covariance, rtol=1e-6, atol=1e-20)
+    assert online.rms_residual == pytest.approx(batch.rms_residual, rel=1e-6)
+    assert online.sigma == pytest.approx(batch.sigma, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# Incremental equals batch
+
+
+@pytest.mark.parametrize("fmt", ["csv", "mcap"])
+@pytest.mark.parametrize("contact", LINEAR)
+def test_final_estimate_equals_batch_estimate(geometry, logs, fmt, contact):
+    path = logs[fmt]
+    updates: list[FollowUpdate] = []
+    result = follow(path, geometry, _options(contact=contact, every_n=997), updates.append)
+    batch = estimate_log(path, geometry, _batch_options(contact))
+    assert result.final.samples == SAMPLES
+    assert result.stopped == ("end" if fmt == "mcap" else "timeout")
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
+    # One update every 997 samples, then the final one.
+    assert [u.samples for u in updates] == [997, 1994, 2991, SAMPLES]
+    assert [u.final for u in updates] == [False, False, False, True]
+    assert updates[-1].time_s == pytest.approx(int(SIMULATED_LAST_NS(path)) * 1e-9, abs=1e-6)
+
+
+def _batch_options(contact):
+    from lcest.estimate import EstimateOptions
+
+    return EstimateOptions(contact=contact)
+
+
+def SIMULATED_LAST_NS(path):  # noqa: N802 - reads like the constant it stands for
+    from lcest.formats import read_log
+
+    return read_log(path).stamps_ns[-1]
+
+
+def test_intermediate_updates_equal_batch_on_the_samples_so_far(geometry, logs, simulated):
+    updates: list[FollowUpdate] = []
+    stream = io.BytesIO(logs["csv"].read_bytes())
+    follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=700), updates.append,
+           stdin=stream)
+    assert [u.samples for u in updates] == [700, 1400, 2100, 2800, SAMPLES]
+    for update in updates[:2]:
+        head = _joint_log(simulated, update.samples)
+        batch = estimate_joint_log(head, geometry, _batch_options("forearm_edge"))
+        _assert_same(update.contacts[0].estimate, batch.contacts[0])
+
+
+def _joint_log(simulated, n):
+    return JointLog(stamps_ns=simulated.stamps_ns[:n], joint_names=simulated.joint_names,
+                    position=simulated.position[:n], velocity=None, effort=None,
+                    source=LogSource("sim", "csv"))
+
+
+class _Trickle(io.RawIOBase):
+    """A pipe that hands out its bytes in random small pieces (lines split anywhere)."""
+
+    def __init__(self, data: bytes, seed: int) -> None:
+        self._data = data
+        self._pos = 0
+        self._rng = np.random.default_rng(seed)
+
+    def readable(self) -> bool:
+        return True
+
+    def read1(self, size: int = -1) -> bytes:
+        step = int(self._rng.integers(1, 300))
+        piece = self._data[self._pos : self._pos + min(step, size if size > 0 else step)]
+        self._pos += len(piece)
+        return piece
+
+
+def test_read_sizes_do_not_change_any_update(geometry, logs):
+    data = logs["csv"].read_bytes()
+    whole: list[FollowUpdate] = []
+    pieces: list[FollowUpdate] = []
+    options = FollowOptions(every_n=450)
+    follow("-", geometry, options, whole.append, stdin=io.BytesIO(data))
+    follow("-", geometry, options, pieces.append, stdin=_Trickle(data, seed=5))
+    assert [u.samples for u in pieces] == [u.samples for u in whole]
+    for a, b in zip(pieces, whole):
+        assert a.time_s == b.time_s
+        for ca, cb in zip(a.contacts, b.contacts):
+            _assert_same(ca.estimate, cb.estimate)
+
+
+def test_mcap_records_split_anywhere_wait_for_the_rest(geometry, logs):
+    data = logs["mcap"].read_bytes()
+    whole = _McapParser("x.mcap", None)
+    batches_whole = whole.feed(data)
+    assert whole.finished
+    parser = _McapParser("x.mcap", None)
+    got = []
+    for start in range(0, len(data), 777):
+        got.extend(parser.feed(data[start : start + 777]))
+    assert parser.finished
+    stamps = np.concatenate([b.header_ns for b in got])
+    np.testing.assert_array_equal(stamps, np.concatenate([b.header_ns for b in batches_whole]))
+    np.testing.assert_array_equal(np.concatenate([b.position for b in got]),
+                                  np.concatenate([b.position for b in batches_whole]))
+    assert stamps.size == SAMPLES
+
+
+# ----------------------------------------------------------------------------------------------
+# Partial lines, cadence, stop rules
+
+
+def test_partial_last_line_waits_for_its_newline():
+    parser = _CsvParser("log.csv")
+    first = parser.feed(b"time,joint1\n1.000000001,0.25\n2.0,0.")
+    assert len(first) == 1 and first[0].log_ns.tolist() == [1_000_000_001]
+    assert parser.pending_bytes == len(b"2.0,0.")
+    second = parser.feed(b"75\n")
+    assert second[0].log_ns.tolist() == [2_000_000_000]
+    assert second[0].position.tolist() == [[0.75]]  # not 0.0: the line was completed first
+    assert parser.feed(b"3.0,1.5") == []
+    last = parser.finish()  # EOF completes a line without newline
+    assert last[0].position.tolist() == [[1.5]]
+
+
+def test_header_split_across_reads_and_crlf():
+    parser = _CsvParser("log.csv")
+    assert parser.feed(b"ti") == []
+    assert parser.feed(b"me,jo") == []
+    got = parser.feed(b"int1\r\n0.5,1\r\n0.6,2\r")
+    assert [b.position.tolist() for b in got] == [[[1.0]]]
+    got = parser.feed(b"\n")
+    assert got[0].position.tolist() == [[2.0]]
+
+
+def test_bad_row_names_its_line():
+    parser = _CsvParser("log.csv")
+    parser.feed(b"time,joint1,joint2\n1.0,0.1,0.2\n")
+    with pytest.raises(LogReadError, match=r"log\.csv: line 3: 2 cells but the header has 3"):
+        parser.feed(b"2.0,0.1\n")
+    parser = _CsvParser("log.csv")
+    parser.feed(b"time,joint1\n1.0,0.1\n")
+    with pytest.raises(LogReadError, match=r"line 3, column 'joint1': 'abc' is not a number"):
+        parser.feed(b"2.0,abc\n")
+
+
+def test_every_s_updates_at_the_first_sample_past_each_step(geometry, logs, simulated):
+    period_s = (simulated.stamps_ns[1] - simulated.stamps_ns[0]) * 1e-9
+    assert period_s == pytest.approx(0.01)
+    updates: list[FollowUpdate] = []
+    follow("-", geometry, FollowOptions(contact="forearm_edge", every_s=7.5), updates.append,
+           stdin=io.BytesIO(logs["csv"].read_bytes()))
+    # Samples at t0 + 0.01 i: t0 + 7.5 s is sample 750, so 751 samples are in that update.
+    assert [u.samples for u in updates] == [751, 1501, 2251, SAMPLES]
+    t0 = simulated.stamps_ns[0] * 1e-9
+    assert updates[0].time_s - t0 == pytest.approx(7.5, abs=1e-6)
+
+
+def test_until_std_stops_at_the_first_update_that_meets_it(geometry, logs, simulated):
+    every = 100
+    updates: list[FollowUpdate] = []
+    follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=every), updates.append,
+           stdin=io.BytesIO(logs["csv"].read_bytes()))
+    worst = [float(np.max(u.contacts[0].estimate.std)) for u in updates]
+    # Pick a target the std reaches half-way through the sweep (and not before).
+    target = worst[len(worst) // 2]
+    first = next(i for i, w in enumerate(worst) if w <= target)
+    assert 0 < first < len(worst) - 1
+    stopped: list[FollowUpdate] = []
+    result = follow("-", geometry,
+                    FollowOptions(contact="forearm_edge", every_n=every, until_std=target),
+                    stopped.append, stdin=io.BytesIO(logs["csv"].read_bytes()))
+    assert result.reached_target and result.stopped == "target"
+    assert result.final.samples == updates[first].samples < SAMPLES
+    assert len(stopped) == first + 1 and stopped[-1].final and not stopped[-2].final
+    # The stopping estimate is the batch estimate of the samples seen so far.
+    batch = estimate_joint_log(_joint_log(simulated, result.final.samples), geometry,
+                               _batch_options("forearm_edge"))
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
+    # It is right: within 4 sigma of the simulated truth on every axis.
+    estimate = result.estimate.contacts[0]
+    error = np.abs(estimate.position - simulated.environment.point)
+    assert (error < 4 * estimate.std).all(), (error, estimate.std)
+
+
+def test_stream_that_ends_before_the_target_is_reported(geometry, logs):
+    result = follow("-", geometry,
+                    FollowOptions(contact="forearm_edge", every_n=500, until_std=1e-7),
+                    stdin=io.BytesIO(logs["csv"].read_bytes()))
+    assert result.stopped == "eof" and not result.reached_target
+    assert result.final.samples == SAMPLES and result.final.final
+
+
+def test_timeout_ends_a_file_that_stops_growing(geometry, logs, tmp_path):
+    path = tmp_path / "growing.csv"
+    path.write_bytes(logs["csv"].read_bytes())
+    begin = time.monotonic()
+    result = follow(path, geometry, FollowOptions(contact="forearm_edge", timeout_s=0.3,
+                                                  poll_s=0.02))
+    waited = time.monotonic() - begin
+    assert result.stopped == "timeout" and result.final.samples == SAMPLES
+    assert 0.3 <= waited < 5.0
+
+
+def test_follows_a_file_while_it_is_written(geometry, logs, tmp_path):
+    """Lines arrive in pieces, some split mid-number; the answer is the batch answer."""
+    data = logs["csv"].read_bytes()
+    path = tmp_path / "live.csv"
+    path.write_bytes(b"")
+    cuts = [0, 100, 20_000, 20_007, 150_000, 333_333, len(data)]
+
+    def writer() -> None:
+        with path.open("ab") as handle:
+            for lo, hi in itertools.pairwise(cuts):
+                handle.write(data[lo:hi])
+                handle.flush()
+                time.sleep(0.05)
+
+    thread = threading.Thread(target=writer)
+    thread.start()
+    try:
+        result = follow(path, geometry, FollowOptions(contact="forearm_edge", timeout_s=1.0,
+                                                      poll_s=0.01))
+    finally:
+        thread.join()
+    batch = estimate_log(logs["csv"], geometry, _batch_options("forearm_edge"))
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# What the stream does wrong
+
+
+def test_out_of_order_duplicate_and_nan_rows_are_dropped_and_counted(geometry, simulated):
+    n = 1200
+    stamps = simulated.stamps_ns[:n].copy()
+    position = simulated.position[:n].copy()
+    order = np.arange(n)
+    order[[500, 501]] = order[[501, 500]]  # one swapped pair: 500 arrives after 501
+    rows = [(stamps[i], position[i]) for i in order]
+    rows.insert(800, rows[799])  # exact duplicate
+    rows.insert(900, (rows[899][0], rows[899][1] + 0.01))  # same stamp, other values
+    bad = rows[1000][1].copy()
+    bad[1] = np.nan
+    rows[1000] = (rows[1000][0], bad)
+    text = ["time," + ",".join(simulated.joint_names)]
+    text += [f"{t // 10**9}.{t % 10**9:09d}," + ",".join(repr(float(v)) for v in p) for t, p in rows]
+    result = follow("-", geometry, FollowOptions(contact="forearm_edge"),
+                    stdin=io.BytesIO(("\n".join(text) + "\n").encode()))
+    dropped = result.final.dropped
+    assert (dropped.stale, dropped.non_finite, dropped.zero_stamps) == (3, 1, 0)
+    kept = np.ones(n, dtype=bool)
+    kept[[500, 1000 - 2]] = False  # the late row of the swap; the NaN row (two rows were added)
+    expected = estimate_joint_log(_joint_log_rows(simulated, kept), geometry,
+                                  _batch_options("forearm_edge"))
+    _assert_same(result.estimate.contacts[0], expected.contacts[0])
+
+
+def _joint_log_rows(simulated, keep):
+    n = keep.size
+    return JointLog(stamps_ns=simulated.stamps_ns[:n][keep], joint_names=simulated.joint_names,
+                    position=simulated.position[:n][keep], velocity=None, effort=None,
+                    source=LogSource("sim", "csv"))
+
+
+def test_robot_at_rest_is_not_identifiable_as_in_batch(geometry, simulated):
+    rng = np.random.default_rng(11)
+    n = 400
+    position = np.repeat(simulated.position[:1], n, axis=0) + rng.normal(0, 1e-5, (n, 6))
+    rest = JointLog(stamps_ns=simulated.stamps_ns[:n], joint_names=simulated.joint_names,
+                    position=position, velocity=None, effort=None, source=LogSource("r", "csv"))
+    online = OnlineEstimator(geometry, [geometry.contact("forearm_edge")])
+    online.add(rest.joint_names, rest.stamps_ns[:150], rest.position[:150])
+    online.add(rest.joint_names, rest.stamps_ns[150:], rest.position[150:])
+    estimate = online.estimates(strict=True)[0].estimate
+    batch = estimate_joint_log(rest, geometry, _batch_options("forearm_edge")).contacts[0]
+    assert not batch.identifiable
+    _assert_same(estimate, batch)
+
+
+def test_too_few_samples_is_a_note_then_an_error(geometry, simulated):
+    online = OnlineEstimator(geometry, [geometry.contact("forearm_edge")])
+    online.add(simulated.joint_names, simulated.stamps_ns[:2], simulated.position[:2])
+    update = online.estimates(strict=False)[0]
+    assert update.estimate is None and "at least 4" in update.note
+    assert update.to_json() == {"name": "forearm_edge", "std": None, "identifiable": False,
+                                "note": update.note}
+    with pytest.raises(SolverError, match="forearm_edge"):
+        online.estimates(strict=True)
+
+
+def test_nonlinear_contacts_are_refused(logs, tmp_path):
+    (tmp_path / "capsule.yaml").write_text(GEOMETRY + CAPSULE)
+    geometry = load_geometry(tmp_path / "capsule.yaml")
+    with pytest.raises(SolverError, match=r"forearm_capsule \(capsule against point\)"):
+        follow(logs["csv"], geometry, _options())  # all contacts: the capsule is among them
+    with pytest.raises(SolverError, match="closed-form solution"):
+        follow(logs["csv"], geometry, _options(contact="forearm_capsule"))
+    # Linear contacts of the same file can be followed.
+    assert follow(logs["csv"], geometry, _options(contact="probe")).final.samples == SAMPLES
+
+
+def test_joint_names_that_change_mid_stream_are_an_error(geometry, simulated):
+    online = OnlineEstimator(geometry, [geometry.contact("forearm_edge")])
+    names = simulated.joint_names
+    online.add(names, simulated.stamps_ns[:5], simulated.position[:5])
+    renamed = (*names[:5], "gripper")
+    with pytest.raises(LogReadError, match=r"joint names changed .* to .*gripper"):
+        online.add(renamed, simulated.stamps_ns[5:9], simulated.position[5:9])
+
+
+def test_missing_model_joint_is_named(geometry):
+    stream = io.BytesIO(b"time,joint1,joint2\n1.0,0.1,0.2\n2.0,0.1,0.2\n")
+    with pytest.raises(ModelError, match=r"<stdin>: the log lacks model joint\(s\) joint3"):
+        follow("-", geometry, FollowOptions(), stdin=stream)
+
+
+def test_empty_stream_is_an_error(geometry):
+    with pytest.raises(LogReadError, match="no joint samples arrived before the end of the input"):
+        follow("-", geometry, FollowOptions(), stdin=io.BytesIO(b"time,joint1\n"))
+
+
+def test_finished_log_of_another_format_is_refused(geometry, simulated, tmp_path):
+    bag = tmp_path / "sweep.bag"
+    write_log(bag, simulated.stamps_ns[:10], simulated.joint_names, simulated.position[:10],
+              format="bag")
+    with pytest.raises(LogReadError, match=r"is a rosbag1 log; --follow reads a growing CSV"):
+        follow(bag, geometry, _options())
+    with pytest.raises(LogReadError, match="is a folder"):
+        follow(tmp_path, geometry, _options())
+    with pytest.raises(LogReadError, match="no such file"):
+        follow(tmp_path / "absent.csv", geometry, _options())
+
+
+def test_mcap_topic_choice(geometry, simulated, tmp_path):
+    path = tmp_path / "topic.mcap"
+    write_log(path, simulated.stamps_ns[:50], simulated.joint_names, simulated.position[:50],
+              format="mcap", topic="/arm/joint_states")
+    result = follow(path, geometry, _options(contact="forearm_edge", topic="/arm/joint_states"))
+    assert result.final.samples == 50 and result.estimate.topic == "/arm/joint_states"
+    with pytest.raises(LogReadError, match=r"no joint samples arrived .*topics: /arm/joint_states"):
+        follow(path, geometry, _options(contact="forearm_edge", topic="/other"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The writer truncating or replacing the file
+
+
+def test_truncation_rewrite_and_replacement_are_errors(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_bytes(b"time,joint1\n1.0,0.1\n2.0,0.2\n")
+    feed = _FileFeed(path)
+    assert feed.read(0) == b"time,joint1\n1.0,0.1\n2.0,0.2\n"
+    assert feed.read(0) == b""
+    with path.open("r+b") as handle:
+        handle.truncate(12)
+    with pytest.raises(LogReadError, match=r"log\.csv: the file shrank from 28 to 12 bytes"):
+        feed.read(0)
+    feed.close()
+
+    path.write_bytes(b"time,joint1\n1.0,0.1\n")
+    feed = _FileFeed(path)
+    feed.read(0)
+    with path.open("r+b") as handle:  # truncated and written again, longer than before
+        handle.write(b"time,joint9\n5.0,0.5\n6.0,0.6\n")
+    with pytest.raises(LogReadError, match="rewritten from its start"):
+        feed.read(0)
+    feed.close()
+
+    feed = _FileFeed(path)
+    feed.read(0)
+    replacement = tmp_path / "new.csv"
+    replacement.write_bytes(b"time,joint1\n")
+    os.replace(replacement, path)
+    with pytest.raises(LogReadError, match="replaced by another one"):
+        feed.read(0)
+    feed.close()
+
+    feed = _FileFeed(path)
+    path.unlink()
+    with pytest.raises(LogReadError, match="removed or renamed"):
+        feed.read(0)
+    feed.close()
+
+
+def test_truncation_while_following_stops_with_an_error(geometry, logs, tmp_path):
+    path = tmp_path / "rotating.csv"
+    path.write_bytes(logs["csv"].read_bytes())
+
+    def truncate() -> None:
+        time.sleep(0.3)
+        with path.open("r+b") as handle:
+            handle.truncate(100)
+
+    thread = threading.Thread(target=truncate)
+    thread.start()
+    try:
+        with pytest.raises(LogReadError, match="shrank"):
+            follow(path, geometry, FollowOptions(contact="forearm_edge", timeout_s=10,
+                                                 poll_s=0.01))
+    finally:
+        thread.join()
+
+
+# ----------------------------------------------------------------------------------------------
+# Real third-party data
+
+
+def test_rostopic_echo_export_follows_like_the_batch_reader(real_logs, tmp_path):
+    """PlotJuggler's rostopic-echo CSV: header stamps, string columns, names per row."""
+    geometry_file = tmp_path / "pj.yaml"
+    geometry_file.write_text(
+        "lcest: 1\nrobot: puma560\n"
+        "joint_names: {joint_0: joint1, joint_1: joint2, joint_2: joint3, joint_3: joint4, "
+        "joint_4: joint5, joint_5: joint6}\n"
+        "contacts:\n  - name: tip\n    link: link6\n    shape: {type: point, point: [0, 0, 0.1]}\n"
+        "    environment: point\n"
+    )
+    geometry = load_geometry(geometry_file)
+    path = real_logs / "csv" / "plotjuggler_fake_joints.csv"
+    batch = estimate_log(path, geometry)
+    stream = _Trickle(path.read_bytes(), seed=2)
+    result = follow("-", geometry, FollowOptions(every_n=1000), stdin=stream)
+    from lcest.formats import read_log
+
+    joint_log = read_log(path)
+    assert joint_log.counts.out_of_order == 0 and joint_log.counts.duplicates == 0
+    assert result.final.samples == len(joint_log) == 2725
+    assert result.final.dropped.stale == 0
+    assert result.final.time_s == pytest.approx(joint_log.end_s, abs=1e-6)
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
+
+
+def test_update_json_layout(geometry, logs):
+    updates: list[FollowUpdate] = []
+    follow("-", geometry, FollowOptions(every_n=1500), updates.append,
+           stdin=io.BytesIO(logs["csv"].read_bytes()))
+    first, last = updates[0].to_json(), updates[-1].to_json()
+    assert set(first) == {"time", "samples", "contacts", "final"}
+    assert set(last) == {"time", "samples", "contacts", "final", "stopped", "dropped"}
+    assert [c["name"] for c in first["contacts"]] == list(LINEAR)  # every contact of the file
+    edge, _face, probe = last["contacts"]
+    assert set(edge) == {"name", "position", "std", "identifiable"}
+    assert set(probe) == {"name", "plane", "std", "identifiable"}
+    assert len(edge["std"]) == 3 and all(math.isfinite(s) for s in edge["std"])
+    assert last["stopped"] == "eof" and last["dropped"] == {"stale": 0, "non_finite": 0,
+                                                            "zero_stamps": 0}
+
