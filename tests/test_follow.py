@@ -180,16 +180,17 @@ def _joint_log(simulated, n):
 class _Trickle(io.RawIOBase):
     """A pipe that hands out its bytes in random small pieces (lines split anywhere)."""
 
-    def __init__(self, data: bytes, seed: int) -> None:
+    def __init__(self, data: bytes, seed: int, largest: int = 3000) -> None:
         self._data = data
         self._pos = 0
         self._rng = np.random.default_rng(seed)
+        self._largest = largest
 
     def readable(self) -> bool:
         return True
 
     def read1(self, size: int = -1) -> bytes:
-        step = int(self._rng.integers(1, 300))
+        step = int(self._rng.integers(1, self._largest))
         piece = self._data[self._pos : self._pos + min(step, size if size > 0 else step)]
         self._pos += len(piece)
         return piece
@@ -539,7 +540,7 @@ def test_rostopic_echo_export_follows_like_the_batch_reader(real_logs, tmp_path)
     geometry = load_geometry(geometry_file)
     path = real_logs / "csv" / "plotjuggler_fake_joints.csv"
     batch = estimate_log(path, geometry)
-    stream = _Trickle(path.read_bytes(), seed=2)
+    stream = _Trickle(path.read_bytes(), seed=2, largest=40_000)
     result = follow("-", geometry, FollowOptions(every_n=1000), stdin=stream)
     from lcest.formats import read_log
 
