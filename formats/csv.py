@@ -421,51 +421,53 @@ def _exact_ns(table: _Table, index: int, scale: int, unit: str) -> IntArray:
     """A time column as integer nanoseconds, parsed exactly from its decimal text.
 
     ``scale`` is 9 for seconds and 0 for nanoseconds.  Plain decimals (``[+-]digits[.digits]``)
-    are parsed with numpy one character column at a time; anything else (exponents, spaces) goes
-    through `decimal.Decimal`.  Digits past nanoseconds are rounded half up.
+    are parsed with numpy, in groups of cells that share their length, sign and decimal point
+    position (so each group is a fixed digit layout: one integer dot product per part).  Anything
+    else (exponents, spaces) goes through `decimal.Decimal`.  Digits past nanoseconds are rounded
+    half up.
     """
     cells = table.column(index)
     n = cells.size
     width = cells.dtype.itemsize
     matrix = cells.view(np.uint8).reshape(n, width)
-    integer = np.zeros(n, dtype=np.uint64)
-    fraction = np.zeros(n, dtype=np.uint64)
-    int_digits = np.zeros(n, dtype=np.int64)
-    frac_digits = np.zeros(n, dtype=np.int64)
-    seen_dot = np.zeros(n, dtype=bool)
-    round_up = np.zeros(n, dtype=bool)
-    ok = np.ones(n, dtype=bool)
-    negative = np.zeros(n, dtype=bool)
-    ten = np.uint64(10)
-    for j in range(width):
-        char = matrix[:, j]
-        digit = (char >= 48) & (char <= 57)
-        value = (char - 48).astype(np.uint64)
-        dot = char == 46
-        sign = ((char == 45) | (char == 43)) if j == 0 else np.zeros(n, dtype=bool)
-        if j == 0:
-            negative = char == 45
-        ok &= digit | dot | (char == 0) | sign
-        ok &= ~(dot & seen_dot)
-        in_int = digit & ~seen_dot
-        integer = np.where(in_int, integer * ten + value, integer)
-        int_digits += in_int
-        in_frac = digit & seen_dot
-        kept = in_frac & (frac_digits < scale)
-        fraction = np.where(kept, fraction * ten + value, fraction)
-        round_up |= in_frac & (frac_digits == scale) & (value >= 5)
-        frac_digits += in_frac
-        seen_dot |= dot
-    ok &= (int_digits + frac_digits) > 0
-    ok &= int_digits <= 19 - scale  # keeps integer * 10**scale inside uint64
-    pad = scale - np.minimum(frac_digits, scale)
-    powers = np.array([10**k for k in range(20)], dtype=np.uint64)
-    magnitude = (
-        integer * powers[scale] + fraction * powers[pad] + round_up.astype(np.uint64)
-    )
-    ok &= magnitude <= _INT64_MAX
-    result = np.where(ok, magnitude, 0).astype(np.int64)
-    result = np.where(negative, -result, result)
+    lengths = np.count_nonzero(matrix, axis=1)  # NUL bytes only pad (files with NUL are refused)
+    is_dot = matrix == 46
+    dots = np.where(is_dot.any(axis=1), is_dot.argmax(axis=1), lengths)
+    signed = (matrix[:, 0] == 45) | (matrix[:, 0] == 43)
+    key = (lengths * (width + 1) + dots) * 2 + signed
+    order = np.argsort(key, kind="stable")
+    result = np.zeros(n, dtype=np.int64)
+    ok = np.zeros(n, dtype=bool)
+    for rows in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+        if rows.size == 0:
+            continue
+        first = int(rows[0])
+        length, dot, sign = int(lengths[first]), int(dots[first]), int(signed[first])
+        sub = matrix[:, :length] if rows.size == n else matrix[rows, :length]
+        digits = sub - np.uint8(48)  # uint8 arithmetic wraps: any non-digit ends up above 9
+        int_part = digits[:, sign:dot]
+        frac_part = digits[:, dot + 1 :]
+        n_int, n_frac = int_part.shape[1], frac_part.shape[1]
+        if n_int + n_frac == 0 or n_int > 19 - scale:
+            continue  # no digits, or too many for int64 nanoseconds: the Decimal path decides
+        valid: NDArray[np.bool_] = np.logical_and(
+            (int_part <= 9).all(axis=1), (frac_part <= 9).all(axis=1)
+        )
+        kept = min(n_frac, scale)
+        int_weights = np.array([10 ** (n_int - 1 - j) for j in range(n_int)], dtype=np.uint64)
+        frac_weights = np.array([10 ** (scale - 1 - j) for j in range(kept)], dtype=np.uint64)
+        # Rows that are not valid may wrap around in uint64; they are masked out below.
+        magnitude = (int_part.astype(np.uint64) @ int_weights) * np.uint64(10**scale)
+        if kept:
+            magnitude += frac_part[:, :kept].astype(np.uint64) @ frac_weights
+        if n_frac > scale:
+            magnitude += (frac_part[:, scale] >= 5) & (frac_part[:, scale] <= 9)
+        valid &= magnitude <= _INT64_MAX
+        value = np.where(valid, magnitude, 0).astype(np.int64)
+        if sign:
+            value = np.where(sub[:, 0] == 45, -value, value)
+        result[rows] = value
+        ok[rows] = valid
     for row in np.flatnonzero(~ok).tolist():
         result[row] = _decimal_ns(table, index, row, cells[row], scale, unit)
     return result

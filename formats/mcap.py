@@ -597,8 +597,10 @@ def _classify(channel: Any, schema: Any, schema_id: int) -> tuple[str, str | Non
             return msgtype, f"{encoding} messages without a schema cannot be decoded"
         return msgtype, None
     if schema.encoding not in _SCHEMA_ENCODINGS[encoding]:
+        allowed = " or ".join(repr(e) for e in _SCHEMA_ENCODINGS[encoding] if e)
         return msgtype, (
-            f"schema encoding {schema.encoding!r} does not go with message encoding {encoding!r}"
+            f"schema encoding {schema.encoding!r} is not supported for {encoding} messages "
+            f"(lcest reads {allowed} schemas)"
         )
     if encoding == "json":
         if schema.encoding == "jsonschema":
@@ -668,7 +670,7 @@ def _decode(path: Path, topic: str, channels: list[_Channel],
     if not messages.data:
         return [], 0
     channel_ids = np.array(messages.channel, dtype=np.int64)
-    log_ns = _as_int64(messages.log_ns)
+    log_ns = _as_int64(path, messages.log_ns)
     batches: list[JointBatch] = []
     slow = 0
     by_encoding: dict[str, list[int]] = {}
@@ -691,11 +693,11 @@ def _decode(path: Path, topic: str, channels: list[_Channel],
     return batches, slow
 
 
-def _as_int64(values: list[int]) -> NDArray[np.int64]:
+def _as_int64(path: Path, values: list[int]) -> NDArray[np.int64]:
     """mcap log times are uint64; anything past int64 is not a real time."""
     array = np.array(values, dtype=np.uint64)
     if array.size and int(array.max()) > 2**63 - 1:
-        raise LogReadError(None, "a message log time is beyond year 2262 (corrupt)")
+        raise LogReadError(path, "a message log time is beyond the year 2262 (corrupt file)")
     return array.astype(np.int64)
 
 

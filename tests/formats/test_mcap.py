@@ -311,8 +311,9 @@ def test_real_files_without_joint_state(real_logs: Path, name: str, match: str) 
     assert caught.value.path == str(path)
 
 
-def test_topic_choice(tmp_path: Path) -> None:
-    left, right = make_truth(n=20, seed=10), make_truth(n=25, k=2, seed=11)
+@pytest.mark.parametrize("right_joints", [2, 3])  # 3: equal-length messages share chunks
+def test_topic_choice(tmp_path: Path, right_joints: int) -> None:
+    left, right = make_truth(n=20, seed=10), make_truth(n=25, k=right_joints, seed=11)
     path = tmp_path / "two.mcap"
     write_raw(path, [joint_channel(left, "ros1", "/left/joint_states"),
                      joint_channel(right, "ros1", "/right/joint_states")], chunk_size=900)
@@ -421,6 +422,19 @@ def test_chunk_crc_mismatch_is_an_error(tmp_path: Path) -> None:
     path.write_bytes(bytes(data))
     with pytest.raises(LogReadError, match="CRC"):
         read_log(path)
+
+
+def test_ros2idl_schema_is_skipped_with_a_reason(tmp_path: Path) -> None:
+    truth = make_truth(n=6, seed=17)
+    channel = joint_channel(truth, "ros1")
+    idl = {"topic": "/idl", "message_encoding": "cdr", "schema": ("pkg/msg/Thing", "ros2idl",
+           b"module pkg { struct Thing { double x; }; };"), "payloads": [b"\0" * 12] * 2,
+           "log_ns": truth.log_ns[:2]}
+    path = tmp_path / "idl.mcap"
+    write_raw(path, [channel, idl])
+    info = inspect_log(path)
+    assert any("/idl" in w and "'ros2idl' is not supported" in w for w in info.warnings)
+    assert_same(read_log(path), truth)
 
 
 def test_not_mcap_and_empty_data(tmp_path: Path) -> None:
