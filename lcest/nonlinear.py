@@ -339,6 +339,7 @@ class _Fit:
     iterations: int
     message: str
     f_scale: float
+    robust: bool = False
 
 
 def _run(
@@ -375,7 +376,7 @@ def _run(
         iterations += more
     residuals, jacobian = problem.evaluate(theta)
     weights = robust_weights(residuals, loss, scale)
-    return _Fit(theta, residuals, jacobian, weights, converged, iterations, message, scale)
+    return _Fit(theta, residuals, jacobian, weights, converged, iterations, message, scale, loss != "linear")
 
 
 def _uncertainty(
@@ -391,6 +392,9 @@ def _uncertainty(
     covariance = sandwich(bread_inv, meat, n, size)
     weight = float(w.sum())
     sigma_used, source = resolve_sigma(sigma, float(w @ r**2), weight - size, weight, name)
+    if fit.robust and sigma is None:
+        # the weighted residuals still carry part of the outliers; the median-based scale does not
+        sigma_used = robust_scale(r)
     return covariance, sigma_used**2 * bread_inv, sigma_used, source, bread, weight
 
 
@@ -664,6 +668,7 @@ def _solve_plane(
         fit.iterations,
         fit.message,
         fit.f_scale,
+        fit.robust,
     )
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     spread = Spread.of(bread, weight)
@@ -764,9 +769,14 @@ def _line_start(edge_point: FloatArray, edge_dir: FloatArray) -> tuple[FloatArra
     moments = np.cross(edge_point, edge_dir)
     system = np.hstack([moments, edge_dir])
     _, _, vt = np.linalg.svd(system, full_matrices=False)
-    direction, moment = vt[-1, :3], vt[-1, 3:]
-    scale = float(np.linalg.norm(direction))
-    if scale < _EPS:
+    # coplanar edges leave a larger null space whose smallest vector may be the plane's line at
+    # infinity (u = 0); take the first of the smallest three with a real direction
+    for candidate in vt[::-1][:3]:
+        direction, moment = candidate[:3], candidate[3:]
+        scale = float(np.linalg.norm(direction))
+        if scale > 0.1:
+            break
+    else:
         raise SolverError(None, "the edges are all parallel: no line through them is determined")
     direction, moment = direction / scale, moment / scale
     moment = moment - direction * float(direction @ moment)
@@ -814,6 +824,7 @@ def _solve_edge_line(
         fit.iterations,
         fit.message,
         fit.f_scale,
+        fit.robust,
     )
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     # tilts scaled by the reach of the contact along the line: every column is then a unit-like

@@ -163,6 +163,15 @@ def _robust_linear(
             break
     distances = np.abs(signed_distances(spec, rot, trans, estimate))
     weights = robust_weights(distances, loss, scale)
+    if sigma is None and estimate.sigma > 0:
+        # the weighted residuals still carry part of the outliers; the median-based scale does not
+        noise = float(np.median(distances)) / _CHI_MEDIAN[k]
+        assert estimate.covariance_isotropic is not None
+        estimate = replace(
+            estimate,
+            sigma=noise,
+            covariance_isotropic=estimate.covariance_isotropic * (noise / estimate.sigma) ** 2,
+        )
     return replace(
         estimate,
         downweighted=int(np.sum(weights < DOWNWEIGHT_LIMIT)),

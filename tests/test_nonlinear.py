@@ -276,3 +276,18 @@ def test_capsule_distance_signs_and_ends():
     distance, grad, _ = capsule_distance(CAPSULE, q)
     np.testing.assert_allclose(distance, [0.0, -0.03, 0.02, 0.02], atol=1e-12)
     np.testing.assert_allclose(grad[2], [0.0, 0.0, -1.0])
+
+
+def test_edge_against_line_with_coplanar_edges_is_not_identifiable():
+    # every edge lies in the plane z = 0.5 and turns within it: any line in that plane fits
+    rng = np.random.default_rng(12)
+    n = 200
+    edge = Edge(np.zeros(3), np.array([1.0, 0.0, 0.0]))
+    yaw = rng.uniform(-0.5, 0.5, n)
+    rot = Rotation.from_rotvec(np.outer(yaw, [0.0, 0.0, 1.0])).as_matrix()
+    trans = np.column_stack([rng.uniform(-0.2, 0.2, n), np.zeros(n), np.full(n, 0.5)])
+    trans += rng.normal(size=(n, 3)) * np.array([0.0, 0.0, NOISE])
+    est = solve_contact(spec(edge, "line"), rot, trans)
+    assert not est.identifiable
+    assert est.weak_std == float("inf")
+    assert np.isinf(est.std).any()

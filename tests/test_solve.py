@@ -144,3 +144,44 @@ def test_nonlinear_pairs_dispatch_and_report_convergence():
     np.testing.assert_allclose(est.position, CONTACT_POINT, atol=1e-9)
     assert np.abs(est.residuals).max() < 1e-9
     assert est.to_json()["converged"] is True
+
+
+def test_robust_plane_fit_and_its_sigma_ignore_outliers():
+    rng = np.random.default_rng(6)
+    n, noise = 400, 1e-4
+    normal = np.array([0.1, -0.15, 1.0]) / np.linalg.norm([0.1, -0.15, 1.0])
+    offset = 0.32
+    points = rng.uniform(-0.15, 0.15, (n, 3)) + np.array([0.5, 0.0, 0.3])
+    points -= np.outer(points @ normal - offset, normal)
+    points += np.outer(rng.normal(size=n) * noise, normal)
+    bad = rng.choice(n, 40, replace=False)
+    points[bad] += np.outer(rng.normal(size=40) * 5e-3, normal)
+    flip = Rotation.from_rotvec([np.pi, 0.0, 0.0])
+    rot = (Rotation.from_rotvec(rng.normal(size=(n, 3)) * 0.3) * flip).as_matrix()
+    tip = Point(np.array([0.01, 0.02, 0.25]))
+    trans = points - np.einsum("nij,j->ni", rot, tip.point)
+    plain = solve_contact(spec(tip, "plane"), rot, trans)
+    robust = solve_contact(spec(tip, "plane"), rot, trans, loss="huber")
+    good = np.setdiff1d(np.arange(n), bad)
+    oracle = solve_contact(spec(tip, "plane"), rot[good], trans[good])  # outliers known
+    # the inlier noise, not the outliers, sets sigma (its median estimate is good to ~10 %)
+    assert plain.sigma > 5 * noise
+    assert robust.sigma == pytest.approx(noise, rel=0.2)
+    # the robust plane is the outlier-free plane, to well within its own uncertainty, while
+    # plain least squares is pulled away by many of its standard deviations
+    pivot = points[good].mean(axis=0)
+
+    def tilt_and_offset(estimate):
+        normal_est, offset_est = estimate.plane
+        angle = np.arccos(min(1.0, float(normal_est @ oracle.plane[0])))
+        return angle, float(normal_est @ pivot - offset_est - (oracle.plane[0] @ pivot - oracle.plane[1]))
+
+    angle, shift = tilt_and_offset(robust)
+    assert angle < np.hypot(robust.std[0], robust.std[1])
+    assert abs(shift) < robust.std[2]
+    plain_angle, _ = tilt_and_offset(plain)
+    assert plain_angle > 2 * np.hypot(robust.std[0], robust.std[1])
+    # and the truth lies within 3 std of the robust plane
+    truth_shift = robust.plane[0] @ pivot - robust.plane[1] - (normal @ pivot - offset)
+    assert abs(truth_shift) < 3 * robust.std[2]
+    assert 30 <= robust.downweighted <= 50
