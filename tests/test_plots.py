@@ -405,3 +405,32 @@ def test_calibration_figure_shows_points_parameters_and_spectrum():
               and len(line.get_ydata())]
     assert sorted(float(v) for line in hollow for v in line.get_ydata()) == [0.01, 0.2]
     assert "confounded" in figure._suptitle.get_text()
+
+
+def test_plane_environment_is_seen_edge_on():
+    """A probe tip swept over a table (z = 0.5): the view contains the normal, the plane is a
+    horizontal line at the offset, and no ellipse is drawn for tangent-space parameters."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    n = 120
+    R = np.repeat(np.eye(3)[None], n, axis=0)
+    tip = np.array([0.0, 0.0, -0.1])
+    T = np.column_stack([rng.uniform(0.3, 0.6, n), rng.uniform(-0.2, 0.2, n),
+                         0.6 + rng.normal(0, 1e-4, n)])
+    spec = ContactSpec("probe", "link6", Point(tip), "plane")
+    _, R_edge, T_edge = sensing_poses(n=50)
+    base = edge_point_estimate(R_edge, T_edge, ContactSpec("e", "l", EDGE, "point"))
+    estimate = replace(base, name="probe", environment="plane", shape_type="point",
+                       position=None, plane=(np.array([0.0, 0.0, 1.0]), 0.5), residuals=None,
+                       parameter_names=("tilt_1", "tilt_2", "offset"), samples_used=n)
+    trace = plots.ContactTrace("table.csv", spec, estimate, np.arange(n) / 100.0, R, T,
+                               residuals=T[:, 2] - 0.6, outliers=np.zeros(n, dtype=bool))
+    sweep = plots.trace_sweep(trace)
+    view = plots.trace_view(trace, sweep)
+    np.testing.assert_allclose(view.basis[:, 1], [0.0, 0.0, 1.0], atol=1e-12)
+    figure = _figure("sensing", [trace])
+    ax = titled(figure, "projected")
+    (plane,) = [line for line in ax.get_lines() if line.get_label() == "estimated plane"]
+    np.testing.assert_allclose(plane.get_ydata(), 0.5 - view.origin[2], atol=1e-12)
+    assert not [p for p in ax.patches if isinstance(p, Ellipse)]

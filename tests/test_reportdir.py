@@ -73,7 +73,7 @@ def test_estimate_report_folder(estimated, tmp_path):
     failed = LogEstimate(log="broken.bag", topic=None, samples_used=0, contacts=(),
                          error="broken.bag: file is empty (0 bytes)")
     out = tmp_path / "report"
-    write_estimate_report(out, [result, failed], geometry, options)
+    write_estimate_report(out, [result, failed], geometry, options, dpi=40)
     names = sorted(p.name for p in out.iterdir())
     assert names == ["observability.png", "report.html", "report.json", "report.md",
                      "residuals_armrest_b.csv.png", "sensing_armrest_b.csv.png"]
@@ -116,7 +116,7 @@ def test_report_replaces_an_old_folder_only_when_complete(estimated, tmp_path):
     # The failed run left the old folder as it was and no temporary folders behind.
     assert sorted(p.name for p in out.iterdir()) == ["stale.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
-    write_estimate_report(out, [result], geometry, options)
+    write_estimate_report(out, [result], geometry, options, dpi=30)
     assert not (out / "stale.txt").exists() and (out / "report.html").exists()
 
 
@@ -169,7 +169,8 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
             for r in load_references(SAMPLES / "puma_reference.yaml")]
     result = calibrate([spec], sessions, refs, CalibrationOptions(leave_one_out=False))
     out = tmp_path / "calib_report"
-    write_calibration_report(out, result, calibrated_yaml="lcest: 1\nrobot: puma560\n")
+    write_calibration_report(out, result, calibrated_yaml="lcest: 1\nrobot: puma560\n",
+                             dpi=40)
     assert sorted(p.name for p in out.iterdir()) == ["calibration.png", "report.html",
                                                       "report.json", "report.md"]
     document = json.loads((out / "report.json").read_text())

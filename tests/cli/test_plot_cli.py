@@ -65,7 +65,7 @@ def test_svg_and_pdf_are_valid_and_reproducible(run_cli, session, tmp_path):
         for attempt in range(2):
             out = tmp_path / f"fig{attempt}.{suffix}"
             result = run_cli("plot", session / "armrest_a.csv", "-g", session / "geo.yaml",
-                             "--kind", "residuals", "-o", out, "--size", "7x3")
+                             "--kind", "residuals", "-o", out, "--size", "5x2.5")
             assert result.exit_code == 0, result
             blobs.append(out.read_bytes())
         assert blobs[0] == blobs[1]
