@@ -35,6 +35,9 @@ from typing import IO, Any, ClassVar, Literal
 
 import numpy as np
 from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Schema, Statistics
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
@@ -178,9 +181,12 @@ class _Open:
             raise LogReadError(self.path, f"cannot open: {exc.strerror or exc}") from None
         return self.handle
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
+                 trace: object) -> None:
         if self.handle is not None:
             self.handle.close()
+        if isinstance(error, OSError):
+            raise LogReadError(self.path, f"cannot read: {error.strerror or error}") from None
 
 
 def _topics(contents: _Contents) -> tuple[TopicInfo, ...]:
@@ -200,27 +206,22 @@ def _topics(contents: _Contents) -> tuple[TopicInfo, ...]:
 # Walking the file
 
 
-class _StrictStream:
-    """A `mcap.data_stream.ReadDataStream` that refuses short reads (the library's returns them)."""
+class _StrictStream(ReadDataStream):
+    """mcap's `ReadDataStream` over one record body, refusing short reads (the library's own
+    returns whatever is left, so a corrupt length would go unnoticed)."""
 
-    def __new__(cls, body: bytes) -> Any:
-        from mcap.data_stream import ReadDataStream
-        from mcap.exceptions import EndOfFile
+    def __init__(self, body: bytes) -> None:
+        super().__init__(io.BytesIO(body))
 
-        class Strict(ReadDataStream):
-            def read(self, length: int) -> bytes:
-                data = super().read(length)
-                if len(data) != length:
-                    raise EndOfFile()
-                return data
-
-        return Strict(io.BytesIO(body))
+    def read(self, length: int) -> bytes:
+        data = super().read(length)
+        if len(data) != length:
+            raise EndOfFile()
+        return data
 
 
 def _parse(record_class: Any, body: bytes, what: str) -> Any:
     """A record body parsed by the mcap library's record class; any failure is `_Corrupt`."""
-    from mcap.exceptions import McapError
-
     try:
         return record_class.read(_StrictStream(body))
     except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
@@ -274,8 +275,6 @@ class _McapFile:
     def _summary(self) -> tuple[dict[int, int] | None, str | None]:
         """Per-channel counts from an intact summary (chunks noted in ``self.chunks``), or
         (None, why the summary cannot be used; None when the file simply has none)."""
-        from mcap.records import Channel, ChunkIndex, Schema, Statistics
-
         if not self.ends_with_magic or self.size < len(MAGIC) * 2 + _FOOTER_SIZE:
             return None, _NO_END_MAGIC
         footer_at = self.size - len(MAGIC) - _FOOTER_SIZE
@@ -393,8 +392,6 @@ class _McapFile:
 
     def _chunk(self, body: bytes, offset: int, wanted: set[int] | None,
                tally: dict[int, int] | None, out: _Messages) -> None:
-        from mcap.records import Chunk
-
         chunk = _parse(Chunk, body, "chunk")
         data = _decompress(chunk, offset)
         if self._uniform_chunk(data, wanted, tally, out):
@@ -458,8 +455,6 @@ class _McapFile:
 
     def _definition(self, opcode: int, body: bytes) -> None:
         """Remember schema and channel records met in the data section."""
-        from mcap.records import Channel, Schema
-
         if opcode == _SCHEMA:
             schema = _parse(Schema, body, "schema")
             self.schemas.setdefault(schema.id, schema)
@@ -484,8 +479,6 @@ class _McapFile:
     def _stream(self, wanted: set[int] | None, tally: dict[int, int] | None, out: _Messages,
                 limit: int | None = None) -> str | None:
         """Read the data section from the start; returns a note if the file is truncated."""
-        from mcap.records import DataEnd
-
         self.handle.seek(len(MAGIC))
         pos = len(MAGIC)
         crc = zlib.crc32(MAGIC)
