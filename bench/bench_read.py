@@ -10,8 +10,10 @@ the same run:
 (b) ``lcest.formats.read_log`` (bulk decode + normalisation into a `JointLog`).
 
 Each measurement runs in its own fresh interpreter, so that its peak resident memory
-(``resource.getrusage(RUSAGE_SELF).ru_maxrss``) belongs to that read alone; the best of
-``--repeat`` runs is reported.  Prints messages/s for each, the ratio, and the peak RSS.
+(``resource.getrusage(RUSAGE_SELF).ru_maxrss``) belongs to that read alone; the two methods
+alternate and the best of ``--repeat`` runs of each is reported.  Prints messages/s by wall time
+and by CPU time (the process's own, less sensitive to other load on a shared machine), the
+ratios, and the peak RSS.
 
     python bench/bench_read.py                 # 1M messages
     python bench/bench_read.py --messages 100000 --repeat 3
@@ -28,6 +30,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +78,7 @@ def _baseline(path: Path) -> int:
     with AnyReader([path]) as reader:
         connections = [c for c in reader.connections if c.msgtype == "sensor_msgs/msg/JointState"]
         for connection, _, rawdata in reader.messages(connections=connections):
-            message = reader.deserialize(rawdata, connection.msgtype)
+            message: Any = reader.deserialize(rawdata, connection.msgtype)
             positions.append(message.position)
     array = np.array(positions, dtype=np.float64)
     return int(array.shape[0])
@@ -92,24 +95,26 @@ def _run_one(method: str, path: Path) -> None:
     import lcest.formats  # noqa: F401 -- import cost is not part of the read
     import rosbags.highlevel  # noqa: F401
 
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     count = _baseline(path) if method == "baseline" else _lcest(path)
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - start_cpu
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"count": count, "seconds": seconds, "peak_rss_mib": peak_kib / 1024}))
+    print(json.dumps({"count": count, "seconds": seconds, "cpu_seconds": cpu,
+                      "peak_rss_mib": peak_kib / 1024}))
 
 
-def _measure(method: str, path: Path, repeat: int) -> dict[str, float]:
-    best: dict[str, float] | None = None
+def _measure_pair(path: Path, repeat: int) -> dict[str, dict[str, float]]:
+    """Best run of each method; the two alternate, so both see the same machine load."""
+    best: dict[str, dict[str, float]] = {}
     for _ in range(repeat):
-        done = subprocess.run(
-            [sys.executable, __file__, "--run-one", method, str(path)],
-            check=True, capture_output=True, text=True,
-        )
-        result = json.loads(done.stdout.strip().splitlines()[-1])
-        if best is None or result["seconds"] < best["seconds"]:
-            best = result
-    assert best is not None
+        for method in ("baseline", "lcest"):
+            done = subprocess.run(
+                [sys.executable, __file__, "--run-one", method, str(path)],
+                check=True, capture_output=True, text=True,
+            )
+            result = json.loads(done.stdout.strip().splitlines()[-1])
+            if method not in best or result["seconds"] < best[method]["seconds"]:
+                best[method] = result
     return best
 
 
@@ -135,23 +140,25 @@ def main() -> None:
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cpus, Python {platform.python_version()}, "
           f"{time.strftime('%Y-%m-%d')}, {args.messages} messages, best of {args.repeat}")
-    print(f"{'log':14} {'method':22} {'msgs/s':>12} {'seconds':>8} {'peak RSS MiB':>13} {'ratio':>6}")
+    print(f"{'log':14} {'method':18} {'msgs/s wall':>12} {'wall s':>7} {'msgs/s CPU':>11} "
+          f"{'CPU s':>6} {'peak RSS MiB':>12} {'ratio wall/CPU':>15}")
     for kind, path in logs.items():
         if kind == "mcap" and not _bare_mcap_supported():
             continue
-        methods = ["rosbags AnyReader", "lcest read_log"]
-        base_rate = None
-        for label in methods:
-            method = "baseline" if label.startswith("rosbags") else "lcest"
-            result = _measure(method, path, args.repeat)
+        best = _measure_pair(path, args.repeat)
+        for method, label in (("baseline", "rosbags AnyReader"), ("lcest", "lcest read_log")):
+            result = best[method]
             if result["count"] != args.messages:
                 raise SystemExit(f"{label} read {result['count']} of {args.messages} from {path}")
-            rate = result["count"] / result["seconds"]
-            ratio = "" if base_rate is None else f"{rate / base_rate:.1f}x"
-            if base_rate is None and method == "baseline":
-                base_rate = rate
-            print(f"{kind:14} {label:22} {rate:12,.0f} {result['seconds']:8.2f} "
-                  f"{result['peak_rss_mib']:13.0f} {ratio:>6}", flush=True)
+            ratio = ""
+            if method == "lcest":
+                base = best["baseline"]
+                ratio = (f"{base['seconds'] / result['seconds']:.1f}x / "
+                         f"{base['cpu_seconds'] / result['cpu_seconds']:.1f}x")
+            print(f"{kind:14} {label:18} {result['count'] / result['seconds']:12,.0f} "
+                  f"{result['seconds']:7.2f} {result['count'] / result['cpu_seconds']:11,.0f} "
+                  f"{result['cpu_seconds']:6.2f} {result['peak_rss_mib']:12.0f} {ratio:>15}",
+                  flush=True)
 
 
 if __name__ == "__main__":
