@@ -778,6 +778,9 @@ def zoom_half_width(trace: ContactTrace, view: ViewPlane) -> float:
             candidates.append(1.5 * float(np.max(np.abs(offset))))
         if trace.residuals.size:
             candidates.append(float(np.sqrt(np.mean(trace.residuals**2))))
+    elif trace.residuals.size:
+        # A plane or line seen edge-on through the sweep's centre: show the scatter about it.
+        candidates.append(4.0 * float(np.sqrt(np.mean(trace.residuals**2))))
     return float(np.clip(max(candidates), 5e-5, 0.5))
 
 
