@@ -225,36 +225,73 @@ def _check_shapes(
             )
 
 
-def _columns(
-    rows: NDArray[np.uint8], offset: int, count: int, big_endian: bool
-) -> NDArray[np.float64]:
-    """``count`` float64 values per row starting at byte ``offset``, as native float64."""
-    raw = np.ascontiguousarray(rows[:, offset : offset + 8 * count])
-    values = raw.view(np.dtype(">f8" if big_endian else "<f8"))
-    # Byte-order conversion copies the bits unchanged (NaN payloads included).
-    return values.astype(np.float64, copy=False).reshape(rows.shape[0], count)
-
-
-def _stamps(rows: NDArray[np.uint8], layout: _Layout) -> NDArray[np.int64]:
-    order = ">" if layout.big_endian else "<"
-    sec = np.ascontiguousarray(rows[:, layout.sec_offset : layout.sec_offset + 4])
-    nsec = np.ascontiguousarray(rows[:, layout.nsec_offset : layout.nsec_offset + 4])
-    sec_i = sec.view(np.dtype(order + "i4")).reshape(-1).astype(np.int64)
-    nsec_i = nsec.view(np.dtype(order + "u4")).reshape(-1).astype(np.int64)
-    return sec_i * 1_000_000_000 + nsec_i
-
-
-def _decode_group(rows: NDArray[np.uint8], layout: _Layout, index: NDArray[np.int64]) -> _Piece:
-    """Decode every row of a (messages x bytes) array that shares ``layout``."""
-    (p_off, p_n), (v_off, v_n), (e_off, e_n) = layout.arrays
-    return _Piece(
-        names=layout.names,
-        index=index,
-        header_ns=_stamps(rows, layout),
-        position=_columns(rows, p_off, p_n, layout.big_endian),
-        velocity=_columns(rows, v_off, v_n, layout.big_endian) if v_n else None,
-        effort=_columns(rows, e_off, e_n, layout.big_endian) if e_n else None,
+def _field(rows: NDArray[np.uint8], offset: int, dtype: str, count: int) -> NDArray[Any]:
+    """A strided (rows x count) view of the values at ``offset`` of every row (no copy)."""
+    return np.ndarray(
+        (rows.shape[0], count), dtype=np.dtype(dtype), buffer=rows, offset=offset,
+        strides=(rows.shape[1], np.dtype(dtype).itemsize),
     )
+
+
+class _Sink:
+    """Decoded rows of one layout, written straight into preallocated, growing arrays.
+
+    Values are copied once, from the strided view over the serialized bytes into the output
+    (a byte-order conversion copies the bits unchanged, NaN payloads included).
+    """
+
+    def __init__(self, layout: _Layout, capacity: int) -> None:
+        self.layout = layout
+        self.size = 0
+        k = len(layout.names)
+        (_, v_n), (_, e_n) = layout.arrays[1], layout.arrays[2]
+        self.index = np.empty(capacity, dtype=np.int64)
+        self.header_ns = np.empty(capacity, dtype=np.int64)
+        self.position = np.empty((capacity, k))
+        self.velocity = np.empty((capacity, k)) if v_n else None
+        self.effort = np.empty((capacity, k)) if e_n else None
+
+    def _grow(self, needed: int) -> None:
+        capacity = max(needed, 2 * self.index.shape[0])
+        for name in ("index", "header_ns", "position", "velocity", "effort"):
+            old = getattr(self, name)
+            if old is not None:
+                new = np.empty((capacity, *old.shape[1:]), dtype=old.dtype)
+                new[: self.size] = old[: self.size]
+                setattr(self, name, new)
+
+    def add(self, rows: NDArray[np.uint8], index: NDArray[np.int64]) -> None:
+        """Decode every row of a C-contiguous (messages x bytes) array with this layout."""
+        layout = self.layout
+        m = rows.shape[0]
+        if self.size + m > self.index.shape[0]:
+            self._grow(self.size + m)
+        end = self.size + m
+        order = ">" if layout.big_endian else "<"
+        self.index[self.size : end] = index
+        sec = _field(rows, layout.sec_offset, order + "i4", 1)[:, 0].astype(np.int64)
+        nsec = _field(rows, layout.nsec_offset, order + "u4", 1)[:, 0]
+        np.multiply(sec, 1_000_000_000, out=sec)
+        np.add(sec, nsec, out=self.header_ns[self.size : end], casting="unsafe")
+        targets = (self.position, self.velocity, self.effort)
+        for (offset, count), target in zip(layout.arrays, targets, strict=True):
+            if target is not None:
+                target[self.size : end] = _field(rows, offset, order + "f8", count)
+        self.size = end
+
+    def piece(self) -> _Piece:
+        n = self.size
+
+        def trim(values: NDArray[Any] | None) -> NDArray[Any] | None:
+            if values is None:
+                return None
+            # A view when (nearly) full; a copy frees the spare capacity otherwise.
+            return values[:n] if 2 * n >= values.shape[0] else values[:n].copy()
+
+        position, header_ns, index = trim(self.position), trim(self.header_ns), trim(self.index)
+        assert position is not None and header_ns is not None and index is not None
+        return _Piece(self.layout.names, index, header_ns, position, trim(self.velocity),
+                      trim(self.effort))
 
 
 def _matching_rows(rows: NDArray[np.uint8], layout: _Layout) -> NDArray[np.bool_]:
@@ -386,7 +423,7 @@ def decode_joint_states(
         if length == 0:
             slow.extend(group.tolist())
             continue
-        layouts: list[_Layout] = []
+        sinks: list[_Sink] = []
         attempts = 0
         for start in range(0, group.size, _BLOCK_ROWS):
             index = group[start : start + _BLOCK_ROWS]
@@ -396,10 +433,10 @@ def decode_joint_states(
                 joined = b"".join([blobs[i] for i in index.tolist()])
             rows = np.frombuffer(joined, dtype=np.uint8).reshape(index.size, length)
             remaining = np.arange(index.size)
-            known = iter(layouts)
+            known = iter(sinks)
             while remaining.size:
-                layout = next(known, None)
-                if layout is None:
+                sink = next(known, None)
+                if sink is None:
                     if attempts >= _MAX_LAYOUTS_PER_LENGTH:
                         break
                     attempts += 1
@@ -412,21 +449,24 @@ def decode_joint_states(
                         continue
                     counts = (layout.arrays[0][1], layout.arrays[1][1], layout.arrays[2][1])
                     _check_shapes(layout.names, counts, path, where, int(index[first]))
-                    layouts.append(layout)
+                    # The first layout of a length usually covers it all: room for every row.
+                    sink = _Sink(layout, group.size - start if not sinks else _BLOCK_ROWS)
+                    sinks.append(sink)
                 if remaining.size == index.size:
-                    same = _matching_rows(rows, layout)
+                    same = _matching_rows(rows, sink.layout)
                     if bool(same.all()):  # the common case: no row copy
-                        pieces.append(_decode_group(rows, layout, index))
+                        sink.add(rows, index)
                         remaining = remaining[:0]
                         break
                     same_at = remaining[same]
                 else:
-                    same_at = remaining[_matching_rows(rows[remaining], layout)]
+                    same_at = remaining[_matching_rows(rows[remaining], sink.layout)]
                 if same_at.size:
-                    pieces.append(_decode_group(rows[same_at], layout, index[same_at]))
+                    sink.add(np.ascontiguousarray(rows[same_at]), index[same_at])
                     remaining = np.setdiff1d(remaining, same_at, assume_unique=True)
             slow.extend(index[remaining].tolist())
             del rows, joined
+        pieces.extend(sink.piece() for sink in sinks if sink.size)
     if slow:
         log.debug("%s: %s%d of %d messages need the full deserializer", path, where,
                   len(slow), n)
