@@ -88,6 +88,7 @@ def puma_experiment(tmp_path_factory: pytest.TempPathFactory) -> PumaExperiment:
 def puma_sessions(puma_experiment: PumaExperiment) -> list[object]:
     """Calibration sessions (link poses from the built-in PUMA) for the four logs."""
     from lcest.calib.sessions import session_from_joint_log
+
     from lcest.geometry import load_geometry
     from lcest.jointlog import JointLog, LogSource
 
