@@ -5,9 +5,11 @@ in every message, so every message has the same serialized layout and only the s
 sequence number (ROS 1) and the float64 payload differ.  :func:`decode_joint_states` groups messages
 by byte length, parses the first message of a group to find the byte offsets of the stamp and of
 the position, velocity and effort arrays, checks with numpy that every other message of the group
-has the same invariant bytes (encapsulation, frame id, names, array counts), and then decodes the
-whole group at once with strided numpy views.  Messages that do not fit a layout go to rosbags'
-full deserializer.  Both paths give bit-identical arrays (see ``tests/formats/test_jointstate.py``).
+has the same invariant bytes (encapsulation, frame id, names, array counts), and then copies the
+stamps and arrays of all of them at once from strided numpy views into preallocated outputs.  The
+work goes in blocks of a few thousand messages, joined into one (messages x bytes) array that stays
+in the CPU cache while it is checked and decoded.  Messages that fit no layout go to rosbags' full
+deserializer.  Both paths give bit-identical arrays (see ``tests/formats/test_jointstate.py``).
 
 Wire formats (what the layout parser follows, mirroring rosbags' deserializers exactly):
 
