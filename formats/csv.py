@@ -255,7 +255,7 @@ def _table(name: str, data: bytes) -> _Table:
     if b"\x00" in data:
         raise LogReadError(name, "contains NUL bytes: this is a binary file, not a CSV")
     data = _normalise_newlines(data)
-    if not data.strip():
+    if not data or data.isspace():
         raise LogReadError(name, "the file is empty")
     if not data.endswith(b"\n"):
         data += b"\n"

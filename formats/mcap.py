@@ -60,6 +60,7 @@ _SCHEMA_ENCODINGS: dict[str, tuple[str, ...]] = {
     "ros1": ("ros1msg",),
     "json": ("jsonschema", ""),
 }
+_TRUNCATED = "the file is truncated"
 _NO_END_MAGIC = "no end magic (truncated, or still being written)"
 _JOINT_STATE_FIELDS = ("header", "name", "position", "velocity", "effort")
 
@@ -144,7 +145,9 @@ class McapReader:
                 problems = "; ".join(sorted({c.problem or "" for c in channels}))
                 raise LogReadError(path, f"topic {chosen.name} cannot be decoded: {problems}")
             messages, notes = scan.messages({c.id for c in usable})
-        notes = list(dict.fromkeys(contents.notes + notes))  # a truncation is seen by both scans
+        if notes:  # the read's own truncation note counts the topic's messages: keep that one
+            contents.notes[:] = [n for n in contents.notes if not n.startswith(_TRUNCATED)]
+        notes = contents.notes + notes
         expected = sum(c.count for c in usable)
         got = len(messages.log_ns)
         if contents.counts_known and got != expected:
@@ -212,8 +215,11 @@ class _StrictStream(ReadDataStream):
 
     def __init__(self, body: bytes) -> None:
         super().__init__(io.BytesIO(body))
+        self.size = len(body)
 
     def read(self, length: int) -> bytes:
+        if length > self.size - self.count:  # also keeps absurd lengths away from BytesIO
+            raise EndOfFile()
         data = super().read(length)
         if len(data) != length:
             raise EndOfFile()
@@ -224,7 +230,7 @@ def _parse(record_class: Any, body: bytes, what: str) -> Any:
     """A record body parsed by the mcap library's record class; any failure is `_Corrupt`."""
     try:
         return record_class.read(_StrictStream(body))
-    except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
+    except (McapError, struct.error, UnicodeDecodeError, ValueError, OverflowError) as exc:
         raise _Corrupt(f"malformed {what} record ({type(exc).__name__})") from None
 
 
@@ -520,7 +526,7 @@ class _McapFile:
             return None
         messages = sum(tally.values()) if tally is not None else len(out.log_ns)
         return (
-            f"the file is truncated: it ends at byte {self.size} without a complete data "
+            f"{_TRUNCATED}: it ends at byte {self.size} without a complete data "
             f"section; read the {messages} messages of its complete records up to byte {pos}, "
             "anything written after that is lost"
         )
