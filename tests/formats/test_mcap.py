@@ -450,3 +450,30 @@ def test_not_mcap_and_empty_data(tmp_path: Path) -> None:
     empty.write_bytes(buffer.getvalue())
     with pytest.raises(LogReadError, match="no sensor_msgs/JointState messages"):
         read_log(empty)
+
+
+def test_random_damage_never_escapes_as_another_exception(tmp_path: Path) -> None:
+    """Several changed bytes, sometimes also cut short: a read or a LogReadError, nothing else."""
+    truth = make_truth(n=40, seed=18)
+    sources = []
+    for name, options in (("zstd", {}), ("lz4", {"compression": CompressionType.LZ4}),
+                          ("flat", {"use_chunking": False})):
+        path = tmp_path / f"{name}.mcap"
+        write_raw(path, [joint_channel(truth, "ros1"), protobuf_channel(),
+                         joint_channel(truth, "json", "/json_states")], chunk_size=700, **options)
+        sources.append(path.read_bytes())
+    rng = np.random.default_rng(19)
+    damaged = tmp_path / "damaged.mcap"
+    for attempt in range(150):
+        data = bytearray(sources[attempt % len(sources)])
+        for _ in range(int(rng.integers(1, 4))):
+            data[int(rng.integers(8, len(data)))] = int(rng.integers(256))
+        if rng.random() < 0.3:
+            data = data[: int(rng.integers(8, len(data)))]
+        damaged.write_bytes(bytes(data))
+        for topic in ("/joint_states", "/json_states"):
+            try:
+                joint_log = read_log(damaged, ReadOptions(topic=topic))
+            except LogReadError:
+                continue
+            assert len(joint_log) > 0
