@@ -37,7 +37,8 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         "time_source": joint_log.time_source,
         "has_velocity": joint_log.velocity is not None,
         "has_effort": joint_log.effort is not None,
-        "warnings": list(info.warnings) + list(joint_log.warnings),
+        # A reader may report the same note from inspect and from read: list it once.
+        "warnings": list(dict.fromkeys([*info.warnings, *joint_log.warnings])),
     }
 
 

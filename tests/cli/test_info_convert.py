@@ -323,3 +323,40 @@ def test_mcap_with_raw_writer_and_no_summary(run_cli: Any, tmp_path: Path) -> No
     assert summary["topics"][0]["count"] == 7
     assert summary["topics"][0]["type"] == "sensor_msgs/JointState"
     assert summary["samples"] == 7 and summary["warnings"] == []
+
+
+def test_info_lists_a_skipped_channel_once(run_cli: Any, tmp_path: Path) -> None:
+    """A protobuf channel beside JointState: read succeeds, the skip is reported once."""
+    stamps = 1_700_000_000_000_000_000 + np.arange(5, dtype=np.int64) * 1_000_000
+    store = get_typestore(Stores.ROS1_NOETIC)
+    types = store.types
+    msgdef = store.generate_msgdef(JOINT_STATE, ros_version=1)[0]
+    path = tmp_path / "mixed.mcap"
+    with path.open("wb") as handle:
+        writer = McapWriter(handle)
+        writer.start(profile="", library="tests")
+        joint = writer.register_channel(
+            "/joint_states", "ros1",
+            writer.register_schema("sensor_msgs/JointState", "ros1msg", msgdef.encode()))
+        proto = writer.register_channel(
+            "/camera/meta", "protobuf",
+            writer.register_schema("foxglove.CameraCalibration", "protobuf", b"\x0a\x01x"))
+        for i, stamp in enumerate(stamps.tolist()):
+            sec, nsec = divmod(stamp, 1_000_000_000)
+            message = types[JOINT_STATE](
+                header=types["std_msgs/msg/Header"](
+                    seq=i, stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                    frame_id=""),
+                name=["q"], position=np.array([0.5 * i]), velocity=np.zeros(0),
+                effort=np.zeros(0))
+            writer.add_message(joint, log_time=stamp, publish_time=stamp,
+                               data=bytes(store.serialize_ros1(message, JOINT_STATE)))
+            writer.add_message(proto, log_time=stamp, publish_time=stamp, data=b"\x08\x01")
+        writer.finish()
+    result = run_cli("info", path, "--json")
+    assert result.exit_code == 0, result
+    summary = json.loads(result.stdout)["logs"][0]
+    assert summary["samples"] == 5
+    skipped = [w for w in summary["warnings"] if "/camera/meta" in w]
+    assert len(skipped) == 1 and "protobuf" in skipped[0]
+    assert result.stderr.count("/camera/meta") == 1
