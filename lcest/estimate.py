@@ -28,6 +28,10 @@ log = logging.getLogger(__name__)
 
 Loss = Literal["linear", "huber", "cauchy"]
 
+#: Samples per chunk when link poses are streamed into the running sums: large enough for numpy
+#: to amortise its per-call cost, small enough to stay in cache-sized working sets.
+POSE_CHUNK = 65536
+
 #: A joint counts as having moved when its range in the log exceeds this (rad or m).  Joint noise
 #: in real logs is around 1e-4 rad; sensing motions sweep tenths of a radian.
 MOTION_RANGE_FLOOR = 1e-3
@@ -58,10 +62,18 @@ def link_poses(
     joint_log: JointLog, geometry: Geometry, contact: ContactSpec
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World-frame rotation (n, 3, 3) and translation (n, 3) of the contact's link per sample."""
-    robot = geometry.robot
-    assert robot is not None, "geometry was loaded without its robot model"
+    robot = geometry.require_robot()
     q = robot.configurations(joint_log, geometry.joint_names)
     return robot.frame_poses(contact.link, q)
+
+
+def link_pose_chunks(
+    q: NDArray[np.float64], geometry: Geometry, contact: ContactSpec, chunk: int = POSE_CHUNK
+) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """`link_poses` of consecutive blocks of configurations ``q`` (n, nq), for streaming."""
+    robot = geometry.require_robot()
+    for start in range(0, len(q), chunk):
+        yield robot.frame_poses(contact.link, q[start:start + chunk])
 
 
 def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> JointLog:
@@ -79,8 +91,7 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
 
 def motion_note(joint_log: JointLog, geometry: Geometry, contact: ContactSpec) -> str | None:
     """Words for the case where no joint that moves the contact link moved in this log."""
-    robot = geometry.robot
-    assert robot is not None
+    robot = geometry.require_robot()
     moving = robot.joints_moving(contact.link)
     reverse = {model: logged for logged, model in geometry.joint_names.items()}
     ranges = {}
@@ -105,24 +116,33 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
-    from lcest.solve import solve_contact
+    from lcest.linear import is_linear
+    from lcest.solve import solve_contact, solve_contact_streaming
 
     options = options or EstimateOptions()
     results: list[ContactEstimate] = []
     warnings = list(joint_log.warnings)
+    robot = geometry.require_robot()
+    q = robot.configurations(joint_log, geometry.joint_names)
     for contact in selected_contacts(geometry, options.contact):
-        rotations, translations = link_poses(joint_log, geometry, contact)
         sigma = options.sigma if options.sigma is not None else contact.sigma
         try:
-            estimate = solve_contact(
-                contact,
-                rotations,
-                translations,
-                sigma=sigma,
-                loss=options.loss,
-                f_scale=options.f_scale,
-                keep_residuals=options.keep_residuals,
-            )
+            if is_linear(contact) and options.loss == "linear" and not options.keep_residuals:
+                # The closed forms need only running sums: stream the poses through them.
+                estimate = solve_contact_streaming(
+                    contact, link_pose_chunks(q, geometry, contact), sigma=sigma
+                )
+            else:
+                rotations, translations = robot.frame_poses(contact.link, q)
+                estimate = solve_contact(
+                    contact,
+                    rotations,
+                    translations,
+                    sigma=sigma,
+                    loss=options.loss,
+                    f_scale=options.f_scale,
+                    keep_residuals=options.keep_residuals,
+                )
         except SolverError as exc:
             raise SolverError(joint_log.source.path, f"contact {contact.name}: {exc.message}") from None
         note = motion_note(joint_log, geometry, contact)

@@ -10,6 +10,7 @@ environment, for plots, calibration and simulation.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import replace
 from typing import Any, Literal, Union
 
@@ -20,6 +21,7 @@ from lcest.errors import SolverError
 from lcest.linear import (
     LINEAR_PAIRS,
     FloatArray,
+    LinearAccumulator,
     accumulate,
     is_linear,
     validate_poses,
@@ -122,6 +124,27 @@ def solve_contact(
     _check_finite(estimate)
     if keep_residuals:
         estimate = replace(estimate, residuals=signed_distances(spec, rot, trans, estimate))
+    return estimate
+
+
+def solve_contact_streaming(
+    spec: ContactSpec,
+    pose_chunks: Iterable[tuple[FloatArray, FloatArray]],
+    *,
+    sigma: float | None = None,
+) -> ContactEstimate:
+    """`solve_contact` for a linear pair fed chunk by chunk (constant memory, plain loss).
+
+    ``pose_chunks`` yields (rotations, translations) of consecutive samples; the result equals
+    `solve_contact` on all of them up to rounding.
+    """
+    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
+        raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
+    accumulator = LinearAccumulator(spec)
+    for rotations, translations in pose_chunks:
+        accumulator.update(rotations, translations)
+    estimate = accumulator.estimate(sigma=sigma)
+    _check_finite(estimate)
     return estimate
 
 
