@@ -477,3 +477,26 @@ def test_random_damage_never_escapes_as_another_exception(tmp_path: Path) -> Non
             except LogReadError:
                 continue
             assert len(joint_log) > 0
+
+
+def test_real_ros2_bag_mcap_file_read_bare(real_logs: Path) -> None:
+    """The .mcap inside a real ROS 2 bag (94 message types), opened as a bare file: every schema
+    parses, JointState is found (not MultiDOFJointState) and matches the ROS 2 bag reader."""
+    folder = real_logs / "ros2" / "rosbagsrs_test_bag_mcap"
+    path = folder / "test_bag_mcap.mcap"
+    assert isinstance(detect_reader(path), McapReader)
+    info = inspect_log(path)
+    assert info.warnings == ()
+    assert len(info.topics) > 90
+    joint_log = read_log(path)
+    assert joint_log.source.topic == "/test/sensor_msgs/joint_state"
+    assert joint_log.joint_names == ("joint1", "joint2", "joint3")
+    try:
+        from lcest.formats.rosbag2 import Rosbag2Reader  # noqa: F401
+    except ImportError:
+        pytest.skip("formats/rosbag2.py (the other helper's) is not there yet")
+    from_bag = read_log(folder)
+    np.testing.assert_array_equal(joint_log.stamps_ns, from_bag.stamps_ns)
+    np.testing.assert_array_equal(joint_log.position, from_bag.position)
+    np.testing.assert_array_equal(joint_log.velocity, from_bag.velocity)
+    np.testing.assert_array_equal(joint_log.effort, from_bag.effort)
