@@ -493,8 +493,8 @@ class _CsvParser:
             block = block[offset:]
         first_line = self._line
         self._line += block.count(b"\n")
-        if not block.strip():
-            return []
+        if len(block) <= 64 and not block.strip():
+            return []  # (longer blank runs go through the row parser, which skips them)
         if not self._echo and b'"' not in block:
             fast = self._fast_wide(block, first_line)
             if fast is not None:

@@ -1,0 +1,188 @@
+"""Benchmark ``lcest estimate --follow -`` on a pipe against a naive streaming baseline.
+
+The producer is a ``python -c`` process that copies a pre-written wide CSV (a PUMA 560 forearm
+sweep, ``time`` as ``sec.nnnnnnnnn`` and six joints) to its stdout in 64 kB writes, so the pipe,
+not the producer, is what the consumer waits on.  The consumers:
+
+* **lcest**: ``lcest estimate --follow - --contact forearm_edge --every 100000`` (linear path:
+  edge against an environment point), the real console entry point.
+* **naive**: the obvious streaming loop in the same kind of process: ``csv.reader`` over stdin,
+  ``float()`` per cell, forward kinematics and `LinearAccumulator.update` per sample, an estimate
+  every 100000 samples.  Same libraries, same answer, no batching.
+
+Reported: samples per second of wall time and of the consumer's own CPU time (``os.wait4``), with
+the start-up cost (imports, robot model) measured on a 1000-sample run and taken out for the
+steady-state figure.  The machine's load average is printed too: on a shared machine wall time
+includes waiting for a core, CPU time does not.
+
+Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000] [--digits 17]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+GEOMETRY = """\
+lcest: 1
+robot: puma560
+contacts:
+  - name: forearm_edge
+    link: link3
+    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
+    environment: point
+"""
+
+PRODUCER = (
+    "import sys\n"
+    "src = open(sys.argv[1], 'rb')\n"
+    "out = sys.stdout.buffer\n"
+    "while True:\n"
+    "    block = src.read(65536)\n"
+    "    if not block:\n"
+    "        break\n"
+    "    out.write(block)\n"
+    "out.flush()\n"
+)
+
+NAIVE = """\
+import csv, sys
+import numpy as np
+from lcest.geometry import load_geometry
+from lcest.linear import LinearAccumulator
+geometry = load_geometry(sys.argv[1])
+contact = geometry.contact("forearm_edge")
+robot = geometry.require_robot()
+acc = LinearAccumulator(contact)
+reader = csv.reader(sys.stdin)
+header = next(reader)
+order = [header.index(name) for name in robot.joint_names]
+for count, row in enumerate(reader, start=1):
+    values = np.array([[float(row[i]) for i in order]])
+    rotations, translations = robot.frame_poses(contact.link, robot.q_from_joint_values(values))
+    acc.update(rotations, translations)
+    if count % 100000 == 0:
+        print(acc.estimate().position.tolist(), flush=True)
+print(acc.estimate().position.tolist())
+"""
+
+
+def write_sweep(path: Path, samples: int, digits: int, seed: int = 0) -> None:
+    """A wide CSV of a slow PUMA sweep with joint noise, ``digits`` significant digits."""
+    rng = np.random.default_rng(seed)
+    start_ns = 1_700_000_000_000_000_000
+    block = 200_000
+    with path.open("w") as handle:
+        handle.write("time,joint1,joint2,joint3,joint4,joint5,joint6\n")
+        for lo in range(0, samples, block):
+            i = np.arange(lo, min(lo + block, samples))
+            phase = i * 2e-4
+            joints = np.column_stack([
+                0.2 + 0.05 * np.sin(0.7 * phase),
+                0.3 + 0.15 * np.sin(phase),
+                -1.9 + 0.1 * np.cos(1.3 * phase),
+                np.zeros((i.size, 3)),
+            ]) + rng.normal(0.0, np.deg2rad(0.05), (i.size, 6))
+            stamps = start_ns + i * 1_000_000
+            seconds = (stamps // 1_000_000_000).astype(str)
+            nanos = np.char.zfill((stamps % 1_000_000_000).astype(str), 9)
+            text = np.char.add(np.char.add(seconds, "."), nanos)
+            cells = np.char.mod(f"%.{digits}g", joints)
+            rows = np.column_stack([text, cells])
+            handle.write("\n".join(",".join(row) for row in rows) + "\n")
+
+
+def run_pipe(csv_path: Path, consumer: list[str]) -> dict[str, float]:
+    """Wall and consumer CPU seconds of ``producer | consumer``; the consumer's last line."""
+    producer = subprocess.Popen(
+        [sys.executable, "-c", PRODUCER, str(csv_path)], stdout=subprocess.PIPE
+    )
+    begin = time.perf_counter()
+    process = subprocess.Popen(consumer, stdin=producer.stdout, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    assert producer.stdout is not None
+    producer.stdout.close()  # the consumer holds the read end now
+    assert process.stdout is not None and process.stderr is not None
+    out = process.stdout.read()
+    err = process.stderr.read()
+    _, status, usage = os.wait4(process.pid, 0)
+    wall = time.perf_counter() - begin
+    process.returncode = os.waitstatus_to_exitcode(status)
+    producer.wait()
+    if process.returncode not in (0, 3):  # 3: a short run need not be identifiable
+        raise SystemExit(f"consumer failed ({process.returncode}): {err.decode()[-2000:]}")
+    last = out.decode().strip().splitlines()[-1]
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "last": last}  # type: ignore[dict-item]
+
+
+def measure(name: str, consumer: list[str], folder: Path, samples: int,
+            digits: int) -> dict[str, float]:
+    small = folder / f"{name}_small.csv"
+    big = folder / f"{name}_{samples}.csv"
+    write_sweep(small, 1000, digits)
+    write_sweep(big, samples, digits)
+    startup = run_pipe(small, consumer)
+    full = run_pipe(big, consumer)
+    steady_wall = max(full["wall_s"] - startup["wall_s"], 1e-9)
+    steady_cpu = max(full["cpu_s"] - startup["cpu_s"], 1e-9)
+    return {
+        "samples": samples,
+        "wall_s": full["wall_s"],
+        "cpu_s": full["cpu_s"],
+        "startup_wall_s": startup["wall_s"],
+        "startup_cpu_s": startup["cpu_s"],
+        "samples_per_s_wall": samples / full["wall_s"],
+        "samples_per_s_steady_wall": (samples - 1000) / steady_wall,
+        "samples_per_s_steady_cpu": (samples - 1000) / steady_cpu,
+        "last_line": full["last"],  # type: ignore[dict-item]
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    parser.add_argument("--naive-samples", type=int, default=20_000)
+    parser.add_argument("--digits", type=int, default=17,
+                        help="significant digits per joint value (17: lossless, as lcest convert)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args()
+    lcest = Path(sys.executable).with_name("lcest")
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        geometry = folder / "geometry.yaml"
+        geometry.write_text(GEOMETRY)
+        load_before = os.getloadavg()
+        ours = measure("lcest", [str(lcest), "estimate", "--follow", "-", "-g", str(geometry),
+                                 "--contact", "forearm_edge", "--every", "100000"],
+                       folder, args.samples, args.digits)
+        naive = measure("naive", [sys.executable, "-c", NAIVE, str(geometry)], folder,
+                        args.naive_samples, args.digits)
+        load_after = os.getloadavg()
+    final = json.loads(ours["last_line"])  # type: ignore[arg-type]
+    position = np.array(final["contacts"][0]["position"])
+    figures = {"lcest": ours, "naive": naive, "digits": args.digits,
+               "load_average_1min": [load_before[0], load_after[0]], "cpus": os.cpu_count()}
+    print(f"{'consumer':8} {'samples':>9} {'wall s':>8} {'cpu s':>7} {'startup s':>9} "
+          f"{'samples/s wall':>15} {'steady wall':>12} {'steady cpu':>11}")
+    for name, row in (("lcest", ours), ("naive", naive)):
+        print(f"{name:8} {row['samples']:9d} {row['wall_s']:8.2f} {row['cpu_s']:7.2f} "
+              f"{row['startup_wall_s']:9.2f} {row['samples_per_s_wall']:15,.0f} "
+              f"{row['samples_per_s_steady_wall']:12,.0f} {row['samples_per_s_steady_cpu']:11,.0f}")
+    speedup = ours["samples_per_s_steady_cpu"] / naive["samples_per_s_steady_cpu"]
+    print(f"speed-up (steady cpu): {speedup:.0f}x;"
+          f" load average {load_before[0]:.1f} -> {load_after[0]:.1f} on {os.cpu_count()} cpus;"
+          f" final position {np.array2string(position, precision=5)} m after {final['samples']} samples")
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=2, default=float) + "\n")
+
+
+if __name__ == "__main__":
+    main()
