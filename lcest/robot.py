@@ -116,6 +116,7 @@ class RobotModel:
 
         self.name = name
         self.source = source
+        self._load_args: tuple[str, Path, tuple[Path, ...]] | None = None  # set by load_robot
         self._pin = pin
         self._model = model
         self._data = model.createData()
@@ -168,6 +169,13 @@ class RobotModel:
         self.nq: int = int(model.nq)
 
     # ----------------------------------------------------------------------------- model parts
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle as "load this model again", so geometries travel to worker processes
+        (multiprocessing, Dask): pinocchio models and the module handle do not pickle."""
+        if self._load_args is None:
+            raise TypeError("only robot models made by load_robot can be pickled")
+        return (load_robot, self._load_args)
+
     def _step(
         self,
         jid: int,
@@ -551,7 +559,9 @@ def load_robot(spec: str, base_dir: Path, package_dirs: Sequence[Path] = ()) -> 
         resource = resources.files("lcest") / "data" / f"{spec}.urdf"
         with resources.as_file(resource) as urdf:
             model, plain = _build(urdf)
-        return RobotModel(spec, model, source=spec, plain_model=plain)
+        robot = RobotModel(spec, model, source=spec, plain_model=plain)
+        robot._load_args = (spec, Path(base_dir), tuple(Path(p) for p in package_dirs))
+        return robot
     path = Path(spec).expanduser()
     if not path.is_absolute():
         path = Path(base_dir) / path
@@ -563,5 +573,6 @@ def load_robot(spec: str, base_dir: Path, package_dirs: Sequence[Path] = ()) -> 
     _check_xml(path)
     model, plain = _build(path)
     robot = RobotModel(str(spec), model, source=str(path), plain_model=plain)
+    robot._load_args = (str(path), Path(base_dir), tuple(Path(p) for p in package_dirs))
     log.debug("loaded %s: %d log joints", path, len(robot.joint_names))
     return robot

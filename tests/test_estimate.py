@@ -166,3 +166,15 @@ def test_streamed_closed_form_equals_batch_solve(puma):
     # the meat is rebuilt from moment sums: a little cancellation, far below any std that matters
     np.testing.assert_allclose(streamed.covariance, batch.covariance, rtol=1e-6, atol=1e-20)
     assert streamed.identifiable == batch.identifiable
+
+
+def test_geometry_and_results_pickle_for_cluster_engines(puma):
+    """`estimate_log` can be mapped with Dask/Ray/multiprocessing: its arguments pickle."""
+    import pickle
+
+    true_geometry, _, _ = puma
+    copy = pickle.loads(pickle.dumps(true_geometry))
+    assert copy == true_geometry
+    here = estimate_log(samples_dir() / "puma_d.csv", true_geometry)
+    there = pickle.loads(pickle.dumps(estimate_log(samples_dir() / "puma_d.csv", copy)))
+    assert there.to_json() == here.to_json()
