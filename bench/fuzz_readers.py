@@ -409,6 +409,14 @@ def mutate(seed: Seed, index: int, base_seed: int = 0) -> Mutant:
     re-made from the three values alone.
     """
     rng = random.Random(f"{base_seed}:{seed.name}:{index}")
+    for _ in range(16):  # a few mutations are no-ops by chance (a swap of equal spans): redraw
+        mutant = _mutate_once(seed, index, rng)
+        if mutant.data != seed.data:
+            return mutant
+    raise RuntimeError(f"{seed.name}:{index}: no mutation changed the seed")
+
+
+def _mutate_once(seed: Seed, index: int, rng: random.Random) -> Mutant:
     data = bytearray(seed.data)
     kind = rng.choice(_mutation_kinds(seed))
     size = len(data)
