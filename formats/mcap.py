@@ -86,8 +86,6 @@ class _Contents:
     """Schemas, channels and per-channel counts of a file, and how they were obtained."""
 
     channels: dict[int, _Channel]
-    chunk_offsets: list[tuple[int, frozenset[int]]] | None  # None: stream the data section
-    counts_known: bool
     notes: list[str] = field(default_factory=list)
 
 
@@ -150,7 +148,7 @@ class McapReader:
         notes = contents.notes + notes
         expected = sum(c.count for c in usable)
         got = len(messages.log_ns)
-        if contents.counts_known and got != expected:
+        if got != expected:  # statistics record vs data, or two scans of a changing file
             notes.append(
                 f"the summary lists {expected} messages on {chosen.name} but the data holds {got}"
             )
@@ -252,6 +250,11 @@ class _McapFile:
         # (offset, channel ids per its message index) of every chunk; None: stream the file.
         self.chunks: list[tuple[int, frozenset[int]]] | None = None
         self.first: dict[int, bytes] = {}  # first message per channel, seen while streaming
+        # While streaming: ids of channels that may be JointState and their messages so far.
+        self.joint_ids: set[int] = set()
+        self.kept = _Messages()
+        self.streamed = False
+        self.cut_at: int | None = None  # end of the last complete record of a truncated file
 
     # -- summary ---------------------------------------------------------------------------
 
@@ -261,7 +264,7 @@ class _McapFile:
             counts, why = self._summary()
             notes: list[str] = []
             if counts is not None:
-                return _Contents(self._describe(counts, notes), self.chunks, True, notes)
+                return _Contents(self._describe(counts, notes), notes)
             if why == _NO_END_MAGIC:
                 # Expected for a file still being written; the scan says if data is missing.
                 log.info("%s: %s; reading by scanning the data section", self.path, why)
@@ -270,11 +273,14 @@ class _McapFile:
                 log.debug("%s: %s", self.path, notes[-1])
             self.chunks = None
             tally: dict[int, int] = {}
-            end_note = self._stream(None, tally, _Messages())
-            if end_note:
-                notes.append(end_note)
-                log.debug("%s: %s", self.path, end_note)
-            return _Contents(self._describe(tally, notes), None, True, notes)
+            # One pass counts every channel and keeps the messages of JointState channels, so
+            # reading the chosen topic afterwards needs no second pass over the file.
+            self.cut_at = self._stream(self.joint_ids, tally, self.kept)
+            self.streamed = True
+            if self.cut_at is not None:
+                notes.append(self._truncation_note(sum(tally.values())))
+                log.debug("%s: %s", self.path, notes[-1])
+            return _Contents(self._describe(tally, notes), notes)
         except _Corrupt as exc:
             raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
 
@@ -373,8 +379,20 @@ class _McapFile:
         out = _Messages()
         try:
             if self.chunks is None:
-                note = self._stream(wanted, None, out, limit)
-                return out, [note] if note else []
+                if self.streamed and wanted >= self.joint_ids:
+                    out = self.kept  # every kept message is wanted
+                elif self.streamed and wanted <= self.joint_ids:
+                    for channel, log_time, data in zip(self.kept.channel, self.kept.log_ns,
+                                                       self.kept.data):
+                        if channel in wanted:
+                            out.channel.append(channel)
+                            out.log_ns.append(log_time)
+                            out.data.append(data)
+                else:
+                    self.cut_at = self._stream(wanted, None, out, limit)
+                if limit is None and self.cut_at is not None:
+                    return out, [self._truncation_note(len(out.data))]
+                return out, []
             for offset, ids in self.chunks:
                 if ids and not ids & wanted:
                     continue  # the chunk's message index says it holds none of them
@@ -467,6 +485,11 @@ class _McapFile:
         elif opcode == _CHANNEL:
             channel = _parse(Channel, body, "channel")
             self.raw_channels.setdefault(channel.id, channel)
+            schema = self.schemas.get(channel.schema_id) if channel.schema_id else None
+            if (schema is not None and is_joint_state(schema.name)) or (
+                schema is None and channel.message_encoding == "json"
+            ):
+                self.joint_ids.add(channel.id)
 
     def _message(self, body: bytes, wanted: set[int] | None, tally: dict[int, int] | None,
                  out: _Messages) -> None:
@@ -482,9 +505,18 @@ class _McapFile:
             out.log_ns.append(log_time)
             out.data.append(body[_MESSAGE_PREFIX.size :])
 
+    def _truncation_note(self, messages: int) -> str:
+        return (
+            f"{_TRUNCATED}: it ends at byte {self.size} without a complete data section; read "
+            f"the {messages} messages of its complete records up to byte {self.cut_at}, anything "
+            "written after that is lost"
+        )
+
     def _stream(self, wanted: set[int] | None, tally: dict[int, int] | None, out: _Messages,
-                limit: int | None = None) -> str | None:
-        """Read the data section from the start; returns a note if the file is truncated."""
+                limit: int | None = None) -> int | None:
+        """Read the data section from the start, collecting the ``wanted`` channels' messages
+        into ``out`` and counting all in ``tally``.  Returns None for a complete data section,
+        else the end of its last complete record (a truncated file)."""
         self.handle.seek(len(MAGIC))
         pos = len(MAGIC)
         crc = zlib.crc32(MAGIC)
@@ -522,14 +554,7 @@ class _McapFile:
             pos += 9 + length
             if limit is not None and len(out.data) >= limit:
                 return None
-        if complete:
-            return None
-        messages = sum(tally.values()) if tally is not None else len(out.log_ns)
-        return (
-            f"{_TRUNCATED}: it ends at byte {self.size} without a complete data "
-            f"section; read the {messages} messages of its complete records up to byte {pos}, "
-            "anything written after that is lost"
-        )
+        return None if complete else pos
 
 
 def _records(data: bytes, base: int) -> Iterator[tuple[int, bytes, int]]:

@@ -336,6 +336,22 @@ def test_unchunked_file_with_summary(tmp_path: Path) -> None:
     assert inspect_log(path).topics[0].count == 30
 
 
+NO_SUMMARY = {"index_types": IndexType.NONE, "repeat_channels": False, "repeat_schemas": False,
+              "use_statistics": False, "use_summary_offsets": False}
+
+
+def test_streamed_file_with_two_joint_state_topics(tmp_path: Path) -> None:
+    left, right = make_truth(n=20, seed=20), make_truth(n=30, k=2, seed=21)
+    path = tmp_path / "two.mcap"
+    write_raw(path, [joint_channel(left, "ros1", "/left"), joint_channel(right, "json", "/right"),
+                     protobuf_channel()], chunk_size=600, **NO_SUMMARY)
+    assert {t.name: t.count for t in inspect_log(path).topics} == {
+        "/left": 20, "/right": 30, "/camera/meta": 20
+    }
+    assert_same(read_log(path, ReadOptions(topic="/right")), right)
+    assert_same(read_log(path, ReadOptions(topic="/left")), left)
+
+
 def test_file_without_summary_is_streamed(tmp_path: Path) -> None:
     truth = make_truth(n=30, seed=13)
     path = tmp_path / "nosummary.mcap"
