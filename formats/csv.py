@@ -295,20 +295,17 @@ def _byte_table(name: str, header: list[str], header_line: int, body: bytes,
             f"{ncols} columns ({_count_rows(bad.size)} with the wrong number of cells)",
         )
     lines = line_numbers[keep]
-    ends = np.empty((lines.size, ncols), dtype=np.int64)
-    starts = np.empty((lines.size, ncols), dtype=np.int64)
-    if lines.size:
-        inner = delims.reshape(lines.size, ncols - 1)  # blank lines hold no delimiters
-        ends[:, : ncols - 1] = inner
-        ends[:, ncols - 1] = newlines[keep]
-        starts[:, 0] = line_start[keep]
-        starts[:, 1:] = inner + 1
-    widths = ends - starts
-    max_width = int(widths.max()) if widths.size else 0
-    padded = np.concatenate([buf, np.zeros(max(max_width, 1), dtype=np.uint8)])
+    # Cell boundaries stay as views of the delimiter positions (one row per kept line: blank
+    # lines hold no delimiters), so nothing of size rows x columns is built up front.
+    inner = delims.reshape(lines.size, ncols - 1)
+    row_start, row_end = line_start[keep], newlines[keep]
+    longest = int((row_end - row_start).max()) if lines.size else 0
+    padded = np.concatenate([buf, np.zeros(max(longest, 1), dtype=np.uint8)])
 
     def column(index: int) -> BytesArray:
-        return _cells(padded, starts[:, index], widths[:, index])
+        start = row_start if index == 0 else inner[:, index - 1] + 1
+        end = row_end if index == ncols - 1 else inner[:, index]
+        return _cells(padded, start, end - start)
 
     return _Table(name=name, header=header, lines=lines, column=column)
 
