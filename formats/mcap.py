@@ -764,7 +764,7 @@ def _decode_json(path: Path, topic: str, blobs: list[bytes],
                     raise ValueError(f"'{key}' is neither empty nor one value per name")
                 extra.append(values)
             stamps[index] = _json_stamp(message)
-        except (ValueError, UnicodeDecodeError, OverflowError) as exc:
+        except (ValueError, UnicodeDecodeError, OverflowError, RecursionError) as exc:
             raise LogReadError(path, f"{where} is not a JSON JointState: {exc}") from None
         groups.setdefault(tuple(names), []).append(index)
         rows.append((position, extra[0], extra[1]))
