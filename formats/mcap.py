@@ -13,11 +13,14 @@ that every failure can be told apart and reported:
   a mismatch, a chunk that does not decompress or a malformed record is a `LogReadError`.
 
 Channels whose encoding lcest cannot decode (protobuf, flatbuffer, ...) or whose schema does not
-parse are listed with a warning (in `LogInfo.warnings` and `JointLog.warnings`, which `normalise`
-logs; the reader itself logs only at debug level so a failing read prints nothing but its error)
-and skipped; they only make the read fail when they are the topic
-asked for.  CDR and ROS 1 JointState go through the shared bulk decoder in
-:mod:`lcest.formats.jointstate`; JSON messages are parsed one by one (the format gives no shortcut).
+parse are skipped with a warning naming them, in `LogInfo.warnings` and `JointLog.warnings` (which
+`normalise` logs; the reader itself logs only at debug level, so a failing read prints nothing but
+its one error line).  They only make the read fail when they are the topic asked for.  CDR and
+ROS 1 JointState go through the shared bulk decoder in :mod:`lcest.formats.jointstate` (chunks of
+equal-length messages are split with numpy); JSON messages are parsed one by one.
+
+Times: header stamps and mcap log times are integer nanoseconds since the UNIX epoch; positions
+are whatever the messages carry (rad or m), velocities rad/s or m/s, efforts N m or N.
 """
 
 from __future__ import annotations
