@@ -12,8 +12,9 @@ not the producer, is what the consumer waits on.  The consumers:
 
 Reported: samples per second of wall time and of the consumer's own CPU time (``os.wait4``), with
 the start-up cost (imports, robot model) measured on a 1000-sample run and taken out for the
-steady-state figure.  The machine's load average is printed too: on a shared machine wall time
-includes waiting for a core, CPU time does not.
+steady-state figure.  Peak resident memory of the consumer is printed for the 1000-sample and the
+full run (constant memory: they must match).  The machine's load average is printed too: on a
+shared machine wall time includes waiting for a core, CPU time does not.
 
 Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000] [--digits 17]``.
 """
@@ -26,6 +27,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -79,7 +81,7 @@ def write_sweep(path: Path, samples: int, digits: int, seed: int = 0) -> None:
     """A wide CSV of a slow PUMA sweep with joint noise, ``digits`` significant digits."""
     rng = np.random.default_rng(seed)
     start_ns = 1_700_000_000_000_000_000
-    block = 200_000
+    block = 100_000
     with path.open("w") as handle:
         handle.write("time,joint1,joint2,joint3,joint4,joint5,joint6\n")
         for lo in range(0, samples, block):
@@ -111,6 +113,9 @@ def run_pipe(csv_path: Path, consumer: list[str]) -> dict[str, float]:
     assert producer.stdout is not None
     producer.stdout.close()  # the consumer holds the read end now
     assert process.stdout is not None and process.stderr is not None
+    peak_kb = [0]
+    watcher = threading.Thread(target=_watch_peak, args=(process.pid, peak_kb), daemon=True)
+    watcher.start()
     out = process.stdout.read()
     err = process.stderr.read()
     _, status, usage = os.wait4(process.pid, 0)
@@ -120,7 +125,28 @@ def run_pipe(csv_path: Path, consumer: list[str]) -> dict[str, float]:
     if process.returncode not in (0, 3):  # 3: a short run need not be identifiable
         raise SystemExit(f"consumer failed ({process.returncode}): {err.decode()[-2000:]}")
     last = out.decode().strip().splitlines()[-1]
-    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "last": last}  # type: ignore[dict-item]
+    watcher.join()
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "max_rss_mb": peak_kb[0] / 1024, "last": last}  # type: ignore[dict-item]
+
+
+def _watch_peak(pid: int, peak_kb: list[int]) -> None:
+    """Poll the kernel's peak resident size (VmHWM) of ``pid`` until it exits.
+
+    ``ru_maxrss`` from ``wait4`` is no good here: a forked child starts with its parent's peak.
+    """
+    status = Path(f"/proc/{pid}/status")
+    while True:
+        try:
+            text = status.read_text()
+        except (FileNotFoundError, ProcessLookupError):
+            return
+        for line in text.splitlines():
+            if line.startswith("VmHWM:"):
+                peak_kb[0] = max(peak_kb[0], int(line.split()[1]))
+        if "State:\tZ" in text:
+            return
+        time.sleep(0.02)
 
 
 def measure(name: str, consumer: list[str], folder: Path, samples: int,
@@ -139,6 +165,9 @@ def measure(name: str, consumer: list[str], folder: Path, samples: int,
         "cpu_s": full["cpu_s"],
         "startup_wall_s": startup["wall_s"],
         "startup_cpu_s": startup["cpu_s"],
+        # Constant memory: the peak resident size must not grow with the number of samples.
+        "max_rss_mb_1000_samples": startup["max_rss_mb"],
+        "max_rss_mb": full["max_rss_mb"],
         "samples_per_s_wall": samples / full["wall_s"],
         "samples_per_s_steady_wall": (samples - 1000) / steady_wall,
         "samples_per_s_steady_cpu": (samples - 1000) / steady_cpu,
@@ -171,11 +200,12 @@ def main() -> None:
     figures = {"lcest": ours, "naive": naive, "digits": args.digits,
                "load_average_1min": [load_before[0], load_after[0]], "cpus": os.cpu_count()}
     print(f"{'consumer':8} {'samples':>9} {'wall s':>8} {'cpu s':>7} {'startup s':>9} "
-          f"{'samples/s wall':>15} {'steady wall':>12} {'steady cpu':>11}")
+          f"{'samples/s wall':>15} {'steady wall':>12} {'steady cpu':>11} {'peak MB':>13}")
     for name, row in (("lcest", ours), ("naive", naive)):
         print(f"{name:8} {row['samples']:9d} {row['wall_s']:8.2f} {row['cpu_s']:7.2f} "
               f"{row['startup_wall_s']:9.2f} {row['samples_per_s_wall']:15,.0f} "
-              f"{row['samples_per_s_steady_wall']:12,.0f} {row['samples_per_s_steady_cpu']:11,.0f}")
+              f"{row['samples_per_s_steady_wall']:12,.0f} {row['samples_per_s_steady_cpu']:11,.0f} "
+              f"{row['max_rss_mb_1000_samples']:6.0f}/{row['max_rss_mb']:6.0f}")
     speedup = ours["samples_per_s_steady_cpu"] / naive["samples_per_s_steady_cpu"]
     print(f"speed-up (steady cpu): {speedup:.0f}x;"
           f" load average {load_before[0]:.1f} -> {load_after[0]:.1f} on {os.cpu_count()} cpus;"
