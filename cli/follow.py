@@ -83,7 +83,8 @@ def run_follow(
     reasons = quality_failures([result.estimate], until_std)
     if reasons:
         ended = {"eof": "the input ended", "timeout": "the timeout passed",
-                 "end": "the mcap data section ended", "target": ""}[result.stopped]
+                 "end": "the mcap data section ended", "interrupted": "it was interrupted",
+                 "target": ""}[result.stopped]
         # quality_failures words the std test after batch --require-std; here it is --until-std
         reasons = [r.replace("--require-std", "--until-std") for r in reasons]
         raise QualityGateFailed(f"{ended} first; " + "; ".join(reasons))

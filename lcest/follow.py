@@ -23,6 +23,7 @@ What arrives is handled like this:
 * The writer truncating the file (it shrinks, or its first bytes change) or replacing it (another
   file at the path: log rotation) is an error: the sums cannot be un-added.
 * Every selected contact must have a closed-form solution (`lcest.linear.is_linear`).
+* Ctrl-C while waiting for data ends the follow like a timeout, with the final update.
 
 Updates are emitted every ``every_n`` samples or every ``every_s`` seconds of log time (a chunk is
 split exactly at the update point, so an update reports the same samples whatever the read sizes
@@ -79,7 +80,7 @@ DEFAULT_POLL_S = 0.1
 #: Name of standard input in messages.
 STDIN_NAME = "<stdin>"
 
-StopReason = Literal["target", "eof", "timeout", "end"]
+StopReason = Literal["target", "eof", "timeout", "end", "interrupted"]
 
 
 @dataclass(frozen=True)
@@ -1028,7 +1029,13 @@ def _run(
 
     last_data = time.monotonic()
     while stopped is None:
-        data = feed.read(options.poll_s)
+        try:
+            data = feed.read(options.poll_s)
+        except KeyboardInterrupt:
+            # Ctrl-C while waiting for data ends the follow like a timeout (as ``tail -f`` users
+            # expect), with the final line; during a sum update it stays an interruption.
+            stopped = "interrupted"
+            break
         if data is None:
             stopped = "target" if take(parser.finish()) else "eof"
             break
@@ -1043,13 +1050,17 @@ def _run(
             stopped = "timeout"
             break
         if feed.is_file:
-            time.sleep(options.poll_s)
+            try:
+                time.sleep(options.poll_s)
+            except KeyboardInterrupt:
+                stopped = "interrupted"
 
-    if stopped == "timeout" and parser.pending_bytes:
+    if stopped in ("timeout", "interrupted") and parser.pending_bytes:
         log.warning(
-            "%s: ignored %d bytes of an incomplete last line or record at the timeout",
+            "%s: ignored %d bytes of an incomplete last line or record at the %s",
             name,
             parser.pending_bytes,
+            "timeout" if stopped == "timeout" else "interruption",
         )
     if estimator.samples == 0:
         where = _topics_note(parser)
@@ -1104,6 +1115,8 @@ def _log_estimate(
 
 
 def _ended_words(stopped: StopReason, options: FollowOptions) -> str:
+    if stopped == "interrupted":
+        return "the interruption (Ctrl-C)"
     if stopped == "timeout":
         return f"the timeout ({options.timeout_s:g} s without new data)"
     if stopped == "end":

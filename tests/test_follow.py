@@ -567,3 +567,86 @@ def test_update_json_layout(geometry, logs):
     assert last["stopped"] == "eof" and last["dropped"] == {"stale": 0, "non_finite": 0,
                                                             "zero_stamps": 0}
 
+
+
+# ----------------------------------------------------------------------------------------------
+# More of what writers do
+
+
+def test_mcap_file_written_while_followed_ends_at_data_end(geometry, logs, tmp_path):
+    """The bytes of a finished mcap appear in pieces cut mid-record, as a live writer's would."""
+    data = logs["mcap"].read_bytes()
+    path = tmp_path / "live.mcap"
+    path.write_bytes(data[:5])  # not even the whole magic yet
+    cuts = [5, 4000, 4003, len(data) // 2, len(data) - 30, len(data)]
+
+    def writer() -> None:
+        with path.open("ab") as handle:
+            for lo, hi in itertools.pairwise(cuts):
+                time.sleep(0.05)
+                handle.write(data[lo:hi])
+                handle.flush()
+
+    thread = threading.Thread(target=writer)
+    thread.start()
+    try:
+        result = follow(path, geometry, FollowOptions(contact="forearm_edge", timeout_s=5,
+                                                      poll_s=0.01))
+    finally:
+        thread.join()
+    assert result.stopped == "end"
+    batch = estimate_log(logs["mcap"], geometry, _batch_options("forearm_edge"))
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
+
+
+def test_blank_and_comment_lines_are_skipped_with_true_line_numbers(geometry):
+    parser = _CsvParser("log.csv")
+    assert parser.feed(b"# written by a logger\n\n") == []
+    got = parser.feed(b"time,joint1\n" + b"\n" * 100 + b"1.0,0.5\n   \n2.0,0.75\n")
+    assert np.concatenate([b.position for b in got]).tolist() == [[0.5], [0.75]]
+    with pytest.raises(LogReadError, match="line 108: 1 cells but the header has 2"):
+        parser.feed(b"\n3.0\n")
+
+
+class _Interrupted(io.RawIOBase):
+    """A pipe whose writer pauses after some data; the user presses Ctrl-C while we wait."""
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def readable(self) -> bool:
+        return True
+
+    def read1(self, size: int = -1) -> bytes:
+        if self._data:
+            data, self._data = self._data, b""
+            return data
+        raise KeyboardInterrupt
+
+
+def test_ctrl_c_while_waiting_ends_with_the_final_update(geometry, logs):
+    data = logs["csv"].read_bytes()
+    updates: list[FollowUpdate] = []
+    result = follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=1000),
+                    updates.append, stdin=_Interrupted(data[: len(data) // 2]))
+    assert result.stopped == "interrupted" and updates[-1].final
+    assert 0 < result.final.samples < SAMPLES
+
+
+def test_rostopic_echo_time_source(geometry):
+    names = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+    header = ["%time", "field.header.seq", "field.header.stamp", "field.header.frame_id"]
+    header += [f"field.name{i}" for i in range(6)] + [f"field.position{i}" for i in range(6)]
+    rows = []
+    for i in range(50):
+        values = [0.2 + 0.01 * i, 0.3, -1.9, 0.0, 0.0, 0.0]
+        rows.append([str(5_000_000_000 + i * 10_000_000), str(i), str(1_000_000_000 + i * 10_000_000),
+                     "", *names, *(repr(v) for v in values)])
+    text = "\n".join(",".join(r) for r in [header, *rows]) + "\n"
+    by_header = follow("-", geometry, FollowOptions(contact="forearm_edge"),
+                       stdin=io.BytesIO(text.encode()))
+    by_log = follow("-", geometry, FollowOptions(contact="forearm_edge", time_source="log"),
+                    stdin=io.BytesIO(text.encode()))
+    assert by_header.final.time_s == pytest.approx(1.49)
+    assert by_log.final.time_s == pytest.approx(5.49)
+    assert by_header.final.samples == by_log.final.samples == 50
