@@ -32,6 +32,8 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         "samples": len(joint_log),
         "start": joint_log.start_s,
         "end": joint_log.end_s,
+        "start_ns": int(joint_log.stamps_ns[0]),
+        "end_ns": int(joint_log.stamps_ns[-1]),
         "duration": joint_log.duration_s,
         "rate_hz": None if math.isnan(joint_log.rate_hz) else joint_log.rate_hz,
         "time_source": joint_log.time_source,
@@ -40,6 +42,13 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         # A reader may report the same note from inspect and from read: list it once.
         "warnings": list(dict.fromkeys([*info.warnings, *joint_log.warnings])),
     }
+
+
+def _exact_seconds(stamp_ns: int) -> str:
+    """Nanosecond stamp as seconds with all nine decimals exact (floats lose the last ones)."""
+    sign = "-" if stamp_ns < 0 else ""
+    seconds, nanos = divmod(abs(stamp_ns), 1_000_000_000)
+    return f"{sign}{seconds}.{nanos:09d}"
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -54,8 +63,8 @@ def format_summary(summary: dict[str, Any]) -> str:
             lines.append(f"   {mark} {topic['name']}  {topic['type']}  {topic['count']} messages")
     lines.append(f"  joints       {', '.join(summary['joint_names'])}")
     lines.append(f"  samples      {summary['samples']}")
-    lines.append(f"  start        {summary['start']:.9f} s")
-    lines.append(f"  end          {summary['end']:.9f} s")
+    lines.append(f"  start        {_exact_seconds(summary['start_ns'])} s")
+    lines.append(f"  end          {_exact_seconds(summary['end_ns'])} s")
     rate = summary["rate_hz"]
     rate_text = "n/a (one sample)" if rate is None else f"{rate:.3f} Hz"
     lines.append(f"  duration     {summary['duration']:.3f} s, mean rate {rate_text}")
