@@ -77,6 +77,8 @@ MAX_LINE_BYTES = 1 << 20
 DEFAULT_EVERY_N = 1000
 #: Seconds between polls of a file that has no new data.
 DEFAULT_POLL_S = 0.1
+#: Bytes at the start of a followed file and before the read offset that must stay unchanged.
+_CHECK_BYTES = 64
 #: Name of standard input in messages.
 STDIN_NAME = "<stdin>"
 
@@ -336,7 +338,11 @@ class _FileFeed:
             raise LogReadError(path, f"cannot open: {exc.strerror or exc}") from None
         self._identity = (st.st_dev, st.st_ino)
         self._offset = 0
-        self._head = b""  # the first bytes read, re-checked on every poll
+        # The first bytes and the last bytes read, re-checked on every poll: a writer that
+        # truncates and rewrites (logrotate's copytruncate, a restarted logger) is caught even
+        # when the new content has the same header and has already grown past our offset.
+        self._head = b""
+        self._last = b""
 
     def close(self) -> None:
         os.close(self._fd)
@@ -366,17 +372,24 @@ class _FileFeed:
                 "follow it afresh",
             )
         try:
-            if self._head and os.pread(self._fd, len(self._head), 0) != self._head:
+            same = (not self._head or os.pread(self._fd, len(self._head), 0) == self._head) and (
+                not self._last
+                or os.pread(self._fd, len(self._last), self._offset - len(self._last))
+                == self._last
+            )
+            if not same:
                 raise LogReadError(
                     self.path,
-                    "the file was rewritten from its start while being followed (truncated and "
-                    "written again?); follow it afresh",
+                    "the file was rewritten while being followed (truncated and written again?); "
+                    "the samples already summed cannot be taken back: follow it afresh",
                 )
             data = os.pread(self._fd, READ_BYTES, self._offset) if st.st_size > self._offset else b""
         except OSError as exc:
             raise LogReadError(self.path, f"cannot read: {exc.strerror or exc}") from None
-        if len(self._head) < 64 and data and self._offset < 64:
-            self._head = (self._head + data)[:64]
+        if data:
+            if len(self._head) < _CHECK_BYTES:
+                self._head = (self._head + data)[:_CHECK_BYTES]
+            self._last = (self._last + data)[-_CHECK_BYTES:]
         self._offset += len(data)
         return data
 

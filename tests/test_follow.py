@@ -484,7 +484,16 @@ def test_truncation_rewrite_and_replacement_are_errors(tmp_path):
     feed.read(0)
     with path.open("r+b") as handle:  # truncated and written again, longer than before
         handle.write(b"time,joint9\n5.0,0.5\n6.0,0.6\n")
-    with pytest.raises(LogReadError, match="rewritten from its start"):
+    with pytest.raises(LogReadError, match="rewritten while being followed"):
+        feed.read(0)
+    feed.close()
+
+    path.write_bytes(b"time,joint1\n1.0,0.1\n2.0,0.2\n")
+    feed = _FileFeed(path)
+    feed.read(0)
+    with path.open("r+b") as handle:  # same header, new rows, already past our offset
+        handle.write(b"time,joint1\n7.0,0.7\n8.0,0.8\n9.0,0.9\n")
+    with pytest.raises(LogReadError, match="rewritten while being followed"):
         feed.read(0)
     feed.close()
 
