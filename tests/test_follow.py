@@ -659,3 +659,35 @@ def test_rostopic_echo_time_source(geometry):
     assert by_header.final.time_s == pytest.approx(1.49)
     assert by_log.final.time_s == pytest.approx(5.49)
     assert by_header.final.samples == by_log.final.samples == 50
+
+
+def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
+    """JSON JointState (the mcap reader's decoder), plus a second, non-joint topic to skip."""
+    import json
+
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    n = 300
+    with path.open("wb") as handle:
+        writer = Writer(handle, chunk_size=4096)
+        writer.start()
+        schema = writer.register_schema("sensor_msgs/msg/JointState", "jsonschema", b"{}")
+        joints = writer.register_channel("/joint_states", "json", schema)
+        other_schema = writer.register_schema("std_msgs/msg/String", "jsonschema", b"{}")
+        other = writer.register_channel("/chatter", "json", other_schema)
+        for i in range(n):
+            stamp = int(simulated.stamps_ns[i])
+            message = {
+                "header": {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}},
+                "name": list(simulated.joint_names),
+                "position": simulated.position[i].tolist(),
+            }
+            writer.add_message(joints, stamp, json.dumps(message).encode(), stamp)
+            writer.add_message(other, stamp, b'{"data": "hi"}', stamp)
+        writer.finish()
+    result = follow(path, geometry, _options(contact="forearm_edge"))
+    assert result.stopped == "end" and result.final.samples == n
+    assert result.estimate.topic == "/joint_states"
+    batch = estimate_log(path, geometry, _batch_options("forearm_edge"))
+    _assert_same(result.estimate.contacts[0], batch.contacts[0])
