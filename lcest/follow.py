@@ -988,6 +988,8 @@ def follow(
     contacts = selected_contacts(geometry, options.contact)
     feed, parser = _open(source, options, stdin)
     name = feed.path if isinstance(feed.path, str) else str(feed.path)
+    if options.topic is not None and isinstance(parser, _CsvParser):
+        log.warning("%s: CSV has no topics: --topic %s was ignored", name, options.topic)
     try:
         return _run(feed, parser, name, geometry, contacts, options, emit or (lambda _u: None))
     finally:
