@@ -271,10 +271,15 @@ def shape_model(
             if not any(_matches(name, want) for name in names):
                 raise GeometryError(
                     source,
-                    f"contact {spec.name}: free parameter {want!r} is not a parameter of a "
-                    f"{shape.type}; expected one of {', '.join(_groups(names))}",
+                    f"contact {spec.name}: free parameter {want!r} is not a parameter of "
+                    f"{_article(shape.type)} {shape.type}; expected one of "
+                    f"{', '.join(_groups(names))}",
                 )
     return ShapeModel(spec.name, spec.link, shape, tuple(params), mask, e1, e2)
+
+
+def _article(word: str) -> str:
+    return "an" if word[0] in "aeiou" else "a"
 
 
 def _matches(name: str, want: str) -> bool:

@@ -70,7 +70,7 @@ def test_capsule_length_and_axial_position_are_fixed_by_default() -> None:
 
 
 def test_unknown_free_parameter_names_the_known_ones() -> None:
-    with pytest.raises(GeometryError, match=r"'radius' is not a parameter of a edge.*point"):
+    with pytest.raises(GeometryError, match=r"'radius' is not a parameter of an edge.*point"):
         shape_model(edge_spec(), free=("radius",), source="g.yaml")
 
 
