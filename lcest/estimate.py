@@ -147,7 +147,7 @@ def estimate_joint_log(
             raise SolverError(joint_log.source.path, f"contact {contact.name}: {exc.message}") from None
         note = motion_note(joint_log, geometry, contact)
         if note is not None and estimate.identifiable:
-            estimate = _not_identifiable(estimate, note)
+            estimate = mark_not_identifiable(estimate, note)
         results.append(estimate)
     return LogEstimate(
         log=joint_log.source.path,
@@ -158,7 +158,8 @@ def estimate_joint_log(
     )
 
 
-def _not_identifiable(estimate: ContactEstimate, reason: str) -> ContactEstimate:
+def mark_not_identifiable(estimate: ContactEstimate, reason: str) -> ContactEstimate:
+    """The estimate with its verdict set to not identifiable for ``reason``, every std infinite."""
     from dataclasses import replace
 
     infinite = np.full_like(estimate.std, np.inf)

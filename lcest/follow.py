@@ -299,7 +299,7 @@ class OnlineEstimator:
         `SolverError` naming the source, as batch estimation does; otherwise it is reported
         with a note.
         """
-        from lcest.estimate import _not_identifiable, motion_note
+        from lcest.estimate import mark_not_identifiable, motion_note
 
         out = []
         for contact in self.contacts:
@@ -315,7 +315,7 @@ class OnlineEstimator:
                 continue
             note = motion_note(self._range_log(), self.geometry, contact)
             if note is not None and estimate.identifiable:
-                estimate = _not_identifiable(estimate, note)
+                estimate = mark_not_identifiable(estimate, note)
             out.append(ContactUpdate(contact.name, estimate))
         return tuple(out)
 
