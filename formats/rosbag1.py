@@ -7,6 +7,7 @@ unindexed bag) is re-raised as `LogReadError` naming the file and what to do.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import struct
 from collections.abc import Iterable, Iterator
@@ -14,8 +15,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
 
+import numpy as np
 from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
-from lcest.formats.jointstate import collect_raw, decode_joint_states
+from lcest.formats.jointstate import decode_joint_states
+from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
 from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
@@ -122,6 +125,73 @@ def _index_disagreement(reader: Reader, connections: list[Connection]) -> str | 
     return f"the chunk infos count {in_chunks} messages but the index lists {indexed}"
 
 
+_U32 = struct.Struct("<I")
+# Header fields as they appear in a record header: uint32 field length, "name=", value.
+_CONN_FIELD = struct.Struct("<I5sI")
+_TIME_FIELD = struct.Struct("<I5sII")
+_OP_MESSAGE_FIELD = b"\x04\x00\x00\x00op=\x02"  # header field "op" = message data (length 4)
+_OP_CONNECTION_FIELD = b"\x04\x00\x00\x00op=\x07"
+
+
+def raw_messages(reader: Reader, connections: list[Connection]) -> tuple[
+    NDArray[np.int64], list[bytes]
+]:
+    """Log times and raw bytes of the messages of ``connections``, in rosbags' order.
+
+    The same walk as rosbags' ``Reader.messages`` (its index, merged by time; one decompressed
+    chunk cached at a time), but each message record is checked with three substring tests on
+    its header (op = message data, the connection id, the indexed time) instead of building a
+    dict of header fields: that parse is most of rosbags' per-message cost.
+    """
+    from rosbags.rosbag1 import ReaderError
+
+    indexes = [reader.indexes[c.id] for c in connections]
+    entries = indexes[0] if len(indexes) == 1 else heapq.merge(*indexes)
+    conn_fields = [_CONN_FIELD.pack(9, b"conn=", c.id) for c in connections]
+    single_conn = conn_fields[0] if len(conn_fields) == 1 else None
+    time_field = _TIME_FIELD.pack
+    bio = reader.bio
+    assert bio is not None
+    unpack = _U32.unpack_from
+    times: list[int] = []
+    blobs: list[bytes] = []
+    add_time, add_blob = times.append, blobs.append
+    chunk_pos = -1
+    data = b""
+    for time_ns, pos, offset in entries:
+        if pos != chunk_pos:
+            chunk = reader.chunks[pos]
+            bio.seek(chunk.datapos)
+            compressed = bio.read(chunk.datasize)
+            if len(compressed) != chunk.datasize:
+                raise ReaderError("chunk data is truncated")
+            data = chunk.decompressor(compressed)
+            chunk_pos = pos
+        at = offset
+        while True:
+            (header_len,) = unpack(data, at)
+            header = data[at + 4 : at + 4 + header_len]
+            at += 4 + header_len
+            (data_len,) = unpack(data, at)
+            at += 4
+            if _OP_CONNECTION_FIELD in header:
+                at += data_len
+                continue
+            break
+        secs, nsecs = divmod(time_ns, 1_000_000_000)
+        if (
+            _OP_MESSAGE_FIELD not in header
+            or time_field(13, b"time=", secs, nsecs) not in header
+            or (single_conn not in header if single_conn is not None
+                else not any(field in header for field in conn_fields))
+            or at + data_len > len(data)
+        ):
+            raise ReaderError(f"the message record at chunk offset {offset} is damaged")
+        add_time(time_ns)
+        add_blob(data[at : at + data_len])
+    return np.array(times, dtype=np.int64), blobs
+
+
 def _topics(connections: Iterable[Connection]) -> tuple[TopicInfo, ...]:
     """One `TopicInfo` per (topic, type), counts summed over publishers, in first-seen order."""
     counts: dict[tuple[str, str], int] = {}
@@ -173,7 +243,7 @@ class Rosbag1Reader:
                     path, f"topic {chosen.name}: the bag index is damaged ({problem}); run "
                     "`rosbag reindex` on it and read the reindexed bag"
                 )
-            log_ns, blobs = collect_raw(reader.messages(connections=connections))
+            log_ns, blobs = raw_messages(reader, connections)
         if len(blobs) != chosen.count:
             raise LogReadError(
                 path, f"topic {chosen.name}: the bag index lists {chosen.count} messages but "

@@ -289,3 +289,32 @@ def test_sniff_only_claims_ros1_magic(tmp_path: Path) -> None:
     assert Rosbag1Reader.sniff(tmp_path / "x.bag", b"#ROSBAG V2.0\nrest")
     assert not Rosbag1Reader.sniff(tmp_path / "x.bag", b"SQLite format 3\x00")
     assert not Rosbag1Reader.sniff(tmp_path / "x.bag", b"\x89MCAP0\r\n")
+
+
+@pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
+def test_raw_message_walk_matches_rosbags(tmp_path: Path, compression: str | None) -> None:
+    # Two publishers on one topic plus another topic, many small chunks, log times that go
+    # back and forth: the walk must give exactly rosbags' (time, bytes) sequence.
+    from lcest.formats.rosbag1 import _opened, raw_messages
+
+    rng = np.random.default_rng(12)
+    stamps, pos, _, _ = sweep(600)
+    jitter = rng.permutation(600) * 1000
+    messages: dict[str, list[tuple[Any, ...]]] = {"/js": [], "/other": []}
+    for i, t in enumerate(stamps):
+        raw = joint_state(int(t), NAMES, pos[i], seq=i)
+        log_time = int(t) + int(jitter[i])
+        if i % 5 == 0:
+            messages["/other"].append((log_time, raw))
+        else:
+            messages["/js"].append((log_time, raw, "left" if i % 2 else "right"))
+    path = write_bag(tmp_path / "walk.bag", messages, compression=compression,
+                     chunk_threshold=2048)
+    with _opened(path) as reader:
+        assert len(reader.chunk_infos) > 10
+        for topic in ("/js", "/other"):
+            connections = [c for c in reader.connections if c.topic == topic]
+            log_ns, blobs = raw_messages(reader, connections)
+            expected = [(t, bytes(raw)) for _, t, raw
+                        in reader.messages(connections=connections)]
+            assert list(zip(log_ns.tolist(), blobs, strict=True)) == expected
