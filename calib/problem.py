@@ -233,18 +233,22 @@ class CalibrationProblem:
         cols = np.arange(self.size) if columns is None else np.asarray(columns)
         if raw or self.projection is None:
             return self._jacobian(theta, cols)
-        jac = self._jacobian(theta, cols)
-        samples = self._jacobian(self.sample_theta(theta), np.arange(self.size))
-        jac[: self.sample_rows] = samples[: self.sample_rows] @ self.projection[:, cols]
+        # Samples at the blinded parameters, through the projection; the rest as usual.
+        jac = self._jacobian(theta, cols, samples=False)
+        used = np.flatnonzero(np.any(self.projection[:, cols] != 0.0, axis=1))
+        samples = self._jacobian(self.sample_theta(theta), used)
+        jac[: self.sample_rows] = samples[: self.sample_rows] @ self.projection[np.ix_(used, cols)]
         return jac
 
-    def _jacobian(self, theta: FloatArray, columns: NDArray[np.int64]) -> FloatArray:
+    def _jacobian(
+        self, theta: FloatArray, columns: NDArray[np.int64], *, samples: bool = True
+    ) -> FloatArray:
         cols = columns
         position = np.full(self.size, -1, dtype=np.int64)
         position[cols] = np.arange(cols.size)
         jac = np.zeros((self.rows, cols.size))
         offsets = self._offsets(theta)
-        poses = self.block_poses(offsets)
+        poses = self.block_poses(offsets) if samples else []
         for b, pose in zip(self.blocks, poses):
             shape = self.shapes[b.contact]
             env = self.environments[(b.contact, b.session)]
@@ -261,7 +265,12 @@ class CalibrationProblem:
             ):
                 local = position[where]
                 keep = local >= 0
-                if np.any(keep):
+                if np.all(keep) and np.all(np.diff(local) == 1):  # the usual case: a slice
+                    np.multiply(
+                        block_jac.reshape(n_rows, -1), weight,
+                        out=jac[b.rows, local[0] : local[-1] + 1],
+                    )
+                elif np.any(keep):
                     flat = block_jac.reshape(n_rows, -1)[:, keep]
                     jac[b.rows, local[keep]] = flat * weight
             self._offset_columns(jac, b, theta, offsets, position, weight)

@@ -104,7 +104,8 @@ def block_residual(
 
 def _local_env_point(env: EnvironmentModel, y: FloatArray, poses: BlockPoses) -> FloatArray:
     point, _, _ = env.value(y)
-    return np.einsum("nij,j->ni", poses.rotations_t, point) - poses.local_origin
+    local = (poses.rotations_t.reshape(-1, 3) @ point).reshape(poses.count, 3)
+    return np.asarray(local - poses.local_origin)
 
 
 def _edge_point(
@@ -122,12 +123,17 @@ def _edge_point(
     r = w - along[:, None] * u
     if not jacobian:
         return BlockResidual(r, None, None)
-    projector = np.eye(3) - np.outer(u, u)
-    # r = P(u) w: d/dp = -P; d/du = -(u w^T + (u.w) I); d/ds = P R^T.
-    d_shape = np.broadcast_to(-(projector @ f.d_point), (poses.count, 3, shape.size)).copy()
+    # r = P(u) w with P = I - u u^T: d/dp = -P; d/du = -(u w^T + (u.w) I); d/ds = P R^T.
     du = f.d_direction
-    d_shape -= u[None, :, None] * (w @ du)[:, None, :] + along[:, None, None] * du[None, :, :]
-    d_env = np.einsum("ij,njk->nik", projector, poses.rotations_t)
+    wdu = w @ du  # (n, n_shape)
+    d_shape = np.empty((poses.count, 3, shape.size))
+    d_shape[:] = -(f.d_point - np.outer(u, u @ f.d_point))
+    d_shape -= u[None, :, None] * wdu[:, None, :]
+    d_shape -= along[:, None, None] * du[None, :, :]
+    # P R^T = R^T - u (R u)^T: one matrix-vector product instead of a 3x3x3 contraction per
+    # sample (the flat 2-D product is much faster than numpy's batched one).
+    turned = (poses.rotations.reshape(-1, 3) @ u).reshape(poses.count, 3)
+    d_env = poses.rotations_t - np.einsum("i,nj->nij", u, turned)
     return BlockResidual(r, d_shape, d_env)
 
 

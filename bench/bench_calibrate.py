@@ -1,0 +1,166 @@
+"""Benchmark: calibrate with the analytic Jacobian vs scipy's finite differences.
+
+The paper's experiment (PUMA 560 link-3 edge, ruler geometry centimetres off), 3 logs x 1000
+samples at 0.02 deg joint noise, simulated with `lcest.simulate`.  The same calibration (same
+residuals, start, blinding, sigma passes; leave-one-out off) runs with ``jacobian="analytic"`` and
+with ``jacobian="2-point"`` (scipy differentiates the same residual function), and the optimum of
+both is compared.
+
+BLAS is pinned to one thread before numpy loads: the matrices here are small (~9000 x 13), where
+threads only add overhead, and on a loaded machine they oversubscribe the cores (we measured a
+40x slower SVD with the default thread count on a busy 2-core box).
+
+Run: ``python bench/bench_calibrate.py [--repeat N]``
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import logging
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+GEOMETRY = """lcest: 1
+robot: puma560
+contacts:
+  - name: forearm_edge
+    link: link3
+    shape: {{type: edge, point: {point}, direction: {direction}}}
+    environment: point
+    prior: {{point: 0.03, direction_deg: 5}}
+"""
+# Start configurations (joint1, joint2, joint3) and touch positions along the edge; further logs
+# for the scaling runs cycle through joint-1 values.
+CONFIGS = [(0.0, -0.5, 2.6), (0.4, -0.3, 2.9), (0.9, -0.4, 2.7)]
+ALONG = [0.12, 0.33, 0.22]
+
+
+def sessions(folder: Path, samples: int, count: int = 3) -> tuple[list[object], object]:
+    from lcest.calib.sessions import session_from_joint_log
+
+    from lcest.geometry import load_geometry
+    from lcest.jointlog import JointLog, LogSource
+    from lcest.simulate import SimulationOptions, simulate, truth_from_dict
+
+    (folder / "true.yaml").write_text(
+        GEOMETRY.format(point=[0.06, -0.045, 0.0], direction=[0, 0, 1])
+    )
+    (folder / "ruler.yaml").write_text(
+        GEOMETRY.format(point=[0.085, -0.035, 0.02], direction=[0.0523, 0.02, 0.998])
+    )
+    true = load_geometry(folder / "true.yaml")
+    ruler = load_geometry(folder / "ruler.yaml")
+    out = []
+    for k in range(count):
+        j1, j2, j3 = CONFIGS[k % 3]
+        j1 += 0.15 * (k // 3)
+        truth = truth_from_dict({"lcest": 1, "sessions": [{
+            "name": f"s{k}", "environment": {"touch": {"along": ALONG[k % 3]}},
+            "motion": {"start": {"joint1": j1, "joint2": j2, "joint3": j3},
+                       "sweep": {"joint2": [-0.3, 0.3]}, "solve": ["joint3"]},
+        }]})
+        sim = simulate(true, truth, SimulationOptions(samples=samples, noise_deg=0.02, seed=k))
+        joint_log = JointLog(sim.stamps_ns, sim.joint_names, sim.position, None, None,
+                             LogSource(path=f"s{k}", format="csv"))
+        out.append(session_from_joint_log(joint_log, ruler, name=f"s{k}"))
+    return out, ruler
+
+
+def _timed(call: object) -> float:
+    start = time.perf_counter()
+    call()  # type: ignore[operator]
+    return time.perf_counter() - start
+
+
+def core_solve(logs: list[object], ruler: object, repeat: int) -> dict[str, tuple[float, object]]:
+    """The joint MAP solve alone (same problem, same start), analytic vs 2-point Jacobian."""
+    import numpy as np
+    from lcest.calib.calibrate import CalibrationOptions, _run, build_shapes
+    from lcest.calib.problem import CalibrationProblem
+    from lcest.calib.residuals import BlockPoses
+    from lcest.calib.start import nominal_environment
+
+    contacts = ruler.contacts  # type: ignore[attr-defined]
+    shapes = build_shapes(contacts, None, None)
+    envs = {
+        (0, j): nominal_environment(
+            shapes[0], "point", BlockPoses.from_poses(*s.poses["forearm_edge"]), log=s.log
+        )
+        for j, s in enumerate(logs)  # type: ignore[attr-defined]
+    }
+    problem = CalibrationProblem(shapes, logs, envs, [2e-4])  # type: ignore[arg-type]
+    columns = np.arange(problem.size)
+    theta = np.zeros(problem.size)
+    jac_time = min(_timed(lambda: problem.jacobian(theta, columns)) for _ in range(repeat * 5))
+    res_time = min(_timed(lambda: problem.residuals(theta)) for _ in range(repeat * 5))
+    print(f"  {len(logs):3d} logs: one analytic Jacobian {jac_time * 1000:.2f} ms; one residual "
+          f"{res_time * 1000:.3f} ms, so a 2-point Jacobian ({problem.size} + 1 residuals) "
+          f"{(problem.size + 1) * res_time * 1000:.2f} ms: "
+          f"{(problem.size + 1) * res_time / jac_time:.1f}x")
+    out = {}
+    for mode in ("analytic", "2-point"):
+        options = CalibrationOptions(jacobian=mode)  # type: ignore[arg-type]
+        best = float("inf")
+        for _ in range(repeat):
+            start = time.perf_counter()
+            fit = _run(problem, np.zeros(problem.size), columns, options)
+            best = min(best, time.perf_counter() - start)
+        out[mode] = (best, fit)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=1000)
+    parser.add_argument("--logs", type=int, nargs="+", default=[3, 10, 30])
+    args = parser.parse_args()
+    logging.disable(logging.WARNING)
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+
+    print("joint MAP solve (same problem and start), best of", args.repeat)
+    for count in args.logs:
+        with tempfile.TemporaryDirectory() as tmp:
+            logs, ruler = sessions(Path(tmp), args.samples, count)
+        runs = core_solve(logs, ruler, args.repeat)
+        (ta, fa), (tn, fn) = runs["analytic"], runs["2-point"]
+        scale = np.maximum(np.abs(fa.theta), 1e-3)  # relative, floored at 1 mm / 1 mrad
+        print(f"  {count:3d} logs x {args.samples}: analytic {ta * 1000:8.1f} ms "
+              f"({fa.nfev} evaluations), 2-point {tn * 1000:8.1f} ms ({fn.nfev}): "
+              f"{tn / ta:5.1f}x; optimum differs by {np.max(np.abs(fa.theta - fn.theta) / scale):.1e}"
+              " relative")
+    print("whole calibrate (start, MAP, identifiability, blinded re-solve, covariance), "
+          f"3 logs x {args.samples}, no leave-one-out")
+    with tempfile.TemporaryDirectory() as tmp:
+        logs, ruler = sessions(Path(tmp), args.samples)
+    results = {}
+    for mode in ("analytic", "2-point"):
+        options = CalibrationOptions(leave_one_out=False, jacobian=mode)  # type: ignore[arg-type]
+        times = []
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            result = calibrate(ruler.contacts, logs, [], options)  # type: ignore[arg-type, attr-defined]
+            times.append(time.perf_counter() - start)
+        results[mode] = result
+        print(f"  {mode:>9}: best {min(times) * 1000:8.1f} ms  median "
+              f"{statistics.median(times) * 1000:8.1f} ms  converged {result.converged}")
+    a = np.concatenate([[p.offset for p in results["analytic"].parameters]]
+                       + [log.after for log in results["analytic"].logs])
+    n = np.concatenate([[p.offset for p in results["2-point"].parameters]]
+                       + [log.after for log in results["2-point"].logs])
+    scale = np.maximum(np.abs(a), 1e-3)
+    print(f"  calibrated geometry and points differ by {np.max(np.abs(a - n) / scale):.1e} relative")
+
+
+if __name__ == "__main__":
+    main()
