@@ -1,18 +1,21 @@
 """The small interface every log reader implements, and helpers they share.
 
 A reader module exposes one class with ``format``, ``sniff`` (magic bytes, then suffix),
-``inspect`` (topics with types and counts, for ``lcest info``) and ``read`` (a `JointLog`).
+``inspect`` (topics with types and counts, for ``lcest info``) and ``read`` (a `JointLog`).  A
+reader may also offer ``read_chunks`` (see `ChunkedReader`): the same messages as ``read`` in
+consecutive `RawChunk` pieces, which `lcest.formats.iter_log_chunks` normalises one at a time.
 Third-party exceptions never leave a reader: they are re-raised as `LogReadError` naming the file.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal, Protocol
 
 from lcest.errors import LogReadError, TopicError
-from lcest.jointlog import JointLog, TimeSource
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
 
 #: The only message types that are joint data (ROS 1 and ROS 2 spellings).
 JOINT_STATE_TYPES = frozenset({"sensor_msgs/JointState", "sensor_msgs/msg/JointState"})
@@ -74,6 +77,46 @@ class Reader(Protocol):
 
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The normalised joint log of the chosen JointState topic."""
+        ...
+
+
+@dataclass
+class RawChunk:
+    """Decoded, not yet normalised messages of one stretch of a log (``read_chunks`` output).
+
+    ``batches`` hold the stretch's messages as `normalise` takes them (empty for a chunk that
+    only carries ``warnings``, for example a note only known once every message was read).
+    ``counts`` and ``warnings`` are what the reader noticed in this stretch; ``file_time`` is
+    the ``normalise`` flag of the same name (CSV without header stamps).
+    """
+
+    batches: list[JointBatch]
+    source: LogSource
+    file_time: bool = False
+    counts: NormalisationCounts = field(default_factory=NormalisationCounts)
+    warnings: tuple[str, ...] = ()
+
+
+class WholeReadRequired(Exception):
+    """A chunked read cannot reproduce the whole-log normalisation of this log; read it whole.
+
+    Readers raise it from ``read_chunks`` (for example when messages must be merged by log time
+    across the whole file); `lcest.formats.iter_log_chunks` then falls back to ``read`` if it has
+    not yielded anything yet, and passes it on to its caller otherwise.  The message says why.
+    """
+
+
+class ChunkedReader(Reader, Protocol):
+    """A reader that can also hand out a log in pieces of bounded size."""
+
+    def read_chunks(
+        self, path: Path, options: ReadOptions, chunk_messages: int
+    ) -> Iterator[RawChunk]:
+        """The messages ``read`` would normalise, about ``chunk_messages`` at a time, in order.
+
+        Topic choice, validation and errors are those of ``read``.  At most one chunk of raw
+        message bytes is held at a time.
+        """
         ...
 
 

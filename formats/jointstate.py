@@ -312,8 +312,9 @@ def _typestore(encoding: Encoding) -> Typestore:
     return get_typestore(Stores.ROS1_NOETIC if encoding == "ros1" else Stores.LATEST)
 
 
-def _deserialize(blob: Blob, encoding: Encoding, path: str, where: str, index: int) -> _Piece:
-    """Decode one message with rosbags' full deserializer."""
+def _deserialize(blob: Blob, encoding: Encoding, path: str, where: str, index: int,
+                 first_index: int = 0) -> _Piece:
+    """Decode one message with rosbags' full deserializer (errors count from ``first_index``)."""
     from rosbags.serde import SerdeError
 
     store = _typestore(encoding)
@@ -325,7 +326,7 @@ def _deserialize(blob: Blob, encoding: Encoding, path: str, where: str, index: i
     except (SerdeError, struct.error, ValueError, UnicodeDecodeError, IndexError,
             TypeError, OverflowError) as exc:
         raise LogReadError(
-            path, f"{where}message {index} (counting from 0) is not a valid "
+            path, f"{where}message {first_index + index} (counting from 0) is not a valid "
             f"sensor_msgs/JointState ({exc}); the log is corrupt or the topic type is wrong"
         ) from None
     stamp = message.header.stamp  # type: ignore[attr-defined]
@@ -334,7 +335,7 @@ def _deserialize(blob: Blob, encoding: Encoding, path: str, where: str, index: i
         np.asarray(getattr(message, field), dtype=np.float64)
         for field in ("position", "velocity", "effort")
     )
-    _check_shapes(names, (pos.size, vel.size, eff.size), path, where, index)
+    _check_shapes(names, (pos.size, vel.size, eff.size), path, where, first_index + index)
     return _Piece(
         names=names,
         index=np.array([index], dtype=np.int64),
@@ -398,6 +399,8 @@ def decode_joint_states(
     encoding: Literal["cdr", "ros1"],
     path: str,
     topic: str | None = None,
+    *,
+    first_index: int = 0,
 ) -> DecodedJointStates:
     """Decode serialized ``sensor_msgs/JointState`` messages into `JointBatch` objects.
 
@@ -405,7 +408,8 @@ def decode_joint_states(
     nanoseconds).  Messages that share a byte layout are decoded together with numpy; the others
     one by one with rosbags' deserializer.  An undecodable message, or one whose position array
     does not match its names, or whose velocity/effort arrays are neither empty nor full, raises
-    `LogReadError` naming ``path``, ``topic`` and the message index.
+    `LogReadError` naming ``path``, ``topic`` and the message index, counted from
+    ``first_index`` (the number of the topic's messages before ``blobs``, for chunked reads).
     """
     where = f"topic {topic}: " if topic else ""
     log_ns = np.asarray(log_ns, dtype=np.int64).reshape(-1)
@@ -450,7 +454,8 @@ def decode_joint_states(
                         remaining = remaining[1:]
                         continue
                     counts = (layout.arrays[0][1], layout.arrays[1][1], layout.arrays[2][1])
-                    _check_shapes(layout.names, counts, path, where, int(index[first]))
+                    _check_shapes(layout.names, counts, path, where,
+                                  first_index + int(index[first]))
                     # The first layout of a length usually covers it all: room for every row.
                     sink = _Sink(layout, group.size - start if not sinks else _BLOCK_ROWS)
                     sinks.append(sink)
@@ -472,7 +477,8 @@ def decode_joint_states(
     if slow:
         log.debug("%s: %s%d of %d messages need the full deserializer", path, where,
                   len(slow), n)
-        pieces.extend(_deserialize(blobs[i], encoding, path, where, i) for i in sorted(slow))
+        pieces.extend(_deserialize(blobs[i], encoding, path, where, i, first_index)
+                      for i in sorted(slow))
     batches = _join_by_names(pieces, log_ns)
     return DecodedJointStates(batches=batches, slow_path=len(slow))
 

@@ -37,7 +37,15 @@ from pathlib import Path
 from typing import IO, Any, ClassVar, Literal
 
 import numpy as np
-from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from lcest.formats.base import (
+    LogInfo,
+    RawChunk,
+    ReadOptions,
+    TopicInfo,
+    WholeReadRequired,
+    choose_topic,
+    is_joint_state,
+)
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Schema, Statistics
@@ -128,47 +136,107 @@ class McapReader:
         """The normalised joint log of the chosen JointState topic."""
         with _Open(path) as handle:
             scan = _McapFile(path, handle)
-            contents = scan.contents()
-            topics = _topics(contents)
-            try:
-                chosen = choose_topic(path, topics, options.topic)
-            except LogReadError as exc:
-                # Say why the topic may be missing: undecodable channels, a truncated file.
-                skipped = [c.topic for c in contents.channels.values() if c.problem]
-                extra = [f"skipped as undecodable: {', '.join(skipped)}"] if skipped else []
-                extra += [n for n in contents.notes if "truncated" in n]
-                if not extra:
-                    raise
-                raise type(exc)(path, f"{exc.message} ({'; '.join(extra)})") from None
-            channels = [c for c in contents.channels.values() if c.topic == chosen.name]
-            usable = [c for c in channels if c.problem is None]
-            if not usable:
-                problems = "; ".join(sorted({c.problem or "" for c in channels}))
-                raise LogReadError(path, f"topic {chosen.name} cannot be decoded: {problems}")
-            messages, notes = scan.messages({c.id for c in usable})
-        if notes:  # the read's own truncation note counts the topic's messages: keep that one
-            contents.notes[:] = [n for n in contents.notes if not n.startswith(_TRUNCATED)]
-        notes = contents.notes + notes
-        expected = sum(c.count for c in usable)
-        got = len(messages.log_ns)
-        if got != expected:  # statistics record vs data, or two scans of a changing file
-            notes.append(
-                f"the summary lists {expected} messages on {chosen.name} but the data holds {got}"
-            )
+            chosen, usable, notes = _choose(path, scan, options)
+            messages, read_notes = scan.messages({c.id for c in usable})
+        notes = _read_notes(notes, read_notes)
+        _count_note(notes, chosen.name, usable, len(messages.log_ns))
         batches, slow = _decode(path, chosen.name, usable, messages)
-        encodings = sorted({c.encoding for c in usable})
-        source = LogSource(
-            path=str(path), format="mcap", topic=chosen.name, storage=None,
-            encoding=",".join(encodings),
-        )
         return normalise(
             batches,
-            source,
+            _source(path, chosen.name, usable),
             time_source=options.time_source,
             angle_unit=options.angle_unit,
             counts=NormalisationCounts(skipped_layout_fallbacks=slow),
             warnings=notes,
         )
+
+    def read_chunks(
+        self, path: Path, options: ReadOptions, chunk_messages: int
+    ) -> Iterator[RawChunk]:
+        """`read` in pieces of about ``chunk_messages`` messages (whole mcap chunks each).
+
+        Only files with an intact summary are read piece by piece: without one the topic's
+        messages were already collected while counting the channels, and come as one piece.
+        Raises `WholeReadRequired` when the file stores the topic's messages out of log-time
+        order across pieces (`read` sorts them over the whole file).
+        """
+        with _Open(path) as handle:
+            scan = _McapFile(path, handle)
+            chosen, usable, notes = _choose(path, scan, options)
+            source = _source(path, chosen.name, usable)
+            wanted = {c.id for c in usable}
+            if scan.chunks is None:
+                messages, read_notes = scan.messages(wanted)
+                notes = _read_notes(notes, read_notes)
+                _count_note(notes, chosen.name, usable, len(messages.log_ns))
+                batches, slow = _decode(path, chosen.name, usable, messages)
+                yield RawChunk(batches, source, counts=NormalisationCounts(
+                    skipped_layout_fallbacks=slow), warnings=tuple(notes))
+                return
+            got = 0
+            newest: int | None = None
+            first = True
+            for messages in scan.message_groups(wanted, chunk_messages):
+                log_ns = _as_int64(path, messages.log_ns)
+                if newest is not None and int(log_ns.min()) < newest:
+                    raise WholeReadRequired(
+                        f"topic {chosen.name}: messages are stored out of log-time order across "
+                        "chunks"
+                    )
+                newest = int(log_ns.max()) if newest is None else max(newest, int(log_ns.max()))
+                batches, slow = _decode(path, chosen.name, usable, messages, first_index=got)
+                got += len(messages.log_ns)
+                del messages
+                yield RawChunk(batches, source, counts=NormalisationCounts(
+                    skipped_layout_fallbacks=slow), warnings=tuple(notes) if first else ())
+                first = False
+            end_notes: list[str] = []
+            _count_note(end_notes, chosen.name, usable, got)
+            yield RawChunk([], source, warnings=tuple(notes + end_notes))
+
+
+def _choose(path: Path, scan: _McapFile, options: ReadOptions) -> tuple[
+    TopicInfo, list[_Channel], list[str]
+]:
+    """The chosen topic, its decodable channels and the file's notes (`read`'s checks)."""
+    contents = scan.contents()
+    topics = _topics(contents)
+    try:
+        chosen = choose_topic(path, topics, options.topic)
+    except LogReadError as exc:
+        # Say why the topic may be missing: undecodable channels, a truncated file.
+        skipped = [c.topic for c in contents.channels.values() if c.problem]
+        extra = [f"skipped as undecodable: {', '.join(skipped)}"] if skipped else []
+        extra += [n for n in contents.notes if "truncated" in n]
+        if not extra:
+            raise
+        raise type(exc)(path, f"{exc.message} ({'; '.join(extra)})") from None
+    channels = [c for c in contents.channels.values() if c.topic == chosen.name]
+    usable = [c for c in channels if c.problem is None]
+    if not usable:
+        problems = "; ".join(sorted({c.problem or "" for c in channels}))
+        raise LogReadError(path, f"topic {chosen.name} cannot be decoded: {problems}")
+    return chosen, usable, contents.notes
+
+
+def _read_notes(notes: list[str], read_notes: list[str]) -> list[str]:
+    """The file's notes followed by the read's (whose truncation note replaces the file's)."""
+    if read_notes:  # the read's own truncation note counts the topic's messages: keep that one
+        notes = [n for n in notes if not n.startswith(_TRUNCATED)]
+    return notes + read_notes
+
+
+def _count_note(notes: list[str], topic: str, usable: list[_Channel], got: int) -> None:
+    expected = sum(c.count for c in usable)
+    if got != expected:  # statistics record vs data, or two scans of a changing file
+        notes.append(f"the summary lists {expected} messages on {topic} but the data holds {got}")
+
+
+def _source(path: Path, topic: str, usable: list[_Channel]) -> LogSource:
+    encodings = sorted({c.encoding for c in usable})
+    return LogSource(
+        path=str(path), format="mcap", topic=topic, storage=None, encoding=",".join(encodings),
+    )
 
 
 class _Open:
@@ -405,6 +473,26 @@ class _McapFile:
             return out, []
         except _Corrupt as exc:
             raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
+
+    def message_groups(self, wanted: set[int], size: int) -> Iterator[_Messages]:
+        """Raw messages of the ``wanted`` channels (file order) from the summary's chunks, in
+        groups of ``size`` messages (the last may hold fewer).  At most one group and one mcap
+        chunk of raw bytes are held at a time."""
+        assert self.chunks is not None, "message_groups needs the summary's chunk index"
+        out = _Messages()
+        try:
+            for offset, ids in self.chunks:
+                if ids and not ids & wanted:
+                    continue
+                self._chunk_at(offset, wanted, None, out)
+                while len(out.data) >= size:
+                    group = _Messages(out.channel[:size], out.log_ns[:size], out.data[:size])
+                    out = _Messages(out.channel[size:], out.log_ns[size:], out.data[size:])
+                    yield group
+        except _Corrupt as exc:
+            raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
+        if out.data:
+            yield out
 
     def _chunk_at(self, offset: int, wanted: set[int] | None, tally: dict[int, int] | None,
                   out: _Messages) -> None:
@@ -689,9 +777,13 @@ def _builtin_types() -> set[str]:
 # Decoding
 
 
-def _decode(path: Path, topic: str, channels: list[_Channel],
-            messages: _Messages) -> tuple[list[JointBatch], int]:
-    """Batches of the topic's messages, decoded per encoding, each in log-time order."""
+def _decode(path: Path, topic: str, channels: list[_Channel], messages: _Messages,
+            first_index: int = 0) -> tuple[list[JointBatch], int]:
+    """Batches of the topic's messages, decoded per encoding, each in log-time order.
+
+    ``first_index``: how many of the topic's messages came before these (chunked reads), so
+    that error messages count messages over the whole file.
+    """
     from lcest.formats.jointstate import decode_joint_states
 
     if not messages.data:
@@ -711,10 +803,11 @@ def _decode(path: Path, topic: str, channels: list[_Channel],
         else:
             blobs = [messages.data[i] for i in rows.tolist()]
         if encoding == "json":
-            batches.extend(_decode_json(path, topic, blobs, log_ns[rows]))
+            batches.extend(_decode_json(path, topic, blobs, log_ns[rows], first_index))
             continue
         enc: Literal["cdr", "ros1"] = "cdr" if encoding == "cdr" else "ros1"
-        decoded = decode_joint_states(blobs, log_ns[rows], enc, str(path), topic)
+        decoded = decode_joint_states(blobs, log_ns[rows], enc, str(path), topic,
+                                      first_index=first_index)
         batches.extend(decoded.batches)
         slow += decoded.slow_path
     return batches, slow
@@ -742,14 +835,14 @@ def _json_stamp(message: dict[str, Any]) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def _decode_json(path: Path, topic: str, blobs: list[bytes],
-                 log_ns: NDArray[np.int64]) -> list[JointBatch]:
+def _decode_json(path: Path, topic: str, blobs: list[bytes], log_ns: NDArray[np.int64],
+                 first_index: int = 0) -> list[JointBatch]:
     """JSON JointState objects, grouped by joint-name list."""
     groups: dict[tuple[str, ...], list[int]] = {}
     stamps: NDArray[np.int64] = np.zeros(len(blobs), dtype=np.int64)
     rows: list[tuple[list[float], list[float], list[float]]] = []
     for index, blob in enumerate(blobs):
-        where = f"topic {topic}: message {index}"
+        where = f"topic {topic}: message {first_index + index}"
         try:
             message = json.loads(blob)
             if not isinstance(message, dict):

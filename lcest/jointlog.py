@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -48,6 +48,15 @@ class NormalisationCounts:
     merged_messages: int = 0  # partial messages merged onto a common time base
     malformed: int = 0  # messages whose array lengths disagree with their names, dropped
     skipped_layout_fallbacks: int = 0  # messages decoded by the slow path (informational)
+    # chunked reads (`lcest.formats.iter_log_chunks`): samples not newer than the last sample of
+    # the previous chunk, dropped (a chunk already handed on cannot be re-sorted)
+    stale_across_chunks: int = 0
+
+    def __add__(self, other: NormalisationCounts) -> NormalisationCounts:
+        """Field-wise sum (counts of consecutive chunks of one log)."""
+        return NormalisationCounts(
+            **{f.name: getattr(self, f.name) + getattr(other, f.name) for f in fields(self)}
+        )
 
 
 @dataclass(frozen=True)
@@ -262,12 +271,16 @@ def normalise(
     file_time: bool = False,
     counts: NormalisationCounts | None = None,
     warnings: list[str] | None = None,
+    log_notes: bool = True,
+    allow_empty: bool = False,
 ) -> JointLog:
     """Build a sorted, de-duplicated, finite `JointLog` from decoded batches.
 
     ``file_time`` marks logs whose only clock is the file's own (CSV): the time source is then
     reported as ``"file"``.  ``counts`` and ``warnings`` carry what the reader already noticed.
-    Raises `LogReadError` (naming ``source.path``) when nothing usable remains.
+    Raises `LogReadError` (naming ``source.path``) when nothing usable remains.  Chunked reads
+    pass ``log_notes=False`` (their notes are logged once for the whole log) and
+    ``allow_empty=True`` (a chunk of only NaN rows is an empty log, not an error).
     """
     notes = list(warnings or [])
     base_counts = counts or NormalisationCounts()
@@ -319,7 +332,6 @@ def normalise(
         t, pos = t[finite], pos[finite]
         vel = None if vel is None else vel[finite]
         eff = None if eff is None else eff[finite]
-        notes.append(f"dropped {non_finite} samples with NaN/inf positions")
 
     out_of_order = 0 if order_known else int(np.count_nonzero(np.diff(t) < 0))
     if out_of_order:
@@ -327,7 +339,6 @@ def normalise(
         t, pos = t[order], pos[order]
         vel = None if vel is None else vel[order]
         eff = None if eff is None else eff[order]
-        notes.append(f"sorted {out_of_order} out-of-order samples by time")
 
     same_stamp = np.concatenate([[False], np.diff(t) == 0])
     duplicates = conflicting = 0
@@ -339,19 +350,18 @@ def normalise(
         t, pos = t[keep], pos[keep]
         vel = None if vel is None else vel[keep]
         eff = None if eff is None else eff[keep]
-        if duplicates:
-            notes.append(f"dropped {duplicates} exact duplicate samples")
-        if conflicting:
-            notes.append(
-                f"dropped {conflicting} samples that repeat an earlier stamp with different values"
-            )
 
-    if t.size == 0:
+    notes.extend(drop_notes(NormalisationCounts(
+        out_of_order=out_of_order, duplicates=duplicates, conflicting_duplicates=conflicting,
+        non_finite=non_finite,
+    )))
+    if t.size == 0 and not allow_empty:
         raise LogReadError(
             source.path, _where(source) + f"no finite samples (dropped {non_finite} NaN/inf rows)"
         )
-    for note in notes:
-        log.warning("%s: %s", source.path, note)
+    if log_notes:
+        for note in notes:
+            log.warning("%s: %s", source.path, note)
     final_counts = replace(
         base_counts,
         out_of_order=base_counts.out_of_order + out_of_order,
@@ -372,6 +382,28 @@ def normalise(
         counts=final_counts,
         warnings=tuple(notes),
     )
+
+
+def drop_notes(counts: NormalisationCounts) -> list[str]:
+    """The warnings `normalise` gives for samples it sorted or dropped, in its order."""
+    notes = []
+    if counts.non_finite:
+        notes.append(f"dropped {counts.non_finite} samples with NaN/inf positions")
+    if counts.out_of_order:
+        notes.append(f"sorted {counts.out_of_order} out-of-order samples by time")
+    if counts.duplicates:
+        notes.append(f"dropped {counts.duplicates} exact duplicate samples")
+    if counts.conflicting_duplicates:
+        notes.append(
+            f"dropped {counts.conflicting_duplicates} samples that repeat an earlier stamp with "
+            "different values"
+        )
+    if counts.stale_across_chunks:
+        notes.append(
+            f"dropped {counts.stale_across_chunks} samples not newer than the end of the "
+            "previous chunk (a chunked read cannot sort across chunks)"
+        )
+    return notes
 
 
 def _where(source: LogSource) -> str:
