@@ -81,7 +81,10 @@ def main(argv: list[str] | None = None) -> Any:
     debug = "--debug" in args or os.environ.get("LCEST_DEBUG") == "1"
     _register()
     try:
-        cli.main(args=args, prog_name="lcest", standalone_mode=False)
+        # make_context + invoke rather than cli.main: click.main turns KeyboardInterrupt into a
+        # bare Abort (after printing a blank line), which would hide Ctrl-C's exit code 130.
+        with cli.make_context("lcest", list(args)) as ctx:
+            cli.invoke(ctx)
     except click.exceptions.Exit as exc:
         return _exit(exc.exit_code)
     except click.ClickException as exc:

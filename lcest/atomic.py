@@ -58,7 +58,10 @@ def atomic_open(
         stream.flush()
         return
     target = check_output_path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise _write_error(target, exc) from None
     try:
         # mkstemp creates the file private (0600); an output is meant to be shared like any
         # file the user writes, so give it the permissions the umask allows.
@@ -68,6 +71,10 @@ def atomic_open(
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)
+    except OSError as exc:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+        raise _write_error(target, exc) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp_name)
@@ -82,15 +89,18 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     temporary name keeps the target's suffix so format detection by extension still works.
     """
     target = check_output_path(path)
-    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    except OSError as exc:
+        raise _write_error(target, exc) from None
     tmp_path = tmp_dir / target.name
     try:
         yield tmp_path
         if not tmp_path.exists():
             raise OutputError(target, "the writer produced no output")
-        if target.is_dir() and tmp_path.is_dir():
-            shutil.rmtree(target)
-        os.replace(tmp_path, target)
+        _swap_into_place(tmp_path, target)
+    except OSError as exc:
+        raise _write_error(target, exc) from None
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
@@ -109,16 +119,36 @@ def atomic_directory(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise OutputError(target, f"parent folder {parent} is not writable")
     if target.exists() and not target.is_dir():
         raise OutputError(target, "exists and is not a folder")
-    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
-    tmp_dir.chmod(0o777 & ~_current_umask())
+    try:
+        tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+        tmp_dir.chmod(0o777 & ~_current_umask())
+    except OSError as exc:
+        raise _write_error(target, exc) from None
     try:
         yield tmp_dir
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=parent))
-            os.replace(target, old / "x")
-            os.replace(tmp_dir, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp_dir, target)
+        _swap_into_place(tmp_dir, target)
+    except OSError as exc:
+        raise _write_error(target, exc) from None
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def _swap_into_place(new: Path, target: Path) -> None:
+    """Rename ``new`` onto ``target``; an existing directory there is moved aside first and
+    removed only once the new one is in place (so a failed rename keeps the old output)."""
+    if not (target.is_dir() and not target.is_symlink()):
+        os.replace(new, target)
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+    os.replace(target, aside / "previous")
+    try:
+        os.replace(new, target)
+    except OSError:
+        os.replace(aside / "previous", target)
+        raise
+    finally:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _write_error(target: Path, exc: OSError) -> OutputError:
+    return OutputError(target, f"cannot write: {exc.strerror or exc}")

@@ -38,14 +38,17 @@ def write_rows(
     handle: IO[str], joint_log: JointLog, names: tuple[str, ...], columns: list[int]
 ) -> None:
     handle.write(",".join(("time", *names)) + "\n")
-    seconds = joint_log.stamps_ns // 1_000_000_000
-    nanos = joint_log.stamps_ns % 1_000_000_000
+    # Split |stamp| and put the sign in front: floor division would write -0.5 s as -1.500000000.
+    magnitude = np.abs(joint_log.stamps_ns)
+    sign = np.where(joint_log.stamps_ns < 0, "-", "")
+    seconds = magnitude // 1_000_000_000
+    nanos = magnitude % 1_000_000_000
     values = joint_log.position[:, columns]
     chunk = 100_000
     for start in range(0, len(joint_log), chunk):
         stop = start + chunk
         stamp_text = np.char.add(
-            np.char.add(seconds[start:stop].astype(str), "."),
+            np.char.add(np.char.add(sign[start:stop], seconds[start:stop].astype(str)), "."),
             np.char.zfill(nanos[start:stop].astype(str), 9),
         )
         value_text = np.char.mod("%.17g", values[start:stop])

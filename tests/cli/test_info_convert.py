@@ -360,3 +360,14 @@ def test_info_lists_a_skipped_channel_once(run_cli: Any, tmp_path: Path) -> None
     skipped = [w for w in summary["warnings"] if "/camera/meta" in w]
     assert len(skipped) == 1 and "protobuf" in skipped[0]
     assert result.stderr.count("/camera/meta") == 1
+
+
+def test_convert_round_trips_negative_stamps(run_cli, tmp_path):
+    """Times before the epoch (simulators, relative clocks) keep their sign and digits."""
+    source = tmp_path / "negative.csv"
+    source.write_text("time,a\n-1.250000000,0.5\n-0.500000000,0.25\n0.000000001,0.125\n")
+    out = tmp_path / "out.csv"
+    result = run_cli("convert", source, "-o", out)
+    assert result.exit_code == 0, result
+    lines = out.read_text().splitlines()
+    assert [line.split(",")[0] for line in lines[1:]] == ["-1.250000000", "-0.500000000", "0.000000001"]

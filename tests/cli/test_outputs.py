@@ -164,10 +164,6 @@ def test_interrupt_at_the_rename_leaves_nothing_behind(run_cli: Any, tmp_path: P
         assert _folder_listing(tmp_path) == [file_name]
 
 
-@pytest.mark.xfail(strict=True, reason="cli/main.py: click turns KeyboardInterrupt into Abort "
-                   "(printing an empty line first), so Ctrl-C gives exit 1 'lcest: error: aborted' "
-                   "after a blank stderr line; main's own KeyboardInterrupt branch (exit 130, "
-                   "'interrupted; no partial output was left behind') is never reached")
 def test_interrupt_is_exit_130_with_exactly_one_line(run_cli: Any, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     def interrupted(src: Any, dst: Any, **kwargs: Any) -> None:
@@ -180,14 +176,7 @@ def test_interrupt_is_exit_130_with_exactly_one_line(run_cli: Any, tmp_path: Pat
     _assert_one_error_line(result, "interrupted")
 
 
-_DISK_FULL_BUG = pytest.mark.xfail(
-    strict=True, reason="lcest/atomic.py: OSError (ENOSPC) from writing/fsync of the temporary "
-    "file is not turned into an OutputError naming the output; the CLI prints 'internal error: "
-    "OSError: [Errno 28] No space left on device; rerun with --debug and report it'")
-
-
-@pytest.mark.parametrize("name", [pytest.param("convert", marks=_DISK_FULL_BUG),
-                                  pytest.param("estimate", marks=_DISK_FULL_BUG)])
+@pytest.mark.parametrize("name", ["convert", "estimate"])
 def test_disk_full_while_writing_is_one_line_naming_the_output(
         run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str) -> None:
     """The disk fills up while the output is flushed (ENOSPC from fsync): one error line naming
