@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, SolverError
-from lcest.formats import ReadOptions, read_log
+from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
 from lcest.results import ContactEstimate, LogEstimate
 
@@ -91,21 +91,32 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
 
 def motion_note(joint_log: JointLog, geometry: Geometry, contact: ContactSpec) -> str | None:
     """Words for the case where no joint that moves the contact link moved in this log."""
+    ranges = {
+        name: float(np.ptp(joint_log.position[:, column])) if len(joint_log) else 0.0
+        for column, name in enumerate(joint_log.joint_names)
+    }
+    return motion_note_from_ranges(ranges, geometry, contact)
+
+
+def motion_note_from_ranges(
+    ranges: Mapping[str, float], geometry: Geometry, contact: ContactSpec
+) -> str | None:
+    """`motion_note` from each logged joint's range (max - min over the samples used; rad or m),
+    keyed by its name in the log, so streamed logs need only running minima and maxima."""
     robot = geometry.require_robot()
     moving = robot.joints_moving(contact.link)
     reverse = {model: logged for logged, model in geometry.joint_names.items()}
-    ranges = {}
+    found = {}
     for joint in moving:
         name = reverse.get(joint, joint)
-        if name in joint_log.joint_names:
-            column = joint_log.column(name)
-            ranges[joint] = float(np.ptp(column)) if column.size else 0.0
+        if name in ranges:
+            found[joint] = ranges[name]
     if not moving:
         return f"no joint moves {contact.link}: its contact cannot be found from joint motion"
-    if ranges and max(ranges.values()) < MOTION_RANGE_FLOOR:
+    if found and max(found.values()) < MOTION_RANGE_FLOOR:
         return (
             f"the joints that move {contact.link} ({', '.join(moving)}) did not move in this log "
-            f"(largest range {max(ranges.values()):.2g}); the robot was at rest"
+            f"(largest range {max(found.values()):.2g}); the robot was at rest"
         )
     return None
 
@@ -176,15 +187,28 @@ def estimate_log(
     path: str | os.PathLike[str],
     geometry: Geometry | str | os.PathLike[str],
     options: EstimateOptions | None = None,
+    *,
+    chunk_messages: int = DEFAULT_CHUNK_MESSAGES,
 ) -> LogEstimate:
     """Read ``path`` and estimate its contacts with ``geometry`` (a `Geometry` or a YAML path).
 
     The whole per-log job; picklable arguments, so it can be mapped over logs in other processes.
+    When every selected contact has a closed form and the plain loss is asked for without
+    residuals, the log is streamed: read ``chunk_messages`` messages at a time
+    (`lcest.formats.iter_log_chunks`), each chunk's link poses added to running sums, so memory
+    stays bounded however long the log.  The result equals the whole-log estimate (identical
+    for a log of one chunk, to rounding otherwise).  Other estimates read the whole log.
     """
     from lcest.geometry import Geometry, load_geometry
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    contacts = _streamable_contacts(geo, options)
+    if contacts:
+        try:
+            return _estimate_streaming(path, geo, contacts, options, chunk_messages)
+        except WholeReadRequired as exc:
+            log.debug("%s; estimating from the whole log instead", exc)
     joint_log = load_window(path, options)
     result = estimate_joint_log(joint_log, geo, options)
     return LogEstimate(
@@ -194,6 +218,115 @@ def estimate_log(
         contacts=result.contacts,
         warnings=result.warnings,
     )
+
+
+def _streamable_contacts(geometry: Geometry, options: EstimateOptions) -> tuple[ContactSpec, ...]:
+    """The selected contacts if all can be solved from running sums, else () (whole-log path,
+    which also reports an unknown contact name in its usual place, after reading the log)."""
+    from lcest.linear import is_linear
+
+    if options.loss != "linear" or options.keep_residuals:
+        return ()
+    if options.contact is not None and options.contact not in {
+        c.name for c in geometry.contacts
+    }:
+        return ()
+    contacts = selected_contacts(geometry, options.contact)
+    return contacts if contacts and all(is_linear(c) for c in contacts) else ()
+
+
+def _estimate_streaming(
+    path: str | os.PathLike[str],
+    geometry: Geometry,
+    contacts: tuple[ContactSpec, ...],
+    options: EstimateOptions,
+    chunk_messages: int,
+) -> LogEstimate:
+    """`estimate_joint_log` of the windowed log, fed chunk by chunk into `LinearAccumulator`s.
+
+    The window (``start_s``/``end_s``) is measured from the first sample of the first chunk,
+    which is the first sample of the log.  Per joint only the running minimum and maximum are
+    kept, for `motion_note_from_ranges`.
+    """
+    from lcest.formats import iter_log_chunks
+    from lcest.linear import LinearAccumulator
+    from lcest.solve import finish_streaming
+
+    robot = geometry.require_robot()
+    accumulators = [LinearAccumulator(contact) for contact in contacts]
+    first_ns: int | None = None
+    last: JointLog | None = None
+    low: NDArray[np.float64] | None = None
+    high: NDArray[np.float64] | None = None
+    samples = 0
+    for chunk in iter_log_chunks(path, options.read, chunk_messages=chunk_messages):
+        last = chunk
+        if first_ns is None:
+            first_ns = int(chunk.stamps_ns[0])
+        used = _chunk_window(chunk, first_ns, options.start_s, options.end_s)
+        if len(used) == 0:
+            continue
+        q = robot.configurations(used, geometry.joint_names)
+        for contact, accumulator in zip(contacts, accumulators):
+            try:
+                for rotations, translations in link_pose_chunks(q, geometry, contact):
+                    accumulator.update(rotations, translations)
+            except SolverError as exc:
+                raise _contact_error(used.source.path, contact, exc) from None
+        chunk_low, chunk_high = used.position.min(axis=0), used.position.max(axis=0)
+        low = chunk_low if low is None else np.minimum(low, chunk_low)
+        high = chunk_high if high is None else np.maximum(high, chunk_high)
+        samples += len(used)
+    assert last is not None and first_ns is not None  # iter_log_chunks yields or raises
+    if low is None or high is None:
+        # The message `load_window` gives, with the span of the whole log.
+        span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
+        raise LcestError(
+            path,
+            f"no samples between --start {options.start_s} and --end {options.end_s} s "
+            f"(the log spans 0 to {span:.3f} s)",
+        )
+    ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
+    results = []
+    for contact, accumulator in zip(contacts, accumulators):
+        sigma = options.sigma if options.sigma is not None else contact.sigma
+        try:
+            estimate = finish_streaming(accumulator, sigma=sigma)
+        except SolverError as exc:
+            raise _contact_error(last.source.path, contact, exc) from None
+        note = motion_note_from_ranges(ranges, geometry, contact)
+        if note is not None and estimate.identifiable:
+            estimate = mark_not_identifiable(estimate, note)
+        results.append(estimate)
+    return LogEstimate(
+        log=os.fspath(path),
+        topic=last.source.topic,
+        samples_used=samples,
+        contacts=tuple(results),
+        warnings=last.warnings,
+    )
+
+
+def _chunk_window(
+    chunk: JointLog, first_ns: int, start_s: float | None, end_s: float | None
+) -> JointLog:
+    """`JointLog.window` of one chunk, with times measured from the log's first sample."""
+    if start_s is None and end_s is None:
+        return chunk
+    t = (chunk.stamps_ns - first_ns).astype(np.float64) * 1e-9
+    keep = np.ones(len(chunk), dtype=bool)
+    if start_s is not None:
+        keep &= t >= start_s
+    if end_s is not None:
+        keep &= t <= end_s
+    return chunk if bool(keep.all()) else chunk.take(keep)
+
+
+def _contact_error(path: str, contact: ContactSpec, exc: SolverError) -> SolverError:
+    """``exc`` naming the log and the contact (once), as `estimate_joint_log` reports it."""
+    prefix = f"contact {contact.name}: "
+    message = exc.message if exc.message.startswith(prefix) else prefix + exc.message
+    return SolverError(path, message)
 
 
 def quality_failures(

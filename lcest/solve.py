@@ -138,14 +138,25 @@ def solve_contact_streaming(
     ``pose_chunks`` yields (rotations, translations) of consecutive samples; the result equals
     `solve_contact` on all of them up to rounding.
     """
-    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
-        raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
+    _check_sigma(sigma)
     accumulator = LinearAccumulator(spec)
     for rotations, translations in pose_chunks:
         accumulator.update(rotations, translations)
+    return finish_streaming(accumulator, sigma=sigma)
+
+
+def finish_streaming(accumulator: LinearAccumulator, *, sigma: float | None = None) -> ContactEstimate:
+    """The estimate from a `LinearAccumulator` the caller fed (what `solve_contact_streaming`
+    returns for the same poses): ``sigma`` checked, NaN refused as `SolverError`."""
+    _check_sigma(sigma)
     estimate = accumulator.estimate(sigma=sigma)
     _check_finite(estimate)
     return estimate
+
+
+def _check_sigma(sigma: float | None) -> None:
+    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
+        raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
 
 
 def _components(spec: ContactSpec) -> int:
