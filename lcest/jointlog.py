@@ -208,11 +208,16 @@ def _merge_partial(
         pos = np.concatenate([p[1] for p in parts])[order]
         vel = _concat_optional([p[2] for p in parts], [len(p[0]) for p in parts])
         eff = _concat_optional([p[3] for p in parts], [len(p[0]) for p in parts])
+        # Non-finite samples must not leak into their neighbours through the interpolation.
+        finite = np.isfinite(pos)
+        if not finite.any():
+            raise LogReadError(None, f"joint {name} has no finite position samples")
+        keep = order[finite]
         series[name] = (
-            t[order],
-            pos,
-            None if vel is None else vel[order],
-            None if eff is None else eff[order],
+            t[keep],
+            pos[finite],
+            None if vel is None else vel[keep],
+            None if eff is None else eff[keep],
         )
     lo = max(int(s[0][0]) for s in series.values())
     hi = min(int(s[0][-1]) for s in series.values())
@@ -227,13 +232,27 @@ def _merge_partial(
     for col, name in enumerate(names):
         t, pos, vel, eff = series[name]
         tf = (t - base[0]).astype(np.float64)
-        out_pos[:, col] = np.interp(base_f, tf, pos)
+        out_pos[:, col] = _interp_angle(base_f, tf, pos)
         if vel is not None:
             out_vel[:, col] = np.interp(base_f, tf, vel)
         if eff is not None:
             out_eff[:, col] = np.interp(base_f, tf, eff)
     merged = sum(len(b.header_ns) for b in batches)
     return tuple(names), base, out_pos, _drop_all_nan(out_vel), _drop_all_nan(out_eff), merged
+
+
+def _interp_angle(at: FloatArray, t: FloatArray, values: FloatArray) -> FloatArray:
+    """Linear interpolation that takes the short way across the +-pi seam.
+
+    A continuous joint logged in [-pi, pi) jumps by 2 pi when it crosses the seam; interpolating
+    the raw values would sweep through 0.  Unwrap first, and wrap back when the log was wrapped.
+    A real joint never moves more than pi between two samples, so for revolute and prismatic
+    joints alike unwrap changes nothing unless there is such a seam.
+    """
+    result = np.interp(at, t, np.unwrap(values))
+    if values.min() >= -np.pi and values.max() <= np.pi:
+        result = (result + np.pi) % (2 * np.pi) - np.pi
+    return result
 
 
 def _concat_optional(parts: list[FloatArray | None], lengths: list[int]) -> FloatArray | None:

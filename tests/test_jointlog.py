@@ -122,3 +122,18 @@ def test_window_and_take():
     win = out.window(2.0, 4.5)
     np.testing.assert_array_equal(win.column("a"), [2.0, 3.0, 4.0])
     assert out.rate_hz == pytest.approx(1.0)
+
+
+def test_partial_merge_interpolates_across_the_pi_seam_and_ignores_nan():
+    t1 = np.array([0, 10, 20, 30])
+    wheel = np.array([[3.0], [3.1], [-3.1], [-3.0]])  # continuous joint crossing +-pi
+    t2 = np.array([5, 15, 25])
+    other = np.array([[1.0], [np.nan], [3.0]])
+    out = normalise([batch("w", t1, wheel), batch("o", t2, other)], SOURCE)
+    rel = (out.stamps_ns - T0).tolist()
+    assert rel == [5, 10, 15, 20, 25]
+    w = out.column("w")
+    # at 15 the wheel is half way from 3.1 to -3.1 the short way round: at +-pi, not at 0
+    assert abs(abs(w[rel.index(15)]) - np.pi) < 1e-9
+    # the NaN at 15 is skipped: joint o interpolates between its finite neighbours
+    np.testing.assert_allclose(out.column("o"), [1.0, 1.5, 2.0, 2.5, 3.0])
