@@ -238,6 +238,74 @@ def check_samples(count: int, parameters: int, name: str) -> None:
         )
 
 
+def contact_estimate(
+    spec: ContactSpec,
+    *,
+    samples_used: int,
+    parameter_names: tuple[str, ...],
+    covariance: FloatArray,
+    isotropic: FloatArray,
+    spread: Spread,
+    weak: list[FloatArray],
+    notes: list[str],
+    identified: str,
+    rms_residual: float,
+    sigma: float,
+    sigma_source: str,
+    weak_direction: FloatArray | None = None,
+    position: FloatArray | None = None,
+    plane: tuple[FloatArray, float] | None = None,
+    line: tuple[FloatArray, FloatArray] | None = None,
+    link_point: FloatArray | None = None,
+    downweighted: int = 0,
+    converged: bool = True,
+    iterations: int = 0,
+    message: str = "",
+) -> ContactEstimate:
+    """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
+
+    Every solver ends the same way: components that the ``weak`` (undetermined) parameter-space
+    directions reach get an infinite covariance and std, the weak direction is the least
+    constrained eigenvector of ``spread`` (unless the caller gives its own, e.g. rescaled), its
+    std is infinite when anything is undetermined, and the verdict joins the ``notes`` explaining
+    each weak direction, or reads ``"identifiable: " + identified`` when there are none.
+    ``covariance`` is the sandwich covariance, ``isotropic`` sigma^2 (J^T J)^-1 (both of the
+    parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.
+    """
+    covariance, std = mark_undetermined(covariance, weak)
+    isotropic, _ = mark_undetermined(isotropic, weak)
+    if weak_direction is None:
+        weak_direction = canonical_sign(spread.vectors[:, 0])
+    return ContactEstimate(
+        name=spec.name,
+        link=spec.link,
+        environment=spec.environment,
+        shape_type=spec.shape.type,
+        samples_used=samples_used,
+        covariance=covariance,
+        std=std,
+        parameter_names=parameter_names,
+        rms_residual=rms_residual,
+        sigma=sigma,
+        sigma_source=sigma_source,
+        condition=spread.condition,
+        eigenvalues=spread.values,
+        weak_direction=weak_direction,
+        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
+        identifiable=not weak,
+        identifiability=("not identifiable: " + "; ".join(notes)) if weak else f"identifiable: {identified}",
+        position=position,
+        plane=plane,
+        line=line,
+        link_point=link_point,
+        downweighted=downweighted,
+        converged=converged,
+        iterations=iterations,
+        covariance_isotropic=isotropic,
+        message=message,
+    )
+
+
 def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
     """Orient a fitted plane normal towards the robot (the free side of the surface).
 
@@ -479,41 +547,29 @@ class LinearAccumulator:
                 if value < MIN_DIRECTION_SPREAD:
                     weak.append(canonical_sign(vector))
                     notes.append(_direction_note(spec.shape.type, value, weak[-1]))
-        covariance, std = mark_undetermined(covariance, weak)
-        isotropic, _ = mark_undetermined(isotropic, weak)
-        weak_direction = canonical_sign(spread.vectors[:, 0])
-        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
-        if weak:
-            verdict = "not identifiable: " + "; ".join(notes)
-        elif spec.shape.type == "point":
-            verdict = "identifiable: a robot point pins the environment point directly"
+        if spec.shape.type == "point":
+            identified = "a robot point pins the environment point directly"
         else:
-            verdict = (
-                f"identifiable: the motion turned the {_turned(spec.shape.type)} by "
+            identified = (
+                f"the motion turned the {_turned(spec.shape.type)} by "
                 f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
                 f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g})"
             )
-        return ContactEstimate(
-            name=spec.name,
-            link=spec.link,
-            environment=spec.environment,
-            shape_type=spec.shape.type,
+        return contact_estimate(
+            spec,
             samples_used=n,
-            covariance=covariance,
-            std=std,
             parameter_names=("x", "y", "z"),
+            covariance=covariance,
+            isotropic=isotropic,
+            spread=spread,
+            weak=weak,
+            notes=notes,
+            identified=identified,
             rms_residual=float(np.sqrt(sse0 / n)),
             sigma=sigma_used,
             sigma_source=source,
-            condition=spread.condition,
-            eigenvalues=spread.values,
-            weak_direction=weak_direction,
-            weak_std=weak_std,
-            identifiable=not weak,
-            identifiability=verdict,
             position=p + origin,
             link_point=self._link_point(p),
-            covariance_isotropic=isotropic,
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
@@ -584,44 +640,30 @@ class LinearAccumulator:
                     f"{fmt_vec(axis)}; the plane's tilt towards it is undetermined (sweep the "
                     f"contact over at least {needed * 1e3:.3g} mm in that direction)"
                 )
-        covariance, std = mark_undetermined(covariance, weak)
-        isotropic, _ = mark_undetermined(isotropic, weak)
-        weak_direction = canonical_sign(spread.vectors[:, 0])
-        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
-        if weak:
-            verdict = "not identifiable: " + "; ".join(notes)
-        else:
-            verdict = (
-                f"identifiable: the {what} spread {in_plane[1] * 1e3:.3g} mm (rms) in their "
-                f"narrowest in-plane direction (needs {needed * 1e3:.3g} mm)"
-            )
         world_centroid = centroid + origin
         offset = float(normal @ world_centroid) - radius
-        return ContactEstimate(
-            name=spec.name,
-            link=spec.link,
-            environment="plane",
-            shape_type=spec.shape.type,
+        return contact_estimate(
+            spec,
             samples_used=n,
-            covariance=covariance,
-            std=std,
             parameter_names=("tilt_1", "tilt_2", "offset"),
+            covariance=covariance,
+            isotropic=isotropic,
+            spread=spread,
+            weak=weak,
+            notes=notes,
+            identified=(
+                f"the {what} spread {in_plane[1] * 1e3:.3g} mm (rms) in their narrowest in-plane "
+                f"direction (needs {needed * 1e3:.3g} mm)"
+            ),
             rms_residual=float(np.sqrt(sse0 / n)),
             sigma=sigma_used,
             sigma_source=source,
-            condition=spread.condition,
-            eigenvalues=spread.values,
-            weak_direction=weak_direction,
-            weak_std=weak_std,
-            identifiable=not weak,
-            identifiability=verdict,
             plane=(normal, offset),
             link_point=(
                 np.asarray(spec.shape.point, dtype=np.float64).copy()
                 if isinstance(spec.shape, Point)
                 else None
             ),
-            covariance_isotropic=isotropic,
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
         )
 
@@ -663,46 +705,37 @@ class LinearAccumulator:
         extent = float(np.sqrt(max(values[2], 0.0)))
         needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
         weak: list[FloatArray] = []
+        notes: list[str] = []
         if extent < needed:
             weak = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
-            verdict = (
-                f"not identifiable: the swept points spread only {extent * 1e3:.3g} mm (rms) "
-                f"along world direction {fmt_vec(direction)}; the line's direction is "
-                f"undetermined (slide the contact at least {needed * 1e3:.3g} mm along the line)"
+            notes.append(
+                f"the swept points spread only {extent * 1e3:.3g} mm (rms) along world direction "
+                f"{fmt_vec(direction)}; the line's direction is undetermined (slide the contact "
+                f"at least {needed * 1e3:.3g} mm along the line)"
             )
-        else:
-            verdict = (
-                f"identifiable: the swept points spread {extent * 1e3:.3g} mm (rms) along the "
-                f"line (needs {needed * 1e3:.3g} mm)"
-            )
-        covariance, std = mark_undetermined(covariance, weak)
-        isotropic, _ = mark_undetermined(isotropic, weak)
-        weak_direction = canonical_sign(spread.vectors[:, 0])
-        weak_std = float("inf") if weak else directional_std(covariance, weak_direction)
         world_centroid = centroid + origin
-        return ContactEstimate(
-            name=spec.name,
-            link=spec.link,
-            environment="line",
-            shape_type=spec.shape.type,
+        return contact_estimate(
+            spec,
             samples_used=n,
-            covariance=covariance,
-            std=std,
             parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+            covariance=covariance,
+            isotropic=isotropic,
+            spread=spread,
+            weak=weak,
+            notes=notes,
+            identified=(
+                f"the swept points spread {extent * 1e3:.3g} mm (rms) along the line (needs "
+                f"{needed * 1e3:.3g} mm)"
+            ),
             rms_residual=float(np.sqrt(sse0 / n)),
             sigma=sigma_used,
             sigma_source=source,
-            condition=spread.condition,
-            eigenvalues=spread.values,
-            weak_direction=weak_direction,
-            weak_std=weak_std,
-            identifiable=not weak,
-            identifiability=verdict,
             line=(world_centroid, direction),
-            link_point=np.asarray(spec.shape.point, dtype=np.float64).copy()
-            if isinstance(spec.shape, Point)
-            else None,
-            covariance_isotropic=isotropic,
+            link_point=(
+                np.asarray(spec.shape.point, dtype=np.float64).copy()
+                if isinstance(spec.shape, Point)
+                else None
+            ),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
         )
 

@@ -43,10 +43,9 @@ from lcest.linear import (
     accumulate,
     canonical_sign,
     check_samples,
-    directional_std,
+    contact_estimate,
     fmt_vec,
     line_parameter_note,
-    mark_undetermined,
     plane_parameter_note,
     pseudo_inverse,
     resolve_sigma,
@@ -517,43 +516,30 @@ def _solve_point(
                 f"{fmt_vec(direction)}; the contact position along it is undetermined (roll or "
                 f"tilt the link further, at least {needed:.2g} deg rms)"
             )
-    covariance, std = mark_undetermined(covariance, weak)
-    isotropic, _ = mark_undetermined(isotropic, weak)
-    weak_direction = canonical_sign(spread.vectors[:, 0])
-    position = fit.theta + origin
     q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
     # a rolling contact wanders over the surface: report the surface point nearest its mean
     _, _, nearest = shape_distance(spec.shape, q)
-    return ContactEstimate(
-        name=spec.name,
-        link=spec.link,
-        environment="point",
-        shape_type=spec.shape.type,
+    return contact_estimate(
+        spec,
         samples_used=n,
-        covariance=covariance,
-        std=std,
         parameter_names=("x", "y", "z"),
+        covariance=covariance,
+        isotropic=isotropic,
+        spread=spread,
+        weak=weak,
+        notes=notes,
+        identified=(
+            f"the contact normal turned by {np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in "
+            f"its least explored direction (needs {needed:.2g})"
+        ),
         rms_residual=float(np.sqrt(np.mean(fit.residuals**2))),
         sigma=sigma_used,
         sigma_source=source,
-        condition=spread.condition,
-        eigenvalues=spread.values,
-        weak_direction=weak_direction,
-        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
-        identifiable=not weak,
-        identifiability=(
-            "not identifiable: " + "; ".join(notes)
-            if weak
-            else f"identifiable: the contact normal turned by "
-            f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
-            f"direction (needs {needed:.2g})"
-        ),
-        position=position,
+        position=fit.theta + origin,
         link_point=shape_distance(spec.shape, nearest.mean(axis=0)[None, :])[2][0],
         downweighted=int(np.sum(fit.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
-        covariance_isotropic=isotropic,
         message="" if fit.converged else fit.message,
     )
 
@@ -686,38 +672,27 @@ def _solve_plane(
                 f"along world direction {fmt_vec(axis)}; the plane's tilt towards it is "
                 f"undetermined (roll the {shape.type} over at least {needed * 1e3:.3g} mm)"
             )
-    covariance, std = mark_undetermined(covariance, weak)
-    isotropic, _ = mark_undetermined(isotropic, weak)
-    weak_direction = canonical_sign(spread.vectors[:, 0])
     world_pivot = pivot_plane + origin
-    return ContactEstimate(
-        name=spec.name,
-        link=spec.link,
-        environment="plane",
-        shape_type=shape.type,
+    return contact_estimate(
+        spec,
         samples_used=n,
-        covariance=covariance,
-        std=std,
         parameter_names=("tilt_1", "tilt_2", "offset"),
+        covariance=covariance,
+        isotropic=isotropic,
+        spread=spread,
+        weak=weak,
+        notes=notes,
+        identified=(
+            f"the contact points spread {extents[1] * 1e3:.3g} mm (rms) in their narrowest "
+            f"in-plane direction (needs {needed * 1e3:.3g} mm)"
+        ),
         rms_residual=float(np.sqrt(np.mean(residuals**2))),
         sigma=sigma_used,
         sigma_source=source,
-        condition=spread.condition,
-        eigenvalues=spread.values,
-        weak_direction=weak_direction,
-        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
-        identifiable=not weak,
-        identifiability=(
-            "not identifiable: " + "; ".join(notes)
-            if weak
-            else f"identifiable: the contact points spread {extents[1] * 1e3:.3g} mm (rms) in "
-            f"their narrowest in-plane direction (needs {needed * 1e3:.3g} mm)"
-        ),
         plane=(normal, float(normal @ world_pivot)),
         downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
-        covariance_isotropic=isotropic,
         message=plane_parameter_note(axes[0], axes[1], world_pivot)
         + ("" if fit.converged else f"; {fit.message}"),
     )
@@ -848,39 +823,31 @@ def _solve_edge_line(
                 f"{MIN_DIRECTION_SPREAD:.2g}); every line in that plane fits (turn the edge about "
                 f"the line as well as along it)"
             )
-    covariance, std = mark_undetermined(covariance, weak)
-    isotropic, _ = mark_undetermined(isotropic, weak)
+    # the least constrained direction in the unscaled parameters (tilts in rad, shifts in m)
     weak_direction = canonical_sign(spread.vectors[:, 0] / scale)
     weak_direction /= np.linalg.norm(weak_direction)
     world_pivot = pivot + origin
-    return ContactEstimate(
-        name=spec.name,
-        link=spec.link,
-        environment="line",
-        shape_type="edge",
+    return contact_estimate(
+        spec,
         samples_used=n,
-        covariance=covariance,
-        std=std,
         parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+        covariance=covariance,
+        isotropic=isotropic,
+        spread=spread,
+        weak=weak,
+        notes=notes,
+        identified=(
+            f"the contact moved {reach * 1e3:.3g} mm (rms) along the line and the edge turned "
+            f"out of plane (spread {spread.values[0]:.2g})"
+        ),
         rms_residual=float(np.sqrt(np.mean(residuals**2))),
         sigma=sigma_used,
         sigma_source=source,
-        condition=spread.condition,
-        eigenvalues=spread.values,
         weak_direction=weak_direction,
-        weak_std=float("inf") if weak else directional_std(covariance, weak_direction),
-        identifiable=not weak,
-        identifiability=(
-            "not identifiable: " + "; ".join(notes)
-            if weak
-            else f"identifiable: the contact moved {reach * 1e3:.3g} mm (rms) along the line and "
-            f"the edge turned out of plane (spread {spread.values[0]:.2g})"
-        ),
         line=(world_pivot, direction),
         downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
-        covariance_isotropic=isotropic,
         message=line_parameter_note(axes[0], axes[1], world_pivot)
         + ("" if fit.converged else f"; {fit.message}"),
     )
