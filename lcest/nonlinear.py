@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Literal
 
@@ -645,16 +645,13 @@ def _solve_plane(
     axes = (axis_1, np.cross(normal, axis_1))
     problem = _plane_problem(shape, rot, shifted, normal, axes, pivot_plane)
     residuals, jacobian = problem.evaluate(np.zeros(3))
-    final = _Fit(
-        np.zeros(3),
-        residuals,
-        jacobian,
-        robust_weights(residuals, loss, fit.f_scale),
-        fit.converged,
-        fit.iterations,
-        fit.message,
-        fit.f_scale,
-        fit.robust,
+    # the same fit, evaluated about the re-centred parameters (theta = 0 is the optimum there)
+    final = replace(
+        fit,
+        theta=np.zeros(3),
+        residuals=residuals,
+        jacobian=jacobian,
+        weights=robust_weights(residuals, loss, fit.f_scale),
     )
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     spread = Spread.of(bread, weight)
@@ -790,16 +787,13 @@ def _solve_edge_line(
     axis_1 = _tangent_basis(direction)[0]
     axes = (axis_1, np.cross(direction, axis_1))
     residuals, jacobian = _line_problem(edge_point, edge_dir, direction, axes, pivot).evaluate(np.zeros(4))
-    final = _Fit(
-        np.zeros(4),
-        residuals,
-        jacobian,
-        robust_weights(residuals, loss, fit.f_scale),
-        fit.converged,
-        fit.iterations,
-        fit.message,
-        fit.f_scale,
-        fit.robust,
+    # the same fit, evaluated about the re-centred parameters (theta = 0 is the optimum there)
+    final = replace(
+        fit,
+        theta=np.zeros(4),
+        residuals=residuals,
+        jacobian=jacobian,
+        weights=robust_weights(residuals, loss, fit.f_scale),
     )
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     # tilts scaled by the reach of the contact along the line: every column is then a unit-like
