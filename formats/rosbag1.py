@@ -16,7 +16,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from lcest.formats.base import (
+    LogInfo,
+    RawChunk,
+    ReadOptions,
+    TopicInfo,
+    choose_topic,
+    is_joint_state,
+)
 from lcest.formats.jointstate import decode_joint_states
 from numpy.typing import NDArray
 
@@ -143,6 +150,15 @@ def raw_messages(reader: Reader, connections: list[Connection]) -> tuple[
     its header (op = message data, the connection id, the indexed time) instead of building a
     dict of header fields: that parse is most of rosbags' per-message cost.
     """
+    for times, blobs in raw_message_groups(reader, connections, None):
+        return times, blobs
+    return np.zeros(0, dtype=np.int64), []
+
+
+def raw_message_groups(
+    reader: Reader, connections: list[Connection], size: int | None
+) -> Iterator[tuple[NDArray[np.int64], list[bytes]]]:
+    """`raw_messages` in groups of ``size`` messages (None: one group), in the same order."""
     from rosbags.rosbag1 import ReaderError
 
     indexes = [reader.indexes[c.id] for c in connections]
@@ -189,7 +205,12 @@ def raw_messages(reader: Reader, connections: list[Connection]) -> tuple[
             raise ReaderError(f"the message record at chunk offset {offset} is damaged")
         add_time(time_ns)
         add_blob(data[at : at + data_len])
-    return np.array(times, dtype=np.int64), blobs
+        if size is not None and len(blobs) >= size:
+            yield np.array(times, dtype=np.int64), blobs
+            times, blobs = [], []
+            add_time, add_blob = times.append, blobs.append
+    if blobs or size is None:
+        yield np.array(times, dtype=np.int64), blobs
 
 
 def _topics(connections: Iterable[Connection]) -> tuple[TopicInfo, ...]:
@@ -230,32 +251,63 @@ class Rosbag1Reader:
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The normalised joints of the (single, or ``options.topic``) JointState topic."""
         with _opened(path) as reader:
-            topics = _topics(reader.connections)
-            chosen = choose_topic(path, topics, options.topic)
-            storage = _chunk_compression(reader)
-            connections = [
-                c for c in reader.connections
-                if c.topic == chosen.name and is_joint_state(c.msgtype)
-            ]
-            problem = _index_disagreement(reader, connections)
-            if problem:
-                raise LogReadError(
-                    path, f"topic {chosen.name}: the bag index is damaged ({problem}); run "
-                    "`rosbag reindex` on it and read the reindexed bag"
-                )
+            chosen, connections, source = _choose(path, reader, options)
             log_ns, blobs = raw_messages(reader, connections)
-        if len(blobs) != chosen.count:
-            raise LogReadError(
-                path, f"topic {chosen.name}: the bag index lists {chosen.count} messages but "
-                f"{len(blobs)} could be read; the bag is damaged: run `rosbag reindex` on it"
-            )
+        _check_count(path, chosen, len(blobs))
         decoded = decode_joint_states(blobs, log_ns, "ros1", str(path), chosen.name)
         del blobs
-        source = LogSource(str(path), self.format, chosen.name, storage, "ros1")
         return normalise(
             decoded.batches,
             source,
             time_source=options.time_source,
             angle_unit=options.angle_unit,
             counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
+        )
+
+    def read_chunks(
+        self, path: Path, options: ReadOptions, chunk_messages: int
+    ) -> Iterator[RawChunk]:
+        """`read` in pieces of ``chunk_messages`` messages, walking the bag index in time order.
+
+        rosbags holds the bag's index (about 100 bytes per message) in memory; the messages
+        themselves are held one piece at a time.
+        """
+        with _opened(path) as reader:
+            chosen, connections, source = _choose(path, reader, options)
+            got = 0
+            for log_ns, blobs in raw_message_groups(reader, connections, chunk_messages):
+                decoded = decode_joint_states(blobs, log_ns, "ros1", str(path), chosen.name,
+                                              first_index=got)
+                got += len(blobs)
+                del blobs
+                yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
+                    skipped_layout_fallbacks=decoded.slow_path))
+        _check_count(path, chosen, got)
+
+
+def _choose(path: Path, reader: Reader, options: ReadOptions) -> tuple[
+    TopicInfo, list[Connection], LogSource
+]:
+    """The chosen topic, its JointState connections and the log's source (`read`'s checks)."""
+    topics = _topics(reader.connections)
+    chosen = choose_topic(path, topics, options.topic)
+    storage = _chunk_compression(reader)
+    connections = [
+        c for c in reader.connections
+        if c.topic == chosen.name and is_joint_state(c.msgtype)
+    ]
+    problem = _index_disagreement(reader, connections)
+    if problem:
+        raise LogReadError(
+            path, f"topic {chosen.name}: the bag index is damaged ({problem}); run "
+            "`rosbag reindex` on it and read the reindexed bag"
+        )
+    return chosen, connections, LogSource(str(path), "rosbag1", chosen.name, storage, "ros1")
+
+
+def _check_count(path: Path, chosen: TopicInfo, got: int) -> None:
+    if got != chosen.count:
+        raise LogReadError(
+            path, f"topic {chosen.name}: the bag index lists {chosen.count} messages but "
+            f"{got} could be read; the bag is damaged: run `rosbag reindex` on it"
         )

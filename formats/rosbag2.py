@@ -18,6 +18,7 @@ sqlite files.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import struct
 import sys
@@ -28,7 +29,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-from lcest.formats.base import LogInfo, ReadOptions, TopicInfo, choose_topic, is_joint_state
+from lcest.formats.base import (
+    LogInfo,
+    RawChunk,
+    ReadOptions,
+    TopicInfo,
+    WholeReadRequired,
+    choose_topic,
+    is_joint_state,
+)
 from lcest.formats.jointstate import collect_raw, decode_joint_states
 from numpy.typing import NDArray
 
@@ -43,6 +52,8 @@ log = logging.getLogger(__name__)
 #: The first 16 bytes of every sqlite3 database.
 SQLITE_MAGIC = b"SQLite format 3\x00"
 _STORAGE_SUFFIXES = {".db3": "sqlite3", ".mcap": "mcap"}
+#: Rows taken at a time from a sqlite3 storage's message query (raw bytes of ~10 MB).
+_SQLITE_BLOCK = 65_536
 
 # What rosbags, apsw, the mcap parser and the decompressors raise on damaged input (apsw errors
 # and zstd errors are added when the modules are imported, see `_damage_errors`).
@@ -119,6 +130,51 @@ class _Bag:
         """Log times and raw bytes of the JointState messages of ``topic``, in log-time order."""
         times: list[NDArray[np.int64]] = []
         blobs: list[bytes | memoryview] = []
+        for part_ns, part in self._raw_parts(topic):
+            times.append(part_ns)
+            blobs.extend(part)
+        log_ns = np.concatenate(times) if times else np.zeros(0, dtype=np.int64)
+        return _by_log_time(log_ns, blobs)
+
+    def raw_message_groups(self, topic: str, size: int) -> Iterator[
+        tuple[NDArray[np.int64], list[bytes | memoryview]]
+    ]:
+        """`raw_messages` in groups of ``size`` messages in file order, each sorted by log time.
+
+        Raises `WholeReadRequired` when a group holds a message older than one of an earlier
+        group (chunks or storage files that overlap in time: `raw_messages` merges them over
+        the whole bag).
+        """
+        times: list[NDArray[np.int64]] = []
+        blobs: list[bytes | memoryview] = []
+        newest: int | None = None
+        count = 0
+
+        def group(log_ns: NDArray[np.int64], part: list[bytes | memoryview]) -> tuple[
+            NDArray[np.int64], list[bytes | memoryview]
+        ]:
+            nonlocal newest
+            if newest is not None and int(log_ns.min()) < newest:
+                raise WholeReadRequired(
+                    f"topic {topic}: messages are stored out of log-time order across chunks"
+                )
+            newest = int(log_ns.max())
+            return _by_log_time(log_ns, part)
+
+        for part_ns, part in self._raw_parts(topic):
+            times.append(part_ns)
+            blobs.extend(part)
+            count += len(part)
+            while count >= size:
+                log_ns = np.concatenate(times)
+                yield group(log_ns[:size], blobs[:size])
+                times, blobs, count = [log_ns[size:]], blobs[size:], count - size
+        if count:
+            yield group(np.concatenate(times), blobs)
+
+    def _raw_parts(self, topic: str) -> Iterator[tuple[NDArray[np.int64], list[bytes | memoryview]]]:
+        """(log times, raw bytes) of ``topic``'s JointState messages, storage file by storage
+        file, a chunk (mcap) or a block of rows (sqlite3) at a time, in file order."""
         for storage in self.storages:
             connections = [
                 c for c in storage.connections if c.topic == topic and is_joint_state(c.msgtype)
@@ -126,22 +182,27 @@ class _Bag:
             if not connections:
                 continue
             if not self.message_compression and getattr(storage, "chunks", None):
-                part_ns, part = _mcap_chunk_messages(storage, connections)
+                yield from _mcap_chunk_parts(storage, connections)
             else:
                 messages = storage.messages(connections)
                 if self.message_compression:
                     messages = _decompressed(messages)
-                part_ns, part = collect_raw(messages)
-            times.append(part_ns)
-            blobs.extend(part)
-        log_ns = np.concatenate(times) if times else np.zeros(0, dtype=np.int64)
-        if log_ns.size > 1 and bool(np.any(log_ns[1:] < log_ns[:-1])):
-            # Chunks (or split storage files) overlap in time: merge them by log time, as
-            # rosbags does; stable, so equal times keep file order.
-            order = np.argsort(log_ns, kind="stable")
-            log_ns = log_ns[order]
-            blobs = [blobs[i] for i in order.tolist()]
-        return log_ns, blobs
+                while True:
+                    part_ns, part = collect_raw(itertools.islice(messages, _SQLITE_BLOCK))
+                    if not part:
+                        break
+                    yield part_ns, part
+
+
+def _by_log_time(log_ns: NDArray[np.int64], blobs: list[bytes | memoryview]) -> tuple[
+    NDArray[np.int64], list[bytes | memoryview]
+]:
+    """Messages merged by log time, as rosbags does; stable, so equal times keep file order."""
+    if log_ns.size > 1 and bool(np.any(log_ns[1:] < log_ns[:-1])):
+        # Chunks (or split storage files) overlap in time.
+        order = np.argsort(log_ns, kind="stable")
+        return log_ns[order], [blobs[i] for i in order.tolist()]
+    return log_ns, blobs
 
 
 def _decompressed(
@@ -160,12 +221,13 @@ _RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
 _OP_MESSAGE = 0x05
 
 
-def _mcap_chunk_messages(
+def _mcap_chunk_parts(
     storage: Any, connections: list[Connection]
-) -> tuple[NDArray[np.int64], list[bytes]]:
-    """Raw messages of ``connections`` from an indexed mcap storage file, chunk by chunk.
+) -> Iterator[tuple[NDArray[np.int64], list[bytes | memoryview]]]:
+    """Raw messages of ``connections`` from an indexed mcap storage file, one chunk at a time
+    (chunks without them are skipped).
 
-    Same result as rosbags' ``McapReader.messages`` (each chunk's size and CRC are checked by
+    Same messages as rosbags' ``McapReader.messages`` (each chunk's size and CRC are checked by
     rosbags' own ``decompress``), but scanning the records of a decompressed chunk with
     ``struct.unpack_from`` instead of file-like reads: rosbags' per-message generator is most of
     the read time of a large mcap bag.  Messages come in file order; the caller merges by time.
@@ -175,13 +237,13 @@ def _mcap_chunk_messages(
 
     wanted = {c.id for c in connections}
     bio = storage.bio
-    times: list[int] = []
-    blobs: list[bytes] = []
-    add_time, add_blob = times.append, blobs.append
     unpack_record, unpack_message = _RECORD_HEADER.unpack_from, _MESSAGE_HEADER.unpack_from
     for chunk in sorted(storage.chunks, key=lambda c: c.chunk_start_offset):
         if not any(chunk.channel_count.get(cid, 0) for cid in wanted):
             continue
+        times: list[int] = []
+        blobs: list[bytes | memoryview] = []
+        add_time, add_blob = times.append, blobs.append
         # Chunk record: opcode (1), length (8), start/end time (16), uncompressed size (8),
         # CRC (4), compression string (4 + n), compressed size (8), then the records.
         bio.seek(chunk.chunk_start_offset + 9 + 24)
@@ -211,7 +273,8 @@ def _mcap_chunk_messages(
                     add_time(log_time)
                     add_blob(data[body + 22 : pos])
         del view, data
-    return np.array(times, dtype=np.int64), blobs
+        if blobs:
+            yield np.array(times, dtype=np.int64), blobs
 
 
 def _summarise(connections: list[Connection]) -> tuple[
@@ -380,37 +443,11 @@ class Rosbag2Reader:
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The normalised joints of the (single, or ``options.topic``) JointState topic."""
         with _opened(path) as bag:
-            topics = bag.topics()
-            try:
-                chosen = choose_topic(path, topics, options.topic)
-            except LogReadError as exc:
-                if bag.disagreements:
-                    raise type(exc)(
-                        path, f"{exc.message} (counted in the data itself; metadata.yaml "
-                        "disagrees with it)"
-                    ) from None
-                raise
-            if chosen.encoding != "cdr":
-                raise LogReadError(
-                    path, f"topic {chosen.name} is serialized as {chosen.encoding!r}; "
-                    "lcest reads ROS 2 bags with cdr serialization"
-                )
-            if chosen.name in bag.disagreements:
-                raise LogReadError(
-                    path, f"metadata.yaml disagrees with the data for topic {chosen.name} "
-                    f"({bag.disagreements[chosen.name]}); reading the directory could silently "
-                    "drop messages: read the storage file (.db3/.mcap) inside it directly, or "
-                    "repair metadata.yaml (ros2 bag reindex)"
-                )
+            chosen, source = _choose(path, bag, options)
             log_ns, blobs = bag.raw_messages(chosen.name)
-        if len(blobs) != chosen.count:
-            raise LogReadError(
-                path, f"topic {chosen.name}: the bag lists {chosen.count} messages but "
-                f"{len(blobs)} could be read; the bag is damaged or its metadata is wrong"
-            )
+        _check_count(path, chosen, len(blobs))
         decoded = decode_joint_states(blobs, log_ns, "cdr", str(path), chosen.name)
         del blobs
-        source = LogSource(str(path), self.format, chosen.name, bag.storage, "cdr")
         for warning in bag.warnings:  # about the bag as a whole: `inspect` reports them
             log.info("%s: %s", path, warning)
         return normalise(
@@ -419,4 +456,57 @@ class Rosbag2Reader:
             time_source=options.time_source,
             angle_unit=options.angle_unit,
             counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
+        )
+
+    def read_chunks(
+        self, path: Path, options: ReadOptions, chunk_messages: int
+    ) -> Iterator[RawChunk]:
+        """`read` in pieces of ``chunk_messages`` messages, a storage chunk or block at a time."""
+        with _opened(path) as bag:
+            chosen, source = _choose(path, bag, options)
+            for warning in bag.warnings:
+                log.info("%s: %s", path, warning)
+            got = 0
+            for log_ns, blobs in bag.raw_message_groups(chosen.name, chunk_messages):
+                decoded = decode_joint_states(blobs, log_ns, "cdr", str(path), chosen.name,
+                                              first_index=got)
+                got += len(blobs)
+                del blobs
+                yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
+                    skipped_layout_fallbacks=decoded.slow_path))
+        _check_count(path, chosen, got)
+
+
+def _choose(path: Path, bag: _Bag, options: ReadOptions) -> tuple[TopicInfo, LogSource]:
+    """The chosen topic and the log's source, with `read`'s checks."""
+    topics = bag.topics()
+    try:
+        chosen = choose_topic(path, topics, options.topic)
+    except LogReadError as exc:
+        if bag.disagreements:
+            raise type(exc)(
+                path, f"{exc.message} (counted in the data itself; metadata.yaml "
+                "disagrees with it)"
+            ) from None
+        raise
+    if chosen.encoding != "cdr":
+        raise LogReadError(
+            path, f"topic {chosen.name} is serialized as {chosen.encoding!r}; "
+            "lcest reads ROS 2 bags with cdr serialization"
+        )
+    if chosen.name in bag.disagreements:
+        raise LogReadError(
+            path, f"metadata.yaml disagrees with the data for topic {chosen.name} "
+            f"({bag.disagreements[chosen.name]}); reading the directory could silently "
+            "drop messages: read the storage file (.db3/.mcap) inside it directly, or "
+            "repair metadata.yaml (ros2 bag reindex)"
+        )
+    return chosen, LogSource(str(path), "rosbag2", chosen.name, bag.storage, "cdr")
+
+
+def _check_count(path: Path, chosen: TopicInfo, got: int) -> None:
+    if got != chosen.count:
+        raise LogReadError(
+            path, f"topic {chosen.name}: the bag lists {chosen.count} messages but "
+            f"{got} could be read; the bag is damaged or its metadata is wrong"
         )
