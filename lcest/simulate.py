@@ -80,6 +80,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, SolverError
+from lcest.geometry import SHAPE_KEYS
 from lcest.shapes import (
     Box,
     Capsule,
@@ -277,15 +278,7 @@ _SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joi
 _MOTION_KEYS = ("start", "sweep", "solve", "cycles")
 _ENV_KEYS = ("point", "plane", "line", "touch")
 _TOUCH_KEYS = ("along", "link_point", "normal", "direction")
-_SHAPE_KEYS: dict[str, tuple[str, ...]] = {
-    "edge": ("point", "direction"),
-    "face": ("point", "normal"),
-    "point": ("point",),
-    "capsule": ("point", "direction", "length", "radius"),
-    "sphere": ("center", "radius"),
-    "box": ("size", "origin"),
-    "mesh": ("file", "scale"),
-}
+# shapes are written with the geometry file's keys (`lcest.geometry.SHAPE_KEYS`)
 
 
 class _Parser:
@@ -338,10 +331,10 @@ class _Parser:
         if not isinstance(value, dict) or "type" not in value:
             raise self.fail(key, "expected a mapping with a 'type'")
         kind = value["type"]
-        if kind not in _SHAPE_KEYS:
+        if kind not in SHAPE_KEYS:
             raise self.fail(f"{key}.type", f"unknown shape {kind!r}; expected one of "
-                            f"{', '.join(_SHAPE_KEYS)}")
-        keys = _SHAPE_KEYS[kind]
+                            f"{', '.join(SHAPE_KEYS)}")
+        keys = SHAPE_KEYS[kind]
         required = tuple(k for k in keys if k not in ("origin", "scale"))
         body = self.mapping(value, key, ("type", *keys), ("type", *required))
         if kind == "edge":
