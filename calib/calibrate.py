@@ -166,12 +166,25 @@ def build_shapes(
     return [shape_model(spec, _free_for(spec, free, names), source=source) for spec in specs]
 
 
-def _sigma_of(problem: CalibrationProblem, theta: FloatArray, columns: int) -> list[float]:
-    """Per contact noise std from the residuals (per independent component, dof-corrected)."""
+#: Median of a chi distribution with k degrees of freedom: the median sample distance is this
+#: times sigma when each of the k independent residual components is N(0, sigma^2).
+_CHI_MEDIAN = {1: 0.6744897501960817, 2: 1.1774100225154747, 3: 1.5381722544550522}
+
+
+def _sigma_of(
+    problem: CalibrationProblem, theta: FloatArray, columns: int, *, robust: bool = False
+) -> list[float]:
+    """Per contact noise std from the residuals (per independent component).
+
+    Plain: root mean square, corrected for the fitted parameters.  ``robust`` (with a robust
+    loss): from the median sample distance, so outliers do not inflate it.
+    """
     residuals = problem.block_residuals(theta)
     out = []
     for c, shape in enumerate(problem.shapes):
         total, count = 0.0, 0
+        distances = []
+        info = 1
         for b, r in zip(problem.blocks, residuals):
             if b.contact != c:
                 continue
@@ -179,6 +192,11 @@ def _sigma_of(problem: CalibrationProblem, theta: FloatArray, columns: int) -> l
             info = PAIRS[(shape.type, env.kind)][1]
             total += float(np.sum(r * r))
             count += r.shape[0] * info
+            distances.append(np.linalg.norm(r, axis=1))
+        if robust:
+            median = float(np.median(np.concatenate(distances)))
+            out.append(median / _CHI_MEDIAN[info] if median > 0 else 1e-9)
+            continue
         dof = max(count - columns, 1)
         out.append(math.sqrt(total / dof) if total > 0 else 1e-9)
     return out
@@ -192,6 +210,33 @@ def _loss_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArra
     if loss == "cauchy":
         return 1.0 / (1.0 + z)
     return np.ones_like(z)
+
+
+def _curvature_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
+    """rho'(z) + 2 z rho''(z), clipped at 0: how much a sample adds to the information.
+
+    Zero for a Huber sample beyond the scale (its residual enters linearly: no curvature), and
+    for a Cauchy sample beyond it; one for every sample with the plain loss.
+    """
+    z = (distance / f_scale) ** 2
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 0.0)
+    if loss == "cauchy":
+        return np.clip((1.0 - z) / (1.0 + z) ** 2, 0.0, None)
+    return np.ones_like(z)
+
+
+def _sample_weights(
+    problem: CalibrationProblem, theta: FloatArray, options: CalibrationOptions
+) -> list[FloatArray] | None:
+    """Information weight of every sample per block under the robust loss (None: plain loss)."""
+    if options.loss == "linear":
+        return None
+    out = []
+    for b, r in zip(problem.blocks, problem.block_residuals(theta)):
+        distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
+        out.append(_curvature_weights(distance, options.loss, options.f_scale))
+    return out
 
 
 def _run(
@@ -253,8 +298,11 @@ def _sandwich(
     samples = 0
     for b, rows in zip(problem.blocks, problem.block_jacobian_rows(jac)):
         r = residuals[b.rows].reshape(b.poses.count, b.components)
-        weight = _loss_weights(np.linalg.norm(r, axis=1), loss, f_scale)
-        flat = rows.reshape(-1, p) * np.repeat(np.sqrt(weight), b.components)[:, None]
+        distance = np.linalg.norm(r, axis=1)
+        # M-estimator sandwich: bread from the loss curvature, meat from its gradient rho'.
+        curvature = _curvature_weights(distance, loss, f_scale)
+        weight = _loss_weights(distance, loss, f_scale)
+        flat = rows.reshape(-1, p) * np.repeat(np.sqrt(curvature), b.components)[:, None]
         bread += flat.T @ flat
         gradients = np.einsum("nk,nkp->np", r * weight[:, None], rows)
         meat += gradients.T @ gradients
@@ -310,6 +358,9 @@ def calibrate(
     sigma_source = "given" if all(s is not None for s in sigmas) else "residuals"
     start_problem = CalibrationProblem(shapes, sessions, environments, [1.0] * len(specs))
     theta0 = np.zeros(start_problem.size)
+    # The first pass weighs by the plain rms of the nominal fit (inflated by the geometry error,
+    # so a robust loss starts out nearly quadratic); later passes use the robust estimate.
+    robust = options.loss != "linear"
     estimated = _sigma_of(start_problem, theta0, 0)
     current = [s if s is not None else e for s, e in zip(sigmas, estimated)]
     free_mask = _free_mask(start_problem, shapes)
@@ -327,7 +378,7 @@ def calibrate(
     problem = make_problem(current)
     fit = _run(problem, theta0, columns, options)
     for _ in range(SIGMA_PASSES if sigma_source == "residuals" else 0):
-        fresh = _sigma_of(problem, fit.theta, columns.size)
+        fresh = _sigma_of(problem, fit.theta, columns.size, robust=robust)
         updated = [s if s is not None else f for s, f in zip(sigmas, fresh)]
         change = max(abs(u / c - 1.0) for u, c in zip(updated, current))
         current = updated
@@ -338,7 +389,7 @@ def calibrate(
     # 3. what the motion cannot see: blind the samples to it and re-solve, so references and
     # priors alone set it (held at the prior when there is no reference), twice to follow the
     # anchor of the blinding.
-    ident = analyse(problem, fit.theta, columns)
+    ident = analyse(problem, fit.theta, columns, _sample_weights(problem, fit.theta, options))
     if options.hold_undetermined and ident.blind.shape[1]:
         projection = ident.projection(problem.size)
         for _ in range(2):

@@ -114,9 +114,16 @@ def _pinv_sym(matrix: FloatArray) -> FloatArray:
 
 
 def analyse(
-    problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64]
+    problem: CalibrationProblem,
+    theta: FloatArray,
+    columns: NDArray[np.int64],
+    sample_weights: list[FloatArray] | None = None,
 ) -> Identifiability:
-    """Decide which shared-parameter combinations and environment features the data determine."""
+    """Decide which shared-parameter combinations and environment features the data determine.
+
+    ``sample_weights`` (per block, per sample) are robust-loss weights: an outlier's jump would
+    otherwise count as motion.
+    """
     columns = np.asarray(columns, dtype=np.int64)
     jac = problem.jacobian(theta, columns, raw=True)
     scales = np.array([problem.slots[i].parameter.scale for i in columns])
@@ -124,8 +131,11 @@ def analyse(
     n = columns.size
     raw = np.zeros((n, n))
     per_sample = np.zeros((n, n))
-    for block in problem.blocks:
+    for k, block in enumerate(problem.blocks):
         rows = whitened[block.rows]
+        if sample_weights is not None:
+            rows = rows * np.repeat(np.sqrt(sample_weights[k]), block.components)[:, None]
+            whitened[block.rows] = rows
         info = rows.T @ rows
         raw += info
         per_sample += info / block.poses.count
