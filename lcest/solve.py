@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from dataclasses import replace
-from typing import Any, Literal, Union
+from typing import Any, Union, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +30,7 @@ from lcest.nonlinear import (
     DOWNWEIGHT_LIMIT,
     F_SCALE_SIGMAS,
     NONLINEAR_PAIRS,
+    Loss,
     is_nonlinear,
     line_distances,
     plane_distances,
@@ -42,8 +43,7 @@ from lcest.shapes import ContactSpec
 
 log = logging.getLogger(__name__)
 
-Loss = Literal["linear", "huber", "cauchy"]
-LOSSES: tuple[str, ...] = ("linear", "huber", "cauchy")
+LOSSES: tuple[str, ...] = get_args(Loss)
 
 #: Environment parameters: a point (3,), a plane (unit normal, offset), a line (point, direction),
 #: or a `ContactEstimate` carrying one of them.
