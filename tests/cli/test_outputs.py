@@ -47,7 +47,7 @@ COMMANDS: dict[str, tuple[str, Callable[[Path], list[Any]]]] = {
     "plot-pdf": ("fig.pdf", lambda out: ["plot", LOG, "--geometry", GEOMETRY, "--kind",
                                          "observability", "-o", out]),
     "calibrate": ("calibrated.yaml", lambda out: [
-        "calibrate", SAMPLES / "puma_ref.csv", SAMPLES / "puma_b.bag", SAMPLES / "puma_e.mcap",
+        "calibrate", SAMPLES / "puma_ref.csv", SAMPLES / "puma_b.bag",
         "--geometry", SAMPLES / "puma_ruler.yaml", "--reference", SAMPLES / "puma_reference.yaml",
         "-o", out]),
 }
