@@ -2,12 +2,35 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import click
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+class PositiveMetres(click.FloatRange):
+    """A distance in metres that must be finite and > 0 (noise std, robust loss scale).
+
+    A plain ``FloatRange(min=0, min_open=True)`` lets ``nan`` (every comparison is false) and
+    ``inf`` through to the solver; here they are usage errors (exit 2) like any other bad value.
+    The range is kept so ``--help`` still shows ``[x>0]``.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(min=0, min_open=True)
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        metres = super().convert(value, param, ctx)
+        if not math.isfinite(metres):
+            self.fail(f"{value!r} is not a finite number of metres.", param, ctx)
+        return metres
+
+
+#: Parameter type of options given in metres that must be finite and positive.
+POSITIVE_METRES = PositiveMetres()
 
 
 def read_options(func: F) -> F:
@@ -29,6 +52,47 @@ def read_options(func: F) -> F:
     return click.option(
         "--topic", metavar="TOPIC", default=None, help="JointState topic (default: the only one)."
     )(func)
+
+
+def solve_options(loss_help: str = "Robust loss against outliers.") -> Callable[[F], F]:
+    """``--start``, ``--end``, ``--sigma``, ``--loss`` and ``--f-scale``: how to solve a log.
+
+    The command receives ``start`` and ``end`` (s from log start, float or None), ``sigma`` and
+    ``f_scale`` (m, finite and > 0, or None) and ``loss`` ("linear", "huber" or "cauchy").
+    ``loss_help`` is the help text of ``--loss`` (a command may say what it does with the
+    down-weighted samples).
+    """
+
+    def decorate(func: F) -> F:
+        func = click.option(
+            "--f-scale",
+            type=POSITIVE_METRES,
+            default=None,
+            metavar="M",
+            help="Robust loss scale in metres (default: 3 sigma).",
+        )(func)
+        func = click.option(
+            "--loss",
+            type=click.Choice(["linear", "huber", "cauchy"]),
+            default="linear",
+            show_default=True,
+            help=loss_help,
+        )(func)
+        func = click.option(
+            "--sigma",
+            type=POSITIVE_METRES,
+            default=None,
+            metavar="M",
+            help="Distance noise std in metres (default: from the residuals).",
+        )(func)
+        func = click.option(
+            "--end", type=float, default=None, metavar="S", help="Window end (s from log start)."
+        )(func)
+        return click.option(
+            "--start", type=float, default=None, metavar="S", help="Window start (s from log start)."
+        )(func)
+
+    return decorate
 
 
 def make_read_options(topic: str | None, time_source: str, angle_unit: str) -> Any:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 import click
-from lcest.cli.options import make_read_options, read_options
+from lcest.cli.options import make_read_options, read_options, solve_options
 
 KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
 
@@ -51,14 +51,7 @@ def _parse_size(
               help="Figure size in inches, e.g. 12x5 (default: fits the panels).")
 @click.option("--format", "stdout_format", type=click.Choice(["png", "svg", "pdf"]),
               default=None, help="Format when writing to stdout (-o -).")
-@click.option("--start", type=float, default=None, metavar="S", help="Window start (s from log start).")
-@click.option("--end", type=float, default=None, metavar="S", help="Window end (s from log start).")
-@click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
-              help="Distance noise std in metres (default: from the residuals).")
-@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
-              show_default=True, help="Robust loss; down-weighted samples are marked.")
-@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
-              help="Robust loss scale in metres (default: 3 sigma).")
+@solve_options(loss_help="Robust loss; down-weighted samples are marked.")
 @read_options
 def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: str | None,
          truth: str | None, calibrated: str | None, reference: str | None, dpi: int,

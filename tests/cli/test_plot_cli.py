@@ -128,6 +128,19 @@ def test_usage_errors_exit_2(run_cli, session, tmp_path):
     assert run_cli(*base, "--size", "big").exit_code == 2
 
 
+@pytest.mark.parametrize("option", ["--sigma", "--f-scale"])
+@pytest.mark.parametrize("value", ["nan", "inf", "1e999", "0", "-0.001"])
+def test_non_finite_or_non_positive_metres_are_usage_errors(run_cli, session, tmp_path, option,
+                                                            value):
+    out = tmp_path / "f.png"
+    result = run_cli("plot", session / "armrest_a.csv", "-g", session / "geo.yaml", "-o", out,
+                     "--loss", "huber", option, value)
+    assert result.exit_code == 2, result
+    assert f"Invalid value for '{option}'" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists()
+
+
 def test_help_has_an_example(run_cli):
     result = run_cli("plot", "--help")
     assert result.exit_code == 0
