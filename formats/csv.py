@@ -23,17 +23,18 @@ from __future__ import annotations
 
 import csv as csv_module
 import io
+import itertools
 import logging
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
 from pathlib import Path
-from typing import ClassVar
+from typing import IO, ClassVar
 
 import numpy as np
-from lcest.formats.base import LogInfo, ReadOptions
+from lcest.formats.base import LogInfo, RawChunk, ReadOptions, WholeReadRequired
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
@@ -124,25 +125,66 @@ class CsvReader:
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The joint log; ``options.topic`` does not apply to CSV and is ignored with a warning."""
         name, data = _load(path)
-        notes: list[str] = []
-        if options.topic is not None:
-            notes.append(f"CSV files have no topics: --topic {options.topic} was ignored")
         table = _table(name, data)
-        if _layout(table.header) == "rostopic-echo":
-            batches, has_stamp = _echo_batches(table)
-            storage = "rostopic-echo"
-        else:
-            batches, has_stamp = [_wide_batch(table)], False
-            storage = "wide"
-        source = LogSource(path=name, format="csv", topic=None, storage=storage, encoding="csv")
+        batches, has_stamp, source = _batches(table)
         return normalise(
             batches,
             source,
             time_source=options.time_source,
             angle_unit=options.angle_unit,
             file_time=not has_stamp,
-            warnings=notes,
+            warnings=_topic_notes(options),
         )
+
+    def read_chunks(
+        self, path: Path, options: ReadOptions, chunk_messages: int
+    ) -> Iterator[RawChunk]:
+        """`read` in pieces of ``chunk_messages`` lines: one piece of the file's bytes at a time.
+
+        Line numbers in errors count from the start of the file, as in `read`.  Files whose
+        first piece holds no header, or with quoted cells (a quoted cell may hold a line
+        break), raise `WholeReadRequired` (`read` handles them); so does standard input.
+        """
+        name = str(path)
+        if name == "-":
+            raise WholeReadRequired("standard input is read whole")
+        notes = tuple(_topic_notes(options))
+        try:
+            handle = path.open("rb")
+        except OSError as exc:
+            raise LogReadError(name, f"cannot read: {exc.strerror or exc}") from None
+        with handle:
+            pieces = _line_pieces(name, handle, chunk_messages)
+            first = next(pieces, b"")
+            if b"\x00" in first or first.isspace() or not first:
+                raise WholeReadRequired("the first lines hold no usable header")
+            try:
+                header, header_line, offset, delimiter = _split_header(name, first)
+            except LogReadError:
+                raise WholeReadRequired("the first lines hold no usable header") from None
+            bad_rows: _WrongCells | None = None
+            line = header_line
+            for body in itertools.chain([first[offset:]], pieces):
+                if b"\x00" in body:
+                    raise LogReadError(name, _NUL_BYTES)
+                if b'"' in body:
+                    raise WholeReadRequired("quoted cells may hold line breaks")
+                lines = _split_lines(body, delimiter, line)
+                line += lines.newlines.size
+                if bad_rows is not None:  # only counting what `read` would count
+                    bad_rows.count += lines.wrong_cells(len(header)).size
+                    continue
+                try:
+                    table = _lines_table(name, header, lines)
+                except _WrongCells as exc:
+                    bad_rows = exc
+                    continue
+                if table.rows == 0:
+                    continue
+                batches, has_stamp, source = _batches(table)
+                yield RawChunk(batches, source, file_time=not has_stamp, warnings=notes)
+            if bad_rows is not None:
+                raise LogReadError(name, bad_rows.message())
 
 
 # --------------------------------------------------------------------------------------------
@@ -250,10 +292,72 @@ def _layout(header: list[str]) -> str:
     return "wide"
 
 
+def _topic_notes(options: ReadOptions) -> list[str]:
+    if options.topic is None:
+        return []
+    return [f"CSV files have no topics: --topic {options.topic} was ignored"]
+
+
+def _batches(table: _Table) -> tuple[list[JointBatch], bool, LogSource]:
+    """The table's batches, whether they carry header stamps, and the log's source."""
+    if _layout(table.header) == "rostopic-echo":
+        batches, has_stamp = _echo_batches(table)
+        storage = "rostopic-echo"
+    else:
+        batches, has_stamp = [_wide_batch(table)], False
+        storage = "wide"
+    source = LogSource(path=table.name, format="csv", topic=None, storage=storage, encoding="csv")
+    return batches, has_stamp, source
+
+
+def _line_pieces(name: str, handle: IO[bytes], lines: int) -> Iterator[bytes]:
+    """The file's bytes in pieces of ``lines`` complete lines, newlines normalised as
+    `_normalise_newlines` does for the whole file; the last piece ends in a newline too."""
+    parts: list[bytes] = []
+    count = 0  # newlines in parts
+    read_size = 1 << 20
+    held = b""  # a trailing CR: it may be the first half of a CRLF
+    start = True
+    while True:
+        try:
+            raw = handle.read(read_size)
+        except OSError as exc:
+            raise LogReadError(name, f"cannot read: {exc.strerror or exc}") from None
+        data = held + raw
+        if start:
+            data = data[3:] if data.startswith(b"\xef\xbb\xbf") else data
+            start = False
+        held = b""
+        if raw and data.endswith(b"\r"):
+            data, held = data[:-1], b"\r"
+        if b"\r" in data:
+            data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+        if data:
+            parts.append(data)
+            count += data.count(b"\n")
+        while count >= lines:
+            joined = b"".join(parts)
+            at = int(np.flatnonzero(np.frombuffer(joined, dtype=np.uint8) == 10)[lines - 1])
+            yield joined[: at + 1]
+            rest = joined[at + 1 :]
+            parts, count = ([rest], count - lines) if rest else ([], 0)
+        if not raw:
+            break
+        # Read about a piece at a time once the line length is known.
+        if count:
+            read_size = max(read_size, min(1 << 26, len(b"".join(parts)) // count * lines))
+    tail = b"".join(parts)
+    if tail:
+        yield tail if tail.endswith(b"\n") else tail + b"\n"
+
+
+_NUL_BYTES = "contains NUL bytes: this is a binary file, not a CSV"
+
+
 def _table(name: str, data: bytes) -> _Table:
     """Split ``data`` into header and cells, checking every row has as many cells as the header."""
     if b"\x00" in data:
-        raise LogReadError(name, "contains NUL bytes: this is a binary file, not a CSV")
+        raise LogReadError(name, _NUL_BYTES)
     data = _normalise_newlines(data)
     if not data or data.isspace():
         raise LogReadError(name, "the file is empty")
@@ -269,7 +373,45 @@ def _table(name: str, data: bytes) -> _Table:
 def _byte_table(name: str, header: list[str], header_line: int, body: bytes,
                 delimiter: str) -> _Table:
     """Cells located with numpy on the raw bytes (no quoting in the body)."""
-    ncols = len(header)
+    try:
+        return _lines_table(name, header, _split_lines(body, delimiter, header_line))
+    except _WrongCells as exc:
+        raise LogReadError(name, exc.message()) from None
+
+
+@dataclass
+class _Lines:
+    """Line and delimiter positions of a body of unquoted rows (a piece of a file)."""
+
+    buf: NDArray[np.uint8]
+    newlines: IntArray  # byte offset of each line's newline
+    line_start: IntArray
+    delims: IntArray  # byte offsets of every delimiter
+    per_line: IntArray  # delimiters per line
+    line_numbers: IntArray  # 1-based file line number of each line
+    blank: NDArray[np.bool_]
+
+    def wrong_cells(self, ncols: int) -> IntArray:
+        """Indices of the non-blank lines whose cell count differs from the header's."""
+        return np.flatnonzero(~self.blank & (self.per_line != ncols - 1))
+
+
+class _WrongCells(Exception):
+    """Rows with the wrong number of cells: the first one, and how many (counted on)."""
+
+    def __init__(self, line: int, cells: int, ncols: int, count: int) -> None:
+        super().__init__(line)
+        self.line, self.cells, self.ncols, self.count = line, cells, ncols, count
+
+    def message(self) -> str:
+        return (
+            f"line {self.line}: {self.cells} cells but the header has {self.ncols} columns "
+            f"({_count_rows(self.count)} with the wrong number of cells)"
+        )
+
+
+def _split_lines(body: bytes, delimiter: str, header_line: int) -> _Lines:
+    """Where the lines and delimiters of ``body`` (which follows line ``header_line``) are."""
     buf = np.frombuffer(body, dtype=np.uint8)
     newlines = np.flatnonzero(buf == 10)
     line_start = np.empty_like(newlines)
@@ -285,15 +427,20 @@ def _byte_table(name: str, header: list[str], header_line: int, body: bytes,
     for index in short.tolist():
         if not body[line_start[index] : newlines[index]].strip():
             blank[index] = True
-    keep = ~blank
-    bad = np.flatnonzero(keep & (per_line != ncols - 1))
+    return _Lines(buf, newlines, line_start, delims, per_line, line_numbers, blank)
+
+
+def _lines_table(name: str, header: list[str], split: _Lines) -> _Table:
+    """`_byte_table` of a body already split into lines; `_WrongCells` for rows with the
+    wrong number of cells."""
+    ncols = len(header)
+    buf, newlines, line_start, delims = split.buf, split.newlines, split.line_start, split.delims
+    per_line, line_numbers = split.per_line, split.line_numbers
+    keep = ~split.blank
+    bad = split.wrong_cells(ncols)
     if bad.size:
         index = int(bad[0])
-        raise LogReadError(
-            name,
-            f"line {line_numbers[index]}: {per_line[index] + 1} cells but the header has "
-            f"{ncols} columns ({_count_rows(bad.size)} with the wrong number of cells)",
-        )
+        raise _WrongCells(int(line_numbers[index]), int(per_line[index]) + 1, ncols, int(bad.size))
     lines = line_numbers[keep]
     # Cell boundaries stay as views of the delimiter positions (one row per kept line: blank
     # lines hold no delimiters), so nothing of size rows x columns is built up front.
