@@ -281,6 +281,8 @@ def _run(
         ftol=1e-12,
         gtol=1e-10,
     )
+    log.debug("least_squares over %d unknowns: %d evaluations, cost %.6g, %s", columns.size,
+              fit.nfev, fit.cost, fit.message)
     return _Fit(theta_of(fit.x), int(fit.status), str(fit.message), int(fit.nfev),
                 float(fit.cost), columns)
 
@@ -356,7 +358,9 @@ def calibrate(
     given = options.sigma
     sigmas = [given if given is not None else spec.sigma for spec in specs]
     sigma_source = "given" if all(s is not None for s in sigmas) else "residuals"
-    start_problem = CalibrationProblem(shapes, sessions, environments, [1.0] * len(specs))
+    start_problem = CalibrationProblem(
+        shapes, sessions, environments, [1.0] * len(specs), (), offsets
+    )
     theta0 = np.zeros(start_problem.size)
     # The first pass weighs by the plain rms of the nominal fit (inflated by the geometry error,
     # so a robust loss starts out nearly quadratic); later passes use the robust estimate.
