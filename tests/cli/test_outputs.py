@@ -293,3 +293,82 @@ def test_output_that_is_a_folder_is_refused(run_cli: Any, tmp_path: Path, name: 
     assert result.exit_code == 1, result
     _assert_one_error_line(result, "directory")
     assert (out / "keep").read_bytes() == b"k"
+
+
+# ------------------------------------------------------------------------------------------
+# Report folders (estimate --report DIR, calibrate --report DIR): built aside, swapped in whole
+
+REPORT_COMMANDS: dict[str, Callable[[Path], list[Any]]] = {
+    "estimate": lambda out: ["estimate", LOG, "--geometry", GEOMETRY, "--report", out],
+    "calibrate": lambda out: [
+        "calibrate", SAMPLES / "puma_ref.csv", SAMPLES / "puma_b.bag",
+        "--geometry", SAMPLES / "puma_ruler.yaml", "--reference", SAMPLES / "puma_reference.yaml",
+        "-o", out.parent / "calibrated.yaml", "--report", out],
+}
+
+
+def _report_command(name: str) -> Callable[[Path], list[Any]]:
+    if not _registered(name):
+        pytest.skip(f"`lcest {name}` is not registered yet")
+    return REPORT_COMMANDS[name]
+
+
+def _old_report(folder: Path) -> None:
+    folder.mkdir()
+    (folder / "old_report.json").write_bytes(OLD_CONTENT)
+
+
+@pytest.mark.parametrize("name", list(REPORT_COMMANDS))
+def test_report_folder_replaces_an_old_one_whole(run_cli: Any, tmp_path: Path,
+                                                 name: str) -> None:
+    argv = _report_command(name)
+    report = tmp_path / "report"
+    _old_report(report)
+    result = run_cli(*argv(report))
+    assert result.exit_code == 0, result
+    assert (report / "report.json").is_file()
+    assert not (report / "old_report.json").exists()
+    assert [p for p in _folder_listing(tmp_path) if p.startswith(".")] == []
+
+
+@pytest.mark.xfail(strict=True, reason="lcest/atomic.py _swap_into_place: the old report folder "
+                   "is moved aside, and a KeyboardInterrupt (not an OSError) during the rename of "
+                   "the new one skips the restore; the finally clause then deletes the old "
+                   "folder: Ctrl-C at that moment loses the previous report")
+def test_interrupt_while_swapping_report_folders_keeps_the_old_one(
+        run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    argv = _report_command("estimate")
+    report = tmp_path / "report"
+    _old_report(report)
+    real_replace = os.replace
+
+    def interrupted(src: Any, dst: Any, **kwargs: Any) -> None:
+        if Path(dst) == report:
+            raise KeyboardInterrupt
+        real_replace(src, dst, **kwargs)
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    result = run_cli(*argv(report))
+    monkeypatch.undo()
+    assert result.exit_code != 0
+    assert (report / "old_report.json").read_bytes() == OLD_CONTENT
+    assert _folder_listing(tmp_path) == ["report"]
+
+
+@pytest.mark.parametrize("name", list(REPORT_COMMANDS))
+def test_report_folder_with_missing_parent_is_one_line(run_cli: Any, tmp_path: Path,
+                                                       name: str) -> None:
+    argv = _report_command(name)
+    result = run_cli(*argv(tmp_path / "no_such_folder" / "report"))
+    assert result.exit_code == 1, result
+    _assert_one_error_line(result, "does not exist")
+
+
+@pytest.mark.xfail(strict=True, reason="cli/estimate.py: --report DIR is checked only after the "
+                   "estimate ran, so a missing parent folder prints the whole result table and "
+                   "then exit 1; -o is checked before any work")
+def test_report_folder_is_checked_before_any_work(run_cli: Any, tmp_path: Path) -> None:
+    argv = _report_command("estimate")
+    result = run_cli(*argv(tmp_path / "no_such_folder" / "report"))
+    assert result.exit_code == 1
+    assert result.stdout == ""
