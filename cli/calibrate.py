@@ -55,25 +55,14 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     what would resolve them.  Exits 3 (after writing everything) when the fit did not converge or
     a parameter named in --free could not be determined.
     """
-    from pathlib import Path
-
+    from lcest.calib.calibrate import CalibrationOptions
+    from lcest.calib.report import render_text, result_document, write_report
+    from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
-    from lcest.atomic import atomic_directory, atomic_open, check_output_path
-    from lcest.calib.calibrate import CalibrationOptions, calibrate as run_calibration
-    from lcest.calib.reference import load_references
-    from lcest.calib.report import (
-        calibrated_geometry,
-        corrected_urdf,
-        render_text,
-        result_document,
-        robot_urdf_path,
-        write_report,
-    )
-    from lcest.calib.sessions import load_sessions, offset_joints_for
-    from lcest.errors import LcestError
+    from lcest.atomic import atomic_directory, check_output_path
     from lcest.estimate import EstimateOptions
-    from lcest.geometry import geometry_to_yaml, load_geometry
+    from lcest.geometry import load_geometry
     from lcest.report import dumps
 
     if urdf_out is not None and not joint_offsets:
@@ -84,21 +73,12 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         check_output_path(output, inputs=logs)
     if urdf_out is not None:
         check_output_path(urdf_out, inputs=logs)
-    geo = load_geometry(geometry)
-    contacts = None
-    if contact is not None:
-        contacts = (geo.contact(contact).name,)
-    specs = [c for c in geo.contacts if contacts is None or c.name in contacts]
     free_names = None if free is None else tuple(n.strip() for n in free.split(",") if n.strip())
     if free_names is not None and not free_names:
         raise click.UsageError("--free needs at least one parameter name")
-    offset_joints = offset_joints_for(geo, contacts) if joint_offsets else ()
+    geo = load_geometry(geometry)
     read = EstimateOptions(
         read=make_read_options(topic, time_source, angle_unit), start_s=start, end_s=end
-    )
-    sessions = load_sessions(logs, geo, read, offset_joints=offset_joints, contacts=contacts)
-    references = (
-        load_references(reference, list(logs), [s.name for s in specs]) if reference else []
     )
     options = CalibrationOptions(
         free=free_names,
@@ -110,29 +90,10 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         leave_one_out=not no_leave_one_out,
         explicit_free=free_names or (),
     )
-    result = run_calibration(
-        specs, sessions, references, options, source=geometry, joint_names=offset_joints
+    result = calibrate_logs(
+        logs, geo, reference=reference, output=output, options=options, read=read,
+        contact=contact, urdf_out=urdf_out,
     )
-    robot_spec = None
-    if urdf_out is not None:
-        offsets = {name: value for name, (value, _) in result.joint_offsets.items()}
-        text = corrected_urdf(robot_urdf_path(geo), offsets)
-        with atomic_open(urdf_out, "w") as handle:
-            handle.write(text)
-        robot_spec = str(Path(urdf_out).resolve())
-    target = Path(output) if output != "-" else Path.cwd() / "calibrated.yaml"
-    calibrated = calibrated_geometry(
-        geo, result, output=target.resolve(), logs=list(logs), references=reference,
-        robot_spec=robot_spec,
-    )
-    text = geometry_to_yaml(
-        calibrated, target.resolve(), comment=f"calibrated by lcest calibrate from {geometry}"
-    )
-    try:
-        with atomic_open(output, "w") as handle:
-            handle.write(text)
-    except OSError as exc:
-        raise LcestError(output, f"cannot write: {exc.strerror or exc}") from None
     if report_dir is not None:
         with atomic_directory(report_dir) as folder:
             write_report(folder, result, None if output == "-" else output)
