@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from lcest.errors import SolverError
 from lcest.results import ContactEstimate
-from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
+from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere, canonical_sign
 
 log = logging.getLogger(__name__)
 
@@ -135,11 +135,6 @@ def rotate_vectors(rotations: FloatArray, vector: FloatArray) -> FloatArray:
     # one matrix-vector product over the stacked rows: far faster than a batched matmul
     stacked = np.ascontiguousarray(rotations).reshape(-1, 3)
     return (stacked @ np.asarray(vector, dtype=np.float64)).reshape(-1, 3)
-
-
-def canonical_sign(vector: FloatArray) -> FloatArray:
-    """``vector`` or its negative, whichever has a positive largest-magnitude component."""
-    return vector if vector[int(np.argmax(np.abs(vector)))] >= 0 else -vector
 
 
 def fmt_vec(vector: FloatArray) -> str:

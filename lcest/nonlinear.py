@@ -41,7 +41,6 @@ from lcest.linear import (
     FloatArray,
     Spread,
     accumulate,
-    canonical_sign,
     check_samples,
     contact_estimate,
     fmt_vec,
@@ -54,7 +53,19 @@ from lcest.linear import (
     transform_points,
 )
 from lcest.results import ContactEstimate
-from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Shape, Sphere
+from lcest.shapes import (
+    Box,
+    Capsule,
+    ContactSpec,
+    Edge,
+    Face,
+    Mesh,
+    Point,
+    Shape,
+    Sphere,
+    canonical_sign,
+    perpendicular_basis,
+)
 
 log = logging.getLogger(__name__)
 
@@ -296,13 +307,6 @@ def robust_scale(residuals: FloatArray) -> float:
 
 # ----------------------------------------------------------------------------------------------
 # Environment parameterisations: local coordinates about a reference, re-centred at the optimum
-
-
-def _tangent_basis(vector: FloatArray) -> tuple[FloatArray, FloatArray]:
-    helper = np.eye(3)[int(np.argmin(np.abs(vector)))]
-    first = np.cross(vector, helper)
-    first /= np.linalg.norm(first)
-    return canonical_sign(first), np.cross(vector, canonical_sign(first))
 
 
 @dataclass
@@ -626,7 +630,7 @@ def _solve_plane(
     check_samples(n, 3, spec.name)
     shape = spec.shape
     normal = _plane_start(shape, rot, shifted)
-    axes = _tangent_basis(normal)
+    axes = perpendicular_basis(normal, canonical=True)
     support = transform_points_batch(rot, shifted, support_points(shape, np.einsum("nji,j->ni", rot, normal)))
     pivot = support.mean(axis=0)
     fit = _run(_plane_problem(shape, rot, shifted, normal, axes, pivot), np.zeros(3), loss, f_scale, sigma)
@@ -771,7 +775,7 @@ def _solve_edge_line(
     edge_point = transform_points(rot, trans - origin, shape.point)
     edge_dir = rotate_vectors(rot, shape.direction)
     direction, point = _line_start(edge_point, edge_dir)
-    axes = _tangent_basis(direction)
+    axes = perpendicular_basis(direction, canonical=True)
     fit = _run(_line_problem(edge_point, edge_dir, direction, axes, point), np.zeros(4), loss, f_scale, sigma)
     raw = direction + fit.theta[0] * axes[0] + fit.theta[1] * axes[1]
     direction = canonical_sign(raw / np.linalg.norm(raw))
@@ -784,7 +788,7 @@ def _solve_edge_line(
     pivot = point + direction * float(along.mean())
     along = along - along.mean()
     reach = float(np.sqrt(np.mean(along**2)))
-    axis_1 = _tangent_basis(direction)[0]
+    axis_1 = perpendicular_basis(direction, canonical=True)[0]
     axes = (axis_1, np.cross(direction, axis_1))
     residuals, jacobian = _line_problem(edge_point, edge_dir, direction, axes, pivot).evaluate(np.zeros(4))
     # the same fit, evaluated about the re-centred parameters (theta = 0 is the optimum there)

@@ -32,7 +32,18 @@ from numpy.typing import NDArray
 
 from lcest.errors import OutputError
 from lcest.results import ContactEstimate
-from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Sphere
+from lcest.shapes import (
+    Box,
+    Capsule,
+    ContactSpec,
+    Edge,
+    Face,
+    Mesh,
+    Point,
+    Sphere,
+    canonical_sign,
+    perpendicular_basis,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -243,8 +254,7 @@ def sweep_geometry(
         anchors = c - np.einsum("ni,ni->n", c - F, N)[:, None] * N
         h = _default_half_length(c, T) if half_length is None else float(half_length)
         # Tangent axes fixed in the link frame, so the patches turn with the link.
-        t1 = _perpendicular(np.asarray(shape.normal, dtype=np.float64))
-        t2 = np.cross(shape.normal, t1)
+        t1, t2 = perpendicular_basis(shape.normal)
         e1 = np.einsum("nij,j->ni", R, t1) * h
         e2 = np.einsum("nij,j->ni", R, t2) * h
         corners = np.stack(
@@ -276,13 +286,6 @@ def _default_half_length(center: FloatArray, link_origins: FloatArray) -> float:
     return float(np.clip(0.5 * distance, 0.02, 0.3))
 
 
-def _perpendicular(v: FloatArray) -> FloatArray:
-    """A unit vector perpendicular to unit ``v`` (deterministic)."""
-    helper = np.eye(3)[int(np.argmin(np.abs(v)))]
-    w = np.cross(v, helper)
-    return np.asarray(w / np.linalg.norm(w), dtype=np.float64)
-
-
 def view_plane(
     sweep: Sweep,
     *,
@@ -312,17 +315,12 @@ def view_plane(
         basis = np.column_stack([u, n])
         normal = np.cross(u, n)
     else:
-        u, v = _canonical_sign(vectors[:, 0]), _canonical_sign(vectors[:, 1])
+        u, v = canonical_sign(vectors[:, 0]), canonical_sign(vectors[:, 1])
         basis = np.column_stack([u, v])
         normal = np.cross(u, v)
     spread = np.array([basis[:, 0] @ scatter @ basis[:, 0], basis[:, 1] @ scatter @ basis[:, 1],
                        normal @ scatter @ normal])
     return ViewPlane(origin=o, basis=basis, normal=normal, spread=spread)
-
-
-def _canonical_sign(v: FloatArray) -> FloatArray:
-    """Flip ``v`` so its largest component is positive (eigenvector signs are arbitrary)."""
-    return v if v[int(np.argmax(np.abs(v)))] >= 0 else -v
 
 
 def projected_ellipse(

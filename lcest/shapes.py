@@ -117,3 +117,31 @@ def unit(vector: NDArray[np.float64]) -> NDArray[np.float64]:
     """``vector`` scaled to unit length (the caller has checked it is not zero)."""
     v = np.asarray(vector, dtype=np.float64)
     return v / np.linalg.norm(v)
+
+
+def canonical_sign(vector: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``vector`` or its negative, whichever has a positive largest-magnitude component.
+
+    Eigenvectors and cross products have an arbitrary sign; this makes reported directions
+    reproducible.
+    """
+    return vector if vector[int(np.argmax(np.abs(vector)))] >= 0 else -vector
+
+
+def perpendicular_basis(
+    vector: NDArray[np.float64], *, canonical: bool = False
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two unit vectors ``(e1, e2)`` spanning the plane perpendicular to unit ``vector``.
+
+    ``e1`` is ``vector x a`` normalised, ``a`` the coordinate axis least aligned with ``vector``
+    (deterministic, never near-parallel); with ``canonical`` its sign is fixed by
+    `canonical_sign`.  ``e2 = vector x e1``, so ``(e1, e2, vector)`` is right-handed.  Same frame
+    as ``vector`` (any).
+    """
+    v = np.asarray(vector, dtype=np.float64)
+    helper = np.eye(3)[int(np.argmin(np.abs(v)))]
+    first = np.cross(v, helper)
+    first /= np.linalg.norm(first)
+    if canonical:
+        first = canonical_sign(first)
+    return first, np.cross(v, first)
