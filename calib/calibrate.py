@@ -3,15 +3,21 @@
 1. Each log's environment feature is solved with the nominal (ruler) geometry (the paper's start).
 2. Shape parameters, environment features (and joint offsets) are refined jointly by scipy's
    trust-region reflective ``least_squares`` with the analytic Jacobian, bounds from the priors
-   (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors.
-3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the shared combinations
-   the motion does not determine; the parameter leading each is held at its prior (the nominal
-   value) and the problem re-solved without it, so nothing is fitted to noise.
-4. Without a given sigma, the noise is re-estimated from the residuals and steps 2-3 repeated
-   until it settles (it sets the weight of the data against the priors).
-5. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
+   (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors.  Without a given sigma the noise
+   is re-estimated from the residuals over a few warm-started passes (it sets the weight of the
+   data against the priors).
+3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
+   motion does not explore and the shared combinations the data do not determine.  The samples
+   are then made blind to those directions and the problem re-solved, so references and priors
+   alone set them: without a reference, an undetermined parameter stays at its prior (the
+   nominal value) instead of being fitted to joint noise, which would otherwise pull it by
+   centimetres (errors in the joint angles act like information there).
+4. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
    products of residual gradients plus the prior/reference information), as for estimate.
-6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+5. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+
+Gauges are removed by construction (see :mod:`lcest.calib.params`): the position along an
+infinite edge and within an infinite face are not parameters.
 """
 
 from __future__ import annotations

@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
 from numpy.typing import NDArray
 
 from lcest import __version__
-from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
 from lcest.errors import ModelError, OutputError
 from lcest.geometry import Geometry
 
@@ -176,6 +176,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
                 for c in result.confounds
             ],
             "environment_gaps": [g.words for g in result.environment_gaps],
+            "gauges": gauges(result),
             "singular_values": _vector(ident.singular_values),
             "motion_information": _vector(ident.motion_information),
             "correlations": [
@@ -207,6 +208,17 @@ def _value(p: ParameterResult) -> str:
     if p.kind == "length":
         return f"{p.offset * 1000:+.2f} mm +- {_mm(p.std)}"
     return f"{math.degrees(math.atan(p.offset)):+.3f} deg +- {_deg(p.std):.3f}"
+
+
+GAUGES = {
+    "edge": "its position along the infinite edge changes nothing (a gauge): not a parameter",
+    "face": "its position within the infinite face changes nothing (a gauge): not a parameter",
+}
+
+
+def gauges(result: CalibrationResult) -> list[str]:
+    """Words for the gauge directions removed by the parametrisation."""
+    return [f"{s.contact}: {GAUGES[s.type]}" for s in result.shapes if s.type in GAUGES]
 
 
 def render_text(result: CalibrationResult, output: str | None = None) -> str:
@@ -241,6 +253,8 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         lines.append(f"  held at its prior; {confound.recommendation}")
     for gap in result.environment_gaps:
         lines.append(f"not determined: {gap.words}")
+    for gauge in gauges(result):
+        lines.append(f"gauge: {gauge}")
     if result.correlations:
         lines.append("")
         lines.append("strong correlations (|rho| > 0.9):")

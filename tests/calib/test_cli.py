@@ -135,3 +135,23 @@ def test_unknown_free_name_is_exit_1(logs: Path, run_cli: object, tmp_path: Path
     )
     assert result.exit_code == 1
     assert "'radius' is not a parameter of an edge" in result.stderr
+
+
+def test_joint_offsets_write_a_urdf_the_calibrated_geometry_uses(
+    logs: Path, run_cli: object, tmp_path: Path
+) -> None:
+    out = tmp_path / "calibrated.yaml"
+    urdf = tmp_path / "corrected.urdf"
+    result = run_cli(  # type: ignore[operator]
+        *["calibrate", *csvs(logs)[:3], "--geometry", str(logs / "ruler.yaml"), "-o", str(out),
+          "--joint-offsets", "--urdf-out", str(urdf), "--no-leave-one-out", "--json"]
+    )
+    assert result.exit_code == 0, result.stderr
+    offsets = json.loads(result.stdout)["calibration"]["joint_offsets"]
+    assert set(offsets) == {"joint1", "joint2", "joint3"}
+    assert urdf.read_text().startswith("<?xml")
+    from lcest.geometry import load_geometry
+
+    calibrated = load_geometry(out)
+    assert calibrated.robot_path == urdf.resolve()
+    assert "gauge" in json.dumps(json.loads(result.stdout)["calibration"]["gauges"])
