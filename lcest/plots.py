@@ -1460,33 +1460,6 @@ def render_calibration_data(
     return save_figure(figure, path, dpi=options.dpi, fmt=options.format)
 
 
-def load_references(path: str | os.PathLike[str]) -> list[Any]:
-    """`ReferencePoint` objects of a reference file (cli-contract.md "Reference file")."""
-    from lcest.calib.problem import ReferencePoint
-    from lcest.errors import GeometryError
-    from lcest.geometry import load_yaml_file
-
-    data = load_yaml_file(path, "reference")
-    entries = data.get("references")
-    if not isinstance(entries, list):
-        raise GeometryError(path, "references: expected a list of {log, contact, point, std}")
-    found = []
-    for i, entry in enumerate(entries):
-        if not isinstance(entry, dict) or not {"log", "contact", "point", "std"} <= set(entry):
-            raise GeometryError(path, f"references[{i}]: needs log, contact, point and std")
-        try:
-            point = np.asarray(entry["point"], dtype=np.float64).reshape(3)
-            std = float(entry["std"])
-        except (TypeError, ValueError):
-            raise GeometryError(
-                path, f"references[{i}]: point must be 3 numbers (m), std a number (m)"
-            ) from None
-        if not (np.all(np.isfinite(point)) and std > 0):
-            raise GeometryError(path, f"references[{i}]: point must be finite, std positive")
-        found.append(ReferencePoint(str(entry["log"]), str(entry["contact"]), point, std))
-    return found
-
-
 def render_calibration(
     logs: Sequence[str],
     geometry: Any,
@@ -1500,12 +1473,14 @@ def render_calibration(
 ) -> Path:
     """Calibrate ``logs`` from the nominal ``geometry`` (as ``lcest calibrate`` does) and draw it.
 
-    ``reference`` adds the reference points of a reference file (matched to logs by path or
-    file name); ``calibrated`` (a geometry file from ``lcest calibrate``) adds each log's
-    estimate with that geometry, a check that the file reproduces the calibrated points.
+    ``reference`` adds the reference points of a reference file, checked and matched to logs by
+    path or file name as for ``lcest calibrate`` (`lcest.calib.reference.load_references`);
+    ``calibrated`` (a geometry file from ``lcest calibrate``) adds each log's estimate with that
+    geometry, a check that the file reproduces the calibrated points.
     """
     from lcest.calib.calibrate import CalibrationOptions, calibrate
-    from lcest.calib.problem import ReferencePoint, Session
+    from lcest.calib.problem import Session
+    from lcest.calib.reference import load_references
     from lcest.estimate import estimate_log, link_poses, load_window, selected_contacts
     from lcest.geometry import load_geometry
 
@@ -1514,13 +1489,11 @@ def render_calibration(
     for log_path in logs:
         joint_log = load_window(log_path, options)
         sessions.append(Session(log_path, {s.name: link_poses(joint_log, geometry, s) for s in specs}))
-    references: list[Any] = []
-    if reference is not None:
-        by_name = {Path(p).name: p for p in logs}
-        for ref in load_references(reference):
-            matched = ref.log if ref.log in logs else by_name.get(Path(ref.log).name)
-            if matched is not None:
-                references.append(ReferencePoint(matched, ref.contact, ref.point, ref.std))
+    # the same checks as `lcest calibrate --reference`: every entry must name one of these logs
+    # and contacts, unknown keys are refused
+    references = (
+        load_references(reference, list(logs), [s.name for s in specs]) if reference is not None else []
+    )
     result = calibrate(
         specs,
         sessions,

@@ -150,10 +150,10 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     """Ruler geometry, two sample sessions (5 s each) and the reference: a full report."""
     from lcest.calib.calibrate import CalibrationOptions, calibrate
     from lcest.calib.problem import Session
+    from lcest.calib.reference import load_references
 
     from lcest.estimate import EstimateOptions, link_poses, load_window
     from lcest.geometry import load_geometry
-    from lcest.plots import load_references
     from lcest.reportdir import write_calibration_report
 
     if not (SAMPLES / "puma_ruler.yaml").exists():
@@ -164,9 +164,9 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     logs = [str(SAMPLES / "puma_ref.csv"), str(SAMPLES / "puma_d.csv")]
     sessions = [Session(p, {spec.name: link_poses(load_window(p, options), geometry, spec)})
                 for p in logs]
-    # The reference file names puma_ref.csv; the sessions carry full paths.
-    refs = [type(r)(logs[0], r.contact, r.point, r.std)
-            for r in load_references(SAMPLES / "puma_reference.yaml")]
+    # The reference file names puma_ref.csv; it is matched to the full path by file name.
+    refs = load_references(SAMPLES / "puma_reference.yaml", logs, [spec.name])
+    assert [r.log for r in refs] == [logs[0]]
     result = calibrate([spec], sessions, refs, CalibrationOptions(leave_one_out=False))
     out = tmp_path / "calib_report"
     write_calibration_report(out, result, calibrated_yaml="lcest: 1\nrobot: puma560\n",

@@ -141,6 +141,25 @@ def test_non_finite_or_non_positive_metres_are_usage_errors(run_cli, session, tm
     assert not out.exists()
 
 
+@pytest.mark.parametrize(("entry", "complaint"), [
+    ("{log: armrest_a.csv, point: [0.6, -0.2, 0.7], std: 0.002, weight: 2}",
+     "references[0].weight: unknown key"),
+    ("{log: other.csv, point: [0.6, -0.2, 0.7], std: 0.002}",
+     "references[0].log: 'other.csv' is not one of the calibrated logs"),
+])
+def test_calibration_reference_is_checked_as_for_calibrate(run_cli, session, tmp_path, entry,
+                                                           complaint):
+    """A reference entry calibrate would refuse is refused here too, not silently dropped."""
+    reference = tmp_path / "ref.yaml"
+    reference.write_text(f"lcest: 1\nreferences:\n  - {entry}\n")
+    out = tmp_path / "f.png"
+    result = run_cli("plot", session / "armrest_a.csv", "-g", session / "geo.yaml",
+                     "--kind", "calibration", "--reference", reference, "-o", out)
+    assert result.exit_code == 1, result
+    assert result.stderr.startswith(f"lcest: error: {reference}: {complaint}"), result.stderr
+    assert not out.exists()
+
+
 def test_help_has_an_example(run_cli):
     result = run_cli("plot", "--help")
     assert result.exit_code == 0
