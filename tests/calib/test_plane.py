@@ -47,3 +47,22 @@ def test_probe_tip_and_planes_recovered_within_three_std() -> None:
         assert np.degrees(np.arccos(min(1.0, abs(fitted_normal @ unit)))) < 0.1
         assert abs(sign * fitted_offset - offset) < 1e-3
     assert result.sigmas["probe"] == pytest.approx(NOISE, rel=0.1)
+
+
+@pytest.mark.slow
+def test_reported_std_matches_the_spread_over_seeded_runs() -> None:
+    """Monte Carlo: the errors of the tip, in units of the reported std, have unit spread."""
+    planes = [(np.array([0.0, 0.0, 1.0]), 0.7), (np.array([1.0, 0.2, 0.1]), 0.5),
+              (np.array([0.0, 1.0, 0.3]), -0.2)]
+    ruler = ContactSpec("probe", "link6", Point(point=TIP + np.array([0.004, -0.003, 0.006])),
+                        "plane", prior=Prior(point=0.01))
+    z = []
+    for run in range(25):
+        sessions = [session(f"plane{k}", n, h, seed=100 * run + k)
+                    for k, (n, h) in enumerate(planes)]
+        result = calibrate([ruler], sessions, [], CalibrationOptions(leave_one_out=False))
+        z.append([(p.offset - t) / p.std
+                  for p, t in zip(result.parameters, [-0.004, 0.003, -0.006])])
+    spread = np.std(np.asarray(z), axis=0)
+    # 25 runs: the sample std of a unit normal is within about +-30 % at 95 %
+    assert np.all(spread > 0.65) and np.all(spread < 1.4), spread
