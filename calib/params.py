@@ -282,8 +282,17 @@ def _article(word: str) -> str:
     return "an" if word[0] in "aeiou" else "a"
 
 
+#: Geometry-file names (``free: [point]``) of parameters whose minimal form is named otherwise:
+#: a face's point moves only along its normal, as ``offset``.
+_ALIASES = {"point": "offset"}
+
+
 def _matches(name: str, want: str) -> bool:
-    return want in ("all", name) or name.split(".", maxsplit=1)[0] == want
+    return (
+        want in ("all", name)
+        or name.split(".", maxsplit=1)[0] == want
+        or (name == "offset" and _ALIASES.get(want) == name)
+    )
 
 
 def _groups(names: list[str]) -> list[str]:

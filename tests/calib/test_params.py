@@ -80,3 +80,11 @@ def test_box_cannot_be_calibrated() -> None:
     box = Box(size=np.ones(3), rotation=np.eye(3), translation=np.zeros(3))
     with pytest.raises(GeometryError, match="cannot refine a box"):
         shape_model(ContactSpec("b", "link3", box, "point"), source="g.yaml")
+
+
+def test_geometry_file_free_names_map_onto_the_minimal_parameters() -> None:
+    face = Face(point=np.array([0.0, 0.0, 0.1]), normal=np.array([0.0, 0.0, 1.0]))
+    spec = ContactSpec("pad", "link3", face, "point", free=("point",))
+    assert shape_model(spec).free == (True, False, False)
+    edge = shape_model(edge_spec(free=("direction",)))
+    assert edge.free == (False, False, True, True)
