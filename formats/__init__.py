@@ -24,7 +24,7 @@ from lcest.formats.base import (
 )
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointLog, NormalisationCounts, drop_notes, normalise
+from lcest.jointlog import JointBatch, JointLog, NormalisationCounts, drop_notes, normalise
 
 __all__ = [
     "DEFAULT_CHUNK_MESSAGES",
@@ -161,6 +161,15 @@ class _ChunkJoiner:
             bool((b.header_ns == 0).any()) for b in batches
         ):
             raise _Fallback("zero header stamps decide the time source for the whole log")
+        stale = 0
+        if self.last_ns is not None:
+            # Before sorting, so a stale sample counts once (dropped), not also as sorted.
+            batches, stale = _newer_than(
+                batches, self.last_ns, raw.file_time or self.options.time_source == "log"
+            )
+            if not batches:
+                self.counts = self.counts + NormalisationCounts(stale_across_chunks=stale)
+                return None
         part = normalise(
             batches, raw.source, time_source=self.options.time_source,
             angle_unit=self.options.angle_unit, file_time=raw.file_time,
@@ -175,17 +184,34 @@ class _ChunkJoiner:
                 velocity=None if part.velocity is None else part.velocity[:, columns],
                 effort=None if part.effort is None else part.effort[:, columns],
             )
-        stale = 0
-        if self.last_ns is not None and len(part):
-            newer = part.stamps_ns > self.last_ns
-            stale = int(newer.size - np.count_nonzero(newer))
-            if stale:
-                part = part.take(newer)
         self.counts = self.counts + replace(part.counts, stale_across_chunks=stale)
         if len(part) == 0:
             return None
         self.last_ns = int(part.stamps_ns[-1])
         return replace(part, counts=self.counts, warnings=self.notes())
+
+
+def _newer_than(batches: list[JointBatch], last_ns: int, log_time: bool) -> tuple[
+    list[JointBatch], int
+]:
+    """The rows of ``batches`` stamped after ``last_ns`` (log or header time), and how many
+    were not."""
+    kept: list[JointBatch] = []
+    stale = 0
+    for batch in batches:
+        newer = (batch.log_ns if log_time else batch.header_ns) > last_ns
+        count = int(newer.size - np.count_nonzero(newer))
+        stale += count
+        if count == 0:
+            kept.append(batch)
+        elif count < newer.size:
+            kept.append(JointBatch(
+                names=batch.names, header_ns=batch.header_ns[newer], log_ns=batch.log_ns[newer],
+                position=batch.position[newer],
+                velocity=None if batch.velocity is None else batch.velocity[newer],
+                effort=None if batch.effort is None else batch.effort[newer],
+            ))
+    return kept, stale
 
 
 def iter_log_chunks(

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv as csv_module
 import io
-import itertools
 import logging
 import re
 import sys
@@ -154,8 +153,8 @@ class CsvReader:
         except OSError as exc:
             raise LogReadError(name, f"cannot read: {exc.strerror or exc}") from None
         with handle:
-            pieces = _line_pieces(name, handle, chunk_messages)
-            first = next(pieces, b"")
+            pieces = _LinePieces(name, handle)
+            first = pieces.take(chunk_messages)
             if b"\x00" in first or first.isspace() or not first:
                 raise WholeReadRequired("the first lines hold no usable header")
             try:
@@ -164,25 +163,30 @@ class CsvReader:
                 raise WholeReadRequired("the first lines hold no usable header") from None
             bad_rows: _WrongCells | None = None
             line = header_line
-            for body in itertools.chain([first[offset:]], pieces):
+            # The first piece held the header too: top it up to chunk_messages rows.
+            body = first[offset:] + pieces.take(header_line)
+            while body:
                 if b"\x00" in body:
                     raise LogReadError(name, _NUL_BYTES)
                 if b'"' in body:
                     raise WholeReadRequired("quoted cells may hold line breaks")
                 lines = _split_lines(body, delimiter, line)
                 line += lines.newlines.size
+                body = b""
+                table = None
                 if bad_rows is not None:  # only counting what `read` would count
                     bad_rows.count += lines.wrong_cells(len(header)).size
-                    continue
-                try:
-                    table = _lines_table(name, header, lines)
-                except _WrongCells as exc:
-                    bad_rows = exc
-                    continue
-                if table.rows == 0:
-                    continue
-                batches, has_stamp, source = _batches(table)
-                yield RawChunk(batches, source, file_time=not has_stamp, warnings=notes)
+                else:
+                    try:
+                        table = _lines_table(name, header, lines)
+                    except _WrongCells as exc:
+                        bad_rows = exc
+                del lines
+                if table is not None and table.rows:
+                    batches, has_stamp, source = _batches(table)
+                    del table
+                    yield RawChunk(batches, source, file_time=not has_stamp, warnings=notes)
+                body = pieces.take(chunk_messages)
             if bad_rows is not None:
                 raise LogReadError(name, bad_rows.message())
 
@@ -310,45 +314,55 @@ def _batches(table: _Table) -> tuple[list[JointBatch], bool, LogSource]:
     return batches, has_stamp, source
 
 
-def _line_pieces(name: str, handle: IO[bytes], lines: int) -> Iterator[bytes]:
-    """The file's bytes in pieces of ``lines`` complete lines, newlines normalised as
-    `_normalise_newlines` does for the whole file; the last piece ends in a newline too."""
-    parts: list[bytes] = []
-    count = 0  # newlines in parts
-    read_size = 1 << 20
-    held = b""  # a trailing CR: it may be the first half of a CRLF
-    start = True
-    while True:
+class _LinePieces:
+    """A file's bytes in pieces of whole lines, newlines normalised as `_normalise_newlines` does
+    for the whole file; the last line gets a newline if it lacks one."""
+
+    def __init__(self, name: str, handle: IO[bytes]) -> None:
+        self.name = name
+        self.handle = handle
+        self.parts: list[bytes] = []
+        self.count = 0  # newlines in parts
+        self.size = 0  # bytes in parts
+        self.read_size = 1 << 20
+        self.held = b""  # a trailing CR: it may be the first half of a CRLF
+        self.start = True
+        self.eof = False
+
+    def take(self, lines: int) -> bytes:
+        """The next ``lines`` lines (fewer at the end of the file; b"" after it)."""
+        while self.count < lines and not self.eof:
+            self._read()
+        joined = b"".join(self.parts)
+        if self.count < lines:
+            self.parts, self.count, self.size = [], 0, 0
+            return joined if not joined or joined.endswith(b"\n") else joined + b"\n"
+        at = int(np.flatnonzero(np.frombuffer(joined, dtype=np.uint8) == 10)[lines - 1])
+        rest = joined[at + 1 :]
+        self.parts, self.count, self.size = [rest] if rest else [], self.count - lines, len(rest)
+        # Read about a piece at a time once the line length is known.
+        self.read_size = max(1 << 20, min(1 << 26, (at + 1) // lines * lines))
+        return joined[: at + 1]
+
+    def _read(self) -> None:
         try:
-            raw = handle.read(read_size)
+            raw = self.handle.read(self.read_size)
         except OSError as exc:
-            raise LogReadError(name, f"cannot read: {exc.strerror or exc}") from None
-        data = held + raw
-        if start:
+            raise LogReadError(self.name, f"cannot read: {exc.strerror or exc}") from None
+        data = self.held + raw
+        if self.start:
             data = data[3:] if data.startswith(b"\xef\xbb\xbf") else data
-            start = False
-        held = b""
+            self.start = False
+        self.held = b""
         if raw and data.endswith(b"\r"):
-            data, held = data[:-1], b"\r"
+            data, self.held = data[:-1], b"\r"
         if b"\r" in data:
             data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
         if data:
-            parts.append(data)
-            count += data.count(b"\n")
-        while count >= lines:
-            joined = b"".join(parts)
-            at = int(np.flatnonzero(np.frombuffer(joined, dtype=np.uint8) == 10)[lines - 1])
-            yield joined[: at + 1]
-            rest = joined[at + 1 :]
-            parts, count = ([rest], count - lines) if rest else ([], 0)
-        if not raw:
-            break
-        # Read about a piece at a time once the line length is known.
-        if count:
-            read_size = max(read_size, min(1 << 26, len(b"".join(parts)) // count * lines))
-    tail = b"".join(parts)
-    if tail:
-        yield tail if tail.endswith(b"\n") else tail + b"\n"
+            self.parts.append(data)
+            self.count += data.count(b"\n")
+            self.size += len(data)
+        self.eof = not raw
 
 
 _NUL_BYTES = "contains NUL bytes: this is a binary file, not a CSV"
