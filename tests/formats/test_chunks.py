@@ -11,13 +11,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from lcest.formats import ReadOptions, WholeReadRequired, iter_log_chunks, read_log
+from lcest.formats.writers import serialized_messages, write_log
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer as McapWriter
 from rosbags.typesys import Stores, get_typestore
 
 from lcest.errors import LogReadError, TopicError
-from lcest.formats import ReadOptions, WholeReadRequired, iter_log_chunks, read_log
-from lcest.formats.writers import serialized_messages, write_log
 from lcest.jointlog import JointLog
 
 T0 = 1_700_000_000_000_000_000
@@ -32,11 +32,11 @@ def _data(n: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def _concat(chunks: list[JointLog]) -> dict[str, Any]:
-    velocity = [c.velocity for c in chunks]
+    velocity = [c.velocity for c in chunks if c.velocity is not None]
     return {
         "stamps_ns": np.concatenate([c.stamps_ns for c in chunks]),
         "position": np.concatenate([c.position for c in chunks]),
-        "velocity": None if velocity[0] is None else np.concatenate(velocity),
+        "velocity": np.concatenate(velocity) if velocity else None,
     }
 
 
@@ -133,7 +133,8 @@ def test_mcap_encodings_chunk_like_the_whole_read(tmp_path: Path, encoding: str)
 def test_csv_chunks_handle_crlf_bom_blank_lines_and_no_final_newline(tmp_path: Path) -> None:
     stamps, position, _ = _data(50)
     lines = ["time,j1,j2,j3"] + [
-        f"{s // 10**9}.{s % 10**9:09d},{float(p[0])!r},{float(p[1])!r},{float(p[2])!r}" for s, p in zip(stamps, position)
+        f"{s // 10**9}.{s % 10**9:09d},{float(p[0])!r},{float(p[1])!r},{float(p[2])!r}"
+        for s, p in zip(stamps, position)
     ]
     lines.insert(10, "")
     lines.insert(20, "   ")
@@ -145,7 +146,7 @@ def test_csv_chunks_handle_crlf_bom_blank_lines_and_no_final_newline(tmp_path: P
 
 
 def test_echo_csv_with_header_stamps_and_shuffled_names(tmp_path: Path) -> None:
-    stamps, position, velocity = _data(40)
+    stamps, position, _ = _data(40)
     rows = ["%time,field.header.stamp,field.name0,field.name1,field.name2,"
             "field.position0,field.position1,field.position2"]
     for i, (s, p) in enumerate(zip(stamps, position)):
@@ -222,7 +223,7 @@ def test_a_chunk_of_only_nan_rows_is_skipped_and_counted(tmp_path: Path) -> None
 
 def test_partial_name_lists_fall_back_to_the_whole_read(tmp_path: Path) -> None:
     """Two publishers with different joints need merging on one time base: one whole chunk."""
-    stamps, position, velocity = _data(60)
+    stamps, position, _ = _data(60)
     payloads = []
     arrays_a = {"position": position[:, :2], "velocity": None, "effort": None}
     arrays_b = {"position": position[:, 2:], "velocity": None, "effort": None}
