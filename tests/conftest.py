@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -65,3 +68,71 @@ def run_cli():
         return CliResult(code, out.buffer.getvalue().decode("utf-8"), err.getvalue())
 
     return run
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's PUMA setup, shared by the estimate, plot, report and simulate tests
+
+#: Geometry file of the paper's setup: an edge of PUMA link 3 (the forearm) against an arm-rest
+#: point.  In link3 z runs along the forearm, so the edge runs along z, offset 6 cm along x and
+#: -4.5 cm along y.  Further contacts may be appended as list items.
+FOREARM_EDGE_GEOMETRY = """\
+lcest: 1
+robot: puma560
+contacts:
+  - name: forearm_edge
+    link: link3
+    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
+    environment: point
+"""
+
+
+@pytest.fixture(scope="session")
+def forearm_edge_geometry() -> str:
+    """Text of the forearm-edge geometry file (`FOREARM_EDGE_GEOMETRY`)."""
+    return FOREARM_EDGE_GEOMETRY
+
+
+@dataclass(frozen=True)
+class SimulatedSession:
+    """A folder with ``geo.yaml`` (forearm edge), ``truth.yaml`` and the simulated CSV log."""
+
+    folder: Path
+    geometry_file: Path
+    geometry: Any  # lcest.geometry.Geometry loaded from geometry_file
+    log: Path
+    simulated: Any  # lcest.simulate result: stamps, joint names, positions, true environment
+
+
+@pytest.fixture(scope="session")
+def simulate_session(
+    tmp_path_factory: pytest.TempPathFactory, forearm_edge_geometry: str
+) -> Callable[..., SimulatedSession]:
+    """Factory: simulate one session of ``truth`` (truth-file text) with the forearm edge.
+
+    ``make(truth, log_name, samples=, seed=, noise_deg=0.02)`` writes ``geo.yaml`` and
+    ``truth.yaml`` in a fresh folder, simulates ``samples`` samples with joint noise
+    ``noise_deg`` (deg) from ``seed`` and writes them with the CSV writer as ``log_name``.
+    """
+
+    def make(
+        truth: str, log_name: str, *, samples: int, seed: int, noise_deg: float = 0.02
+    ) -> SimulatedSession:
+        from lcest.formats.writers import write_log
+
+        from lcest.geometry import load_geometry
+        from lcest.simulate import SimulationOptions, load_truth, simulate
+
+        folder = tmp_path_factory.mktemp(Path(log_name).stem)
+        geometry_file = folder / "geo.yaml"
+        geometry_file.write_text(forearm_edge_geometry)
+        (folder / "truth.yaml").write_text(truth)
+        geometry = load_geometry(geometry_file)
+        simulated = simulate(geometry, load_truth(folder / "truth.yaml"),
+                             SimulationOptions(samples=samples, noise_deg=noise_deg, seed=seed))
+        log = folder / log_name
+        write_log(log, simulated.stamps_ns, simulated.joint_names, simulated.position,
+                  format="csv")
+        return SimulatedSession(folder, geometry_file, geometry, log, simulated)
+
+    return make

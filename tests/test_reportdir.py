@@ -22,16 +22,6 @@ from lcest.reportdir import (
 )
 from lcest.results import LogEstimate
 
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-"""
-
 TRUTH = """\
 lcest: 1
 sessions:
@@ -46,26 +36,14 @@ sessions:
 
 
 @pytest.fixture(scope="module")
-def estimated(tmp_path_factory):
-    """A simulated session, its estimate, and the geometry/options used."""
-    from lcest.formats.writers import write_log
-
+def estimated(simulate_session):
+    """A simulated forearm-edge session, its estimate, and the geometry/options used."""
     from lcest.estimate import EstimateOptions, estimate_log
-    from lcest.geometry import load_geometry
-    from lcest.simulate import SimulationOptions, load_truth, simulate
 
-    folder = tmp_path_factory.mktemp("reportdir")
-    (folder / "geo.yaml").write_text(GEOMETRY)
-    (folder / "truth.yaml").write_text(TRUTH)
-    geometry = load_geometry(folder / "geo.yaml")
-    simulated = simulate(geometry, load_truth(folder / "truth.yaml"),
-                         SimulationOptions(samples=300, noise_deg=0.02, seed=5))
-    log_path = folder / "armrest_b.csv"
-    write_log(log_path, simulated.stamps_ns, simulated.joint_names, simulated.position,
-              format="csv")
+    made = simulate_session(TRUTH, "armrest_b.csv", samples=300, seed=5)
     options = EstimateOptions()
-    result = estimate_log(str(log_path), geometry, options)
-    return folder, geometry, options, result, simulated.environment.point
+    result = estimate_log(str(made.log), made.geometry, options)
+    return made.folder, made.geometry, options, result, made.simulated.environment.point
 
 
 def test_estimate_report_folder(estimated, tmp_path):

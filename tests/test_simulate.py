@@ -15,14 +15,8 @@ from lcest.errors import GeometryError, SolverError
 from lcest.geometry import load_geometry
 from lcest.simulate import SimulationOptions, load_truth, simulate, truth_from_dict
 
-PUMA_GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
+# Contacts simulated besides the forearm edge of the shared geometry (`forearm_edge_geometry`).
+PUMA_MORE_CONTACTS = """\
   - name: forearm_face
     link: link3
     shape: {type: face, point: [0.06, 0.0, 0.0], normal: [1, 0, 0]}
@@ -90,9 +84,9 @@ contacts:
 
 
 @pytest.fixture(scope="module")
-def puma(tmp_path_factory):
+def puma(tmp_path_factory, forearm_edge_geometry):
     folder = tmp_path_factory.mktemp("puma")
-    (folder / "geometry.yaml").write_text(PUMA_GEOMETRY)
+    (folder / "geometry.yaml").write_text(forearm_edge_geometry + PUMA_MORE_CONTACTS)
     return load_geometry(folder / "geometry.yaml")
 
 

@@ -7,16 +7,6 @@ from pathlib import Path
 
 import pytest
 
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-"""
-
 TRUTH = """\
 lcest: 1
 sessions:
@@ -31,21 +21,9 @@ sessions:
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory) -> Path:
-    """A folder with geo.yaml, truth.yaml and a simulated armrest_a.csv (400 samples)."""
-    from lcest.formats.writers import write_log
-
-    from lcest.geometry import load_geometry
-    from lcest.simulate import SimulationOptions, load_truth, simulate
-
-    folder = tmp_path_factory.mktemp("plot_cli")
-    (folder / "geo.yaml").write_text(GEOMETRY)
-    (folder / "truth.yaml").write_text(TRUTH)
-    simulated = simulate(load_geometry(folder / "geo.yaml"), load_truth(folder / "truth.yaml"),
-                         SimulationOptions(samples=400, noise_deg=0.02, seed=3))
-    write_log(folder / "armrest_a.csv", simulated.stamps_ns, simulated.joint_names,
-              simulated.position, format="csv")
-    return folder
+def session(simulate_session) -> Path:
+    """A folder with geo.yaml (the forearm edge), truth.yaml and a simulated armrest_a.csv."""
+    return simulate_session(TRUTH, "armrest_a.csv", samples=400, seed=3).folder
 
 
 @pytest.mark.parametrize("kind", ["sensing", "residuals", "observability"])

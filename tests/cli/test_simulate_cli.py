@@ -8,16 +8,6 @@ import re
 import numpy as np
 import pytest
 
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-"""
-
 TRUTH = """\
 lcest: 1
 rate_hz: 100
@@ -33,8 +23,8 @@ sessions:
 
 
 @pytest.fixture
-def files(tmp_path):
-    (tmp_path / "geometry.yaml").write_text(GEOMETRY)
+def files(tmp_path, forearm_edge_geometry):
+    (tmp_path / "geometry.yaml").write_text(forearm_edge_geometry)
     (tmp_path / "truth.yaml").write_text(TRUTH)
     return tmp_path
 
