@@ -19,20 +19,6 @@ from lcest.geometry import (
 )
 from lcest.shapes import Box, Capsule, Edge, Face, Mesh, Point, Sphere
 
-# The paper's setup: an edge of PUMA link 3 (the forearm) against an arm-rest point.  In link3 z
-# runs along the forearm, so the edge runs along z, offset 6 cm along x and -4.5 cm along y.
-PUMA_EXAMPLE_YAML = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-    sigma: 0.0005
-    prior: {point: 0.03, direction_deg: 5}
-"""
-
 EVERY_SHAPE_YAML = """\
 lcest: 1
 robot: puma560
@@ -101,9 +87,15 @@ def every_shape(tmp_path: Path) -> Path:
     return write(tmp_path, EVERY_SHAPE_YAML)
 
 
+@pytest.fixture
+def puma_example_yaml(forearm_edge_geometry: str) -> str:
+    """The paper's setup (conftest `forearm_edge_geometry`) with a sigma and a ruler prior."""
+    return forearm_edge_geometry + "    sigma: 0.0005\n    prior: {point: 0.03, direction_deg: 5}\n"
+
+
 # --------------------------------------------------------------------------------- valid files
-def test_puma_paper_geometry(tmp_path: Path) -> None:
-    geometry = load_geometry(write(tmp_path, PUMA_EXAMPLE_YAML))
+def test_puma_paper_geometry(tmp_path: Path, puma_example_yaml: str) -> None:
+    geometry = load_geometry(write(tmp_path, puma_example_yaml))
     assert geometry.robot is not None and geometry.robot.name == "puma560"
     assert geometry.robot_spec == "puma560" and geometry.robot_path is None
     (contact,) = geometry.contacts
@@ -185,13 +177,13 @@ def test_urdf_robot_package_dirs_and_package_mesh(tmp_path: Path) -> None:
     assert shape.file == (tmp_path / "description/my_robot/meshes/carriage.stl").resolve()
 
 
-def test_load_without_model_then_require_robot(tmp_path: Path) -> None:
-    path = write(tmp_path, PUMA_EXAMPLE_YAML.replace("link: link3", "link: link33"))
+def test_load_without_model_then_require_robot(tmp_path: Path, puma_example_yaml: str) -> None:
+    path = write(tmp_path, puma_example_yaml.replace("link: link3", "link: link33"))
     geometry = load_geometry(path, load_model=False)  # links are not checked without the model
     assert geometry.robot is None
     with pytest.raises(GeometryError, match=r"contacts\[0\]\.link: 'link33' is not a link"):
         geometry.require_robot()
-    good = load_geometry(write(tmp_path, PUMA_EXAMPLE_YAML, "good.yaml"), load_model=False)
+    good = load_geometry(write(tmp_path, puma_example_yaml, "good.yaml"), load_model=False)
     assert good.require_robot().name == "puma560"
     assert good.robot is good.require_robot()
 
@@ -245,10 +237,10 @@ def test_round_trip_to_another_folder_rewrites_relative_paths(tmp_path: Path) ->
     assert load_geometry(out) == geometry
 
 
-def test_calibrate_metadata_is_accepted_kept_and_written(tmp_path: Path) -> None:
+def test_calibrate_metadata_is_accepted_kept_and_written(tmp_path: Path, puma_example_yaml: str) -> None:
     path = write(
         tmp_path,
-        PUMA_EXAMPLE_YAML
+        puma_example_yaml
         + """\
     std: {point: [0.001, 0.02, 0.001]}
     held_at_prior: [point.y]
@@ -264,10 +256,10 @@ provenance: {tool: lcest 0.1.0, logs: [a.bag, b.bag]}
     assert again.contacts[0].metadata == contact.metadata
 
 
-def test_writer_emits_no_aliases_for_shared_objects(tmp_path: Path) -> None:
+def test_writer_emits_no_aliases_for_shared_objects(tmp_path: Path, puma_example_yaml: str) -> None:
     from dataclasses import replace
 
-    geometry = load_geometry(write(tmp_path, PUMA_EXAMPLE_YAML))
+    geometry = load_geometry(write(tmp_path, puma_example_yaml))
     shared = [0.001, 0.002, 0.003]
     contact = replace(
         geometry.contacts[0],
@@ -435,14 +427,14 @@ def test_yaml_alias_bomb_is_refused(tmp_path: Path) -> None:
         load_yaml_file(path, "truth")
 
 
-def test_yaml_many_aliases_refused_a_few_allowed(tmp_path: Path) -> None:
+def test_yaml_many_aliases_refused_a_few_allowed(tmp_path: Path, puma_example_yaml: str) -> None:
     many = tmp_path / "many.yaml"
     many.write_text("lcest: 1\nv: &v [0, 0, 1]\nlist: [" + ", ".join(["*v"] * 101) + "]\n")
     with pytest.raises(GeometryError, match="more than 100 YAML aliases"):
         load_yaml_file(many, "reference")
     few = write(
         tmp_path,
-        PUMA_EXAMPLE_YAML.replace("direction: [0, 0, 1]", "direction: &up [0, 0, 1]")
+        puma_example_yaml.replace("direction: [0, 0, 1]", "direction: &up [0, 0, 1]")
         + "  - {name: second, link: link3, environment: point,\n"
         "     shape: {type: edge, point: [0.06, 0.045, 0], direction: *up}}\n",
     )
@@ -466,17 +458,17 @@ def test_missing_and_folder_inputs(tmp_path: Path) -> None:
         load_geometry(tmp_path)
 
 
-def test_geometry_is_unhashable_but_comparable(tmp_path: Path) -> None:
-    geometry = load_geometry(write(tmp_path, PUMA_EXAMPLE_YAML))
+def test_geometry_is_unhashable_but_comparable(tmp_path: Path, puma_example_yaml: str) -> None:
+    geometry = load_geometry(write(tmp_path, puma_example_yaml))
     with pytest.raises(TypeError):
         hash(geometry)
     assert geometry != "geometry"
     assert isinstance(geometry, Geometry)
 
 
-def test_byte_order_mark_and_non_finite_metadata(tmp_path: Path) -> None:
+def test_byte_order_mark_and_non_finite_metadata(tmp_path: Path, puma_example_yaml: str) -> None:
     # calibrate may record an infinite or NaN std for a parameter the data could not determine
-    text = PUMA_EXAMPLE_YAML + "    std: {point: [.inf, .nan, 0.001]}\n"
+    text = puma_example_yaml + "    std: {point: [.inf, .nan, 0.001]}\n"
     path = tmp_path / "bom.yaml"
     path.write_bytes(b"\xef\xbb\xbf" + text.encode())
     geometry = load_geometry(path)
