@@ -72,19 +72,30 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                          "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
         )
         return
+    from dataclasses import replace
+
     from lcest.cli.main import QualityGateFailed
 
-    from lcest.atomic import atomic_open, check_output_path
+    from lcest.atomic import atomic_open, check_output_folder, check_output_path
     from lcest.errors import LcestError
-    from lcest.estimate import EstimateOptions, estimate_many, quality_failures
+    from lcest.estimate import (
+        EstimateOptions,
+        estimate_many,
+        geometry_uncertainty_notes,
+        quality_failures,
+    )
     from lcest.geometry import load_geometry
     from lcest.report import dumps, estimate_document, format_estimates
     from lcest.results import LogEstimate
 
     if as_json and as_jsonl:
         raise click.UsageError("--json and --jsonl are exclusive")
+    if output == "-" and (as_json or as_jsonl):
+        raise click.UsageError("-o - already writes the JSON report to stdout; drop --json/--jsonl")
     if output is not None and output != "-":
         check_output_path(output, inputs=logs)
+    if report_dir is not None:
+        check_output_folder(report_dir)
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
@@ -93,19 +104,30 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale,
     )
+    notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
-    for result in estimate_many(logs, geo, options, jobs=jobs):
+    reasons: list[str] = []
+    for estimated in estimate_many(logs, geo, options, jobs=jobs):
+        result = estimated
         if result.error is not None:
             if len(logs) == 1:
                 raise LcestError(None, result.error)
             click.echo(f"lcest: error: {result.error}", err=True)
+        else:
+            gate = quality_failures([result], require_std)
+            reasons.extend(gate)
+            # The report says why the gate failed, not only stderr (exit 3 keeps the report).
+            prefix = f"{result.log}: "
+            extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate] + notes
+            result = replace(result, warnings=(*result.warnings, *extra))
         results.append(result)
         if as_jsonl:
             click.echo(dumps(result.to_json(), indent=None))
     document = estimate_document(results)
+    document["quality_gate"] = {"passed": not reasons, "reasons": reasons}
     if as_json:
         click.echo(dumps(document))
-    elif not as_jsonl:
+    elif not as_jsonl and output != "-":
         click.echo(format_estimates(results))
     if output is not None:
         with atomic_open(output, "w") as handle:
@@ -117,6 +139,5 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")
-    reasons = quality_failures(results, require_std)
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

@@ -44,6 +44,19 @@ def check_output_path(path: str | os.PathLike[str], inputs: tuple[str, ...] = ()
     return target
 
 
+def check_output_folder(path: str | os.PathLike[str]) -> Path:
+    """Validate an output folder (a report directory) before any work is done."""
+    target = Path(path)
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(target, f"parent folder {parent} does not exist; create it first")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(target, f"parent folder {parent} is not writable")
+    if target.exists() and not target.is_dir():
+        raise OutputError(target, "exists and is not a folder")
+    return target
+
+
 @contextlib.contextmanager
 def atomic_open(
     path: str | os.PathLike[str], mode: str = "w", **kwargs: Any
@@ -111,14 +124,8 @@ def atomic_directory(path: str | os.PathLike[str]) -> Iterator[Path]:
 
     An existing folder at ``path`` is replaced only once the new one is complete.
     """
-    target = Path(path)
+    target = check_output_folder(path)
     parent = target.parent if str(target.parent) else Path(".")
-    if not parent.is_dir():
-        raise OutputError(target, f"parent folder {parent} does not exist; create it first")
-    if not os.access(parent, os.W_OK):
-        raise OutputError(target, f"parent folder {parent} is not writable")
-    if target.exists() and not target.is_dir():
-        raise OutputError(target, "exists and is not a folder")
     try:
         tmp_dir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
         tmp_dir.chmod(0o777 & ~_current_umask())
@@ -143,7 +150,7 @@ def _swap_into_place(new: Path, target: Path) -> None:
     os.replace(target, aside / "previous")
     try:
         os.replace(new, target)
-    except OSError:
+    except BaseException:  # OSError or Ctrl-C during the rename: put the old output back
         os.replace(aside / "previous", target)
         raise
     finally:

@@ -331,19 +331,18 @@ def test_report_folder_replaces_an_old_one_whole(run_cli: Any, tmp_path: Path,
     assert [p for p in _folder_listing(tmp_path) if p.startswith(".")] == []
 
 
-@pytest.mark.xfail(strict=True, reason="lcest/atomic.py _swap_into_place: the old report folder "
-                   "is moved aside, and a KeyboardInterrupt (not an OSError) during the rename of "
-                   "the new one skips the restore; the finally clause then deletes the old "
-                   "folder: Ctrl-C at that moment loses the previous report")
 def test_interrupt_while_swapping_report_folders_keeps_the_old_one(
         run_cli: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     argv = _report_command("estimate")
     report = tmp_path / "report"
     _old_report(report)
     real_replace = os.replace
+    pressed = []
 
     def interrupted(src: Any, dst: Any, **kwargs: Any) -> None:
-        if Path(dst) == report:
+        # Ctrl-C arrives once, during the rename of the new folder onto the old one's place.
+        if Path(dst) == report and not pressed:
+            pressed.append(True)
             raise KeyboardInterrupt
         real_replace(src, dst, **kwargs)
 
@@ -364,9 +363,6 @@ def test_report_folder_with_missing_parent_is_one_line(run_cli: Any, tmp_path: P
     _assert_one_error_line(result, "does not exist")
 
 
-@pytest.mark.xfail(strict=True, reason="cli/estimate.py: --report DIR is checked only after the "
-                   "estimate ran, so a missing parent folder prints the whole result table and "
-                   "then exit 1; -o is checked before any work")
 def test_report_folder_is_checked_before_any_work(run_cli: Any, tmp_path: Path) -> None:
     argv = _report_command("estimate")
     result = run_cli(*argv(tmp_path / "no_such_folder" / "report"))
