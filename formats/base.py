@@ -120,11 +120,22 @@ class ChunkedReader(Reader, Protocol):
         ...
 
 
+#: Topics listed by name in an error message before the rest are only counted.
+LISTED_TOPICS = 8
+
+
 def describe_topics(topics: tuple[TopicInfo, ...] | list[TopicInfo]) -> str:
-    """``/a (sensor_msgs/msg/JointState, 10 messages), /b (...)`` for error messages."""
+    """``/a (sensor_msgs/msg/JointState, 10 messages), /b (...)`` for error messages.
+
+    JointState topics come first; past `LISTED_TOPICS` the rest are counted, not listed, so the
+    message stays one readable line for bags with a hundred topics.
+    """
     if not topics:
         return "none"
-    return ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in topics)
+    ordered = sorted(topics, key=lambda t: not t.is_joint_state)
+    shown = ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in ordered[:LISTED_TOPICS])
+    rest = len(ordered) - LISTED_TOPICS
+    return shown + (f" and {rest} more (lcest info lists them all)" if rest > 0 else "")
 
 
 def choose_topic(path: Path | str, topics: tuple[TopicInfo, ...], requested: str | None) -> TopicInfo:

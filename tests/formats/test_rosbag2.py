@@ -257,7 +257,7 @@ def test_topic_choice_and_multidof(tmp_path: Path, reader: Rosbag2Reader) -> Non
     np.testing.assert_array_equal(reader.read(bag, ReadOptions(topic="/left")).position, pos)
     with pytest.raises(TopicError, match="not sensor_msgs/JointState"):
         reader.read(bag, ReadOptions(topic="/multi"))
-    with pytest.raises(TopicError, match=r"/gone does not exist; topics: /multi"):
+    with pytest.raises(TopicError, match=r"/gone does not exist; topics: /left .*/right .*/multi"):
         reader.read(bag, ReadOptions(topic="/gone"))
 
 
