@@ -75,9 +75,23 @@ def _error_line(message: str) -> None:
     click.echo(f"lcest: error: {message}", err=True)
 
 
+#: Options of the group that users also type after the subcommand (`lcest estimate ... -q`).
+_GLOBAL_FLAGS = frozenset({"-q", "--quiet", "-v", "-vv", "-vvv", "--verbose", "--debug"})
+
+
+def _hoist_global_flags(args: list[str]) -> list[str]:
+    """Move -q/-v/--debug written after the subcommand in front of it, where click expects them."""
+    if "--" in args:
+        head, tail = args[: args.index("--")], args[args.index("--"):]
+    else:
+        head, tail = args, []
+    flags = [a for a in head if a in _GLOBAL_FLAGS]
+    return flags + [a for a in head if a not in _GLOBAL_FLAGS] + tail
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Run the CLI and map every outcome to an exit code (used by the console script)."""
-    args = sys.argv[1:] if argv is None else argv
+    args = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
     debug = "--debug" in args or os.environ.get("LCEST_DEBUG") == "1"
     _register()
     try:

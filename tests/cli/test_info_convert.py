@@ -371,3 +371,14 @@ def test_convert_round_trips_negative_stamps(run_cli, tmp_path):
     assert result.exit_code == 0, result
     lines = out.read_text().splitlines()
     assert [line.split(",")[0] for line in lines[1:]] == ["-1.250000000", "-0.500000000", "0.000000001"]
+
+
+def test_global_flags_after_the_subcommand(run_cli, tmp_path):
+    """`lcest info LOG -q` works like `lcest -q info LOG` (users type flags at the end)."""
+    log = tmp_path / "log.csv"
+    log.write_text("time,a\n1.0,0.5\n2.0,0.25\n2.0,0.25\n")
+    loud = run_cli("info", log)
+    quiet = run_cli("info", log, "-q")
+    assert loud.exit_code == quiet.exit_code == 0
+    assert "duplicate" in loud.stderr
+    assert quiet.stderr == ""
