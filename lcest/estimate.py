@@ -83,7 +83,7 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
     if len(windowed) == 0:
         raise LcestError(
             path,
-            f"no samples between --start {options.start_s} and --end {options.end_s} s "
+            f"no samples between {_window_words(options)} "
             f"(the log spans 0 to {joint_log.duration_s:.3f} s)",
         )
     return windowed
@@ -155,7 +155,9 @@ def estimate_joint_log(
                     keep_residuals=options.keep_residuals,
                 )
         except SolverError as exc:
-            raise SolverError(joint_log.source.path, f"contact {contact.name}: {exc.message}") from None
+            prefix = f"contact {contact.name}: "
+            message = exc.message if exc.message.startswith(prefix) else prefix + exc.message
+            raise SolverError(joint_log.source.path, message) from None
         note = motion_note(joint_log, geometry, contact)
         if note is not None and estimate.identifiable:
             estimate = mark_not_identifiable(estimate, note)
@@ -283,7 +285,7 @@ def _estimate_streaming(
         span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
         raise LcestError(
             path,
-            f"no samples between --start {options.start_s} and --end {options.end_s} s "
+            f"no samples between {_window_words(options)} "
             f"(the log spans 0 to {span:.3f} s)",
         )
     ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
@@ -402,3 +404,41 @@ def estimate_many(
     tasks = [(os.fspath(p), os.fspath(geometry.path), options) for p in paths]
     with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context) as pool:
         yield from pool.map(_worker_estimate, tasks)
+
+
+def geometry_uncertainty_notes(geometry: Geometry, contact: str | None = None) -> list[str]:
+    """Warnings for contacts whose geometry file carries its own std (a calibrated file).
+
+    The estimate's covariance covers the joint noise of the log only; the uncertainty of the
+    shape itself is not propagated into it, so say how large it is.
+    """
+    notes = []
+    for spec in selected_contacts(geometry, contact):
+        stds = spec.metadata.get("std") if isinstance(spec.metadata, dict) else None
+        if not isinstance(stds, dict):
+            continue
+        lengths: list[float] = []
+        angles: list[float] = []
+        for key, value in stds.items():
+            values = value.values() if isinstance(value, dict) else [value]
+            numbers = [float(v) for v in values if isinstance(v, (int, float))]
+            (angles if key.endswith("_deg") else lengths).extend(numbers)
+        parts = []
+        if lengths:
+            parts.append(f"lengths up to {max(lengths) * 1000:.3g} mm")
+        if angles:
+            parts.append(f"directions up to {max(angles):.3g} deg")
+        if parts:
+            notes.append(
+                f"contact {spec.name}: the geometry file gives its own uncertainty "
+                f"({', '.join(parts)}); the std above covers the log's joint noise only and "
+                "does not include it"
+            )
+    return notes
+
+
+def _window_words(options: EstimateOptions) -> str:
+    """``--start 50 s and the end of the log`` for messages about an empty window."""
+    start = "the start of the log" if options.start_s is None else f"--start {options.start_s:g} s"
+    end = "the end of the log" if options.end_s is None else f"--end {options.end_s:g} s"
+    return f"{start} and {end}"
