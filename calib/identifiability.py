@@ -44,8 +44,7 @@ MOTION_FLOOR = 0.1
 #: no-prior scale): its std from the data alone exceeds the prior std.
 DETERMINED = 1.0
 
-#: An environment shift counts as compensating a shape change when it is at least this fraction
-#: of the shape change (both in metres): then the two are confounded rather than merely unexcited.
+#: Components of a direction named in words (whitened units, the direction has unit length).
 COMPENSATION = 0.3
 
 #: Joint axes within this cosine of a direction are named as that direction.
@@ -168,9 +167,13 @@ def analyse(
             order = np.argsort(-np.abs(vector))
             held = next(int(shared_cols[k]) for k in order if int(shared_cols[k]) not in hold)
             hold.append(held)
-            compensation = -(h_ee_inv @ (h_se.T @ vector)) * scales[env]
+            # The environment change that best absorbs this shape change (whitened units), and how
+            # much of the shape change's effect on each log's residuals it absorbs.
+            absorbing = -(h_ee_inv @ (h_se.T @ vector))
+            absorbed = _absorbed(problem, whitened, shared, env, vector, absorbing)
             confounds.append(
-                _confound(problem, vector, order, shared_cols, value, compensation, columns[env])
+                _confound(problem, vector, order, shared_cols, value,
+                          absorbing * scales[env], columns[env], absorbed)
             )
     gaps = _environment_gaps(problem, genuine, columns)
     motion = np.sort(values)[::-1]
@@ -220,6 +223,29 @@ def _environment_gaps(
     return gaps
 
 
+def _absorbed(
+    problem: CalibrationProblem,
+    whitened: FloatArray,
+    shared: NDArray[np.bool_],
+    env: NDArray[np.bool_],
+    vector: FloatArray,
+    absorbing: FloatArray,
+) -> dict[int, bool]:
+    """Per block: does the environment absorb the effect of the shape change ``vector``?
+
+    True when the change alone would be seen in that log (per-sample information above the
+    motion floor) and the environment change removes most of it (what is left is under half).
+    """
+    out = {}
+    for k, block in enumerate(problem.blocks):
+        rows = whitened[block.rows]
+        alone = rows[:, shared] @ vector
+        left = alone + rows[:, env] @ absorbing
+        seen = float(alone @ alone) / block.poses.count >= MOTION_FLOOR
+        out[k] = seen and float(np.linalg.norm(left)) < 0.5 * float(np.linalg.norm(alone))
+    return out
+
+
 def _confound(
     problem: CalibrationProblem,
     vector: FloatArray,
@@ -228,30 +254,24 @@ def _confound(
     info: float,
     compensation: FloatArray,
     env_cols: NDArray[np.int64],
+    absorbed: dict[int, bool],
 ) -> Confound:
     labels = tuple(problem.slots[int(shared_cols[k])].label for k in order if abs(vector[k]) > 0.2)
     weights = tuple(float(vector[k]) for k in order if abs(vector[k]) > 0.2)
     main = [problem.slots[int(shared_cols[k])] for k in order if abs(vector[k]) > 0.2]
     subject = " combined with ".join(describe_slot(problem, s) for s in main)
-    # The physical size of the shape change, to judge whether the environment absorbs it.
-    shape_size = float(
-        np.linalg.norm(
-            [vector[k] * problem.slots[int(shared_cols[k])].parameter.scale for k in order]
-        )
-    )
     by_log: dict[str, FloatArray] = {}
     position = {int(c): k for k, c in enumerate(env_cols)}
     env_kind = "point"
-    for block in problem.blocks:
+    for k, block in enumerate(problem.blocks):
         env = problem.environments[(block.contact, block.session)]
         idx = [position[i] for i in range(block.env_slice.start, block.env_slice.stop)
                if i in position]
         if not idx:
             continue
-        shift = compensation[idx]
         env_kind = env.kind
-        if float(np.linalg.norm(shift)) >= COMPENSATION * max(shape_size, 1e-300):
-            by_log[problem.sessions[block.session].log] = shift
+        if absorbed[k] and float(np.linalg.norm(compensation[idx])) > 0:
+            by_log[problem.sessions[block.session].log] = compensation[idx]
     std = float("inf") if info <= 0 else float(1.0 / np.sqrt(info))
     logs = [s.log for s in problem.sessions]
     if by_log:

@@ -1,9 +1,9 @@
 """Per-sample residuals of one contact in one log, and their Jacobians.
 
 The residual of sample i is the model's distance d(r, s, q_i) between robot shape and environment,
-as a vector where the distance is the length of a perpendicular (edge against a point, a point
-against a line: the 3-vector whose norm is the distance, smooth where the scalar distance is not)
-and as a scalar otherwise (signed).  Everything is vectorised over samples.
+as a vector where the distance is the length of a perpendicular (edge against a point: its two
+components across the edge; a point against a line: the 3-vector; smooth where the scalar
+distance is not) and as a scalar otherwise (signed).  Everything is vectorised over samples.
 
 Edge, face and point shapes against points work in the link frame: the environment point seen from
 the link, ``y_i = R_i^T (s - t_i)``, so the shape parameters enter without any per-sample rotation.
@@ -28,7 +28,7 @@ FloatArray = NDArray[np.float64]
 #: Supported (shape, environment) pairs and the number of residual components per sample, with
 #: the number of those components that carry independent information (for the noise estimate).
 PAIRS: dict[tuple[str, str], tuple[int, int]] = {
-    ("edge", "point"): (3, 2),
+    ("edge", "point"): (2, 2),
     ("face", "point"): (1, 1),
     ("point", "point"): (3, 3),
     ("point", "plane"): (1, 1),
@@ -108,6 +108,26 @@ def _local_env_point(env: EnvironmentModel, y: FloatArray, poses: BlockPoses) ->
     return np.asarray(local - poses.local_origin)
 
 
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _edge_frame(u: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Unit axes b1, b2 across the edge direction ``u`` and their derivatives d b / d u (3x3).
+
+    ``b1`` is the fixed link axis ``a`` (orthogonal to the nominal direction) made orthogonal to
+    ``u``, ``b2 = u x b1``: smooth in ``u`` for any tilt short of 90 degrees.
+    """
+    v = a - (a @ u) * u
+    norm = float(np.linalg.norm(v))
+    b1 = v / norm
+    dv = -(np.outer(u, a) + (a @ u) * np.eye(3))
+    db1 = (np.eye(3) - np.outer(b1, b1)) @ dv / norm
+    b2 = np.cross(u, b1)
+    db2 = _skew(u) @ db1 - _skew(b1)
+    return b1, b2, db1, db2
+
+
 def _edge_point(
     shape: ShapeModel,
     x: FloatArray,
@@ -116,24 +136,23 @@ def _edge_point(
     poses: BlockPoses,
     jacobian: bool,
 ) -> BlockResidual:
+    # Two rows per sample: the components of the perpendicular from the edge to the point along
+    # two unit axes across the edge (its length is the distance; the third, along-edge
+    # component of a 3-vector form would carry nothing).
     f = shape.features(x)
     u = f.direction
+    b1, b2, db1, db2 = _edge_frame(u, shape.e1)
     w = _local_env_point(env, y, poses) - f.point  # (n, 3) env point relative to the edge point
-    along = w @ u
-    r = w - along[:, None] * u
+    across = np.column_stack([b1, b2])  # (3, 2)
+    r = w @ across
     if not jacobian:
         return BlockResidual(r, None, None)
-    # r = P(u) w with P = I - u u^T: d/dp = -P; d/du = -(u w^T + (u.w) I); d/ds = P R^T.
-    du = f.d_direction
-    wdu = w @ du  # (n, n_shape)
-    d_shape = np.empty((poses.count, 3, shape.size))
-    d_shape[:] = -(f.d_point - np.outer(u, u @ f.d_point))
-    d_shape -= u[None, :, None] * wdu[:, None, :]
-    d_shape -= along[:, None, None] * du[None, :, :]
-    # P R^T = R^T - u (R u)^T: one matrix-vector product instead of a 3x3x3 contraction per
-    # sample (the flat 2-D product is much faster than numpy's batched one).
-    turned = (poses.rotations.reshape(-1, 3) @ u).reshape(poses.count, 3)
-    d_env = poses.rotations_t - np.einsum("i,nj->nij", u, turned)
+    # r_k = b_k(u) . (y - p): d/dp = -b_k^T; d/du = w^T db_k/du; d/ds = b_k^T R^T = (R b_k)^T.
+    d_shape = np.empty((poses.count, 2, shape.size))
+    d_shape[:, 0, :] = w @ (db1 @ f.d_direction) - b1 @ f.d_point
+    d_shape[:, 1, :] = w @ (db2 @ f.d_direction) - b2 @ f.d_point
+    turned = (poses.rotations.reshape(-1, 3) @ across).reshape(poses.count, 3, 2)
+    d_env = np.ascontiguousarray(np.swapaxes(turned, 1, 2))
     return BlockResidual(r, d_shape, d_env)
 
 
