@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import click
-from lcest.cli.options import make_read_options, read_options
+from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options, solve_options
 
 
 @click.command(
@@ -12,16 +12,8 @@ from lcest.cli.options import make_read_options, read_options
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
-@click.option("--start", type=float, default=None, metavar="S",
-              help="Window start (s from log start).")
-@click.option("--end", type=float, default=None, metavar="S", help="Window end (s from log start).")
-@click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
-              help="Distance noise std in metres (default: from the residuals).")
-@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
-              show_default=True, help="Robust loss against outliers.")
-@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
-              help="Robust loss scale in metres (default: 3 sigma).")
-@click.option("--require-std", type=click.FloatRange(min=0, min_open=True), default=None,
+@solve_options()
+@click.option("--require-std", type=POSITIVE_METRES, default=None,
               metavar="M", help="Exit 3 when any std exceeds M metres.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
@@ -37,7 +29,7 @@ from lcest.cli.options import make_read_options, read_options
               help="With --follow: an update every N samples (default 1000).")
 @click.option("--every-s", type=click.FloatRange(min=0, min_open=True), default=None, metavar="T",
               help="With --follow: an update every T seconds of log time.")
-@click.option("--until-std", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--until-std", type=POSITIVE_METRES, default=None,
               metavar="M", help="With --follow: stop (exit 0) once every largest std <= M; exit 3 "
               "if the source ends first.")
 @click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",

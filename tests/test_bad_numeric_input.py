@@ -320,9 +320,6 @@ def test_non_finite_options_are_refused(run_cli: Any, option: list[str]) -> None
     assert result.stdout == ""
 
 
-@pytest.mark.xfail(strict=True, reason="cli/estimate.py: --require-std nan is accepted and the "
-                   "gate then fails every log with 'exceeds --require-std nan mm' (exit 3); a "
-                   "NaN threshold should be a usage error (exit 2)")
 def test_require_std_nan_is_a_usage_error(run_cli: Any) -> None:
     result = run_cli("estimate", SAMPLES / "puma_ref.csv", "--geometry", TRUE_GEOMETRY,
                      "--require-std", "nan")
