@@ -40,12 +40,15 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Messages per chunk of `iter_log_chunks`.  A 6-joint JointState message is ~200 bytes raw and
-#: ~150 bytes decoded (stamps, position, velocity, effort), so a chunk holds ~90 MB at its peak
-#: (raw bytes plus decoded arrays, while one is turned into the other), a small part of the 1 GB
-#: budget, while the per-chunk costs (a normalise call, a kinematics call, Python overhead of a
-#: few ms) stay under 1 % of the ~0.3 s a chunk takes to decode and solve.
-DEFAULT_CHUNK_MESSAGES = 262_144
+#: Messages per chunk of `iter_log_chunks`.  Measured (bench/bench_big_log.py, BENCHMARKS.md "Big
+#: logs"): a chunk's working set while it is read, decoded, normalised and turned into link poses
+#: is about 1.2 kB per 6-joint message, so 65536 messages cost ~100 MB above the interpreter's
+#: ~90 MB whatever the log's length (262144 cost ~300-450 MB), with no measurable loss of speed:
+#: the per-chunk costs (one normalise, one kinematics call) are milliseconds against the ~0.3 s a
+#: chunk takes.  Small enough for ``--jobs N`` processes side by side on a laptop.  It also equals
+#: ``lcest.estimate.POSE_CHUNK``, so a streamed estimate sums the same pose blocks in the same
+#: order as the whole-log estimate: on a clean log the two agree bit for bit.
+DEFAULT_CHUNK_MESSAGES = 65_536
 
 # Module name -> reader class name, in detection order.  Adding a format is adding a file here.
 _READERS: tuple[tuple[str, str], ...] = (
