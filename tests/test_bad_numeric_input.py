@@ -316,8 +316,12 @@ def test_non_finite_options_are_refused(run_cli: Any, option: list[str]) -> None
     result = run_cli("estimate", SAMPLES / "puma_ref.csv", "--geometry", TRUE_GEOMETRY,
                      "--json", *option)
     assert result.exit_code in (1, 2), result
-    assert len(result.stderr.splitlines()) <= 2 and "Traceback" not in result.stderr
-    assert result.stdout == ""
+    assert "Traceback" not in result.stderr and result.stdout == ""
+    if result.exit_code == 1:
+        assert len(result.stderr.splitlines()) == 1
+    else:  # click's usage error: usage line, hint, and one Error line naming the option
+        errors = [line for line in result.stderr.splitlines() if line.startswith("Error:")]
+        assert len(errors) == 1 and option[0] in errors[0]
 
 
 def test_require_std_nan_is_a_usage_error(run_cli: Any) -> None:
