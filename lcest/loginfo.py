@@ -2,23 +2,33 @@
 
 from __future__ import annotations
 
-import math
 import os
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lcest.formats import ReadOptions, detect_reader
+from lcest.formats import ReadOptions, WholeReadRequired, detect_reader, iter_log_chunks
 from lcest.formats.base import LogInfo
 from lcest.jointlog import JointLog
 
 
 def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) -> dict[str, Any]:
-    """Inspect and read ``path``; return a JSON-ready summary (times in seconds)."""
+    """Inspect and read ``path``; return a JSON-ready summary (times in seconds).
+
+    The log is read in chunks (`iter_log_chunks`), keeping only the first and last stamps and
+    counts, so memory stays bounded on big logs.
+    """
     options = options or ReadOptions()
     reader = detect_reader(path)
     p = Path(os.fspath(path))
     info: LogInfo = reader.inspect(p) if os.fspath(path) != "-" else LogInfo("-", "csv", None, ())
-    joint_log: JointLog = reader.read(p, options)
+    try:
+        span = _Span.of(iter_log_chunks(path, options))
+    except WholeReadRequired:
+        span = _Span.of([reader.read(p, options)])
+    last = span.last
+    duration = float(span.end_ns - span.start_ns) * 1e-9 if span.samples > 1 else 0.0
     return {
         "log": os.fspath(path),
         "format": info.format,
@@ -27,21 +37,47 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
             {"name": t.name, "type": t.msgtype, "count": t.count, "encoding": t.encoding}
             for t in info.topics
         ],
-        "topic": joint_log.source.topic,
-        "joint_names": list(joint_log.joint_names),
-        "samples": len(joint_log),
-        "start": joint_log.start_s,
-        "end": joint_log.end_s,
-        "start_ns": int(joint_log.stamps_ns[0]),
-        "end_ns": int(joint_log.stamps_ns[-1]),
-        "duration": joint_log.duration_s,
-        "rate_hz": None if math.isnan(joint_log.rate_hz) else joint_log.rate_hz,
-        "time_source": joint_log.time_source,
-        "has_velocity": joint_log.velocity is not None,
-        "has_effort": joint_log.effort is not None,
+        "topic": last.source.topic,
+        "joint_names": list(last.joint_names),
+        "samples": span.samples,
+        "start": float(span.start_ns) * 1e-9,
+        "end": float(span.end_ns) * 1e-9,
+        "start_ns": span.start_ns,
+        "end_ns": span.end_ns,
+        "duration": duration,
+        "rate_hz": (span.samples - 1) / duration if duration > 0 else None,
+        "time_source": last.time_source,
+        "has_velocity": span.has_velocity,
+        "has_effort": span.has_effort,
         # A reader may report the same note from inspect and from read: list it once.
-        "warnings": list(dict.fromkeys([*info.warnings, *joint_log.warnings])),
+        "warnings": list(dict.fromkeys([*info.warnings, *last.warnings])),
     }
+
+
+@dataclass
+class _Span:
+    """What `summarise` needs of a log's samples: counts, first and last stamps (ns)."""
+
+    last: JointLog
+    samples: int
+    start_ns: int
+    end_ns: int
+    has_velocity: bool
+    has_effort: bool
+
+    @classmethod
+    def of(cls, chunks: Iterable[JointLog]) -> _Span:
+        span: _Span | None = None
+        for chunk in chunks:
+            if span is None:
+                span = cls(chunk, 0, int(chunk.stamps_ns[0]), 0, False, False)
+            span.last = chunk
+            span.samples += len(chunk)
+            span.end_ns = int(chunk.stamps_ns[-1])
+            span.has_velocity |= chunk.velocity is not None
+            span.has_effort |= chunk.effort is not None
+        assert span is not None  # iter_log_chunks yields at least one chunk or raises
+        return span
 
 
 def _exact_seconds(stamp_ns: int) -> str:

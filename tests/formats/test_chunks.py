@@ -367,3 +367,23 @@ def test_chunk_size_must_be_positive(tmp_path: Path) -> None:
     path = _wide_csv(tmp_path / "ok.csv", stamps, position)
     with pytest.raises(ValueError, match="at least 1"):
         list(iter_log_chunks(path, chunk_messages=0))
+
+
+def test_info_summary_of_a_multi_chunk_log_matches_the_whole_read(tmp_path: Path) -> None:
+    """`lcest info` reads in chunks; its summary is the one the whole read gives."""
+    from lcest.formats import DEFAULT_CHUNK_MESSAGES
+
+    from lcest.loginfo import summarise
+
+    n = 2 * DEFAULT_CHUNK_MESSAGES + 123
+    stamps, position, velocity = _data(n, seed=5)
+    path = write_log(tmp_path / "long.mcap", stamps, NAMES, position, velocity, format="mcap")
+    summary = summarise(path)
+    whole = read_log(path)
+    assert summary["samples"] == len(whole) == n
+    assert (summary["start_ns"], summary["end_ns"]) == (int(whole.stamps_ns[0]),
+                                                        int(whole.stamps_ns[-1]))
+    assert (summary["start"], summary["end"]) == (whole.start_s, whole.end_s)
+    assert summary["duration"] == whole.duration_s and summary["rate_hz"] == whole.rate_hz
+    assert summary["has_velocity"] and not summary["has_effort"]
+    assert summary["joint_names"] == list(NAMES) and summary["time_source"] == "header"
