@@ -93,6 +93,7 @@ class Seed:
     chunk_offsets: tuple[tuple[int, int], ...] = ()  # (offset of a u64 chunk pointer, width)
     stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), compare=False)
     position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), compare=False)
+    joint_names: tuple[str, ...] = ()
 
     @property
     def data(self) -> bytes:
@@ -231,7 +232,7 @@ def build_seeds(workdir: Path, samples: int = 30) -> list[Seed]:
             k for k in files if not k.endswith("metadata.yaml"))
         data = files[tgt]
         seeds.append(Seed(name, kind, files, tgt, entry, *structure(kind, data),
-                          stamps_ns=stamps, position=position))
+                          stamps_ns=stamps, position=position, joint_names=_JOINTS))
 
     for fmt, name, kind in (("csv", "csv_wide.csv", "csv"), ("bag", "bag.bag", "bag"),
                             ("mcap", "mcap_cdr_zstd.mcap", "mcap")):
@@ -256,6 +257,37 @@ def build_seeds(workdir: Path, samples: int = 30) -> list[Seed]:
     lz4 = workdir / "bag_lz4.bag"
     _write_bag_lz4(lz4, stamps, position)
     add("bag_lz4", "bag", lz4)
+    return seeds
+
+
+#: Logs of ``shared/real_logs`` (written by real recorders, see its MANIFEST.md) used as extra
+#: seeds with ``--real DIR``: name -> (relative path, kind, file to mutate inside a folder).
+REAL_SEEDS: dict[str, tuple[str, str, str | None]] = {
+    "real_pj_bag": ("ros1/plotjuggler_fake_joint_state.bag", "bag", None),
+    "real_pj_csv": ("csv/plotjuggler_fake_joints.csv", "csv", None),
+    "real_rs_sqlite3": ("ros2/rosbagsrs_test_bag_sqlite3", "sqlite", "test_bag_sqlite3.db3"),
+    "real_rs_mcap": ("ros2/rosbagsrs_test_bag_mcap", "mcap", "test_bag_mcap.mcap"),
+}
+
+
+def build_real_seeds(real_logs: Path) -> list[Seed]:
+    """Seeds from the third-party logs in ``real_logs`` (what a first intact read returns is the
+    reference for ``ok`` reads).  Logs that are absent are left out."""
+    from lcest.formats import read_log
+
+    seeds = []
+    for name, (rel, kind, inner) in REAL_SEEDS.items():
+        path = real_logs / rel
+        if not path.exists():
+            continue
+        files = _files_of(path)
+        target = path.name if inner is None else f"{path.name}/{inner}"
+        if target not in files:
+            target = next(k for k in files if not k.endswith("metadata.yaml"))
+        reference = read_log(path)
+        seeds.append(Seed(name, kind, files, target, path.name,
+                          *structure(kind, files[target]), stamps_ns=reference.stamps_ns,
+                          position=reference.position, joint_names=reference.joint_names))
     return seeds
 
 
@@ -509,12 +541,22 @@ def _find_all(data: bytearray, pattern: bytes) -> list[int]:
     return found
 
 
-def boundary_truncations(seed: Seed) -> Iterator[Mutant]:
-    """The seed cut at every record boundary (the classic interrupted recording)."""
-    for n, cut in enumerate(sorted(set(seed.boundaries))):
-        if 0 < cut < len(seed.data):
-            yield Mutant(seed.name, -1 - n, f"truncate at record boundary {cut} of "
-                         f"{len(seed.data)}", seed.data[:cut])
+def boundary_truncations(seed: Seed, at_most: int | None = None) -> Iterator[Mutant]:
+    """The seed cut at record boundaries (the classic interrupted recording): every boundary, or
+    ``at_most`` of them spread evenly over the file, always with the first two and last two.
+
+    Mutant ``-1 - n`` is the cut at the n-th boundary.  Made lazily: a real log has thousands
+    of boundaries, and all its prefixes at once would take gigabytes.
+    """
+    cuts = [(n, cut) for n, cut in enumerate(sorted(set(seed.boundaries)))
+            if 0 < cut < len(seed.data)]
+    if at_most is not None and len(cuts) > at_most:
+        step = -(-len(cuts) // max(at_most - 4, 1))
+        keep = {*range(0, len(cuts), step), 0, 1, len(cuts) - 2, len(cuts) - 1}
+        cuts = [cuts[i] for i in sorted(keep)]
+    for n, cut in cuts:
+        yield Mutant(seed.name, -1 - n, f"truncate at record boundary {cut} of "
+                     f"{len(seed.data)}", seed.data[:cut])
 
 
 def materialise(seed: Seed, mutant: Mutant, folder: Path) -> Path:
@@ -603,7 +645,7 @@ def classify(path: Path, seed: Seed | None = None) -> Outcome:
 
 def _compare(joint_log: Any, seed: Seed) -> str:
     """``same``, ``subset`` or ``altered``: the read samples against the seed's truth."""
-    if joint_log.joint_names != _JOINTS:
+    if joint_log.joint_names != seed.joint_names:
         return "altered"
     stamps = seed.stamps_ns
     if np.array_equal(joint_log.stamps_ns, stamps) and np.array_equal(joint_log.position,
@@ -660,12 +702,16 @@ def _vm_size_bytes() -> int:
 def run_campaign(seeds: list[Seed], count: int, base_seed: int, jobs: int, timeout_s: float,
                  limit_mb: int, scratch: Path,
                  progress: Callable[[int, int], None] | None = None) -> list[tuple[Mutant, Outcome]]:
-    """Read ``count`` mutants (round robin over the seeds, boundary truncations first) in
-    children, ``jobs`` at a time, and return every (mutant, outcome)."""
+    """Read ``count`` mutants (boundary truncations first, then random mutants round robin over
+    the seeds) in children, ``jobs`` at a time, and return every (mutant, outcome)."""
+    # Up to a quarter of the budget goes to boundary truncations, spread evenly over each file
+    # (a real bag has thousands of message records; every one of them would crowd out the rest).
+    per_seed_cuts = max(20, count // (4 * len(seeds)))
+
     def mutants() -> Iterator[tuple[Seed, Mutant]]:
         made = 0
         for seed in seeds:
-            for mutant in boundary_truncations(seed):
+            for mutant in boundary_truncations(seed, per_seed_cuts):
                 if made >= count:
                     return
                 yield seed, mutant
@@ -798,6 +844,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--memory-mb", type=int, default=2048,
                         help="address space a child may add to the interpreter's (MB)")
     parser.add_argument("--samples", type=int, default=30, help="messages per seed log")
+    parser.add_argument("--real", type=Path, default=None, metavar="DIR",
+                        help="also fuzz the third-party logs of DIR (shared/real_logs)")
     parser.add_argument("--failures", type=Path, default=None,
                         help="write every bad outcome (reproducer + detail) as JSON lines here")
     parser.add_argument("--replay", default=None, metavar="SEED:INDEX",
@@ -808,6 +856,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="lcest-fuzz-") as tmp:
         scratch = Path(tmp)
         seeds = build_seeds(scratch / "seeds", samples=args.samples)
+        if args.real is not None:
+            seeds += build_real_seeds(args.real)
         if args.replay:
             name, _, index = args.replay.partition(":")
             seed = next(s for s in seeds if s.name == name)

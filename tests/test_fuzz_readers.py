@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 BASE_SEED = 2024
 RANDOM_PER_SEED = 24  # random mutants per seed log
 BOUNDARY_CUTS_PER_SEED = 16  # record-boundary truncations per seed, spread over the file
+REAL_PER_SEED = 10  # random mutants per third-party log of shared/real_logs
 HANG_ALARM_S = 20  # a hang detector, not a speed limit
 ADDRESS_SPACE_HEADROOM = 2 << 30  # bytes a read may map on top of the test process
 RSS_GROWTH_LIMIT_MB = 512
@@ -150,12 +151,10 @@ def test_truncation_at_record_boundaries(seeds: dict[str, Any], bounded_memory: 
     """Cut at record boundaries (spread over the file, the header and the last records always
     included): an interrupted recording reads up to its damage or is refused."""
     seed = seeds[seed_name]
-    cuts = list(fz.boundary_truncations(seed))
-    assert len(cuts) >= 3, f"{seed_name}: the structure walk found too few records"
-    step = max(1, len(cuts) // BOUNDARY_CUTS_PER_SEED)
-    chosen = {*cuts[::step], *cuts[:2], *cuts[-2:]}
+    chosen = list(fz.boundary_truncations(seed, BOUNDARY_CUTS_PER_SEED))
+    assert len(chosen) >= 3, f"{seed_name}: the structure walk found too few records"
     bad = []
-    for mutant in sorted(chosen, key=lambda m: -m.index):
+    for mutant in chosen:
         outcome = _read(seed, mutant, tmp_path / str(-mutant.index))
         if outcome.outcome not in fz.GOOD_OUTCOMES:
             bad.append(_verdict(mutant, outcome))
@@ -183,6 +182,28 @@ def test_forged_length_fields_are_refused(seeds: dict[str, Any], bounded_memory:
             mutant = fz.Mutant(seed.name, 10_000 + n, f"length at {offset} := {value:#x}",
                                bytes(data))
             outcome = _read(seed, mutant, tmp_path / f"{n}_{value}")
+            clean_memory = outcome.outcome == "memory" and outcome.extra.get("clean")
+            if outcome.outcome not in fz.GOOD_OUTCOMES and not clean_memory:
+                bad.append(_verdict(mutant, outcome))
+    assert not bad, "\n".join(bad)
+
+
+@pytest.fixture(scope="module")
+def real_seeds(real_logs: Path) -> list[Any]:
+    seeds = fz.build_real_seeds(real_logs)
+    assert [s.name for s in seeds] == list(fz.REAL_SEEDS), "a real log is missing"
+    return seeds
+
+
+def test_real_third_party_logs_survive_mutation(real_seeds: list[Any], bounded_memory: None,
+                                                tmp_path: Path) -> None:
+    """The logs real recorders wrote (shared/real_logs), damaged: the same contract."""
+    bad = []
+    for seed in real_seeds:
+        mutants = [*fz.boundary_truncations(seed, 6),
+                   *(fz.mutate(seed, index, BASE_SEED) for index in range(REAL_PER_SEED))]
+        for mutant in mutants:
+            outcome = _read(seed, mutant, tmp_path / f"{seed.name}{mutant.index}")
             clean_memory = outcome.outcome == "memory" and outcome.extra.get("clean")
             if outcome.outcome not in fz.GOOD_OUTCOMES and not clean_memory:
                 bad.append(_verdict(mutant, outcome))
