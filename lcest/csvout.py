@@ -20,7 +20,7 @@ def write_wide_csv(
     """Write ``joint_log`` as wide CSV atomically (``-`` for stdout).
 
     Times are absolute seconds with nanosecond digits, so the CSV reader gets the stamps back
-    exactly; positions use 17 significant digits, so floats round-trip bit for bit.
+    exactly; positions are written as the shortest decimal that reads back to the same float.
     """
     names = joint_log.joint_names if joints is None else joints
     missing = [n for n in names if n not in joint_log.joint_names]
@@ -50,7 +50,10 @@ def write_rows(
         stamp_text = np.char.add(
             np.char.add(np.char.add(sign[start:stop], seconds[start:stop].astype(str)), "."),
             np.char.zfill(nanos[start:stop].astype(str), 9),
-        )
-        value_text = np.char.mod("%.17g", values[start:stop])
-        rows = np.column_stack([stamp_text, value_text]) if value_text.size else stamp_text[:, None]
-        handle.write("\n".join(",".join(row) for row in rows) + "\n")
+        ).tolist()
+        # repr is the shortest text that reads back to the same float: 0.3, not 0.29999999999999999
+        lines = [
+            ",".join((stamp, *map(repr, row)))
+            for stamp, row in zip(stamp_text, values[start:stop].tolist())
+        ]
+        handle.write("\n".join(lines) + "\n")

@@ -173,7 +173,7 @@ def test_stdin_as_input(run_cli: Any, tmp_path: Path) -> None:
     out = tmp_path / "from_stdin.csv"
     result = run_cli("convert", "-", "-o", out, stdin=text)
     assert result.exit_code == 0, result
-    assert out.read_text() == "time,a,b\n1.000000001,0.25,-1.5\n2.000000002,0.5,-3\n"
+    assert out.read_text() == "time,a,b\n1.000000001,0.25,-1.5\n2.000000002,0.5,-3.0\n"
     result = run_cli("info", "-", "--json", stdin=text)
     assert result.exit_code == 0, result
     summary = json.loads(result.stdout)["logs"][0]
