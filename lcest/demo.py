@@ -77,17 +77,23 @@ def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
     ruler_results = [estimate_log(folder / name, ruler) for _, name, _ in logs]
     true_results = [estimate_log(folder / name, true) for _, name, _ in logs]
 
-    calibrated_points: dict[str, np.ndarray] = {}
     notes: list[str] = []
     outputs: list[str] = []
-    calibration = _calibrate(folder, ruler, logs, output_dir, notes, outputs)
-    if calibration is not None:
-        calibrated_points = calibration
+    if output_dir is not None:
+        from lcest.atomic import check_output_folder
+
+        check_output_folder(output_dir)
+        Path(output_dir).mkdir(exist_ok=True)
+    calibrated = _calibrate(folder, ruler, logs, output_dir, notes, outputs)
+    # The calibrated geometry is a valid --geometry: estimate every log with it, as a user would.
+    calibrated_results = [estimate_log(folder / name, calibrated) for _, name, _ in logs]
 
     comparisons = []
-    for (session_name, name, point), r, t in zip(logs, ruler_results, true_results):
+    for (session_name, name, point), r, t, c in zip(
+        logs, ruler_results, true_results, calibrated_results
+    ):
         rc, tc = r.contacts[0], t.contacts[0]
-        after = calibrated_points.get(name)
+        after = c.contacts[0].position
         comparisons.append(
             SessionComparison(
                 session=session_name,
@@ -104,8 +110,8 @@ def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
         from lcest.atomic import atomic_open
 
         out = Path(output_dir)
-        out.mkdir(exist_ok=True)
-        for label, results in (("ruler", ruler_results), ("true", true_results)):
+        for label, results in (("ruler", ruler_results), ("true", true_results),
+                               ("calibrated", calibrated_results)):
             target = out / f"estimate_{label}.json"
             with atomic_open(target) as handle:
                 handle.write(dumps(estimate_document(results)) + "\n")
@@ -121,34 +127,45 @@ def _calibrate(
     output_dir: str | os.PathLike[str] | None,
     notes: list[str],
     outputs: list[str],
-) -> dict[str, np.ndarray] | None:
-    """Calibrate the ruler geometry over one log per session plus the reference file."""
-    try:
-        from lcest.calib.run import calibrate_logs  # lands with `lcest calibrate`
-    except ImportError:
-        notes.append("calibrate is not available in this build")
-        return None
+) -> Any:
+    """Calibrate the ruler geometry over one log per session plus the reference file.
+
+    Returns the calibrated `Geometry` (written to ``output_dir`` when given).
+    """
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+    from lcest.calib.reference import load_references
+    from lcest.calib.report import calibrated_geometry
+    from lcest.calib.sessions import load_sessions
+    from lcest.geometry import geometry_to_yaml
+
     seen: set[str] = set()
-    chosen = []
+    chosen: list[str] = []
     for session_name, name, _ in logs:
         if session_name not in seen:
             seen.add(session_name)
-            chosen.append(folder / name)
-    output = None if output_dir is None else Path(output_dir) / "puma_calibrated.yaml"
-    if output is not None:
-        Path(output_dir).mkdir(exist_ok=True)  # type: ignore[arg-type]
-    result = calibrate_logs(
-        [str(p) for p in chosen], ruler, reference=folder / "puma_reference.yaml", output=output
-    )
-    if output is not None:
-        outputs.append(str(output))
-    points: dict[str, np.ndarray] = {}
-    for entry in result.logs:
-        points[Path(entry.log).name] = np.asarray(entry.after[:3], dtype=float)
+            chosen.append(str(folder / name))
+    sessions = load_sessions(chosen, ruler)
+    reference_file = folder / "puma_reference.yaml"
+    references = load_references(reference_file, chosen, [c.name for c in ruler.contacts])
+    # Leave-one-out is a check for users' own data; the demo keeps to the main result.
+    result = calibrate(list(ruler.contacts), sessions, references,
+                       CalibrationOptions(leave_one_out=False), source=str(ruler.path))
+    if not result.converged:
+        notes.append(f"calibrate did not converge: {result.message}")
     for param in result.parameters:
         if param.held:
             notes.append(f"held at prior: {param.label}: {param.reason}")
-    return points
+    target = Path(output_dir or folder) / "puma_calibrated.yaml"
+    calibrated = calibrated_geometry(ruler, result, output=target.resolve(), logs=chosen,
+                                     references=str(reference_file))
+    if output_dir is not None:
+        from lcest.atomic import atomic_open
+
+        with atomic_open(target) as handle:
+            handle.write(geometry_to_yaml(calibrated, target.resolve(),
+                                          comment="calibrated by lcest demo"))
+        outputs.append(str(target))
+    return calibrated
 
 
 def format_demo(result: DemoResult) -> str:
