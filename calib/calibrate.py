@@ -416,13 +416,13 @@ def calibrate(
             continue
         i = slot.index
         prior = slot.parameter.prior_std
+        # The posterior std (data, references and priors): for a held parameter it is about
+        # its prior std, less where the data pin the combination it belongs to.
+        std = float(std_of[i]) if i in std_of else 0.0
+        reason = ""
         if i in held:
             confound = reasons[i]
             reason = f"{confound.words}; {confound.recommendation}"
-            std = prior if prior is not None else math.inf
-        else:
-            reason = ""
-            std = float(std_of[i]) if i in std_of else 0.0
         params.append(
             ParameterResult(
                 slot.label, slot.contact, slot.parameter.name, slot.parameter.kind,

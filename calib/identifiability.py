@@ -33,12 +33,14 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 #: Per-sample information (in prior-whitened units, averaged within each log) a direction needs
-#: before the samples count as evidence for it.  Pose wiggle from joint noise gives about
-#: (prior std / lever arm)^2: 0.005-0.01 for centimetre priors on a half-metre link.  Motion gives
-#: (prior std * swept angle / sigma)^2: around 1 for a weakly excited combination (an edge offset
-#: and tilt seen through a few centimetres of sliding), thousands for a well excited one.  The
-#: floor sits between, a decade from each.
-MOTION_FLOOR = 0.1
+#: before the samples count as evidence for it.  Joint noise makes the link poses wiggle, which
+#: gives every direction an apparent information of about f = (prior std / lever arm)^2 per
+#: sample (0.005-0.01 for centimetre priors on a half-metre link), and, because the noise is in
+#: the joint angles rather than in the distances, pulls a direction with genuine per-sample
+#: information g by roughly f / g * (lever / prior std) prior stds (errors in the variables).  At
+#: g = 0.5 that is about a sixth of the prior std; below, the pull grows to centimetres, so such
+#: directions are treated as unexplored: blinded, set by references and priors only.
+MOTION_FLOOR = 0.5
 
 #: A combination is undetermined when the data give less information than the prior (or the
 #: no-prior scale): its std from the data alone exceeds the prior std.

@@ -78,7 +78,7 @@ def test_without_a_reference_the_out_of_plane_offset_is_held_and_named(
     # at the prior mean (the ruler value) to a few micrometres, not fitted to noise (which pulls
     # it by centimetres when the samples are not blinded to it)
     assert abs(held[0].offset) < 1e-4
-    assert held[0].std == pytest.approx(0.03)  # as uncertain as the prior says
+    assert held[0].std == pytest.approx(0.03, rel=0.01)  # as uncertain as the prior says
     assert len(result.confounds) == 1
     words = result.confounds[0].words
     assert words == (
