@@ -27,6 +27,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -82,7 +83,7 @@ def _timed(call: object) -> float:
     return time.perf_counter() - start
 
 
-def core_solve(logs: list[object], ruler: object, repeat: int) -> dict[str, tuple[float, object]]:
+def core_solve(logs: list[object], ruler: object, repeat: int) -> dict[str, tuple[float, Any]]:
     """The joint MAP solve alone (same problem, same start), analytic vs 2-point Jacobian."""
     import numpy as np
     from lcest.calib.calibrate import CalibrationOptions, _run, build_shapes

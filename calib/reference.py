@@ -18,8 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-
 from lcest.calib.problem import ReferencePoint
+
 from lcest.errors import GeometryError
 from lcest.geometry import load_yaml_file
 

@@ -11,9 +11,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from lcest.calib.problem import Session
 from numpy.typing import NDArray
 
-from lcest.calib.problem import Session
 from lcest.geometry import Geometry
 from lcest.jointlog import JointLog
 from lcest.robot import RobotModel
