@@ -83,7 +83,7 @@ def _timed(call: object) -> float:
     return time.perf_counter() - start
 
 
-def core_solve(logs: list[object], ruler: object, repeat: int) -> dict[str, tuple[float, Any]]:
+def core_solve(logs: list[Any], ruler: Any, repeat: int) -> dict[str, tuple[float, Any]]:
     """The joint MAP solve alone (same problem, same start), analytic vs 2-point Jacobian."""
     import numpy as np
     from lcest.calib.calibrate import CalibrationOptions, _run, build_shapes
@@ -91,13 +91,13 @@ def core_solve(logs: list[object], ruler: object, repeat: int) -> dict[str, tupl
     from lcest.calib.residuals import BlockPoses
     from lcest.calib.start import nominal_environment
 
-    contacts = ruler.contacts  # type: ignore[attr-defined]
+    contacts = ruler.contacts
     shapes = build_shapes(contacts, None, None)
     envs = {
         (0, j): nominal_environment(
             shapes[0], "point", BlockPoses.from_poses(*s.poses["forearm_edge"]), log=s.log
         )
-        for j, s in enumerate(logs)  # type: ignore[attr-defined]
+        for j, s in enumerate(logs)
     }
     problem = CalibrationProblem(shapes, logs, envs, [2e-4])  # type: ignore[arg-type]
     columns = np.arange(problem.size)
