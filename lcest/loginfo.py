@@ -90,7 +90,12 @@ def _exact_seconds(stamp_ns: int) -> str:
 def format_summary(summary: dict[str, Any]) -> str:
     """Human-readable lines for one summary."""
     lines = [f"{summary['log']}"]
-    storage = f" ({summary['storage']})" if summary["storage"] else ""
+    storage_names = {"none": "uncompressed", "wide": "wide: time + joint columns",
+                     "rostopic-echo": "rostopic echo -p"}
+    storage = (
+        f" ({storage_names.get(summary['storage'], summary['storage'])})"
+        if summary["storage"] else ""
+    )
     lines.append(f"  format       {summary['format']}{storage}")
     if summary["topics"]:
         lines.append("  topics")
@@ -107,7 +112,7 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines.append(f"  time source  {summary['time_source']}")
     extras = [name for name, flag in (("velocity", summary["has_velocity"]),
                                       ("effort", summary["has_effort"])) if flag]
-    lines.append(f"  also         {', '.join(extras) if extras else 'positions only'}")
+    lines.append(f"  fields       position{''.join(', ' + e for e in extras)}")
     for warning in summary["warnings"]:
         lines.append(f"  warning      {warning}")
     return "\n".join(lines)

@@ -59,8 +59,8 @@ def format_contact(contact: ContactEstimate) -> list[str]:
         )
         lines.append(f"    std           {stds}")
     lines.append(
-        f"    residual      rms {_mm(contact.rms_residual)}, sigma {_mm(contact.sigma)} "
-        f"({'given' if contact.sigma_source == 'given' else 'from residuals'}), "
+        f"    residual      rms distance {_mm(contact.rms_residual)}, sigma {_mm(contact.sigma)} "
+        f"per direction ({'given' if contact.sigma_source == 'given' else 'from residuals'}), "
         f"{contact.samples_used} samples"
         + (f", {contact.downweighted} down-weighted" if contact.downweighted else "")
     )

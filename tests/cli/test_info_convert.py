@@ -62,7 +62,7 @@ def test_info_human_on_real_echo_csv(run_cli: Any, real_logs: Path) -> None:
     result = run_cli("info", path)
     assert result.exit_code == 0, result
     out = result.stdout
-    assert "format       csv (rostopic-echo)" in out
+    assert "format       csv (rostopic echo -p)" in out
     assert "samples      2725" in out
     assert "joints       joint_0, joint_1, joint_2, joint_3, joint_4, joint_5" in out
     assert "time source  header" in out
