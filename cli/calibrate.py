@@ -56,11 +56,11 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     a parameter named in --free could not be determined.
     """
     from lcest.calib.calibrate import CalibrationOptions
-    from lcest.calib.report import render_text, result_document, write_report
+    from lcest.calib.report import render_text, result_document
     from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
-    from lcest.atomic import atomic_directory, check_output_path
+    from lcest.atomic import check_output_folder, check_output_path
     from lcest.estimate import EstimateOptions
     from lcest.geometry import load_geometry
     from lcest.report import dumps
@@ -73,6 +73,8 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         check_output_path(output, inputs=logs)
     if urdf_out is not None:
         check_output_path(urdf_out, inputs=logs)
+    if report_dir is not None:
+        check_output_folder(report_dir)
     free_names = None if free is None else tuple(n.strip() for n in free.split(",") if n.strip())
     if free_names is not None and not free_names:
         raise click.UsageError("--free needs at least one parameter name")
@@ -95,8 +97,12 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         contact=contact, urdf_out=urdf_out,
     )
     if report_dir is not None:
-        with atomic_directory(report_dir) as folder:
-            write_report(folder, result, None if output == "-" else output)
+        from pathlib import Path
+
+        from lcest.reportdir import write_calibration_report
+
+        calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
+        write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text)
     if as_json:
         click.echo(dumps(result_document(result, output)))
     elif output != "-":
@@ -109,5 +115,11 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
             "parameters named in --free are not determined by the data and were held at their "
             f"prior: {', '.join(result.undetermined_explicit)}"
         )
+    # A log whose contact point the motion does not determine (a robot at rest) is not a
+    # calibration anyone should use: the output is written, the gate fails.
+    reasons.extend(
+        f"{gap.log}: contact {gap.contact}: {gap.words}"
+        for gap in result.identifiability.environment_gaps
+    )
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

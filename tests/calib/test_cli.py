@@ -155,3 +155,26 @@ def test_joint_offsets_write_a_urdf_the_calibrated_geometry_uses(
     calibrated = load_geometry(out)
     assert calibrated.robot_path == urdf.resolve()
     assert "gauge" in json.dumps(json.loads(result.stdout)["calibration"]["gauges"])
+
+
+def test_a_log_at_rest_fails_the_gate_but_keeps_the_output(
+    logs: Path, run_cli: object, tmp_path: Path
+) -> None:
+    """Robot at rest: its contact point is undetermined, so calibrate exits 3 (output written)."""
+    moving = (logs / "session0.csv").read_text().splitlines()
+    header, first = moving[0], moving[1].split(",")
+    rng = np.random.default_rng(8)
+    rows = [header]
+    for k in range(400):
+        values = np.array([float(v) for v in first[1:]]) + rng.normal(0, np.deg2rad(0.02), 6)
+        rows.append(",".join([f"{1700000000 + k * 0.01:.9f}", *map(repr, values.tolist())]))
+    rest = tmp_path / "rest.csv"
+    rest.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "calibrated.yaml"
+    result = run_cli(  # type: ignore[operator]
+        "calibrate", rest, *csvs(logs)[:2], "--geometry", str(logs / "ruler.yaml"),
+        "-o", str(out), "--no-leave-one-out",
+    )
+    assert result.exit_code == 3, result
+    assert "rest.csv" in result.stderr and "quality gate failed" in result.stderr
+    assert out.is_file()
