@@ -92,6 +92,9 @@ def _hoist_global_flags(args: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> Any:
     """Run the CLI and map every outcome to an exit code (used by the console script)."""
     args = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
+    # lcest's matrices are small; BLAS threads only contend for cores (calibrate's SVDs ran many
+    # times slower on a busy 2-core machine).  Before numpy loads; the user's setting wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     debug = "--debug" in args or os.environ.get("LCEST_DEBUG") == "1"
     _register()
     try:
