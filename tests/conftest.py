@@ -10,6 +10,11 @@ from typing import Any
 
 import pytest
 
+# lcest's matrices are small (3x3 normal matrices, calibrate's SVDs); OpenBLAS threads only
+# contend for the 2 cores here and made calibrate tests ~40x slower.  numpy is first imported by
+# the test modules, after this file, so this still takes effect.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 REAL_LOGS = Path(os.environ.get("LCEST_REAL_LOGS", REPO.parent / "shared" / "real_logs"))
 
