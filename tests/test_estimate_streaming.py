@@ -228,8 +228,9 @@ def test_chunks_of_the_pose_block_size_give_the_identical_report(tmp_path: Path,
                                                                  geometry: Geometry) -> None:
     """With the default chunk size (= POSE_CHUNK) a long clean log is summed in the same pose
     blocks as the whole-log estimate: identical, not just close."""
-    from lcest.estimate import POSE_CHUNK
     from lcest.formats import DEFAULT_CHUNK_MESSAGES
+
+    from lcest.estimate import POSE_CHUNK
 
     assert DEFAULT_CHUNK_MESSAGES == POSE_CHUNK
     sample = read_log(SAMPLES / "puma_ref.csv")
