@@ -25,7 +25,6 @@ import json
 import platform
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -86,8 +85,9 @@ print(json.dumps({"seconds": time.perf_counter() - start, "samples": len(joint_l
 
 
 def _generate(out: Path, samples: int) -> tuple[Path, Path]:
-    from lcest.demo import samples_dir
     from lcest.formats.writers import write_log
+
+    from lcest.demo import samples_dir
     from lcest.geometry import load_geometry
     from lcest.simulate import SimulationOptions, load_truth, simulate
 
