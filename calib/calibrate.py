@@ -380,7 +380,7 @@ def calibrate(
 
     def make_problem(noise: list[float]) -> CalibrationProblem:
         return CalibrationProblem(
-            shapes, sessions, environments, noise, references, offsets, free_mask
+            shapes, sessions, environments, noise, references, offsets, free_mask.tolist()
         )
 
     # 2. the joint MAP fit; the noise estimate (it weighs the data against the priors) settles
@@ -415,7 +415,7 @@ def calibrate(
         if slot.group == "environment":
             continue
         i = slot.index
-        prior = slot.parameter.prior_std
+        prior_std = slot.parameter.prior_std
         # The posterior std (data, references and priors): for a held parameter it is about
         # its prior std, less where the data pin the combination it belongs to.
         std = float(std_of[i]) if i in std_of else 0.0
@@ -426,7 +426,7 @@ def calibrate(
         params.append(
             ParameterResult(
                 slot.label, slot.contact, slot.parameter.name, slot.parameter.kind,
-                float(fit.theta[i]), std, prior, bool(free_mask[i]), i in held, reason,
+                float(fit.theta[i]), std, prior_std, bool(free_mask[i]), i in held, reason,
             )
         )
     labels = [problem.slots[int(i)].label for i in columns]

@@ -34,7 +34,10 @@ OFFSET_STEP = 1e-6
 class JointKinematics(Protocol):
     """Link poses of one log as a function of joint encoder offsets (see calib.sessions)."""
 
-    joint_names: tuple[str, ...]
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The joints that carry an offset."""
+        ...
 
     def poses(self, link: str, offsets: FloatArray) -> tuple[FloatArray, FloatArray]:
         """World rotation (n, 3, 3) and translation (n, 3) of ``link`` with ``offsets`` added."""
