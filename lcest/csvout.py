@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterator
 from typing import IO
 
 import numpy as np
@@ -22,6 +23,44 @@ def write_wide_csv(
     Times are absolute seconds with nanosecond digits, so the CSV reader gets the stamps back
     exactly; positions are written as the shortest decimal that reads back to the same float.
     """
+    names, columns = _selection(joint_log, joints)
+    with atomic_open(path, "w", newline="") as handle:
+        write_rows(handle, joint_log, names, columns)
+
+
+def write_wide_csv_chunks(
+    path: str | os.PathLike[str],
+    chunks: Callable[[], Iterator[JointLog]],
+    whole: Callable[[], JointLog],
+    joints: tuple[str, ...] | None = None,
+) -> None:
+    """Write a log read chunk by chunk (bounded memory) as wide CSV, atomically.
+
+    ``chunks()`` yields consecutive normalised chunks; if it raises `WholeReadRequired` part way
+    (a log that needs whole-log normalisation) the file is rewritten from ``whole()``.
+    """
+    from lcest.formats import WholeReadRequired
+
+    with atomic_open(path, "w", newline="") as handle:
+        header_written = False
+        try:
+            for chunk in chunks():
+                names, columns = _selection(chunk, joints)
+                if not header_written:
+                    handle.write(",".join(("time", *names)) + "\n")
+                    header_written = True
+                write_rows(handle, chunk, names, columns, header=False)
+        except WholeReadRequired:
+            if not handle.seekable():
+                raise
+            handle.seek(0)
+            handle.truncate()
+            joint_log = whole()
+            names, columns = _selection(joint_log, joints)
+            write_rows(handle, joint_log, names, columns)
+
+
+def _selection(joint_log: JointLog, joints: tuple[str, ...] | None) -> tuple[tuple[str, ...], list[int]]:
     names = joint_log.joint_names if joints is None else joints
     missing = [n for n in names if n not in joint_log.joint_names]
     if missing:
@@ -29,15 +68,20 @@ def write_wide_csv(
             joint_log.source.path,
             f"joints not in the log: {', '.join(missing)}; it has {', '.join(joint_log.joint_names)}",
         )
-    columns = [joint_log.joint_names.index(n) for n in names]
-    with atomic_open(path, "w", newline="") as handle:
-        write_rows(handle, joint_log, names, columns)
+    return names, [joint_log.joint_names.index(n) for n in names]
 
 
 def write_rows(
-    handle: IO[str], joint_log: JointLog, names: tuple[str, ...], columns: list[int]
+    handle: IO[str],
+    joint_log: JointLog,
+    names: tuple[str, ...],
+    columns: list[int],
+    *,
+    header: bool = True,
 ) -> None:
-    handle.write(",".join(("time", *names)) + "\n")
+    """Rows of ``joint_log`` (and the header line unless ``header=False``) into ``handle``."""
+    if header:
+        handle.write(",".join(("time", *names)) + "\n")
     # Split |stamp| and put the sign in front: floor division would write -0.5 s as -1.500000000.
     magnitude = np.abs(joint_log.stamps_ns)
     sign = np.where(joint_log.stamps_ns < 0, "-", "")
