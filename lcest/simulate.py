@@ -110,6 +110,8 @@ DEFAULT_START_TIME_S = 1_700_000_000.0
 CONTACT_TOLERANCE = 1e-10
 #: Most samples solved one after another by continuation; denser logs are interpolated.
 MAX_KNOTS = 400
+#: Fewest continuation steps over a sweep: a 10-sample log is solved on this grid and sampled.
+MIN_KNOTS = 100
 #: Logs up to this many samples are polished sample by sample (vectorised); longer ones are not.
 POLISH_LIMIT = 250_000
 #: Distance (m) from the contact at which the approach phase starts.
@@ -955,7 +957,8 @@ def _contact_phase(plan: _Plan, samples: int, path: Path | None,
         values[:, sweep_columns] += sweep_offsets(plan.sweep, plan.cycles, tau)
         return values
 
-    knots_tau = np.linspace(0.0, 1.0, min(samples, MAX_KNOTS))
+    # Continuation needs small steps to stay on one branch, however few samples are asked for.
+    knots_tau = np.linspace(0.0, 1.0, min(max(samples, MIN_KNOTS), MAX_KNOTS))
     knots = configurations(knots_tau)
     previous = [plan.start[solve], plan.start[solve]]
     for i in range(knots_tau.size):

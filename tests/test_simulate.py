@@ -421,3 +421,19 @@ def test_sample_logs_give_the_paper_picture():
     ref_point = truth.session("ref").environment.point
     assert reference["log"] in truth.session("ref").logs
     assert np.linalg.norm(np.array(reference["point"]) - ref_point) < 3 * reference["std"]
+
+
+def test_few_samples_are_solved_on_a_fine_grid_and_keep_the_contact():
+    """A 10-sample log takes the same continuation steps as a long one (no false branch jump)."""
+    from lcest.demo import samples_dir
+    from lcest.geometry import load_geometry
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    folder = samples_dir()
+    geometry = load_geometry(folder / "puma_true.yaml")
+    truth = load_truth(folder / "puma_truth.yaml")
+    for samples in (3, 10, 20):
+        sim = simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=0.0),
+                       session="ref")
+        assert sim.position.shape[0] == samples
+        assert sim.max_contact_error < 1e-9
