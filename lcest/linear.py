@@ -66,6 +66,9 @@ SPREAD_PER_SIGMA = 10.0
 #: An axis (or parameter) whose share of an undetermined direction exceeds sin(10 deg) is reported
 #: with an infinite std: a finite number there would be a confident-looking guess.
 UNDETERMINED_COMPONENT = float(np.sin(np.deg2rad(10.0)))
+#: An undetermined direction leaves every world axis it reaches by more than this undetermined
+#: too: along it the error is unbounded, so even a 1 % component is no confident number.
+UNDETERMINED_REACH = 0.01
 
 #: A given sigma this many times below the per-component rms residual gets a warning: the model
 #: does not fit the data (wrong geometry, slipping contact), so sigma-based figures mislead.
@@ -191,7 +194,7 @@ def mark_undetermined(
     cov = covariance.copy()
     if weak_vectors:
         reach = np.max(np.abs(np.column_stack(weak_vectors)), axis=1)
-        hit = reach > UNDETERMINED_COMPONENT
+        hit = reach > UNDETERMINED_REACH
         cov[hit, :] = np.inf
         cov[:, hit] = np.inf
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))

@@ -178,3 +178,20 @@ def test_geometry_and_results_pickle_for_cluster_engines(puma):
     here = estimate_log(samples_dir() / "puma_d.csv", true_geometry)
     there = pickle.loads(pickle.dumps(estimate_log(samples_dir() / "puma_d.csv", copy)))
     assert there.to_json() == here.to_json()
+
+
+def test_at_rest_no_axis_the_weak_direction_reaches_gets_a_confident_std(puma):
+    """The weak direction of an at-rest log is mostly x but leans into z: z is undetermined too."""
+    true_geometry, _, truth = puma
+    sim = simulate(true_geometry, truth, SimulationOptions(samples=SAMPLES, noise_deg=0.0),
+                   session="ref")
+    rng = np.random.default_rng(11)
+    still = np.repeat(sim.clean_position[:1], SAMPLES, axis=0)
+    still = still + rng.normal(size=still.shape) * np.deg2rad(NOISE_DEG)
+    contact = estimate_joint_log(_joint_log(sim.stamps_ns, sim.joint_names, still),
+                                 true_geometry).contacts[0]
+    reach = np.abs(contact.weak_direction)
+    assert not contact.identifiable
+    for axis in range(3):
+        if reach[axis] > 0.01:
+            assert not np.isfinite(contact.std[axis]), (axis, reach)
