@@ -32,9 +32,10 @@ Loss = Literal["linear", "huber", "cauchy"]
 #: to amortise its per-call cost, small enough to stay in cache-sized working sets.
 POSE_CHUNK = 65536
 
-#: A joint counts as having moved when its range in the log exceeds this (rad or m).  Joint noise
-#: in real logs is around 1e-4 rad; sensing motions sweep tenths of a radian.
-MOTION_RANGE_FLOOR = 1e-3
+#: A joint counts as having moved when its range in the log exceeds this (rad or m): 1 deg.
+#: Joint noise of 0.02 deg spans about 0.2 deg over a million samples; sensing motions sweep
+#: tens of degrees.
+MOTION_RANGE_FLOOR = 0.0175
 
 
 @dataclass(frozen=True)

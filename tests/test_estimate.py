@@ -188,8 +188,13 @@ def test_at_rest_no_axis_the_weak_direction_reaches_gets_a_confident_std(puma):
     rng = np.random.default_rng(11)
     still = np.repeat(sim.clean_position[:1], SAMPLES, axis=0)
     still = still + rng.normal(size=still.shape) * np.deg2rad(NOISE_DEG)
-    contact = estimate_joint_log(_joint_log(sim.stamps_ns, sim.joint_names, still),
-                                 true_geometry).contacts[0]
+    # The solver's own verdict, without estimate's at-rest check of the joint ranges.
+    from lcest.estimate import link_poses
+    from lcest.solve import solve_contact
+
+    joint_log = _joint_log(sim.stamps_ns, sim.joint_names, still)
+    spec = true_geometry.contacts[0]
+    contact = solve_contact(spec, *link_poses(joint_log, true_geometry, spec))
     reach = np.abs(contact.weak_direction)
     assert not contact.identifiable
     for axis in range(3):
