@@ -235,6 +235,8 @@ def test_real_pipe_from_another_process(case):
         [sys.executable, "-m", "lcest.cli.main", "estimate", "--follow", "-", "-g",
          str(case["geometry"]), "--contact", "forearm_edge", "--every", "1000"],
         stdin=producer.stdout, capture_output=True, text=True, env=env, timeout=120, check=False,
+        # Not the checkout: its lcest/ folder would shadow the installed package (CI installs it).
+        cwd=case["csv"].parent,
     )
     assert producer.stdout is not None
     producer.stdout.close()
