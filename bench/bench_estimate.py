@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -106,11 +107,20 @@ def _generate(out: Path, samples: int) -> tuple[Path, Path]:
 
 
 def _run(script: str, *args: str) -> dict[str, float]:
+    """Run one measurement in a fresh interpreter; add its CPU seconds (user + system).
+
+    CPU time is reported beside wall time because the benchmark machines are shared: it does
+    not count waiting for a core.
+    """
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
                           check=False)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"benchmark child failed:\n{done.stderr}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    result["cpu"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return result
 
 
 def main() -> None:
@@ -129,11 +139,16 @@ def main() -> None:
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python "
           f"{platform.python_version()}; {n} samples, ROS 2 bag (mcap storage)")
     print(f"baseline (AnyReader + deserialize + per-sample pinocchio + numpy): "
-          f"{baseline['seconds']:.2f} s, {baseline['samples'] / baseline['seconds']:,.0f} samples/s")
-    print(f"lcest estimate_log: {ours['seconds']:.2f} s, {n / ours['seconds']:,.0f} samples/s")
-    print(f"lcest read_log only: {read['seconds']:.2f} s")
-    print(f"speed-up vs baseline: {baseline['seconds'] / ours['seconds']:.1f}x (target >= 5)")
-    print(f"estimate / read: {ours['seconds'] / read['seconds']:.2f} (target <= 1.5)")
+          f"{baseline['seconds']:.2f} s wall, {baseline['cpu']:.2f} s CPU, "
+          f"{baseline['samples'] / baseline['seconds']:,.0f} samples/s")
+    print(f"lcest estimate_log: {ours['seconds']:.2f} s wall, {ours['cpu']:.2f} s CPU, "
+          f"{n / ours['seconds']:,.0f} samples/s")
+    print(f"lcest read_log only: {read['seconds']:.2f} s wall, {read['cpu']:.2f} s CPU")
+    print(f"speed-up vs baseline: {baseline['seconds'] / ours['seconds']:.1f}x wall, "
+          f"{baseline['cpu'] / ours['cpu']:.1f}x CPU (target >= 5)")
+    print(f"estimate / read: {ours['seconds'] / read['seconds']:.2f} wall, "
+          f"{ours['cpu'] / read['cpu']:.2f} CPU (target <= 1.5; includes importing pinocchio "
+          "and loading the robot, which reading does not need)")
     print(f"largest difference between the two contact points: {gap:.2e} m")
     if gap > 1e-9:
         raise SystemExit("the pipelines disagree on the contact point")

@@ -723,6 +723,9 @@ def draw_eigenvalues(
         )
         labelled = True
     ax.set_yscale("log")
+    # Head room above the tallest bar so the legend (drawn by the caller) does not hide bars.
+    top = max(positive + floors) if positive or floors else 1.0
+    ax.set_ylim(bottom, top * 30)
     ax.set_xticks(groups)
     ax.set_xticklabels(list(labels))
     ax.set_ylabel(ylabel)
@@ -888,7 +891,7 @@ def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None
     draw_eigenvalues(ax, labels, [e.eigenvalues for e in estimates],
                      thresholds=[identifiability_threshold(e) for e in estimates],
                      ylabel=observability_ylabel(estimates))
-    ax.legend(loc="best", framealpha=0.85)
+    ax.legend(loc="upper left", ncols=4, framealpha=0.85, fontsize=8)
     ax.set_title(
         "How well the motion constrains each world direction (bars below the dashed line: not identifiable)",
         fontsize=9,
