@@ -15,8 +15,9 @@ offsets are differentiated through the kinematics by central differences of the 
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -44,14 +45,36 @@ class JointKinematics(Protocol):
         ...
 
 
+class JointMotion(Protocol):
+    """Link poses of one log re-evaluated with every sample's joint values shifted (calib.sessions).
+
+    The errors-in-variables bias correction (:mod:`lcest.calib.bias`) differentiates the residuals
+    with respect to the logged joint values through this.
+    """
+
+    def moving(self, link: str) -> tuple[str, ...]:
+        """The logged joints whose motion moves ``link``."""
+        ...
+
+    def poses(self, link: str, shifts: Mapping[str, float]) -> tuple[FloatArray, FloatArray]:
+        """World rotation (n, 3, 3) and translation (n, 3) of ``link``, every sample's joint
+        ``name`` shifted by ``shifts[name]`` (rad, or m for a prismatic joint)."""
+        ...
+
+
 @dataclass(frozen=True)
 class Session:
-    """One log: the contact link's world poses per contact name, and optionally its kinematics."""
+    """One log: the contact link's world poses per contact name, and optionally its kinematics.
+
+    ``kinematics`` re-evaluates the poses with the calibrated joint offsets; ``motion`` (separate,
+    over every joint moving a contact link) with shifted joint values, for the bias correction.
+    """
 
     log: str
     poses: Mapping[str, tuple[FloatArray, FloatArray]]
     kinematics: JointKinematics | None = None
     joint_axes: Mapping[str, Mapping[str, FloatArray]] | None = None  # contact -> joint -> axis
+    motion: JointMotion | None = None
 
 
 @dataclass(frozen=True)
@@ -184,6 +207,22 @@ class CalibrationProblem:
     @property
     def size(self) -> int:
         return len(self.slots)
+
+    def with_sessions(self, sessions: Sequence[Session]) -> CalibrationProblem:
+        """The same problem (parameters, environments, weights, priors, blinding) over other link
+        poses: ``sessions`` match ``self.sessions`` one to one, with the same sample counts."""
+        other = copy.copy(self)
+        other.sessions = tuple(sessions)
+        other.blocks = [
+            replace(
+                b,
+                poses=BlockPoses.from_poses(
+                    *other.sessions[b.session].poses[self.shapes[b.contact].contact]
+                ),
+            )
+            for b in self.blocks
+        ]
+        return other
 
     def block_poses(self, offsets: FloatArray | None) -> list[BlockPoses]:
         """Link poses of every block, recomputed through the kinematics when offsets are set."""

@@ -7,7 +7,7 @@ a log calibrates exactly the samples it would be estimated from.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +43,30 @@ class RobotKinematics:
         values = self.values.copy()
         for name, offset in zip(self.joint_names, np.asarray(offsets, dtype=np.float64)):
             values[:, self.robot.joint_names.index(name)] += offset
+        return self.robot.frame_poses(link, self.robot.q_from_joint_values(values))
+
+
+@dataclass(frozen=True)
+class RobotMotion:
+    """Link poses of one log with every sample's joint values shifted (the errors-in-variables
+    correction's view of joint noise; see :class:`lcest.calib.problem.JointMotion`).
+
+    ``values`` are the logged model-joint values (n, len(robot.joint_names)), rad or m.
+    """
+
+    robot: RobotModel
+    values: FloatArray
+
+    def moving(self, link: str) -> tuple[str, ...]:
+        """The logged joints whose motion moves ``link`` (robot joint order)."""
+        return self.robot.joints_moving(link)
+
+    def poses(self, link: str, shifts: Mapping[str, float]) -> tuple[FloatArray, FloatArray]:
+        """World rotation (n, 3, 3) and translation (n, 3) of ``link`` with joint ``name`` shifted
+        by ``shifts[name]`` in every sample."""
+        values = self.values.copy()
+        for name, shift in shifts.items():
+            values[:, self.robot.joint_names.index(name)] += shift
         return self.robot.frame_poses(link, self.robot.q_from_joint_values(values))
 
 
@@ -82,7 +106,7 @@ def session_from_joint_log(
     poses = {c.name: robot.frame_poses(c.link, q) for c in chosen}
     axes = {c.name: joint_axes(robot, values, c.link) for c in chosen}
     kinematics = RobotKinematics(robot, values, tuple(offset_joints)) if offset_joints else None
-    return Session(name, poses, kinematics, axes)
+    return Session(name, poses, kinematics, axes, RobotMotion(robot, values))
 
 
 def load_sessions(
