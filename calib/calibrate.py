@@ -12,9 +12,13 @@
    alone set them: without a reference, an undetermined parameter stays at its prior (the
    nominal value) instead of being fitted to joint noise, which would otherwise pull it by
    centimetres (errors in the joint angles act like information there).
-4. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
+4. Errors-in-variables correction (:mod:`lcest.calib.bias`): joint noise enters the link poses
+   nonlinearly, which moves the optimum itself along weakly explored directions by several std
+   with many samples; the estimated second-order bias is subtracted (the blinding kept), a sixth
+   of it kept as uncertainty, and parameters biased by more than half a std are named.
+5. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
    products of residual gradients plus the prior/reference information), as for estimate.
-5. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
 
 Gauges are removed by construction (see :mod:`lcest.calib.params`): the position along an
 infinite edge and within an infinite face are not parameters.
@@ -29,12 +33,14 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
+from lcest.calib.bias import eiv_bias
 from lcest.calib.identifiability import (
     Confound,
     EnvironmentGap,
     Identifiability,
     analyse,
     correlated_pairs,
+    describe_slot,
 )
 from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, shape_model
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
@@ -74,6 +80,7 @@ class CalibrationOptions:
     hold_undetermined: bool = True
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
+    correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
 
 
 @dataclass(frozen=True)
@@ -90,6 +97,8 @@ class ParameterResult:
     free: bool
     held: bool = False
     reason: str = ""
+    bias: float = 0.0  # estimated errors-in-variables bias, removed from offset (same unit)
+    note: str = ""  # plain words when the bias exceeded half a std
 
 
 @dataclass(frozen=True)
@@ -266,8 +275,7 @@ def _run(
         return problem.jacobian(theta_of(z), columns)
 
     params = [problem.slots[i].parameter for i in columns]
-    lower = np.array([-PRIOR_BOUND * p.prior_std if p.prior_std else -np.inf for p in params])
-    upper = -lower
+    lower, upper = _bounds(problem, columns)
     scale = np.array([p.scale for p in params])
     z0 = np.clip(base[columns], lower + 1e-12 * scale, upper - 1e-12 * scale)
     if columns.size == 0:
@@ -293,11 +301,13 @@ def _run(
                 float(fit.cost), columns)
 
 
-def _sandwich(
+def _information(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
     f_scale: float,
-) -> FloatArray:
-    """Sandwich covariance of ``theta[columns]`` (units of the parameters)."""
+) -> tuple[FloatArray, FloatArray, int]:
+    """Bread (weighted normal matrix incl. priors and references, from the loss curvature),
+    meat (per-sample outer products of residual gradients plus the prior/reference information)
+    and the number of samples, over ``theta[columns]``."""
     jac = problem.jacobian(theta, columns)
     residuals = problem.residuals(theta)
     p = columns.size
@@ -318,9 +328,77 @@ def _sandwich(
     extra = jac[problem.sample_rows :]
     bread += extra.T @ extra
     meat += extra.T @ extra
+    return bread, meat, samples
+
+
+def _sandwich(
+    problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
+    f_scale: float,
+) -> FloatArray:
+    """Sandwich covariance of ``theta[columns]`` (units of the parameters)."""
+    bread, meat, samples = _information(problem, theta, columns, loss, f_scale)
     inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
-    correction = samples / max(samples - p, 1)
+    correction = samples / max(samples - columns.size, 1)
     return np.asarray(inverse @ meat @ inverse * correction, dtype=np.float64)
+
+
+def _bounds(problem: CalibrationProblem, columns: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper bounds of ``theta[columns]``: the prior mean +- PRIOR_BOUND prior stds."""
+    params = [problem.slots[i].parameter for i in columns]
+    lower = np.array([-PRIOR_BOUND * p.prior_std if p.prior_std else -np.inf for p in params])
+    return lower, -lower
+
+
+def _correct_bias(
+    problem: CalibrationProblem, fit: _Fit, columns: NDArray[np.int64], options: CalibrationOptions
+) -> tuple[_Fit, FloatArray]:
+    """The fit moved by minus its errors-in-variables bias (clipped to the bounds), and the bias
+    over ``columns`` (zeros when it cannot be estimated).  The blinding stays as it is, so the
+    directions the motion does not explore keep their reference/prior values."""
+    bread, _, _ = _information(problem, fit.theta, columns, options.loss, options.f_scale)
+    # The joint noise is estimated from the samples within NOISE_INLIER robust sigmas only: a few
+    # joint jumps would otherwise inflate it a thousandfold (the correction is for Gaussian
+    # noise; jumps are the robust loss's business).  With a robust loss its weights rho' stay in
+    # the gradient, as in the fit.
+    robust_sigma = _sigma_of(problem, fit.theta, columns.size, robust=True)
+    rho: list[FloatArray] | None = None if options.loss == "linear" else []
+    info = []
+    for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
+        distance = np.linalg.norm(r, axis=1)
+        info.append((distance < NOISE_INLIER * robust_sigma[b.contact]).astype(np.float64))
+        if rho is not None:
+            scaled = distance / problem.sigmas[b.contact]
+            rho.append(_loss_weights(scaled, options.loss, options.f_scale))
+    estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho, info_weights=info)
+    if estimate is None:
+        return fit, np.zeros(columns.size)
+    log.debug("errors-in-variables bias over %d unknowns; joint noise %s deg", columns.size,
+              {c: round(math.degrees(s), 4) for c, s in estimate.joint_std.items()})
+    lower, upper = _bounds(problem, columns)
+    theta = fit.theta.copy()
+    theta[columns] = np.clip(theta[columns] - estimate.bias, lower, upper)
+    return replace(fit, theta=theta), estimate.bias
+
+
+#: Samples farther than this many robust sigmas are left out of the joint-noise estimate of the
+#: bias correction (a Gaussian sample is beyond it 3e-4 of the time, 0.3 % of the mean square).
+NOISE_INLIER = 4.0
+#: A parameter whose estimated bias exceeds this many std is named in words.
+BIAS_NOTE = 0.5
+#: Fraction of the bias kept as uncertainty after the correction (the second-order formula is an
+#: approximation): the reported std is sqrt(std^2 + (BIAS_UNCERTAINTY * bias)^2).
+BIAS_UNCERTAINTY = 0.15
+
+
+def _bias_note(words: str, kind: str, bias: float, std: float) -> str:
+    """Plain words for a parameter that joint noise biased by more than BIAS_NOTE std."""
+    if not (std > 0.0 and abs(bias) > BIAS_NOTE * std):
+        return ""
+    amount = f"{abs(bias) * 1000:.1f} mm" if kind == "length" else f"{math.degrees(abs(bias)):.2f} deg"
+    return (
+        f"{words} is weakly determined: joint noise biased it by {amount} "
+        f"({abs(bias) / std:.0f} sigma); corrected"
+    )
 
 
 def calibrate(
@@ -407,8 +485,16 @@ def calibrate(
             fit = _run(problem, fit.theta, columns, options)
     held = list(ident.hold) if options.hold_undetermined else []
     final_ident = ident
+    # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
+    bias = np.zeros(columns.size)
+    if options.correct_bias:
+        fit, bias = _correct_bias(problem, fit, columns, options)
     covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale)
-    std_of = dict(zip(columns.tolist(), np.sqrt(np.clip(np.diag(covariance), 0.0, None))))
+    raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    # the correction is second order: a part of it is kept as uncertainty
+    std_of = dict(zip(columns.tolist(), np.hypot(raw_std, BIAS_UNCERTAINTY * bias)))
+    bias_of = dict(zip(columns.tolist(), bias))
+    raw_std_of = dict(zip(columns.tolist(), raw_std))
     reasons = dict(zip(ident.hold, ident.confounds))
     params = []
     for slot in problem.slots:
@@ -423,10 +509,14 @@ def calibrate(
         if i in held:
             confound = reasons[i]
             reason = f"{confound.words}; {confound.recommendation}"
+        b = float(bias_of.get(i, 0.0))
+        note = _bias_note(describe_slot(problem, slot), slot.parameter.kind, b,
+                          float(raw_std_of.get(i, 0.0)))
         params.append(
             ParameterResult(
                 slot.label, slot.contact, slot.parameter.name, slot.parameter.kind,
                 float(fit.theta[i]), std, prior_std, bool(free_mask[i]), i in held, reason,
+                bias=b, note=note,
             )
         )
     labels = [problem.slots[int(i)].label for i in columns]

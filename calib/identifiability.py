@@ -33,14 +33,17 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 #: Per-sample information (in prior-whitened units, averaged within each log) a direction needs
-#: before the samples count as evidence for it.  Joint noise makes the link poses wiggle, which
-#: gives every direction an apparent information of about f = (prior std / lever arm)^2 per
-#: sample (0.005-0.01 for centimetre priors on a half-metre link), and, because the noise is in
-#: the joint angles rather than in the distances, pulls a direction with genuine per-sample
-#: information g by roughly f / g * (lever / prior std) prior stds (errors in the variables).  At
-#: g = 0.5 that is about a sixth of the prior std; below, the pull grows to centimetres, so such
-#: directions are treated as unexplored: blinded, set by references and priors only.
-MOTION_FLOOR = 0.5
+#: before the samples count as evidence for it.  Pose wiggle from joint noise gives about
+#: (scale / lever arm)^2 whatever the noise level: 0.005-0.01 for centimetre shape priors on a
+#: half-metre link, up to ~0.1 for the 5 cm no-prior scale of a contact point (a log at rest:
+#: 0.104 along the PUMA edge).  Motion gives (prior std * swept angle / sigma)^2: ~0.37 for the
+#: weakly excited in-plane offset + tilt of the PUMA sample sessions, thousands for a well
+#: excited combination.  The floor sits between the two (their geometric mean).  A weakly
+#: excited direction above it is pulled by joint noise (errors in the variables, several std
+#: with thousands of samples); :mod:`lcest.calib.bias` removes that pull instead of blinding the
+#: direction, which would discard its refinement (with 0.5 the PUMA in-plane offset stayed at
+#: the ruler value, 14 mm off, without a reference).
+MOTION_FLOOR = 0.2
 
 #: A combination is undetermined when the data give less information than the prior (or the
 #: no-prior scale): its std from the data alone exceeds the prior std.
