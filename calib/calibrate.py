@@ -141,6 +141,7 @@ class CalibrationResult:
     cost: float
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
+    joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
 
     def parameter(self, label: str) -> ParameterResult:
         return next(p for p in self.parameters if p.label == label)
@@ -351,10 +352,12 @@ def _bounds(problem: CalibrationProblem, columns: NDArray[np.int64]) -> tuple[Fl
 
 def _correct_bias(
     problem: CalibrationProblem, fit: _Fit, columns: NDArray[np.int64], options: CalibrationOptions
-) -> tuple[_Fit, FloatArray]:
-    """The fit moved by minus its errors-in-variables bias (clipped to the bounds), and the bias
-    over ``columns`` (zeros when it cannot be estimated).  The blinding stays as it is, so the
-    directions the motion does not explore keep their reference/prior values."""
+) -> tuple[_Fit, FloatArray, dict[str, float]]:
+    """The fit moved by minus its errors-in-variables bias (clipped to the bounds), the bias over
+    ``columns`` (zeros when it cannot be estimated) and the joint noise per contact (rad).
+
+    The blinding stays as it is, so the directions the motion does not explore keep their
+    reference/prior values."""
     bread, _, _ = _information(problem, fit.theta, columns, options.loss, options.f_scale)
     # The joint noise is estimated from the samples within NOISE_INLIER robust sigmas only: a few
     # joint jumps would otherwise inflate it a thousandfold (the correction is for Gaussian
@@ -371,13 +374,13 @@ def _correct_bias(
             rho.append(_loss_weights(scaled, options.loss, options.f_scale))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho, info_weights=info)
     if estimate is None:
-        return fit, np.zeros(columns.size)
+        return fit, np.zeros(columns.size), {}
     log.debug("errors-in-variables bias over %d unknowns; joint noise %s deg", columns.size,
               {c: round(math.degrees(s), 4) for c, s in estimate.joint_std.items()})
     lower, upper = _bounds(problem, columns)
     theta = fit.theta.copy()
     theta[columns] = np.clip(theta[columns] - estimate.bias, lower, upper)
-    return replace(fit, theta=theta), estimate.bias
+    return replace(fit, theta=theta), estimate.bias, dict(estimate.joint_std)
 
 
 #: Samples farther than this many robust sigmas are left out of the joint-noise estimate of the
@@ -487,8 +490,9 @@ def calibrate(
     final_ident = ident
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
+    joint_noise: dict[str, float] = {}
     if options.correct_bias:
-        fit, bias = _correct_bias(problem, fit, columns, options)
+        fit, bias, joint_noise = _correct_bias(problem, fit, columns, options)
     covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale)
     raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     # the correction is second order: a part of it is kept as uncertainty
@@ -551,6 +555,7 @@ def calibrate(
         cost=fit.cost,
         joint_offsets=joint_result,
         undetermined_explicit=explicit,
+        joint_noise=joint_noise,
     )
 
 

@@ -42,10 +42,20 @@ def _finite(value: float) -> float | None:
 
 def std_document(parameters: Sequence[ParameterResult]) -> dict[str, Any]:
     """Per-parameter std grouped by shape key: metres, and degrees for ``*_deg`` groups."""
+    return _grouped(parameters, "std")
+
+
+def bias_document(parameters: Sequence[ParameterResult]) -> dict[str, Any]:
+    """Per-parameter errors-in-variables bias removed, grouped like :func:`std_document`."""
+    return _grouped(parameters, "bias")
+
+
+def _grouped(parameters: Sequence[ParameterResult], attribute: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for p in parameters:
         head, _, axis = p.name.partition(".")
-        value = p.std if p.kind == "length" else _deg(p.std)
+        raw = float(getattr(p, attribute))
+        value = raw if p.kind == "length" else _deg(raw)
         key = head if p.kind == "length" else f"{head}_deg"
         if axis:
             out.setdefault(key, {})[axis] = _finite(value)
@@ -85,6 +95,15 @@ def calibrated_geometry(
             "sigma_source": result.sigma_source,
             "converged": bool(result.converged),
         }
+        # the geometry format keeps only std / held_at_prior / provenance, so the correction
+        # is recorded with how the file was made
+        correction: dict[str, Any] = {"bias": bias_document(mine)}
+        if spec.name in result.joint_noise:
+            correction["joint_noise_deg"] = math.degrees(result.joint_noise[spec.name])
+        notes = [p.note for p in mine if p.note]
+        if notes:
+            correction["notes"] = notes
+        provenance["errors_in_variables"] = correction
         if references:
             provenance["references"] = references
         if result.joint_offsets:
@@ -145,8 +164,11 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "free": p.free,
             "held_at_prior": p.held,
         }
+        entry["bias"] = p.bias
         if p.reason:
             entry["reason"] = p.reason
+        if p.note:
+            entry["note"] = p.note
         parameters.append(entry)
     return {
         "lcest": 1,
@@ -159,6 +181,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "cost": result.cost,
             "sigma": dict(result.sigmas),
             "sigma_source": result.sigma_source,
+            "joint_noise_deg": {c: math.degrees(v) for c, v in result.joint_noise.items()},
             "contacts": [
                 {"name": s.name, "link": s.link, "shape": _shape_json(s.shape)}
                 for s in result.contacts
@@ -227,7 +250,9 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
     state = "converged" if result.converged else f"did NOT converge ({result.message})"
     lines.append(f"calibration {state} in {result.nfev} evaluations")
     for name, sigma in result.sigmas.items():
-        lines.append(f"  {name}: sigma {sigma * 1000:.3f} mm ({result.sigma_source})")
+        noise = result.joint_noise.get(name)
+        joints = "" if noise is None else f"; joint noise {math.degrees(noise):.4f} deg"
+        lines.append(f"  {name}: sigma {sigma * 1000:.3f} mm ({result.sigma_source}){joints}")
     lines.append("")
     lines.append(f"{'parameter':<34} {'change from nominal':>28}  status")
     for p in result.parameters:
@@ -247,6 +272,10 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{Path(item.log).name:<28} {item.contact:<14} {_mm(shift):>9} "
             f"{_mm(item.rms_before):>11} {_mm(item.rms_after):>10} {loo:>7}"
         )
+    notes = [p.note for p in result.parameters if p.free and p.note]
+    if notes:
+        lines.append("")
+        lines.extend(notes)
     for confound in result.confounds:
         lines.append("")
         lines.append(f"not determined: {confound.words}")
