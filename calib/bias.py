@@ -38,6 +38,14 @@ FloatArray = NDArray[np.float64]
 #: smooth on the scale of the link geometry, so 1e-3 rad keeps the truncation error (~h^2
 #: relative) negligible while the difference of gradients stays far above float64 rounding.
 JOINT_STEP = 1e-3
+#: Samples beyond this many predicted stds are left out of the joint-noise estimate (a Gaussian
+#: sample is beyond it 6e-5 of the time).
+NOISE_INLIER = 4.0
+#: Passes of the inlier / mean iteration of the joint-noise estimate.
+NOISE_PASSES = 8
+#: Median of a chi-square with one degree of freedom: the start of the joint-noise estimate
+#: (an overestimate for more components, so the first inlier cut is loose).
+CHI2_1_MEDIAN = 0.45493642311957283
 
 
 @dataclass(frozen=True)
@@ -100,6 +108,33 @@ def _block_terms(
     return out_r, out_g
 
 
+def joint_noise_variance(
+    scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
+) -> float:
+    """sigma_q^2 from per-sample ``|r_i|^2`` and ``sum_k |d r_i / d q_k|^2`` (rad^2).
+
+    Mean ratio over the samples within NOISE_INLIER predicted stds (``|r_i|^2 < NOISE_INLIER^2
+    sigma_q^2 s_i^2``), iterated from a median start, so that a few joint jumps do not inflate it
+    a thousandfold (the correction is for Gaussian noise; jumps are the robust loss's business).
+    ``components`` independent residual components per sample and ``fitted`` parameters
+    correct the degrees of freedom.
+    """
+    usable = sensitivity > 0.0
+    if not np.any(usable):
+        return 0.0
+    variance = float(np.median(scatter[usable] / sensitivity[usable])) / CHI2_1_MEDIAN
+    for _ in range(NOISE_PASSES):
+        inside = usable & (scatter <= NOISE_INLIER**2 * variance * sensitivity)
+        count = int(np.count_nonzero(inside)) * components
+        if count <= fitted:
+            return 0.0
+        fresh = float(np.sum(scatter[inside]) / np.sum(sensitivity[inside])) * count / (count - fitted)
+        if abs(fresh - variance) <= 1e-6 * variance:
+            return fresh
+        variance = fresh
+    return variance
+
+
 def eiv_bias(
     problem: CalibrationProblem,
     theta: FloatArray,
@@ -107,15 +142,13 @@ def eiv_bias(
     bread: FloatArray,
     *,
     loss_weights: Sequence[FloatArray] | None = None,
-    info_weights: Sequence[FloatArray] | None = None,
     step: float = JOINT_STEP,
 ) -> BiasEstimate | None:
     """The errors-in-variables bias of ``theta[columns]`` (a MAP solution of ``problem``).
 
     ``bread`` is the normal matrix of the solution (blinded samples, references and priors), the
     one the covariance uses.  With a robust loss, ``loss_weights`` (rho' per sample and block) are
-    held fixed in the gradient and ``info_weights`` (its curvature weights) select the samples the
-    joint noise is estimated from.  None when a session has no joint motion to shift.
+    held fixed in the gradient.  None when a session has no joint motion to shift.
     """
     sessions = problem.sessions
     if not sessions or any(s.motion is None for s in sessions) or columns.size == 0:
@@ -131,7 +164,7 @@ def eiv_bias(
     r0, g0 = _block_terms(problem, theta, columns, loss_weights)
     n_blocks = len(problem.blocks)
     curvature = [np.zeros(columns.size) for _ in range(n_blocks)]
-    sensitivity = [0.0] * n_blocks
+    sensitivity = [np.zeros(b.poses.count) for b in problem.blocks]
     for joint in joints:
         plus = problem.with_sessions([_shifted(s, links, joint, step) for s in sessions])
         minus = problem.with_sessions([_shifted(s, links, joint, -step) for s in sessions])
@@ -140,29 +173,23 @@ def eiv_bias(
         for j in range(n_blocks):
             curvature[j] += (g_plus[j] + g_minus[j] - 2.0 * g0[j]) / step**2
             slope = (r_plus[j] - r_minus[j]) / (2.0 * step)
-            w = 1.0 if info_weights is None else info_weights[j][:, None]
-            sensitivity[j] += float(np.sum(w * slope * slope))
-    # sigma_q per contact: the residual scatter over the joint sensitivity, dof-corrected by the
-    # columns that belong to the contact (its shape and its environments).
+            sensitivity[j] += np.sum(slope * slope, axis=1)
+    # sigma_q per contact, dof-corrected by the columns that belong to it (shape, environments)
     joint_std: dict[str, float] = {}
     expected = np.zeros(columns.size)
     owners = [problem.slots[int(i)].contact for i in columns]
     for c, shape in enumerate(problem.shapes):
         mine = [j for j, b in enumerate(problem.blocks) if b.contact == c]
-        scatter = total = 0.0
-        count = 0.0
-        for j in mine:
-            b = problem.blocks[j]
-            env = problem.environments[(b.contact, b.session)]
-            w = np.ones(b.poses.count) if info_weights is None else info_weights[j]
-            scatter += float(np.sum(w[:, None] * r0[j] ** 2))
-            total += sensitivity[j]
-            count += float(np.sum(w)) * PAIRS[(shape.type, env.kind)][1]
-        fitted = sum(1 for owner in owners if owner == shape.contact)
-        if total <= 0.0 or count <= fitted:
-            joint_std[shape.contact] = 0.0
+        if not mine:
             continue
-        variance = scatter / total * count / (count - fitted)
+        first = problem.blocks[mine[0]]
+        components = PAIRS[(shape.type, problem.environments[(c, first.session)].kind)][1]
+        variance = joint_noise_variance(
+            np.concatenate([np.sum(r0[j] ** 2, axis=1) for j in mine]),
+            np.concatenate([sensitivity[j] for j in mine]),
+            components,
+            sum(1 for owner in owners if owner == shape.contact),
+        )
         joint_std[shape.contact] = float(np.sqrt(variance))
         for j in mine:
             expected += 0.5 * variance * curvature[j]

@@ -14,7 +14,7 @@
    centimetres (errors in the joint angles act like information there).
 4. Errors-in-variables correction (:mod:`lcest.calib.bias`): joint noise enters the link poses
    nonlinearly, which moves the optimum itself along weakly explored directions by several std
-   with many samples; the estimated second-order bias is subtracted (the blinding kept), a sixth
+   with many samples; the estimated second-order bias is subtracted (the blinding kept), 15 %
    of it kept as uncertainty, and parameters biased by more than half a std are named.
 5. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
    products of residual gradients plus the prior/reference information), as for estimate.
@@ -359,20 +359,14 @@ def _correct_bias(
     The blinding stays as it is, so the directions the motion does not explore keep their
     reference/prior values."""
     bread, _, _ = _information(problem, fit.theta, columns, options.loss, options.f_scale)
-    # The joint noise is estimated from the samples within NOISE_INLIER robust sigmas only: a few
-    # joint jumps would otherwise inflate it a thousandfold (the correction is for Gaussian
-    # noise; jumps are the robust loss's business).  With a robust loss its weights rho' stay in
-    # the gradient, as in the fit.
-    robust_sigma = _sigma_of(problem, fit.theta, columns.size, robust=True)
-    rho: list[FloatArray] | None = None if options.loss == "linear" else []
-    info = []
-    for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
-        distance = np.linalg.norm(r, axis=1)
-        info.append((distance < NOISE_INLIER * robust_sigma[b.contact]).astype(np.float64))
-        if rho is not None:
-            scaled = distance / problem.sigmas[b.contact]
+    # With a robust loss its weights rho' stay in the gradient, as in the fit.
+    rho: list[FloatArray] | None = None
+    if options.loss != "linear":
+        rho = []
+        for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
+            scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
             rho.append(_loss_weights(scaled, options.loss, options.f_scale))
-    estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho, info_weights=info)
+    estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
         return fit, np.zeros(columns.size), {}
     log.debug("errors-in-variables bias over %d unknowns; joint noise %s deg", columns.size,
@@ -383,9 +377,6 @@ def _correct_bias(
     return replace(fit, theta=theta), estimate.bias, dict(estimate.joint_std)
 
 
-#: Samples farther than this many robust sigmas are left out of the joint-noise estimate of the
-#: bias correction (a Gaussian sample is beyond it 3e-4 of the time, 0.3 % of the mean square).
-NOISE_INLIER = 4.0
 #: A parameter whose estimated bias exceeds this many std is named in words.
 BIAS_NOTE = 0.5
 #: Fraction of the bias kept as uncertainty after the correction (the second-order formula is an

@@ -1,0 +1,119 @@
+"""Errors-in-variables bias: a Monte Carlo over seeded PUMA experiments (tests/calib/conftest.py).
+
+Joint noise enters the link poses nonlinearly, so the MAP optimum itself is off along the weakly
+explored in-plane offset + tilt direction by ``sigma_q^2``, while its std shrinks with
+``sigma_q / sqrt(N)``.  At 0.05 deg and 500 samples per log the uncorrected estimate is about
+three std off; after the correction the mean z-score must be within the Monte Carlo's reach of 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from lcest.calib.calibrate import BIAS_UNCERTAINTY, CalibrationOptions, calibrate
+from lcest.calib.params import ShapeModel
+from lcest.calib.problem import ReferencePoint
+from lcest.calib.sessions import session_from_joint_log
+
+from lcest.geometry import load_geometry
+from lcest.jointlog import JointLog, LogSource
+from lcest.simulate import SimulationOptions, simulate, truth_from_dict
+
+from .conftest import CONFIGS, TRUE_DIRECTION, TRUE_POINT, PumaExperiment, session_truth
+
+NOISE_DEG = 0.05
+SAMPLES = 1000
+RUNS = 8
+
+
+def true_offsets(shape: ShapeModel) -> np.ndarray:
+    """The true edge in the ruler's parametrisation: (point.x, point.y, direction.x, direction.y).
+
+    The point is the true edge's crossing of the plane through the nominal point across the
+    nominal direction (the gauge along the edge is not a parameter); directions are tangents.
+    """
+    nominal = shape.nominal
+    u0 = np.asarray(nominal.direction, dtype=np.float64)  # type: ignore[attr-defined]
+    u0 = u0 / np.linalg.norm(u0)
+    p0 = np.asarray(nominal.point, dtype=np.float64)  # type: ignore[attr-defined]
+    along = (p0 - TRUE_POINT) @ u0 / (TRUE_DIRECTION @ u0)
+    crossing = TRUE_POINT + along * TRUE_DIRECTION
+    scale = 1.0 / (TRUE_DIRECTION @ u0)
+    e1, e2 = shape.e1, shape.e2
+    return np.array([
+        (crossing - p0) @ e1, (crossing - p0) @ e2, scale * (TRUE_DIRECTION @ e1),
+        scale * (TRUE_DIRECTION @ e2),
+    ])
+
+
+@pytest.mark.slow
+def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment) -> None:
+    true = load_geometry(puma_experiment.true_yaml)
+    ruler = load_geometry(puma_experiment.ruler_yaml)
+    raw_z, corrected_z, raw_error, bias, contact_z, noise = [], [], [], [], [], []
+    for run in range(RUNS):
+        sessions, points = [], []
+        for k in range(len(CONFIGS)):
+            truth = truth_from_dict({"lcest": 1, "sessions": [session_truth(k)]})
+            sim = simulate(true, truth, SimulationOptions(
+                samples=SAMPLES, noise_deg=NOISE_DEG, seed=7000 + 10 * run + k))
+            log = JointLog(sim.stamps_ns, sim.joint_names, sim.position, None, None,
+                           LogSource(path=f"mc{k}", format="csv"))
+            sessions.append(session_from_joint_log(log, ruler, name=f"mc{k}"))
+            points.append(np.asarray(sim.environment.point, dtype=np.float64))
+        refs = [ReferencePoint("mc3", "forearm_edge", points[3], 0.002)]
+        result = calibrate(ruler.contacts, sessions, refs, CalibrationOptions(leave_one_out=False))
+        truth_offsets = true_offsets(result.shapes[0])
+        offset = np.array([p.offset for p in result.parameters])
+        std = np.array([p.std for p in result.parameters])
+        b = np.array([p.bias for p in result.parameters])
+        raw_std = np.sqrt(std**2 - (BIAS_UNCERTAINTY * b) ** 2)
+        raw_error.append(offset + b - truth_offsets)
+        raw_z.append((offset + b - truth_offsets) / raw_std)
+        corrected_z.append((offset - truth_offsets) / std)
+        bias.append(b)
+        contact_z.append([(log.after - p) / log.after_std for log, p in zip(result.logs, points)])
+        noise.append(result.joint_noise["forearm_edge"])
+        if run == 0:
+            notes = [p.note for p in result.parameters if p.note]
+            assert notes and notes[0].startswith("link3 edge offset along x is weakly determined: "
+                                                 "joint noise biased it by ")
+            assert notes[0].endswith(" sigma); corrected")
+    raw = np.mean(raw_z, axis=0)
+    fixed = np.mean(corrected_z, axis=0)
+    # the in-plane offset (point.x) and tilt (direction.x): clearly biased before, not after
+    # (the mean of RUNS unit-sd z-scores has sd 1/sqrt(RUNS) = 0.35)
+    for axis in (0, 2):
+        assert abs(raw[axis]) > 2.0, raw
+        assert abs(fixed[axis]) < 1.0, fixed
+    # the formula predicts the Monte Carlo's mean error: within 3 standard errors plus the 15 %
+    # kept as uncertainty
+    mean_error = np.mean(raw_error, axis=0)
+    spread = np.std(raw_error, axis=0, ddof=1) / math.sqrt(RUNS)
+    predicted = np.mean(bias, axis=0)
+    for axis in (0, 2):
+        assert abs(mean_error[axis] - predicted[axis]) < 3 * spread[axis] + 0.15 * abs(predicted[axis])
+    # every contact point: unbiased along world z too (the bias moved them along z)
+    assert np.all(np.abs(np.mean(contact_z, axis=0)[:, 2]) < 1.0), np.mean(contact_z, axis=0)
+    # the joint noise the correction used is the simulated one
+    assert np.mean(noise) == pytest.approx(math.radians(NOISE_DEG), rel=0.05)
+
+
+def test_without_motion_nothing_is_corrected(
+    puma_experiment: PumaExperiment, puma_sessions: list[object]
+) -> None:
+    """A session without joint values to shift (poses only) is calibrated uncorrected."""
+    from dataclasses import replace
+
+    ruler = load_geometry(puma_experiment.ruler_yaml)
+    bare = [replace(s, motion=None) for s in puma_sessions]  # type: ignore[type-var]
+    refs = [ReferencePoint(puma_experiment.names[3], "forearm_edge",
+                           puma_experiment.truth_points[3], 0.002)]
+    plain = calibrate(ruler.contacts, bare, refs, CalibrationOptions(leave_one_out=False))
+    assert all(p.bias == 0.0 and not p.note for p in plain.parameters)
+    assert plain.joint_noise == {}
+    off = calibrate(ruler.contacts, puma_sessions, refs,  # type: ignore[arg-type]
+                    CalibrationOptions(leave_one_out=False, correct_bias=False))
+    assert [p.offset for p in off.parameters] == [p.offset for p in plain.parameters]
