@@ -38,7 +38,7 @@ import time
 import traceback
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -662,14 +662,31 @@ def _compare(joint_log: Any, seed: Seed) -> str:
 # The campaign: each mutant in a forked child with a timeout and an address-space limit
 
 
-def _child(seed: Seed, mutant: Mutant, folder: Path, limit_bytes: int, write_fd: int) -> None:
+def _rss_mb() -> float:
+    """Current resident set size of this process (MB), from /proc/self/statm."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _child(seed: Seed, mutant: Mutant, folder: Path, limit_bytes: int, rss_growth_mb: float,
+           write_fd: int) -> None:
     # Never returns: the child reports one JSON line and exits without running atexit hooks.
     code = 0
     try:
         resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
         path = materialise(seed, mutant, folder)
+        start_mb = _rss_mb()
         outcome = classify(path, seed)
         outcome.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        grown = outcome.peak_rss_mb - start_mb
+        outcome.extra["rss_growth_mb"] = grown
+        if grown > rss_growth_mb and outcome.outcome in GOOD_OUTCOMES:
+            # Within the address-space limit, but a small damaged file made the reader hold
+            # this much memory: a forged length that was believed.
+            outcome.extra["was"] = outcome.outcome
+            outcome.detail = (f"resident memory grew by {grown:.0f} MB ({outcome.outcome}: "
+                              f"{outcome.detail})")[:400]
+            outcome.outcome = "memory"
         payload = json.dumps(outcome.__dict__).encode()
         os.write(write_fd, payload)
     except BaseException as exc:  # the child must always report and exit
@@ -701,7 +718,8 @@ def _vm_size_bytes() -> int:
 
 def run_campaign(seeds: list[Seed], count: int, base_seed: int, jobs: int, timeout_s: float,
                  limit_mb: int, scratch: Path,
-                 progress: Callable[[int, int], None] | None = None) -> list[tuple[Mutant, Outcome]]:
+                 progress: Callable[[int, int], None] | None = None,
+                 rss_growth_mb: float = 512.0) -> list[tuple[Mutant, Outcome]]:
     """Read ``count`` mutants (boundary truncations first, then random mutants round robin over
     the seeds) in children, ``jobs`` at a time, and return every (mutant, outcome)."""
     # Up to a quarter of the budget goes to boundary truncations, spread evenly over each file
@@ -749,7 +767,7 @@ def run_campaign(seeds: list[Seed], count: int, base_seed: int, jobs: int, timeo
             pid = os.fork()
             if pid == 0:
                 os.close(read_fd)
-                _child(seed, mutant, folder, limit, write_fd)
+                _child(seed, mutant, folder, limit, rss_growth_mb, write_fd)
             os.close(write_fd)
             running[read_fd] = _Running(pid, read_fd, mutant, folder, time.monotonic())
         if not running:
@@ -779,7 +797,9 @@ def run_campaign(seeds: list[Seed], count: int, base_seed: int, jobs: int, timeo
             os.close(fd)
             shutil.rmtree(job.folder, ignore_errors=True)
             del running[fd]
-            results.append((job.mutant, outcome))
+            # Keep the reproducer, not the bytes: thousands of copies of a real log would bloat
+            # this process, and every later fork would inherit (and copy page tables of) it.
+            results.append((replace(job.mutant, data=b""), outcome))
             n_done += 1
             if progress is not None:
                 progress(n_done, count)
@@ -843,6 +863,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=20.0, help="seconds per mutant")
     parser.add_argument("--memory-mb", type=int, default=2048,
                         help="address space a child may add to the interpreter's (MB)")
+    parser.add_argument("--rss-growth-mb", type=float, default=512.0,
+                        help="resident memory a read may add before it counts as 'memory'")
     parser.add_argument("--samples", type=int, default=30, help="messages per seed log")
     parser.add_argument("--real", type=Path, default=None, metavar="DIR",
                         help="also fuzz the third-party logs of DIR (shared/real_logs)")
@@ -877,7 +899,7 @@ def main(argv: list[str] | None = None) -> int:
                       file=sys.stderr, flush=True)
 
         results = run_campaign(seeds, args.count, args.seed, args.jobs, args.timeout,
-                               args.memory_mb, scratch, progress)
+                               args.memory_mb, scratch, progress, args.rss_growth_mb)
         elapsed = time.perf_counter() - started
     table = summarise(results)
     print(format_table(table))
@@ -886,8 +908,14 @@ def main(argv: list[str] | None = None) -> int:
     memory = [o for _, o in results if o.outcome == "memory"]
     if memory:
         clean = sum(1 for o in memory if o.extra.get("clean"))
-        print(f"\n{len(memory)} reads hit the {args.memory_mb} MB address-space limit; {clean} of "
-              "them still ended in one LcestError line")
+        grew = sum(1 for o in memory if "was" in o.extra)
+        print(f"\n{len(memory)} memory outcomes: {len(memory) - grew} hit the {args.memory_mb} MB "
+              f"address-space limit ({clean} of them still ended in one LcestError line), {grew} "
+              f"grew resident memory by more than {args.rss_growth_mb:g} MB")
+    heaviest = sorted(results, key=lambda r: -float(r[1].extra.get("rss_growth_mb", 0.0)))[:5]
+    print("largest resident-memory growth per read: " + ", ".join(
+        f"{m.seed}:{m.index} {float(o.extra.get('rss_growth_mb', 0.0)):.0f} MB"
+        for m, o in heaviest))
     slowest = max(results, key=lambda r: r[1].seconds)
     peak = max(r[1].peak_rss_mb for r in results)
     print(f"\n{len(results)} mutants of {len(seeds)} seeds in {elapsed:.0f} s with {args.jobs} "
