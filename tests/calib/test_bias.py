@@ -117,3 +117,45 @@ def test_without_motion_nothing_is_corrected(
     off = calibrate(ruler.contacts, puma_sessions, refs,  # type: ignore[arg-type]
                     CalibrationOptions(leave_one_out=False, correct_bias=False))
     assert [p.offset for p in off.parameters] == [p.offset for p in plain.parameters]
+
+
+def test_the_bias_is_reported_per_parameter(
+    puma_experiment: PumaExperiment, puma_sessions: list[object]
+) -> None:
+    from lcest.calib.report import calibrated_geometry, render_text, result_document
+
+    ruler = load_geometry(puma_experiment.ruler_yaml)
+    refs = [ReferencePoint(puma_experiment.names[3], "forearm_edge",
+                           puma_experiment.truth_points[3], 0.002)]
+    result = calibrate(ruler.contacts, puma_sessions, refs,  # type: ignore[arg-type]
+                       CalibrationOptions(leave_one_out=False))
+    document = result_document(result)["calibration"]
+    by_name = {p["name"]: p for p in document["parameters"]}
+    # 1000 samples at 0.02 deg: the in-plane offset is biased by more than half its std
+    x = result.parameter("forearm_edge.point.x")
+    assert by_name["point.x"]["bias"] == x.bias and abs(x.bias) > 0.5 * x.std
+    assert by_name["point.x"]["note"] == x.note and "(1 sigma); corrected" in x.note
+    assert "note" not in by_name["point.y"]  # set by the reference, not biased
+    assert document["joint_noise_deg"]["forearm_edge"] == pytest.approx(0.02, rel=0.05)
+    assert x.note in render_text(result)
+    geometry = calibrated_geometry(ruler, result, output=puma_experiment.folder / "out.yaml",
+                                   logs=puma_experiment.names)
+    correction = geometry.contacts[0].metadata["provenance"]["errors_in_variables"]
+    assert correction["bias"]["point"]["x"] == x.bias
+    assert correction["notes"] == [p.note for p in result.parameters if p.note]
+
+
+def test_sessions_shift_the_joints_that_move_the_contact_link(
+    puma_experiment: PumaExperiment, puma_sessions: list[object]
+) -> None:
+    session = puma_sessions[0]
+    motion = session.motion  # type: ignore[attr-defined]
+    assert motion.moving("link3") == ("joint1", "joint2", "joint3")
+    rotations, translations = session.poses["forearm_edge"]  # type: ignore[attr-defined]
+    same = motion.poses("link3", {})
+    assert np.array_equal(same[0], rotations) and np.array_equal(same[1], translations)
+    # shifting joint 3 by a small angle turns link 3 about its axis by that angle in every sample
+    turned, _ = motion.poses("link3", {"joint3": 1e-3})
+    relative = np.einsum("nji,njk->nik", rotations, turned)
+    angles = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    assert np.allclose(angles, 1e-3, rtol=1e-6)
