@@ -464,6 +464,8 @@ def calibration_sections(result: Any) -> list[Section]:
         )
     findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
     findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
+    # Errors-in-variables bias corrections large against the std (weakly determined parameters).
+    findings += [p.note for p in result.parameters if getattr(p, "note", "")]
     if not findings:
         findings = ["Every shape parameter combination is determined by the logs."]
     verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
