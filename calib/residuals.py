@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from lcest.calib.params import EnvironmentModel, ShapeModel
+from lcest.calib.params import EnvironmentModel, ShapeFeatures, ShapeModel
 from numpy.typing import NDArray
 
 from lcest.errors import SolverError
@@ -99,13 +99,47 @@ def block_residual(
     key = (shape.type, env.kind)
     if key[0] == "capsule":
         return _numeric(shape, x, env, y, poses, jacobian=jacobian)
-    return _ANALYTIC[key](shape, x, env, y, poses, jacobian)
+    return _ANALYTIC[key](_Block.at(shape, x, env, y, poses), jacobian)
+
+
+@dataclass(frozen=True)
+class _Block:
+    """What every pair's residual starts from: the shape's link-frame features at its offsets,
+    the environment model and offsets ``y``, and the link poses of the block's samples."""
+
+    shape: ShapeModel
+    f: ShapeFeatures
+    env: EnvironmentModel
+    y: FloatArray
+    poses: BlockPoses
+
+    @classmethod
+    def at(
+        cls, shape: ShapeModel, x: FloatArray, env: EnvironmentModel, y: FloatArray, poses: BlockPoses
+    ) -> _Block:
+        return cls(shape, shape.features(x), env, y, poses)
+
+    def env_from_shape(self) -> FloatArray:
+        """The environment point relative to the shape's point, link frame, (n, 3) metres."""
+        return _local_env_point(self.env, self.y, self.poses) - self.f.point
+
+    def shape_in_world(self) -> FloatArray:
+        """The shape's point in the world frame for every sample, (n, 3) metres."""
+        return _world_points(self.f.point, self.poses)
+
+    @property
+    def count(self) -> int:
+        return self.poses.count
 
 
 def _local_env_point(env: EnvironmentModel, y: FloatArray, poses: BlockPoses) -> FloatArray:
     point, _, _ = env.value(y)
     local = (poses.rotations_t.reshape(-1, 3) @ point).reshape(poses.count, 3)
     return np.asarray(local - poses.local_origin)
+
+
+def _world_points(point: FloatArray, poses: BlockPoses) -> FloatArray:
+    return np.einsum("nij,j->ni", poses.rotations, point) + poses.translations
 
 
 def _skew(v: FloatArray) -> FloatArray:
@@ -128,131 +162,83 @@ def _edge_frame(u: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray, F
     return b1, b2, db1, db2
 
 
-def _edge_point(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
+def _edge_point(b: _Block, jacobian: bool) -> BlockResidual:
     # Two rows per sample: the components of the perpendicular from the edge to the point along
     # two unit axes across the edge (its length is the distance; the third, along-edge
     # component of a 3-vector form would carry nothing).
-    f = shape.features(x)
-    u = f.direction
-    b1, b2, db1, db2 = _edge_frame(u, shape.e1)
-    w = _local_env_point(env, y, poses) - f.point  # (n, 3) env point relative to the edge point
+    f = b.f
+    b1, b2, db1, db2 = _edge_frame(f.direction, b.shape.e1)
+    w = b.env_from_shape()  # (n, 3) env point relative to the edge point
     across = np.column_stack([b1, b2])  # (3, 2)
     r = w @ across
     if not jacobian:
         return BlockResidual(r, None, None)
     # r_k = b_k(u) . (y - p): d/dp = -b_k^T; d/du = w^T db_k/du; d/ds = b_k^T R^T = (R b_k)^T.
-    d_shape = np.empty((poses.count, 2, shape.size))
+    d_shape = np.empty((b.count, 2, b.shape.size))
     d_shape[:, 0, :] = w @ (db1 @ f.d_direction) - b1 @ f.d_point
     d_shape[:, 1, :] = w @ (db2 @ f.d_direction) - b2 @ f.d_point
-    turned = (poses.rotations.reshape(-1, 3) @ across).reshape(poses.count, 3, 2)
+    turned = (b.poses.rotations.reshape(-1, 3) @ across).reshape(b.count, 3, 2)
     d_env = np.ascontiguousarray(np.swapaxes(turned, 1, 2))
     return BlockResidual(r, d_shape, d_env)
 
 
-def _face_point(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
-    f = shape.features(x)
+def _face_point(b: _Block, jacobian: bool) -> BlockResidual:
+    f = b.f
     n = f.direction
-    w = _local_env_point(env, y, poses) - f.point
+    w = b.env_from_shape()
     r = (w @ n)[:, None]
     if not jacobian:
         return BlockResidual(r, None, None)
     # r = n.(y - p): d/dp = -n^T; d/dn = (y - p)^T; d/ds = n^T R^T = (R n)^T.
     d_shape = (w @ f.d_direction - (n @ f.d_point)[None, :])[:, None, :]
-    d_env = np.einsum("nij,j->ni", poses.rotations, n)[:, None, :]
+    d_env = np.einsum("nij,j->ni", b.poses.rotations, n)[:, None, :]
     return BlockResidual(r, d_shape, d_env)
 
 
-def _point_point(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
-    f = shape.features(x)
-    r = f.point - _local_env_point(env, y, poses)
+def _point_point(b: _Block, jacobian: bool) -> BlockResidual:
+    r = -b.env_from_shape()  # shape point minus environment point, link frame
     if not jacobian:
         return BlockResidual(r, None, None)
-    d_shape = np.broadcast_to(f.d_point, (poses.count, 3, shape.size)).copy()
-    return BlockResidual(r, d_shape, -poses.rotations_t)
+    d_shape = np.broadcast_to(b.f.d_point, (b.count, 3, b.shape.size)).copy()
+    return BlockResidual(r, d_shape, -b.poses.rotations_t)
 
 
-def _world_points(point: FloatArray, poses: BlockPoses) -> FloatArray:
-    return np.einsum("nij,j->ni", poses.rotations, point) + poses.translations
-
-
-def _point_plane(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
-    f = shape.features(x)
-    _, normal, offset = env.value(y)
+def _point_plane(b: _Block, jacobian: bool) -> BlockResidual:
+    f = b.f
+    _, normal, offset = b.env.value(b.y)
     radius = f.radius  # zero for a point; the sphere's centres sit one radius off the plane
-    world = _world_points(f.point, poses)
+    world = b.shape_in_world()
     r = (world @ normal - offset - radius)[:, None]
     if not jacobian:
         return BlockResidual(r, None, None)
     # d/dp = N^T R; d/dradius = -1; d/dh = -1; d/dN = X^T.
-    d_shape = np.einsum("j,njk->nk", normal, poses.rotations) @ f.d_point - f.d_radius[None, :]
-    d_env = np.empty((poses.count, 3))
+    d_shape = np.einsum("j,njk->nk", normal, b.poses.rotations) @ f.d_point - f.d_radius[None, :]
+    d_env = np.empty((b.count, 3))
     d_env[:, 0] = -1.0
-    d_env[:, 1:3] = world @ env.direction_jacobian(y)
+    d_env[:, 1:3] = world @ b.env.direction_jacobian(b.y)
     return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
 
 
-def _point_line(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
-    f = shape.features(x)
-    line_point, m, _ = env.value(y)
-    w = _world_points(f.point, poses) - line_point
+def _point_line(b: _Block, jacobian: bool) -> BlockResidual:
+    env = b.env
+    line_point, m, _ = env.value(b.y)
+    w = b.shape_in_world() - line_point
     along = w @ m
     r = w - along[:, None] * m
     if not jacobian:
         return BlockResidual(r, None, None)
     projector = np.eye(3) - np.outer(m, m)
-    d_shape = np.einsum("ij,njk->nik", projector, poses.rotations) @ f.d_point
-    dm = env.direction_jacobian(y)
-    d_env = np.empty((poses.count, 3, 4))
+    d_shape = np.einsum("ij,njk->nik", projector, b.poses.rotations) @ b.f.d_point
+    dm = env.direction_jacobian(b.y)
+    d_env = np.empty((b.count, 3, 4))
     d_env[:, :, 0:2] = -(projector @ np.column_stack([env.e1, env.e2]))[None]
     d_env[:, :, 2:4] = -(m[None, :, None] * (w @ dm)[:, None, :] + along[:, None, None] * dm[None])
     return BlockResidual(r, d_shape, d_env)
 
 
-def _sphere_point(
-    shape: ShapeModel,
-    x: FloatArray,
-    env: EnvironmentModel,
-    y: FloatArray,
-    poses: BlockPoses,
-    jacobian: bool,
-) -> BlockResidual:
-    f = shape.features(x)
-    v = _local_env_point(env, y, poses) - f.point
+def _sphere_point(b: _Block, jacobian: bool) -> BlockResidual:
+    f = b.f
+    v = b.env_from_shape()
     distance = np.linalg.norm(v, axis=1)
     r = (distance - f.radius)[:, None]
     if not jacobian:
@@ -261,16 +247,17 @@ def _sphere_point(
         raise SolverError(None, "an environment point sits exactly at a sphere centre")
     v_hat = v / distance[:, None]
     d_shape = -(v_hat @ f.d_point) - f.d_radius[None, :]
-    d_env = np.einsum("nij,nj->ni", poses.rotations, v_hat)
+    d_env = np.einsum("nij,nj->ni", b.poses.rotations, v_hat)
     return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
 
 
 def _capsule_distance(
     shape: ShapeModel, x: FloatArray, env: EnvironmentModel, y: FloatArray, poses: BlockPoses
 ) -> FloatArray:
-    f = shape.features(x)
+    b = _Block.at(shape, x, env, y, poses)
+    f = b.f
     if env.kind == "point":
-        local = _local_env_point(env, y, poses) - f.point
+        local = b.env_from_shape()
         along = np.clip(local @ f.direction, 0.0, f.length)
         gap = np.linalg.norm(local - along[:, None] * f.direction, axis=1)
         return gap - f.radius
