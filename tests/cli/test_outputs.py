@@ -337,7 +337,7 @@ def test_interrupt_while_swapping_report_folders_keeps_the_old_one(
     report = tmp_path / "report"
     _old_report(report)
     real_replace = os.replace
-    pressed = []
+    pressed: list[bool] = []
 
     def interrupted(src: Any, dst: Any, **kwargs: Any) -> None:
         # Ctrl-C arrives once, during the rename of the new folder onto the old one's place.
