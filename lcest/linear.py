@@ -22,6 +22,7 @@ All positions are world frame, metres; rotations map link to world.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -625,25 +626,23 @@ class LinearAccumulator:
 
         in_plane = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]  # rms along axis_1, axis_2
         needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
-        weak: list[FloatArray] = []
-        notes: list[str] = []
         what = "sphere centres" if radius else "swept points"
-        for index, (extent, axis) in enumerate(zip(in_plane, (axis_1, axis_2), strict=True)):
-            if extent < needed:
-                vec = np.zeros(3)
-                vec[index] = 1.0  # spread along axis_k is what fixes tilt_k
-                weak.append(vec)
-                notes.append(
-                    f"the {what} spread only {extent * 1e3:.3g} mm (rms) along world direction "
-                    f"{fmt_vec(axis)}; the plane's tilt towards it is undetermined (sweep the "
-                    f"contact over at least {needed * 1e3:.3g} mm in that direction)"
-                )
+        weak, notes = plane_tilt_weak(
+            in_plane,
+            (axis_1, axis_2),
+            needed,
+            lambda extent, axis: (
+                f"the {what} spread only {extent * 1e3:.3g} mm (rms) along world direction "
+                f"{fmt_vec(axis)}; the plane's tilt towards it is undetermined (sweep the "
+                f"contact over at least {needed * 1e3:.3g} mm in that direction)"
+            ),
+        )
         world_centroid = centroid + origin
         offset = float(normal @ world_centroid) - radius
         return contact_estimate(
             spec,
             samples_used=n,
-            parameter_names=("tilt_1", "tilt_2", "offset"),
+            parameter_names=PLANE_PARAMETERS,
             covariance=covariance,
             isotropic=isotropic,
             spread=spread,
@@ -657,11 +656,7 @@ class LinearAccumulator:
             sigma=sigma_used,
             sigma_source=source,
             plane=(normal, offset),
-            link_point=(
-                np.asarray(spec.shape.point, dtype=np.float64).copy()
-                if isinstance(spec.shape, Point)
-                else None
-            ),
+            link_point=_robot_point(spec),
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
         )
 
@@ -705,7 +700,7 @@ class LinearAccumulator:
         weak: list[FloatArray] = []
         notes: list[str] = []
         if extent < needed:
-            weak = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
+            weak = line_direction_weak()
             notes.append(
                 f"the swept points spread only {extent * 1e3:.3g} mm (rms) along world direction "
                 f"{fmt_vec(direction)}; the line's direction is undetermined (slide the contact "
@@ -715,7 +710,7 @@ class LinearAccumulator:
         return contact_estimate(
             spec,
             samples_used=n,
-            parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+            parameter_names=LINE_PARAMETERS,
             covariance=covariance,
             isotropic=isotropic,
             spread=spread,
@@ -729,13 +724,45 @@ class LinearAccumulator:
             sigma=sigma_used,
             sigma_source=source,
             line=(world_centroid, direction),
-            link_point=(
-                np.asarray(spec.shape.point, dtype=np.float64).copy()
-                if isinstance(spec.shape, Point)
-                else None
-            ),
+            link_point=_robot_point(spec),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
         )
+
+
+#: Tangent-space parameters of an environment plane and line (see the notes below for their meaning).
+PLANE_PARAMETERS = ("tilt_1", "tilt_2", "offset")
+LINE_PARAMETERS = ("tilt_1", "tilt_2", "shift_1", "shift_2")
+
+
+def plane_tilt_weak(
+    extents: FloatArray,
+    axes: tuple[FloatArray, FloatArray],
+    needed: float,
+    note: Callable[[float, FloatArray], str],
+) -> tuple[list[FloatArray], list[str]]:
+    """Weak plane parameters: tilt_k is undetermined when the contact spread only ``extents[k]``
+    (rms, metres) along world direction ``axes[k]``, under ``needed`` (metres); ``note(extent,
+    axis)`` says so for the report.  Returns the weak parameter-space directions and the notes.
+    """
+    weak: list[FloatArray] = []
+    notes: list[str] = []
+    for index, (extent, axis) in enumerate(zip(extents, axes, strict=True)):
+        if extent < needed:
+            vec = np.zeros(3)
+            vec[index] = 1.0  # spread along axis_k is what fixes tilt_k
+            weak.append(vec)
+            notes.append(note(extent, axis))
+    return weak, notes
+
+
+def line_direction_weak() -> list[FloatArray]:
+    """The weak parameter-space directions of a line whose direction is undetermined: its tilts."""
+    return [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
+
+
+def _robot_point(spec: ContactSpec) -> FloatArray | None:
+    """The link-frame contact point of a robot point shape (metres), None for any other shape."""
+    return np.asarray(spec.shape.point, dtype=np.float64).copy() if isinstance(spec.shape, Point) else None
 
 
 def plane_parameter_note(axis_1: FloatArray, axis_2: FloatArray, pivot: FloatArray) -> str:

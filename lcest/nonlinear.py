@@ -35,8 +35,10 @@ from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, SolverError
 from lcest.linear import (
+    LINE_PARAMETERS,
     MIN_DIRECTION_SPREAD,
     MIN_SPATIAL_SPREAD,
+    PLANE_PARAMETERS,
     SPREAD_PER_SIGMA,
     FloatArray,
     Spread,
@@ -44,8 +46,10 @@ from lcest.linear import (
     check_samples,
     contact_estimate,
     fmt_vec,
+    line_direction_weak,
     line_parameter_note,
     plane_parameter_note,
+    plane_tilt_weak,
     pseudo_inverse,
     resolve_sigma,
     rotate_vectors,
@@ -382,6 +386,23 @@ def _run(
     return _Fit(theta, residuals, jacobian, weights, converged, iterations, message, scale, loss != "linear")
 
 
+def _recentred(fit: _Fit, residuals: FloatArray, jacobian: FloatArray, loss: Loss) -> _Fit:
+    """The same fit, evaluated about re-centred parameters (theta = 0 is the optimum there):
+    ``residuals`` (metres) and ``jacobian`` are the re-centred problem's at zero."""
+    return replace(
+        fit,
+        theta=np.zeros(fit.theta.shape),
+        residuals=residuals,
+        jacobian=jacobian,
+        weights=robust_weights(residuals, loss, fit.f_scale),
+    )
+
+
+def _with_fit_message(note: str, fit: _Fit) -> str:
+    """``note`` followed by the solver's message when the fit did not converge."""
+    return note + ("" if fit.converged else f"; {fit.message}")
+
+
 def _uncertainty(
     fit: _Fit, sigma: float | None, name: str
 ) -> tuple[FloatArray, FloatArray, float, str, FloatArray, float]:
@@ -649,35 +670,26 @@ def _solve_plane(
     axes = (axis_1, np.cross(normal, axis_1))
     problem = _plane_problem(shape, rot, shifted, normal, axes, pivot_plane)
     residuals, jacobian = problem.evaluate(np.zeros(3))
-    # the same fit, evaluated about the re-centred parameters (theta = 0 is the optimum there)
-    final = replace(
-        fit,
-        theta=np.zeros(3),
-        residuals=residuals,
-        jacobian=jacobian,
-        weights=robust_weights(residuals, loss, fit.f_scale),
-    )
+    final = _recentred(fit, residuals, jacobian, loss)
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     spread = Spread.of(bread, weight)
     extents = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]
     needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
-    weak: list[FloatArray] = []
-    notes: list[str] = []
-    for index, (extent, axis) in enumerate(zip(extents, axes, strict=True)):
-        if extent < needed:
-            vec = np.zeros(3)
-            vec[index] = 1.0
-            weak.append(vec)
-            notes.append(
-                f"the contact points on the {shape.type} spread only {extent * 1e3:.3g} mm (rms) "
-                f"along world direction {fmt_vec(axis)}; the plane's tilt towards it is "
-                f"undetermined (roll the {shape.type} over at least {needed * 1e3:.3g} mm)"
-            )
+    weak, notes = plane_tilt_weak(
+        extents,
+        axes,
+        needed,
+        lambda extent, axis: (
+            f"the contact points on the {shape.type} spread only {extent * 1e3:.3g} mm (rms) "
+            f"along world direction {fmt_vec(axis)}; the plane's tilt towards it is "
+            f"undetermined (roll the {shape.type} over at least {needed * 1e3:.3g} mm)"
+        ),
+    )
     world_pivot = pivot_plane + origin
     return contact_estimate(
         spec,
         samples_used=n,
-        parameter_names=("tilt_1", "tilt_2", "offset"),
+        parameter_names=PLANE_PARAMETERS,
         covariance=covariance,
         isotropic=isotropic,
         spread=spread,
@@ -694,8 +706,7 @@ def _solve_plane(
         downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
-        message=plane_parameter_note(axes[0], axes[1], world_pivot)
-        + ("" if fit.converged else f"; {fit.message}"),
+        message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
     )
 
 
@@ -791,14 +802,7 @@ def _solve_edge_line(
     axis_1 = perpendicular_basis(direction, canonical=True)[0]
     axes = (axis_1, np.cross(direction, axis_1))
     residuals, jacobian = _line_problem(edge_point, edge_dir, direction, axes, pivot).evaluate(np.zeros(4))
-    # the same fit, evaluated about the re-centred parameters (theta = 0 is the optimum there)
-    final = replace(
-        fit,
-        theta=np.zeros(4),
-        residuals=residuals,
-        jacobian=jacobian,
-        weights=robust_weights(residuals, loss, fit.f_scale),
-    )
+    final = _recentred(fit, residuals, jacobian, loss)
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     # tilts scaled by the reach of the contact along the line: every column is then a unit-like
     # normal component, so the spread threshold of point contacts applies
@@ -808,7 +812,7 @@ def _solve_edge_line(
     weak: list[FloatArray] = []
     notes: list[str] = []
     if reach < needed_mm:
-        weak = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]
+        weak = line_direction_weak()
         notes.append(
             f"the contact moved only {reach * 1e3:.3g} mm (rms) along the line; its direction is "
             f"undetermined (slide the edge at least {needed_mm * 1e3:.3g} mm along the line)"
@@ -828,7 +832,7 @@ def _solve_edge_line(
     return contact_estimate(
         spec,
         samples_used=n,
-        parameter_names=("tilt_1", "tilt_2", "shift_1", "shift_2"),
+        parameter_names=LINE_PARAMETERS,
         covariance=covariance,
         isotropic=isotropic,
         spread=spread,
@@ -846,8 +850,7 @@ def _solve_edge_line(
         downweighted=int(np.sum(final.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
-        message=line_parameter_note(axes[0], axes[1], world_pivot)
-        + ("" if fit.converged else f"; {fit.message}"),
+        message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
     )
 
 
