@@ -40,7 +40,7 @@ def read_options(func: F) -> F:
         type=click.Choice(["rad", "deg"]),
         default="rad",
         show_default=True,
-        help="Unit of joint angles in CSV logs.",
+        help="Unit of the joint columns of CSV logs; deg converts every joint column.",
     )(func)
     func = click.option(
         "--time-source",
