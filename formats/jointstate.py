@@ -38,9 +38,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointBatch
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, normalise
 
 if TYPE_CHECKING:
+    from lcest.formats.base import ReadOptions
     from rosbags.typesys.store import Typestore
 
 log = logging.getLogger(__name__)
@@ -70,6 +71,19 @@ class DecodedJointStates:
 
     batches: list[JointBatch]
     slow_path: int
+
+
+
+def normalise_decoded(decoded: DecodedJointStates, source: LogSource, options: ReadOptions) -> JointLog:
+    """The `JointLog` of a whole topic's decoded messages, normalised as ``options`` ask (time
+    source, angle unit), counting the messages that needed the full deserializer."""
+    return normalise(
+        decoded.batches,
+        source,
+        time_source=options.time_source,
+        angle_unit=options.angle_unit,
+        counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
+    )
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,11 @@ from lcest.formats.base import (
     choose_topic,
     is_joint_state,
 )
-from lcest.formats.jointstate import decode_joint_states
+from lcest.formats.jointstate import decode_joint_states, normalise_decoded
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
-from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
+from lcest.jointlog import JointLog, LogSource, NormalisationCounts
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -256,13 +256,7 @@ class Rosbag1Reader:
         _check_count(path, chosen, len(blobs))
         decoded = decode_joint_states(blobs, log_ns, "ros1", str(path), chosen.name)
         del blobs
-        return normalise(
-            decoded.batches,
-            source,
-            time_source=options.time_source,
-            angle_unit=options.angle_unit,
-            counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
-        )
+        return normalise_decoded(decoded, source, options)
 
     def read_chunks(
         self, path: Path, options: ReadOptions, chunk_messages: int

@@ -38,11 +38,11 @@ from lcest.formats.base import (
     choose_topic,
     is_joint_state,
 )
-from lcest.formats.jointstate import collect_raw, decode_joint_states
+from lcest.formats.jointstate import collect_raw, decode_joint_states, normalise_decoded
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
-from lcest.jointlog import JointLog, LogSource, NormalisationCounts, normalise
+from lcest.jointlog import JointLog, LogSource, NormalisationCounts
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -450,13 +450,7 @@ class Rosbag2Reader:
         del blobs
         for warning in bag.warnings:  # about the bag as a whole: `inspect` reports them
             log.info("%s: %s", path, warning)
-        return normalise(
-            decoded.batches,
-            source,
-            time_source=options.time_source,
-            angle_unit=options.angle_unit,
-            counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
-        )
+        return normalise_decoded(decoded, source, options)
 
     def read_chunks(
         self, path: Path, options: ReadOptions, chunk_messages: int
