@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -141,3 +142,57 @@ def simulate_session(
         return SimulatedSession(folder, geometry_file, geometry, log, simulated)
 
     return make
+
+
+#: Further contacts of the PUMA setup, as list items to append to `FOREARM_EDGE_GEOMETRY`: a
+#: face of the forearm (normal along link3 x) against a point, and a point 10 cm out of the
+#: wrist (link6) against a plane.
+FOREARM_FACE_AND_PROBE = """\
+  - name: forearm_face
+    link: link3
+    shape: {type: face, point: [0.06, 0.0, 0.0], normal: [1, 0, 0]}
+    environment: point
+  - name: probe
+    link: link6
+    shape: {type: point, point: [0.0, 0.0, 0.1]}
+    environment: plane
+"""
+
+#: The forearm as a capsule (43 cm long, 5 cm radius) against a point, a nonlinear pair, as a list
+#: item to append to `FOREARM_EDGE_GEOMETRY`.
+FOREARM_CAPSULE = """\
+  - name: forearm_capsule
+    link: link3
+    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
+    environment: point
+"""
+
+#: Truth of one forearm-edge session: the edge touches the arm-rest point 25 cm along it while
+#: joint 2 sweeps +-0.15 rad and joint 3 keeps the contact (forearm about horizontal).
+FOREARM_EDGE_SWEEP: dict[str, Any] = {
+    "lcest": 1,
+    "sessions": [{
+        "contact": "forearm_edge",
+        "environment": {"touch": {"along": 0.25}},
+        "motion": {"start": {"joint1": 0.2, "joint2": 0.3, "joint3": -1.9},
+                   "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint3"]},
+    }],
+}
+
+
+@pytest.fixture(scope="session")
+def forearm_face_and_probe() -> str:
+    """Contact list items of the forearm face and the wrist probe (`FOREARM_FACE_AND_PROBE`)."""
+    return FOREARM_FACE_AND_PROBE
+
+
+@pytest.fixture(scope="session")
+def forearm_capsule() -> str:
+    """Contact list item of the forearm capsule against a point (`FOREARM_CAPSULE`)."""
+    return FOREARM_CAPSULE
+
+
+@pytest.fixture(scope="session")
+def forearm_edge_sweep() -> dict[str, Any]:
+    """A fresh copy of the forearm-edge sweep truth (`FOREARM_EDGE_SWEEP`), as a dict."""
+    return copy.deepcopy(FOREARM_EDGE_SWEEP)

@@ -28,53 +28,27 @@ from lcest.geometry import load_geometry
 from lcest.jointlog import JointLog, LogSource
 from lcest.simulate import SimulationOptions, simulate, truth_from_dict
 
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-  - name: forearm_face
-    link: link3
-    shape: {type: face, point: [0.06, 0.0, 0.0], normal: [1, 0, 0]}
-    environment: point
-  - name: probe
-    link: link6
-    shape: {type: point, point: [0.0, 0.0, 0.1]}
-    environment: plane
-"""
-CAPSULE = """\
-  - name: forearm_capsule
-    link: link3
-    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
-    environment: point
-"""
-EDGE_TRUTH = {
-    "lcest": 1,
-    "sessions": [{
-        "contact": "forearm_edge",
-        "environment": {"touch": {"along": 0.25}},
-        "motion": {"start": {"joint1": 0.2, "joint2": 0.3, "joint3": -1.9},
-                   "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint3"]},
-    }],
-}
 SAMPLES = 3000
 NOISE_DEG = 0.05
 LINEAR = ("forearm_edge", "forearm_face", "probe")
 
 
 @pytest.fixture(scope="module")
-def geometry(tmp_path_factory):
+def geometry_text(forearm_edge_geometry, forearm_face_and_probe):
+    """The forearm edge and face against points and the wrist probe against a plane."""
+    return forearm_edge_geometry + forearm_face_and_probe
+
+
+@pytest.fixture(scope="module")
+def geometry(tmp_path_factory, geometry_text):
     folder = tmp_path_factory.mktemp("follow_geometry")
-    (folder / "geometry.yaml").write_text(GEOMETRY)
+    (folder / "geometry.yaml").write_text(geometry_text)
     return load_geometry(folder / "geometry.yaml")
 
 
 @pytest.fixture(scope="module")
-def simulated(geometry):
-    return simulate(geometry, truth_from_dict(EDGE_TRUTH),
+def simulated(geometry, forearm_edge_sweep):
+    return simulate(geometry, truth_from_dict(forearm_edge_sweep),
                     SimulationOptions(samples=SAMPLES, noise_deg=NOISE_DEG, seed=3))
 
 
@@ -410,8 +384,8 @@ def test_too_few_samples_is_a_note_then_an_error(geometry, simulated):
         online.estimates(strict=True)
 
 
-def test_nonlinear_contacts_are_refused(logs, tmp_path):
-    (tmp_path / "capsule.yaml").write_text(GEOMETRY + CAPSULE)
+def test_nonlinear_contacts_are_refused(logs, tmp_path, geometry_text, forearm_capsule):
+    (tmp_path / "capsule.yaml").write_text(geometry_text + forearm_capsule)
     geometry = load_geometry(tmp_path / "capsule.yaml")
     with pytest.raises(SolverError, match=r"forearm_capsule \(capsule against point\)"):
         follow(logs["csv"], geometry, _options())  # all contacts: the capsule is among them

@@ -15,16 +15,9 @@ from lcest.errors import GeometryError, SolverError
 from lcest.geometry import load_geometry
 from lcest.simulate import SimulationOptions, load_truth, simulate, truth_from_dict
 
-# Contacts simulated besides the forearm edge of the shared geometry (`forearm_edge_geometry`).
+# Contacts simulated besides the forearm edge of the shared geometry (`forearm_edge_geometry`),
+# between its face and probe (`forearm_face_and_probe`) and its capsule (`forearm_capsule`).
 PUMA_MORE_CONTACTS = """\
-  - name: forearm_face
-    link: link3
-    shape: {type: face, point: [0.06, 0.0, 0.0], normal: [1, 0, 0]}
-    environment: point
-  - name: probe
-    link: link6
-    shape: {type: point, point: [0.0, 0.0, 0.1]}
-    environment: plane
   - name: ball_plane
     link: link6
     shape: {type: sphere, center: [0.0, 0.0, 0.1], radius: 0.03}
@@ -44,10 +37,6 @@ PUMA_MORE_CONTACTS = """\
   - name: forearm_box
     link: link3
     shape: {type: box, size: [0.12, 0.09, 0.43], origin: {xyz: [0, 0, 0.215]}}
-    environment: point
-  - name: forearm_capsule
-    link: link3
-    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
     environment: point
 """
 
@@ -84,9 +73,11 @@ contacts:
 
 
 @pytest.fixture(scope="module")
-def puma(tmp_path_factory, forearm_edge_geometry):
+def puma(tmp_path_factory, forearm_edge_geometry, forearm_face_and_probe, forearm_capsule):
     folder = tmp_path_factory.mktemp("puma")
-    (folder / "geometry.yaml").write_text(forearm_edge_geometry + PUMA_MORE_CONTACTS)
+    (folder / "geometry.yaml").write_text(
+        forearm_edge_geometry + forearm_face_and_probe + PUMA_MORE_CONTACTS + forearm_capsule
+    )
     return load_geometry(folder / "geometry.yaml")
 
 

@@ -16,39 +16,17 @@ from lcest.formats.writers import write_log
 from lcest.geometry import load_geometry
 from lcest.simulate import SimulationOptions, simulate, truth_from_dict
 
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-  - name: forearm_capsule
-    link: link3
-    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
-    environment: point
-"""
-TRUTH = {
-    "lcest": 1,
-    "sessions": [{
-        "contact": "forearm_edge",
-        "environment": {"touch": {"along": 0.25}},
-        "motion": {"start": {"joint1": 0.2, "joint2": 0.3, "joint3": -1.9},
-                   "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint3"]},
-    }],
-}
 SAMPLES = 2000
 
 
 @pytest.fixture(scope="module")
-def case(tmp_path_factory):
+def case(tmp_path_factory, forearm_edge_geometry, forearm_capsule, forearm_edge_sweep):
     """Geometry file and a simulated PUMA edge sweep as CSV text and as an mcap file."""
     folder = tmp_path_factory.mktemp("follow_cli")
     geometry_path = folder / "geometry.yaml"
-    geometry_path.write_text(GEOMETRY)
+    geometry_path.write_text(forearm_edge_geometry + forearm_capsule)
     geometry = load_geometry(geometry_path)
-    simulated = simulate(geometry, truth_from_dict(TRUTH),
+    simulated = simulate(geometry, truth_from_dict(forearm_edge_sweep),
                          SimulationOptions(samples=SAMPLES, noise_deg=0.05, seed=4))
     csv_path = folder / "sweep.csv"
     mcap_path = folder / "sweep.mcap"
@@ -61,6 +39,16 @@ def case(tmp_path_factory):
 
 def _lines(stdout: str) -> list[dict]:
     return [json.loads(line) for line in stdout.splitlines()]
+
+
+def _follow_while(run_cli, change, *args):
+    """``lcest estimate --follow *args`` while ``change`` (run in a thread) alters the log."""
+    thread = threading.Thread(target=change)
+    thread.start()
+    try:
+        return run_cli("estimate", "--follow", *args)
+    finally:
+        thread.join()
 
 
 def _batch(run_cli, case, log) -> dict:
@@ -156,13 +144,8 @@ def test_truncated_file_is_one_error_line_exit_1(run_cli, case, tmp_path):
         with path.open("r+b") as handle:
             handle.truncate(200)
 
-    thread = threading.Thread(target=truncate)
-    thread.start()
-    try:
-        result = run_cli("estimate", "--follow", path, "-g", case["geometry"], "--contact",
-                         "forearm_edge", "--timeout", "10", "--poll", "0.01")
-    finally:
-        thread.join()
+    result = _follow_while(run_cli, truncate, path, "-g", case["geometry"], "--contact",
+                           "forearm_edge", "--timeout", "10", "--poll", "0.01")
     assert result.exit_code == 1, result
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1
@@ -180,13 +163,8 @@ def test_partial_lines_written_slowly_give_the_batch_answer(run_cli, case, tmp_p
         with path.open("ab") as handle:
             handle.write(data[1010:])
 
-    thread = threading.Thread(target=finish)
-    thread.start()
-    try:
-        result = run_cli("estimate", "--follow", path, "-g", case["geometry"], "--contact",
-                         "forearm_edge", "--timeout", "1", "--poll", "0.01")
-    finally:
-        thread.join()
+    result = _follow_while(run_cli, finish, path, "-g", case["geometry"], "--contact",
+                           "forearm_edge", "--timeout", "1", "--poll", "0.01")
     assert result.exit_code == 0, result
     final = _lines(result.stdout)[-1]
     assert final["samples"] == SAMPLES and final["dropped"]["stale"] == 0
