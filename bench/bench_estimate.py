@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import subprocess
@@ -113,8 +114,11 @@ def _run(script: str, *args: str) -> dict[str, float]:
     not count waiting for a core.
     """
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # One BLAS thread, as the lcest CLI sets it: the matrices are small and extra threads only
+    # contend for the cores of a shared machine.  Same setting for the baseline.
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     done = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
-                          check=False)
+                          check=False, env=env)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"benchmark child failed:\n{done.stderr}")

@@ -92,6 +92,12 @@ _PAIRS3, _INDEX3 = _pair_index(3)
 _PAIRS4, _INDEX4 = _pair_index(4)
 
 
+def column_sums(rows: FloatArray) -> FloatArray:
+    """``rows.sum(axis=0)`` of an (n, k) array as one BLAS product: numpy's strided axis-0
+    reduction is several times slower on the tall, narrow chunks the accumulator sees."""
+    return np.ones(len(rows)) @ rows
+
+
 def _products(vectors: FloatArray, pairs: list[tuple[int, int]]) -> FloatArray:
     """Per row, the unique products ``v_j v_k`` (n, len(pairs)): the entries of ``v v^T``."""
     out = np.empty((len(vectors), len(pairs)))
@@ -400,8 +406,8 @@ class LinearAccumulator:
         shifted = trans - self._origin
         self._count += n
         self._weight += float(w.sum())
-        self._link_origin += shifted.sum(axis=0)
-        self._rot_sum += rot.sum(axis=0).T
+        self._link_origin += column_sums(shifted)
+        self._rot_sum += column_sums(rot.reshape(n, 9)).reshape(3, 3).T
         self._rot_trans += shifted.reshape(-1) @ rot.reshape(-1, 3)  # sum R_i^T t_i
         if self._swept:
             self._update_moments(self._swept_points(rot, shifted), w)
@@ -449,16 +455,16 @@ class LinearAccumulator:
             self._S0 += n * np.eye(3)
         self._b += w @ g
         self._c += float(w @ hh)
-        self._b0 += g.sum(axis=0)
+        self._b0 += column_sums(g)
         self._c0 += float(hh.sum())
         gw = g if unit else g * w2[:, None]
         self._m0 += float(w2.sum())
-        self._g1 += gw.sum(axis=0)
+        self._g1 += column_sums(gw)
         self._gg += gw.T @ g
         if direction is not None:
             v6 = _products(direction, _PAIRS3)
             vw = v6 if unit else v6 * w2[:, None]
-            self._v2 += vw.sum(axis=0)
+            self._v2 += column_sums(vw)
             self._v4 += vw.T @ v6
             self._vg += vw.T @ g
 
@@ -487,7 +493,7 @@ class LinearAccumulator:
         products = _products(x, _PAIRS4)
         unit = bool(np.all(w == 1.0))
         self._p1w += w @ products
-        self._p1 += products.sum(axis=0)
+        self._p1 += column_sums(products)
         weighted = products if unit else products * (w * w)[:, None]
         self._p2 += weighted.T @ products
 
