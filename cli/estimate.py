@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import click
-from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options, solve_options
+from lcest.cli.options import (
+    POSITIVE_METRES,
+    make_read_options,
+    progress,
+    read_options,
+    solve_options,
+)
 
 
 @click.command(
@@ -99,22 +105,22 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
-    for estimated in estimate_many(logs, geo, options, jobs=jobs):
-        result = estimated
-        if result.error is not None:
-            if len(logs) == 1:
-                raise LcestError(None, result.error)
-            click.echo(f"lcest: error: {result.error}", err=True)
-        else:
-            gate = quality_failures([result], require_std)
-            reasons.extend(gate)
-            # The report says why the gate failed, not only stderr (exit 3 keeps the report).
-            prefix = f"{result.log}: "
-            extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate] + notes
-            result = replace(result, warnings=(*result.warnings, *extra))
-        results.append(result)
-        if as_jsonl:
-            click.echo(dumps(result.to_json(), indent=None))
+    with progress(estimate_many(logs, geo, options, jobs=jobs), len(logs), "estimating") as bar:
+        for result in bar:
+            if result.error is not None:
+                if len(logs) == 1:
+                    raise LcestError(None, result.error)
+                click.echo(f"lcest: error: {result.error}", err=True)
+                results.append(result)
+            else:
+                gate = quality_failures([result], require_std)
+                reasons.extend(gate)
+                # The report says why the gate failed, not only stderr (exit 3 keeps the report).
+                prefix = f"{result.log}: "
+                extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate] + notes
+                results.append(replace(result, warnings=(*result.warnings, *extra)))
+            if as_jsonl:
+                click.echo(dumps(results[-1].to_json(), indent=None))
     document = estimate_document(results)
     document["quality_gate"] = {"passed": not reasons, "reasons": reasons}
     if as_json:

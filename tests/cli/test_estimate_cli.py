@@ -297,3 +297,25 @@ def test_every_number_in_the_json_is_finite(all_logs_json: tuple[str, str]) -> N
                 walk(item)
 
     walk(strict_json(all_logs_json[0]))
+
+
+def test_progress_bar_only_on_a_terminal(monkeypatch: Any) -> None:
+    """Pipes and CI logs get no progress output; a terminal gets click's bar on stderr."""
+    import io
+    import sys
+
+    from lcest.cli.options import progress
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    with progress(iter([1, 2, 3]), 3, "estimating") as items:
+        assert list(items) == [1, 2, 3]
+    assert sys.stderr.getvalue() == ""
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.setattr(sys, "stderr", Terminal())
+    with progress(iter([1, 2, 3]), 3, "estimating") as items:
+        assert list(items) == [1, 2, 3]
+    assert "estimating" in sys.stderr.getvalue()
