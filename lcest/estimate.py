@@ -156,9 +156,7 @@ def estimate_joint_log(
                     keep_residuals=options.keep_residuals,
                 )
         except SolverError as exc:
-            prefix = f"contact {contact.name}: "
-            message = exc.message if exc.message.startswith(prefix) else prefix + exc.message
-            raise SolverError(joint_log.source.path, message) from None
+            raise _contact_error(joint_log.source.path, contact, exc) from None
         note = motion_note(joint_log, geometry, contact)
         if note is not None and estimate.identifiable:
             estimate = mark_not_identifiable(estimate, note)
@@ -266,7 +264,7 @@ def _estimate_streaming(
         last = chunk
         if first_ns is None:
             first_ns = int(chunk.stamps_ns[0])
-        used = _chunk_window(chunk, first_ns, options.start_s, options.end_s)
+        used = chunk.window(options.start_s, options.end_s, origin_ns=first_ns)
         if len(used) == 0:
             continue
         q = robot.configurations(used, geometry.joint_names)
@@ -308,21 +306,6 @@ def _estimate_streaming(
         contacts=tuple(results),
         warnings=last.warnings,
     )
-
-
-def _chunk_window(
-    chunk: JointLog, first_ns: int, start_s: float | None, end_s: float | None
-) -> JointLog:
-    """`JointLog.window` of one chunk, with times measured from the log's first sample."""
-    if start_s is None and end_s is None:
-        return chunk
-    t = (chunk.stamps_ns - first_ns).astype(np.float64) * 1e-9
-    keep = np.ones(len(chunk), dtype=bool)
-    if start_s is not None:
-        keep &= t >= start_s
-    if end_s is not None:
-        keep &= t <= end_s
-    return chunk if bool(keep.all()) else chunk.take(keep)
 
 
 def _contact_error(path: str, contact: ContactSpec, exc: SolverError) -> SolverError:

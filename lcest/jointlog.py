@@ -120,17 +120,25 @@ class JointLog:
         except ValueError:
             raise KeyError(name) from None
 
-    def window(self, start_s: float | None = None, end_s: float | None = None) -> JointLog:
-        """The samples between ``start_s`` and ``end_s`` seconds after the first sample."""
+    def window(
+        self, start_s: float | None = None, end_s: float | None = None, *,
+        origin_ns: int | None = None,
+    ) -> JointLog:
+        """The samples between ``start_s`` and ``end_s`` seconds after ``origin_ns``.
+
+        ``origin_ns`` defaults to the first sample; a chunk of a longer log passes the log's
+        first stamp so every chunk is cut on the same clock.
+        """
         if len(self) == 0 or (start_s is None and end_s is None):
             return self
-        t = self.times_s
+        origin = self.stamps_ns[0] if origin_ns is None else origin_ns
+        t = (self.stamps_ns - origin).astype(np.float64) * 1e-9
         keep = np.ones(len(self), dtype=bool)
         if start_s is not None:
             keep &= t >= start_s
         if end_s is not None:
             keep &= t <= end_s
-        return self.take(keep)
+        return self if bool(keep.all()) else self.take(keep)
 
     def take(self, index: NDArray[np.bool_] | NDArray[np.intp]) -> JointLog:
         """A log with only the selected samples (boolean mask or integer index)."""

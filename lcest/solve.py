@@ -111,8 +111,7 @@ def solve_contact(
         raise SolverError(None, f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
     if f_scale is not None and not (np.isfinite(f_scale) and f_scale > 0):
         raise SolverError(None, f"f_scale must be a positive number of metres, got {f_scale!r}")
-    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
-        raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
+    _check_sigma(sigma)
     rot, trans = validate_poses(rotations, translations)
     if is_linear(spec):
         if loss == "linear":
