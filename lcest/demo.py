@@ -7,16 +7,13 @@ compares every contact point with the truth file.  The CLI prints `format_demo` 
 
 from __future__ import annotations
 
-import logging
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-log = logging.getLogger(__name__)
 
 SAMPLES_PACKAGE = "lcest.sample_logs"
 
@@ -42,7 +39,6 @@ class DemoResult:
     sessions: tuple[SessionComparison, ...]
     calibration_notes: tuple[str, ...] = ()
     outputs: tuple[str, ...] = ()
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def samples_dir() -> Path:

@@ -46,7 +46,6 @@ class NormalisationCounts:
     non_finite: int = 0  # rows with NaN/inf positions dropped
     zero_stamps: int = 0  # header stamps of zero replaced by log time
     merged_messages: int = 0  # partial messages merged onto a common time base
-    malformed: int = 0  # messages whose array lengths disagree with their names, dropped
     skipped_layout_fallbacks: int = 0  # messages decoded by the slow path (informational)
     # chunked reads (`lcest.formats.iter_log_chunks`): samples not newer than the last sample of
     # the previous chunk, dropped (a chunk already handed on cannot be re-sorted)

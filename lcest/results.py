@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -102,7 +102,6 @@ class LogEstimate:
     contacts: tuple[ContactEstimate, ...]
     warnings: tuple[str, ...] = ()
     error: str | None = None  # set instead of contacts when the log failed (batch runs)
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def identifiable(self) -> bool:
