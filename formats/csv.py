@@ -26,11 +26,11 @@ import io
 import logging
 import re
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
 from pathlib import Path
-from typing import IO, ClassVar
+from typing import IO, ClassVar, Literal
 
 import numpy as np
 from lcest.formats.base import LogInfo, RawChunk, ReadOptions, WholeReadRequired
@@ -70,7 +70,7 @@ class _Table:
     """
 
     name: str
-    header: list[str]
+    header: Sequence[str]
     lines: IntArray
     column: Callable[[int], BytesArray]
 
@@ -118,8 +118,7 @@ class CsvReader:
         data = _normalise_newlines(head)
         if b"\n" not in data:
             data += b"\n"
-        header, _, _, _ = _split_header(name, data)
-        return LogInfo(name, "csv", _layout(header), ())
+        return LogInfo(name, "csv", _split_header(name, data).layout, ())
 
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The joint log; ``options.topic`` does not apply to CSV and is ignored with a warning."""
@@ -158,13 +157,14 @@ class CsvReader:
             if b"\x00" in first or first.isspace() or not first:
                 raise WholeReadRequired("the first lines hold no usable header")
             try:
-                header, header_line, offset, delimiter = _split_header(name, first)
+                plan = _split_header(name, first)
             except LogReadError:
                 raise WholeReadRequired("the first lines hold no usable header") from None
+            header, delimiter = plan.columns, plan.delimiter
             bad_rows: _WrongCells | None = None
-            line = header_line
+            line = plan.line
             # The first piece held the header too: top it up to chunk_messages rows.
-            body = first[offset:] + pieces.take(header_line)
+            body = first[plan.body_offset :] + pieces.take(plan.line)
             while body:
                 if b"\x00" in body:
                     raise LogReadError(name, _NUL_BYTES)
@@ -243,17 +243,53 @@ def _delimiter(header: str) -> str:
     return best if counts[best] else ","
 
 
-def _split_header(name: str, data: bytes) -> tuple[list[str], int, int, str]:
-    """Column names, the header's line number, the byte offset where data rows start and the
-    delimiter.
+@dataclass(frozen=True)
+class CsvHeader:
+    """A CSV's header row and the column plan it gives the rows after it.
 
-    Blank lines and ``#`` comment lines before the header are skipped.
+    ``columns`` are the stripped column names, ``line`` the header's 1-based line number,
+    ``body_offset`` the byte offset (in the bytes the header was parsed from) where the data rows
+    start, ``delimiter`` the cell separator the header uses.
+    """
+
+    columns: tuple[str, ...]
+    line: int
+    body_offset: int
+    delimiter: str
+
+    @property
+    def layout(self) -> Literal["wide", "rostopic-echo"]:
+        """``rostopic-echo`` for a ``%time`` column plus ``field.*`` columns, else ``wide``."""
+        return _layout(self.columns)
+
+    @property
+    def header_stamps(self) -> bool:
+        """Whether the rows carry header stamps (``field.header.stamp`` of a rostopic-echo CSV);
+        without them the file's own time column is the only clock."""
+        return self.layout == "rostopic-echo" and ECHO_STAMP_COLUMN in _lowered(self.columns)
+
+    @property
+    def time_column(self) -> int | None:
+        """Index of a wide CSV's one time column; None for rostopic-echo, or when the header has
+        no time column or several (decoding the rows then says what is wrong)."""
+        if self.layout != "wide":
+            return None
+        columns = _time_columns(self.columns)
+        return columns[0] if len(columns) == 1 else None
+
+
+def parse_header(name: str, data: bytes) -> CsvHeader | None:
+    """The header row of ``data``, the start of a CSV (newlines normalised to ``\\n``).
+
+    Blank lines and ``#`` comment lines before the header are skipped; None when ``data`` holds
+    only such lines (so far).  A header that is not UTF-8, has an unnamed or a duplicate column is
+    a `LogReadError` naming ``name`` and the line.
     """
     pos, line_no = 0, 0
     while True:
         end = data.find(b"\n", pos)
         if end < 0:
-            raise LogReadError(name, "the file is empty (no header line)")
+            return None
         line_no += 1
         raw = data[pos:end]
         pos = end + 1
@@ -268,7 +304,7 @@ def _split_header(name: str, data: bytes) -> tuple[list[str], int, int, str]:
         cells = next(csv_module.reader([text], delimiter=delimiter))
     except csv_module.Error as exc:
         raise LogReadError(name, f"line {line_no}: cannot parse the header: {exc}") from None
-    header = [c.strip() for c in cells]
+    header = tuple(c.strip() for c in cells)
     for index, column in enumerate(header):
         if not column:
             raise LogReadError(
@@ -286,14 +322,35 @@ def _split_header(name: str, data: bytes) -> tuple[list[str], int, int, str]:
             name,
             f"line {line_no}: duplicate column name(s) {listed}; every column needs a unique name",
         )
-    return header, line_no, pos, delimiter
+    return CsvHeader(header, line_no, pos, delimiter)
 
 
-def _layout(header: list[str]) -> str:
-    lowered = [c.lower() for c in header]
+def _split_header(name: str, data: bytes) -> CsvHeader:
+    """`parse_header` of a whole file (or its first piece): no header line is an error."""
+    header = parse_header(name, data)
+    if header is None:
+        raise LogReadError(name, "the file is empty (no header line)")
+    return header
+
+
+def _lowered(header: Sequence[str]) -> list[str]:
+    return [c.lower() for c in header]
+
+
+def _layout(header: Sequence[str]) -> Literal["wide", "rostopic-echo"]:
+    lowered = _lowered(header)
     if NS_TIME_COLUMN in lowered and any(c.startswith("field.") for c in lowered):
         return "rostopic-echo"
     return "wide"
+
+
+def _time_columns(header: Sequence[str]) -> list[int]:
+    """Indices of the columns a wide CSV may use for time (seconds or ``%time`` nanoseconds)."""
+    return [
+        i
+        for i, c in enumerate(_lowered(header))
+        if c in SECONDS_TIME_COLUMNS or c == NS_TIME_COLUMN
+    ]
 
 
 def _topic_notes(options: ReadOptions) -> list[str]:
@@ -304,14 +361,93 @@ def _topic_notes(options: ReadOptions) -> list[str]:
 
 def _batches(table: _Table) -> tuple[list[JointBatch], bool, LogSource]:
     """The table's batches, whether they carry header stamps, and the log's source."""
-    if _layout(table.header) == "rostopic-echo":
-        batches, has_stamp = _echo_batches(table)
-        storage = "rostopic-echo"
-    else:
-        batches, has_stamp = [_wide_batch(table)], False
-        storage = "wide"
-    source = LogSource(path=table.name, format="csv", topic=None, storage=storage, encoding="csv")
+    batches, has_stamp = _layout_batches(table)
+    source = LogSource(
+        path=table.name, format="csv", topic=None, storage=_layout(table.header), encoding="csv"
+    )
     return batches, has_stamp, source
+
+
+def _layout_batches(table: _Table) -> tuple[list[JointBatch], bool]:
+    """The table's batches, and whether they carry header stamps."""
+    if _layout(table.header) == "rostopic-echo":
+        return _echo_batches(table)
+    return [_wide_batch(table)], False
+
+
+def decode_block(name: str, header: CsvHeader, block: bytes, first_line: int) -> list[JointBatch]:
+    """Joint batches of a block of complete CSV rows that follow file line ``first_line``.
+
+    ``block`` is whole lines after ``header`` (newlines normalised to ``\\n``, ending with one,
+    no NUL bytes); blank lines are skipped.  Times are integer nanoseconds (``log_ns``; rostopic
+    echo header stamps in ``header_ns``), positions as the cells say (rad or m).  An empty list
+    when the block holds no rows.  A bad row or cell is a `LogReadError` naming ``name``, the
+    1-based file line and the column, as when the whole file is read.
+
+    This is the reader's own row parsing, for a file read piece by piece as it grows
+    (`lcest.follow`).  Wide comma-separated blocks without quotes take a faster path for the
+    joint values (one `numpy.fromstring` over the block; the times still get the exact decimal
+    parse); a block it cannot take whole goes to the row parser, which names the bad line.
+    """
+    if len(block) <= 64 and not block.strip():
+        return []  # (longer blank runs go through the row parser, which skips them)
+    if b'"' not in block:
+        fast = _fast_wide_batch(name, header, block, first_line)
+        if fast is not None:
+            return [fast]
+    table = _body_table(name, header.columns, first_line, block, header.delimiter)
+    if table.rows == 0:
+        return []
+    return _layout_batches(table)[0]
+
+
+def _fast_wide_batch(
+    name: str, header: CsvHeader, block: bytes, first_line: int
+) -> JointBatch | None:
+    """A block of a wide CSV with plain cells, or None when it needs the row parser."""
+    time_index = header.time_column
+    if time_index is None or header.delimiter != ",":
+        return None
+    ncols = len(header.columns)
+    buf = np.frombuffer(block, dtype=np.uint8)
+    newlines = np.flatnonzero(buf == 10)
+    starts = np.empty_like(newlines)
+    starts[0] = 0
+    starts[1:] = newlines[:-1] + 1
+    if bool(((newlines - starts) == 0).any()):
+        return None  # blank lines: the row parser skips them and keeps line numbers
+    commas = np.flatnonzero(buf == 44)
+    first_comma = np.searchsorted(commas, starts)
+    per_line = np.diff(np.append(first_comma, commas.size))
+    if bool((per_line != ncols - 1).any()):
+        return None
+    try:
+        values = np.fromstring(block.replace(b"\n", b","), dtype=np.float64, sep=",")  # type: ignore[call-overload]
+    except (ValueError, DeprecationWarning):
+        return None
+    n = newlines.size
+    if values.size != n * ncols:
+        return None
+    cells_by_row = values.reshape(n, ncols)
+    t = time_index
+    cell_start = starts if t == 0 else commas[first_comma + t - 1] + 1
+    cell_end = newlines if t == ncols - 1 else commas[first_comma + t]
+    widths = cell_end - cell_start
+    padded = np.concatenate([buf, np.zeros(max(int(widths.max()), 1), dtype=np.uint8)])
+    cells = _cells(padded, cell_start, widths)
+    lines = first_line + 1 + np.arange(n, dtype=np.int64)
+    time_table = _Table(name, header.columns, lines, lambda _index: cells)
+    if _lowered(header.columns)[t] == NS_TIME_COLUMN:
+        stamps = _exact_ns(time_table, t, 0, "nanoseconds")
+    else:
+        stamps = _exact_ns(time_table, t, 9, "seconds")
+    joints = [i for i in range(ncols) if i != t]
+    return JointBatch(
+        names=tuple(header.columns[i] for i in joints),
+        header_ns=np.zeros(n, dtype=np.int64),
+        log_ns=stamps,
+        position=np.ascontiguousarray(cells_by_row[:, joints]),
+    )
 
 
 class _LinePieces:
@@ -377,14 +513,21 @@ def _table(name: str, data: bytes) -> _Table:
         raise LogReadError(name, "the file is empty")
     if not data.endswith(b"\n"):
         data += b"\n"
-    header, header_line, offset, delimiter = _split_header(name, data)
-    body = data[offset:]
+    header = _split_header(name, data)
+    body = data[header.body_offset :]
+    return _body_table(name, header.columns, header.line, body, header.delimiter)
+
+
+def _body_table(name: str, header: Sequence[str], header_line: int, body: bytes,
+                delimiter: str) -> _Table:
+    """The rows of ``body`` (which follows line ``header_line``): quoted cells through the
+    ``csv`` module, others located with numpy."""
     if b'"' in body:
         return _quoted_table(name, header, header_line, body, delimiter)
     return _byte_table(name, header, header_line, body, delimiter)
 
 
-def _byte_table(name: str, header: list[str], header_line: int, body: bytes,
+def _byte_table(name: str, header: Sequence[str], header_line: int, body: bytes,
                 delimiter: str) -> _Table:
     """Cells located with numpy on the raw bytes (no quoting in the body)."""
     try:
@@ -444,7 +587,7 @@ def _split_lines(body: bytes, delimiter: str, header_line: int) -> _Lines:
     return _Lines(buf, newlines, line_start, delims, per_line, line_numbers, blank)
 
 
-def _lines_table(name: str, header: list[str], split: _Lines) -> _Table:
+def _lines_table(name: str, header: Sequence[str], split: _Lines) -> _Table:
     """`_byte_table` of a body already split into lines; `_WrongCells` for rows with the
     wrong number of cells."""
     ncols = len(header)
@@ -491,7 +634,7 @@ def _cells(padded: NDArray[np.uint8], starts: IntArray, widths: IntArray) -> Byt
     return out
 
 
-def _quoted_table(name: str, header: list[str], header_line: int, body: bytes,
+def _quoted_table(name: str, header: Sequence[str], header_line: int, body: bytes,
                   delimiter: str) -> _Table:
     """Cells through the ``csv`` module, for bodies with quoted cells (slower, but exact)."""
     try:
@@ -674,10 +817,8 @@ def _no_rows(table: _Table) -> None:
 
 def _wide_batch(table: _Table) -> JointBatch:
     """Time column plus one position column per joint."""
-    lowered = [c.lower() for c in table.header]
-    time_columns = [
-        i for i, c in enumerate(lowered) if c in SECONDS_TIME_COLUMNS or c == NS_TIME_COLUMN
-    ]
+    lowered = _lowered(table.header)
+    time_columns = _time_columns(table.header)
     if not time_columns:
         raise LogReadError(
             table.name,
@@ -710,7 +851,7 @@ def _echo_batches(table: _Table) -> tuple[list[JointBatch], bool]:
 
     Returns the batches and whether they carry header stamps.
     """
-    lowered = [c.lower() for c in table.header]
+    lowered = _lowered(table.header)
     fields: dict[str, dict[int, int]] = {"name": {}, "position": {}, "velocity": {}, "effort": {}}
     for column, text in enumerate(lowered):
         match = _ECHO_FIELD.match(text)

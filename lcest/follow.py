@@ -59,6 +59,7 @@ from lcest.linear import LINEAR_PAIRS, LinearAccumulator, is_linear
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
+    from lcest.formats.csv import CsvHeader
     from lcest.geometry import Geometry
     from lcest.robot import RobotModel
     from lcest.shapes import ContactSpec
@@ -434,10 +435,8 @@ class _StreamFeed:
 class _CsvParser:
     """Incremental CSV: wide (time + joints) and ``rostopic echo -p`` layouts.
 
-    The header and row parsing are `lcest.formats.csv`'s, applied block by block to complete
-    lines.  Wide tables without quotes take a faster path for the numbers (one `numpy.fromstring`
-    over the block); its times still go through the CSV reader's exact decimal parser, and any
-    block it cannot take whole goes to the CSV reader's row parser, which names the bad line.
+    Complete lines are cut from the input here; `lcest.formats.csv` parses the header
+    (`parse_header`) and decodes each block of rows (`decode_block`), naming bad lines and cells.
     """
 
     def __init__(self, name: str) -> None:
@@ -445,13 +444,8 @@ class _CsvParser:
         self.finished = False
         self.file_time = True  # a wide CSV's time column is the file's clock
         self._tail = b""
-        self._header: list[str] | None = None
-        self._delimiter = ","
+        self._header: CsvHeader | None = None
         self._line = 0  # file lines consumed so far (the next block starts at line + 1)
-        self._echo = False
-        self._time_index = -1
-        self._time_scale = 9
-        self._joints: tuple[str, ...] = ()
 
     @property
     def pending_bytes(self) -> int:
@@ -490,117 +484,19 @@ class _CsvParser:
         if self._header is None:
             if self._line == 0 and block.startswith(b"\xef\xbb\xbf"):
                 block = block[3:]
-            try:
-                header, header_line, offset, delimiter = csv_format._split_header(
-                    self.name, block
-                )
-            except LogReadError:
-                if block.strip() and not all(
-                    line.lstrip().startswith(b"#") or not line.strip()
-                    for line in block.split(b"\n")
-                ):
-                    raise
+            header = csv_format.parse_header(self.name, block)
+            if header is None:
                 self._line += block.count(b"\n")  # only blank or comment lines so far
                 return []
-            self._set_header(header, delimiter)
-            self._line += header_line
-            block = block[offset:]
+            self._header = header
+            # Without header stamps the file's own time column is the only clock (as batch
+            # reading).
+            self.file_time = not header.header_stamps
+            self._line += header.line
+            block = block[header.body_offset :]
         first_line = self._line
         self._line += block.count(b"\n")
-        if len(block) <= 64 and not block.strip():
-            return []  # (longer blank runs go through the row parser, which skips them)
-        if not self._echo and b'"' not in block:
-            fast = self._fast_wide(block, first_line)
-            if fast is not None:
-                return [fast]
-        return self._rows(block, first_line)
-
-    def _set_header(self, header: list[str], delimiter: str) -> None:
-        from lcest.formats import csv as csv_format
-
-        self._header = header
-        self._delimiter = delimiter
-        self._echo = csv_format._layout(header) == "rostopic-echo"
-        if self._echo:
-            # Without header stamps the file's own %time is the only clock (as batch reading).
-            self.file_time = csv_format.ECHO_STAMP_COLUMN not in [c.lower() for c in header]
-            return
-        lowered = [c.lower() for c in header]
-        times = [
-            i
-            for i, c in enumerate(lowered)
-            if c in csv_format.SECONDS_TIME_COLUMNS or c == csv_format.NS_TIME_COLUMN
-        ]
-        if len(times) == 1:  # otherwise the row parser raises its own clear error
-            self._time_index = times[0]
-            self._time_scale = 0 if lowered[times[0]] == csv_format.NS_TIME_COLUMN else 9
-            self._joints = tuple(c for i, c in enumerate(header) if i != times[0])
-
-    def _rows(self, block: bytes, first_line: int) -> list[JointBatch]:
-        """The CSV reader's own row parsing (exact, names bad lines and cells)."""
-        from lcest.formats import csv as csv_format
-
-        assert self._header is not None
-        if b'"' in block:
-            table = csv_format._quoted_table(
-                self.name, self._header, first_line, block, self._delimiter
-            )
-        else:
-            table = csv_format._byte_table(
-                self.name, self._header, first_line, block, self._delimiter
-            )
-        if table.rows == 0:
-            return []
-        if self._echo:
-            batches, _ = csv_format._echo_batches(table)
-            return batches
-        return [csv_format._wide_batch(table)]
-
-    def _fast_wide(self, block: bytes, first_line: int) -> JointBatch | None:
-        """A block of a wide CSV with plain cells, or None when it needs the row parser."""
-        from lcest.formats import csv as csv_format
-
-        if self._time_index < 0 or self._delimiter != ",":
-            return None
-        assert self._header is not None
-        ncols = len(self._header)
-        buf = np.frombuffer(block, dtype=np.uint8)
-        newlines = np.flatnonzero(buf == 10)
-        starts = np.empty_like(newlines)
-        starts[0] = 0
-        starts[1:] = newlines[:-1] + 1
-        if bool(((newlines - starts) == 0).any()):
-            return None  # blank lines: the row parser skips them and keeps line numbers
-        commas = np.flatnonzero(buf == 44)
-        first_comma = np.searchsorted(commas, starts)
-        per_line = np.diff(np.append(first_comma, commas.size))
-        if bool((per_line != ncols - 1).any()):
-            return None
-        try:
-            values = np.fromstring(block.replace(b"\n", b","), dtype=np.float64, sep=",")  # type: ignore[call-overload]
-        except (ValueError, DeprecationWarning):
-            return None
-        n = newlines.size
-        if values.size != n * ncols:
-            return None
-        table = values.reshape(n, ncols)
-        t = self._time_index
-        cell_start = starts if t == 0 else commas[first_comma + t - 1] + 1
-        cell_end = newlines if t == ncols - 1 else commas[first_comma + t]
-        widths = cell_end - cell_start
-        padded = np.concatenate([buf, np.zeros(max(int(widths.max()), 1), dtype=np.uint8)])
-        cells = csv_format._cells(padded, cell_start, widths)
-        lines = first_line + 1 + np.arange(n, dtype=np.int64)
-        time_table = csv_format._Table(self.name, self._header, lines, lambda _index: cells)
-        unit = "nanoseconds" if self._time_scale == 0 else "seconds"
-        stamps = csv_format._exact_ns(time_table, t, self._time_scale, unit)
-        joints = [i for i in range(ncols) if i != t]
-        return JointBatch(
-            names=self._joints,
-            header_ns=np.zeros(n, dtype=np.int64),
-            log_ns=stamps,
-            position=np.ascontiguousarray(table[:, joints]),
-        )
+        return csv_format.decode_block(self.name, self._header, block, first_line)
 
 
 _MCAP_PREFIX = struct.Struct("<BQ")  # opcode, record body length
