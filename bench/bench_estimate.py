@@ -11,7 +11,8 @@ bag with mcap storage.  Then times, each in a fresh interpreter:
 (c) ``lcest.read_log`` alone, to show how much of the estimate is reading.
 
 Prints seconds, samples/s, the speed-up (a)/(b) and the ratio (b)/(c), and checks that both
-pipelines find the same contact point (to 1e-9 m).  Targets (issue 4): (a)/(b) >= 5 and
+pipelines find the same contact point (to 1e-9 m; lcest's before its errors-in-variables
+correction, which the baseline does not make).  Targets (issue 4): (a)/(b) >= 5 and
 (b)/(c) <= 1.5.
 
     python bench/bench_estimate.py                  # 1M samples
@@ -73,8 +74,11 @@ start = time.perf_counter()
 import lcest
 result = lcest.estimate_log(sys.argv[1], lcest.load_geometry(sys.argv[2]))
 contact = result.contacts[0]
+# the baseline has no errors-in-variables correction: compare the point before it
+raw = contact.position + (contact.bias if contact.bias_corrected else 0.0)
 print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samples_used,
-                  "position": contact.position.tolist()}))
+                  "position": raw.tolist(), "bias": None if contact.bias is None else
+                  contact.bias.tolist()}))
 """
 
 READ = r"""
@@ -153,7 +157,11 @@ def main() -> None:
     print(f"estimate / read: {ours['seconds'] / read['seconds']:.2f} wall, "
           f"{ours['cpu'] / read['cpu']:.2f} CPU (target <= 1.5; includes importing pinocchio "
           "and loading the robot, which reading does not need)")
-    print(f"largest difference between the two contact points: {gap:.2e} m")
+    print(f"largest difference between the two contact points: {gap:.2e} m (lcest before its "
+          "errors-in-variables correction, which the baseline lacks)")
+    if ours.get("bias") is not None:
+        print("lcest's errors-in-variables correction: "
+              + ", ".join(f"{axis} {v * 1e6:+.2f} um" for axis, v in zip("xyz", ours["bias"])))
     if gap > 1e-9:
         raise SystemExit("the pipelines disagree on the contact point")
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -22,6 +22,7 @@ from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
     from lcest.geometry import Geometry
+    from lcest.linear import LinearAccumulator
     from lcest.shapes import ContactSpec
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,13 @@ class EstimateOptions:
     loss: Loss = "linear"
     f_scale: float | None = None
     keep_residuals: bool = False
+    # correct the errors-in-variables bias of environment points (lcest.eiv); the plain-loss
+    # closed forms only
+    correct_bias: bool = True
+
+
+#: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
+BIAS_CORRECTION_OFF = "errors-in-variables correction switched off (correct_bias=False)"
 
 
 def selected_contacts(geometry: Geometry, name: str | None) -> tuple[ContactSpec, ...]:
@@ -66,6 +74,42 @@ def link_poses(
     robot = geometry.require_robot()
     q = robot.configurations(joint_log, geometry.joint_names)
     return robot.frame_poses(contact.link, q)
+
+
+def feed_accumulator(
+    accumulator: LinearAccumulator,
+    q: NDArray[np.float64],
+    geometry: Geometry,
+    contact: ContactSpec,
+    *,
+    with_configurations: bool,
+) -> None:
+    """Add the contact link's poses at configurations ``q`` (n, nq) to ``accumulator`` in
+    `POSE_CHUNK` blocks, with the configurations when the bias correction wants them."""
+    robot = geometry.require_robot()
+    for start in range(0, len(q), POSE_CHUNK):
+        block = q[start:start + POSE_CHUNK]
+        rotations, translations = robot.frame_poses(contact.link, block)
+        accumulator.update(
+            rotations, translations, configurations=block if with_configurations else None
+        )
+
+
+def finish_accumulator(
+    accumulator: LinearAccumulator,
+    geometry: Geometry,
+    contact: ContactSpec,
+    sigma: float | None,
+    options: EstimateOptions,
+) -> ContactEstimate:
+    """The estimate of a fed accumulator, bias-corrected unless ``options`` switch it off."""
+    from lcest.eiv import LinkMotion
+    from lcest.solve import finish_streaming
+
+    if not options.correct_bias:
+        return replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+    motion = LinkMotion(geometry.require_robot(), contact.link)
+    return finish_streaming(accumulator, sigma=sigma, motion=motion)
 
 
 def link_pose_chunks(
@@ -128,8 +172,8 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
-    from lcest.linear import is_linear
-    from lcest.solve import solve_contact, solve_contact_streaming
+    from lcest.linear import LinearAccumulator, is_linear
+    from lcest.solve import solve_contact
 
     options = options or EstimateOptions()
     results: list[ContactEstimate] = []
@@ -141,9 +185,11 @@ def estimate_joint_log(
         try:
             if is_linear(contact) and options.loss == "linear" and not options.keep_residuals:
                 # The closed forms need only running sums: stream the poses through them.
-                estimate = solve_contact_streaming(
-                    contact, link_pose_chunks(q, geometry, contact), sigma=sigma
+                accumulator = LinearAccumulator(contact)
+                feed_accumulator(
+                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
                 )
+                estimate = finish_accumulator(accumulator, geometry, contact, sigma, options)
             else:
                 rotations, translations = robot.frame_poses(contact.link, q)
                 estimate = solve_contact(
@@ -172,8 +218,6 @@ def estimate_joint_log(
 
 def mark_not_identifiable(estimate: ContactEstimate, reason: str) -> ContactEstimate:
     """The estimate with its verdict set to not identifiable for ``reason``, every std infinite."""
-    from dataclasses import replace
-
     infinite = np.full_like(estimate.std, np.inf)
     return replace(
         estimate,
@@ -251,7 +295,6 @@ def _estimate_streaming(
     """
     from lcest.formats import iter_log_chunks
     from lcest.linear import LinearAccumulator
-    from lcest.solve import finish_streaming
 
     robot = geometry.require_robot()
     accumulators = [LinearAccumulator(contact) for contact in contacts]
@@ -270,8 +313,9 @@ def _estimate_streaming(
         q = robot.configurations(used, geometry.joint_names)
         for contact, accumulator in zip(contacts, accumulators):
             try:
-                for rotations, translations in link_pose_chunks(q, geometry, contact):
-                    accumulator.update(rotations, translations)
+                feed_accumulator(
+                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
+                )
             except SolverError as exc:
                 raise _contact_error(used.source.path, contact, exc) from None
         chunk_low, chunk_high = used.position.min(axis=0), used.position.max(axis=0)
@@ -292,7 +336,7 @@ def _estimate_streaming(
     for contact, accumulator in zip(contacts, accumulators):
         sigma = options.sigma if options.sigma is not None else contact.sigma
         try:
-            estimate = finish_streaming(accumulator, sigma=sigma)
+            estimate = finish_accumulator(accumulator, geometry, contact, sigma, options)
         except SolverError as exc:
             raise _contact_error(last.source.path, contact, exc) from None
         note = motion_note_from_ranges(ranges, geometry, contact)

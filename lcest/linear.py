@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.eiv import BIAS_NOTE, LinkMotion, SampleReservoir, point_bias
 from lcest.errors import SolverError
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere, canonical_sign
@@ -77,6 +78,17 @@ SIGMA_WARNING_RATIO = 3.0
 
 #: Samples per chunk when a whole array is fed to an accumulator (bounds temporary memory).
 CHUNK = 65536
+
+#: Why an estimate carries no errors-in-variables correction (``ContactEstimate.bias_note``).
+NO_JOINT_VALUES = (
+    "errors-in-variables bias not estimated (link poses without joint values): with many samples "
+    "the std understates the error"
+)
+NO_BIAS_FOR_ENVIRONMENT = (
+    "errors-in-variables bias not estimated for an environment {environment}: with many samples "
+    "the std understates the error"
+)
+NO_BIAS_UNDETERMINED = "errors-in-variables bias not estimated: the contact is not identifiable"
 
 
 def _pair_index(dim: int) -> tuple[list[tuple[int, int]], NDArray[np.intp]]:
@@ -266,6 +278,11 @@ def contact_estimate(
     converged: bool = True,
     iterations: int = 0,
     message: str = "",
+    bias: FloatArray | None = None,
+    bias_corrected: bool = False,
+    bias_std: FloatArray | None = None,
+    joint_noise: float | None = None,
+    bias_note: str = "",
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -275,7 +292,8 @@ def contact_estimate(
     std is infinite when anything is undetermined, and the verdict joins the ``notes`` explaining
     each weak direction, or reads ``"identifiable: " + identified`` when there are none.
     ``covariance`` is the sandwich covariance, ``isotropic`` sigma^2 (J^T J)^-1 (both of the
-    parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.
+    parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.  The
+    ``bias*`` and ``joint_noise`` fields describe the errors-in-variables correction (`lcest.eiv`).
     """
     covariance, std = mark_undetermined(covariance, weak)
     isotropic, _ = mark_undetermined(isotropic, weak)
@@ -308,6 +326,25 @@ def contact_estimate(
         iterations=iterations,
         covariance_isotropic=isotropic,
         message=message,
+        bias=bias,
+        bias_corrected=bias_corrected,
+        bias_std=bias_std,
+        joint_noise=joint_noise,
+        bias_note=bias_note,
+    )
+
+
+def describe_bias(bias: FloatArray, std: FloatArray) -> str:
+    """Plain words when the errors-in-variables bias (corrected) exceeded `BIAS_NOTE` std on an
+    axis; empty otherwise.  ``bias`` and ``std`` per world axis, metres."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(std > 0.0, np.abs(bias) / std, 0.0)
+    if not np.any(ratio > BIAS_NOTE):
+        return ""
+    worst = int(np.argmax(ratio))
+    return (
+        f"joint noise biased the position by {np.linalg.norm(bias) * 1e3:.3g} mm "
+        f"({ratio[worst]:.1f} std along {'xyz'[worst]}); corrected"
     )
 
 
@@ -348,6 +385,10 @@ class LinearAccumulator:
             )
         self.spec = spec
         self._swept = spec.environment != "point"
+        # joint configurations of a bounded, index-determined subset of the samples, for the
+        # errors-in-variables bias (lcest.eiv); dropped for good once a chunk comes without them
+        self._reservoir: SampleReservoir | None = None
+        self._joint_values_missing = False
         self._origin: FloatArray | None = None
         self._count = 0
         self._weight = 0.0
@@ -385,16 +426,30 @@ class LinearAccumulator:
         rotations: FloatArray,
         translations: FloatArray,
         weights: FloatArray | None = None,
+        *,
+        configurations: FloatArray | None = None,
     ) -> None:
-        """Add a chunk of link poses (rotations (n, 3, 3), translations (n, 3), world, metres)."""
-        rot, trans = validate_poses(rotations, translations)
-        self._add(rot, trans, weights)
+        """Add a chunk of link poses (rotations (n, 3, 3), translations (n, 3), world, metres).
 
-    def _add(self, rot: FloatArray, trans: FloatArray, weights: FloatArray | None) -> None:
+        ``configurations`` (n, nq): the pinocchio configurations the poses came from.  Given with
+        every chunk (and no weights), a bounded reservoir of them lets `estimate` correct the
+        errors-in-variables bias of an environment point.
+        """
+        rot, trans = validate_poses(rotations, translations)
+        self._add(rot, trans, weights, configurations)
+
+    def _add(
+        self,
+        rot: FloatArray,
+        trans: FloatArray,
+        weights: FloatArray | None,
+        configurations: FloatArray | None = None,
+    ) -> None:
         """`update` on poses already validated."""
         n = len(rot)
         if n == 0:
             return
+        self._keep_configurations(n, weights, configurations)
         if weights is None:
             w = np.ones(n)
         else:
@@ -413,6 +468,22 @@ class LinearAccumulator:
             self._update_moments(self._swept_points(rot, shifted), w)
         else:
             self._update_normal(rot, shifted, w)
+
+    def _keep_configurations(
+        self, n: int, weights: FloatArray | None, configurations: FloatArray | None
+    ) -> None:
+        """Offer a chunk's configurations to the reservoir (before ``_count`` moves on)."""
+        if self._joint_values_missing or self._swept:
+            return
+        if configurations is None or weights is not None:
+            self._joint_values_missing, self._reservoir = True, None
+            return
+        q = np.asarray(configurations, dtype=np.float64)
+        if q.ndim != 2 or len(q) != n:
+            raise SolverError(None, f"configurations must be ({n}, nq); got {q.shape}")
+        if self._reservoir is None:
+            self._reservoir = SampleReservoir()
+        self._reservoir.add(self._count, q)
 
     def _swept_points(self, rot: FloatArray, shifted: FloatArray) -> FloatArray:
         shape = self.spec.shape
@@ -514,21 +585,30 @@ class LinearAccumulator:
 
     # ------------------------------------------------------------------------------------------
 
-    def estimate(self, *, sigma: float | None = None) -> ContactEstimate:
-        """Solve from the sums.  ``sigma`` (m): given noise, or None to estimate from residuals."""
+    def estimate(
+        self, *, sigma: float | None = None, motion: LinkMotion | None = None
+    ) -> ContactEstimate:
+        """Solve from the sums.  ``sigma`` (m): given noise, or None to estimate from residuals.
+
+        With ``motion`` (the link's kinematics) and configurations given with every chunk, an
+        identifiable environment point is corrected for its errors-in-variables bias
+        (`lcest.eiv`) and the correction's uncertainty is added to the covariance; otherwise the
+        result says the bias was not estimated (``bias_note``).
+        """
         if self._origin is None or self._count == 0:
             raise SolverError(None, f"contact {self.spec.name}: no samples to estimate from")
         if self.spec.environment == "point":
-            return self._estimate_point(sigma)
+            return self._estimate_point(sigma, motion)
+        note = NO_BIAS_FOR_ENVIRONMENT.format(environment=self.spec.environment)
         if self.spec.environment == "plane":
-            return self._estimate_plane(sigma)
-        return self._estimate_line(sigma)
+            return replace(self._estimate_plane(sigma), bias_note=note)
+        return replace(self._estimate_line(sigma), bias_note=note)
 
     def _mean_link_point(self, world_point_shifted: FloatArray) -> FloatArray:
         """Mean over samples of ``R_i^T (p - t_i)``: a world point seen from the link frame."""
         return (self._rot_sum @ world_point_shifted - self._rot_trans) / self._count
 
-    def _estimate_point(self, sigma: float | None) -> ContactEstimate:
+    def _estimate_point(self, sigma: float | None, motion: LinkMotion | None) -> ContactEstimate:
         spec, n, origin = self.spec, self._count, self._origin
         assert origin is not None
         check_samples(n, 3, spec.name)
@@ -552,6 +632,15 @@ class LinearAccumulator:
                 if value < MIN_DIRECTION_SPREAD:
                     weak.append(canonical_sign(vector))
                     notes.append(_direction_note(spec.shape.type, value, weak[-1]))
+        found = None
+        note = NO_BIAS_UNDETERMINED if weak else NO_JOINT_VALUES
+        if not weak and motion is not None and self._reservoir is not None and len(self._reservoir):
+            # errors-in-variables correction; its own uncertainty joins both covariances
+            found = point_bias(spec.shape, p + origin, S_inv, n, self._reservoir.rows(), motion)
+            note = describe_bias(found.bias, np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
+            p = p - found.bias
+            covariance = covariance + found.covariance
+            isotropic = isotropic + found.covariance
         if spec.shape.type == "point":
             identified = "a robot point pins the environment point directly"
         else:
@@ -575,6 +664,11 @@ class LinearAccumulator:
             sigma_source=source,
             position=p + origin,
             link_point=self._link_point(p),
+            bias=None if found is None else found.bias,
+            bias_corrected=found is not None,
+            bias_std=None if found is None else np.sqrt(np.clip(np.diag(found.covariance), 0.0, None)),
+            joint_noise=None if found is None else found.joint_std,
+            bias_note=note,
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:

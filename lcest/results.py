@@ -52,6 +52,14 @@ class ContactEstimate:
     covariance_isotropic: FloatArray | None = None  # sigma^2 (J^T J)^-1, for comparison
     residuals: FloatArray | None = None  # signed per-sample distances (m), when kept
     message: str = ""
+    # errors-in-variables bias (joint noise through the kinematics, see lcest.eiv): the estimated
+    # bias per axis/parameter (units of ``std``), None when it was not estimated; when
+    # ``bias_corrected`` it was subtracted and its uncertainty (``bias_std``) is in ``covariance``
+    bias: FloatArray | None = None
+    bias_corrected: bool = False
+    bias_std: FloatArray | None = None
+    joint_noise: float | None = None  # rad: the joint noise std the bias was computed with
+    bias_note: str = ""  # plain words: a large bias, or why it was not estimated
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -87,6 +95,14 @@ class ContactEstimate:
                 "converged": bool(self.converged),
             }
         )
+        out["bias"] = None if self.bias is None else _list(self.bias)
+        out["bias_corrected"] = bool(self.bias_corrected)
+        if self.bias_std is not None:
+            out["bias_std"] = _list(self.bias_std)
+        if self.joint_noise is not None:
+            out["joint_noise_deg"] = float(np.rad2deg(self.joint_noise))
+        if self.bias_note:
+            out["bias_note"] = self.bias_note
         if self.message:
             out["message"] = self.message
         return out

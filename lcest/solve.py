@@ -17,6 +17,7 @@ from typing import Any, Union, get_args
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.eiv import LinkMotion
 from lcest.errors import SolverError
 from lcest.linear import (
     LINEAR_PAIRS,
@@ -57,6 +58,16 @@ EnvironmentParams = Union[
 #: Iteratively reweighted closed forms stop when the estimate moves less than this (m or rad).
 IRLS_TOLERANCE = 1e-10
 IRLS_MAX_ITERATIONS = 50
+
+#: Why the robust and the curved-shape solutions carry no errors-in-variables correction.
+NO_BIAS_ROBUST = (
+    "errors-in-variables bias not estimated with a robust loss: with many samples the std "
+    "understates the error"
+)
+NO_BIAS_NONLINEAR = (
+    "errors-in-variables bias not estimated for a {shape} contact: with many samples the std "
+    "understates the error"
+)
 
 #: Median of |r| for a standard Gaussian residual with k components (chi distribution, k dof):
 #: turns the median residual norm into sigma for the robust scale.
@@ -120,6 +131,7 @@ def solve_contact(
             estimate = _robust_linear(spec, rot, trans, sigma, loss, f_scale)
     else:
         estimate = solve_nonlinear(spec, rot, trans, sigma=sigma, loss=loss, f_scale=f_scale)
+        estimate = replace(estimate, bias_note=NO_BIAS_NONLINEAR.format(shape=spec.shape.type))
     _check_finite(estimate)
     if keep_residuals:
         estimate = replace(estimate, residuals=signed_distances(spec, rot, trans, estimate))
@@ -144,11 +156,20 @@ def solve_contact_streaming(
     return finish_streaming(accumulator, sigma=sigma)
 
 
-def finish_streaming(accumulator: LinearAccumulator, *, sigma: float | None = None) -> ContactEstimate:
+def finish_streaming(
+    accumulator: LinearAccumulator,
+    *,
+    sigma: float | None = None,
+    motion: LinkMotion | None = None,
+) -> ContactEstimate:
     """The estimate from a `LinearAccumulator` the caller fed (what `solve_contact_streaming`
-    returns for the same poses): ``sigma`` checked, NaN refused as `SolverError`."""
+    returns for the same poses): ``sigma`` checked, NaN refused as `SolverError`.
+
+    ``motion``: the contact link's kinematics, for the errors-in-variables correction of an
+    accumulator fed with configurations (`LinearAccumulator.estimate`).
+    """
     _check_sigma(sigma)
-    estimate = accumulator.estimate(sigma=sigma)
+    estimate = accumulator.estimate(sigma=sigma, motion=motion)
     _check_finite(estimate)
     return estimate
 
@@ -207,6 +228,7 @@ def _robust_linear(
         )
     return replace(
         estimate,
+        bias_note=NO_BIAS_ROBUST if estimate.environment == "point" else estimate.bias_note,
         downweighted=int(np.sum(weights < DOWNWEIGHT_LIMIT)),
         converged=converged,
         iterations=iterations,

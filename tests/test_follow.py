@@ -124,7 +124,8 @@ def test_final_estimate_equals_batch_estimate(geometry, logs, fmt, contact):
 def _batch_options(contact):
     from lcest.estimate import EstimateOptions
 
-    return EstimateOptions(contact=contact)
+    # follow does not correct the errors-in-variables bias (no joint values reach its sums' finish)
+    return EstimateOptions(contact=contact, correct_bias=False)
 
 
 def SIMULATED_LAST_NS(path):  # noqa: N802 - reads like the constant it stands for
@@ -522,7 +523,7 @@ def test_rostopic_echo_export_follows_like_the_batch_reader(real_logs, tmp_path)
     )
     geometry = load_geometry(geometry_file)
     path = real_logs / "csv" / "plotjuggler_fake_joints.csv"
-    batch = estimate_log(path, geometry)
+    batch = estimate_log(path, geometry, _batch_options(None))
     stream = _Trickle(path.read_bytes(), seed=2, largest=40_000)
     result = follow("-", geometry, FollowOptions(every_n=1000), stdin=stream)
     from lcest.formats import read_log

@@ -125,7 +125,10 @@ def test_table_output(run_cli: Any) -> None:
     block = text[text.index("puma_ref.csv"):text.index("puma_e.mcap")]
     position_line = next(line for line in block.splitlines() if "position" in line)
     numbers = [float(v) for v in position_line.split("(")[1].split(")")[0].split(",")]
-    np.testing.assert_allclose(numbers, truth, atol=2e-5)  # printed to 0.01 mm
+    std_line = next(line for line in block.splitlines() if line.strip().startswith("std"))
+    stds = np.array([float(part.split()[1]) for part in std_line.split("std", 1)[1].split(",")])
+    # within 4 std of the truth, plus the rounding of the printed 0.01 mm
+    assert np.all(np.abs(np.array(numbers) - truth) <= 4 * stds * 1e-3 + 5e-6), (numbers, stds)
     assert "verdict       identifiable" in block
     assert "nan" not in text.lower()
     assert not text.lstrip().startswith("{")
