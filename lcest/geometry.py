@@ -50,7 +50,7 @@ CONTACT_KEYS: tuple[str, ...] = (
     "name", "link", "shape", "environment", "sigma", "prior", "free"
 )
 PRIOR_KEYS: tuple[str, ...] = ("point", "direction_deg", "radius")
-# Shape keys per type, required ones first; box origin and mesh scale have defaults.
+# Shape keys per type, required ones first; box origin and mesh scale and origin have defaults.
 SHAPE_KEYS: dict[str, tuple[str, ...]] = {
     "edge": ("point", "direction"),
     "face": ("point", "normal"),
@@ -58,12 +58,16 @@ SHAPE_KEYS: dict[str, tuple[str, ...]] = {
     "capsule": ("point", "direction", "length", "radius"),
     "sphere": ("center", "radius"),
     "box": ("size", "origin"),
-    "mesh": ("file", "scale"),
+    "mesh": ("file", "scale", "origin"),
 }
-_OPTIONAL_SHAPE_KEYS = {"box": ("origin",), "mesh": ("scale",)}
-# Shape parameters calibrate may be told to move (`free:`); every shape key except a mesh's file.
+_OPTIONAL_SHAPE_KEYS = {"box": ("origin",), "mesh": ("scale", "origin")}
+# Shape parameters calibrate may be told to move (`free:`): the shape keys, except that a box or
+# mesh pose is refined as ``origin`` (its translation, origin.xyz), ``rotation`` (a small rotation
+# of origin.rpy) or ``pose`` (both); a mesh's file and scale are not refined.
 FREE_PARAMETERS: dict[str, tuple[str, ...]] = {
-    kind: tuple(k for k in keys if k != "file") for kind, keys in SHAPE_KEYS.items()
+    **{kind: keys for kind, keys in SHAPE_KEYS.items() if kind not in ("box", "mesh")},
+    "box": ("origin", "rotation", "pose", "size"),
+    "mesh": ("origin", "rotation", "pose"),
 }
 
 _MAX_FILE_BYTES = 16 * 1024 * 1024  # geometry, truth and reference files are a few kB
@@ -452,10 +456,8 @@ def _shape(check: _Checker, value: Any, key: str, base_dir: Path,
                       check.number(value["radius"], k("radius"), positive=True))
     if kind == "box":
         size = check.vector(value["size"], k("size"), positive=True)
-        origin = check.mapping(value.get("origin", {}), k("origin"), ("xyz", "rpy"))
-        xyz = check.vector(origin.get("xyz", [0.0, 0.0, 0.0]), k("origin.xyz"))
-        rpy = check.vector(origin.get("rpy", [0.0, 0.0, 0.0]), k("origin.rpy"))
-        return Box(size, _rpy_matrix(rpy), xyz)
+        rotation, xyz = _origin(check, value, k("origin"))
+        return Box(size, rotation, xyz)
     # mesh
     written = check.text(value["file"], k("file"))
     mesh_file = _mesh_path(check, written, k("file"), base_dir, package_dirs)
@@ -464,7 +466,18 @@ def _shape(check: _Checker, value: Any, key: str, base_dir: Path,
         scale = check.vector(scale_value, k("scale"), positive=True)
     else:
         scale = np.full(3, check.number(scale_value, k("scale"), positive=True))
-    return Mesh(mesh_file, scale)
+    rotation, xyz = _origin(check, value, k("origin"))
+    return Mesh(mesh_file, scale, rotation, xyz)
+
+
+def _origin(
+    check: _Checker, shape: Mapping[str, Any], key: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A box's or mesh's ``origin: {xyz, rpy}`` (shape frame -> link frame; default identity)."""
+    origin = check.mapping(shape.get("origin", {}), key, ("xyz", "rpy"))
+    xyz = check.vector(origin.get("xyz", [0.0, 0.0, 0.0]), _join(key, "xyz"))
+    rpy = check.vector(origin.get("rpy", [0.0, 0.0, 0.0]), _join(key, "rpy"))
+    return _rpy_matrix(rpy), xyz
 
 
 def _mesh_path(check: _Checker, written: str, key: str, base_dir: Path,
@@ -673,8 +686,16 @@ def _shape_document(shape: Shape, base_dir: Path | None) -> dict[str, Any]:
         return {"type": "box", "size": shape.size,
                 "origin": {"xyz": shape.translation, "rpy": _matrix_rpy(shape.rotation)}}
     scale = np.asarray(shape.scale, dtype=np.float64)
-    return {"type": "mesh", "file": _relative(Path(shape.file), base_dir),
-            "scale": float(scale[0]) if bool(np.all(scale == scale[0])) else scale}
+    document: dict[str, Any] = {
+        "type": "mesh", "file": _relative(Path(shape.file), base_dir),
+        "scale": float(scale[0]) if bool(np.all(scale == scale[0])) else scale,
+    }
+    rotation = np.asarray(shape.rotation, dtype=np.float64)
+    translation = np.asarray(shape.translation, dtype=np.float64)
+    if not (np.array_equal(rotation, np.eye(3)) and not np.any(translation)):
+        # written only when set, so files without an origin are written back as they were
+        document["origin"] = {"xyz": translation, "rpy": _matrix_rpy(rotation)}
+    return document
 
 
 def _document(geometry: Geometry, base_dir: Path | None) -> dict[str, Any]:

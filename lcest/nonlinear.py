@@ -215,14 +215,24 @@ def winding_number(mesh: MeshData, q: FloatArray, chunk_cells: int = 2_000_000) 
     return out
 
 
+def _mesh_pose(shape: Mesh) -> tuple[FloatArray, FloatArray]:
+    """The mesh's origin: rotation (mesh -> link frame) and translation (link frame, metres)."""
+    return (np.asarray(shape.rotation, dtype=np.float64),
+            np.asarray(shape.translation, dtype=np.float64))
+
+
 def mesh_distance(shape: Mesh, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Signed distance, gradient and nearest point for a mesh (coal distance, winding-number sign).
 
+    ``q`` and the results are in the link frame; the query runs in the mesh file's frame (``q``
+    moved by the inverse of the mesh origin), the gradient and nearest point are turned back.
     One coal call per point: coal has no batched point query; acceptable on the mesh path only.
     """
     import coal
 
     mesh = load_mesh(shape)
+    rotation, translation = _mesh_pose(shape)
+    q = (np.asarray(q, dtype=np.float64) - translation) @ rotation  # R^T (q - t), mesh frame
     probe = coal.Sphere(PROBE_RADIUS)
     request = coal.DistanceRequest()
     identity = coal.Transform3s()
@@ -237,7 +247,7 @@ def mesh_distance(shape: Mesh, q: FloatArray) -> tuple[FloatArray, FloatArray, F
     inside = winding_number(mesh, q) > 0.5
     sign = np.where(inside, -1.0, 1.0)
     # outside the gradient points away from the surface; inside towards it (distance rises there)
-    return sign * unsigned, sign[:, None] * unit_v, nearest
+    return sign * unsigned, (sign[:, None] * unit_v) @ rotation.T, nearest @ rotation.T + translation
 
 
 def shape_distance(shape: Shape, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -267,7 +277,8 @@ def support_points(shape: Shape, normals: FloatArray) -> FloatArray:
         corner = -np.where(local >= 0.0, 1.0, -1.0) * half
         return corner @ shape.rotation.T + shape.translation
     if isinstance(shape, Mesh):
-        hull = load_mesh(shape).hull
+        rotation, translation = _mesh_pose(shape)
+        hull = load_mesh(shape).hull @ rotation.T + translation  # link frame
         out = np.empty_like(normals)
         step = max(1, 4_000_000 // len(hull))
         for start in range(0, len(normals), step):
@@ -286,7 +297,9 @@ def shape_centre(shape: Shape) -> FloatArray:
     if isinstance(shape, Box):
         return np.asarray(shape.translation, dtype=np.float64)
     if isinstance(shape, Mesh):
-        return np.asarray(load_mesh(shape).hull.mean(axis=0), dtype=np.float64)
+        rotation, translation = _mesh_pose(shape)
+        return np.asarray(rotation @ load_mesh(shape).hull.mean(axis=0) + translation,
+                          dtype=np.float64)
     raise SolverError(None, f"{shape.type} has no centre")
 
 
@@ -459,10 +472,16 @@ def _point_starts(spec: ContactSpec, rot: FloatArray, shifted: FloatArray) -> li
     if isinstance(shape, Box):
         return _box_starts(spec, shape, rot, shifted)
     assert isinstance(shape, Mesh)
+    return _box_starts(spec, mesh_bounding_box(shape), rot, shifted)
+
+
+def mesh_bounding_box(shape: Mesh) -> Box:
+    """The mesh's bounding box in its own (file) frame, placed in the link frame like the mesh."""
     vertices = load_mesh(shape).vertices
     low, high = vertices.min(axis=0), vertices.max(axis=0)
-    proxy = Box(size=high - low, rotation=np.eye(3), translation=0.5 * (low + high))
-    return _box_starts(spec, proxy, rot, shifted)
+    rotation, translation = _mesh_pose(shape)
+    return Box(size=high - low, rotation=rotation,
+               translation=rotation @ (0.5 * (low + high)) + translation)
 
 
 def _linear_point(spec: ContactSpec, shape: Edge | Face, rot: FloatArray, shifted: FloatArray) -> FloatArray:

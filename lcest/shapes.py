@@ -75,12 +75,27 @@ class Box:
     type: Literal["box"] = field(default="box", init=False)
 
 
+def _identity() -> NDArray[np.float64]:
+    return np.eye(3)
+
+
+def _zero() -> NDArray[np.float64]:
+    return np.zeros(3)
+
+
 @dataclass(frozen=True)
 class Mesh:
-    """A triangle mesh file (STL/OBJ/DAE via coal's loader), scaled per axis, in the link frame."""
+    """A triangle mesh file (STL/OBJ/DAE via coal's loader), scaled per axis, placed in the link.
+
+    The file's vertices (metres after ``scale``, mesh frame) map to the link frame by
+    ``x_link = rotation @ x_mesh + translation`` (the geometry file's ``origin: {xyz, rpy}``, as
+    for a box); the default is the identity, the file's own coordinates being link coordinates.
+    """
 
     file: Path
     scale: Vec3
+    rotation: NDArray[np.float64] = field(default_factory=_identity)  # 3x3, mesh -> link frame
+    translation: Vec3 = field(default_factory=_zero)  # link frame, metres
     type: Literal["mesh"] = field(default="mesh", init=False)
 
 

@@ -377,7 +377,10 @@ class _Parser:
             if not isinstance(scale_value, list)
             else self.vector(scale_value, f"{key}.scale")
         )
-        return Mesh(mesh_file, scale)
+        origin = self.mapping(body.get("origin", {}), f"{key}.origin", ("xyz", "rpy"))
+        xyz = self.vector(origin.get("xyz", [0, 0, 0]), f"{key}.origin.xyz")
+        rpy = self.vector(origin.get("rpy", [0, 0, 0]), f"{key}.origin.rpy")
+        return Mesh(mesh_file, scale, _rpy_matrix(rpy), xyz)
 
 
 def _kind(value: object) -> str:
