@@ -12,6 +12,15 @@ Every calibration unknown is an *offset from a reference value*, so the zero vec
 - The perpendicular axes ``e1, e2`` are the two link-frame axes least aligned with the nominal
   direction, made orthogonal to it; parameters are named after them (``point.y`` is the edge offset
   along the link's y axis).
+- A box or mesh moves as a rigid body about its nominal origin (the geometry file's
+  ``origin: {xyz, rpy}``): ``origin.x/y/z`` translate it along the link axes (metres) and
+  ``rotation.x/y/z`` are a rotation vector about the link axes through the shape's origin,
+  applied to the nominal orientation, ``R = exp([w]) R0`` (radians).  A box also has
+  ``size.x/y/z``, offsets of its full side lengths along its own axes (metres), fixed unless named
+  with ``--free``/``free:``: touching one face, a side length and the translation along it are
+  the same motion of that face.  No gauge is removed: over a whole box or mesh none exists, and
+  what the touched part of the surface cannot tell apart (sliding along a face, turning about its
+  normal) is left to the identifiability analysis, which holds it at the prior.
 
 Link-frame quantities are in the contact's link frame, environment quantities in the world frame;
 lengths are metres, tilts radians (tangent of the tilt angle).
@@ -26,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError
-from lcest.shapes import Capsule, ContactSpec, Edge, Face, Point, Shape, Sphere
+from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Shape, Sphere
 
 FloatArray = NDArray[np.float64]
 
@@ -89,6 +98,40 @@ def tilt_jacobian(
     return np.asarray(projector @ np.column_stack([e1, e2]) / norm, dtype=np.float64)
 
 
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def rotation_matrix(rotvec: FloatArray) -> FloatArray:
+    """``exp([w])``: the rotation by angle ``|w|`` (rad) about ``w`` (Rodrigues' formula)."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    angle = float(np.linalg.norm(w))
+    k = _skew(w)
+    if angle < 1e-8:  # series: exact to float64 below this angle
+        return np.asarray(np.eye(3) + k + 0.5 * k @ k, dtype=np.float64)
+    return np.asarray(
+        np.eye(3) + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * k @ k,
+        dtype=np.float64,
+    )
+
+
+def rotation_jacobian(rotvec: FloatArray) -> FloatArray:
+    """The left Jacobian of SO(3) at ``w``: ``exp([w + dw]) = exp([J dw]) exp([w])`` to first
+    order, so ``J dw`` is the small rotation (link axes, rad) a change ``dw`` of the parameters
+    makes."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    angle = float(np.linalg.norm(w))
+    k = _skew(w)
+    if angle < 1e-5:  # series: the next terms are below 1e-20
+        return np.asarray(np.eye(3) + 0.5 * k + k @ k / 6.0, dtype=np.float64)
+    return np.asarray(
+        np.eye(3)
+        + (1.0 - math.cos(angle)) / angle**2 * k
+        + (angle - math.sin(angle)) / angle**3 * k @ k,
+        dtype=np.float64,
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Robot shapes
 
@@ -124,7 +167,10 @@ class ShapeModel:
 
     def shape_at(self, x: FloatArray) -> Shape:
         """The shape (link frame) at parameter offsets ``x``."""
-        f = self.features(x)
+        return self.shape_of(self.features(x))
+
+    def shape_of(self, f: ShapeFeatures) -> Shape:
+        """The shape (link frame) with features ``f`` (from `features`)."""
         shape = self.nominal
         if isinstance(shape, Edge):
             return Edge(point=f.point, direction=f.direction)
@@ -138,6 +184,12 @@ class ShapeModel:
             )
         if isinstance(shape, Sphere):
             return Sphere(center=f.point, radius=f.radius)
+        if isinstance(shape, Box):
+            assert f.rotation is not None and f.size is not None
+            return Box(size=f.size, rotation=f.rotation, translation=f.point)
+        if isinstance(shape, Mesh):
+            assert f.rotation is not None
+            return replace(shape, rotation=f.rotation, translation=f.point)
         raise AssertionError(shape)  # excluded by shape_model()
 
     def features(self, x: FloatArray) -> ShapeFeatures:
@@ -180,12 +232,28 @@ class ShapeModel:
             return ShapeFeatures(
                 point, np.zeros(3), shape.radius + x[3], 0.0, d_point, d_direction, d_radius
             )
+        if isinstance(shape, (Box, Mesh)):
+            d_point[:, 0:3] = np.eye(3)
+            point = np.asarray(shape.translation, float) + x[0:3]
+            rotvec = x[3:6]
+            rotation = rotation_matrix(rotvec) @ np.asarray(shape.rotation, float)
+            size = np.asarray(shape.size, float) + x[6:9] if isinstance(shape, Box) else None
+            return ShapeFeatures(
+                point, np.zeros(3), 0.0, 0.0, d_point, d_direction, d_radius,
+                rotation=rotation, d_rotation=rotation_jacobian(rotvec), size=size,
+            )
         raise AssertionError(shape)
 
 
 @dataclass(frozen=True)
 class ShapeFeatures:
-    """Link-frame features of a shape at given offsets, with their Jacobians (3 x n_params)."""
+    """Link-frame features of a shape at given offsets, with their Jacobians (3 x n_params).
+
+    A box or mesh has its origin in ``point`` (link frame, metres) and also ``rotation`` (shape
+    frame -> link frame) with ``d_rotation``, the 3x3 map from its rotation parameters
+    (``POSE_ROTATION`` columns) to the small rotation they make (link axes, rad); a box its full
+    side lengths ``size`` (metres, parameters ``BOX_SIZE``).
+    """
 
     point: FloatArray
     direction: FloatArray
@@ -194,14 +262,27 @@ class ShapeFeatures:
     d_point: FloatArray
     d_direction: FloatArray
     d_radius: FloatArray
+    rotation: FloatArray | None = None
+    d_rotation: FloatArray | None = None
+    size: FloatArray | None = None
 
 
-#: Shapes calibration can refine (box and mesh have no minimal parametrisation here yet).
-CALIBRATABLE_SHAPES = ("edge", "face", "point", "capsule", "sphere")
+#: Where a box's or mesh's pose parameters sit: translation, rotation vector, (box) side lengths.
+POSE_TRANSLATION = slice(0, 3)
+POSE_ROTATION = slice(3, 6)
+BOX_SIZE = slice(6, 9)
+
+
+#: Shapes calibration can refine.
+CALIBRATABLE_SHAPES = ("edge", "face", "point", "capsule", "sphere", "box", "mesh")
 
 #: Parameters that move by default; capsule length and the position along its axis are weakly
-#: seen by most motions, so they stay fixed unless named with ``--free``.
-_DEFAULT_FIXED = {"capsule": ("length", "point.along")}
+#: seen by most motions, and a box's side lengths trade against its translation wherever only one
+#: face of a pair is touched, so they stay fixed unless named with ``--free``.
+_DEFAULT_FIXED = {
+    "capsule": ("length", "point.along"),
+    "box": ("size.x", "size.y", "size.z"),
+}
 
 
 def shape_model(
@@ -214,7 +295,8 @@ def shape_model(
 
     ``free`` (or ``spec.free``) names the parameters that move: full names (``point.x``,
     ``direction``...) or groups (``point``, ``direction``, ``normal``, ``radius``, ``offset``,
-    ``center``, ``length``, ``all``); None keeps the default set.  Unknown names raise
+    ``center``, ``length``; for a box or mesh ``origin``, ``rotation``, ``pose`` (both), ``size``;
+    ``all``); None keeps the default set.  Unknown names raise
     GeometryError listing the known ones (``source`` names the geometry file).
     """
     shape = spec.shape
@@ -254,6 +336,17 @@ def shape_model(
             Parameter(f"normal.{a1}", "angle", angle_std),
             Parameter(f"normal.{a2}", "angle", angle_std),
         ]
+    elif isinstance(shape, (Box, Mesh)):
+        e1, e2 = np.eye(3)[0], np.eye(3)[1]
+        rotation_std = (
+            math.radians(prior.direction_deg)
+            if prior is not None and prior.direction_deg is not None
+            else None
+        )
+        params = [Parameter(f"origin.{a}", "length", point_std) for a in _AXES]
+        params += [Parameter(f"rotation.{a}", "angle", rotation_std) for a in _AXES]
+        if isinstance(shape, Box):
+            params += [Parameter(f"size.{a}", "length", point_std) for a in _AXES]
     else:
         e1, e2 = np.eye(3)[0], np.eye(3)[1]
         label = "center" if isinstance(shape, Sphere) else "point"
@@ -285,13 +378,17 @@ def _article(word: str) -> str:
 #: Geometry-file names (``free: [point]``) of parameters whose minimal form is named otherwise:
 #: a face's point moves only along its normal, as ``offset``.
 _ALIASES = {"point": "offset"}
+#: Groups of groups: a box's or mesh's ``pose`` is its translation and its rotation.
+_POSE_GROUPS = ("origin", "rotation")
 
 
 def _matches(name: str, want: str) -> bool:
+    head = name.split(".", maxsplit=1)[0]
     return (
         want in ("all", name)
-        or name.split(".", maxsplit=1)[0] == want
+        or head == want
         or (name == "offset" and _ALIASES.get(want) == name)
+        or (want == "pose" and head in _POSE_GROUPS)
     )
 
 
@@ -301,6 +398,8 @@ def _groups(names: list[str]) -> list[str]:
         head = name.split(".")[0]
         if head not in groups:
             groups.append(head)
+    if all(g in groups for g in _POSE_GROUPS):
+        groups.append("pose")
     return groups + [n for n in names if "." in n] + ["all"]
 
 

@@ -112,7 +112,9 @@ def calibrated_geometry(
             }
         metadata["provenance"] = provenance
         contacts.append(replace(refined[spec.name], metadata=metadata))
-    robot = geometry.robot_spec if robot_spec is None else robot_spec
+    # a URDF path is relative to the input file: made absolute, it is written relative to output
+    robot = robot_spec or (str(geometry.robot_path.resolve()) if geometry.robot_path else None)
+    robot = robot or geometry.robot_spec
     return replace(geometry, path=output, robot_spec=robot, contacts=tuple(contacts))
 
 

@@ -5,23 +5,46 @@ as a vector where the distance is the length of a perpendicular (edge against a 
 components across the edge; a point against a line: the 3-vector; smooth where the scalar
 distance is not) and as a scalar otherwise (signed).  Everything is vectorised over samples.
 
-Edge, face and point shapes against points work in the link frame: the environment point seen from
-the link, ``y_i = R_i^T (s - t_i)``, so the shape parameters enter without any per-sample rotation.
-Jacobians are analytic for every pair except the capsule, whose clamped segment makes a central
-difference the honest choice.
+Edge, face, point, box and mesh shapes against points work in the link frame: the environment
+point seen from the link, ``y_i = R_i^T (s - t_i)``, so the shape parameters enter without any
+per-sample rotation.  Jacobians are analytic for every pair except the capsule, whose clamped
+segment makes a central difference the honest choice.
+
+Box and mesh (rigid pose offsets, see :mod:`lcest.calib.params`) reuse estimate's distance and
+support functions (:mod:`lcest.nonlinear`: the box's closed form, the mesh's coal BVH query signed
+by the winding number), evaluated once per sample at the shape's current pose.  The Jacobian
+follows from the unit outward normal ``n`` at the nearest surface point (the distance gradient):
+with ``w = y - t`` the environment point relative to the shape's origin,
+
+    d d / d t = -n,    d d / d w_rot = (n x w)^T J_l,    d d / d s = (R_i n)^T,
+
+and a box's side lengths ``-|R^T n| / 2`` (their half moves the touched face).  Against a plane
+the support point ``X`` (lowest point of the shape along the plane normal, exact for a mesh's
+convex hull) moves rigidly: ``d/dt = n_link``, ``d/dw_rot = ((X - t) x n_link)^T J_l``.  No
+parameter is differenced, so a mesh costs one coal query per sample per evaluation.
 
 Units: metres; tilts in radians (tangents, see :mod:`lcest.calib.params`).
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
-from lcest.calib.params import EnvironmentModel, ShapeFeatures, ShapeModel
+from lcest.calib.params import (
+    BOX_SIZE,
+    POSE_ROTATION,
+    POSE_TRANSLATION,
+    EnvironmentModel,
+    ShapeFeatures,
+    ShapeModel,
+)
 from numpy.typing import NDArray
 
 from lcest.errors import SolverError
+from lcest.nonlinear import shape_distance, support_points
+from lcest.shapes import Mesh, Shape
 
 FloatArray = NDArray[np.float64]
 
@@ -37,6 +60,10 @@ PAIRS: dict[tuple[str, str], tuple[int, int]] = {
     ("sphere", "plane"): (1, 1),
     ("capsule", "point"): (1, 1),
     ("capsule", "plane"): (1, 1),
+    ("box", "point"): (1, 1),
+    ("box", "plane"): (1, 1),
+    ("mesh", "point"): (1, 1),
+    ("mesh", "plane"): (1, 1),
 }
 
 #: Central-difference step for the capsule pairs (metres or radians): small against millimetre
@@ -251,6 +278,87 @@ def _sphere_point(b: _Block, jacobian: bool) -> BlockResidual:
     return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
 
 
+def _pose_columns(
+    b: _Block, normal: FloatArray, arm: FloatArray, sign: float
+) -> FloatArray:
+    """d(residual)/d(box or mesh parameters), (n, n_shape), from the link-frame ``normal`` the
+    residual grows along when the shape moves by ``-sign`` along it, and the ``arm`` from the
+    shape's origin to the point where it acts (link frame, metres).
+
+    A rigid motion (translation ``dt``, small rotation ``dr`` about the origin) moves the surface
+    point by ``dt + dr x arm``; the residual changes by ``-sign`` times its normal component.
+    """
+    f = b.f
+    assert f.rotation is not None and f.d_rotation is not None
+    d_shape = np.zeros((b.count, b.shape.size))
+    d_shape[:, POSE_TRANSLATION] = -sign * normal
+    d_shape[:, POSE_ROTATION] = -sign * np.cross(arm, normal) @ f.d_rotation
+    if f.size is not None:
+        # a side length moves the two faces across it by half its change each, outwards; the
+        # residual falls by that (a point outside) or the support point drops by it (a plane)
+        d_shape[:, BOX_SIZE] = -0.5 * np.abs(normal @ f.rotation)
+    return d_shape
+
+
+#: Mesh queries remembered (see `_distance`): the solver asks for the residuals and then the
+#: Jacobian at the same parameters, the bias correction too, so each query would run twice.
+MESH_QUERY_MEMORY = 8
+_mesh_queries: OrderedDict[tuple[object, ...], tuple[FloatArray, FloatArray]] = OrderedDict()
+
+
+def _distance(shape: Shape, local: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Signed distance and unit outward normal of link-frame points to ``shape``
+    (:func:`lcest.nonlinear.shape_distance`); a mesh's last few answers are kept, keyed by the
+    exact query (points, file, scale and pose), since its query is a coal loop over the samples."""
+    if not isinstance(shape, Mesh):
+        distance, normal, _ = shape_distance(shape, local)
+        return distance, normal
+    key = (
+        str(shape.file),
+        *(np.ascontiguousarray(a, dtype=np.float64).tobytes()
+          for a in (shape.scale, shape.rotation, shape.translation, local)),
+    )
+    hit = _mesh_queries.get(key)
+    if hit is not None:
+        _mesh_queries.move_to_end(key)
+        return hit
+    distance, normal, _ = shape_distance(shape, local)
+    _mesh_queries[key] = (distance, normal)
+    while len(_mesh_queries) > MESH_QUERY_MEMORY:
+        _mesh_queries.popitem(last=False)
+    return distance, normal
+
+
+def _pose_point(b: _Block, jacobian: bool) -> BlockResidual:
+    # signed distance of the environment point to the box or mesh at its current pose
+    local = _local_env_point(b.env, b.y, b.poses)
+    distance, normal = _distance(b.shape.shape_of(b.f), local)
+    r = distance[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    # the point stays, the surface moves: moving it by v along n lowers the distance by n.v
+    d_shape = _pose_columns(b, normal, local - b.f.point, 1.0)
+    d_env = np.einsum("nij,nj->ni", b.poses.rotations, normal)
+    return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
+
+
+def _pose_plane(b: _Block, jacobian: bool) -> BlockResidual:
+    # height of the shape's lowest point (along the plane normal) above the plane
+    _, normal, offset = b.env.value(b.y)
+    down = np.einsum("nji,j->ni", b.poses.rotations, normal)  # plane normal, link frame
+    support = support_points(b.shape.shape_of(b.f), down)
+    world = np.einsum("nij,nj->ni", b.poses.rotations, support) + b.poses.translations
+    r = (world @ normal - offset)[:, None]
+    if not jacobian:
+        return BlockResidual(r, None, None)
+    # moving the support point by v raises it by n_link.v: sign -1 in `_pose_columns` terms
+    d_shape = _pose_columns(b, down, support - b.f.point, -1.0)
+    d_env = np.empty((b.count, 3))
+    d_env[:, 0] = -1.0
+    d_env[:, 1:3] = world @ b.env.direction_jacobian(b.y)  # envelope: the support point's height
+    return BlockResidual(r, d_shape[:, None, :], d_env[:, None, :])
+
+
 def _capsule_distance(
     shape: ShapeModel, x: FloatArray, env: EnvironmentModel, y: FloatArray, poses: BlockPoses
 ) -> FloatArray:
@@ -306,4 +414,8 @@ _ANALYTIC = {
     ("point", "line"): _point_line,
     ("sphere", "point"): _sphere_point,
     ("sphere", "plane"): _point_plane,
+    ("box", "point"): _pose_point,
+    ("box", "plane"): _pose_plane,
+    ("mesh", "point"): _pose_point,
+    ("mesh", "plane"): _pose_plane,
 }

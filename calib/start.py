@@ -2,10 +2,14 @@
 
 Closed forms for the linear pairs (method.md "Estimate"), then a few trust-region steps on the
 environment parameters alone (shape held at nominal), which makes the start the exact
-nominal-geometry optimum and also covers the curved shapes.
+nominal-geometry optimum and also covers the curved shapes.  A box or mesh starts from estimate's
+own solver (:func:`lcest.nonlinear.solve_nonlinear`: the best of its face, edge and bounding-box
+starts, refined), since no closed form exists and a poor start lands on the wrong face.
 """
 
 from __future__ import annotations
+
+from typing import cast
 
 import numpy as np
 from lcest.calib.params import EnvironmentModel, ShapeModel, environment_model
@@ -14,6 +18,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
+from lcest.shapes import ContactSpec, Environment, Mesh
 
 FloatArray = NDArray[np.float64]
 
@@ -30,6 +35,8 @@ def _lstsq(matrix: FloatArray, rhs: FloatArray) -> FloatArray:
 def closed_form(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentModel:
     """A first environment feature from the nominal shape (world frame, metres)."""
     f = shape.features(np.zeros(shape.size))
+    if shape.type in ("box", "mesh"):
+        return _estimated(shape, kind, poses)
     if kind == "point":
         if shape.type in ("edge", "capsule"):
             # Edge lines A_i + t U_i: p = S^-1 b with S = sum P_i, b = sum P_i A_i.
@@ -60,6 +67,28 @@ def closed_form(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentM
         normal = vectors[:, 0]
         return environment_model("plane", mean, normal, float(normal @ mean) - f.radius)
     return environment_model("line", mean, vectors[:, 2])
+
+
+def _estimated(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentModel:
+    """The environment estimate finds with the nominal shape (world frame, metres).
+
+    A mesh is solved as its bounding box (placed like the mesh), the stand-in estimate itself
+    starts a mesh from: estimate's polish of 18 candidate starts costs some 600 coal passes over
+    the log, while the box is closed form; `nominal_environment` then polishes the environment
+    against the mesh itself.
+    """
+    from lcest.nonlinear import mesh_bounding_box, solve_nonlinear
+
+    nominal = shape.nominal
+    stand_in = mesh_bounding_box(nominal) if isinstance(nominal, Mesh) else nominal
+    spec = ContactSpec(name=shape.contact, link=shape.link, shape=stand_in,
+                       environment=cast(Environment, kind))
+    estimate = solve_nonlinear(spec, poses.rotations, poses.translations)
+    if estimate.position is not None:
+        return environment_model("point", estimate.position)
+    assert estimate.plane is not None
+    normal, offset = estimate.plane
+    return environment_model("plane", normal * offset, normal, offset)
 
 
 def nominal_environment(

@@ -74,12 +74,14 @@ def test_unknown_free_parameter_names_the_known_ones() -> None:
         shape_model(edge_spec(), free=("radius",), source="g.yaml")
 
 
-def test_box_cannot_be_calibrated() -> None:
+def test_box_is_calibrated_by_its_pose() -> None:
+    # (box and mesh parametrisations are tested in test_mesh_box.py)
     from lcest.shapes import Box
 
     box = Box(size=np.ones(3), rotation=np.eye(3), translation=np.zeros(3))
-    with pytest.raises(GeometryError, match="cannot refine a box"):
-        shape_model(ContactSpec("b", "link3", box, "point"), source="g.yaml")
+    model = shape_model(ContactSpec("b", "link3", box, "point"), source="g.yaml")
+    assert model.names[:6] == ("origin.x", "origin.y", "origin.z",
+                               "rotation.x", "rotation.y", "rotation.z")
 
 
 def test_geometry_file_free_names_map_onto_the_minimal_parameters() -> None:

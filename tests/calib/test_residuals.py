@@ -8,7 +8,7 @@ from lcest.calib.params import environment_model, shape_model
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual
 from scipy.spatial.transform import Rotation
 
-from lcest.shapes import Capsule, ContactSpec, Edge, Face, Point, Sphere
+from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Point, Sphere
 
 SHAPES = {
     "edge": Edge(point=np.array([0.06, -0.04, 0.0]), direction=np.array([0.1, 0.0, 1.0]) / np.hypot(0.1, 1)),
@@ -17,6 +17,8 @@ SHAPES = {
     "sphere": Sphere(center=np.array([0.0, 0.05, 0.2]), radius=0.03),
     "capsule": Capsule(point=np.array([0.0, 0.03, 0.0]), direction=np.array([0.0, 0.0, 1.0]),
                        length=0.3, radius=0.04),
+    "box": Box(size=np.array([0.1, 0.06, 0.3]), rotation=Rotation.from_rotvec([0.1, 0, 0.2]).as_matrix(),
+               translation=np.array([0.0, 0.02, 0.1])),
 }
 
 
@@ -35,7 +37,8 @@ def environment(kind: str) -> object:
     return environment_model("line", np.array([0.4, 0.0, 0.7]), np.array([1.0, 0.3, 0.1]))
 
 
-@pytest.mark.parametrize(("shape_type", "kind"), sorted(PAIRS))
+# the mesh pairs need a mesh file: tests/calib/test_mesh_box.py checks them
+@pytest.mark.parametrize(("shape_type", "kind"), sorted(p for p in PAIRS if p[0] != "mesh"))
 def test_jacobian_matches_central_differences(shape_type: str, kind: str) -> None:
     spec = ContactSpec("c", "link", SHAPES[shape_type], kind)  # type: ignore[arg-type]
     model = shape_model(spec)
