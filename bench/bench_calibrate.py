@@ -1,10 +1,17 @@
-"""Benchmark: calibrate with the analytic Jacobian vs scipy's finite differences.
+"""Benchmark: calibrate's solver vs scipy's finite differences over the same residuals.
 
 The paper's experiment (PUMA 560 link-3 edge, ruler geometry centimetres off), 3 logs x 1000
-samples at 0.02 deg joint noise, simulated with `lcest.simulate`.  The same calibration (same
-residuals, start, blinding, sigma passes; leave-one-out off) runs with ``jacobian="analytic"`` and
-with ``jacobian="2-point"`` (scipy differentiates the same residual function), and the optimum of
-both is compared.
+samples at 0.02 deg joint noise, simulated with `lcest.simulate`.  The same problem (same residual
+function, start, weights, bounds and tolerances) is solved three ways:
+
+- baseline: scipy ``least_squares`` (trf) over every unknown with ``jac="2-point"`` (scipy
+  differentiates the residual function);
+- the same joint solve with the analytic Jacobian;
+- calibrate's solver: variable projection (calib.varpro) with the analytic Jacobians, trf over
+  the nonlinear unknowns only.
+
+and the optima are compared.  The whole calibrate (sigma passes, blinding, bias, covariance;
+leave-one-out off) is timed with calibrate's solver and with the 2-point baseline.
 
 BLAS is pinned to one thread before numpy loads: the matrices here are small (~9000 x 13), where
 threads only add overhead, and on a loaded machine they oversubscribe the cores (we measured a
@@ -109,8 +116,8 @@ def core_solve(logs: list[Any], ruler: Any, repeat: int) -> dict[str, tuple[floa
           f"{(problem.size + 1) * res_time * 1000:.2f} ms: "
           f"{(problem.size + 1) * res_time / jac_time:.1f}x")
     out = {}
-    for mode in ("analytic", "2-point"):
-        options = CalibrationOptions(jacobian=mode)  # type: ignore[arg-type]
+    for mode, (jacobian, solver) in MODES.items():
+        options = CalibrationOptions(jacobian=jacobian, solver=solver)  # type: ignore[arg-type]
         best = float("inf")
         for _ in range(repeat):
             start = time.perf_counter()
@@ -118,6 +125,14 @@ def core_solve(logs: list[Any], ruler: Any, repeat: int) -> dict[str, tuple[floa
             best = min(best, time.perf_counter() - start)
         out[mode] = (best, fit)
     return out
+
+
+#: The solves compared: calibrate's own, the joint analytic one, and the 2-point baseline.
+MODES = {
+    "calibrate": ("analytic", "separable"),
+    "joint analytic": ("analytic", "joint"),
+    "joint 2-point": ("2-point", "joint"),
+}
 
 
 def main() -> None:
@@ -134,31 +149,35 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             logs, ruler = sessions(Path(tmp), args.samples, count)
         runs = core_solve(logs, ruler, args.repeat)
-        (ta, fa), (tn, fn) = runs["analytic"], runs["2-point"]
-        scale = np.maximum(np.abs(fa.theta), 1e-3)  # relative, floored at 1 mm / 1 mrad
-        print(f"  {count:3d} logs x {args.samples}: analytic {ta * 1000:8.1f} ms "
-              f"({fa.nfev} evaluations), 2-point {tn * 1000:8.1f} ms ({fn.nfev}): "
-              f"{tn / ta:5.1f}x; optimum differs by {np.max(np.abs(fa.theta - fn.theta) / scale):.1e}"
-              " relative")
+        (tb, fb) = runs["joint 2-point"]
+        for mode in ("calibrate", "joint analytic"):
+            t, f = runs[mode]
+            scale = np.maximum(np.abs(fb.theta), 1e-3)  # relative, floored at 1 mm / 1 mrad
+            print(f"  {count:3d} logs x {args.samples}: {mode:>14} {t * 1000:8.1f} ms "
+                  f"({f.nfev:2d} evaluations) vs 2-point {tb * 1000:8.1f} ms ({fb.nfev}): "
+                  f"{tb / t:5.1f}x; optimum differs by "
+                  f"{np.max(np.abs(f.theta - fb.theta) / scale):.1e} relative")
     print("whole calibrate (start, MAP, identifiability, blinded re-solve, covariance), "
           f"3 logs x {args.samples}, no leave-one-out")
     with tempfile.TemporaryDirectory() as tmp:
         logs, ruler = sessions(Path(tmp), args.samples)
     results = {}
-    for mode in ("analytic", "2-point"):
-        options = CalibrationOptions(leave_one_out=False, jacobian=mode)  # type: ignore[arg-type]
+    for mode in ("calibrate", "joint 2-point"):
+        jacobian, solver = MODES[mode]
+        options = CalibrationOptions(leave_one_out=False, jacobian=jacobian,  # type: ignore[arg-type]
+                                     solver=solver)  # type: ignore[arg-type]
         times = []
         for _ in range(args.repeat):
             start = time.perf_counter()
             result = calibrate(ruler.contacts, logs, [], options)  # type: ignore[arg-type, attr-defined]
             times.append(time.perf_counter() - start)
         results[mode] = result
-        print(f"  {mode:>9}: best {min(times) * 1000:8.1f} ms  median "
+        print(f"  {mode:>14}: best {min(times) * 1000:8.1f} ms  median "
               f"{statistics.median(times) * 1000:8.1f} ms  converged {result.converged}")
-    a = np.concatenate([[p.offset for p in results["analytic"].parameters]]
-                       + [log.after for log in results["analytic"].logs])
-    n = np.concatenate([[p.offset for p in results["2-point"].parameters]]
-                       + [log.after for log in results["2-point"].logs])
+    a = np.concatenate([[p.offset for p in results["calibrate"].parameters]]
+                       + [log.after for log in results["calibrate"].logs])
+    n = np.concatenate([[p.offset for p in results["joint 2-point"].parameters]]
+                       + [log.after for log in results["joint 2-point"].logs])
     scale = np.maximum(np.abs(a), 1e-3)
     print(f"  calibrated geometry and points differ by {np.max(np.abs(a - n) / scale):.1e} relative")
 

@@ -46,6 +46,7 @@ from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, shape_mo
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
+from lcest.calib.varpro import FTOL, GTOL, XTOL, solve_separable
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -76,6 +77,9 @@ class CalibrationOptions:
     joint_offsets: bool = False
     joint_offset_prior_deg: float = JOINT_OFFSET_PRIOR_DEG
     jacobian: Literal["analytic", "2-point"] = "analytic"
+    # "separable": variable projection over the nonlinear unknowns where it applies
+    # (calib.varpro), else the joint problem; "joint": always the joint problem.
+    solver: Literal["separable", "joint"] = "separable"
     max_nfev: int = 200
     hold_undetermined: bool = True
     leave_one_out: bool = True
@@ -282,6 +286,16 @@ def _run(
     if columns.size == 0:
         r = fun(z0)
         return _Fit(base, 1, "nothing to refine", 1, 0.5 * float(r @ r), columns)
+    nfev = 0
+    if options.solver == "separable" and options.jacobian == "analytic" and options.loss == "linear":
+        reduced = solve_separable(problem, base, columns, lower, upper, scale, options.max_nfev)
+        if reduced is not None and (reduced.within_bounds or reduced.status <= 0):
+            return _Fit(reduced.theta, reduced.status, reduced.message, reduced.nfev,
+                        reduced.cost, columns)
+        if reduced is not None:  # an affine parameter left its bounds: finish jointly from here
+            nfev = reduced.nfev
+            base = reduced.theta.copy()
+            z0 = np.clip(base[columns], lower + 1e-12 * scale, upper - 1e-12 * scale)
     fit = least_squares(
         fun,
         z0,
@@ -292,13 +306,13 @@ def _run(
         loss=options.loss,
         f_scale=options.f_scale,
         max_nfev=options.max_nfev,
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-10,
+        xtol=XTOL,
+        ftol=FTOL,
+        gtol=GTOL,
     )
     log.debug("least_squares over %d unknowns: %d evaluations, cost %.6g, %s", columns.size,
               fit.nfev, fit.cost, fit.message)
-    return _Fit(theta_of(fit.x), int(fit.status), str(fit.message), int(fit.nfev),
+    return _Fit(theta_of(fit.x), int(fit.status), str(fit.message), nfev + int(fit.nfev),
                 float(fit.cost), columns)
 
 

@@ -1,0 +1,377 @@
+"""Variable projection: solve the calibration over its nonlinear parameters only.
+
+Most calibration unknowns enter the residuals *affinely*: every log's environment point, the
+edge's perpendicular offsets, a face's offset, a plane's offset, a sphere's radius.  Only the
+directions (tilts), joint offsets and the curved shapes' centres are truly nonlinear.  For fixed
+nonlinear parameters ``n`` the affine ones ``l`` have a closed form (linear least squares), so
+the problem can be solved over ``n`` alone with the residual ``r(n, l*(n))`` (Golub & Pereyra's
+variable projection) and Kaufman's Jacobian ``(I - A A^+) J_n``, where ``A = dr/dl``.  At the
+solution the gradient is exact (``A^T r = 0``), so the optimum is the joint problem's.
+
+Why: scipy's trust-region solver takes a dense SVD of the Jacobian at every iteration, which
+with every log's environment among the unknowns costs ``rows x unknowns^2`` and dominates the
+whole solve.  Here the SVD is of a ``rows x (a few tilts)`` matrix, the affine parameters come
+from a small normal matrix, and the reduced problem converges in fewer iterations.  The
+optimiser is still scipy's ``least_squares`` (trf, bounds and ``x_scale`` on the nonlinear
+parameters).
+
+Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
+problem would not be linear), no affine free parameter, a blinding that mixes affine and
+nonlinear parameters, an inner normal matrix too ill-conditioned to invert reliably, or a
+solution whose affine parameters leave their prior bounds (the joint solve then finishes from
+here, honouring the bounds).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from lcest.calib.problem import Block, CalibrationProblem
+from lcest.calib.residuals import BlockResidual, block_residual
+from numpy.typing import NDArray
+from scipy.optimize import least_squares, lsq_linear
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+#: Per (shape, environment) pair: the shape and environment parameter groups (name before the
+#: dot) that enter its residual affinely, jointly (see calib.residuals for the residuals).
+#: Pairs not listed have no affine parameter (the capsule; shapes added without an entry).
+AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = {
+    # r = B(u)^T (R^T s - R^T t - p): affine in the edge point p and the environment point s
+    ("edge", "point"): (("point",), ("point",)),
+    # r = n^T (R^T s - R^T t - p0 - offset n0)
+    ("face", "point"): (("offset",), ("point",)),
+    ("point", "point"): (("point",), ("point",)),
+    # r = N^T (R p + t) - h - radius: affine in p and h (not in the normal's tilts)
+    ("point", "plane"): (("point",), ("offset",)),
+    ("sphere", "plane"): (("center", "radius"), ("offset",)),
+    # r = (I - m m^T)(R p + t - q): affine in p and the line's point q
+    ("point", "line"): (("point",), ("point",)),
+    # r = |R^T s - R^T t - c| - radius
+    ("sphere", "point"): (("radius",), ()),
+}
+
+#: Smallest eigenvalue of the scaled inner normal matrix, relative to its largest, that is
+#: inverted; below it the joint solver (whose trust region copes with near-singular directions)
+#: takes over.
+MIN_RELATIVE_EIGENVALUE = 1e-14
+#: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
+XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
+
+
+def _group(name: str) -> str:
+    return name.split(".", maxsplit=1)[0]
+
+
+def affine_mask(problem: CalibrationProblem) -> NDArray[np.bool_]:
+    """Which entries of ``theta`` enter every residual row affinely (for the other entries fixed).
+
+    Samples, references (environment points) and priors are all affine in these.  Joint offsets
+    never are: they move the link poses.
+    """
+    mask = np.zeros(problem.size, dtype=bool)
+    for c, shape in enumerate(problem.shapes):
+        kinds = {problem.environments[(c, j)].kind for j in range(len(problem.sessions))}
+        if len(kinds) != 1:
+            continue
+        shape_groups, _ = AFFINE_GROUPS.get((shape.type, kinds.pop()), ((), ()))
+        for i in range(problem.shape_slices[c].start, problem.shape_slices[c].stop):
+            mask[i] = _group(problem.slots[i].parameter.name) in shape_groups
+    for b in problem.blocks:
+        shape = problem.shapes[b.contact]
+        env = problem.environments[(b.contact, b.session)]
+        _, env_groups = AFFINE_GROUPS.get((shape.type, env.kind), ((), ()))
+        for i in range(b.env_slice.start, b.env_slice.stop):
+            mask[i] = _group(problem.slots[i].parameter.name) in env_groups
+    return mask
+
+
+@dataclass(frozen=True)
+class SeparableFit:
+    """The reduced solve's outcome over the whole ``theta`` (same meaning as least_squares')."""
+
+    theta: FloatArray
+    status: int
+    message: str
+    nfev: int
+    cost: float
+    within_bounds: bool  # every affine parameter inside its bounds
+
+
+@dataclass(frozen=True)
+class _BlockColumns:
+    """Where one block's Jacobian columns go: local columns of its shape's and its environment's
+    Jacobians that are free and affine / nonlinear, and their positions among those unknowns."""
+
+    shape_linear: NDArray[np.int64]
+    env_linear: NDArray[np.int64]
+    linear_at: NDArray[np.int64]  # positions of shape_linear then env_linear among the affine
+    linear_weight: FloatArray  # 1 / sigma times each one's scale
+    shape_nonlinear: NDArray[np.int64]
+    shape_nonlinear_at: NDArray[np.int64]
+    env_nonlinear: NDArray[np.int64]
+    env_nonlinear_at: NDArray[np.int64]
+
+
+class _Reduced:
+    """The variable-projection residual and Kaufman Jacobian over the free nonlinear unknowns.
+
+    Evaluated block by block from the per-pair analytic Jacobians (calib.residuals): the affine
+    unknowns' normal matrix is accumulated from each block's few columns, so nothing of size
+    rows x unknowns is ever formed.
+    """
+
+    def __init__(
+        self, problem: CalibrationProblem, start: FloatArray, columns: NDArray[np.int64],
+        mask: NDArray[np.bool_], scale: FloatArray, lower: FloatArray, upper: FloatArray,
+    ) -> None:
+        self.problem = problem
+        self.theta = start.copy()
+        self.linear = columns[mask[columns]]
+        self.nonlinear = columns[~mask[columns]]
+        self.linear_scale = scale[mask[columns]]
+        self.linear_lower = lower[mask[columns]]
+        self.linear_upper = upper[mask[columns]]
+        lin_at = np.full(problem.size, -1, dtype=np.int64)
+        lin_at[self.linear] = np.arange(self.linear.size)
+        non_at = np.full(problem.size, -1, dtype=np.int64)
+        non_at[self.nonlinear] = np.arange(self.nonlinear.size)
+        self.lin_at, self.non_at = lin_at, non_at
+        self.blocks = []
+        for b in problem.blocks:
+            shape_index = np.arange(problem.shape_slices[b.contact].start,
+                                    problem.shape_slices[b.contact].stop)
+            env_index = np.arange(b.env_slice.start, b.env_slice.stop)
+            shape_lin = np.flatnonzero(lin_at[shape_index] >= 0)
+            env_lin = np.flatnonzero(lin_at[env_index] >= 0)
+            shape_non = np.flatnonzero(non_at[shape_index] >= 0)
+            env_non = np.flatnonzero(non_at[env_index] >= 0)
+            at = np.r_[lin_at[shape_index[shape_lin]], lin_at[env_index[env_lin]]]
+            self.blocks.append(_BlockColumns(
+                shape_lin, env_lin, at, self.linear_scale[at] / problem.sigmas[b.contact],
+                shape_non, non_at[shape_index[shape_non]], env_non, non_at[env_index[env_non]],
+            ))
+        # Rows that see one unknown each: references (environment points) and priors; a row's
+        # residual is weight * (theta[index] - target).
+        rows, index, weight, target = [], [], [], []
+        for ref_rows, env_slice, env, ref in problem.reference_rows:
+            for axis in range(3):
+                rows.append(ref_rows.start + axis)
+                index.append(env_slice.start + axis)
+                weight.append(1.0 / ref.std)
+                target.append(ref.point[axis] - env.point[axis])
+        for k, i in enumerate(problem.prior_index):
+            rows.append(problem.data_rows + k)
+            index.append(int(i))
+            weight.append(1.0 / problem.prior_std[k])
+            target.append(0.0)
+        self.single_rows = np.array(rows, dtype=np.int64)
+        self.single_index = np.array(index, dtype=np.int64)
+        self.single_weight = np.array(weight)
+        self.single_target = np.array(target)
+        lin_of, non_of = lin_at[self.single_index], non_at[self.single_index]
+        self.single_affine = np.zeros((self.single_rows.size, self.linear.size))
+        on = np.flatnonzero(lin_of >= 0)
+        self.single_affine[on, lin_of[on]] = self.single_weight[on] * self.linear_scale[lin_of[on]]
+        self.single_nonlinear = np.zeros((self.single_rows.size, self.nonlinear.size))
+        on = np.flatnonzero(non_of >= 0)
+        self.single_nonlinear[on, non_of[on]] = self.single_weight[on]
+        self._row_groups: list[tuple[slice | NDArray[np.int64], NDArray[np.int64]]] = [
+            (b.rows, cols.linear_at) for b, cols in zip(problem.blocks, self.blocks)
+        ]
+        self._row_groups.append((self.single_rows, np.arange(self.linear.size)))
+
+    def evaluate(self, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """(theta with the optimal affine part, residuals there, Kaufman Jacobian) at ``z``;
+        None when the affine unknowns' normal matrix is too ill-conditioned to invert.
+
+        Two passes over the blocks: the affine columns ``A`` do not depend on the affine part, so
+        the first pass (at the previous affine values) gives its closed-form optimum; the
+        residuals and nonlinear columns do, so the second pass evaluates them there."""
+        theta = self.theta.copy()
+        theta[self.nonlinear] = z
+        affine, gram, gradient = self._affine_pass(theta)
+        eigenvalues, vectors = np.linalg.eigh(gram)
+        if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
+            return None
+        step = -(vectors @ ((vectors.T @ gradient) / eigenvalues))  # scaled units
+        values = theta[self.linear]
+        moved = values + self.linear_scale * step
+        free = np.ones(step.size, dtype=bool)
+        if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
+            step, free = self._bounded(values, gram, gradient)
+        theta[self.linear] = values + self.linear_scale * step
+        self.theta[self.linear] = theta[self.linear]  # warm start for the next evaluation
+        residuals, jac = self._nonlinear_pass(theta)
+        # Kaufman: the nonlinear columns projected off the free affine ones (those at a bound
+        # stay there, locally constant)
+        cross = np.zeros((step.size, jac.shape[1]))  # A^T J_n
+        for (rows, at), a in zip(self._row_groups, affine):
+            cross[at] += a.T @ jac[rows]
+        solution = np.zeros_like(cross)
+        if np.any(free):
+            solution[free] = np.linalg.solve(gram[np.ix_(free, free)], cross[free])
+        for (rows, at), a in zip(self._row_groups, affine):
+            jac[rows] -= a @ solution[at]
+        return theta, residuals, jac
+
+    def _affine_pass(self, theta: FloatArray) -> tuple[list[FloatArray], FloatArray, FloatArray]:
+        """Scaled affine columns per row group, ``A^T A`` and ``A^T r`` at ``theta``."""
+        problem = self.problem
+        n_lin = self.linear.size
+        gram = np.zeros((n_lin, n_lin))
+        gradient = np.zeros(n_lin)
+        affine = []
+        for b, cols in zip(problem.blocks, self.blocks):
+            res = self._block(theta, b)
+            assert res.d_shape is not None and res.d_env is not None
+            rows = b.rows.stop - b.rows.start
+            a = np.empty((rows, cols.linear_at.size))
+            a[:, : cols.shape_linear.size] = res.d_shape.reshape(rows, -1)[:, cols.shape_linear]
+            a[:, cols.shape_linear.size :] = res.d_env.reshape(rows, -1)[:, cols.env_linear]
+            a *= cols.linear_weight
+            gram[np.ix_(cols.linear_at, cols.linear_at)] += a.T @ a
+            gradient[cols.linear_at] += a.T @ (res.residuals.ravel() / problem.sigmas[b.contact])
+            affine.append(a)
+        affine.append(self.single_affine)
+        gram += self.single_affine.T @ self.single_affine
+        gradient += self.single_affine.T @ self._single_residuals(theta)
+        return affine, gram, gradient
+
+    def _nonlinear_pass(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Weighted residuals and nonlinear Jacobian columns of every row at ``theta``."""
+        problem = self.problem
+        residuals = np.empty(problem.rows)
+        jac = np.zeros((problem.rows, self.nonlinear.size))
+        for b, cols in zip(problem.blocks, self.blocks):
+            res = self._block(theta, b)
+            assert res.d_shape is not None and res.d_env is not None
+            rows = b.rows.stop - b.rows.start
+            weight = 1.0 / problem.sigmas[b.contact]
+            residuals[b.rows] = res.residuals.ravel() * weight
+            part = jac[b.rows]
+            part[:, cols.shape_nonlinear_at] = (
+                res.d_shape.reshape(rows, -1)[:, cols.shape_nonlinear] * weight
+            )
+            part[:, cols.env_nonlinear_at] = res.d_env.reshape(rows, -1)[:, cols.env_nonlinear] * weight
+        residuals[self.single_rows] = self._single_residuals(theta)
+        jac[self.single_rows] = self.single_nonlinear
+        return residuals, jac
+
+    def _block(self, theta: FloatArray, b: Block) -> BlockResidual:
+        problem = self.problem
+        return block_residual(
+            problem.shapes[b.contact], theta[problem.shape_slices[b.contact]],
+            problem.environments[(b.contact, b.session)], theta[b.env_slice], b.poses,
+            jacobian=True,
+        )
+
+    def _single_residuals(self, theta: FloatArray) -> FloatArray:
+        return np.asarray(self.single_weight * (theta[self.single_index] - self.single_target))
+
+    def _bounded(
+        self, values: FloatArray, gram: FloatArray, gradient: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """The affine step (scaled units) within the affine unknowns' bounds, and which of them
+        are free (not at a bound): a box-constrained linear least squares on the Cholesky factor
+        (``|A d + r|^2 = |L^T d + L^-1 A^T r|^2 + const``)."""
+        factor = np.linalg.cholesky(gram)
+        target = -np.linalg.solve(factor, gradient)
+        lo = (self.linear_lower - values) / self.linear_scale
+        hi = (self.linear_upper - values) / self.linear_scale
+        step = np.clip(lsq_linear(factor.T, target, bounds=(lo, hi), method="bvls", tol=1e-14).x,
+                       lo, hi)
+        free = (step > lo + 1e-12) & (step < hi - 1e-12)
+        return step, free
+
+
+def solve_separable(
+    problem: CalibrationProblem,
+    start: FloatArray,
+    columns: NDArray[np.int64],
+    lower: FloatArray,
+    upper: FloatArray,
+    scale: FloatArray,
+    max_nfev: int,
+) -> SeparableFit | None:
+    """Minimise the weighted squared residuals over ``theta[columns]`` by variable projection.
+
+    ``lower``, ``upper`` and ``scale`` are per entry of ``columns`` (bounds and ``x_scale``); the
+    bounds are enforced on the nonlinear parameters and checked on the affine ones.  Returns None
+    where variable projection does not apply (see the module docstring); the caller then solves
+    the joint problem.
+    """
+    if problem.projection is not None or not _rows_supported(problem, columns):
+        return None
+    mask = affine_mask(problem)
+    linear = mask[columns]
+    if not np.any(linear):
+        return None
+    nonlinear = ~linear
+    reduced = _Reduced(problem, start, columns, mask, scale, lower, upper)
+    first = reduced.evaluate(start[columns[nonlinear]])
+    if first is None:
+        log.debug("variable projection: inner normal matrix near singular; joint solve instead")
+        return None
+    if not np.any(nonlinear):  # affine in every free parameter: the inner solve is the answer
+        best, residuals, _ = first
+        return _fit(best, 1, "affine in every free parameter: solved in closed form", 1,
+                    residuals, columns[linear], lower[linear], upper[linear])
+    # Only the Jacobian of the last evaluation is kept: trf asks for it at the point it has just
+    # evaluated (and accepted).
+    cache: dict[str, FloatArray] = {}
+
+    def fun(z: FloatArray) -> FloatArray:
+        out = reduced.evaluate(z)
+        if out is None:  # the inner problem became singular on the way: give up cleanly
+            raise _Singular
+        cache["z"], cache["jac"] = z.copy(), out[2]
+        return out[1]
+
+    def jac(z: FloatArray) -> FloatArray:
+        if "z" not in cache or not np.array_equal(z, cache["z"]):
+            fun(z)
+        return cache["jac"]
+
+    lo, hi, sc = lower[nonlinear], upper[nonlinear], scale[nonlinear]
+    z0 = np.clip(start[columns[nonlinear]], lo + 1e-12 * sc, hi - 1e-12 * sc)
+    try:
+        fit = least_squares(fun, z0, jac=jac, bounds=(lo, hi), method="trf", x_scale=sc,
+                            max_nfev=max_nfev, xtol=XTOL, ftol=FTOL, gtol=GTOL)
+    except _Singular:
+        log.debug("variable projection: inner normal matrix turned singular; joint solve instead")
+        return None
+    final = reduced.evaluate(fit.x)
+    if final is None:
+        return None
+    best, residuals, _ = final
+    log.debug("variable projection over %d nonlinear + %d affine unknowns: %d evaluations, %s",
+              int(np.count_nonzero(nonlinear)), int(np.count_nonzero(linear)), fit.nfev,
+              fit.message)
+    return _fit(best, int(fit.status), str(fit.message), int(fit.nfev), residuals,
+                columns[linear], lower[linear], upper[linear])
+
+
+def _rows_supported(problem: CalibrationProblem, columns: NDArray[np.int64]) -> bool:
+    """Joint offsets (differenced through the kinematics) and references on anything but an
+    environment point are left to the joint solver."""
+    offsets = np.arange(problem.offset_slice.start, problem.offset_slice.stop)
+    if np.isin(offsets, columns).any():
+        return False
+    return all(env.kind == "point" for _, _, env, _ in problem.reference_rows)
+
+
+class _Singular(Exception):
+    """The inner normal matrix is too ill-conditioned at a point the optimiser tried."""
+
+
+def _fit(
+    theta: FloatArray, status: int, message: str, nfev: int, residuals: FloatArray,
+    linear_columns: NDArray[np.int64], lower: FloatArray, upper: FloatArray,
+) -> SeparableFit:
+    values = theta[linear_columns]
+    inside = bool(np.all(values >= lower) and np.all(values <= upper))
+    return SeparableFit(theta, status, message, nfev, 0.5 * float(residuals @ residuals), inside)
