@@ -342,9 +342,11 @@ def describe_bias(bias: FloatArray, std: FloatArray) -> str:
     if not np.any(ratio > BIAS_NOTE):
         return ""
     worst = int(np.argmax(ratio))
+    size = float(np.linalg.norm(bias))
+    amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
     return (
-        f"joint noise biased the position by {np.linalg.norm(bias) * 1e3:.3g} mm "
-        f"({ratio[worst]:.1f} std along {'xyz'[worst]}); corrected"
+        f"joint noise biased the position by {amount} ({ratio[worst]:.1f} std along "
+        f"{'xyz'[worst]}); corrected"
     )
 
 

@@ -11,6 +11,11 @@ import numpy as np
 
 from lcest.results import ContactEstimate, LogEstimate
 
+#: From this many samples on, an estimate without errors-in-variables correction says so in the
+#: table: on the PUMA forearm edge at 0.02 deg joint noise the bias reached ~0.5 std at 10k
+#: samples (BENCHMARKS.md, Estimate).  Below, the note would only be noise.
+UNCORRECTED_NOTE_SAMPLES = 10_000
+
 
 def estimate_document(results: Sequence[LogEstimate]) -> dict[str, Any]:
     """The ``--json`` document: ``{"lcest": 1, "results": [...]}``."""
@@ -72,6 +77,10 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if contact.link_point is not None:
         lines.append(f"    link point    {_vec(contact.link_point)} m in {contact.link}")
     lines.append(f"    verdict       {contact.identifiability}")
+    if contact.bias_note and (
+        contact.bias_corrected or contact.samples_used >= UNCORRECTED_NOTE_SAMPLES
+    ):
+        lines.append(f"    bias          {contact.bias_note}")
     if not contact.converged:
         lines.append(f"    converged     NO: {contact.message}")
     return lines

@@ -1,0 +1,166 @@
+"""The errors-in-variables correction of estimate (lcest.eiv): seeded Monte Carlo on a PUMA sample
+session, no harm without noise, a reservoir that ignores chunking, and the report."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lcest.formats.writers import write_log
+
+from lcest.demo import samples_dir
+from lcest.eiv import RESERVOIR_SIZE, SampleReservoir
+from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, load_window
+from lcest.geometry import Geometry, load_geometry
+from lcest.jointlog import JointLog, LogSource
+from lcest.linear import NO_JOINT_VALUES, LinearAccumulator
+from lcest.report import format_estimates
+from lcest.results import ContactEstimate
+from lcest.simulate import SimulatedLog, SimulationOptions, load_truth, simulate
+
+#: Session b of the sample logs, where the bias is largest.  The bias grows like sigma_q^2 and the
+#: std like sigma_q / sqrt(N): 0.05 deg at 100k samples gives the bias/std ratio of 0.02 deg at
+#: 625k samples (about 4.5 std), at a sixth of the cost.
+SESSION = "b"
+SAMPLES = 100_000
+NOISE_DEG = 0.05
+RUNS = 16
+
+
+@pytest.fixture(scope="module")
+def geometry() -> Geometry:
+    return load_geometry(samples_dir() / "puma_true.yaml")
+
+
+@pytest.fixture(scope="module")
+def clean(geometry: Geometry) -> SimulatedLog:
+    truth = load_truth(samples_dir() / "puma_truth.yaml")
+    return simulate(geometry, truth, SimulationOptions(samples=SAMPLES, noise_deg=0.0),
+                    session=SESSION)
+
+
+def _joint_log(sim: SimulatedLog, position: np.ndarray, name: str = "mc") -> JointLog:
+    return JointLog(stamps_ns=sim.stamps_ns, joint_names=sim.joint_names, position=position,
+                    velocity=None, effort=None, source=LogSource(path=name, format="csv"))
+
+
+def _uncorrected(contact: ContactEstimate) -> tuple[np.ndarray, np.ndarray]:
+    """Position and std before the correction (both are in the result)."""
+    assert contact.position is not None and contact.bias is not None
+    assert contact.bias_std is not None
+    return contact.position + contact.bias, np.sqrt(contact.std**2 - contact.bias_std**2)
+
+
+def test_monte_carlo_z_scores_are_centred_after_the_correction(geometry, clean) -> None:
+    truth = np.asarray(clean.environment.point)
+    rng = np.random.default_rng(2024)
+    z_raw = np.empty((RUNS, 3))
+    z = np.empty((RUNS, 3))
+    for k in range(RUNS):
+        noise = rng.normal(size=clean.clean_position.shape) * math.radians(NOISE_DEG)
+        contact = estimate_joint_log(_joint_log(clean, clean.clean_position + noise),
+                                     geometry).contacts[0]
+        assert contact.bias_corrected and contact.joint_noise is not None
+        # the joint noise comes back from the residuals (4096 samples: ~1 % precision)
+        assert math.degrees(contact.joint_noise) == pytest.approx(NOISE_DEG, rel=0.05)
+        raw_position, raw_std = _uncorrected(contact)
+        z_raw[k] = (raw_position - truth) / raw_std
+        z[k] = (contact.position - truth) / contact.std
+    # 3 standard errors of the mean of RUNS z-scores (their spread is ~1 by construction)
+    tolerance = 3.0 / math.sqrt(RUNS)
+    # without the correction the error is several std on the in-plane axes ...
+    assert np.max(np.abs(z_raw.mean(axis=0))) > 3.0, z_raw.mean(axis=0)
+    # ... with it every axis is centred within the Monte Carlo noise, and the std stays honest
+    assert np.all(np.abs(z.mean(axis=0)) < tolerance), z.mean(axis=0)
+    assert np.all(z.std(axis=0, ddof=1) < 1.5), z.std(axis=0, ddof=1)
+
+
+def test_no_noise_no_correction(geometry, clean) -> None:
+    joint_log = _joint_log(clean, clean.clean_position)
+    corrected = estimate_joint_log(joint_log, geometry).contacts[0]
+    plain = estimate_joint_log(joint_log, geometry, EstimateOptions(correct_bias=False)).contacts[0]
+    assert corrected.bias_corrected and not plain.bias_corrected
+    assert plain.bias is None and plain.bias_note
+    assert corrected.joint_noise is not None and math.degrees(corrected.joint_noise) < 1e-5
+    assert corrected.bias is not None and np.all(np.abs(corrected.bias) < 1e-12)
+    assert corrected.position is not None and plain.position is not None
+    np.testing.assert_allclose(corrected.position, plain.position, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(corrected.std, plain.std, rtol=1e-6)
+    assert corrected.bias_note == ""  # nothing worth a note
+
+
+def test_reservoir_depends_on_the_sample_index_only() -> None:
+    rows = np.arange(50_000, dtype=np.float64)[:, None] * np.array([[1.0, -1.0]])
+    chunked = []
+    for sizes in ([50_000], [1, 4095, 7, 40_000, 5897], [997] * 51):
+        reservoir = SampleReservoir()
+        start = 0
+        for size in sizes:
+            reservoir.add(start, rows[start:start + size])
+            start += size
+        assert start >= len(rows) and len(reservoir) == RESERVOIR_SIZE
+        chunked.append(reservoir.rows())
+    for other in chunked[1:]:
+        np.testing.assert_array_equal(other, chunked[0])
+    kept = chunked[0][:, 0]
+    assert np.all(np.diff(kept) > 0)  # sample order
+    # a thinned subset spread over the whole log, not its first samples
+    assert kept.min() < 2_000 and kept.max() > 48_000
+    assert abs(np.median(kept) - 25_000) < 2_500
+
+
+def test_a_short_log_keeps_every_sample() -> None:
+    reservoir = SampleReservoir()
+    reservoir.add(0, np.arange(300.0)[:, None])
+    np.testing.assert_array_equal(reservoir.rows()[:, 0], np.arange(300.0))
+
+
+def test_streamed_equals_batch_with_the_correction(geometry, clean, tmp_path: Path) -> None:
+    # 30k samples: several times the reservoir, so chunking could change the subset if it mattered
+    short = SimulatedLog(**{**vars(clean), "stamps_ns": clean.stamps_ns[:30_000],
+                            "clean_position": clean.clean_position[:30_000]})
+    rng = np.random.default_rng(5)
+    noisy = short.clean_position + rng.normal(size=short.clean_position.shape) * math.radians(0.02)
+    path = tmp_path / "sweep.csv"
+    write_log(path, short.stamps_ns, short.joint_names, noisy, format="csv")
+    batch = estimate_joint_log(load_window(path, EstimateOptions()), geometry).contacts[0]
+    streamed = estimate_log(path, geometry, chunk_messages=7_777).contacts[0]
+    assert batch.bias is not None and streamed.bias is not None
+    assert streamed.bias_corrected and batch.bias_corrected
+    assert streamed.position is not None and batch.position is not None
+    np.testing.assert_allclose(streamed.position, batch.position, rtol=0, atol=1e-9)
+    # the reservoir is the same subset, so the bias agrees to rounding
+    np.testing.assert_allclose(streamed.bias, batch.bias, rtol=1e-9, atol=0)
+    # the sandwich meat cancels to the residual size; on a third of a sweep it keeps ~6 digits
+    np.testing.assert_allclose(streamed.std, batch.std, rtol=1e-5)
+
+
+def test_poses_without_joint_values_say_the_bias_was_not_estimated(geometry, clean) -> None:
+    spec = geometry.contacts[0]
+    robot = geometry.require_robot()
+    q = robot.configurations(_joint_log(clean, clean.clean_position), geometry.joint_names)[:5_000]
+    accumulator = LinearAccumulator(spec)
+    accumulator.update(*robot.frame_poses(spec.link, q))  # what --follow does
+    estimate = accumulator.estimate()
+    assert estimate.bias is None and not estimate.bias_corrected
+    assert estimate.bias_note == NO_JOINT_VALUES
+    assert estimate.to_json()["bias"] is None and estimate.to_json()["bias_corrected"] is False
+
+
+def test_report_names_a_large_bias(geometry, clean) -> None:
+    rng = np.random.default_rng(9)
+    noisy = clean.clean_position + rng.normal(size=clean.clean_position.shape) * math.radians(0.05)
+    result = estimate_joint_log(_joint_log(clean, noisy, "big.csv"), geometry)
+    contact = result.contacts[0]
+    _, raw_std = _uncorrected(contact)
+    assert contact.bias is not None and np.max(np.abs(contact.bias) / raw_std) > 2.0
+    text = format_estimates([result])
+    bias_line = next(line for line in text.splitlines() if line.strip().startswith("bias"))
+    assert "joint noise biased the position by" in bias_line and "corrected" in bias_line
+    document = contact.to_json()
+    assert document["bias_corrected"] is True
+    assert document["bias"] == pytest.approx(list(contact.bias))
+    assert document["joint_noise_deg"] == pytest.approx(0.05, rel=0.05)
+    assert document["bias_note"] == contact.bias_note
