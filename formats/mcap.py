@@ -29,9 +29,10 @@ import io
 import json
 import logging
 import math
+import os
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, ClassVar, Literal
@@ -81,8 +82,12 @@ class _Corrupt(Exception):
 
 
 @dataclass
-class _Channel:
-    """One mcap channel and what lcest can do with it."""
+class McapChannel:
+    """One mcap channel and what lcest can do with it.
+
+    ``msgtype`` is the schema name (``""`` when there is none), ``problem`` why lcest cannot
+    decode its messages (None if it can), ``count`` how many of its messages were seen.
+    """
 
     id: int
     topic: str
@@ -96,13 +101,14 @@ class _Channel:
 class _Contents:
     """Schemas, channels and per-channel counts of a file, and how they were obtained."""
 
-    channels: dict[int, _Channel]
+    channels: dict[int, McapChannel]
     notes: list[str] = field(default_factory=list)
 
 
 @dataclass
-class _Messages:
-    """Raw messages of the wanted channels, in file order."""
+class RawMessages:
+    """Undecoded messages of the wanted channels, in file order: channel id, log time (ns since
+    the UNIX epoch, as stored: uint64) and the serialised message (the record's payload)."""
 
     channel: list[int] = field(default_factory=list)
     log_ns: list[int] = field(default_factory=list)
@@ -140,7 +146,7 @@ class McapReader:
             messages, read_notes = scan.messages({c.id for c in usable})
         notes = _read_notes(notes, read_notes)
         _count_note(notes, chosen.name, usable, len(messages.log_ns))
-        batches, slow = _decode(path, chosen.name, usable, messages)
+        batches, slow = decode_joint_messages(path, chosen.name, usable, messages)
         return normalise(
             batches,
             _source(path, chosen.name, usable),
@@ -169,7 +175,7 @@ class McapReader:
                 messages, read_notes = scan.messages(wanted)
                 notes = _read_notes(notes, read_notes)
                 _count_note(notes, chosen.name, usable, len(messages.log_ns))
-                batches, slow = _decode(path, chosen.name, usable, messages)
+                batches, slow = decode_joint_messages(path, chosen.name, usable, messages)
                 yield RawChunk(batches, source, counts=NormalisationCounts(
                     skipped_layout_fallbacks=slow), warnings=tuple(notes))
                 return
@@ -184,7 +190,8 @@ class McapReader:
                         "chunks"
                     )
                 newest = int(log_ns.max()) if newest is None else max(newest, int(log_ns.max()))
-                batches, slow = _decode(path, chosen.name, usable, messages, first_index=got)
+                batches, slow = decode_joint_messages(path, chosen.name, usable, messages,
+                                                      first_index=got)
                 got += len(messages.log_ns)
                 del messages
                 yield RawChunk(batches, source, counts=NormalisationCounts(
@@ -196,7 +203,7 @@ class McapReader:
 
 
 def _choose(path: Path, scan: _McapFile, options: ReadOptions) -> tuple[
-    TopicInfo, list[_Channel], list[str]
+    TopicInfo, list[McapChannel], list[str]
 ]:
     """The chosen topic, its decodable channels and the file's notes (`read`'s checks)."""
     contents = scan.contents()
@@ -226,13 +233,13 @@ def _read_notes(notes: list[str], read_notes: list[str]) -> list[str]:
     return notes + read_notes
 
 
-def _count_note(notes: list[str], topic: str, usable: list[_Channel], got: int) -> None:
+def _count_note(notes: list[str], topic: str, usable: list[McapChannel], got: int) -> None:
     expected = sum(c.count for c in usable)
     if got != expected:  # statistics record vs data, or two scans of a changing file
         notes.append(f"the summary lists {expected} messages on {topic} but the data holds {got}")
 
 
-def _source(path: Path, topic: str, usable: list[_Channel]) -> LogSource:
+def _source(path: Path, topic: str, usable: list[McapChannel]) -> LogSource:
     encodings = sorted({c.encoding for c in usable})
     return LogSource(
         path=str(path), format="mcap", topic=topic, storage=None, encoding=",".join(encodings),
@@ -263,7 +270,7 @@ class _Open:
 
 def _topics(contents: _Contents) -> tuple[TopicInfo, ...]:
     """One TopicInfo per topic name (several channels may share a topic)."""
-    by_topic: dict[str, list[_Channel]] = {}
+    by_topic: dict[str, list[McapChannel]] = {}
     for channel in contents.channels.values():
         by_topic.setdefault(channel.topic, []).append(channel)
     topics = []
@@ -323,7 +330,7 @@ class _McapFile:
         self.first: dict[int, bytes] = {}  # first message per channel, seen while streaming
         # While streaming: ids of channels that may be JointState and their messages so far.
         self.joint_ids: set[int] = set()
-        self.kept = _Messages()
+        self.kept = RawMessages()
         self.streamed = False
         self.cut_at: int | None = None  # end of the last complete record of a truncated file
 
@@ -403,23 +410,22 @@ class _McapFile:
         if counts is None:
             counts = {}
             for offset, _ids in self.chunks:
-                self._chunk_at(offset, None, counts, _Messages())
+                self._chunk_at(offset, None, counts, RawMessages())
         return counts, None
 
-    def _describe(self, counts: dict[int, int], notes: list[str]) -> dict[int, _Channel]:
+    def _describe(self, counts: dict[int, int], notes: list[str]) -> dict[int, McapChannel]:
         """Classify every channel; a note for each one that cannot be decoded."""
         described = {}
         for channel_id, raw in self.raw_channels.items():
-            schema = self.schemas.get(raw.schema_id) if raw.schema_id else None
-            msgtype, problem = _classify(raw, schema, raw.schema_id)
-            if msgtype == "" and problem is None:
-                msgtype = self._peek_json_type(channel_id)
-            described[channel_id] = _Channel(
-                id=channel_id, topic=raw.topic, encoding=raw.message_encoding, msgtype=msgtype,
-                problem=problem, count=int(counts.get(channel_id, 0)),
-            )
-            if problem is not None:
-                notes.append(f"skipped channel {raw.topic} ({msgtype or 'no schema'}): {problem}")
+            channel = _describe_channel(raw, self.schemas, int(counts.get(channel_id, 0)))
+            if channel.msgtype == "" and channel.problem is None:
+                channel.msgtype = self._peek_json_type(channel_id)
+            described[channel_id] = channel
+            if channel.problem is not None:
+                notes.append(
+                    f"skipped channel {raw.topic} ({channel.msgtype or 'no schema'}): "
+                    f"{channel.problem}"
+                )
                 log.debug("%s: %s", self.path, notes[-1])
         return described
 
@@ -445,9 +451,9 @@ class _McapFile:
 
     # -- messages --------------------------------------------------------------------------
 
-    def messages(self, wanted: set[int], limit: int | None = None) -> tuple[_Messages, list[str]]:
+    def messages(self, wanted: set[int], limit: int | None = None) -> tuple[RawMessages, list[str]]:
         """Raw messages of the ``wanted`` channels (file order), and a note if truncated."""
-        out = _Messages()
+        out = RawMessages()
         try:
             if self.chunks is None:
                 if self.streamed and wanted >= self.joint_ids:
@@ -474,20 +480,20 @@ class _McapFile:
         except _Corrupt as exc:
             raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
 
-    def message_groups(self, wanted: set[int], size: int) -> Iterator[_Messages]:
+    def message_groups(self, wanted: set[int], size: int) -> Iterator[RawMessages]:
         """Raw messages of the ``wanted`` channels (file order) from the summary's chunks, in
         groups of ``size`` messages (the last may hold fewer).  At most one group and one mcap
         chunk of raw bytes are held at a time."""
         assert self.chunks is not None, "message_groups needs the summary's chunk index"
-        out = _Messages()
+        out = RawMessages()
         try:
             for offset, ids in self.chunks:
                 if ids and not ids & wanted:
                     continue
                 self._chunk_at(offset, wanted, None, out)
                 while len(out.data) >= size:
-                    group = _Messages(out.channel[:size], out.log_ns[:size], out.data[:size])
-                    out = _Messages(out.channel[size:], out.log_ns[size:], out.data[size:])
+                    group = RawMessages(out.channel[:size], out.log_ns[:size], out.data[:size])
+                    out = RawMessages(out.channel[size:], out.log_ns[size:], out.data[size:])
                     yield group
         except _Corrupt as exc:
             raise LogReadError(self.path, f"corrupt mcap file: {exc}") from None
@@ -495,7 +501,7 @@ class _McapFile:
             yield out
 
     def _chunk_at(self, offset: int, wanted: set[int] | None, tally: dict[int, int] | None,
-                  out: _Messages) -> None:
+                  out: RawMessages) -> None:
         """Read the chunk record at ``offset`` (from a chunk index)."""
         if not len(MAGIC) <= offset <= self.size - 9:
             raise _Corrupt(f"a chunk index points outside the file (byte {offset})")
@@ -506,7 +512,7 @@ class _McapFile:
         self._chunk(self.handle.read(length), offset, wanted, tally, out)
 
     def _chunk(self, body: bytes, offset: int, wanted: set[int] | None,
-               tally: dict[int, int] | None, out: _Messages) -> None:
+               tally: dict[int, int] | None, out: RawMessages) -> None:
         chunk = _parse(Chunk, body, "chunk")
         data = _decompress(chunk, offset)
         if self._uniform_chunk(data, wanted, tally, out):
@@ -528,7 +534,7 @@ class _McapFile:
             pos = end
 
     def _uniform_chunk(self, data: bytes, wanted: set[int] | None,
-                       tally: dict[int, int] | None, out: _Messages) -> bool:
+                       tally: dict[int, int] | None, out: RawMessages) -> bool:
         """Fast path for a chunk of equal-length message records only (one JointState publisher
         with a fixed joint list): fields located with numpy instead of a walk record by record.
 
@@ -583,7 +589,7 @@ class _McapFile:
                 self.joint_ids.add(channel.id)
 
     def _message(self, body: bytes, wanted: set[int] | None, tally: dict[int, int] | None,
-                 out: _Messages) -> None:
+                 out: RawMessages) -> None:
         if len(body) < _MESSAGE_PREFIX.size:
             raise _Corrupt("a message record is shorter than its fixed fields")
         channel_id, _sequence, log_time, _publish = _MESSAGE_PREFIX.unpack_from(body)
@@ -603,7 +609,7 @@ class _McapFile:
             "written after that is lost"
         )
 
-    def _stream(self, wanted: set[int] | None, tally: dict[int, int] | None, out: _Messages,
+    def _stream(self, wanted: set[int] | None, tally: dict[int, int] | None, out: RawMessages,
                 limit: int | None = None) -> int | None:
         """Read the data section from the start, collecting the ``wanted`` channels' messages
         into ``out`` and counting all in ``tally``.  Returns None for a complete data section,
@@ -648,16 +654,110 @@ class _McapFile:
         return None if complete else pos
 
 
-def _records(data: bytes, base: int) -> Iterator[tuple[int, bytes, int]]:
-    """(opcode, body, offset) of each record in ``data``; a record past the end is `_Corrupt`."""
+class McapStream:
+    """The records of an mcap file that is still being written, fed in file order.
+
+    `feed` takes the file's next bytes (split anywhere), parses every complete record (a record
+    cut off at the end waits for the rest), remembers schemas and channels (also those inside
+    chunks) in `channels`, and returns the messages of the channels ``select`` accepts.  Channels
+    are classified as `McapReader` does (`McapChannel.problem`), except that a schemaless JSON
+    channel is not looked into (its ``msgtype`` stays ``""``).  ``select`` sees every message's
+    channel (its `McapChannel.count` already includes the message) and may raise to refuse it.
+    The data section ends with the DataEnd record: then `finished` is true and later bytes are
+    left unread.  Malformed records, a wrong magic and messages on undefined channels are
+    `LogReadError` naming ``name``.
+    """
+
+    def __init__(self, name: str, select: Callable[[McapChannel], bool]) -> None:
+        self.name = name
+        self.channels: dict[int, McapChannel] = {}
+        self.finished = False
+        self._select = select
+        self._schemas: dict[int, Any] = {}
+        self._buffer = bytearray()
+        self._offset = 0  # file offset of _buffer[0]
+        self._started = False
+
+    @property
+    def pending_bytes(self) -> int:
+        """Bytes received but not parsed: an incomplete record, or what follows DataEnd."""
+        return len(self._buffer)
+
+    def feed(self, data: bytes) -> RawMessages:
+        """Messages of the selected channels among the records completed by ``data``."""
+        messages = RawMessages()
+        if self.finished:
+            return messages
+        self._buffer += data
+        if not self._started:
+            if len(self._buffer) < len(MAGIC):
+                return messages
+            if bytes(self._buffer[: len(MAGIC)]) != MAGIC:
+                raise LogReadError(self.name, "does not start with the mcap magic")
+            del self._buffer[: len(MAGIC)]
+            self._offset = len(MAGIC)
+            self._started = True
+        pos = 0
+        try:
+            for opcode, body, offset in _records(bytes(self._buffer), self._offset, partial=True):
+                self._record(opcode, body, offset, messages)
+                pos = offset - self._offset + 9 + len(body)
+                if opcode == _DATA_END:
+                    self.finished = True
+                    break
+        except _Corrupt as exc:
+            raise LogReadError(self.name, str(exc)) from None
+        del self._buffer[:pos]
+        self._offset += pos
+        return messages
+
+    def _record(self, opcode: int, body: bytes, offset: int, messages: RawMessages) -> None:
+        if opcode == _SCHEMA:
+            schema = _parse(Schema, body, "schema")
+            self._schemas[schema.id] = schema
+        elif opcode == _CHANNEL:
+            raw = _parse(Channel, body, "channel")
+            self.channels[raw.id] = _describe_channel(raw, self._schemas)
+        elif opcode == _MESSAGE:
+            if len(body) < _MESSAGE_PREFIX.size:
+                raise _Corrupt(f"the message record at byte {offset} is too short")
+            channel_id, _seq, log_time, _pub = _MESSAGE_PREFIX.unpack_from(body, 0)
+            channel = self.channels.get(channel_id)
+            if channel is None:
+                raise LogReadError(
+                    self.name,
+                    f"the message at byte {offset} refers to undefined channel {channel_id}",
+                )
+            channel.count += 1
+            if self._select(channel):
+                messages.channel.append(channel_id)
+                messages.log_ns.append(log_time)
+                messages.data.append(body[_MESSAGE_PREFIX.size :])
+        elif opcode == _CHUNK:
+            inner = _decompress(_parse(Chunk, body, "chunk"), offset)
+            for inner_opcode, inner_body, inner_offset in _records(inner, offset):
+                if inner_opcode in (_SCHEMA, _CHANNEL, _MESSAGE):
+                    self._record(inner_opcode, inner_body, inner_offset, messages)
+
+
+def _records(data: bytes, base: int, *, partial: bool = False) -> Iterator[tuple[int, bytes, int]]:
+    """(opcode, body, offset) of each record in ``data``, which starts at file offset ``base``.
+
+    A record past the end of ``data`` is `_Corrupt`, or with ``partial`` (the file is still being
+    written) ends the iteration: the caller keeps those bytes for later.
+    """
     pos, size = 0, len(data)
     unpack = _RECORD_PREFIX.unpack_from
     while pos < size:
         if pos + 9 > size:
+            if partial:
+                return
             raise _Corrupt(f"a record header is cut off at byte {base + pos}")
         opcode, length = unpack(data, pos)
         end = pos + 9 + length
         if end > size:
+            if partial:
+                return
             raise _Corrupt(f"the record at byte {base + pos} runs past its enclosing section")
         yield opcode, data[pos + 9 : end], base + pos
         pos = end
@@ -694,6 +794,16 @@ def _decompress(chunk: Any, offset: int) -> bytes:
 
 # --------------------------------------------------------------------------------------------
 # Channels and schemas
+
+
+def _describe_channel(raw: Any, schemas: dict[int, Any], count: int = 0) -> McapChannel:
+    """A channel record classified against the schemas met so far (schema id 0: none)."""
+    schema = schemas.get(raw.schema_id) if raw.schema_id else None
+    msgtype, problem = _classify(raw, schema, raw.schema_id)
+    return McapChannel(
+        id=raw.id, topic=raw.topic, encoding=raw.message_encoding, msgtype=msgtype,
+        problem=problem, count=count,
+    )
 
 
 def _classify(channel: Any, schema: Any, schema_id: int) -> tuple[str, str | None]:
@@ -777,12 +887,17 @@ def _builtin_types() -> set[str]:
 # Decoding
 
 
-def _decode(path: Path, topic: str, channels: list[_Channel], messages: _Messages,
-            first_index: int = 0) -> tuple[list[JointBatch], int]:
-    """Batches of the topic's messages, decoded per encoding, each in log-time order.
+def decode_joint_messages(
+    path: str | os.PathLike[str], topic: str, channels: list[McapChannel],
+    messages: RawMessages, first_index: int = 0,
+) -> tuple[list[JointBatch], int]:
+    """JointState batches of ``messages`` (all on ``topic``, from ``channels``), and how many
+    messages the bulk decoder had to take one by one.
 
-    ``first_index``: how many of the topic's messages came before these (chunked reads), so
-    that error messages count messages over the whole file.
+    Decoded per encoding (cdr, ros1, json), each batch in log-time order: times are integer
+    nanoseconds since the UNIX epoch, positions rad or m.  ``first_index``: how many of the
+    topic's messages came before these (chunked reads), so that error messages count messages
+    over the whole file.  A message that does not decode is a `LogReadError` naming ``path``.
     """
     from lcest.formats.jointstate import decode_joint_states
 
@@ -813,7 +928,7 @@ def _decode(path: Path, topic: str, channels: list[_Channel], messages: _Message
     return batches, slow
 
 
-def _as_int64(path: Path, values: list[int]) -> NDArray[np.int64]:
+def _as_int64(path: str | os.PathLike[str], values: list[int]) -> NDArray[np.int64]:
     """mcap log times are uint64; anything past int64 is not a real time."""
     array = np.array(values, dtype=np.uint64)
     if array.size and int(array.max()) > 2**63 - 1:
@@ -835,8 +950,8 @@ def _json_stamp(message: dict[str, Any]) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def _decode_json(path: Path, topic: str, blobs: list[bytes], log_ns: NDArray[np.int64],
-                 first_index: int = 0) -> list[JointBatch]:
+def _decode_json(path: str | os.PathLike[str], topic: str, blobs: list[bytes],
+                 log_ns: NDArray[np.int64], first_index: int = 0) -> list[JointBatch]:
     """JSON JointState objects, grouped by joint-name list."""
     groups: dict[tuple[str, ...], list[int]] = {}
     stamps: NDArray[np.int64] = np.zeros(len(blobs), dtype=np.int64)

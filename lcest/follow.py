@@ -42,7 +42,6 @@ import logging
 import math
 import os
 import select
-import struct
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -60,6 +59,7 @@ from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
     from lcest.formats.csv import CsvHeader
+    from lcest.formats.mcap import McapChannel, RawMessages
     from lcest.geometry import Geometry
     from lcest.robot import RobotModel
     from lcest.shapes import ContactSpec
@@ -499,32 +499,30 @@ class _CsvParser:
         return csv_format.decode_block(self.name, self._header, block, first_line)
 
 
-_MCAP_PREFIX = struct.Struct("<BQ")  # opcode, record body length
-
-
 class _McapParser:
     """Complete records of an mcap file being written; the file's own reader decodes them.
 
-    Schemas and channels are remembered as they appear; messages of the chosen JointState topic
-    are decoded per poll with `lcest.formats.mcap`'s decoder (cdr, ros1, json).  The data section
-    ends with the DataEnd record: then the follow ends.
+    `lcest.formats.mcap.McapStream` walks the records and keeps the schemas and channels; this
+    picks the JointState topic and decodes its messages per poll with the reader's decoder (cdr,
+    ros1, json).  The data section ends with the DataEnd record: then the follow ends.
     """
 
     def __init__(self, name: str, topic: str | None) -> None:
+        from lcest.formats import mcap as mcap_format
+
         self.name = name
-        self.finished = False
         self.file_time = False
         self._topic = topic
-        self._buffer = bytearray()
-        self._offset = 0  # file offset of _buffer[0]
-        self._started = False
-        self._schemas: dict[int, Any] = {}
-        self._channels: dict[int, Any] = {}  # id -> lcest.formats.mcap._Channel
+        self._stream = mcap_format.McapStream(name, self._wanted)
         self._chosen: str | None = None
 
     @property
+    def finished(self) -> bool:
+        return self._stream.finished
+
+    @property
     def pending_bytes(self) -> int:
-        return len(self._buffer)
+        return self._stream.pending_bytes
 
     @property
     def topics(self) -> str:
@@ -536,87 +534,22 @@ class _McapParser:
         from lcest.formats.base import TopicInfo
 
         seen: dict[str, Any] = {}
-        for channel in self._channels.values():
+        for channel in self._stream.channels.values():
             seen.setdefault(channel.topic, TopicInfo(channel.topic, channel.msgtype, channel.count))
         return list(seen.values())
 
     def feed(self, data: bytes) -> list[JointBatch]:
-        from lcest.formats import mcap as mcap_format
-
         if self.finished:
             return []
-        self._buffer += data
-        if not self._started:
-            if len(self._buffer) < len(mcap_format.MAGIC):
-                return []
-            if bytes(self._buffer[:8]) != mcap_format.MAGIC:
-                raise LogReadError(self.name, "does not start with the mcap magic")
-            del self._buffer[:8]
-            self._offset = 8
-            self._started = True
-        messages = mcap_format._Messages()
-        pos, size = 0, len(self._buffer)
-        view = bytes(self._buffer)
-        try:
-            while pos + 9 <= size:
-                opcode, length = _MCAP_PREFIX.unpack_from(view, pos)
-                end = pos + 9 + length
-                if end > size:
-                    break  # the writer has not finished this record yet
-                self._record(opcode, view[pos + 9 : end], self._offset + pos, messages)
-                pos = end
-                if opcode == mcap_format._DATA_END:
-                    self.finished = True
-                    break
-        except mcap_format._Corrupt as exc:
-            raise LogReadError(self.name, str(exc)) from None
-        del self._buffer[:pos]
-        self._offset += pos
-        return self._decode(messages)
+        return self._decode(self._stream.feed(data))
 
     def finish(self) -> list[JointBatch]:
         return []
 
-    def _record(self, opcode: int, body: bytes, offset: int, messages: Any) -> None:
-        from mcap.records import Channel, Chunk, Schema
-
-        from lcest.formats import mcap as mcap_format
-
-        if opcode == mcap_format._SCHEMA:
-            schema = mcap_format._parse(Schema, body, "schema")
-            self._schemas[schema.id] = schema
-        elif opcode == mcap_format._CHANNEL:
-            raw = mcap_format._parse(Channel, body, "channel")
-            schema = self._schemas.get(raw.schema_id)
-            msgtype, problem = mcap_format._classify(raw, schema, raw.schema_id)
-            self._channels[raw.id] = mcap_format._Channel(
-                raw.id, raw.topic, raw.message_encoding, msgtype, problem
-            )
-        elif opcode == mcap_format._MESSAGE:
-            if len(body) < mcap_format._MESSAGE_PREFIX.size:
-                raise mcap_format._Corrupt(f"the message record at byte {offset} is too short")
-            channel_id, _seq, log_time, _pub = mcap_format._MESSAGE_PREFIX.unpack_from(body, 0)
-            if self._wanted(channel_id, offset):
-                messages.channel.append(channel_id)
-                messages.log_ns.append(log_time)
-                messages.data.append(body[mcap_format._MESSAGE_PREFIX.size :])
-        elif opcode == mcap_format._CHUNK:
-            chunk = mcap_format._parse(Chunk, body, "chunk")
-            inner = mcap_format._decompress(chunk, offset)
-            for inner_opcode, inner_body, inner_offset in mcap_format._records(inner, offset):
-                if inner_opcode in (mcap_format._SCHEMA, mcap_format._CHANNEL, mcap_format._MESSAGE):
-                    self._record(inner_opcode, inner_body, inner_offset, messages)
-
-    def _wanted(self, channel_id: int, offset: int) -> bool:
-        """Whether a message on ``channel_id`` is joint data to follow (picks the topic)."""
+    def _wanted(self, channel: McapChannel) -> bool:
+        """Whether a message on ``channel`` is joint data to follow (picks the topic)."""
         from lcest.formats.base import is_joint_state
 
-        channel = self._channels.get(channel_id)
-        if channel is None:
-            raise LogReadError(
-                self.name, f"the message at byte {offset} refers to undefined channel {channel_id}"
-            )
-        channel.count += 1
         if self._topic is not None:
             if channel.topic != self._topic:
                 return False
@@ -641,18 +574,15 @@ class _McapParser:
         self._chosen = channel.topic
         return True
 
-    def _decode(self, messages: Any) -> list[JointBatch]:
+    def _decode(self, messages: RawMessages) -> list[JointBatch]:
         from lcest.formats import mcap as mcap_format
 
         if not messages.data or self._chosen is None:
             return []
-        channels = [
-            self._channels[i] for i in dict.fromkeys(messages.channel)
-        ]
-        try:
-            batches, _slow = mcap_format._decode(Path(self.name), self._chosen, channels, messages)
-        except LogReadError as exc:
-            raise LogReadError(self.name, exc.message) from None
+        channels = [self._stream.channels[i] for i in dict.fromkeys(messages.channel)]
+        batches, _slow = mcap_format.decode_joint_messages(
+            self.name, self._chosen, channels, messages
+        )
         return batches
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lcest.formats import ReadOptions, detect_reader, inspect_log, read_log
-from lcest.formats.csv import CsvReader
+from lcest.formats.csv import CsvHeader, CsvReader, decode_block, parse_header
 
 from lcest.errors import LogReadError
 
@@ -338,6 +338,95 @@ def test_sniff(tmp_path: Path) -> None:
     path = tmp_path / "session.log"
     path.write_text("time,j\n0,1\n")
     assert isinstance(detect_reader(path), CsvReader)
+
+
+# --------------------------------------------------------------------------------------------
+# A growing file read piece by piece (lcest estimate --follow): parse_header, decode_block
+
+
+def test_parse_header_gives_the_column_plan() -> None:
+    assert parse_header("x.csv", b"# logger v2\n\n") is None  # no header line yet
+    data = b"# logger v2\n\ntime;shoulder;elbow\n1.5;0.1;0.2\n"
+    header = parse_header("x.csv", data)
+    assert header == CsvHeader(("time", "shoulder", "elbow"), 3, data.index(b"1.5"), ";")
+    assert (header.layout, header.time_column, header.header_stamps) == ("wide", 0, False)
+    echo = parse_header("x.csv", b"%time,field.header.stamp,field.name0,field.position0\n")
+    assert echo is not None
+    assert (echo.layout, echo.time_column, echo.header_stamps) == ("rostopic-echo", None, True)
+    several = parse_header("x.csv", b"shoulder,time,t\n")
+    assert several is not None and several.time_column is None  # decoding the rows says why
+    with pytest.raises(LogReadError, match=r"x\.csv: line 2: duplicate column name\(s\) a"):
+        parse_header("x.csv", b"\ntime,a,a\n")
+
+
+def _blocks_of_lines(body: bytes, seed: int) -> list[tuple[bytes, int]]:
+    """``body`` cut into blocks of whole lines at random, with the lines before each block."""
+    lines = body.splitlines(keepends=True)
+    rng = np.random.default_rng(seed)
+    cuts = np.unique(np.concatenate([[0, len(lines)], rng.integers(1, len(lines), 12)]))
+    return [
+        (b"".join(lines[lo:hi]), int(lo)) for lo, hi in zip(cuts[:-1].tolist(), cuts[1:].tolist())
+    ]
+
+
+@pytest.mark.parametrize("variant", ["plain", "nanoseconds", "quoted", "blank lines", "semicolons"])
+def test_decode_block_in_pieces_is_exact(variant: str) -> None:
+    """Every layout path (the fast one for plain comma blocks, the row parser for the others)
+    gives the written stamps and values bit for bit, whatever the blocks."""
+    stamps, position = seeded(n=300, k=3, seed=5)
+    delimiter = ";" if variant == "semicolons" else ","
+    time_name = "%time" if variant == "nanoseconds" else "time"
+    rows = [delimiter.join([time_name, "shoulder", "elbow", "wrist"])]
+    for t, values in zip(stamps.tolist(), position):
+        cells = [str(t) if variant == "nanoseconds" else stamp_text(t)]
+        cells += [repr(float(v)) for v in values]
+        if variant == "quoted":
+            cells[2] = f'"{cells[2]}"'
+        rows.append(delimiter.join(cells))
+        if variant == "blank lines" and t % 3 == 0:
+            rows.append("")
+    data = ("\n".join(rows) + "\n").encode()
+    header = parse_header("x.csv", data)
+    assert header is not None and header.line == 1
+    batches = []
+    for block, lines_before in _blocks_of_lines(data[header.body_offset :], seed=6):
+        batches += decode_block("x.csv", header, block, header.line + lines_before)
+    assert all(b.names == ("shoulder", "elbow", "wrist") for b in batches)
+    np.testing.assert_array_equal(np.concatenate([b.log_ns for b in batches]), stamps)
+    np.testing.assert_array_equal(np.concatenate([b.position for b in batches]), position)
+    assert not np.concatenate([b.header_ns for b in batches]).any()
+
+
+@pytest.mark.parametrize("quoted", [False, True])
+def test_decode_block_names_the_file_line_of_a_bad_cell(quoted: bool) -> None:
+    header = parse_header("x.csv", b"time,shoulder,elbow\n")
+    assert header is not None
+    block = b"1.0,0.1,0.2\n2.0,0.1,0.2\n3.0,0.1,abc\n"
+    if quoted:
+        block = block.replace(b"0.2", b'"0.2"')
+    # The block follows line 40: its third row is line 43.
+    with pytest.raises(LogReadError, match=r"x\.csv: line 43, column 'elbow': 'abc' is not a"):
+        decode_block("x.csv", header, block, 40)
+    # A time that is a float but not a time: the fast path parses the values, then the stamps.
+    nan_time = block.replace(b"2.0,", b"nan,").replace(b"abc", b"0.3")
+    with pytest.raises(LogReadError, match=r"x\.csv: line 42, column 'time': 'nan' is not a time"):
+        decode_block("x.csv", header, nan_time, 40)
+    with pytest.raises(LogReadError, match=r"x\.csv: line 42: 2 cells but the header has 3"):
+        decode_block("x.csv", header, b"1.0,0.1,0.2\n2.0,0.1\n", 40)
+    assert decode_block("x.csv", header, b"\n\n", 40) == []
+
+
+def test_decode_block_of_rostopic_echo_rows_keeps_both_clocks() -> None:
+    stamps, position = seeded(n=40, k=2, seed=7)
+    recv = stamps + 70_000
+    data = echo_text(stamps, recv, [["a", "b"]] * 40, position, None).encode()
+    header = parse_header("echo.csv", data)
+    assert header is not None and header.header_stamps
+    batches = decode_block("echo.csv", header, data[header.body_offset :], header.line)
+    assert [b.names for b in batches] == [("a", "b")]
+    np.testing.assert_array_equal(batches[0].header_ns, stamps)
+    np.testing.assert_array_equal(batches[0].log_ns, recv)
+    np.testing.assert_array_equal(batches[0].position, position)
 
 
 @pytest.mark.slow

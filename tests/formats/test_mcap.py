@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -11,7 +13,14 @@ from typing import Any
 import numpy as np
 import pytest
 from lcest.formats import ReadOptions, detect_reader, inspect_log, read_log
-from lcest.formats.mcap import McapReader
+from lcest.formats.mcap import (
+    MAGIC,
+    McapChannel,
+    McapReader,
+    McapStream,
+    RawMessages,
+    decode_joint_messages,
+)
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -493,6 +502,82 @@ def test_random_damage_never_escapes_as_another_exception(tmp_path: Path) -> Non
             except LogReadError:
                 continue
             assert len(joint_log) > 0
+
+
+# ------------------------------------------------------------------------------------------
+# A file still being written, fed piece by piece (lcest estimate --follow): McapStream
+
+
+def _feed_in_pieces(stream: McapStream, data: bytes, seed: int) -> RawMessages:
+    rng = np.random.default_rng(seed)
+    cuts = np.unique(np.concatenate([[0, len(data)], rng.integers(1, len(data), 40)])).tolist()
+    out = RawMessages()
+    for lo, hi in itertools.pairwise(cuts):
+        got = stream.feed(data[lo:hi])
+        out.channel += got.channel
+        out.log_ns += got.log_ns
+        out.data += got.data
+    return out
+
+
+@pytest.mark.parametrize("chunk_size", [1200, None])  # None: no chunks, one record a message
+def test_stream_fed_in_pieces_gives_every_message_exactly(tmp_path: Path,
+                                                          chunk_size: int | None) -> None:
+    truth = make_truth(n=60, seed=15)
+    path = tmp_path / "growing.mcap"
+    options = {"chunk_size": chunk_size} if chunk_size else {"use_chunking": False}
+    write_raw(path, [joint_channel(truth, "ros1"), protobuf_channel(20)], **options)
+    data = path.read_bytes()
+    chosen: list[McapChannel] = []
+
+    def select(channel: McapChannel) -> bool:
+        if channel.topic != "/joint_states":
+            return False
+        chosen.append(channel)
+        return True
+
+    stream = McapStream("growing.mcap", select)
+    messages = _feed_in_pieces(stream, data, seed=16)
+    assert stream.finished
+    assert 0 < stream.pending_bytes < len(data)  # the summary after DataEnd is left unread
+    assert stream.feed(b"more") == RawMessages()
+    np.testing.assert_array_equal(np.array(messages.log_ns), truth.log_ns)
+    channels = {c.topic: c for c in stream.channels.values()}
+    assert channels["/joint_states"].count == 60 and channels["/joint_states"].problem is None
+    assert channels["/camera/meta"].count == 20 and "protobuf" in str(channels["/camera/meta"].problem)
+    assert len(chosen) == 60 and chosen[-1].count == 60  # select sees each message's count
+    batches, _slow = decode_joint_messages(
+        "growing.mcap", "/joint_states", [channels["/joint_states"]], messages
+    )
+    assert [b.names for b in batches] == [truth.names]
+    np.testing.assert_array_equal(batches[0].header_ns, truth.header_ns)
+    np.testing.assert_array_equal(batches[0].position, truth.position)
+    np.testing.assert_array_equal(batches[0].velocity, truth.velocity)
+
+
+def test_stream_refusals_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(LogReadError, match=r"x\.mcap: does not start with the mcap magic"):
+        McapStream("x.mcap", lambda _c: True).feed(b"time,joint1\n")
+    # A message record (opcode 5) on a channel that was never defined.
+    body = struct.pack("<HIQQ", 7, 0, 1_700_000_000_000_000_000, 0) + b"payload"
+    message = struct.pack("<BQ", 5, len(body)) + body
+    with pytest.raises(LogReadError, match=r"x\.mcap: the message at byte 8 refers to undefined "
+                                           r"channel 7"):
+        McapStream("x.mcap", lambda _c: True).feed(MAGIC + message)
+    waiting = McapStream("x.mcap", lambda _c: True)
+    assert waiting.feed(MAGIC + message[:-3]) == RawMessages()  # cut off: waits for the rest
+    assert waiting.pending_bytes == len(message) - 3 and not waiting.finished
+    _path, _truth, data = good_file(tmp_path)
+    damaged = bytearray(data)
+    damaged[len(MAGIC)] = 0x06  # the header record now claims to be a chunk
+    with pytest.raises(LogReadError, match=r"x\.mcap: malformed chunk record"):
+        McapStream("x.mcap", lambda _c: True).feed(bytes(damaged))
+
+    def refuse(channel: McapChannel) -> bool:
+        raise TopicError("x.mcap", f"not {channel.topic}")
+
+    with pytest.raises(TopicError, match="not /joint_states"):
+        McapStream("x.mcap", refuse).feed(data)
 
 
 def test_real_ros2_bag_mcap_file_read_bare(real_logs: Path) -> None:
