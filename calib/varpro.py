@@ -28,8 +28,8 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from lcest.calib.problem import Block, CalibrationProblem
-from lcest.calib.residuals import BlockResidual, block_residual
+from lcest.calib.problem import CalibrationProblem
+from lcest.calib.residuals import block_residual
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, lsq_linear
 
@@ -188,12 +188,14 @@ class _Reduced:
         """(theta with the optimal affine part, residuals there, Kaufman Jacobian) at ``z``;
         None when the affine unknowns' normal matrix is too ill-conditioned to invert.
 
-        Two passes over the blocks: the affine columns ``A`` do not depend on the affine part, so
-        the first pass (at the previous affine values) gives its closed-form optimum; the
-        residuals and nonlinear columns do, so the second pass evaluates them there."""
+        One pass over the blocks at the previous evaluation's affine values: the affine columns
+        ``A`` do not depend on them, so the closed-form optimum and the residuals there
+        (``r + A step``) are exact.  The nonlinear columns do depend on them and are taken from
+        the same pass, one evaluation behind; the lag vanishes as the solve converges (the
+        affine values stop moving), so the stationary point is the joint problem's."""
         theta = self.theta.copy()
         theta[self.nonlinear] = z
-        affine, gram, gradient = self._affine_pass(theta)
+        affine, gram, gradient, residuals, jac = self._pass(theta)
         eigenvalues, vectors = np.linalg.eigh(gram)
         if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
             return None
@@ -204,8 +206,7 @@ class _Reduced:
         if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
             step, free = self._bounded(values, gram, gradient)
         theta[self.linear] = values + self.linear_scale * step
-        self.theta[self.linear] = theta[self.linear]  # warm start for the next evaluation
-        residuals, jac = self._nonlinear_pass(theta)
+        self.theta[self.linear] = theta[self.linear]  # the next evaluation starts here
         # Kaufman: the nonlinear columns projected off the free affine ones (those at a bound
         # stay there, locally constant)
         cross = np.zeros((step.size, jac.shape[1]))  # A^T J_n
@@ -215,62 +216,51 @@ class _Reduced:
         if np.any(free):
             solution[free] = np.linalg.solve(gram[np.ix_(free, free)], cross[free])
         for (rows, at), a in zip(self._row_groups, affine):
+            residuals[rows] += a @ step[at]
             jac[rows] -= a @ solution[at]
         return theta, residuals, jac
 
-    def _affine_pass(self, theta: FloatArray) -> tuple[list[FloatArray], FloatArray, FloatArray]:
-        """Scaled affine columns per row group, ``A^T A`` and ``A^T r`` at ``theta``."""
+    def _pass(
+        self, theta: FloatArray
+    ) -> tuple[list[FloatArray], FloatArray, FloatArray, FloatArray, FloatArray]:
+        """At ``theta``: the scaled affine columns per row group (blocks, then references and
+        priors), ``A^T A``, ``A^T r``, the weighted residuals and the nonlinear columns."""
         problem = self.problem
         n_lin = self.linear.size
         gram = np.zeros((n_lin, n_lin))
         gradient = np.zeros(n_lin)
-        affine = []
-        for b, cols in zip(problem.blocks, self.blocks):
-            res = self._block(theta, b)
-            assert res.d_shape is not None and res.d_env is not None
-            rows = b.rows.stop - b.rows.start
-            a = np.empty((rows, cols.linear_at.size))
-            a[:, : cols.shape_linear.size] = res.d_shape.reshape(rows, -1)[:, cols.shape_linear]
-            a[:, cols.shape_linear.size :] = res.d_env.reshape(rows, -1)[:, cols.env_linear]
-            a *= cols.linear_weight
-            gram[np.ix_(cols.linear_at, cols.linear_at)] += a.T @ a
-            gradient[cols.linear_at] += a.T @ (res.residuals.ravel() / problem.sigmas[b.contact])
-            affine.append(a)
-        affine.append(self.single_affine)
-        gram += self.single_affine.T @ self.single_affine
-        gradient += self.single_affine.T @ self._single_residuals(theta)
-        return affine, gram, gradient
-
-    def _nonlinear_pass(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Weighted residuals and nonlinear Jacobian columns of every row at ``theta``."""
-        problem = self.problem
         residuals = np.empty(problem.rows)
         jac = np.zeros((problem.rows, self.nonlinear.size))
+        affine = []
         for b, cols in zip(problem.blocks, self.blocks):
-            res = self._block(theta, b)
+            res = block_residual(
+                problem.shapes[b.contact], theta[problem.shape_slices[b.contact]],
+                problem.environments[(b.contact, b.session)], theta[b.env_slice], b.poses,
+                jacobian=True,
+            )
             assert res.d_shape is not None and res.d_env is not None
             rows = b.rows.stop - b.rows.start
+            d_shape, d_env = res.d_shape.reshape(rows, -1), res.d_env.reshape(rows, -1)
             weight = 1.0 / problem.sigmas[b.contact]
-            residuals[b.rows] = res.residuals.ravel() * weight
+            r = residuals[b.rows]
+            np.multiply(res.residuals.ravel(), weight, out=r)
             part = jac[b.rows]
-            part[:, cols.shape_nonlinear_at] = (
-                res.d_shape.reshape(rows, -1)[:, cols.shape_nonlinear] * weight
-            )
-            part[:, cols.env_nonlinear_at] = res.d_env.reshape(rows, -1)[:, cols.env_nonlinear] * weight
-        residuals[self.single_rows] = self._single_residuals(theta)
+            part[:, cols.shape_nonlinear_at] = d_shape[:, cols.shape_nonlinear] * weight
+            part[:, cols.env_nonlinear_at] = d_env[:, cols.env_nonlinear] * weight
+            a = np.empty((rows, cols.linear_at.size))
+            a[:, : cols.shape_linear.size] = d_shape[:, cols.shape_linear]
+            a[:, cols.shape_linear.size :] = d_env[:, cols.env_linear]
+            a *= cols.linear_weight
+            gram[np.ix_(cols.linear_at, cols.linear_at)] += a.T @ a
+            gradient[cols.linear_at] += a.T @ r
+            affine.append(a)
+        single = self.single_weight * (theta[self.single_index] - self.single_target)
+        residuals[self.single_rows] = single
         jac[self.single_rows] = self.single_nonlinear
-        return residuals, jac
-
-    def _block(self, theta: FloatArray, b: Block) -> BlockResidual:
-        problem = self.problem
-        return block_residual(
-            problem.shapes[b.contact], theta[problem.shape_slices[b.contact]],
-            problem.environments[(b.contact, b.session)], theta[b.env_slice], b.poses,
-            jacobian=True,
-        )
-
-    def _single_residuals(self, theta: FloatArray) -> FloatArray:
-        return np.asarray(self.single_weight * (theta[self.single_index] - self.single_target))
+        affine.append(self.single_affine)
+        gram += self.single_affine.T @ self.single_affine
+        gradient += self.single_affine.T @ single
+        return affine, gram, gradient, residuals, jac
 
     def _bounded(
         self, values: FloatArray, gram: FloatArray, gradient: FloatArray
