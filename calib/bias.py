@@ -19,6 +19,17 @@ sample at once; ``sigma_q`` comes from the residuals themselves,
 corrected for the fitted parameters.  This attributes all residual scatter to the joints, with
 the same std on every joint (encoders of one kind).
 
+The bias estimate is itself a random variable, and its variance is reported with it
+(``BiasEstimate.covariance``) for the covariance of the corrected estimate.  Its dominant part is
+the sampling error of ``sigma_q^2`` (``b`` is proportional to it): relative variance
+``sum_i (|r_i|^2 - sigma_q^2 s_i^2)^2 / (sum_i |r_i|^2)^2`` over the inlier samples (``2 / (n k)``
+for Gaussian residuals with ``k`` equal components; measured heteroscedastic).  The other parts
+are smaller by orders of magnitude and left out: the curvature sum is evaluated at noisy
+configurations (a relative error ``O(sigma_q)`` per sample that averages out over the samples),
+and the correction's dependence on the estimate it is evaluated at (relative ``O(error / link
+size)``).  Monte Carlo (BENCHMARKS.md, Calibrate): the corrected estimate's spread is within 2 %
+of the uncorrected one's.
+
 Units: ``sigma_q`` in rad (m for a prismatic joint); the bias in the units of each parameter.
 """
 
@@ -55,6 +66,7 @@ class BiasEstimate:
     bias: FloatArray  # (columns,) parameter units; the estimate minus this is unbiased
     joint_std: Mapping[str, float]  # contact -> sigma_q, rad
     joints: tuple[str, ...]  # the joints shifted
+    covariance: FloatArray  # (columns, columns) of ``bias`` itself (sampling error of sigma_q^2)
 
 
 class _ShiftedKinematics:
@@ -119,20 +131,40 @@ def joint_noise_variance(
     ``components`` independent residual components per sample and ``fitted`` parameters
     correct the degrees of freedom.
     """
+    return joint_noise_estimate(scatter, sensitivity, components, fitted)[0]
+
+
+def joint_noise_estimate(
+    scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
+) -> tuple[float, float]:
+    """:func:`joint_noise_variance` (rad^2) and the relative variance of that estimate.
+
+    The relative variance is the empirical one of the ratio estimator over the inlier samples,
+    ``sum_i (|r_i|^2 - sigma_q^2 s_i^2)^2 / (sum_i |r_i|^2)^2`` (dimensionless): about
+    ``2 / (samples * components)`` for Gaussian residuals, more when the per-sample scatter is
+    uneven.  Zero when the noise cannot be estimated (then neither can the bias).
+    """
     usable = sensitivity > 0.0
     if not np.any(usable):
-        return 0.0
+        return 0.0, 0.0
     variance = float(np.median(scatter[usable] / sensitivity[usable])) / CHI2_1_MEDIAN
+    inside = usable
     for _ in range(NOISE_PASSES):
         inside = usable & (scatter <= NOISE_INLIER**2 * variance * sensitivity)
         count = int(np.count_nonzero(inside)) * components
         if count <= fitted:
-            return 0.0
+            return 0.0, 0.0
         fresh = float(np.sum(scatter[inside]) / np.sum(sensitivity[inside])) * count / (count - fitted)
-        if abs(fresh - variance) <= 1e-6 * variance:
-            return fresh
+        converged = abs(fresh - variance) <= 1e-6 * variance
         variance = fresh
-    return variance
+        if converged:
+            break
+    total = float(np.sum(scatter[inside]))
+    if not total > 0.0:
+        return variance, 0.0
+    mean_ratio = total / float(np.sum(sensitivity[inside]))
+    deviation = scatter[inside] - mean_ratio * sensitivity[inside]
+    return variance, float(np.sum(deviation * deviation)) / total**2
 
 
 def eiv_bias(
@@ -176,7 +208,9 @@ def eiv_bias(
             sensitivity[j] += np.sum(slope * slope, axis=1)
     # sigma_q per contact, dof-corrected by the columns that belong to it (shape, environments)
     joint_std: dict[str, float] = {}
-    expected = np.zeros(columns.size)
+    inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
+    bias = np.zeros(columns.size)
+    covariance = np.zeros((columns.size, columns.size))
     owners = [problem.slots[int(i)].contact for i in columns]
     for c, shape in enumerate(problem.shapes):
         mine = [j for j, b in enumerate(problem.blocks) if b.contact == c]
@@ -184,15 +218,19 @@ def eiv_bias(
             continue
         first = problem.blocks[mine[0]]
         components = PAIRS[(shape.type, problem.environments[(c, first.session)].kind)][1]
-        variance = joint_noise_variance(
+        variance, relative = joint_noise_estimate(
             np.concatenate([np.sum(r0[j] ** 2, axis=1) for j in mine]),
             np.concatenate([sensitivity[j] for j in mine]),
             components,
             sum(1 for owner in owners if owner == shape.contact),
         )
         joint_std[shape.contact] = float(np.sqrt(variance))
-        for j in mine:
-            expected += 0.5 * variance * curvature[j]
-    inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
-    bias = -(inverse @ expected)
-    return BiasEstimate(np.asarray(bias, dtype=np.float64), joint_std, tuple(joints))
+        # this contact's share of the bias is proportional to its sigma_q^2, so the relative
+        # sampling error of sigma_q^2 carries over to it (contacts' noise estimates independent)
+        share = -(inverse @ (0.5 * variance * np.sum([curvature[j] for j in mine], axis=0)))
+        bias += share
+        covariance += relative * np.outer(share, share)
+    return BiasEstimate(
+        np.asarray(bias, dtype=np.float64), joint_std, tuple(joints),
+        np.asarray(covariance, dtype=np.float64),
+    )

@@ -14,10 +14,11 @@
    centimetres (errors in the joint angles act like information there).
 4. Errors-in-variables correction (:mod:`lcest.calib.bias`): joint noise enters the link poses
    nonlinearly, which moves the optimum itself along weakly explored directions by several std
-   with many samples; the estimated second-order bias is subtracted (the blinding kept), 15 %
-   of it kept as uncertainty, and parameters biased by more than half a std are named.
+   with many samples; the estimated second-order bias is subtracted (the blinding kept) and
+   parameters biased by more than half a std are named.
 5. Covariance: the sandwich (bread = weighted normal matrix incl. priors; meat = per-sample outer
-   products of residual gradients plus the prior/reference information), as for estimate.
+   products of residual gradients plus the prior/reference information), as for estimate, plus
+   the variance of the bias estimate itself.
 6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
 
 Gauges are removed by construction (see :mod:`lcest.calib.params`): the position along an
@@ -319,10 +320,12 @@ def _run(
 def _information(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
     f_scale: float,
-) -> tuple[FloatArray, FloatArray, int]:
-    """Bread (weighted normal matrix incl. priors and references, from the loss curvature),
-    meat (per-sample outer products of residual gradients plus the prior/reference information)
-    and the number of samples, over ``theta[columns]``."""
+) -> tuple[FloatArray, FloatArray, FloatArray, int]:
+    """Bread (weighted normal matrix incl. priors and references, from the loss curvature), the
+    samples' meat (per-sample outer products of residual gradients), the prior/reference
+    information (their part of both) and the number of samples, over ``theta[columns]``.
+
+    All in weighted units (the inverse square of the parameters' units)."""
     jac = problem.jacobian(theta, columns)
     residuals = problem.residuals(theta)
     p = columns.size
@@ -341,20 +344,30 @@ def _information(
         meat += gradients.T @ gradients
         samples += b.poses.count
     extra = jac[problem.sample_rows :]
-    bread += extra.T @ extra
-    meat += extra.T @ extra
-    return bread, meat, samples
+    prior = extra.T @ extra
+    bread += prior
+    return bread, meat, prior, samples
 
 
 def _sandwich(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
-    f_scale: float,
+    f_scale: float, bias_covariance: FloatArray | None = None,
 ) -> FloatArray:
-    """Sandwich covariance of ``theta[columns]`` (units of the parameters)."""
-    bread, meat, samples = _information(problem, theta, columns, loss, f_scale)
+    """Sandwich covariance of ``theta[columns]`` (units of the parameters).
+
+    The samples' meat gets the small-sample factor ``samples / (samples - unknowns)`` (their
+    gradients are taken at the fitted parameters); the priors and references are measurements
+    with the stated std and enter as they are.  ``bias_covariance`` is the covariance of the
+    errors-in-variables bias estimate subtracted from the fit (:mod:`lcest.calib.bias`): the
+    correction is a random variable too, and its variance adds.
+    """
+    bread, meat, prior, samples = _information(problem, theta, columns, loss, f_scale)
     inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
     correction = samples / max(samples - columns.size, 1)
-    return np.asarray(inverse @ meat @ inverse * correction, dtype=np.float64)
+    covariance = inverse @ (meat * correction + prior) @ inverse
+    if bias_covariance is not None:
+        covariance = covariance + bias_covariance
+    return np.asarray(covariance, dtype=np.float64)
 
 
 def _bounds(problem: CalibrationProblem, columns: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
@@ -366,13 +379,14 @@ def _bounds(problem: CalibrationProblem, columns: NDArray[np.int64]) -> tuple[Fl
 
 def _correct_bias(
     problem: CalibrationProblem, fit: _Fit, columns: NDArray[np.int64], options: CalibrationOptions
-) -> tuple[_Fit, FloatArray, dict[str, float]]:
+) -> tuple[_Fit, FloatArray, FloatArray, dict[str, float]]:
     """The fit moved by minus its errors-in-variables bias (clipped to the bounds), the bias over
-    ``columns`` (zeros when it cannot be estimated) and the joint noise per contact (rad).
+    ``columns`` (zeros when it cannot be estimated), the covariance of that bias estimate (for
+    :func:`_sandwich`) and the joint noise per contact (rad).
 
     The blinding stays as it is, so the directions the motion does not explore keep their
     reference/prior values."""
-    bread, _, _ = _information(problem, fit.theta, columns, options.loss, options.f_scale)
+    bread, _, _, _ = _information(problem, fit.theta, columns, options.loss, options.f_scale)
     # With a robust loss its weights rho' stay in the gradient, as in the fit.
     rho: list[FloatArray] | None = None
     if options.loss != "linear":
@@ -382,20 +396,20 @@ def _correct_bias(
             rho.append(_loss_weights(scaled, options.loss, options.f_scale))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
-        return fit, np.zeros(columns.size), {}
+        return fit, np.zeros(columns.size), np.zeros((columns.size, columns.size)), {}
     log.debug("errors-in-variables bias over %d unknowns; joint noise %s deg", columns.size,
               {c: round(math.degrees(s), 4) for c, s in estimate.joint_std.items()})
     lower, upper = _bounds(problem, columns)
     theta = fit.theta.copy()
     theta[columns] = np.clip(theta[columns] - estimate.bias, lower, upper)
-    return replace(fit, theta=theta), estimate.bias, dict(estimate.joint_std)
+    return replace(fit, theta=theta), estimate.bias, estimate.covariance, dict(estimate.joint_std)
 
 
-#: A parameter whose estimated bias exceeds this many std is named in words.
+#: A parameter whose estimated bias exceeds this many std is named in words.  (No share of the
+#: bias is added to the std: what is left after the correction is a bias of the second-order
+#: formula, not a variance; the Monte Carlo in BENCHMARKS.md, Calibrate, measures it.  The bias
+#: estimate's own variance is propagated instead, see :func:`_sandwich`.)
 BIAS_NOTE = 0.5
-#: Fraction of the bias kept as uncertainty after the correction (the second-order formula is an
-#: approximation): the reported std is sqrt(std^2 + (BIAS_UNCERTAINTY * bias)^2).
-BIAS_UNCERTAINTY = 0.15
 
 
 def _bias_note(words: str, kind: str, bias: float, std: float) -> str:
@@ -495,13 +509,13 @@ def calibrate(
     final_ident = ident
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
+    bias_covariance = np.zeros((columns.size, columns.size))
     joint_noise: dict[str, float] = {}
     if options.correct_bias:
-        fit, bias, joint_noise = _correct_bias(problem, fit, columns, options)
-    covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale)
+        fit, bias, bias_covariance, joint_noise = _correct_bias(problem, fit, columns, options)
+    covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale, bias_covariance)
     raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
-    # the correction is second order: a part of it is kept as uncertainty
-    std_of = dict(zip(columns.tolist(), np.hypot(raw_std, BIAS_UNCERTAINTY * bias)))
+    std_of = dict(zip(columns.tolist(), raw_std))
     bias_of = dict(zip(columns.tolist(), bias))
     raw_std_of = dict(zip(columns.tolist(), raw_std))
     reasons = dict(zip(ident.hold, ident.confounds))

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from lcest.calib.calibrate import BIAS_UNCERTAINTY, CalibrationOptions, calibrate
+from lcest.calib.calibrate import CalibrationOptions, calibrate
 from lcest.calib.params import ShapeModel
 from lcest.calib.problem import ReferencePoint
 from lcest.calib.sessions import session_from_joint_log
@@ -69,7 +69,7 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
         offset = np.array([p.offset for p in result.parameters])
         std = np.array([p.std for p in result.parameters])
         b = np.array([p.bias for p in result.parameters])
-        raw_std = np.sqrt(std**2 - (BIAS_UNCERTAINTY * b) ** 2)
+        raw_std = std  # the bias estimate's own variance in it is ~1e-3 of the whole
         raw_error.append(offset + b - truth_offsets)
         raw_z.append((offset + b - truth_offsets) / raw_std)
         corrected_z.append((offset - truth_offsets) / std)
@@ -88,8 +88,8 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
     for axis in (0, 2):
         assert abs(raw[axis]) > 2.0, raw
         assert abs(fixed[axis]) < 1.0, fixed
-    # the formula predicts the Monte Carlo's mean error: within 3 standard errors plus the 15 %
-    # kept as uncertainty
+    # the formula predicts the Monte Carlo's mean error: within 3 standard errors plus 15 % of
+    # itself (it is second order)
     mean_error = np.mean(raw_error, axis=0)
     spread = np.std(raw_error, axis=0, ddof=1) / math.sqrt(RUNS)
     predicted = np.mean(bias, axis=0)
