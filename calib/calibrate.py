@@ -43,7 +43,7 @@ from lcest.calib.identifiability import (
     correlated_pairs,
     describe_slot,
 )
-from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, shape_model
+from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, matches_free, shape_model
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
@@ -595,7 +595,7 @@ def _explicit_undetermined(
         name = slot.parameter.name
         for want in explicit:
             bare = want.split(".", 1)[1] if want.startswith(f"{slot.contact}.") else want
-            if bare in ("all", name) or name.split(".")[0] == bare:
+            if matches_free(name, bare):
                 out.append(slot.label)
                 break
     return tuple(out)

@@ -344,6 +344,11 @@ _SHAPE_WORDS = {
     ("face", "normal"): "face normal tilt toward {axis}",
     ("point", "point"): "point offset along {axis}",
     ("sphere", "center"): "sphere centre offset along {axis}",
+    ("box", "origin"): "box offset along {axis}",
+    ("box", "rotation"): "box rotation about {axis}",
+    ("box", "size"): "box size along {axis}",
+    ("mesh", "origin"): "mesh offset along {axis}",
+    ("mesh", "rotation"): "mesh rotation about {axis}",
 }
 
 

@@ -359,9 +359,9 @@ def shape_model(
         fixed = _DEFAULT_FIXED.get(shape.type, ())
         mask = tuple(name not in fixed for name in names)
     else:
-        mask = tuple(any(_matches(name, want) for want in chosen) for name in names)
+        mask = tuple(any(matches_free(name, want) for want in chosen) for name in names)
         for want in chosen:
-            if not any(_matches(name, want) for name in names):
+            if not any(matches_free(name, want) for name in names):
                 raise GeometryError(
                     source,
                     f"contact {spec.name}: free parameter {want!r} is not a parameter of "
@@ -382,7 +382,8 @@ _ALIASES = {"point": "offset"}
 _POSE_GROUPS = ("origin", "rotation")
 
 
-def _matches(name: str, want: str) -> bool:
+def matches_free(name: str, want: str) -> bool:
+    """Whether parameter ``name`` is meant by ``want`` in a --free list (name, group, alias)."""
     head = name.split(".", maxsplit=1)[0]
     return (
         want in ("all", name)

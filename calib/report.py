@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from lcest import __version__
 from lcest.errors import ModelError, OutputError
-from lcest.geometry import Geometry
+from lcest.geometry import Geometry, matrix_rpy, rpy_matrix
 
 FloatArray = NDArray[np.float64]
 
@@ -218,10 +218,15 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
 
 def _shape_json(shape: Any) -> dict[str, Any]:
     out: dict[str, Any] = {"type": shape.type}
-    for key in ("point", "direction", "normal", "center", "length", "radius"):
+    for key in ("point", "direction", "normal", "center", "length", "radius", "size", "scale"):
         if hasattr(shape, key):
             value = getattr(shape, key)
             out[key] = float(value) if np.ndim(value) == 0 else _vector(value)
+    if hasattr(shape, "file"):
+        out["file"] = str(shape.file)
+    rotation = getattr(shape, "rotation", None)
+    if rotation is not None:  # box or placed mesh: its origin, shape frame -> link frame
+        out["origin"] = {"xyz": _vector(shape.translation), "rpy": _vector(matrix_rpy(rotation))}
     return out
 
 
@@ -308,23 +313,6 @@ def write_report(directory: Path, result: CalibrationResult, output: str | None)
 # ----------------------------------------------------------------------------------- URDF
 
 
-def _rpy_matrix(rpy: Sequence[float]) -> FloatArray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def _matrix_rpy(m: FloatArray) -> tuple[float, float, float]:
-    pitch = math.atan2(-m[2, 0], math.hypot(m[0, 0], m[1, 0]))
-    if abs(math.cos(pitch)) < 1e-12:  # gimbal lock: put everything in yaw
-        return 0.0, pitch, math.atan2(-m[0, 1], m[1, 1])
-    return math.atan2(m[2, 1], m[2, 2]), pitch, math.atan2(m[1, 0], m[0, 0])
-
-
 def _axis_rotation(axis: FloatArray, angle: float) -> FloatArray:
     a = axis / np.linalg.norm(axis)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
@@ -351,7 +339,7 @@ def corrected_urdf(source: Path, offsets: Mapping[str, float]) -> str:
         if origin is None:
             origin = ET.SubElement(joint, "origin")
         xyz = np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
-        rotation = _rpy_matrix([float(v) for v in (origin.get("rpy") or "0 0 0").split()])
+        rotation = rpy_matrix(np.array([float(v) for v in (origin.get("rpy") or "0 0 0").split()]))
         axis_el = joint.find("axis")
         axis = np.array([float(v) for v in ((axis_el.get("xyz") if axis_el is not None else None)
                                             or "1 0 0").split()])
@@ -360,7 +348,7 @@ def corrected_urdf(source: Path, offsets: Mapping[str, float]) -> str:
         else:
             rotation = rotation @ _axis_rotation(axis, offset)
         origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
-        origin.set("rpy", " ".join(repr(float(v)) for v in _matrix_rpy(rotation)))
+        origin.set("rpy", " ".join(repr(float(v)) for v in matrix_rpy(rotation)))
     return ET.tostring(tree.getroot(), encoding="unicode", xml_declaration=True) + "\n"
 
 

@@ -392,7 +392,7 @@ def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
-def _rpy_matrix(rpy: NDArray[np.float64]) -> NDArray[np.float64]:
+def rpy_matrix(rpy: NDArray[np.float64]) -> NDArray[np.float64]:
     """URDF roll-pitch-yaw (rad, fixed axes x, y, z) -> rotation Rz(yaw) Ry(pitch) Rx(roll)."""
     cr, sr = math.cos(rpy[0]), math.sin(rpy[0])
     cp, sp = math.cos(rpy[1]), math.sin(rpy[1])
@@ -406,8 +406,8 @@ def _rpy_matrix(rpy: NDArray[np.float64]) -> NDArray[np.float64]:
     )
 
 
-def _matrix_rpy(rotation: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Inverse of `_rpy_matrix` (pitch in [-pi/2, pi/2])."""
+def matrix_rpy(rotation: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of `rpy_matrix` (pitch in [-pi/2, pi/2])."""
     pitch = math.atan2(-rotation[2, 0], math.hypot(rotation[0, 0], rotation[1, 0]))
     if math.cos(pitch) > 1e-10:
         roll = math.atan2(rotation[2, 1], rotation[2, 2])
@@ -477,7 +477,7 @@ def _origin(
     origin = check.mapping(shape.get("origin", {}), key, ("xyz", "rpy"))
     xyz = check.vector(origin.get("xyz", [0.0, 0.0, 0.0]), _join(key, "xyz"))
     rpy = check.vector(origin.get("rpy", [0.0, 0.0, 0.0]), _join(key, "rpy"))
-    return _rpy_matrix(rpy), xyz
+    return rpy_matrix(rpy), xyz
 
 
 def _mesh_path(check: _Checker, written: str, key: str, base_dir: Path,
@@ -684,7 +684,7 @@ def _shape_document(shape: Shape, base_dir: Path | None) -> dict[str, Any]:
         return {"type": "sphere", "center": shape.center, "radius": float(shape.radius)}
     if isinstance(shape, Box):
         return {"type": "box", "size": shape.size,
-                "origin": {"xyz": shape.translation, "rpy": _matrix_rpy(shape.rotation)}}
+                "origin": {"xyz": shape.translation, "rpy": matrix_rpy(shape.rotation)}}
     scale = np.asarray(shape.scale, dtype=np.float64)
     document: dict[str, Any] = {
         "type": "mesh", "file": _relative(Path(shape.file), base_dir),
@@ -694,7 +694,7 @@ def _shape_document(shape: Shape, base_dir: Path | None) -> dict[str, Any]:
     translation = np.asarray(shape.translation, dtype=np.float64)
     if not (np.array_equal(rotation, np.eye(3)) and not np.any(translation)):
         # written only when set, so files without an origin are written back as they were
-        document["origin"] = {"xyz": translation, "rpy": _matrix_rpy(rotation)}
+        document["origin"] = {"xyz": translation, "rpy": matrix_rpy(rotation)}
     return document
 
 

@@ -80,7 +80,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, SolverError
-from lcest.geometry import SHAPE_KEYS
+from lcest.geometry import SHAPE_KEYS, rpy_matrix
 from lcest.shapes import (
     Box,
     Capsule,
@@ -364,7 +364,7 @@ class _Parser:
             origin = self.mapping(body.get("origin", {}), f"{key}.origin", ("xyz", "rpy"))
             xyz = self.vector(origin.get("xyz", [0, 0, 0]), f"{key}.origin.xyz")
             rpy = self.vector(origin.get("rpy", [0, 0, 0]), f"{key}.origin.rpy")
-            return Box(size, _rpy_matrix(rpy), xyz)
+            return Box(size, rpy_matrix(rpy), xyz)
         file_value = body["file"]
         if not isinstance(file_value, str):
             raise self.fail(f"{key}.file", f"expected a file name, got {_kind(file_value)}")
@@ -380,7 +380,7 @@ class _Parser:
         origin = self.mapping(body.get("origin", {}), f"{key}.origin", ("xyz", "rpy"))
         xyz = self.vector(origin.get("xyz", [0, 0, 0]), f"{key}.origin.xyz")
         rpy = self.vector(origin.get("rpy", [0, 0, 0]), f"{key}.origin.rpy")
-        return Mesh(mesh_file, scale, _rpy_matrix(rpy), xyz)
+        return Mesh(mesh_file, scale, rpy_matrix(rpy), xyz)
 
 
 def _kind(value: object) -> str:
@@ -391,18 +391,6 @@ def _kind(value: object) -> str:
     if isinstance(value, list):
         return f"a list of {len(value)}"
     return f"{type(value).__name__} {value!r}"
-
-
-def _rpy_matrix(rpy: FloatArray) -> FloatArray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) to a rotation matrix."""
-    roll, pitch, yaw = rpy
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
 
 
 def load_truth(path: str | os.PathLike[str]) -> Truth:

@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lcest.errors import GeometryError
-from lcest.geometry import _rpy_matrix, geometry_to_yaml, load_geometry
+from lcest.geometry import geometry_to_yaml, load_geometry, rpy_matrix
 from lcest.nonlinear import shape_distance, solve_nonlinear, support_points
 from lcest.shapes import ContactSpec, Mesh
 
@@ -45,7 +45,7 @@ def write_stl(path: Path, vertices: np.ndarray) -> Path:
 @pytest.fixture()
 def meshes(tmp_path: Path) -> tuple[Mesh, Mesh]:
     """The mesh placed by an origin, and the same mesh pre-transformed (identity origin)."""
-    rotation = _rpy_matrix(RPY)
+    rotation = rpy_matrix(RPY)
     placed = Mesh(write_stl(tmp_path / "part.stl", VERTICES), np.ones(3), rotation, XYZ)
     moved = Mesh(write_stl(tmp_path / "moved.stl", VERTICES @ rotation.T + XYZ), np.ones(3))
     return placed, moved
@@ -80,7 +80,7 @@ def test_estimate_with_an_origin_equals_the_pre_transformed_mesh(
     rotations = Rotation.from_rotvec(rng.normal(0.0, 0.4, (n, 3))).as_matrix()
     if environment == "point":
         # the link turns about a world point on the mesh surface (a face interior), plus noise
-        face = VERTICES[[1, 2, 3]].mean(axis=0) @ _rpy_matrix(RPY).T + XYZ
+        face = VERTICES[[1, 2, 3]].mean(axis=0) @ rpy_matrix(RPY).T + XYZ
         translations = np.array([0.3, 0.1, 0.5]) - np.einsum("nij,j->ni", rotations, face)
     else:
         translations = rng.normal(0.0, 0.02, (n, 3))

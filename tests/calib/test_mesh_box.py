@@ -26,7 +26,7 @@ from lcest.calib.sessions import session_from_joint_log
 from scipy.spatial.transform import Rotation
 
 from lcest.errors import GeometryError
-from lcest.geometry import _rpy_matrix, load_geometry
+from lcest.geometry import load_geometry, rpy_matrix
 from lcest.jointlog import JointLog, LogSource
 from lcest.shapes import Box, ContactSpec, Mesh, Prior
 from lcest.simulate import SimulationOptions, simulate, truth_from_dict, write_simulated
@@ -148,7 +148,7 @@ def sessions_of(folder: Path, kind: str, logs: list) -> list:
 
 def true_offsets() -> dict[str, float]:
     """The true pose in the ruler's parametrisation: translation and rotation vector offsets."""
-    rotvec = Rotation.from_matrix(_rpy_matrix(TRUE_RPY) @ _rpy_matrix(RULER_RPY).T).as_rotvec()
+    rotvec = Rotation.from_matrix(rpy_matrix(TRUE_RPY) @ rpy_matrix(RULER_RPY).T).as_rotvec()
     shift = TRUE_XYZ - RULER_XYZ
     out = {f"origin.{a}": float(v) for a, v in zip("xyz", shift)}
     out.update({f"rotation.{a}": float(v) for a, v in zip("xyz", rotvec)})
@@ -173,7 +173,7 @@ def test_residual_jacobian_matches_central_differences(
     stage: Path, kind: str, environment: str
 ) -> None:
     rng = np.random.default_rng(7)
-    rotation = _rpy_matrix(np.array([0.1, -0.2, 0.3]))
+    rotation = rpy_matrix(np.array([0.1, -0.2, 0.3]))
     translation = np.array([0.01, 0.02, -0.01])
     shape: Box | Mesh = (
         Box(2 * HALF, rotation, translation) if kind == "box"
@@ -275,7 +275,7 @@ def test_pose_recovered_within_three_std(stage: Path, kind: str) -> None:
     refined = result.contacts[0].shape
     assert isinstance(refined, Box if kind == "box" else Mesh)
     assert np.linalg.norm(refined.translation - TRUE_XYZ) < 5e-4
-    angle = Rotation.from_matrix(refined.rotation @ _rpy_matrix(TRUE_RPY).T).magnitude()
+    angle = Rotation.from_matrix(refined.rotation @ rpy_matrix(TRUE_RPY).T).magnitude()
     assert math.degrees(angle) < 0.05
     for item in result.logs:
         assert item.rms_after < 0.5 * item.rms_before
