@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Union
 
 import numpy as np
 from lcest.calib.problem import CalibrationProblem
@@ -101,19 +102,32 @@ class SeparableFit:
     within_bounds: bool  # every affine parameter inside its bounds
 
 
+_Index = Union[slice, NDArray[np.int64]]
+
+
+def _compact(index: NDArray[np.int64]) -> _Index:
+    """A slice where the indices are consecutive (a view instead of a copy), else themselves."""
+    if index.size and np.all(np.diff(index) == 1):
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
+
+
 @dataclass(frozen=True)
 class _BlockColumns:
     """Where one block's Jacobian columns go: local columns of its shape's and its environment's
     Jacobians that are free and affine / nonlinear, and their positions among those unknowns."""
 
-    shape_linear: NDArray[np.int64]
-    env_linear: NDArray[np.int64]
+    shape_linear: _Index
+    env_linear: _Index
+    n_shape_linear: int
     linear_at: NDArray[np.int64]  # positions of shape_linear then env_linear among the affine
+    linear_pairs: tuple[NDArray[np.int64], NDArray[np.int64]]  # np.ix_(linear_at, linear_at)
     linear_weight: FloatArray  # 1 / sigma times each one's scale
-    shape_nonlinear: NDArray[np.int64]
-    shape_nonlinear_at: NDArray[np.int64]
-    env_nonlinear: NDArray[np.int64]
-    env_nonlinear_at: NDArray[np.int64]
+    shape_nonlinear: _Index
+    shape_nonlinear_at: _Index
+    env_nonlinear: _Index
+    env_nonlinear_at: _Index
+
 
 
 class _Reduced:
@@ -151,8 +165,10 @@ class _Reduced:
             env_non = np.flatnonzero(non_at[env_index] >= 0)
             at = np.r_[lin_at[shape_index[shape_lin]], lin_at[env_index[env_lin]]]
             self.blocks.append(_BlockColumns(
-                shape_lin, env_lin, at, self.linear_scale[at] / problem.sigmas[b.contact],
-                shape_non, non_at[shape_index[shape_non]], env_non, non_at[env_index[env_non]],
+                _compact(shape_lin), _compact(env_lin), shape_lin.size, at, np.ix_(at, at),
+                self.linear_scale[at] / problem.sigmas[b.contact],
+                _compact(shape_non), _compact(non_at[shape_index[shape_non]]),
+                _compact(env_non), _compact(non_at[env_index[env_non]]),
             ))
         # Rows that see one unknown each: references (environment points) and priors; a row's
         # residual is weight * (theta[index] - target).
@@ -183,6 +199,8 @@ class _Reduced:
             (b.rows, cols.linear_at) for b, cols in zip(problem.blocks, self.blocks)
         ]
         self._row_groups.append((self.single_rows, np.arange(self.linear.size)))
+        # the bounded inner solve's last active set: +1 at the upper bound, -1 lower, 0 free
+        self._at_upper: NDArray[np.int64] | None = None
 
     def evaluate(self, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray] | None:
         """(theta with the optimal affine part, residuals there, Kaufman Jacobian) at ``z``;
@@ -248,10 +266,10 @@ class _Reduced:
             part[:, cols.shape_nonlinear_at] = d_shape[:, cols.shape_nonlinear] * weight
             part[:, cols.env_nonlinear_at] = d_env[:, cols.env_nonlinear] * weight
             a = np.empty((rows, cols.linear_at.size))
-            a[:, : cols.shape_linear.size] = d_shape[:, cols.shape_linear]
-            a[:, cols.shape_linear.size :] = d_env[:, cols.env_linear]
+            a[:, : cols.n_shape_linear] = d_shape[:, cols.shape_linear]
+            a[:, cols.n_shape_linear :] = d_env[:, cols.env_linear]
             a *= cols.linear_weight
-            gram[np.ix_(cols.linear_at, cols.linear_at)] += a.T @ a
+            gram[cols.linear_pairs] += a.T @ a
             gradient[cols.linear_at] += a.T @ r
             affine.append(a)
         single = self.single_weight * (theta[self.single_index] - self.single_target)
@@ -266,16 +284,47 @@ class _Reduced:
         self, values: FloatArray, gram: FloatArray, gradient: FloatArray
     ) -> tuple[FloatArray, NDArray[np.bool_]]:
         """The affine step (scaled units) within the affine unknowns' bounds, and which of them
-        are free (not at a bound): a box-constrained linear least squares on the Cholesky factor
+        are free (not at a bound).
+
+        The previous evaluation's active set is tried first (its KKT conditions checked: the
+        free ones inside their bounds, the held ones pushing outward); otherwise a
+        box-constrained linear least squares on the Cholesky factor
         (``|A d + r|^2 = |L^T d + L^-1 A^T r|^2 + const``)."""
-        factor = np.linalg.cholesky(gram)
-        target = -np.linalg.solve(factor, gradient)
         lo = (self.linear_lower - values) / self.linear_scale
         hi = (self.linear_upper - values) / self.linear_scale
+        if self._at_upper is not None:
+            step = _kkt_step(gram, gradient, lo, hi, self._at_upper)
+            if step is not None:
+                return step, self._at_upper == 0
+        factor = np.linalg.cholesky(gram)
+        target = -np.linalg.solve(factor, gradient)
         step = np.clip(lsq_linear(factor.T, target, bounds=(lo, hi), method="bvls", tol=1e-14).x,
                        lo, hi)
         free = (step > lo + 1e-12) & (step < hi - 1e-12)
+        self._at_upper = np.where(free, 0, np.where(step >= hi - 1e-12, 1, -1))
         return step, free
+
+
+def _kkt_step(
+    gram: FloatArray, gradient: FloatArray, lo: FloatArray, hi: FloatArray,
+    side: NDArray[np.int64],
+) -> FloatArray | None:
+    """The minimiser of ``d^T G d / 2 + g^T d`` within ``lo <= d <= hi`` if ``side`` (+1 at the
+    upper bound, -1 at the lower, 0 free) is its active set, else None (convex: KKT suffice)."""
+    free = side == 0
+    step = np.where(side > 0, hi, np.where(side < 0, lo, 0.0))
+    if np.any(free):
+        rhs = -(gradient[free] + gram[np.ix_(free, ~free)] @ step[~free])
+        try:
+            step[free] = np.linalg.solve(gram[np.ix_(free, free)], rhs)
+        except np.linalg.LinAlgError:
+            return None
+        if np.any(step[free] <= lo[free]) or np.any(step[free] >= hi[free]):
+            return None
+    slope = gram @ step + gradient  # d(objective)/d(step): a held one must push out
+    if np.any(slope[side > 0] > 0.0) or np.any(slope[side < 0] < 0.0):
+        return None
+    return np.asarray(step, dtype=np.float64)
 
 
 def solve_separable(
