@@ -121,7 +121,7 @@ class _BlockColumns:
     env_linear: _Index
     n_shape_linear: int
     linear_at: NDArray[np.int64]  # positions of shape_linear then env_linear among the affine
-    linear_pairs: tuple[NDArray[np.int64], NDArray[np.int64]]  # np.ix_(linear_at, linear_at)
+    linear_pairs: tuple[NDArray[np.intp], ...]  # np.ix_(linear_at, linear_at)
     linear_weight: FloatArray  # 1 / sigma times each one's scale
     shape_nonlinear: _Index
     shape_nonlinear_at: _Index
