@@ -3,7 +3,9 @@
 1. Each log's environment feature is solved with the nominal (ruler) geometry (the paper's start).
 2. Shape parameters, environment features (and joint offsets) are refined jointly by scipy's
    trust-region reflective ``least_squares`` with the analytic Jacobian, bounds from the priors
-   (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors.  Without a given sigma the noise
+   (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors; where the affine unknowns (every
+   environment point, the shape's offsets) can be solved in closed form inside it, over the
+   nonlinear ones only (variable projection, :mod:`lcest.calib.varpro`), with the same optimum.  Without a given sigma the noise
    is re-estimated from the residuals over a few warm-started passes (it sets the weight of the
    data against the priors).
 3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
