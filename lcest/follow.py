@@ -3,8 +3,10 @@
 ``lcest estimate --follow`` reads a CSV file that is being appended to, CSV rows on standard input,
 or an mcap file that is still being written, and updates the closed-form (linear) estimates of
 `lcest.linear` from their running sums.  Nothing per sample is kept: memory is the sums, the
-per-joint motion ranges and the unparsed tail of the input (at most one partial line or record), so
-memory and work per sample are constant however long the robot keeps sensing.
+per-joint motion ranges, a bounded reservoir of `lcest.eiv.RESERVOIR_SIZE` configurations per
+environment-point contact (for the bias correction below) and the unparsed tail of the input (at
+most one partial line or record), so memory and work per sample are constant however long the
+robot keeps sensing.
 
 What arrives is handled like this:
 
@@ -29,7 +31,23 @@ Updates are emitted every ``every_n`` samples or every ``every_s`` seconds of lo
 split exactly at the update point, so an update reports the same samples whatever the read sizes
 were), plus one final update.  ``until_std`` is checked at every update: the follow stops at the
 first update where every contact is identifiable and its largest std is at most ``until_std``
-(the same test as ``lcest estimate --require-std``).
+(the same test as ``lcest estimate --require-std``, on the corrected std, see below).
+
+Errors-in-variables correction (`lcest.eiv`), as batch ``lcest estimate``: every sample's
+configuration is offered to the accumulator's index-hashed reservoir (cheap, the same subset batch
+keeps), but computing the bias from it costs 7 x 4096 link poses (~10-15 ms per contact), too much
+for every update. So an update *recomputes* a contact's bias only when the samples have doubled
+since it was last computed or grown by `BIAS_REFRESH_SAMPLES`, and at the final update; in between
+it *carries over* the last one. The bias is ``-S^-1 sum_i E[g_i]``: what is carried is the
+per-sample mean of ``E[g_i]`` (and of its covariance), divided by the current normal matrix S at
+each update. Early in a sweep S changes fast (a carried bias *vector* was 3-4 std off at 1.5x the
+samples on the test sweep), the per-sample mean does not (0.01 std). The schedule depends on sample
+counts only, so the lines do not depend on read sizes or machine speed. ``until_std`` is tested on
+the corrected std; when a carried-over correction meets the target, the bias is recomputed and the
+test repeated, so the follow stops on a recomputed correction. The final answer equals the batch
+estimate with the correction. Each JSON line says per contact whether it is corrected
+(``bias_corrected``), the sample count its bias was computed at (``bias_samples``) and
+``bias_note``.
 
 Positions are world frame, metres; stds per world axis for environment points, per parameter for
 planes and lines (see `lcest.results.ContactEstimate`).
@@ -45,17 +63,19 @@ import select
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.eiv import LinkMotion
 from lcest.errors import LcestError, LogReadError, SolverError, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
-from lcest.linear import LINEAR_PAIRS, LinearAccumulator, is_linear
+from lcest.linear import LINEAR_PAIRS, LinearAccumulator, directional_std, is_linear
 from lcest.results import ContactEstimate, LogEstimate
+from lcest.shapes import Edge, Face
 
 if TYPE_CHECKING:
     from lcest.formats.csv import CsvHeader
@@ -82,6 +102,17 @@ DEFAULT_POLL_S = 0.1
 _CHECK_BYTES = 64
 #: Name of standard input in messages.
 STDIN_NAME = "<stdin>"
+#: An update recomputes a contact's errors-in-variables bias once the samples have grown by this
+#: many (or doubled) since it was last computed; in between it carries the last one over.  A
+#: recomputation costs about as much as 2000-3000 samples of a CSV pipe (10-15 ms), so at this
+#: spacing it adds a few per cent at most, while at a 1 kHz log it is still every 100 s of log time
+#: (the bias of one sensing motion drifts far slower than that).
+BIAS_REFRESH_SAMPLES = 100_000
+#: ``bias_note`` of an update that carries a bias over (``{samples}``: when it was computed).
+BIAS_CARRIED = (
+    "errors-in-variables bias carried over from {samples} samples (recomputed when the samples "
+    "double or grow by {refresh}, and at the final update)"
+)
 
 StopReason = Literal["target", "eof", "timeout", "end", "interrupted"]
 
@@ -133,23 +164,35 @@ class DropCounts:
 
 @dataclass(frozen=True)
 class ContactUpdate:
-    """One contact at one update: its estimate, or why there is none yet (too few samples)."""
+    """One contact at one update: its estimate, or why there is none yet (too few samples).
+
+    ``bias_samples``: the sample count the errors-in-variables bias in ``estimate`` was computed
+    at (the update's own count when recomputed, fewer when carried over), None when uncorrected.
+    """
 
     name: str
     estimate: ContactEstimate | None
     note: str = ""
+    bias_samples: int | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """``{"name", "position" | "plane" | "line", "std", "identifiable"}`` (plus ``note``)."""
+        """``{"name", "position" | "plane" | "line", "std", "identifiable", "bias",
+        "bias_corrected", "bias_samples", "bias_note"}`` (plus ``note`` without an estimate)."""
         if self.estimate is None:
-            return {"name": self.name, "std": None, "identifiable": False, "note": self.note}
+            return {"name": self.name, "std": None, "identifiable": False, "bias": None,
+                    "bias_corrected": False, "bias_samples": None,
+                    "bias_note": "no estimate yet", "note": self.note}
         full = self.estimate.to_json()
-        out = {"name": self.name}
+        out: dict[str, Any] = {"name": self.name}
         for key in ("position", "plane", "line"):
             if key in full:
                 out[key] = full[key]
         out["std"] = full["std"]
         out["identifiable"] = full["identifiable"]
+        out["bias"] = full["bias"]
+        out["bias_corrected"] = full["bias_corrected"]
+        out["bias_samples"] = self.bias_samples
+        out["bias_note"] = self.estimate.bias_note
         return out
 
 
@@ -163,6 +206,13 @@ class FollowUpdate:
     final: bool = False
     stopped: StopReason | None = None
     dropped: DropCounts = field(default_factory=DropCounts)
+
+    @property
+    def bias_carried(self) -> bool:
+        """Some contact's correction was carried over from fewer samples, not recomputed."""
+        return any(
+            c.bias_samples is not None and c.bias_samples != self.samples for c in self.contacts
+        )
 
     def to_json(self) -> dict[str, Any]:
         """The JSON line ``lcest estimate --follow`` prints."""
@@ -200,7 +250,8 @@ class OnlineEstimator:
 
     ``add`` takes joint samples (log joint names, rad or m); `estimates` solves from the sums.
     Per-joint minima and maxima are kept so that a robot at rest is called unidentifiable exactly
-    as batch `lcest.estimate.estimate_joint_log` does.
+    as batch `lcest.estimate.estimate_joint_log` does.  Environment points are corrected for the
+    errors-in-variables bias, recomputed or carried over as the module docstring says.
     """
 
     def __init__(
@@ -230,6 +281,10 @@ class OnlineEstimator:
         self._robot: RobotModel = geometry.require_robot()
         self._accumulators = {c.name: LinearAccumulator(c) for c in self.contacts}
         self._links = tuple(dict.fromkeys(c.link for c in self.contacts))
+        self._motions = {link: LinkMotion(self._robot, link) for link in self._links}
+        # sum of the link rotations R_i (world from link): moves a carried-over link point
+        self._rotation_sums = {link: np.zeros((3, 3)) for link in self._links}
+        self._carried: dict[str, _CarriedBias] = {}
         self._names: tuple[str, ...] | None = None
         self._low: FloatArray | None = None
         self._high: FloatArray | None = None
@@ -263,10 +318,14 @@ class OnlineEstimator:
         )
         q = self._robot.configurations(chunk, self.geometry.joint_names)
         poses = {link: self._robot.frame_poses(link, q) for link in self._links}
+        for link, (rotations, _translations) in poses.items():
+            self._rotation_sums[link] += rotations.sum(axis=0)
         for contact in self.contacts:
             rotations, translations = poses[contact.link]
             try:
-                self._accumulators[contact.name].update(rotations, translations)
+                self._accumulators[contact.name].update(
+                    rotations, translations, configurations=q
+                )
             except SolverError as exc:
                 raise SolverError(
                     self.source.path, f"contact {contact.name}: {exc.message}"
@@ -293,20 +352,23 @@ class OnlineEstimator:
             source=self.source,
         )
 
-    def estimates(self, *, strict: bool) -> tuple[ContactUpdate, ...]:
+    def estimates(self, *, strict: bool, fresh: bool = False) -> tuple[ContactUpdate, ...]:
         """Solve every contact from the sums.
 
         With ``strict`` a contact that cannot be solved yet (too few samples) raises
         `SolverError` naming the source, as batch estimation does; otherwise it is reported
-        with a note.
+        with a note.  ``fresh`` recomputes every errors-in-variables bias (the final update,
+        ``until_std`` decisions); otherwise a bias is recomputed only when `_refresh_due`.
         """
         from lcest.estimate import mark_not_identifiable, motion_note
 
         out = []
         for contact in self.contacts:
             sigma = self.sigma if self.sigma is not None else contact.sigma
+            carried = self._carried.get(contact.name)
+            recompute = fresh or carried is None or self._refresh_due(carried.samples)
             try:
-                estimate = self._accumulators[contact.name].estimate(sigma=sigma)
+                estimate, bias_samples = self._estimate(contact, sigma, recompute, carried)
             except SolverError as exc:
                 if strict:
                     raise SolverError(
@@ -317,8 +379,122 @@ class OnlineEstimator:
             note = motion_note(self._range_log(), self.geometry, contact)
             if note is not None and estimate.identifiable:
                 estimate = mark_not_identifiable(estimate, note)
-            out.append(ContactUpdate(contact.name, estimate))
+            out.append(ContactUpdate(contact.name, estimate, bias_samples=bias_samples))
         return tuple(out)
+
+    def _refresh_due(self, computed_at: int) -> bool:
+        """Whether a bias computed at ``computed_at`` samples is due for recomputation."""
+        return self.samples >= 2 * computed_at or self.samples - computed_at >= BIAS_REFRESH_SAMPLES
+
+    def _estimate(
+        self,
+        contact: ContactSpec,
+        sigma: float | None,
+        recompute: bool,
+        carried: _CarriedBias | None,
+    ) -> tuple[ContactEstimate, int | None]:
+        """The contact's estimate and the sample count its bias was computed at (None: none)."""
+        accumulator = self._accumulators[contact.name]
+        if not recompute and carried is not None:
+            return self._carry(contact, accumulator.estimate(sigma=sigma), carried)
+        estimate = accumulator.estimate(sigma=sigma, motion=self._motions[contact.link])
+        if not estimate.bias_corrected:
+            return estimate, None
+        assert estimate.bias is not None
+        uncorrected = accumulator.estimate(sigma=sigma)
+        normal_inverse = _normal_inverse(uncorrected)
+        if normal_inverse is None:
+            return estimate, self.samples  # no residual scatter: nothing to carry
+        # The bias's own covariance is what the correction added to the uncorrected one.  Both
+        # are kept as per-sample means before the division by the normal matrix S (the bias is
+        # -S^-1 sum_i E[g_i]): while the motion is still widening S changes fast, the mean of
+        # E[g_i] over the samples does not.
+        per_sample = np.linalg.inv(normal_inverse) / self.samples
+        self._carried[contact.name] = _CarriedBias(
+            gradient=per_sample @ estimate.bias,
+            covariance=per_sample @ (estimate.covariance - uncorrected.covariance) @ per_sample,
+            joint_noise=estimate.joint_noise,
+            samples=self.samples,
+        )
+        return estimate, self.samples
+
+    def _carry(
+        self, contact: ContactSpec, estimate: ContactEstimate, carried: _CarriedBias
+    ) -> tuple[ContactEstimate, int | None]:
+        """``estimate`` (uncorrected) corrected with a bias computed at fewer samples.
+
+        As `lcest.linear.LinearAccumulator` corrects: the position moves by minus the bias, the
+        bias's covariance joins both covariances, and the link point follows the position.  Left
+        uncorrected when the estimate cannot be (a weak direction, or no environment point).
+        """
+        normal_inverse = _normal_inverse(estimate)
+        if (
+            estimate.position is None
+            or normal_inverse is None
+            or not np.all(np.isfinite(estimate.std))
+        ):
+            return estimate, None
+        # back from per-sample means to this update: bias = -S^-1 sum_i E[g_i]
+        divide = self.samples * normal_inverse
+        bias = divide @ carried.gradient
+        bias_covariance = divide @ carried.covariance @ divide.T
+        bias_covariance = 0.5 * (bias_covariance + bias_covariance.T)
+        covariance = estimate.covariance + bias_covariance
+        isotropic = estimate.covariance_isotropic
+        return replace(
+            estimate,
+            position=estimate.position - bias,
+            covariance=covariance,
+            std=np.sqrt(np.clip(np.diag(covariance), 0.0, None)),
+            weak_std=directional_std(covariance, estimate.weak_direction),
+            covariance_isotropic=None if isotropic is None else isotropic + bias_covariance,
+            link_point=self._moved_link_point(contact, estimate.link_point, -bias),
+            bias=bias,
+            bias_corrected=True,
+            bias_std=np.sqrt(np.clip(np.diag(bias_covariance), 0.0, None)),
+            joint_noise=carried.joint_noise,
+            bias_note=BIAS_CARRIED.format(samples=carried.samples, refresh=BIAS_REFRESH_SAMPLES),
+        ), carried.samples
+
+    def _moved_link_point(
+        self, contact: ContactSpec, link_point: FloatArray | None, shift: FloatArray
+    ) -> FloatArray | None:
+        """The link point (link frame, m) after the environment point moved by ``shift`` (world).
+
+        The link point is the shape's point nearest the mean over samples of ``R_i^T (p - t_i)``,
+        so it moves with ``mean(R_i)^T shift``, projected onto the edge or the face.
+        """
+        if link_point is None or self.samples == 0:
+            return link_point
+        seen = self._rotation_sums[contact.link].T @ shift / self.samples
+        shape = contact.shape
+        if isinstance(shape, Edge):
+            return np.asarray(link_point + (shape.direction @ seen) * shape.direction)
+        if isinstance(shape, Face):
+            return np.asarray(link_point + seen - (shape.normal @ seen) * shape.normal)
+        return link_point  # a robot point is its own link point
+
+
+@dataclass(frozen=True)
+class _CarriedBias:
+    """A contact's last computed errors-in-variables bias, computed at ``samples`` samples, as
+    per-sample means before the normal matrix divides them: ``gradient`` = ``S bias / n`` (m) and
+    ``covariance`` = ``S C_bias S / n^2`` (m^2), S the normal matrix (dimensionless, world frame);
+    ``joint_noise`` rad."""
+
+    gradient: FloatArray
+    covariance: FloatArray
+    joint_noise: float | None
+    samples: int
+
+
+def _normal_inverse(estimate: ContactEstimate) -> FloatArray | None:
+    """``S^-1``, S the normal matrix of an uncorrected environment-point estimate, from its
+    isotropic covariance ``sigma^2 S^-1``; None without residual scatter (sigma 0)."""
+    isotropic = estimate.covariance_isotropic
+    if isotropic is None or not (estimate.sigma > 0.0) or not np.all(np.isfinite(isotropic)):
+        return None
+    return np.asarray(isotropic / estimate.sigma**2, dtype=np.float64)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -839,11 +1015,11 @@ def _run(
     stopped: StopReason | None = None
     last_update: FollowUpdate | None = None
 
-    def update(final: bool, reason: StopReason | None) -> FollowUpdate:
+    def update(final: bool, reason: StopReason | None, fresh: bool = False) -> FollowUpdate:
         return FollowUpdate(
             time_s=_seconds(estimator.last_ns),
             samples=estimator.samples,
-            contacts=estimator.estimates(strict=final),
+            contacts=estimator.estimates(strict=final, fresh=final or fresh),
             final=final,
             stopped=reason,
             dropped=intake.counts,
@@ -858,6 +1034,9 @@ def _run(
                 estimator.add(names, stamps[start : cut + 1], position[start : cut + 1])
                 start = cut + 1
                 last_update = update(False, None)
+                if last_update.bias_carried and _meets(last_update, options.until_std, name):
+                    # decide on a recomputed correction, not a carried-over one
+                    last_update = update(False, None, fresh=True)
                 if _meets(last_update, options.until_std, name):
                     last_update = FollowUpdate(
                         last_update.time_s, last_update.samples, last_update.contacts,

@@ -99,6 +99,13 @@ def _assert_same(online, batch):
     np.testing.assert_allclose(online.covariance, batch.covariance, rtol=1e-6, atol=1e-20)
     assert online.rms_residual == pytest.approx(batch.rms_residual, rel=1e-6)
     assert online.sigma == pytest.approx(batch.sigma, rel=1e-6)
+    # the errors-in-variables correction: the same, from the same reservoir
+    assert online.bias_corrected == batch.bias_corrected
+    assert online.bias_note == batch.bias_note
+    if batch.bias is not None:
+        np.testing.assert_allclose(online.bias, batch.bias, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(online.bias_std, batch.bias_std, rtol=1e-6, atol=1e-15)
+        assert online.joint_noise == pytest.approx(batch.joint_noise, rel=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -115,6 +122,9 @@ def test_final_estimate_equals_batch_estimate(geometry, logs, fmt, contact):
     assert result.final.samples == SAMPLES
     assert result.stopped == ("end" if fmt == "mcap" else "timeout")
     _assert_same(result.estimate.contacts[0], batch.contacts[0])
+    # The edge is corrected (the simulation has joint noise); the plane cannot be, nor the face,
+    # which this sweep does not make identifiable.
+    assert batch.contacts[0].bias_corrected is (contact == "forearm_edge")
     # One update every 997 samples, then the final one.
     assert [u.samples for u in updates] == [997, 1994, 2991, SAMPLES]
     assert [u.final for u in updates] == [False, False, False, True]
@@ -124,8 +134,7 @@ def test_final_estimate_equals_batch_estimate(geometry, logs, fmt, contact):
 def _batch_options(contact):
     from lcest.estimate import EstimateOptions
 
-    # follow does not correct the errors-in-variables bias (no joint values reach its sums' finish)
-    return EstimateOptions(contact=contact, correct_bias=False)
+    return EstimateOptions(contact=contact)  # with the errors-in-variables correction
 
 
 def SIMULATED_LAST_NS(path):  # noqa: N802 - reads like the constant it stands for
@@ -140,10 +149,58 @@ def test_intermediate_updates_equal_batch_on_the_samples_so_far(geometry, logs, 
     follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=700), updates.append,
            stdin=stream)
     assert [u.samples for u in updates] == [700, 1400, 2100, 2800, SAMPLES]
-    for update in updates[:2]:
+    # The bias is recomputed when the samples double (and at the end), carried over otherwise.
+    assert [u.contacts[0].bias_samples for u in updates] == [700, 1400, 1400, 2800, SAMPLES]
+    for update in updates:
         head = _joint_log(simulated, update.samples)
-        batch = estimate_joint_log(head, geometry, _batch_options("forearm_edge"))
-        _assert_same(update.contacts[0].estimate, batch.contacts[0])
+        batch = estimate_joint_log(head, geometry, _batch_options("forearm_edge")).contacts[0]
+        online = update.contacts[0].estimate
+        assert online.bias_corrected and batch.bias_corrected
+        if not update.bias_carried:
+            _assert_same(online, batch)
+            continue
+        # Carried over from 1400 to 2100 samples while the sweep widens (the bias shrinks to a
+        # sixth): the carried correction stays a small fraction of a std from the recomputed one.
+        assert "carried over from 1400 samples" in online.bias_note
+        assert np.all(np.abs(online.position - batch.position) < 0.1 * batch.std)
+        np.testing.assert_allclose(online.std, batch.std, rtol=0.02)
+        assert np.all(np.abs(online.bias - batch.bias) <= 0.1 * np.abs(batch.bias) + 0.02 * batch.std)
+
+
+def test_carried_bias_of_the_same_samples_is_the_recomputed_one(geometry, simulated):
+    """Carrying a bias over to the samples it was computed from changes nothing: the carry
+    (per-sample means, the current normal matrix, the moved link point) is exact."""
+    online = OnlineEstimator(geometry, [geometry.contact("forearm_edge")])
+    online.add(simulated.joint_names, simulated.stamps_ns[:1800], simulated.position[:1800])
+    fresh = online.estimates(strict=True, fresh=True)
+    carried = online.estimates(strict=True)  # not due: 0 samples since the recomputation
+    for a, b in zip(carried, fresh):
+        assert a.bias_samples == b.bias_samples == 1800
+        assert b.estimate.bias_corrected and a.estimate.bias_corrected
+        assert "carried over from 1800 samples" in a.estimate.bias_note
+        np.testing.assert_allclose(a.estimate.position, b.estimate.position, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.estimate.link_point, b.estimate.link_point, atol=1e-12)
+        np.testing.assert_allclose(a.estimate.bias, b.estimate.bias, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(a.estimate.covariance, b.estimate.covariance, rtol=1e-9,
+                                   atol=1e-22)
+        np.testing.assert_allclose(a.estimate.std, b.estimate.std, rtol=1e-9)
+        assert a.estimate.weak_std == pytest.approx(b.estimate.weak_std, rel=1e-9)
+
+
+def test_bias_recomputation_schedule(geometry, logs, monkeypatch):
+    """Recomputed when the samples double or grow by BIAS_REFRESH_SAMPLES, and at the end."""
+    import lcest.follow
+
+    monkeypatch.setattr(lcest.follow, "BIAS_REFRESH_SAMPLES", 600)
+    updates: list[FollowUpdate] = []
+    follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=400), updates.append,
+           stdin=io.BytesIO(logs["csv"].read_bytes()))
+    assert [u.samples for u in updates] == [400, 800, 1200, 1600, 2000, 2400, 2800, SAMPLES]
+    assert [u.contacts[0].bias_samples for u in updates] == [
+        400, 800, 800, 1600, 1600, 2400, 2400, SAMPLES
+    ]
+    assert [u.bias_carried for u in updates] == [False, False, True, False, True, False, True,
+                                                 False]
 
 
 def _joint_log(simulated, n):
@@ -258,17 +315,21 @@ def test_until_std_stops_at_the_first_update_that_meets_it(geometry, logs, simul
     follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=every), updates.append,
            stdin=io.BytesIO(logs["csv"].read_bytes()))
     worst = [float(np.max(u.contacts[0].estimate.std)) for u in updates]
-    # Pick a target the std reaches half-way through the sweep (and not before).
+    # Pick a target the (corrected) std reaches half-way through the sweep.
     target = worst[len(worst) // 2]
-    first = next(i for i, w in enumerate(worst) if w <= target)
-    assert 0 < first < len(worst) - 1
     stopped: list[FollowUpdate] = []
     result = follow("-", geometry,
                     FollowOptions(contact="forearm_edge", every_n=every, until_std=target),
                     stopped.append, stdin=io.BytesIO(logs["csv"].read_bytes()))
     assert result.reached_target and result.stopped == "target"
-    assert result.final.samples == updates[first].samples < SAMPLES
-    assert len(stopped) == first + 1 and stopped[-1].final and not stopped[-2].final
+    assert result.final.samples < SAMPLES
+    assert stopped[-1].final and not any(u.final for u in stopped[:-1])
+    assert [u.samples for u in stopped] == [every * (i + 1) for i in range(len(stopped))]
+    # It stops at the first update that meets the target: every earlier one printed a larger
+    # std, the stopping one a recomputed (not carried-over) correction that meets it.
+    assert all(max(u.contacts[0].estimate.std) > target for u in stopped[:-1])
+    assert max(result.final.contacts[0].estimate.std) <= target
+    assert not result.final.bias_carried
     # The stopping estimate is the batch estimate of the samples seen so far.
     batch = estimate_joint_log(_joint_log(simulated, result.final.samples), geometry,
                                _batch_options("forearm_edge"))
@@ -380,7 +441,8 @@ def test_too_few_samples_is_a_note_then_an_error(geometry, simulated):
     update = online.estimates(strict=False)[0]
     assert update.estimate is None and "at least 4" in update.note
     assert update.to_json() == {"name": "forearm_edge", "std": None, "identifiable": False,
-                                "note": update.note}
+                                "bias": None, "bias_corrected": False, "bias_samples": None,
+                                "bias_note": "no estimate yet", "note": update.note}
     with pytest.raises(SolverError, match="forearm_edge"):
         online.estimates(strict=True)
 
@@ -544,9 +606,17 @@ def test_update_json_layout(geometry, logs):
     assert set(first) == {"time", "samples", "contacts", "final"}
     assert set(last) == {"time", "samples", "contacts", "final", "stopped", "dropped"}
     assert [c["name"] for c in first["contacts"]] == list(LINEAR)  # every contact of the file
-    edge, _face, probe = last["contacts"]
-    assert set(edge) == {"name", "position", "std", "identifiable"}
-    assert set(probe) == {"name", "plane", "std", "identifiable"}
+    bias_keys = {"bias", "bias_corrected", "bias_samples", "bias_note"}
+    for line in (first, last):
+        edge, _face, probe = line["contacts"]
+        assert set(edge) == {"name", "position", "std", "identifiable"} | bias_keys
+        assert set(probe) == {"name", "plane", "std", "identifiable"} | bias_keys
+        assert edge["bias_corrected"] is True and len(edge["bias"]) == 3
+        assert probe["bias_corrected"] is False and probe["bias"] is None
+        assert probe["bias_samples"] is None
+        assert "not estimated for an environment plane" in probe["bias_note"]
+    assert first["contacts"][0]["bias_samples"] == 1500
+    assert last["contacts"][0]["bias_samples"] == SAMPLES
     assert len(edge["std"]) == 3 and all(math.isfinite(s) for s in edge["std"])
     assert last["stopped"] == "eof" and last["dropped"] == {"stale": 0, "non_finite": 0,
                                                             "zero_stamps": 0}

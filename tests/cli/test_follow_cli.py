@@ -56,12 +56,15 @@ def _batch(run_cli, case, log) -> dict:
                      "--json")
     assert result.exit_code == 0, result
     contact = json.loads(result.stdout)["results"][0]["contacts"][0]
-    if contact["bias_corrected"]:
-        # --follow does not correct the errors-in-variables bias: compare the batch before it
-        contact["position"] = (np.array(contact["position"]) + contact["bias"]).tolist()
-        raw_variance = np.square(contact["std"]) - np.square(contact["bias_std"])
-        contact["std"] = np.sqrt(raw_variance).tolist()
+    assert contact["bias_corrected"] is True  # joint noise: both correct it
     return contact
+
+
+def _batch_of_text(run_cli, case, text: str) -> dict:
+    result = run_cli("estimate", "-", "-g", case["geometry"], "--contact", "forearm_edge",
+                     "--json", stdin=text)
+    assert result.exit_code == 0, result
+    return json.loads(result.stdout)["results"][0]["contacts"][0]
 
 
 def test_stdin_pipe_final_line_equals_batch_estimate(run_cli, case):
@@ -77,7 +80,14 @@ def test_stdin_pipe_final_line_equals_batch_estimate(run_cli, case):
     batch = _batch(run_cli, case, case["csv"])
     np.testing.assert_allclose(contact["position"], batch["position"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(contact["std"], batch["std"], rtol=1e-6)
+    np.testing.assert_allclose(contact["bias"], batch["bias"], rtol=0, atol=1e-9)
+    assert contact["bias_corrected"] is True and contact["bias_samples"] == SAMPLES
+    assert contact["bias_note"] == batch.get("bias_note", "")
     assert contact["identifiable"] is batch["identifiable"] is True
+    # Every line says whether and from when it is corrected: recomputed when the samples
+    # double, carried over from the last recomputation otherwise.
+    assert [line["contacts"][0]["bias_samples"] for line in lines] == [600, 1200, 1200, SAMPLES]
+    assert "carried over from 1200 samples" in lines[2]["contacts"][0]["bias_note"]
     # The simulated truth is within 4 standard deviations on every axis.
     error = np.abs(np.array(contact["position"]) - case["truth"])
     assert (error < 4 * np.array(contact["std"])).all()
@@ -92,6 +102,7 @@ def test_mcap_file_ends_at_its_data_end_record(run_cli, case):
     assert [line["samples"] for line in lines[:-1]] == [501, 1001, 1501]
     batch = _batch(run_cli, case, case["mcap"])
     np.testing.assert_allclose(lines[-1]["contacts"][0]["position"], batch["position"], atol=1e-9)
+    np.testing.assert_allclose(lines[-1]["contacts"][0]["bias"], batch["bias"], atol=1e-9)
 
 
 def test_until_std_exits_zero_as_soon_as_it_is_met(run_cli, case):
@@ -99,16 +110,23 @@ def test_until_std_exits_zero_as_soon_as_it_is_met(run_cli, case):
                           "forearm_edge", "--every", "100", stdin=case["text"]).stdout)
     worst = [max(line["contacts"][0]["std"]) for line in full]
     target = worst[len(worst) // 3]
-    first = next(i for i, w in enumerate(worst) if w <= target)
     result = run_cli("estimate", "--follow", "-", "-g", case["geometry"], "--contact",
                      "forearm_edge", "--every", "100", "--until-std", repr(target),
                      stdin=case["text"])
     assert result.exit_code == 0, result
     lines = _lines(result.stdout)
-    assert len(lines) == first + 1
     assert lines[-1]["final"] and lines[-1]["stopped"] == "target"
-    assert lines[-1]["samples"] == full[first]["samples"] < SAMPLES
-    assert max(lines[-1]["contacts"][0]["std"]) <= target
+    assert lines[-1]["samples"] < SAMPLES
+    # The first line that meets the target is the last: on a recomputed correction, the batch
+    # estimate of the samples so far.
+    assert all(max(line["contacts"][0]["std"]) > target for line in lines[:-1])
+    final = lines[-1]["contacts"][0]
+    assert max(final["std"]) <= target
+    assert final["bias_corrected"] is True and final["bias_samples"] == lines[-1]["samples"]
+    head = "".join(case["text"].splitlines(keepends=True)[: lines[-1]["samples"] + 1])
+    batch = _batch_of_text(run_cli, case, head)
+    np.testing.assert_allclose(final["position"], batch["position"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(final["std"], batch["std"], rtol=1e-6)
 
 
 def test_input_that_ends_before_the_target_exits_3(run_cli, case):
