@@ -5,9 +5,9 @@
    trust-region reflective ``least_squares`` with the analytic Jacobian, bounds from the priors
    (``PRIOR_BOUND`` prior stds) and ``x_scale`` from the priors; where the affine unknowns (every
    environment point, the shape's offsets) can be solved in closed form inside it, over the
-   nonlinear ones only (variable projection, :mod:`lcest.calib.varpro`), with the same optimum.  Without a given sigma the noise
-   is re-estimated from the residuals over a few warm-started passes (it sets the weight of the
-   data against the priors).
+   nonlinear ones only (variable projection, :mod:`lcest.calib.varpro`), with the same optimum.
+   Without a given sigma the noise is re-estimated from the residuals over a few warm-started
+   passes (it sets the weight of the data against the priors).
 3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
    motion does not explore and the shared combinations the data do not determine.  The samples
    are then made blind to those directions and the problem re-solved, so references and priors
@@ -292,10 +292,11 @@ def _run(
     nfev = 0
     if options.solver == "separable" and options.jacobian == "analytic" and options.loss == "linear":
         reduced = solve_separable(problem, base, columns, lower, upper, scale, options.max_nfev)
-        if reduced is not None and (reduced.within_bounds or reduced.status <= 0):
+        if reduced is not None and reduced.within_bounds:
             return _Fit(reduced.theta, reduced.status, reduced.message, reduced.nfev,
                         reduced.cost, columns)
-        if reduced is not None:  # an affine parameter left its bounds: finish jointly from here
+        if reduced is not None:  # an affine parameter is outside its bounds (the bounded inner
+            # solve was not reached, e.g. at max_nfev): finish jointly from there, within them
             nfev = reduced.nfev
             base = reduced.theta.copy()
             z0 = np.clip(base[columns], lower + 1e-12 * scale, upper - 1e-12 * scale)

@@ -25,6 +25,8 @@ from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual
 from numpy.typing import NDArray
 
+from lcest.errors import SolverError
+
 FloatArray = NDArray[np.float64]
 
 #: Step for differentiating link poses with respect to joint offsets (rad): central differences
@@ -173,6 +175,9 @@ class CalibrationProblem:
         for ref in references:
             block = by_key[(ref.contact, ref.log)]
             env = self.environments[(block.contact, block.session)]
+            if env.kind != "point":  # the reference file loader refuses these with a file name
+                raise SolverError(ref.log, f"contact {ref.contact}: a reference point needs a "
+                                  f"point environment, not a {env.kind}")
             self.reference_rows.append((slice(row, row + 3), block.env_slice, env, ref))
             row += 3
         self.data_rows = row

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +28,15 @@ _ENTRY_KEYS = ("log", "contact", "point", "std")
 
 
 def load_references(
-    path: str | os.PathLike[str], logs: Sequence[str], contacts: Sequence[str]
+    path: str | os.PathLike[str], logs: Sequence[str], contacts: Sequence[str],
+    environments: Mapping[str, str] | None = None,
 ) -> list[ReferencePoint]:
     """Load and check a reference file against the logs and contacts of this calibration.
 
     Each entry's ``log`` must match one log by the path given or by file name; its ``contact``
-    must be one of ``contacts``.  Any problem is a GeometryError naming the key.
+    must be one of ``contacts`` and, when ``environments`` (contact -> environment kind) is
+    given, touch a point (a measured point says nothing definite about a plane or a line).  Any
+    problem is a GeometryError naming the key.
     """
     file = Path(path)
     document = load_yaml_file(file, "reference")
@@ -69,6 +72,12 @@ def load_references(
             raise GeometryError(
                 file, f"{where}.contact: {contact!r} is not a calibrated contact; "
                 f"expected one of {', '.join(contacts)}",
+            )
+        kind = (environments or {}).get(contact, "point")
+        if kind != "point":
+            raise GeometryError(
+                file, f"{where}.contact: {contact} touches a {kind}; a reference point needs a "
+                "contact against a point environment",
             )
         point = entry["point"]
         if (

@@ -43,7 +43,10 @@ def calibrate_logs(
     offset_joints = offset_joints_for(geo, contacts) if options.joint_offsets else ()
     sessions = load_sessions(names, geo, read, offset_joints=offset_joints, contacts=contacts)
     references = (
-        load_references(reference, names, [s.name for s in specs]) if reference is not None else []
+        load_references(reference, names, [s.name for s in specs],
+                        {s.name: s.environment for s in specs})
+        if reference is not None
+        else []
     )
     result = calibrate(
         specs, sessions, references, options, source=os.fspath(geo.path), joint_names=offset_joints

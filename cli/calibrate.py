@@ -18,10 +18,11 @@ from lcest.cli.options import make_read_options, read_options
 @click.option("--reference", default=None, metavar="REF.yaml",
               help="Independently measured contact points for some logs.")
 @click.option("--report", "report_dir", default=None, metavar="DIR",
-              help="Also write a report folder (report.json, report.txt).")
+              help="Also write a report folder (report.json, report.md, report.html, figures).")
 @click.option("--free", default=None, metavar="PARAMS",
               help="Comma-separated shape parameters to refine (point, direction, point.y, "
-              "radius, contact.point, all; default: the geometry file's free: or all).")
+              "radius, origin, rotation, pose, size, contact.point, all; default: the geometry "
+              "file's free: or each shape's default set).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
 @click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
               show_default=True, help="Robust loss against outlier samples.")
