@@ -4,9 +4,9 @@
 or an mcap file that is still being written, and updates the closed-form (linear) estimates of
 `lcest.linear` from their running sums.  Nothing per sample is kept: memory is the sums, the
 per-joint motion ranges, a bounded reservoir of `lcest.eiv.RESERVOIR_SIZE` configurations per
-environment-point contact (for the bias correction below) and the unparsed tail of the input (at
-most one partial line or record), so memory and work per sample are constant however long the
-robot keeps sensing.
+environment-point contact (for the bias correction below), at most `PENDING_SAMPLES`
+configurations waiting to be summed and the unparsed tail of the input (at most one partial line
+or record), so memory and work per sample are constant however long the robot keeps sensing.
 
 What arrives is handled like this:
 
@@ -73,7 +73,13 @@ from numpy.typing import NDArray
 from lcest.eiv import LinkMotion
 from lcest.errors import LcestError, LogReadError, SolverError, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
-from lcest.linear import LINEAR_PAIRS, LinearAccumulator, directional_std, is_linear
+from lcest.linear import (
+    LINEAR_PAIRS,
+    LinearAccumulator,
+    column_sums,
+    directional_std,
+    is_linear,
+)
 from lcest.results import ContactEstimate, LogEstimate
 from lcest.shapes import Edge, Face
 
@@ -94,6 +100,9 @@ IntArray = NDArray[np.int64]
 READ_BYTES = 1 << 20
 #: A CSV line longer than this is not a joint sample; refusing it bounds the buffered tail.
 MAX_LINE_BYTES = 1 << 20
+#: Samples gathered before they are added to the sums (an update adds them at once): bounds the
+#: buffer (pinocchio configurations, ~0.8 MB for a 6-joint arm) while amortising per-call costs.
+PENDING_SAMPLES = 16384
 #: Updates every this many samples when neither ``every_n`` nor ``every_s`` is given.
 DEFAULT_EVERY_N = 1000
 #: Seconds between polls of a file that has no new data.
@@ -285,6 +294,10 @@ class OnlineEstimator:
         # sum of the link rotations R_i (world from link): moves a carried-over link point
         self._rotation_sums = {link: np.zeros((3, 3)) for link in self._links}
         self._carried: dict[str, _CarriedBias] = {}
+        # configurations not yet in the sums: a pipe delivers a few hundred rows per read, and
+        # the poses, the sums and the reservoir cost less per sample in larger blocks
+        self._pending: list[FloatArray] = []
+        self._pending_samples = 0
         self._names: tuple[str, ...] | None = None
         self._low: FloatArray | None = None
         self._high: FloatArray | None = None
@@ -316,10 +329,25 @@ class OnlineEstimator:
             effort=None,
             source=self.source,
         )
-        q = self._robot.configurations(chunk, self.geometry.joint_names)
+        self._pending.append(self._robot.configurations(chunk, self.geometry.joint_names))
+        self._pending_samples += n
+        if self._pending_samples >= PENDING_SAMPLES:
+            self._flush()
+        low, high = position.min(axis=0), position.max(axis=0)
+        self._low = low if self._low is None else np.minimum(self._low, low)
+        self._high = high if self._high is None else np.maximum(self._high, high)
+        self.samples += n
+        self.last_ns = int(stamps_ns[-1])
+
+    def _flush(self) -> None:
+        """Add the pending configurations' link poses to the sums (and the bias reservoirs)."""
+        if not self._pending:
+            return
+        q = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
+        self._pending, self._pending_samples = [], 0
         poses = {link: self._robot.frame_poses(link, q) for link in self._links}
         for link, (rotations, _translations) in poses.items():
-            self._rotation_sums[link] += rotations.sum(axis=0)
+            self._rotation_sums[link] += column_sums(rotations.reshape(-1, 9)).reshape(3, 3)
         for contact in self.contacts:
             rotations, translations = poses[contact.link]
             try:
@@ -330,11 +358,6 @@ class OnlineEstimator:
                 raise SolverError(
                     self.source.path, f"contact {contact.name}: {exc.message}"
                 ) from None
-        low, high = position.min(axis=0), position.max(axis=0)
-        self._low = low if self._low is None else np.minimum(self._low, low)
-        self._high = high if self._high is None else np.maximum(self._high, high)
-        self.samples += n
-        self.last_ns = int(stamps_ns[-1])
 
     def _range_log(self) -> JointLog:
         """Two samples holding each joint's minimum and maximum so far.
@@ -362,6 +385,7 @@ class OnlineEstimator:
         """
         from lcest.estimate import mark_not_identifiable, motion_note
 
+        self._flush()
         out = []
         for contact in self.contacts:
             sigma = self.sigma if self.sigma is not None else contact.sigma
