@@ -123,15 +123,24 @@ class CsvReader:
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The joint log; ``options.topic`` does not apply to CSV and is ignored with a warning."""
         name, data = _load(path)
+        data = _normalise_newlines(data)
+        cut: _CutLine | None = None
+        if name != STDIN_NAME:  # on standard input EOF ends the last line, as in --follow
+            data, cut = _drop_cut_line(data)
         table = _table(name, data)
+        if cut is not None and table.rows == 0:
+            raise LogReadError(name, cut.refusal())
         batches, has_stamp, source = _batches(table)
+        notes = _topic_notes(options)
+        if cut is not None:
+            notes.append(cut.note())
         return normalise(
             batches,
             source,
             time_source=options.time_source,
             angle_unit=options.angle_unit,
             file_time=not has_stamp,
-            warnings=_topic_notes(options),
+            warnings=notes,
         )
 
     def read_chunks(
@@ -139,7 +148,9 @@ class CsvReader:
     ) -> Iterator[RawChunk]:
         """`read` in pieces of ``chunk_messages`` lines: one piece of the file's bytes at a time.
 
-        Line numbers in errors count from the start of the file, as in `read`.  Files whose
+        Line numbers in errors count from the start of the file, as in `read`; a last line
+        without its newline is dropped with a warning, as in `read` (in a chunk of its own,
+        with no rows, at the end).  Files whose
         first piece holds no header, or with quoted cells (a quoted cell may hold a line
         break), raise `WholeReadRequired` (`read` handles them); so does standard input.
         """
@@ -163,6 +174,7 @@ class CsvReader:
             header, delimiter = plan.columns, plan.delimiter
             bad_rows: _WrongCells | None = None
             line = plan.line
+            rows = 0
             # The first piece held the header too: top it up to chunk_messages rows.
             body = first[plan.body_offset :] + pieces.take(plan.line)
             while body:
@@ -183,12 +195,19 @@ class CsvReader:
                         bad_rows = exc
                 del lines
                 if table is not None and table.rows:
+                    rows += table.rows
                     batches, has_stamp, source = _batches(table)
                     del table
                     yield RawChunk(batches, source, file_time=not has_stamp, warnings=notes)
                 body = pieces.take(chunk_messages)
             if bad_rows is not None:
                 raise LogReadError(name, bad_rows.message())
+            if pieces.cut.strip():
+                cut = _CutLine(line + 1, len(pieces.cut))
+                if not rows:
+                    raise LogReadError(name, cut.refusal())
+                yield RawChunk([], _source(name, header), file_time=not plan.header_stamps,
+                               warnings=(*notes, cut.note()))
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,10 +381,11 @@ def _topic_notes(options: ReadOptions) -> list[str]:
 def _batches(table: _Table) -> tuple[list[JointBatch], bool, LogSource]:
     """The table's batches, whether they carry header stamps, and the log's source."""
     batches, has_stamp = _layout_batches(table)
-    source = LogSource(
-        path=table.name, format="csv", topic=None, storage=_layout(table.header), encoding="csv"
-    )
-    return batches, has_stamp, source
+    return batches, has_stamp, _source(table.name, table.header)
+
+
+def _source(name: str, header: Sequence[str]) -> LogSource:
+    return LogSource(path=name, format="csv", topic=None, storage=_layout(header), encoding="csv")
 
 
 def _layout_batches(table: _Table) -> tuple[list[JointBatch], bool]:
@@ -452,7 +472,8 @@ def _fast_wide_batch(
 
 class _LinePieces:
     """A file's bytes in pieces of whole lines, newlines normalised as `_normalise_newlines` does
-    for the whole file; the last line gets a newline if it lacks one."""
+    for the whole file.  A last line without its newline is not handed out: it is kept in
+    ``cut`` (it may have been cut short, see `_drop_cut_line`)."""
 
     def __init__(self, name: str, handle: IO[bytes]) -> None:
         self.name = name
@@ -464,6 +485,7 @@ class _LinePieces:
         self.held = b""  # a trailing CR: it may be the first half of a CRLF
         self.start = True
         self.eof = False
+        self.cut = b""  # the last line, when the file ends without its newline
 
     def take(self, lines: int) -> bytes:
         """The next ``lines`` lines (fewer at the end of the file; b"" after it)."""
@@ -472,7 +494,9 @@ class _LinePieces:
         joined = b"".join(self.parts)
         if self.count < lines:
             self.parts, self.count, self.size = [], 0, 0
-            return joined if not joined or joined.endswith(b"\n") else joined + b"\n"
+            end = joined.rfind(b"\n") + 1
+            self.cut += joined[end:]
+            return joined[:end]
         at = int(np.flatnonzero(np.frombuffer(joined, dtype=np.uint8) == 10)[lines - 1])
         rest = joined[at + 1 :]
         self.parts, self.count, self.size = [rest] if rest else [], self.count - lines, len(rest)
@@ -504,11 +528,54 @@ class _LinePieces:
 _NUL_BYTES = "contains NUL bytes: this is a binary file, not a CSV"
 
 
+@dataclass(frozen=True)
+class _CutLine:
+    """A file's last line that lacks its newline: a writer cut off mid-row may have shortened
+    its last number, so it is not read (``lcest estimate --follow`` on a file does the same)."""
+
+    line: int  # 1-based file line number
+    size: int  # bytes
+
+    def note(self) -> str:
+        return (
+            f"dropped line {self.line}, the last line: it has no newline at its end, so the file "
+            f"may have been cut off in the middle of it ({self.size} bytes)"
+        )
+
+    def refusal(self) -> str:
+        return (
+            f"line {self.line}, the only data row, has no newline at its end: the file looks cut "
+            "off (truncated); finish the row with a newline if it is complete"
+        )
+
+
+def _drop_cut_line(data: bytes) -> tuple[bytes, _CutLine | None]:
+    """``data`` (newlines normalised) without a last line that lacks its newline.
+
+    Blank tails go without a note.  A file whose header is that line, or that has no newline at
+    all, is left alone (the header then has no rows, which is its own error).
+    """
+    end = data.rfind(b"\n") + 1
+    tail = data[end:]
+    if not tail:
+        return data, None
+    if not tail.strip():
+        return data[:end], None
+    if end == 0 or b"\x00" in data:
+        return data, None
+    try:
+        if parse_header("", data[:end]) is None:
+            return data, None
+    except LogReadError:  # a bad header: reading the file says what is wrong with it
+        return data, None
+    return data[:end], _CutLine(data.count(b"\n", 0, end) + 1, len(tail))
+
+
 def _table(name: str, data: bytes) -> _Table:
     """Split ``data`` into header and cells, checking every row has as many cells as the header."""
     if b"\x00" in data:
         raise LogReadError(name, _NUL_BYTES)
-    data = _normalise_newlines(data)
+    data = _normalise_newlines(data)  # (a no-op on data `read` already normalised)
     if not data or data.isspace():
         raise LogReadError(name, "the file is empty")
     if not data.endswith(b"\n"):

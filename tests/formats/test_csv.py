@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import io
+import re
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from lcest.formats import ReadOptions, detect_reader, inspect_log, read_log
+from lcest.formats import ReadOptions, detect_reader, inspect_log, iter_log_chunks, read_log
 from lcest.formats.csv import CsvHeader, CsvReader, decode_block, parse_header
 
 from lcest.errors import LogReadError
@@ -122,7 +124,7 @@ def test_delimiters_bom_quotes_comments_and_blank_lines(tmp_path: Path) -> None:
     semicolon.write_bytes(b"\xef\xbb\xbftime;a;b\n0;1;2\n\n1;3;4\n\n")
     assert read_log(semicolon).position.tolist() == [[1, 2], [3, 4]]
     tab = tmp_path / "tab.txt"
-    tab.write_text("# exported by a logger\n\ntime\ta\n0\t1.25\n1\t2.5")  # no final newline
+    tab.write_text("# exported by a logger\n\ntime\ta\n0\t1.25\n1\t2.5\n")
     assert read_log(tab).position.tolist() == [[1.25], [2.5]]
     quoted = tmp_path / "quoted.csv"
     quoted.write_text('"time","joint, one"\n"0.5","1.5"\n"1.5",2.5\n')
@@ -313,6 +315,64 @@ def test_real_echo_csv_matches_the_ros1_bag(real_logs: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------
+# files cut off in the middle of a row
+
+
+@pytest.mark.parametrize("cut", ["mid-number", "after-delimiter", "no-newline"])
+def test_a_last_line_without_its_newline_is_dropped_with_a_warning(
+    tmp_path: Path, cut: str
+) -> None:
+    """A writer stopped mid-row leaves a shortened last number (or too few cells): never read."""
+    stamps, position = seeded(n=200)
+    path = tmp_path / "cut.csv"
+    write_wide(path, stamps, ["a", "b", "c", "d"], position)
+    data = path.read_bytes()
+    last = data.rstrip(b"\n").rfind(b"\n") + 1  # start of line 201, the last row
+    end = {"mid-number": len(data) - 5, "after-delimiter": data.rfind(b",") + 1,
+           "no-newline": len(data) - 1}[cut]
+    path.write_bytes(data[:end])
+    assert len(data) - 1 > end > last or cut == "no-newline"
+    joint_log = read_log(path)
+    np.testing.assert_array_equal(joint_log.stamps_ns, stamps[:199])
+    np.testing.assert_array_equal(joint_log.position, position[:199])
+    notes = [w for w in joint_log.warnings if "no newline" in w]
+    assert len(notes) == 1 and "dropped line 201, the last line" in notes[0]
+    # read in pieces: the same rows, and the same note on the last piece
+    chunks = list(iter_log_chunks(path, chunk_messages=37))
+    np.testing.assert_array_equal(np.concatenate([c.position for c in chunks]), position[:199])
+    assert notes[0] in chunks[-1].warnings
+
+
+def test_a_file_whose_only_row_is_cut_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "one.csv"
+    path.write_bytes(b"# logger\ntime,a,b\n0.0,1.25,2.")
+    with pytest.raises(LogReadError, match=r"one.csv: line 3, the only data row, has no newline"):
+        read_log(path)
+    with pytest.raises(LogReadError, match=r"line 3, the only data row"):
+        list(iter_log_chunks(path, chunk_messages=1))
+    path.write_bytes(b"time,a,b\n0.0,1.25,2.5\n   ")  # a blank tail is no row: no note
+    assert read_log(path).warnings == ()
+
+
+def test_cli_reads_a_cut_file_and_names_it_in_the_warning(tmp_path: Path, run_cli: Any) -> None:
+    stamps, position = seeded(n=50, k=2)
+    path = tmp_path / "cut.csv"
+    write_wide(path, stamps, ["a", "b"], position)
+    path.write_bytes(path.read_bytes()[:-4])
+    result = run_cli("info", str(path))
+    assert result.exit_code == 0, result.stderr
+    assert re.search(r"samples\s+49\b", result.stdout)
+    assert f"{path}: dropped line 51, the last line" in result.stderr
+
+
+def test_stdin_ends_its_last_line_at_eof(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As ``estimate --follow`` reading standard input: EOF completes the last line."""
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(b"time,a\n1.5,2\n2.5,3")))
+    joint_log = read_log("-")
+    assert joint_log.position.tolist() == [[2.0], [3.0]]
+    assert joint_log.warnings == ()
+
+
 # stdin, sniffing, speed
 
 
