@@ -53,7 +53,11 @@ CONFIGS = [(0.0, -0.5, 2.6), (0.4, -0.3, 2.9), (0.9, -0.4, 2.7)]
 ALONG = [0.12, 0.33, 0.22]
 
 
-def sessions(folder: Path, samples: int, count: int = 3) -> tuple[list[object], object]:
+def sessions(
+    folder: Path, samples: int, count: int = 3, truths: list[object] | None = None
+) -> tuple[list[object], object]:
+    """``count`` simulated sessions and the ruler geometry; ``truths`` (if given) receives each
+    session's true environment point (world, metres)."""
     from lcest.calib.sessions import session_from_joint_log
 
     from lcest.geometry import load_geometry
@@ -78,6 +82,8 @@ def sessions(folder: Path, samples: int, count: int = 3) -> tuple[list[object], 
                        "sweep": {"joint2": [-0.3, 0.3]}, "solve": ["joint3"]},
         }]})
         sim = simulate(true, truth, SimulationOptions(samples=samples, noise_deg=0.02, seed=k))
+        if truths is not None:
+            truths.append(np.asarray(sim.environment.point, dtype=np.float64))
         joint_log = JointLog(sim.stamps_ns, sim.joint_names, sim.position, None, None,
                              LogSource(path=f"s{k}", format="csv"))
         out.append(session_from_joint_log(joint_log, ruler, name=f"s{k}"))
@@ -90,8 +96,10 @@ def _timed(call: object) -> float:
     return time.perf_counter() - start
 
 
-def core_solve(logs: list[Any], ruler: Any, repeat: int) -> dict[str, tuple[float, Any]]:
-    """The joint MAP solve alone (same problem, same start), analytic vs 2-point Jacobian."""
+def core_solve(
+    logs: list[Any], ruler: Any, repeat: int, references: list[Any] | None = None
+) -> dict[str, tuple[float, Any]]:
+    """The joint MAP solve alone (same problem, same start) by each of MODES."""
     import numpy as np
     from lcest.calib.calibrate import CalibrationOptions, _run, build_shapes
     from lcest.calib.problem import CalibrationProblem
@@ -106,7 +114,7 @@ def core_solve(logs: list[Any], ruler: Any, repeat: int) -> dict[str, tuple[floa
         )
         for j, s in enumerate(logs)
     }
-    problem = CalibrationProblem(shapes, logs, envs, [2e-4])  # type: ignore[arg-type]
+    problem = CalibrationProblem(shapes, logs, envs, [2e-4], references or [])  # type: ignore[arg-type]
     columns = np.arange(problem.size)
     theta = np.zeros(problem.size)
     jac_time = min(_timed(lambda: problem.jacobian(theta, columns)) for _ in range(repeat * 5))
@@ -140,20 +148,30 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--logs", type=int, nargs="+", default=[3, 10, 30])
+    parser.add_argument("--reference", action="store_true",
+                        help="the paper's setting: one more log whose contact point is known "
+                        "(1 mm std) as a reference")
     args = parser.parse_args()
     logging.disable(logging.WARNING)
     from lcest.calib.calibrate import CalibrationOptions, calibrate
 
     print("joint MAP solve (same problem and start), best of", args.repeat)
     for count in args.logs:
+        truths: list[Any] = []
         with tempfile.TemporaryDirectory() as tmp:
-            logs, ruler = sessions(Path(tmp), args.samples, count)
-        runs = core_solve(logs, ruler, args.repeat)
+            logs, ruler = sessions(Path(tmp), args.samples, count + args.reference, truths)
+        references = []
+        if args.reference:
+            from lcest.calib.problem import ReferencePoint
+
+            references = [ReferencePoint(logs[-1].log, "forearm_edge", truths[-1], 1e-3)]
+        runs = core_solve(logs, ruler, args.repeat, references)
         (tb, fb) = runs["joint 2-point"]
         for mode in ("calibrate", "joint analytic"):
             t, f = runs[mode]
             scale = np.maximum(np.abs(fb.theta), 1e-3)  # relative, floored at 1 mm / 1 mrad
-            print(f"  {count:3d} logs x {args.samples}: {mode:>14} {t * 1000:8.1f} ms "
+            name = f"{count}{'+1 ref.' if args.reference else ''} logs x {args.samples}"
+            print(f"  {name}: {mode:>14} {t * 1000:8.1f} ms "
                   f"({f.nfev:2d} evaluations) vs 2-point {tb * 1000:8.1f} ms ({fb.nfev}): "
                   f"{tb / t:5.1f}x; optimum differs by "
                   f"{np.max(np.abs(f.theta - fb.theta) / scale):.1e} relative")
