@@ -17,7 +17,7 @@ import json
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -124,16 +124,165 @@ def _vector(v: FloatArray | None) -> list[float | None] | None:
     return [_finite(float(x)) for x in np.asarray(v, dtype=np.float64)]
 
 
+# ------------------------------------------------------------------ environment features
+#
+# A log's environment feature is a point [x, y, z], a plane [normal, offset h] (n.x = h) or a
+# line [point, direction] (world frame, metres); its std follows the parameters of
+# `lcest.calib.params.EnvironmentModel`: point x, y, z (m); plane offset (m) then two tilts of
+# the normal; line two offsets of its point across it (m) then two tilts of its direction
+# (tangents).  A change of a plane or line is a distance and a tilt, never the norm of the
+# difference of the stacked vectors (that adds a unit vector's change to metres).
+
+
+@dataclass(frozen=True)
+class FeatureChange:
+    """How a log's environment feature differs from another one of the same kind.
+
+    ``distance`` (metres): point, between the points; plane, the change of its offset h with
+    the normals turned the same way (signed: along the normal); line, the move of its point
+    across the first line.  ``tilt_deg``: angle between the normals or directions (None for a
+    point).
+    """
+
+    kind: str
+    distance: float
+    tilt_deg: float | None = None
+
+
+def _angle_deg(a: FloatArray, b: FloatArray) -> float:
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+
+
+def feature_change(kind: str, first: FloatArray, second: FloatArray) -> FeatureChange:
+    """``second`` relative to ``first`` (both point / plane / line vectors, see above)."""
+    a = np.asarray(first, dtype=np.float64)
+    b = np.asarray(second, dtype=np.float64)
+    if kind == "plane":
+        normal_b, offset_b = b[:3], float(b[3])
+        if float(a[:3] @ normal_b) < 0:  # the same plane with its normal turned
+            normal_b, offset_b = -normal_b, -offset_b
+        return FeatureChange(kind, offset_b - float(a[3]), _angle_deg(a[:3], normal_b))
+    if kind == "line":
+        direction = a[3:] / np.linalg.norm(a[3:])
+        move = b[:3] - a[:3]
+        across = move - (move @ direction) * direction  # a move along the line is no move
+        other = b[3:] if float(direction @ b[3:]) >= 0 else -b[3:]
+        return FeatureChange(kind, float(np.linalg.norm(across)), _angle_deg(direction, other))
+    return FeatureChange(kind, float(np.linalg.norm(b[:3] - a[:3])))
+
+
+def change_document(change: FeatureChange) -> dict[str, float | None]:
+    """JSON of a change: ``moved`` (point, line: m) or ``offset`` (plane: m), ``tilt_deg``."""
+    key = "offset" if change.kind == "plane" else "moved"
+    out: dict[str, float | None] = {key: _finite(change.distance)}
+    if change.tilt_deg is not None:
+        out["tilt_deg"] = _finite(change.tilt_deg)
+    return out
+
+
+def feature_std(kind: str, std: FloatArray) -> dict[str, Any]:
+    """Per shown quantity: point ``{point: [m] * 3}``; plane ``{offset: m, normal_tilt_deg:
+    [deg, deg]}``; line ``{point: [m, m], direction_tilt_deg: [deg, deg]}`` (tilts about two
+    perpendicular axes)."""
+    values = [float(v) for v in np.asarray(std, dtype=np.float64)]
+    if kind == "plane":
+        return {"offset": _finite(values[0]),
+                "normal_tilt_deg": [_finite(_deg(v)) for v in values[1:3]]}
+    if kind == "line":
+        return {"point": [_finite(v) for v in values[:2]],
+                "direction_tilt_deg": [_finite(_deg(v)) for v in values[2:4]]}
+    return {"point": [_finite(v) for v in values[:3]]}
+
+
+def _mm_text(value: float, signed: bool = False) -> str:
+    if not math.isfinite(value):
+        return "n/a"
+    return f"{value * 1000:+.2f} mm" if signed else f"{value * 1000:.2f} mm"
+
+
+def _deg_text(value: float) -> str:
+    return f"{value:.3f} deg" if math.isfinite(value) else "n/a"
+
+
+def change_text(change: FeatureChange) -> str:
+    """``1.23 mm`` (point), ``offset +0.83 mm, tilt 1.150 deg`` (plane), ``point 0.83 mm, tilt
+    1.150 deg`` (line)."""
+    if change.kind == "plane":
+        return f"offset {_mm_text(change.distance, signed=True)}, tilt {_deg_text(change.tilt_deg or 0.0)}"
+    if change.kind == "line":
+        return f"point {_mm_text(change.distance)}, tilt {_deg_text(change.tilt_deg or 0.0)}"
+    return _mm_text(change.distance)
+
+
+def feature_text(kind: str, vector: FloatArray) -> str:
+    """A feature with its units: ``(x, y, z) m``; ``normal (..), offset +0.0802 m``; ``point
+    (..) m, direction (..)``."""
+    v = np.asarray(vector, dtype=np.float64)
+
+    def triple(x: FloatArray) -> str:
+        return "(" + ", ".join(f"{float(c):+.4f}" for c in np.round(x, 4) + 0.0) + ")"
+
+    if kind == "plane":
+        return f"normal {triple(v[:3])}, offset {float(v[3]):+.4f} m"
+    if kind == "line":
+        return f"point {triple(v[:3])} m, direction {triple(v[3:6])}"
+    return f"{triple(v[:3])} m"
+
+
+def std_text(kind: str, std: FloatArray) -> str:
+    """The std of each shown quantity, with units (tilts about two perpendicular axes)."""
+    values = [float(x) for x in np.asarray(std, dtype=np.float64)]
+
+    def mm(xs: Sequence[float]) -> str:
+        return ", ".join("n/a" if not math.isfinite(x) else f"{x * 1000:.3g}" for x in xs) + " mm"
+
+    def deg(xs: Sequence[float]) -> str:
+        return ", ".join("n/a" if not math.isfinite(x) else f"{_deg(x):.3g}" for x in xs) + " deg"
+
+    if kind == "plane":
+        return f"offset {mm(values[:1])}; normal tilt {deg(values[1:3])}"
+    if kind == "line":
+        return f"point {mm(values[:2])}; direction tilt {deg(values[2:4])}"
+    return mm(values[:3])
+
+
+def log_cells(item: LogResult) -> dict[str, str]:
+    """Table cells of one log's feature (report.md): ``nominal``, ``calibrated``, ``std``,
+    ``moved`` and ``reference`` (distance of a point from its reference; n/a otherwise)."""
+    kind = item.environment
+    reference = "n/a"
+    if item.reference is not None and kind == "point":
+        reference = _mm_text(feature_change(kind, item.reference, item.after).distance)
+    return {
+        "nominal": feature_text(kind, item.before),
+        "calibrated": feature_text(kind, item.after),
+        "std": std_text(kind, item.after_std),
+        "moved": change_text(feature_change(kind, item.before, item.after)),
+        "reference": reference,
+    }
+
+
 def log_document(item: LogResult) -> dict[str, Any]:
+    """One log's entry of the JSON document.
+
+    ``before`` / ``after`` are the feature vectors, ``after_std`` the raw per-parameter std (the
+    parameter units above), ``std`` the same per shown quantity (:func:`feature_std`),
+    ``change`` how calibration moved the feature (:func:`change_document`), ``shift`` its
+    distance part (m).
+    """
+    kind = item.environment
+    moved = feature_change(kind, item.before, item.after)
     out: dict[str, Any] = {
         "log": item.log,
         "contact": item.contact,
-        "environment": item.environment,
+        "environment": kind,
         "samples": item.samples,
         "before": _vector(item.before),
         "after": _vector(item.after),
         "after_std": _vector(item.after_std),
-        "shift": _finite(float(np.linalg.norm(item.after - item.before))),
+        "std": feature_std(kind, item.after_std),
+        "change": change_document(moved),
+        "shift": _finite(abs(moved.distance)),
         "rms_before": item.rms_before,
         "rms_after": item.rms_after,
         "downweighted": item.downweighted,
@@ -142,9 +291,11 @@ def log_document(item: LogResult) -> dict[str, Any]:
         out["reference"] = _vector(item.reference)
         out["reference_error"] = _finite(float(np.linalg.norm(item.after[:3] - item.reference)))
     if item.loo is not None:
+        loo = feature_change(kind, item.after, item.loo)
         out["leave_one_out"] = {
             "environment": _vector(item.loo),
-            "distance_to_calibrated": _finite(float(np.linalg.norm(item.loo - item.after))),
+            "distance_to_calibrated": _finite(abs(loo.distance)),
+            "change_from_calibrated": change_document(loo),
             "rms": item.loo_rms,
         }
     return out
@@ -268,16 +419,27 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         status = "held at prior" if p.held else "refined"
         lines.append(f"{p.label:<34} {_value(p):>28}  {status}")
     lines.append("")
+    # Point contacts only: millimetres in the headers.  Planes and lines: a distance and a tilt
+    # in each cell, with their units.
+    points = all(i.environment == "point" for i in result.logs)
+
+    def cell(change: FeatureChange) -> str:
+        return _mm(change.distance) if points else change_text(change)
+
+    moved = [cell(feature_change(i.environment, i.before, i.after)) for i in result.logs]
+    loos = ["-" if i.loo is None else cell(feature_change(i.environment, i.after, i.loo))
+            for i in result.logs]
+    unit = " mm" if points else ""
+    width = max([len("moved" + unit), *map(len, moved)])
+    loo_width = max([len("LOO" + unit), *map(len, loos)])
     lines.append(
-        f"{'log':<28} {'contact':<14} {'moved mm':>9} {'rms before':>11} {'rms after':>10} "
-        f"{'LOO mm':>7}"
+        f"{'log':<28} {'contact':<14} {'moved' + unit:>{width}} {'rms before mm':>13} "
+        f"{'rms after mm':>12} {'LOO' + unit:>{loo_width}}"
     )
-    for item in result.logs:
-        shift = float(np.linalg.norm(item.after - item.before))
-        loo = "-" if item.loo is None else _mm(float(np.linalg.norm(item.loo - item.after)))
+    for item, shift, loo in zip(result.logs, moved, loos):
         lines.append(
-            f"{Path(item.log).name:<28} {item.contact:<14} {_mm(shift):>9} "
-            f"{_mm(item.rms_before):>11} {_mm(item.rms_after):>10} {loo:>7}"
+            f"{Path(item.log).name:<28} {item.contact:<14} {shift:>{width}} "
+            f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
     notes = [p.note for p in result.parameters if p.free and p.note]
     if notes:

@@ -369,6 +369,17 @@ def _finite(value: Any) -> Any:
     return [_finite(v) for v in arr.tolist()] if arr.ndim else _finite(float(arr))
 
 
+def _feature_fields(entry: Any) -> dict[str, Any]:
+    """Std per shown quantity and the change, in units (see `lcest.calib.report.log_document`)."""
+    from lcest.calib.report import change_document, feature_change, feature_std
+
+    kind = entry.environment
+    return {
+        "std": feature_std(kind, entry.after_std),
+        "change": change_document(feature_change(kind, entry.before, entry.after)),
+    }
+
+
 def calibration_document(result: Any) -> dict[str, Any]:
     """The ``report.json`` of a calibration: parameters, per-log points, identifiability."""
     return {
@@ -403,6 +414,7 @@ def calibration_document(result: Any) -> dict[str, Any]:
                 "before": _finite(e.before),
                 "after": _finite(e.after),
                 "after_std": _finite(e.after_std),
+                **_feature_fields(e),
                 "rms_before": _finite(e.rms_before),
                 "rms_after": _finite(e.rms_after),
                 "downweighted": int(e.downweighted),
@@ -437,27 +449,21 @@ def calibration_sections(result: Any) -> list[Section]:
 
         status = "held at prior" if p.held else ("free" if p.free else "fixed")
         params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std), status, p.reason))
+    # A plane's or line's change is a distance and a tilt, each with its unit (calib.report).
+    from lcest.calib.report import log_cells
+
     logs = []
     for e in result.logs:
-        shift = (
-            float(np.linalg.norm(np.asarray(e.after)[:3] - np.asarray(e.before)[:3]))
-            if e.environment == "point"
-            else float("nan")
-        )
-        ref = (
-            "n/a"
-            if e.reference is None or e.environment != "point"
-            else _mm(float(np.linalg.norm(np.asarray(e.after)[:3] - np.asarray(e.reference)[:3])))
-        )
+        cells = log_cells(e)
         logs.append(
             (
                 Path(e.log).name,
                 e.contact,
-                _vec(np.asarray(e.before)[:3]) + " m",
-                _vec(np.asarray(e.after)[:3]) + " m",
-                ", ".join(_mm(s) for s in np.asarray(e.after_std)[:3]),
-                _mm(shift),
-                ref,
+                cells["nominal"],
+                cells["calibrated"],
+                cells["std"],
+                cells["moved"],
+                cells["reference"],
                 _mm(e.rms_before),
                 _mm(e.rms_after),
             )
@@ -482,8 +488,11 @@ def calibration_sections(result: Any) -> list[Section]:
         Section(
             "Contact points per log",
             paragraphs=[
-                "Environment point with the nominal geometry and after calibration (world frame), "
-                "how far calibration moved it, and its distance from an independent reference."
+                "Environment feature (a point; a plane's normal and offset; a line's point and "
+                "direction) with the nominal geometry and after calibration (world frame), its "
+                "std, how far calibration moved it (a plane: offset change and normal tilt; a "
+                "line: move across it and tilt), and a point's distance from an independent "
+                "reference."
             ],
             tables=[
                 Table(
