@@ -264,6 +264,28 @@ def _confound(
     labels = tuple(problem.slots[int(shared_cols[k])].label for k in order if abs(vector[k]) > 0.2)
     weights = tuple(float(vector[k]) for k in order if abs(vector[k]) > 0.2)
     main = [problem.slots[int(shared_cols[k])] for k in order if abs(vector[k]) > 0.2]
+    std = float("inf") if info <= 0 else float(1.0 / np.sqrt(info))
+    turned = _shape_twins(problem, vector, order, shared_cols)
+    if turned is not None:
+        joint, shape = turned
+        angle = joint.parameter.kind == "angle"
+        motion, noun, key = (
+            ("turn", "rotation", "direction_deg") if angle else ("shift", "offset", "point")
+        )
+        chosen = [*main, *(s for s in shape if s not in main)]
+        index = {int(c): k for k, c in enumerate(shared_cols)}
+        return Confound(
+            tuple(s.label for s in chosen),
+            tuple(float(vector[index[s.index]]) for s in chosen),
+            std,
+            f"{' combined with '.join(describe_slot(problem, s) for s in shape)} is confounded "
+            f"with {describe_slot(problem, joint)}: hold one (give it a tight prior); a "
+            "reference contact point or another log cannot separate them",
+            f"to choose which one carries the {motion}, give the {describe_slot(problem, joint)} "
+            f"a tight prior (--joint-offset-prior) or the shape's {noun} (prior: "
+            f"{{{key}: ...}} in the geometry file), or leave {', '.join(s.label for s in shape)} "
+            "out of --free",
+        )
     subject = " combined with ".join(describe_slot(problem, s) for s in main)
     by_log: dict[str, FloatArray] = {}
     position = {int(c): k for k, c in enumerate(env_cols)}
@@ -277,7 +299,6 @@ def _confound(
         env_kind = env.kind
         if absorbed[k] and float(np.linalg.norm(compensation[idx])) > 0:
             by_log[problem.sessions[block.session].log] = compensation[idx]
-    std = float("inf") if info <= 0 else float(1.0 / np.sqrt(info))
     logs = [s.log for s in problem.sessions]
     if by_log:
         whose = "each log's" if len(by_log) == len(logs) else (
@@ -299,6 +320,44 @@ def _confound(
             "or give a tighter prior"
         )
     return Confound(labels, weights, std, words, recommendation)
+
+
+#: A shape parameter moving by at least this fraction of a joint offset (same unit, physical
+#: size) in an undetermined combination is that offset's twin (see `_shape_twins`).
+TWIN_FRACTION = 0.5
+
+
+def _shape_twins(
+    problem: CalibrationProblem,
+    vector: FloatArray,
+    order: NDArray[np.int64],
+    shared_cols: NDArray[np.int64],
+) -> tuple[Slot, list[Slot]] | None:
+    """A joint offset and the shape parameters that undo it in the combination ``vector``.
+
+    An encoder offset of the last joint before the contact link turns (or, prismatic, shifts)
+    the link's shape exactly as a rotation of the shape about that joint's axis plus an origin
+    shift (or a shift) does, so the two can trade any amount: their physical sizes in the
+    combination are then alike (the whitened weights differ by the ratio of the priors, 0.5 deg
+    against a few degrees).  None when the combination moves no joint offset together with a
+    shape parameter of its unit.
+    """
+    slots = [problem.slots[int(c)] for c in shared_cols]
+    physical = np.array([vector[k] * s.parameter.scale for k, s in enumerate(slots)])
+    for k in order:
+        joint = slots[int(k)]
+        if joint.group != "joint_offset" or abs(vector[k]) <= 0.2:
+            continue
+        size = abs(float(physical[k]))
+        twins = [
+            slots[int(j)] for j in order
+            if slots[int(j)].group == "shape"
+            and slots[int(j)].parameter.kind == joint.parameter.kind
+            and abs(float(physical[j])) >= TWIN_FRACTION * size
+        ]
+        if twins:
+            return joint, twins
+    return None
 
 
 def _axis_words(
