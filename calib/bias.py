@@ -1,47 +1,59 @@
 """Second-order errors-in-variables bias of the calibration's MAP estimate, and its estimate.
 
 The joint angles, not the distances, carry the noise: each sample's link pose is evaluated at
-``q_i + eps_i`` with ``eps_i ~ N(0, sigma_q^2 I)`` on every joint that moves the contact link.
+``q_i + eps_i`` with ``eps_i ~ N(0, sigma_k^2)`` on every joint ``k`` that moves the contact link,
+one ``sigma`` for the revolute joints (rad) and one for the prismatic joints (m).
 The residuals are nonlinear in the joint values, so the expected gradient of the sample part of
 the objective at the true parameters is not zero:
 
-    E[g(theta_0)] = sigma_q^2 / 2 * sum_k d^2 g / d q_k^2,      g = J_s^T r_s  (sample rows),
+    E[g(theta_0)] = 1/2 * sum_k sigma_k^2 d^2 g / d q_k^2,      g = J_s^T r_s  (sample rows),
 
 and the optimum moves by ``b = -H^-1 E[g]`` with ``H`` the (blinded) normal matrix including the
 priors and references.  ``b`` grows with ``sigma_q^2`` while the std shrinks with
 ``sigma_q / sqrt(N)``, so with many samples a weakly explored direction (an edge offset within the
 motion plane traded against its tilt) ends several std off.  The second derivatives are taken at
 the estimate by central second differences in each moving joint, shifting that joint in every
-sample at once; ``sigma_q`` comes from the residuals themselves,
+sample at once; the two variances come from the residuals themselves,
 
-    E|r_i|^2 = sigma_q^2 * sum_k |d r_i / d q_k|^2,
+    E|r_i|^2 = sigma_rev^2 * sum_revolute |d r_i / d q_k|^2 + sigma_pri^2 * sum_prismatic ...,
 
-corrected for the fitted parameters.  This attributes all residual scatter to the joints, with
-the same std on every joint (encoders of one kind).
+fitted by non-negative least squares (:func:`lcest.eiv.joint_noise_fit`, one kind when only one
+moves the link) and corrected for the fitted parameters.  (One variance for both kinds read
+0.0016 deg on a stage with 0.02 deg and 0.02 mm, and the revolute part of the bias came out ~150
+times too small.)  A joint's kind is read from the shifted poses: a revolute joint turns the
+link.  This attributes all residual scatter to the joints: the geometry is fitted here, unlike in
+``lcest estimate`` (:mod:`lcest.eiv`), whose residuals also carry the misfit of a fixed geometry.
 
 The bias estimate is itself a random variable, and its variance is reported with it
 (``BiasEstimate.covariance``) for the covariance of the corrected estimate.  Its dominant part is
-the sampling error of ``sigma_q^2`` (``b`` is proportional to it): relative variance
-``sum_i (|r_i|^2 - sigma_q^2 s_i^2)^2 / (sum_i |r_i|^2)^2`` over the inlier samples (``2 / (n k)``
-for Gaussian residuals with ``k`` equal components; measured heteroscedastic).  The other parts
+the sampling error of the variances (``b`` is linear in them): their heteroscedasticity-robust
+covariance from the fit (for one kind the relative variance ``sum_i (|r_i|^2 - sigma_q^2
+s_i)^2 / (sum_i |r_i|^2)^2`` over the inlier samples, ``2 / (n k)`` for Gaussian residuals with
+``k`` equal components).  The other parts
 are smaller by orders of magnitude and left out: the curvature sum is evaluated at noisy
 configurations (a relative error ``O(sigma_q)`` per sample that averages out over the samples),
 and the correction's dependence on the estimate it is evaluated at (relative ``O(error / link
 size)``).  Monte Carlo (BENCHMARKS.md, Calibrate): the corrected estimate's spread is within 2 %
 of the uncorrected one's.
 
-Units: ``sigma_q`` in rad (m for a prismatic joint); the bias in the units of each parameter.
+Units: ``sigma`` in rad (revolute) and m (prismatic); the bias in the units of each parameter.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from lcest.calib.problem import CalibrationProblem, JointMotion, Session
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
+
+from lcest.eiv import joint_noise_fit, turns_link
+
+log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
@@ -49,24 +61,20 @@ FloatArray = NDArray[np.float64]
 #: smooth on the scale of the link geometry, so 1e-3 rad keeps the truncation error (~h^2
 #: relative) negligible while the difference of gradients stays far above float64 rounding.
 JOINT_STEP = 1e-3
-#: Samples beyond this many predicted stds are left out of the joint-noise estimate (a Gaussian
-#: sample is beyond it 6e-5 of the time).
-NOISE_INLIER = 4.0
-#: Passes of the inlier / mean iteration of the joint-noise estimate.
-NOISE_PASSES = 8
-#: Median of a chi-square with one degree of freedom: the start of the joint-noise estimate
-#: (an overestimate for more components, so the first inlier cut is loose).
-CHI2_1_MEDIAN = 0.45493642311957283
-
-
 @dataclass(frozen=True)
 class BiasEstimate:
-    """The estimated bias over the solved columns and the joint noise it was computed with."""
+    """The estimated bias over the solved columns and the joint noise it was computed with.
+
+    ``joint_std``: per contact moved by a revolute joint, the revolute joints' noise std (rad);
+    ``prismatic_std``: per contact moved by a prismatic joint, theirs (m).
+    """
 
     bias: FloatArray  # (columns,) parameter units; the estimate minus this is unbiased
-    joint_std: Mapping[str, float]  # contact -> sigma_q, rad
+    joint_std: Mapping[str, float]  # contact -> revolute sigma, rad
     joints: tuple[str, ...]  # the joints shifted
-    covariance: FloatArray  # (columns, columns) of ``bias`` itself (sampling error of sigma_q^2)
+    covariance: FloatArray  # (columns, columns) of ``bias`` itself (sampling error of sigma^2)
+    prismatic_std: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma, m
+    revolute: tuple[str, ...] = ()  # the shifted joints that turn a contact link
 
 
 class _ShiftedKinematics:
@@ -123,10 +131,10 @@ def _block_terms(
 def joint_noise_variance(
     scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
 ) -> float:
-    """sigma_q^2 from per-sample ``|r_i|^2`` and ``sum_k |d r_i / d q_k|^2`` (rad^2).
+    """sigma_q^2 of one joint kind from per-sample ``|r_i|^2`` and ``sum_k |d r_i / d q_k|^2``.
 
-    Mean ratio over the samples within NOISE_INLIER predicted stds (``|r_i|^2 < NOISE_INLIER^2
-    sigma_q^2 s_i^2``), iterated from a median start, so that a few joint jumps do not inflate it
+    Mean ratio over the samples within NOISE_INLIER predicted stds, iterated from a median start
+    (:func:`lcest.eiv.joint_noise_fit` with one kind), so that a few joint jumps do not inflate it
     a thousandfold (the correction is for Gaussian noise; jumps are the robust loss's business).
     ``components`` independent residual components per sample and ``fitted`` parameters
     correct the degrees of freedom.
@@ -137,34 +145,17 @@ def joint_noise_variance(
 def joint_noise_estimate(
     scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
 ) -> tuple[float, float]:
-    """:func:`joint_noise_variance` (rad^2) and the relative variance of that estimate.
-
-    The relative variance is the empirical one of the ratio estimator over the inlier samples,
-    ``sum_i (|r_i|^2 - sigma_q^2 s_i^2)^2 / (sum_i |r_i|^2)^2`` (dimensionless): about
-    ``2 / (samples * components)`` for Gaussian residuals, more when the per-sample scatter is
-    uneven.  Zero when the noise cannot be estimated (then neither can the bias).
+    """:func:`joint_noise_variance` and the relative variance of that estimate (dimensionless):
+    about ``2 / (samples * components)`` for Gaussian residuals, more when the per-sample scatter
+    is uneven.  Zero when the noise cannot be estimated (then neither can the bias).
     """
-    usable = sensitivity > 0.0
-    if not np.any(usable):
+    kinds = np.zeros((len(sensitivity), 2))
+    kinds[:, 0] = sensitivity
+    noise = joint_noise_fit(scatter, kinds, components=components, fitted=fitted)
+    variance = noise.revolute or 0.0
+    if not variance > 0.0:
         return 0.0, 0.0
-    variance = float(np.median(scatter[usable] / sensitivity[usable])) / CHI2_1_MEDIAN
-    inside = usable
-    for _ in range(NOISE_PASSES):
-        inside = usable & (scatter <= NOISE_INLIER**2 * variance * sensitivity)
-        count = int(np.count_nonzero(inside)) * components
-        if count <= fitted:
-            return 0.0, 0.0
-        fresh = float(np.sum(scatter[inside]) / np.sum(sensitivity[inside])) * count / (count - fitted)
-        converged = abs(fresh - variance) <= 1e-6 * variance
-        variance = fresh
-        if converged:
-            break
-    total = float(np.sum(scatter[inside]))
-    if not total > 0.0:
-        return variance, 0.0
-    mean_ratio = total / float(np.sum(sensitivity[inside]))
-    deviation = scatter[inside] - mean_ratio * sensitivity[inside]
-    return variance, float(np.sum(deviation * deviation)) / total**2
+    return variance, float(noise.covariance[0, 0]) / variance**2
 
 
 def eiv_bias(
@@ -195,19 +186,27 @@ def eiv_bias(
         return None
     r0, g0 = _block_terms(problem, theta, columns, loss_weights)
     n_blocks = len(problem.blocks)
-    curvature = [np.zeros(columns.size) for _ in range(n_blocks)]
-    sensitivity = [np.zeros(b.poses.count) for b in problem.blocks]
+    # per block and joint kind (0 revolute, 1 prismatic): the curvature sum and the sensitivities
+    curvature = [np.zeros((2, columns.size)) for _ in range(n_blocks)]
+    sensitivity = [np.zeros((b.poses.count, 2)) for b in problem.blocks]
+    revolute: list[str] = []
     for joint in joints:
-        plus = problem.with_sessions([_shifted(s, links, joint, step) for s in sessions])
-        minus = problem.with_sessions([_shifted(s, links, joint, -step) for s in sessions])
-        r_plus, g_plus = _block_terms(plus, theta, columns, loss_weights)
-        r_minus, g_minus = _block_terms(minus, theta, columns, loss_weights)
+        shifted_up = [_shifted(s, links, joint, step) for s in sessions]
+        shifted_down = [_shifted(s, links, joint, -step) for s in sessions]
+        kind = 0 if _turns_a_link(shifted_up, shifted_down, sessions, step) else 1
+        if kind == 0:
+            revolute.append(joint)
+        r_plus, g_plus = _block_terms(problem.with_sessions(shifted_up), theta, columns, loss_weights)
+        r_minus, g_minus = _block_terms(
+            problem.with_sessions(shifted_down), theta, columns, loss_weights
+        )
         for j in range(n_blocks):
-            curvature[j] += (g_plus[j] + g_minus[j] - 2.0 * g0[j]) / step**2
+            curvature[j][kind] += (g_plus[j] + g_minus[j] - 2.0 * g0[j]) / step**2
             slope = (r_plus[j] - r_minus[j]) / (2.0 * step)
-            sensitivity[j] += np.sum(slope * slope, axis=1)
-    # sigma_q per contact, dof-corrected by the columns that belong to it (shape, environments)
+            sensitivity[j][:, kind] += np.sum(slope * slope, axis=1)
+    # the noise per contact, dof-corrected by the columns that belong to it (shape, environments)
     joint_std: dict[str, float] = {}
+    prismatic_std: dict[str, float] = {}
     inverse = np.linalg.pinv(bread, rcond=1e-12, hermitian=True)
     bias = np.zeros(columns.size)
     covariance = np.zeros((columns.size, columns.size))
@@ -218,19 +217,40 @@ def eiv_bias(
             continue
         first = problem.blocks[mine[0]]
         components = PAIRS[(shape.type, problem.environments[(c, first.session)].kind)][1]
-        variance, relative = joint_noise_estimate(
+        noise = joint_noise_fit(
             np.concatenate([np.sum(r0[j] ** 2, axis=1) for j in mine]),
             np.concatenate([sensitivity[j] for j in mine]),
-            components,
-            sum(1 for owner in owners if owner == shape.contact),
+            components=components,
+            fitted=sum(1 for owner in owners if owner == shape.contact),
         )
-        joint_std[shape.contact] = float(np.sqrt(variance))
-        # this contact's share of the bias is proportional to its sigma_q^2, so the relative
-        # sampling error of sigma_q^2 carries over to it (contacts' noise estimates independent)
-        share = -(inverse @ (0.5 * variance * np.sum([curvature[j] for j in mine], axis=0)))
-        bias += share
-        covariance += relative * np.outer(share, share)
+        if noise.revolute is not None:
+            joint_std[shape.contact] = math.sqrt(noise.revolute)
+        if noise.prismatic is not None:
+            prismatic_std[shape.contact] = math.sqrt(noise.prismatic)
+        log.debug("contact %s: joint noise %s", shape.contact, noise.words())
+        # this contact's share of the bias is linear in its variances, so their sampling
+        # covariance carries over to it (contacts' noise estimates independent)
+        per_kind = -0.5 * inverse @ np.sum([curvature[j] for j in mine], axis=0).T  # (columns, 2)
+        bias += per_kind @ noise.variances
+        covariance += per_kind @ noise.covariance @ per_kind.T
     return BiasEstimate(
         np.asarray(bias, dtype=np.float64), joint_std, tuple(joints),
-        np.asarray(covariance, dtype=np.float64),
+        np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64),
+        prismatic_std, tuple(revolute),
     )
+
+
+def _turns_a_link(
+    up: Sequence[Session], down: Sequence[Session], sessions: Sequence[Session], step: float
+) -> bool:
+    """Whether shifting a joint turned some contact link it moves (revolute) or none (prismatic).
+
+    The shifted sessions replace the poses of exactly the contacts the joint moves.
+    """
+    for plus, minus, base in zip(up, down, sessions):
+        for contact, (rotations, _) in plus.poses.items():
+            if rotations is not base.poses[contact][0] and turns_link(
+                rotations, minus.poses[contact][0], step
+            ):
+                return True
+    return False

@@ -14,21 +14,36 @@ a mean effect that grows like ``N sigma_q^2 / N`` (constant) while the std shrin
 calibration.)
 
 The mean is estimated from a bounded reservoir, not from every sample: the `RESERVOIR_SIZE`
-samples whose index hashes lowest (`SampleReservoir`), which depends only on the sample index,
-never on how the samples were chunked, so batch and streamed estimates keep the same reservoir.
-The second derivatives are central second differences in each moving joint at the estimate;
-``sigma_q`` comes from the reservoir's residuals, ``E|r_i|^2 = sigma_q^2 sum_k |d r_i / d q_k|^2``,
-which attributes all residual scatter to the joints, with one std for every moving joint
-(encoders of one kind).  The uncertainty of the correction is kept in the covariance: the
-reservoir's sampling error of the mean, plus `BIAS_UNCERTAINTY` of the bias itself.
+samples whose index hashes lowest (`SampleReservoir`), each kept with the sample before it, which
+depends only on the sample index, never on how the samples were chunked, so batch and streamed
+estimates keep the same reservoir.  The second derivatives are central second differences in each
+moving joint at the estimate.
 
-Units: ``sigma_q`` in rad (m for a prismatic joint); positions world frame, metres.
+The joint noise comes from what in the residuals is white.  A geometry or contact-model misfit
+leaves residuals too, but they are smooth in sample order, and attributing them to the joints
+inflated ``sigma_q`` (0.042 deg read for 0.02 on a ruler-measured PUMA edge, so a 4.4 times too
+large "correction").  So ``sigma_q`` comes from the successive differences of the residuals
+(von Neumann): for white joint noise ``E|r_i - r_{i-1}|^2 = sigma_q^2 (s_i + s_{i-1})`` with
+``s_i = sum_k |d r_i / d q_k|^2``, taken as ``2 s_i`` (consecutive poses are close), while a
+smooth misfit changes little from one sample to the next.  (Joint noise that is itself correlated
+in time, from filtered encoders, reads low here.)  The ratio of the differenced scatter to the
+plain one, ``white_fraction`` (1 for white residuals), says how much of the residual is joint
+noise; when it is mostly not (`MIN_WHITE_FRACTION`), the geometry or the contact model does not
+fit, the note says so and the correction is kept in the covariance at its full size.
+
+Revolute (rad) and prismatic (m) joints get one variance each, fitted by non-negative least
+squares to the scatter on the two kinds' sensitivities (`joint_noise_fit`, which
+`lcest.calib.bias` uses too); a joint's kind is read from the shifted poses (a revolute joint
+turns the link, a prismatic one only moves it).  The uncertainty of the correction is kept in the
+covariance: the reservoir's sampling error of the mean, plus `BIAS_UNCERTAINTY` of the bias itself.
+
+Units: ``sigma_q`` in rad (revolute) and m (prismatic); positions world frame, metres.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -43,28 +58,41 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: Samples kept for the bias estimate.  The bias is a mean over samples of a smooth function of
-#: the pose; 4096 samples estimate it to a few per cent of itself on a sensing sweep, and cost
-#: 7 x 4096 link poses (three moving joints, two shifts each) at the end, about 10 ms.
+#: Samples kept for the bias estimate (each with its predecessor, for the joint noise).  The bias
+#: is a mean over samples of a smooth function of the pose; 4096 samples estimate it to a few per
+#: cent of itself on a sensing sweep, and cost 8 x 4096 link poses (three moving joints, two
+#: shifts each, the samples and their predecessors) at the end, about 10 ms.
 RESERVOIR_SIZE = 4096
 #: Joint step (rad or m) of the second differences: the gradient is smooth on the scale of the
 #: link geometry, so the truncation error (~h^2 relative) is negligible while the difference of
 #: gradients stays far above float64 rounding.  The value `lcest.calib.bias` uses.
 JOINT_STEP = 1e-3
 #: Fraction of the bias kept as uncertainty after the correction (the second-order formula and the
-#: equal-noise-per-joint model are approximations): the covariance gains
+#: equal-noise-per-joint-kind model are approximations): the covariance gains
 #: ``(BIAS_UNCERTAINTY * bias)(BIAS_UNCERTAINTY * bias)^T``.  Monte Carlo on the PUMA sample
 #: sessions (bench/bench_estimate_bias.py) found the corrected bias within 3-4 % of the true one
 #: at 0.2 deg joint noise and within its 7 % resolution at 0.02 deg.
 BIAS_UNCERTAINTY = 0.10
 #: A bias larger than this many std on some axis is named in the report.
 BIAS_NOTE = 0.5
+#: Below this `PointBias.white_fraction` most of the residual scatter is not joint noise: the
+#: geometry or the contact model does not fit, and the bias estimate is not trusted (it is kept in
+#: the covariance at its full size).  White residuals give 1 within a few per cent at 4096 pairs;
+#: the ruler-measured PUMA edge of the sample logs gives 0.23.
+MIN_WHITE_FRACTION = 0.5
+#: ... unless the residual that is not white is below this rms (m): a misfit under a micrometre
+#: (a simulator's contact tolerance, rounding) is below the table's resolution and any contact
+#: model's accuracy, and not worth a warning.
+MISFIT_FLOOR = 1e-6
 #: Samples beyond this many predicted stds are left out of the joint-noise estimate (a Gaussian
 #: sample is beyond it 6e-5 of the time), so a few joint jumps do not inflate it.
 NOISE_INLIER = 4.0
 NOISE_PASSES = 8
 #: Median of a chi-square with one degree of freedom (the start of the inlier iteration).
 CHI2_1_MEDIAN = 0.45493642311957283
+#: A shifted joint whose shift turns the link by less than this fraction of the step is prismatic
+#: (a revolute joint turns it by the step itself, a prismatic one not at all).
+_TURN_FRACTION = 0.1
 
 _COMPONENTS = {"edge": 2, "face": 1, "point": 3}
 
@@ -85,11 +113,13 @@ def sample_priority(indices: NDArray[np.uint64]) -> NDArray[np.uint64]:
 
 
 class SampleReservoir:
-    """The ``size`` samples with the lowest `sample_priority` of their index: a thinned subset
-    of bounded size that depends only on the sample indices, never on the chunking.
+    """The ``size`` samples with the lowest `sample_priority` of their index, each with the sample
+    before it: a thinned subset of consecutive pairs, of bounded size, that depends only on the
+    sample indices, never on the chunking.
 
     Each sample is one row (a configuration); ``add`` takes consecutive rows starting at a given
-    sample index.
+    sample index and remembers the last row, so the first row of the next chunk has its
+    predecessor.  A sample without one (the first, or after a gap in the indices) is not kept.
     """
 
     def __init__(self, size: int = RESERVOIR_SIZE) -> None:
@@ -97,37 +127,58 @@ class SampleReservoir:
         self._priority = np.empty(0, dtype=np.uint64)
         self._index = np.empty(0, dtype=np.int64)
         self._rows: FloatArray | None = None
+        self._previous: FloatArray | None = None
+        self._last_index = -2
+        self._last_row: FloatArray | None = None
 
     def add(self, first_index: int, rows: FloatArray) -> None:
         """Offer ``rows`` (n, k), samples ``first_index .. first_index + n - 1``."""
+        rows = np.asarray(rows, dtype=np.float64)
         n = len(rows)
         if n == 0:
             return
-        index = np.arange(first_index, first_index + n, dtype=np.int64)
+        position = np.arange(n)
+        if self._last_row is None or self._last_index != first_index - 1:
+            position = position[1:]  # the first row has no predecessor
+        before = self._last_row
+        self._last_index, self._last_row = first_index + n - 1, rows[-1].copy()
+        index = first_index + position.astype(np.int64)
         priority = sample_priority(index.astype(np.uint64))
         if len(self._priority) == self.size:  # full: only lower priorities can enter
             keep = priority < self._priority.max()
-            index, priority, rows = index[keep], priority[keep], rows[keep]
-            if len(index) == 0:
-                return
-        all_rows = np.asarray(rows, dtype=np.float64) if self._rows is None else np.concatenate(
-            [self._rows, rows]
-        )
+            position, index, priority = position[keep], index[keep], priority[keep]
+        if len(index) == 0:
+            return
+        current = rows[position]
+        previous = rows[np.maximum(position - 1, 0)]
+        if position[0] == 0:
+            assert before is not None
+            previous[0] = before
+        if self._rows is not None and self._previous is not None:
+            current = np.concatenate([self._rows, current])
+            previous = np.concatenate([self._previous, previous])
         all_priority = np.concatenate([self._priority, priority])
         all_index = np.concatenate([self._index, index])
         if len(all_priority) > self.size:
             chosen = np.argpartition(all_priority, self.size - 1)[: self.size]
-            all_rows, all_priority, all_index = all_rows[chosen], all_priority[chosen], all_index[chosen]
-        self._rows, self._priority, self._index = all_rows, all_priority, all_index
+            current, previous = current[chosen], previous[chosen]
+            all_priority, all_index = all_priority[chosen], all_index[chosen]
+        self._rows, self._previous = current, previous
+        self._priority, self._index = all_priority, all_index
 
     def __len__(self) -> int:
         return len(self._index)
 
     def rows(self) -> FloatArray:
         """The kept rows in sample order (so sums over them do not depend on the chunking)."""
-        if self._rows is None:
-            return np.empty((0, 0))
-        return self._rows[np.argsort(self._index, kind="stable")]
+        return self.pairs()[1]
+
+    def pairs(self) -> tuple[FloatArray, FloatArray]:
+        """The kept rows' predecessors and the kept rows, both in the kept rows' sample order."""
+        if self._rows is None or self._previous is None:
+            return np.empty((0, 0)), np.empty((0, 0))
+        order = np.argsort(self._index, kind="stable")
+        return self._previous[order], self._rows[order]
 
 
 class LinkMotion:
@@ -152,14 +203,144 @@ class LinkMotion:
         return self.poses(self.robot.q_from_joint_values(values))
 
 
+def turns_link(plus: FloatArray, minus: FloatArray, step: float) -> bool:
+    """Whether a joint is angular, from the link rotations (n, 3, 3) with it shifted by +-``step``.
+
+    A revolute (or continuous) joint turns the link by ``2 step`` between the two, which changes
+    some rotation entry by about ``step`` or more; a prismatic joint turns nothing.
+    """
+    if len(plus) == 0:
+        return False
+    return bool(np.max(np.abs(plus - minus)) > _TURN_FRACTION * abs(step))
+
+
+@dataclass(frozen=True)
+class JointNoise:
+    """Joint-noise variances per kind, fitted to residual scatter (`joint_noise_fit`).
+
+    ``revolute`` rad^2 and ``prismatic`` m^2, None for a kind that does not move the contact link;
+    ``covariance`` (2, 2) their estimate's sampling covariance (rad^4, rad^2 m^2, m^4; rows and
+    columns of a kind without joints are zero).  ``inside``: the samples within `NOISE_INLIER`
+    predicted stds that the fit used.
+    """
+
+    revolute: float | None
+    prismatic: float | None
+    covariance: FloatArray
+    inside: NDArray[np.bool_]
+
+    @property
+    def variances(self) -> FloatArray:
+        """(revolute, prismatic) variances, zero for a kind without joints."""
+        return np.array([self.revolute or 0.0, self.prismatic or 0.0])
+
+    def predicted(self, sensitivity: FloatArray) -> FloatArray:
+        """Expected per-sample scatter from (n, 2) per-kind sensitivities."""
+        return np.asarray(sensitivity @ self.variances, dtype=np.float64)
+
+    def words(self) -> str:
+        """``0.020 deg`` / ``0.020 mm`` / ``0.020 deg, 0.020 mm``: the stds per kind."""
+        parts = []
+        if self.revolute is not None:
+            parts.append(f"{np.rad2deg(np.sqrt(self.revolute)):.3g} deg")
+        if self.prismatic is not None:
+            parts.append(f"{np.sqrt(self.prismatic) * 1e3:.3g} mm")
+        return ", ".join(parts) or "none"
+
+
+def joint_noise_fit(
+    scatter: FloatArray, sensitivity: FloatArray, *, components: int = 1, fitted: int = 0
+) -> JointNoise:
+    """Joint-noise variances per kind from per-sample scatter ``|r_i|^2`` (m^2) and per-kind
+    sensitivities ``sensitivity[i] = (sum_revolute |d r_i / d q_k|^2, sum_prismatic ...)`` (n, 2),
+    so that ``E|r_i|^2 = sigma_revolute^2 s_i,rev + sigma_prismatic^2 s_i,pri``.
+
+    Non-negative weighted least squares (scipy.optimize.nnls) of the scatter on the sensitivities,
+    weighted by the inverse predicted scatter (with one kind this is the ratio of sums), over the
+    samples within `NOISE_INLIER` predicted stds, iterated from a common-variance median start
+    (an over-estimate for more than one component, so the first cut is loose).  A kind whose
+    sensitivity is zero in every sample is not fitted (None).  ``components`` independent residual
+    components per sample and ``fitted`` parameters correct the degrees of freedom; the
+    covariance is the heteroscedasticity-robust one of the weighted fit.
+    """
+    from scipy.optimize import nnls
+
+    scatter = np.asarray(scatter, dtype=np.float64)
+    sensitivity = np.asarray(sensitivity, dtype=np.float64).reshape(len(scatter), 2)
+    kinds = [k for k in range(2) if np.any(sensitivity[:, k] > 0.0)]
+
+    def result(variances: FloatArray, covariance: FloatArray, inside: NDArray[np.bool_]) -> JointNoise:
+        full = np.zeros(2)
+        full[kinds] = variances
+        cov = np.zeros((2, 2))
+        cov[np.ix_(kinds, kinds)] = covariance
+        return JointNoise(
+            revolute=float(full[0]) if 0 in kinds else None,
+            prismatic=float(full[1]) if 1 in kinds else None,
+            covariance=cov,
+            inside=inside,
+        )
+
+    nothing = np.zeros(len(scatter), dtype=bool)
+    if not kinds:
+        return result(np.zeros(0), np.zeros((0, 0)), nothing)
+    X = sensitivity[:, kinds]
+    total = X.sum(axis=1)
+    usable = total > 0.0
+    variance = np.full(len(kinds), float(np.median(scatter[usable] / total[usable])) / CHI2_1_MEDIAN)
+    inside = usable
+    weighted = np.zeros((0, len(kinds)))
+    error = np.zeros(0)
+    for _ in range(NOISE_PASSES):
+        predicted = X @ variance
+        inside = usable & (predicted > 0.0) & (scatter <= NOISE_INLIER**2 * predicted)
+        count = int(np.count_nonzero(inside)) * components
+        if count <= fitted:
+            return result(np.zeros(len(kinds)), np.zeros((len(kinds), len(kinds))), nothing)
+        root = 1.0 / np.sqrt(predicted[inside])
+        weighted = X[inside] * root[:, None]
+        target = scatter[inside] * root
+        scale = np.linalg.norm(weighted, axis=0)
+        scale[scale == 0.0] = 1.0
+        solution, _ = nnls(weighted / scale, target)
+        fresh = solution / scale
+        error = target - weighted @ fresh
+        fresh = fresh * count / (count - fitted)
+        converged = bool(np.all(np.abs(fresh - variance) <= 1e-9 * np.max(np.abs(variance))))
+        variance = fresh
+        if converged:
+            break
+    # sandwich covariance of the weighted fit, over the kinds left positive (a zero is a bound)
+    free = variance > 0.0
+    covariance = np.zeros((len(kinds), len(kinds)))
+    if np.any(free):
+        A = weighted[:, free]
+        bread = np.linalg.pinv(A.T @ A)
+        meat = (A * (error * error)[:, None]).T @ A
+        covariance[np.ix_(free, free)] = bread @ meat @ bread
+    return result(variance, covariance, inside)
+
+
 @dataclass(frozen=True)
 class PointBias:
     """The estimated bias of an environment point and what it was computed from."""
 
     bias: FloatArray  # (3,) world frame, metres: the estimate minus this is unbiased
     covariance: FloatArray  # (3, 3) m^2: uncertainty of ``bias`` (reservoir sampling + model)
-    joint_std: float  # sigma_q, rad (m for prismatic joints)
+    joint_std: float | None  # revolute joints' sigma_q, rad (None: no revolute joint moves)
+    prismatic_std: float | None  # prismatic joints' sigma_q, m (None: no prismatic joint moves)
     samples: int  # reservoir samples used
+    # share of the residual scatter that is white (differenced / plain scatter / 2): about 1 when
+    # the residuals are joint noise, far less when the geometry or contact model does not fit
+    white_fraction: float
+    misfit_rms: float  # m: rms per sample of the residual that is not white
+    noise: JointNoise
+
+    @property
+    def trusted(self) -> bool:
+        """Whether the residuals are mostly joint noise, or the rest is negligible (else the
+        geometry or contact model does not fit and the bias estimate is not trusted)."""
+        return self.white_fraction >= MIN_WHITE_FRACTION or self.misfit_rms < MISFIT_FLOOR
 
 
 def _gradients_and_residuals(
@@ -182,26 +363,27 @@ def _gradients_and_residuals(
     return residual, residual
 
 
-def joint_noise_variance(scatter: FloatArray, sensitivity: FloatArray, components: int) -> float:
-    """sigma_q^2 (rad^2) from per-sample ``|r_i|^2`` and ``sum_k |d r_i / d q_k|^2``.
+def white_noise_fit(
+    residuals: FloatArray, previous_residuals: FloatArray, sensitivity: FloatArray, components: int
+) -> tuple[JointNoise, float, float]:
+    """Joint noise per kind from the successive differences of the residuals, the white
+    fraction of the residual scatter and the rms of the rest (m).
 
-    Ratio of sums over the samples within `NOISE_INLIER` predicted stds, iterated from a median
-    start (the median of the per-sample ratios over-estimates for ``components`` > 1, so the first
-    cut is loose).
+    ``residuals`` (n, c) at the reservoir's samples, ``previous_residuals`` (n, c) at the samples
+    just before them (same point, metres), ``sensitivity`` (n, 2) per kind at the samples.  The
+    differences scatter like ``2 sigma^2 s_i`` for white joint noise (`joint_noise_fit` on half
+    of them); the white fraction is their sum over the fit's inliers divided by twice the plain
+    scatter's sum there (1 when the residuals are white; 1 when there is no scatter at all); the
+    rest's rms is per sample, over the same samples.
     """
-    usable = sensitivity > 0.0
-    if not np.any(usable):
-        return 0.0
-    variance = float(np.median(scatter[usable] / sensitivity[usable])) / CHI2_1_MEDIAN
-    for _ in range(NOISE_PASSES):
-        inside = usable & (scatter <= NOISE_INLIER**2 * variance * sensitivity)
-        if not np.any(inside):
-            return 0.0
-        fresh = float(np.sum(scatter[inside]) / np.sum(sensitivity[inside]))
-        if abs(fresh - variance) <= 1e-9 * variance:
-            return fresh
-        variance = fresh
-    return variance
+    difference = residuals - previous_residuals
+    scatter = np.einsum("nc,nc->n", difference, difference)
+    noise = joint_noise_fit(0.5 * scatter, sensitivity, components=components)
+    plain = float(np.einsum("nc,nc->", residuals[noise.inside], residuals[noise.inside]))
+    white = 0.5 * float(np.sum(scatter[noise.inside]))
+    fraction = white / plain if plain > 0.0 else 1.0
+    rest = np.sqrt(max(plain - white, 0.0) / max(int(np.count_nonzero(noise.inside)), 1))
+    return noise, fraction, float(rest)
 
 
 def point_bias(
@@ -209,7 +391,7 @@ def point_bias(
     point: FloatArray,
     normal_inverse: FloatArray,
     samples: int,
-    configurations: FloatArray,
+    reservoir: SampleReservoir,
     motion: LinkMotion,
     *,
     step: float = JOINT_STEP,
@@ -217,44 +399,80 @@ def point_bias(
     """The errors-in-variables bias of the environment point ``point`` (world, metres).
 
     ``normal_inverse`` is the (pseudo-)inverse of the normal matrix ``S`` over all ``samples``;
-    ``configurations`` (K, nq) the reservoir's pinocchio configurations, a thinned subset of them.
+    ``reservoir`` a thinned subset of their pinocchio configurations, each with its predecessor.
     """
+    previous, configurations = reservoir.pairs()
     kept = len(configurations)
     rot, trans = motion.poses(configurations)
     g0, r0 = _gradients_and_residuals(shape, rot, trans, point)
-    curvature = np.zeros((kept, 3))  # per sample sum_k d^2 g / d q_k^2
-    sensitivity = np.zeros(kept)  # per sample sum_k |d r / d q_k|^2
+    _, r_before = _gradients_and_residuals(shape, *motion.poses(previous), point)
+    curvature = np.zeros((2, kept, 3))  # per kind and sample sum_k d^2 g / d q_k^2
+    sensitivity = np.zeros((kept, 2))  # per sample and kind sum_k |d r / d q_k|^2
     for joint in motion.moving:
-        g_plus, r_plus = _gradients_and_residuals(
-            shape, *motion.shifted_poses(configurations, joint, step), point
-        )
-        g_minus, r_minus = _gradients_and_residuals(
-            shape, *motion.shifted_poses(configurations, joint, -step), point
-        )
-        curvature += (g_plus + g_minus - 2.0 * g0) / step**2
+        plus = motion.shifted_poses(configurations, joint, step)
+        minus = motion.shifted_poses(configurations, joint, -step)
+        kind = 0 if turns_link(plus[0], minus[0], step) else 1
+        g_plus, r_plus = _gradients_and_residuals(shape, *plus, point)
+        g_minus, r_minus = _gradients_and_residuals(shape, *minus, point)
+        curvature[kind] += (g_plus + g_minus - 2.0 * g0) / step**2
         slope = (r_plus - r_minus) / (2.0 * step)
-        sensitivity += np.einsum("nc,nc->n", slope, slope)
-    variance = joint_noise_variance(
-        np.einsum("nc,nc->n", r0, r0), sensitivity, _COMPONENTS[shape.type]
+        sensitivity[:, kind] += np.einsum("nc,nc->n", slope, slope)
+    noise, white_fraction, misfit = white_noise_fit(r0, r_before, sensitivity, _COMPONENTS[shape.type])
+    # sum_i E[g_i] ~ samples / 2 * mean over the reservoir of sum_kind sigma_kind^2 curvature_kind
+    weighted = np.einsum("k,knc->nc", noise.variances, curvature)
+    scale = 0.5 * samples
+    bias = -normal_inverse @ (scale * weighted.mean(axis=0))
+    found = PointBias(
+        bias=np.asarray(bias, dtype=np.float64),
+        covariance=np.zeros((3, 3)),
+        joint_std=None if noise.revolute is None else float(np.sqrt(noise.revolute)),
+        prismatic_std=None if noise.prismatic is None else float(np.sqrt(noise.prismatic)),
+        samples=kept,
+        white_fraction=white_fraction,
+        misfit_rms=misfit,
+        noise=noise,
     )
-    # sum_i E[g_i] ~ samples * sigma_q^2 / 2 * mean over the reservoir of the curvature
-    scale = 0.5 * variance * samples
-    bias = -normal_inverse @ (scale * curvature.mean(axis=0))
-    covariance = np.outer(BIAS_UNCERTAINTY * bias, BIAS_UNCERTAINTY * bias)
+    share = BIAS_UNCERTAINTY if found.trusted else 1.0
+    covariance = np.outer(share * bias, share * bias)
     if kept > 1 and kept < samples:
         # sampling error of the reservoir mean (without replacement from the samples)
-        spread = np.cov(curvature, rowvar=False) * (1.0 - kept / samples) / kept
+        spread = np.cov(weighted, rowvar=False) * (1.0 - kept / samples) / kept
         covariance += scale**2 * normal_inverse @ spread @ normal_inverse
     log.debug(
-        "errors-in-variables bias %s mm from %d of %d samples, joint noise %.3g deg",
+        "errors-in-variables bias %s mm from %d of %d samples, joint noise %s, %.0f %% of the "
+        "residual scatter white",
         np.round(bias * 1e3, 4),
         kept,
         samples,
-        np.rad2deg(np.sqrt(variance)),
+        noise.words(),
+        100.0 * white_fraction,
     )
-    return PointBias(
-        bias=np.asarray(bias, dtype=np.float64),
-        covariance=0.5 * (covariance + covariance.T),
-        joint_std=float(np.sqrt(variance)),
-        samples=kept,
+    return replace(found, covariance=0.5 * (covariance + covariance.T))
+
+
+def describe_bias(found: PointBias, std: FloatArray) -> str:
+    """Plain words for the table's bias line; empty when there is nothing worth saying.
+
+    A residual scatter that is mostly not white is always named (the geometry or the contact
+    model does not fit, so the bias estimate is not trusted); otherwise a corrected bias larger
+    than `BIAS_NOTE` std on an axis.  ``std`` per world axis, metres (before the correction).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(std > 0.0, np.abs(found.bias) / std, 0.0)
+    size = float(np.linalg.norm(found.bias))
+    amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
+    worst = int(np.argmax(ratio))
+    if not found.trusted:
+        return (
+            f"the residuals are mostly not joint noise (only {100.0 * found.white_fraction:.0f} % "
+            f"of their scatter is white; the rest is {found.misfit_rms * 1e3:.3g} mm rms): the "
+            f"geometry or the contact model does not fit, so the errors-in-variables bias "
+            f"estimate ({amount} from joint noise {found.noise.words()}; subtracted, its full "
+            f"size kept in the std) is not trusted"
+        )
+    if not np.any(ratio > BIAS_NOTE):
+        return ""
+    return (
+        f"joint noise {found.noise.words()} biased the position by {amount} "
+        f"({ratio[worst]:.1f} std along {'xyz'[worst]}); corrected"
     )

@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import BIAS_NOTE, LinkMotion, SampleReservoir, point_bias
+from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
 from lcest.errors import SolverError
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere, canonical_sign
@@ -282,6 +282,7 @@ def contact_estimate(
     bias_corrected: bool = False,
     bias_std: FloatArray | None = None,
     joint_noise: float | None = None,
+    joint_noise_prismatic: float | None = None,
     bias_note: str = "",
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
@@ -330,23 +331,8 @@ def contact_estimate(
         bias_corrected=bias_corrected,
         bias_std=bias_std,
         joint_noise=joint_noise,
+        joint_noise_prismatic=joint_noise_prismatic,
         bias_note=bias_note,
-    )
-
-
-def describe_bias(bias: FloatArray, std: FloatArray) -> str:
-    """Plain words when the errors-in-variables bias (corrected) exceeded `BIAS_NOTE` std on an
-    axis; empty otherwise.  ``bias`` and ``std`` per world axis, metres."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(std > 0.0, np.abs(bias) / std, 0.0)
-    if not np.any(ratio > BIAS_NOTE):
-        return ""
-    worst = int(np.argmax(ratio))
-    size = float(np.linalg.norm(bias))
-    amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
-    return (
-        f"joint noise biased the position by {amount} ({ratio[worst]:.1f} std along "
-        f"{'xyz'[worst]}); corrected"
     )
 
 
@@ -638,8 +624,8 @@ class LinearAccumulator:
         note = NO_BIAS_UNDETERMINED if weak else NO_JOINT_VALUES
         if not weak and motion is not None and self._reservoir is not None and len(self._reservoir):
             # errors-in-variables correction; its own uncertainty joins both covariances
-            found = point_bias(spec.shape, p + origin, S_inv, n, self._reservoir.rows(), motion)
-            note = describe_bias(found.bias, np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
+            found = point_bias(spec.shape, p + origin, S_inv, n, self._reservoir, motion)
+            note = describe_bias(found, np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
             p = p - found.bias
             covariance = covariance + found.covariance
             isotropic = isotropic + found.covariance
@@ -670,6 +656,7 @@ class LinearAccumulator:
             bias_corrected=found is not None,
             bias_std=None if found is None else np.sqrt(np.clip(np.diag(found.covariance), 0.0, None)),
             joint_noise=None if found is None else found.joint_std,
+            joint_noise_prismatic=None if found is None else found.prismatic_std,
             bias_note=note,
         )
 

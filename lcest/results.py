@@ -58,7 +58,8 @@ class ContactEstimate:
     bias: FloatArray | None = None
     bias_corrected: bool = False
     bias_std: FloatArray | None = None
-    joint_noise: float | None = None  # rad: the joint noise std the bias was computed with
+    joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
+    joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
 
     def to_json(self) -> dict[str, Any]:
@@ -101,6 +102,8 @@ class ContactEstimate:
             out["bias_std"] = _list(self.bias_std)
         if self.joint_noise is not None:
             out["joint_noise_deg"] = float(np.rad2deg(self.joint_noise))
+        if self.joint_noise_prismatic is not None:
+            out["joint_noise_mm"] = float(self.joint_noise_prismatic * 1e3)
         if self.bias_note:
             out["bias_note"] = self.bias_note
         if self.message:

@@ -1,9 +1,11 @@
 """The errors-in-variables correction of estimate (lcest.eiv): seeded Monte Carlo on a PUMA sample
-session, no harm without noise, a reservoir that ignores chunking, and the report."""
+session, with the true and with the ruler-measured geometry (whose misfit must not be counted as
+joint noise), no harm without noise, a reservoir that ignores chunking, and the report."""
 
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +65,11 @@ def test_monte_carlo_z_scores_are_centred_after_the_correction(geometry, clean) 
         contact = estimate_joint_log(_joint_log(clean, clean.clean_position + noise),
                                      geometry).contacts[0]
         assert contact.bias_corrected and contact.joint_noise is not None
-        # the joint noise comes back from the residuals (4096 samples: ~1 % precision)
+        # the joint noise comes back from the residuals (4096 pairs: ~1 % precision), and the
+        # residuals are white: nothing flags a misfit
         assert math.degrees(contact.joint_noise) == pytest.approx(NOISE_DEG, rel=0.05)
+        assert contact.joint_noise_prismatic is None  # no prismatic joint moves link 3
+        assert "not trusted" not in contact.bias_note
         raw_position, raw_std = _uncorrected(contact)
         z_raw[k] = (raw_position - truth) / raw_std
         z[k] = (contact.position - truth) / contact.std
@@ -75,6 +80,54 @@ def test_monte_carlo_z_scores_are_centred_after_the_correction(geometry, clean) 
     # ... with it every axis is centred within the Monte Carlo noise, and the std stays honest
     assert np.all(np.abs(z.mean(axis=0)) < tolerance), z.mean(axis=0)
     assert np.all(z.std(axis=0, ddof=1) < 1.5), z.std(axis=0, ddof=1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("noise_deg", "samples", "runs", "flagged"), [
+    (0.02, 200_000, 8, True),  # the review's case: 22 % of the scatter white
+    (0.05, 100_000, 16, False),  # more joint noise: 65 % white, the correction stands
+])
+def test_ruler_geometry_misfit_is_not_counted_as_joint_noise(
+    geometry: Geometry, noise_deg: float, samples: int, runs: int, flagged: bool
+) -> None:
+    """The ruler geometry leaves a 0.75 mm rms misfit, smooth in sample order.  Read as joint
+    noise it gave 0.042 deg for 0.02 and a 4.4 times too large "correction"; the correction must
+    not claim more than the true errors-in-variables bias of the ruler estimate (the Monte Carlo
+    mean error against the noise-free ruler estimate), and the note must flag the misfit when
+    it is most of the scatter."""
+    ruler = load_geometry(samples_dir() / "puma_ruler.yaml")
+    truth = load_truth(samples_dir() / "puma_truth.yaml")
+    clean = simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=0.0), session="d")
+    plain = EstimateOptions(correct_bias=False)
+    reference = estimate_joint_log(_joint_log(clean, clean.clean_position), ruler, plain)
+    assert reference.contacts[0].position is not None
+    rng = np.random.default_rng(31)
+    error, claimed = np.empty((runs, 3)), np.empty((runs, 3))
+    for k in range(runs):
+        noise = rng.normal(size=clean.clean_position.shape) * math.radians(noise_deg)
+        contact = estimate_joint_log(_joint_log(clean, clean.clean_position + noise),
+                                     ruler).contacts[0]
+        assert contact.bias is not None and contact.position is not None
+        assert contact.joint_noise is not None
+        assert math.degrees(contact.joint_noise) == pytest.approx(noise_deg, rel=0.05)
+        error[k] = contact.position + contact.bias - reference.contacts[0].position
+        claimed[k] = contact.bias
+        assert ("does not fit" in contact.bias_note) == flagged, contact.bias_note
+        assert ("not trusted" in contact.bias_note) == flagged
+        if flagged:  # the whole bias estimate stays in the std
+            assert contact.bias_std is not None
+            np.testing.assert_allclose(contact.bias_std, np.abs(contact.bias), rtol=0.05)
+    true_bias = error.mean(axis=0)
+    standard_error = error.std(axis=0, ddof=1) / math.sqrt(runs)
+    # it is a bias: the Monte Carlo resolves it (else the comparison below would say nothing)
+    assert np.linalg.norm(true_bias) > 5 * np.linalg.norm(standard_error)
+    # not claimed larger than it is, axis by axis within 3 standard errors ...
+    mean_claim = claimed.mean(axis=0)
+    assert np.all(np.abs(mean_claim) < np.abs(true_bias) + 3 * standard_error), (
+        mean_claim, true_bias, standard_error)
+    # ... and in the right direction, at least half of it (the formula is second order at a
+    # geometry that does not fit)
+    assert mean_claim @ true_bias > 0.5 * true_bias @ true_bias
 
 
 def test_no_noise_no_correction(geometry, clean) -> None:
@@ -94,27 +147,38 @@ def test_no_noise_no_correction(geometry, clean) -> None:
 def test_reservoir_depends_on_the_sample_index_only() -> None:
     rows = np.arange(50_000, dtype=np.float64)[:, None] * np.array([[1.0, -1.0]])
     chunked = []
-    for sizes in ([50_000], [1, 4095, 7, 40_000, 5897], [997] * 51):
+    for sizes in ([50_000], [1, 4095, 7, 40_000, 5897], [997] * 51, [1] * 3 + [49_997]):
         reservoir = SampleReservoir()
         start = 0
         for size in sizes:
             reservoir.add(start, rows[start:start + size])
             start += size
         assert start >= len(rows) and len(reservoir) == RESERVOIR_SIZE
-        chunked.append(reservoir.rows())
-    for other in chunked[1:]:
-        np.testing.assert_array_equal(other, chunked[0])
-    kept = chunked[0][:, 0]
+        chunked.append(reservoir.pairs())
+    for previous, current in chunked[1:]:
+        np.testing.assert_array_equal(current, chunked[0][1])
+        np.testing.assert_array_equal(previous, chunked[0][0])
+    previous, current = chunked[0]
+    kept = current[:, 0]
     assert np.all(np.diff(kept) > 0)  # sample order
+    # every kept sample comes with the one just before it, across chunk boundaries too
+    np.testing.assert_array_equal(previous, current - rows[1])
     # a thinned subset spread over the whole log, not its first samples
     assert kept.min() < 2_000 and kept.max() > 48_000
     assert abs(np.median(kept) - 25_000) < 2_500
 
 
-def test_a_short_log_keeps_every_sample() -> None:
+def test_a_short_log_keeps_every_sample_with_a_predecessor() -> None:
     reservoir = SampleReservoir()
     reservoir.add(0, np.arange(300.0)[:, None])
-    np.testing.assert_array_equal(reservoir.rows()[:, 0], np.arange(300.0))
+    previous, current = reservoir.pairs()
+    np.testing.assert_array_equal(current[:, 0], np.arange(1.0, 300.0))
+    np.testing.assert_array_equal(previous[:, 0], np.arange(299.0))
+    # after a gap in the sample indices the first new sample has no predecessor: not kept
+    reservoir.add(400, np.arange(400.0, 410.0)[:, None])
+    previous, current = reservoir.pairs()
+    assert 400.0 not in current[:, 0] and 401.0 in current[:, 0]
+    np.testing.assert_array_equal(previous[:, 0], current[:, 0] - 1.0)
 
 
 def test_streamed_equals_batch_with_the_correction(geometry, clean, tmp_path: Path) -> None:
@@ -158,7 +222,10 @@ def test_report_names_a_large_bias(geometry, clean) -> None:
     assert contact.bias is not None and np.max(np.abs(contact.bias) / raw_std) > 2.0
     text = format_estimates([result])
     bias_line = next(line for line in text.splitlines() if line.strip().startswith("bias"))
-    assert "joint noise biased the position by" in bias_line and "corrected" in bias_line
+    # the line names the joint noise the correction used
+    words = re.search(r"joint noise ([0-9.]+) deg biased the position by .*; corrected$", bias_line)
+    assert words is not None, bias_line
+    assert float(words.group(1)) == pytest.approx(0.05, rel=0.05)
     document = contact.to_json()
     assert document["bias_corrected"] is True
     assert document["bias"] == pytest.approx(list(contact.bias))
