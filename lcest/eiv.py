@@ -263,8 +263,6 @@ def joint_noise_fit(
     components per sample and ``fitted`` parameters correct the degrees of freedom; the
     covariance is the heteroscedasticity-robust one of the weighted fit.
     """
-    from scipy.optimize import nnls
-
     scatter = np.asarray(scatter, dtype=np.float64)
     sensitivity = np.asarray(sensitivity, dtype=np.float64).reshape(len(scatter), 2)
     kinds = [k for k in range(2) if np.any(sensitivity[:, k] > 0.0)]
@@ -300,10 +298,15 @@ def joint_noise_fit(
         root = 1.0 / np.sqrt(predicted[inside])
         weighted = X[inside] * root[:, None]
         target = scatter[inside] * root
-        scale = np.linalg.norm(weighted, axis=0)
-        scale[scale == 0.0] = 1.0
-        solution, _ = nnls(weighted / scale, target)
-        fresh = solution / scale
+        if len(kinds) == 1:  # closed form, non-negative already (and no scipy import: ~0.35 s)
+            fresh = np.array([float(weighted[:, 0] @ target) / float(weighted[:, 0] @ weighted[:, 0])])
+        else:
+            from scipy.optimize import nnls
+
+            scale = np.linalg.norm(weighted, axis=0)
+            scale[scale == 0.0] = 1.0
+            solution, _ = nnls(weighted / scale, target)
+            fresh = solution / scale
         error = target - weighted @ fresh
         fresh = fresh * count / (count - fitted)
         converged = bool(np.all(np.abs(fresh - variance) <= 1e-9 * np.max(np.abs(variance))))
