@@ -173,7 +173,7 @@ def _skew(v: FloatArray) -> FloatArray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def _edge_frame(u: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+def edge_frame(u: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Unit axes b1, b2 across the edge direction ``u`` and their derivatives d b / d u (3x3).
 
     ``b1`` is the fixed link axis ``a`` (orthogonal to the nominal direction) made orthogonal to
@@ -194,7 +194,7 @@ def _edge_point(b: _Block, jacobian: bool) -> BlockResidual:
     # two unit axes across the edge (its length is the distance; the third, along-edge
     # component of a 3-vector form would carry nothing).
     f = b.f
-    b1, b2, db1, db2 = _edge_frame(f.direction, b.shape.e1)
+    b1, b2, db1, db2 = edge_frame(f.direction, b.shape.e1)
     w = b.env_from_shape()  # (n, 3) env point relative to the edge point
     across = np.column_stack([b1, b2])  # (3, 2)
     r = w @ across

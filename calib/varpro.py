@@ -15,6 +15,12 @@ from a small normal matrix, and the reduced problem converges in fewer iteration
 optimiser is still scipy's ``least_squares`` (trf, bounds and ``x_scale`` on the nonlinear
 parameters).
 
+For edges against points (the paper's contact) the evaluation does not even pass over the
+samples: every product the reduced problem needs is a quadratic form in the affine unknowns whose
+coefficients are fixed moments of the link poses (`_EdgeMoments`), accumulated once in extended
+precision; an evaluation then costs the same for a thousand samples as for a million, and the
+optimiser sees the residual compressed to a few rows with the same Gram matrix.
+
 Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
 problem would not be linear), no affine free parameter, a blinding that mixes affine and
 nonlinear parameters, an inner normal matrix too ill-conditioned to invert reliably, or a
@@ -25,14 +31,18 @@ here, honouring the bounds).
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import dataclass
 from typing import Union
 
 import numpy as np
+from lcest.calib.params import ShapeModel
 from lcest.calib.problem import CalibrationProblem
-from lcest.calib.residuals import block_residual
+from lcest.calib.residuals import BlockPoses, block_residual, edge_frame
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, lsq_linear
+
+from lcest.shapes import Edge
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -59,6 +69,9 @@ AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = 
 #: inverted; below it the joint solver (whose trust region copes with near-singular directions)
 #: takes over.
 MIN_RELATIVE_EIGENVALUE = 1e-14
+MOMENTS = True
+#: Precision of the moment sums and their contractions (x86: 80-bit, 64-bit mantissa).
+EXTENDED = np.longdouble
 #: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
 XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
 
@@ -305,6 +318,195 @@ class _Reduced:
         return step, free
 
 
+class _EdgeMoments(_Reduced):
+    """The same reduced problem for edge-against-point contacts, from per-log moments.
+
+    An edge sample's residual is ``r_i = w B^T W_i xi`` (``w = 1/sigma``): ``B`` the two unit axes
+    across the edge (from its tilts), ``W_i = [R_i^T, -e1, -e2, R_i^T s0 - R_i^T t_i - p0]`` fixed
+    by the link pose, ``xi = (environment offsets, edge offsets, 1)``.  Its tilt derivatives are
+    ``w D_k^T W_i xi`` with ``D_k = d b_k / d tilts``.  So every sum of products the solve needs
+    is ``xi^T (sum_i W_i^T P W_i) xi`` for a few 3x3 ``P``: linear in the per-log tensor
+    ``K = sum_i W_i (x) W_i`` (3 x 3 x 6 x 6), formed once, so each evaluation costs the same for
+    a thousand samples as for a million.  The optimiser sees the residual compressed to
+    ``k + 1`` rows with the same ``J^T J``, ``J^T r`` and ``r^T r`` (an exact square root of the
+    projected Gram matrix), hence the same steps; the affine part is solved at each evaluation's
+    own nonlinear values, so the Kaufman Jacobian has no lag.
+    """
+
+    def __init__(
+        self, problem: CalibrationProblem, start: FloatArray, columns: NDArray[np.int64],
+        mask: NDArray[np.bool_], scale: FloatArray, lower: FloatArray, upper: FloatArray,
+    ) -> None:
+        super().__init__(problem, start, columns, mask, scale, lower, upper)
+        self.moments = []
+        for b in problem.blocks:
+            shape = problem.shapes[b.contact]
+            env = problem.environments[(b.contact, b.session)]
+            first = problem.shape_slices[b.contact].start
+            index = np.r_[np.arange(b.env_slice.start, b.env_slice.stop), first, first + 1]
+            lin = self.lin_at[index]
+            free = np.flatnonzero(lin >= 0)
+            tilts = self.non_at[[first + 2, first + 3]]
+            edge = shape.nominal
+            assert isinstance(edge, Edge)  # solve_separable picks this class for edges only
+            tensor, along = _moment_tensor(
+                b.poses, env.point, np.asarray(edge.point, float),
+                np.asarray(edge.direction, float), shape.e1, shape.e2,
+            )
+            self.moments.append(_BlockMoments(
+                tensor, along, index, free, lin[free], self.linear_scale[lin[free]],
+                np.flatnonzero(tilts >= 0), tilts[tilts >= 0],
+                1.0 / float(problem.sigmas[b.contact]),
+            ))
+
+    def evaluate(self, z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        problem = self.problem
+        theta = self.theta.copy()
+        theta[self.nonlinear] = z
+        k, n_lin = self.nonlinear.size, self.linear.size
+        frames = {c: _edge_projectors(shape, theta[problem.shape_slices[c]])
+                  for c, shape in enumerate(problem.shapes)}
+        gram = np.zeros((n_lin, n_lin))
+        gradient = np.zeros(n_lin)
+        quads = []
+        for b, m in zip(problem.blocks, self.moments):
+            # (6 x 6) sums of W^T P W over the samples, for each P of _edge_projectors
+            q = (frames[b.contact] @ m.tensor).reshape(-1, 7, 7) * EXTENDED(m.weight**2)
+            quads.append(q)
+            xi = np.r_[theta[m.index], 1.0, m.along].astype(EXTENDED)
+            a = m.free
+            gram[np.ix_(m.linear_at, m.linear_at)] += (
+                q[0][np.ix_(a, a)].astype(np.float64) * np.outer(m.scale, m.scale)
+            )
+            gradient[m.linear_at] += (q[0] @ xi)[a].astype(np.float64) * m.scale
+        single = self.single_weight * (theta[self.single_index] - self.single_target)
+        gram += self.single_affine.T @ self.single_affine
+        gradient += self.single_affine.T @ single
+        eigenvalues, vectors = np.linalg.eigh(gram)
+        if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
+            return None
+        step = -(vectors @ ((vectors.T @ gradient) / eigenvalues))
+        values = theta[self.linear]
+        moved = values + self.linear_scale * step
+        free = np.ones(step.size, dtype=bool)
+        if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
+            step, free = self._bounded(values, gram, gradient)
+        theta[self.linear] = values + self.linear_scale * step
+        self.theta[self.linear] = theta[self.linear]
+        # Gram of Z = [J_n, r] and Z^T A at the new affine values
+        zz = np.zeros((k + 1, k + 1), dtype=EXTENDED)
+        za = np.zeros((k + 1, n_lin), dtype=EXTENDED)
+        for m, q in zip(self.moments, quads):
+            xi = np.r_[theta[m.index], 1.0, m.along].astype(EXTENDED)
+            rows = np.r_[m.tilt_at, k]  # where this block's tilt columns and r go in Z
+            tl = m.tilts
+            t = tl.size
+            # q[0]: B B^T; q[1 + j]: D_j B^T (tilt j against r); q[3 + 2 j + l]: D_j D_l^T
+            against_r = q[1 + tl]
+            pairs = q[3 + 2 * tl[:, None] + tl[None, :]]
+            right = np.empty((t + 1, 7), dtype=EXTENDED)  # xi^T Q(P): with r, with a tilt
+            right[:t] = np.einsum("a,jab->jb", xi, against_r)
+            right[t] = xi @ q[0]
+            block = np.empty((t + 1, t + 1), dtype=EXTENDED)
+            block[t, t] = right[t] @ xi
+            block[:t, t] = block[t, :t] = right[:t] @ xi
+            block[:t, :t] = np.einsum("a,jlab,b->jl", xi, pairs, xi)
+            zz[np.ix_(rows, rows)] += block
+            # Z^T A: an affine column a is (B^T W e_a), so tilt j against it is xi^T Q(D_j B^T) e_a
+            za[np.ix_(rows, m.linear_at)] += right[:, m.free] * m.scale
+        single = self.single_weight * (theta[self.single_index] - self.single_target)
+        z_single = np.column_stack([self.single_nonlinear, single])
+        zz += z_single.T @ z_single
+        za += z_single.T @ self.single_affine
+        if np.any(free):
+            za_free = za[:, free].astype(np.float64)
+            zz -= za_free @ np.linalg.solve(gram[np.ix_(free, free)], za_free.T)
+        return theta, *_square_root(zz, k)
+
+
+def _square_root(gram: NDArray[np.floating], k: int) -> tuple[FloatArray, FloatArray]:
+    """``(r, J)`` with ``[J r]^T [J r] = gram`` ((k+1) x (k+1), r last): the Cholesky factor,
+    which keeps ``r^T r`` exactly the Gram matrix's last entry (the cost), or an eigenvalue
+    square root where the matrix is only semi-definite (a perfect fit)."""
+    symmetric = (0.5 * (gram + gram.T)).astype(np.float64)
+    try:
+        root = np.linalg.cholesky(symmetric).T  # upper triangular, root^T root = gram
+    except np.linalg.LinAlgError:
+        values, vectors = np.linalg.eigh(symmetric)
+        root = np.sqrt(np.clip(values, 0.0, None))[:, None] * vectors.T
+    return np.asarray(root[:, k]), np.asarray(root[:, :k])
+
+
+@dataclass(frozen=True)
+class _BlockMoments:
+    """One edge block's moment tensor and where its unknowns sit."""
+
+    tensor: FloatArray  # (9, 49): sum_i W_i[j, a] W_i[l, b], rows (j, l), columns (a, b)
+    along: float  # the mean along-edge part taken out of W's constant column (metres)
+    index: NDArray[np.int64]  # theta indices of xi[0:5] (environment point, edge offsets)
+    free: NDArray[np.int64]  # which of xi[0:5] are free affine unknowns
+    linear_at: NDArray[np.int64]  # their positions among the affine unknowns
+    scale: FloatArray  # their scales
+    tilts: NDArray[np.int64]  # which of the edge's two tilts are free
+    tilt_at: NDArray[np.int64]  # their positions among the nonlinear unknowns
+    weight: float  # 1 / sigma
+
+
+def _moment_tensor(
+    poses: BlockPoses, s0: FloatArray, p0: FloatArray, u0: FloatArray, e1: FloatArray,
+    e2: FloatArray,
+) -> tuple[FloatArray, float]:
+    """``sum_i W_i[j, a] W_i[l, b]`` as a (9, 49) matrix and the mean along-edge offset ``m``
+    (see `_EdgeMoments`; cached per poses).
+
+    ``W_i = [R_i^T, -e1, -e2, c_i - m u0, u0]`` with ``c_i = R_i^T s0 - R_i^T t_i - p0``, so that
+    ``xi = (offsets, 1, m)``: the touch's mean position along the edge (tens of centimetres)
+    becomes a coefficient instead of entering every product, which keeps the cancellation in the
+    moment sums, and so the cost's rounding, an order of magnitude smaller."""
+    key = (id(poses), s0.tobytes(), p0.tobytes(), u0.tobytes(), e1.tobytes(), e2.tobytes())
+    cached = _MOMENTS.get(key)
+    if cached is not None and cached[0]() is poses:
+        return cached[1], cached[2]
+    n = poses.count
+    # the same float64 poses as the residuals, multiplied out in extended precision: the moments
+    # then carry the exact cost of those data, smooth in the parameters to well below the
+    # rounding of a float64 residual pass
+    rotations_t = poses.rotations_t.astype(EXTENDED)
+    constant = rotations_t @ s0.astype(EXTENDED) - poses.local_origin.astype(EXTENDED) - p0
+    along = float(np.mean(constant @ u0))
+    w = np.empty((n, 3, 7), dtype=EXTENDED)
+    w[:, :, 0:3] = rotations_t
+    w[:, :, 3] = -e1
+    w[:, :, 4] = -e2
+    w[:, :, 5] = constant - EXTENDED(along) * u0
+    w[:, :, 6] = u0
+    tensor = np.einsum("nja,nlb->jlab", w, w).reshape(9, 49)
+    if len(_MOMENTS) >= 256:
+        _MOMENTS.clear()
+    _MOMENTS[key] = (weakref.ref(poses), tensor, along)
+    return tensor, along
+
+
+_MOMENTS: dict[tuple[object, ...], tuple[weakref.ref[BlockPoses], FloatArray, float]] = {}
+
+
+def _edge_projectors(shape: ShapeModel, x: FloatArray) -> FloatArray:
+    """The 3x3 matrices P (flattened, as rows) whose moments an edge block needs at offsets
+    ``x``: ``B B^T``, then ``D_j B^T`` per tilt j, then ``D_j D_i^T`` per pair (j, i) of tilts
+    (all tilts, free or not; `_EdgeMoments` picks)."""
+    f = shape.features(x)
+    b1, b2, db1, db2 = edge_frame(f.direction, shape.e1)
+    d1, d2 = db1 @ f.d_direction[:, 2:4], db2 @ f.d_direction[:, 2:4]  # (3, 2) per axis
+    # the same axes as the residuals use, multiplied out in extended precision: the moments
+    # cancel the large along-edge terms, which float64 would leave at ~1e-10 of the cost
+    x1, x2, y1, y2 = (v.astype(EXTENDED) for v in (b1, b2, d1, d2))
+    out = [np.outer(x1, x1) + np.outer(x2, x2)]
+    out += [np.outer(y1[:, j], x1) + np.outer(y2[:, j], x2) for j in range(2)]
+    out += [np.outer(y1[:, j], y1[:, i]) + np.outer(y2[:, j], y2[:, i])
+            for j in range(2) for i in range(2)]
+    return np.array([p.ravel() for p in out])
+
+
 def _kkt_step(
     gram: FloatArray, gradient: FloatArray, lo: FloatArray, hi: FloatArray,
     side: NDArray[np.int64],
@@ -350,13 +552,20 @@ def solve_separable(
     if not np.any(linear):
         return None
     nonlinear = ~linear
-    reduced = _Reduced(problem, start, columns, mask, scale, lower, upper)
+    edges = all(
+        problem.shapes[b.contact].type == "edge"
+        and problem.environments[(b.contact, b.session)].kind == "point"
+        for b in problem.blocks
+    )
+    kind = _EdgeMoments if edges and MOMENTS else _Reduced
+    reduced = kind(problem, start, columns, mask, scale, lower, upper)
     first = reduced.evaluate(start[columns[nonlinear]])
     if first is None:
         log.debug("variable projection: inner normal matrix near singular; joint solve instead")
         return None
     if not np.any(nonlinear):  # affine in every free parameter: the inner solve is the answer
         best, residuals, _ = first
+        residuals = problem.residuals(best)
         return _fit(best, 1, "affine in every free parameter: solved in closed form", 1,
                     residuals, columns[linear], lower[linear], upper[linear])
     # Only the Jacobian of the last evaluation is kept: trf asks for it at the point it has just
@@ -387,6 +596,8 @@ def solve_separable(
     if final is None:
         return None
     best, residuals, _ = final
+    if kind is _EdgeMoments:  # its residuals are compressed: report the cost of the real ones
+        residuals = problem.residuals(best)
     log.debug("variable projection over %d nonlinear + %d affine unknowns: %d evaluations, %s",
               int(np.count_nonzero(nonlinear)), int(np.count_nonzero(linear)), fit.nfev,
               fit.message)

@@ -211,3 +211,33 @@ def test_calibrate_result_does_not_depend_on_the_solver(puma_sessions: list[obje
         assert a.std == pytest.approx(b.std, rel=0.01)
     for a, b in zip(results["separable"].logs, results["joint"].logs):
         assert np.allclose(a.after, b.after, atol=0.01 * float(np.max(a.after_std)))
+
+
+@pytest.mark.parametrize("fixed_tilt", [False, True])
+def test_edge_moments_match_the_per_sample_evaluation(fixed_tilt: bool) -> None:
+    """The moment form of an edge block (any sample count at the cost of one) gives the affine
+    optimum, the cost, J^T J and J^T r of the per-sample evaluation."""
+    from lcest.calib import varpro
+
+    problem, start = problem_for("edge", "point", references=True)
+    columns = np.arange(problem.size)
+    if fixed_tilt:  # one of the edge's tilts held: its column leaves the nonlinear set
+        columns = columns[columns != 3]
+    lower, upper = _bounds(problem, columns)
+    scale = np.array([problem.slots[i].parameter.scale for i in columns])
+    mask = affine_mask(problem)
+    moments = varpro._EdgeMoments(problem, start, columns, mask, scale, lower, upper)
+    samples = varpro._Reduced(problem, start, columns, mask, scale, lower, upper)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        z = rng.normal(scale=0.02, size=int(np.count_nonzero(~mask[columns])))
+        for _ in range(2):  # the per-sample form lags one evaluation in its nonlinear columns
+            exact = samples.evaluate(z)
+        compressed = moments.evaluate(z)
+        assert exact is not None and compressed is not None
+        theta_e, r_e, jac_e = exact
+        theta_m, r_m, jac_m = compressed
+        assert np.allclose(theta_m, theta_e, rtol=0, atol=1e-12)
+        assert r_m @ r_m == pytest.approx(r_e @ r_e, rel=1e-9)
+        assert np.allclose(jac_m.T @ r_m, jac_e.T @ r_e, rtol=1e-7, atol=1e-6)
+        assert np.allclose(jac_m.T @ jac_m, jac_e.T @ jac_e, rtol=1e-7)
