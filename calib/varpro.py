@@ -17,8 +17,8 @@ parameters).
 
 For edges against points (the paper's contact) the evaluation does not even pass over the
 samples: every product the reduced problem needs is a quadratic form in the affine unknowns whose
-coefficients are fixed moments of the link poses (`_EdgeMoments`), accumulated once in extended
-precision; an evaluation then costs the same for a thousand samples as for a million, and the
+coefficients are fixed moments of the link poses (`_EdgeMoments`), one BLAS product per log and
+solve; an evaluation then costs the same for a thousand samples as for a million, and the
 optimiser sees the residual compressed to a few rows with the same Gram matrix.
 
 Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
@@ -31,7 +31,6 @@ here, honouring the bounds).
 from __future__ import annotations
 
 import logging
-import weakref
 from dataclasses import dataclass
 from typing import Union
 
@@ -70,8 +69,6 @@ AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = 
 #: takes over.
 MIN_RELATIVE_EIGENVALUE = 1e-14
 MOMENTS = True
-#: Precision of the moment sums and their contractions (x86: 80-bit, 64-bit mantissa).
-EXTENDED = np.longdouble
 #: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
 XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
 
@@ -322,13 +319,13 @@ class _EdgeMoments(_Reduced):
     """The same reduced problem for edge-against-point contacts, from per-log moments.
 
     An edge sample's residual is ``r_i = w B^T W_i xi`` (``w = 1/sigma``): ``B`` the two unit axes
-    across the edge (from its tilts), ``W_i = [R_i^T, -e1, -e2, R_i^T s0 - R_i^T t_i - p0]`` fixed
-    by the link pose, ``xi = (environment offsets, edge offsets, 1)``.  Its tilt derivatives are
-    ``w D_k^T W_i xi`` with ``D_k = d b_k / d tilts``.  So every sum of products the solve needs
-    is ``xi^T (sum_i W_i^T P W_i) xi`` for a few 3x3 ``P``: linear in the per-log tensor
-    ``K = sum_i W_i (x) W_i`` (3 x 3 x 6 x 6), formed once, so each evaluation costs the same for
-    a thousand samples as for a million.  The optimiser sees the residual compressed to
-    ``k + 1`` rows with the same ``J^T J``, ``J^T r`` and ``r^T r`` (an exact square root of the
+    across the edge (from its tilts), ``W_i`` fixed by the link pose and ``xi`` the environment
+    and edge offsets (see `_moment_tensor`).  Its tilt derivatives are ``w D_k^T W_i xi`` with
+    ``D_k = d b_k / d tilts``.  So every sum of products the solve needs is
+    ``xi^T (sum_i W_i^T P W_i) xi`` for a few 3x3 ``P``: linear in the per-log tensor
+    ``K = sum_i W_i (x) W_i`` (3 x 3 x 7 x 7), formed once per solve, so each evaluation costs the
+    same for a thousand samples as for a million.  The optimiser sees the residual compressed to
+    ``k + 1`` rows with the same ``J^T J``, ``J^T r`` and ``r^T r`` (a Cholesky factor of the
     projected Gram matrix), hence the same steps; the affine part is solved at each evaluation's
     own nonlinear values, so the Kaufman Jacobian has no lag.
     """
@@ -349,12 +346,13 @@ class _EdgeMoments(_Reduced):
             tilts = self.non_at[[first + 2, first + 3]]
             edge = shape.nominal
             assert isinstance(edge, Edge)  # solve_separable picks this class for edges only
-            tensor, along = _moment_tensor(
+            tensor, along, unwhiten = _moment_tensor(
                 b.poses, env.point, np.asarray(edge.point, float),
                 np.asarray(edge.direction, float), shape.e1, shape.e2,
             )
             self.moments.append(_BlockMoments(
-                tensor, along, index, free, lin[free], self.linear_scale[lin[free]],
+                tensor, along, unwhiten, unwhiten[:, free], index, free, lin[free],
+                self.linear_scale[lin[free]],
                 np.flatnonzero(tilts >= 0), tilts[tilts >= 0],
                 1.0 / float(problem.sigmas[b.contact]),
             ))
@@ -371,14 +369,13 @@ class _EdgeMoments(_Reduced):
         quads = []
         for b, m in zip(problem.blocks, self.moments):
             # (6 x 6) sums of W^T P W over the samples, for each P of _edge_projectors
-            q = (frames[b.contact] @ m.tensor).reshape(-1, 7, 7) * EXTENDED(m.weight**2)
+            q = (frames[b.contact] @ m.tensor).reshape(-1, 7, 7) * m.weight**2
             quads.append(q)
-            xi = np.r_[theta[m.index], 1.0, m.along].astype(EXTENDED)
-            a = m.free
+            xi = m.unwhiten @ np.r_[theta[m.index], 1.0, m.along]
             gram[np.ix_(m.linear_at, m.linear_at)] += (
-                q[0][np.ix_(a, a)].astype(np.float64) * np.outer(m.scale, m.scale)
+                m.unwhiten_free.T @ q[0] @ m.unwhiten_free * np.outer(m.scale, m.scale)
             )
-            gradient[m.linear_at] += (q[0] @ xi)[a].astype(np.float64) * m.scale
+            gradient[m.linear_at] += m.unwhiten_free.T @ (q[0] @ xi) * m.scale
         single = self.single_weight * (theta[self.single_index] - self.single_target)
         gram += self.single_affine.T @ self.single_affine
         gradient += self.single_affine.T @ single
@@ -394,32 +391,32 @@ class _EdgeMoments(_Reduced):
         theta[self.linear] = values + self.linear_scale * step
         self.theta[self.linear] = theta[self.linear]
         # Gram of Z = [J_n, r] and Z^T A at the new affine values
-        zz = np.zeros((k + 1, k + 1), dtype=EXTENDED)
-        za = np.zeros((k + 1, n_lin), dtype=EXTENDED)
+        zz = np.zeros((k + 1, k + 1))
+        za = np.zeros((k + 1, n_lin))
         for m, q in zip(self.moments, quads):
-            xi = np.r_[theta[m.index], 1.0, m.along].astype(EXTENDED)
+            xi = m.unwhiten @ np.r_[theta[m.index], 1.0, m.along]
             rows = np.r_[m.tilt_at, k]  # where this block's tilt columns and r go in Z
             tl = m.tilts
             t = tl.size
             # q[0]: B B^T; q[1 + j]: D_j B^T (tilt j against r); q[3 + 2 j + l]: D_j D_l^T
             against_r = q[1 + tl]
             pairs = q[3 + 2 * tl[:, None] + tl[None, :]]
-            right = np.empty((t + 1, 7), dtype=EXTENDED)  # xi^T Q(P): with r, with a tilt
+            right = np.empty((t + 1, 7))  # xi^T Q(P): with r, with a tilt
             right[:t] = np.einsum("a,jab->jb", xi, against_r)
             right[t] = xi @ q[0]
-            block = np.empty((t + 1, t + 1), dtype=EXTENDED)
+            block = np.empty((t + 1, t + 1))
             block[t, t] = right[t] @ xi
             block[:t, t] = block[t, :t] = right[:t] @ xi
             block[:t, :t] = np.einsum("a,jlab,b->jl", xi, pairs, xi)
             zz[np.ix_(rows, rows)] += block
             # Z^T A: an affine column a is (B^T W e_a), so tilt j against it is xi^T Q(D_j B^T) e_a
-            za[np.ix_(rows, m.linear_at)] += right[:, m.free] * m.scale
+            za[np.ix_(rows, m.linear_at)] += right @ m.unwhiten_free * m.scale
         single = self.single_weight * (theta[self.single_index] - self.single_target)
         z_single = np.column_stack([self.single_nonlinear, single])
         zz += z_single.T @ z_single
         za += z_single.T @ self.single_affine
         if np.any(free):
-            za_free = za[:, free].astype(np.float64)
+            za_free = za[:, free]
             zz -= za_free @ np.linalg.solve(gram[np.ix_(free, free)], za_free.T)
         return theta, *_square_root(zz, k)
 
@@ -441,8 +438,10 @@ def _square_root(gram: NDArray[np.floating], k: int) -> tuple[FloatArray, FloatA
 class _BlockMoments:
     """One edge block's moment tensor and where its unknowns sit."""
 
-    tensor: FloatArray  # (9, 49): sum_i W_i[j, a] W_i[l, b], rows (j, l), columns (a, b)
+    tensor: FloatArray  # (9, 49): sum_i V_i[j, a] V_i[l, b], rows (j, l), columns (a, b)
     along: float  # the mean along-edge part taken out of W's constant column (metres)
+    unwhiten: FloatArray  # (7, 7) U with W_i xi = V_i (U xi), V_i the whitened W_i
+    unwhiten_free: FloatArray  # its columns of the free affine unknowns
     index: NDArray[np.int64]  # theta indices of xi[0:5] (environment point, edge offsets)
     free: NDArray[np.int64]  # which of xi[0:5] are free affine unknowns
     linear_at: NDArray[np.int64]  # their positions among the affine unknowns
@@ -455,39 +454,34 @@ class _BlockMoments:
 def _moment_tensor(
     poses: BlockPoses, s0: FloatArray, p0: FloatArray, u0: FloatArray, e1: FloatArray,
     e2: FloatArray,
-) -> tuple[FloatArray, float]:
-    """``sum_i W_i[j, a] W_i[l, b]`` as a (9, 49) matrix and the mean along-edge offset ``m``
-    (see `_EdgeMoments`; cached per poses).
+) -> tuple[FloatArray, float, FloatArray]:
+    """The moments of one edge block (see `_EdgeMoments`): ``sum_i V_i[j, a] V_i[l, b]`` as a
+    (9, 49) matrix, the mean along-edge offset ``m`` and the (7, 7) map ``U``.
 
-    ``W_i = [R_i^T, -e1, -e2, c_i - m u0, u0]`` with ``c_i = R_i^T s0 - R_i^T t_i - p0``, so that
-    ``xi = (offsets, 1, m)``: the touch's mean position along the edge (tens of centimetres)
-    becomes a coefficient instead of entering every product, which keeps the cancellation in the
-    moment sums, and so the cost's rounding, an order of magnitude smaller."""
-    key = (id(poses), s0.tobytes(), p0.tobytes(), u0.tobytes(), e1.tobytes(), e2.tobytes())
-    cached = _MOMENTS.get(key)
-    if cached is not None and cached[0]() is poses:
-        return cached[1], cached[2]
+    ``W_i = [R_i^T, -e1, -e2, c_i - m u0, u0]`` with ``c_i = R_i^T s0 - R_i^T t_i - p0`` and
+    ``xi = (offsets, 1, m)`` give the edge-to-point vector ``W_i xi`` of sample i.  Its columns are
+    far from orthogonal (an edge offset and the contact points along the joint axis nearly cancel,
+    and may both sit centimetres from the start), so ``xi^T (sum W^T P W) xi`` would cancel large
+    terms and leave the cost ~1e-10 rough.  The moments are therefore taken of the whitened
+    ``V_i = W_i U^-1`` (columns orthonormal over the samples) with ``U xi`` as the unknowns: the
+    quadratic forms then add terms of the size of the result, about as exact as a float64 pass
+    over the samples, at the cost of two BLAS products per log and solve."""
     n = poses.count
-    # the same float64 poses as the residuals, multiplied out in extended precision: the moments
-    # then carry the exact cost of those data, smooth in the parameters to well below the
-    # rounding of a float64 residual pass
-    rotations_t = poses.rotations_t.astype(EXTENDED)
-    constant = rotations_t @ s0.astype(EXTENDED) - poses.local_origin.astype(EXTENDED) - p0
+    constant = poses.rotations_t @ s0 - poses.local_origin - p0
     along = float(np.mean(constant @ u0))
-    w = np.empty((n, 3, 7), dtype=EXTENDED)
-    w[:, :, 0:3] = rotations_t
+    w = np.empty((n, 3, 7))
+    w[:, :, 0:3] = poses.rotations_t
     w[:, :, 3] = -e1
     w[:, :, 4] = -e2
-    w[:, :, 5] = constant - EXTENDED(along) * u0
+    w[:, :, 5] = constant - along * u0
     w[:, :, 6] = u0
-    tensor = np.einsum("nja,nlb->jlab", w, w).reshape(9, 49)
-    if len(_MOMENTS) >= 256:
-        _MOMENTS.clear()
-    _MOMENTS[key] = (weakref.ref(poses), tensor, along)
-    return tensor, along
-
-
-_MOMENTS: dict[tuple[object, ...], tuple[weakref.ref[BlockPoses], FloatArray, float]] = {}
+    flat = w.reshape(n * 3, 7)
+    values, vectors = np.linalg.eigh(flat.T @ flat)
+    values = np.maximum(values, values[-1] * 1e-30)
+    whitened = (flat @ (vectors / np.sqrt(values))).reshape(n, 21)
+    product = whitened.T @ whitened  # rows (j, a), columns (l, b)
+    tensor = product.reshape(3, 7, 3, 7).transpose(0, 2, 1, 3).reshape(9, 49)
+    return tensor, along, (vectors * np.sqrt(values)).T
 
 
 def _edge_projectors(shape: ShapeModel, x: FloatArray) -> FloatArray:
@@ -497,12 +491,9 @@ def _edge_projectors(shape: ShapeModel, x: FloatArray) -> FloatArray:
     f = shape.features(x)
     b1, b2, db1, db2 = edge_frame(f.direction, shape.e1)
     d1, d2 = db1 @ f.d_direction[:, 2:4], db2 @ f.d_direction[:, 2:4]  # (3, 2) per axis
-    # the same axes as the residuals use, multiplied out in extended precision: the moments
-    # cancel the large along-edge terms, which float64 would leave at ~1e-10 of the cost
-    x1, x2, y1, y2 = (v.astype(EXTENDED) for v in (b1, b2, d1, d2))
-    out = [np.outer(x1, x1) + np.outer(x2, x2)]
-    out += [np.outer(y1[:, j], x1) + np.outer(y2[:, j], x2) for j in range(2)]
-    out += [np.outer(y1[:, j], y1[:, i]) + np.outer(y2[:, j], y2[:, i])
+    out = [np.outer(b1, b1) + np.outer(b2, b2)]
+    out += [np.outer(d1[:, j], b1) + np.outer(d2[:, j], b2) for j in range(2)]
+    out += [np.outer(d1[:, j], d1[:, i]) + np.outer(d2[:, j], d2[:, i])
             for j in range(2) for i in range(2)]
     return np.array([p.ravel() for p in out])
 
@@ -571,17 +562,21 @@ def solve_separable(
     # Only the Jacobian of the last evaluation is kept: trf asks for it at the point it has just
     # evaluated (and accepted).
     cache: dict[str, FloatArray] = {}
+    count = [0]
 
     def fun(z: FloatArray) -> FloatArray:
         out = reduced.evaluate(z)
+        count[0] += 1
         if out is None:  # the inner problem became singular on the way: give up cleanly
             raise _Singular
-        cache["z"], cache["jac"] = z.copy(), out[2]
+        cache["z"], cache["r"], cache["jac"] = z.copy(), out[1], out[2]
         return out[1]
 
     def jac(z: FloatArray) -> FloatArray:
         if "z" not in cache or not np.array_equal(z, cache["z"]):
             fun(z)
+        if _converged(cache["r"], cache["jac"]):
+            raise _Converged(z)
         return cache["jac"]
 
     lo, hi, sc = lower[nonlinear], upper[nonlinear], scale[nonlinear]
@@ -589,20 +584,23 @@ def solve_separable(
     try:
         fit = least_squares(fun, z0, jac=jac, bounds=(lo, hi), method="trf", x_scale=sc,
                             max_nfev=max_nfev, xtol=XTOL, ftol=FTOL, gtol=GTOL)
+        x, status, message = fit.x, int(fit.status), str(fit.message)
     except _Singular:
         log.debug("variable projection: inner normal matrix turned singular; joint solve instead")
         return None
-    final = reduced.evaluate(fit.x)
+    except _Converged as done:
+        x, status = done.z, 2
+        message = "a Gauss-Newton step would lower the cost by less than ftol"
+    final = reduced.evaluate(x)
     if final is None:
         return None
     best, residuals, _ = final
     if kind is _EdgeMoments:  # its residuals are compressed: report the cost of the real ones
         residuals = problem.residuals(best)
     log.debug("variable projection over %d nonlinear + %d affine unknowns: %d evaluations, %s",
-              int(np.count_nonzero(nonlinear)), int(np.count_nonzero(linear)), fit.nfev,
-              fit.message)
-    return _fit(best, int(fit.status), str(fit.message), int(fit.nfev), residuals,
-                columns[linear], lower[linear], upper[linear])
+              int(np.count_nonzero(nonlinear)), int(np.count_nonzero(linear)), count[0], message)
+    return _fit(best, status, message, count[0], residuals, columns[linear], lower[linear],
+                upper[linear])
 
 
 def _rows_supported(problem: CalibrationProblem, columns: NDArray[np.int64]) -> bool:
@@ -612,6 +610,28 @@ def _rows_supported(problem: CalibrationProblem, columns: NDArray[np.int64]) -> 
     if np.isin(offsets, columns).any():
         return False
     return all(env.kind == "point" for _, _, env, _ in problem.reference_rows)
+
+
+def _converged(residuals: FloatArray, jac: FloatArray) -> bool:
+    """True when even a full Gauss-Newton step from here would lower the cost by less than
+    ``FTOL`` of it: scipy's ``ftol`` test, taken on the model rather than on the change of the
+    cost, which near the optimum is below the cost's rounding (trf would otherwise spend its
+    last evaluations shrinking the trust region on rounding noise)."""
+    gradient = jac.T @ residuals
+    try:
+        step = np.linalg.lstsq(jac, residuals, rcond=None)[0]
+    except np.linalg.LinAlgError:
+        return False
+    predicted = 0.5 * float(gradient @ step)
+    return predicted <= FTOL * 0.5 * float(residuals @ residuals)
+
+
+class _Converged(Exception):
+    """Raised from the Jacobian callback when the solve has converged (see `_converged`)."""
+
+    def __init__(self, z: FloatArray) -> None:
+        super().__init__("converged")
+        self.z = z.copy()
 
 
 class _Singular(Exception):
