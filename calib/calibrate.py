@@ -149,6 +149,8 @@ class CalibrationResult:
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
+    # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
+    joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
 
     def parameter(self, label: str) -> ParameterResult:
         return next(p for p in self.parameters if p.label == label)
@@ -382,10 +384,11 @@ def _bounds(problem: CalibrationProblem, columns: NDArray[np.int64]) -> tuple[Fl
 
 def _correct_bias(
     problem: CalibrationProblem, fit: _Fit, columns: NDArray[np.int64], options: CalibrationOptions
-) -> tuple[_Fit, FloatArray, FloatArray, dict[str, float]]:
+) -> tuple[_Fit, FloatArray, FloatArray, dict[str, float], dict[str, float]]:
     """The fit moved by minus its errors-in-variables bias (clipped to the bounds), the bias over
     ``columns`` (zeros when it cannot be estimated), the covariance of that bias estimate (for
-    :func:`_sandwich`) and the joint noise per contact (rad).
+    :func:`_sandwich`) and the joint noise per contact: revolute joints' (rad), prismatic
+    joints' (m).
 
     The blinding stays as it is, so the directions the motion does not explore keep their
     reference/prior values."""
@@ -399,13 +402,14 @@ def _correct_bias(
             rho.append(_loss_weights(scaled, options.loss, options.f_scale))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
-        return fit, np.zeros(columns.size), np.zeros((columns.size, columns.size)), {}
+        return fit, np.zeros(columns.size), np.zeros((columns.size, columns.size)), {}, {}
     log.debug("errors-in-variables bias over %d unknowns; joint noise %s deg", columns.size,
               {c: round(math.degrees(s), 4) for c, s in estimate.joint_std.items()})
     lower, upper = _bounds(problem, columns)
     theta = fit.theta.copy()
     theta[columns] = np.clip(theta[columns] - estimate.bias, lower, upper)
-    return replace(fit, theta=theta), estimate.bias, estimate.covariance, dict(estimate.joint_std)
+    return (replace(fit, theta=theta), estimate.bias, estimate.covariance,
+            dict(estimate.joint_std), dict(estimate.prismatic_std))
 
 
 #: A parameter whose estimated bias exceeds this many std is named in words.  (No share of the
@@ -514,8 +518,11 @@ def calibrate(
     bias = np.zeros(columns.size)
     bias_covariance = np.zeros((columns.size, columns.size))
     joint_noise: dict[str, float] = {}
+    prismatic_noise: dict[str, float] = {}
     if options.correct_bias:
-        fit, bias, bias_covariance, joint_noise = _correct_bias(problem, fit, columns, options)
+        fit, bias, bias_covariance, joint_noise, prismatic_noise = _correct_bias(
+            problem, fit, columns, options
+        )
     covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale, bias_covariance)
     raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     std_of = dict(zip(columns.tolist(), raw_std))
@@ -578,6 +585,7 @@ def calibrate(
         joint_offsets=joint_result,
         undetermined_explicit=explicit,
         joint_noise=joint_noise,
+        joint_noise_prismatic=prismatic_noise,
     )
 
 

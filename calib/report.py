@@ -100,6 +100,8 @@ def calibrated_geometry(
         correction: dict[str, Any] = {"bias": bias_document(mine)}
         if spec.name in result.joint_noise:
             correction["joint_noise_deg"] = math.degrees(result.joint_noise[spec.name])
+        if spec.name in result.joint_noise_prismatic:
+            correction["joint_noise_mm"] = 1000 * result.joint_noise_prismatic[spec.name]
         notes = [p.note for p in mine if p.note]
         if notes:
             correction["notes"] = notes
@@ -335,6 +337,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "sigma": dict(result.sigmas),
             "sigma_source": result.sigma_source,
             "joint_noise_deg": {c: math.degrees(v) for c, v in result.joint_noise.items()},
+            "joint_noise_mm": {c: 1000 * v for c, v in result.joint_noise_prismatic.items()},
             "contacts": [
                 {"name": s.name, "link": s.link, "shape": _shape_json(s.shape)}
                 for s in result.contacts
@@ -409,7 +412,11 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
     lines.append(f"calibration {state} in {result.nfev} evaluations")
     for name, sigma in result.sigmas.items():
         noise = result.joint_noise.get(name)
-        joints = "" if noise is None else f"; joint noise {math.degrees(noise):.4f} deg"
+        linear = result.joint_noise_prismatic.get(name)
+        kinds = ([] if noise is None else [f"{math.degrees(noise):.4f} deg"]) + (
+            [] if linear is None else [f"{linear * 1000:.4f} mm"]
+        )
+        joints = f"; joint noise {', '.join(kinds)}" if kinds else ""
         lines.append(f"  {name}: sigma {sigma * 1000:.3f} mm ({result.sigma_source}){joints}")
     lines.append("")
     lines.append(f"{'parameter':<34} {'change from nominal':>28}  status")

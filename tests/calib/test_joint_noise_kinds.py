@@ -74,8 +74,15 @@ def test_revolute_and_prismatic_noise_recovered(
                                                             seed=900 + k)))
     result = calibrate(list(ruler.contacts), sessions_of(box_stage, "box", logs), [],
                        CalibrationOptions(leave_one_out=False))
-    # the result and its report carry the revolute joints' noise (rad)
+    # the result and its report carry both kinds: revolute (rad) and prismatic (m)
     assert math.degrees(result.joint_noise["tool"]) == pytest.approx(NOISE, rel=0.15)
+    assert result.joint_noise_prismatic["tool"] * 1e3 == pytest.approx(NOISE, rel=0.15)
+    from lcest.calib.report import render_text, result_document
+
+    assert " mm" in render_text(result).split("joint noise", 1)[1].splitlines()[0]
+    assert result_document(result, None)["calibration"]["joint_noise_mm"]["tool"] == pytest.approx(
+        NOISE, rel=0.15
+    )
     found = seen[-1]
     assert set(found.revolute) == {"rx", "ry", "rz"}
     assert set(found.joints) - set(found.revolute) == {"x", "y", "z"}
