@@ -224,17 +224,10 @@ class _Reduced:
         theta = self.theta.copy()
         theta[self.nonlinear] = z
         affine, gram, gradient, residuals, jac = self._pass(theta)
-        eigenvalues, vectors = np.linalg.eigh(gram)
-        if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
+        solved = self._affine_step(theta, gram, gradient)
+        if solved is None:
             return None
-        step = -(vectors @ ((vectors.T @ gradient) / eigenvalues))  # scaled units
-        values = theta[self.linear]
-        moved = values + self.linear_scale * step
-        free = np.ones(step.size, dtype=bool)
-        if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
-            step, free = self._bounded(values, gram, gradient)
-        theta[self.linear] = values + self.linear_scale * step
-        self.theta[self.linear] = theta[self.linear]  # the next evaluation starts here
+        step, free = solved
         # Kaufman: the nonlinear columns projected off the free affine ones (those at a bound
         # stay there, locally constant)
         cross = np.zeros((step.size, jac.shape[1]))  # A^T J_n
@@ -289,6 +282,26 @@ class _Reduced:
         gram += self.single_affine.T @ self.single_affine
         gradient += self.single_affine.T @ single
         return affine, gram, gradient, residuals, jac
+
+    def _affine_step(
+        self, theta: FloatArray, gram: FloatArray, gradient: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_]] | None:
+        """Move ``theta``'s affine unknowns (and the next evaluation's start) to their optimum
+        for the normal matrix ``gram`` and gradient ``A^T r`` (scaled units), within their
+        bounds; returns the step and which of them are free (not at a bound), or None when the
+        normal matrix is too ill-conditioned to invert."""
+        eigenvalues, vectors = np.linalg.eigh(gram)
+        if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
+            return None
+        step = -(vectors @ ((vectors.T @ gradient) / eigenvalues))
+        values = theta[self.linear]
+        moved = values + self.linear_scale * step
+        free = np.ones(step.size, dtype=bool)
+        if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
+            step, free = self._bounded(values, gram, gradient)
+        theta[self.linear] = values + self.linear_scale * step
+        self.theta[self.linear] = theta[self.linear]
+        return step, free
 
     def _bounded(
         self, values: FloatArray, gram: FloatArray, gradient: FloatArray
@@ -379,17 +392,10 @@ class _EdgeMoments(_Reduced):
         single = self.single_weight * (theta[self.single_index] - self.single_target)
         gram += self.single_affine.T @ self.single_affine
         gradient += self.single_affine.T @ single
-        eigenvalues, vectors = np.linalg.eigh(gram)
-        if not eigenvalues[-1] > 0.0 or eigenvalues[0] < MIN_RELATIVE_EIGENVALUE * eigenvalues[-1]:
+        solved = self._affine_step(theta, gram, gradient)
+        if solved is None:
             return None
-        step = -(vectors @ ((vectors.T @ gradient) / eigenvalues))
-        values = theta[self.linear]
-        moved = values + self.linear_scale * step
-        free = np.ones(step.size, dtype=bool)
-        if np.any(moved < self.linear_lower) or np.any(moved > self.linear_upper):
-            step, free = self._bounded(values, gram, gradient)
-        theta[self.linear] = values + self.linear_scale * step
-        self.theta[self.linear] = theta[self.linear]
+        _, free = solved
         # Gram of Z = [J_n, r] and Z^T A at the new affine values
         zz = np.zeros((k + 1, k + 1))
         za = np.zeros((k + 1, n_lin))
