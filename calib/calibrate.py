@@ -297,8 +297,8 @@ def _run(
         if reduced is not None and reduced.within_bounds:
             return _Fit(reduced.theta, reduced.status, reduced.message, reduced.nfev,
                         reduced.cost, columns)
-        if reduced is not None:  # an affine parameter is outside its bounds (the bounded inner
-            # solve was not reached, e.g. at max_nfev): finish jointly from there, within them
+        if reduced is not None:  # defensive: the inner solve keeps the affine parameters within
+            # their bounds; were one outside, finish jointly from there, within them
             nfev = reduced.nfev
             base = reduced.theta.copy()
             z0 = np.clip(base[columns], lower + 1e-12 * scale, upper - 1e-12 * scale)

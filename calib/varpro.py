@@ -22,10 +22,11 @@ solve; an evaluation then costs the same for a thousand samples as for a million
 optimiser sees the residual compressed to a few rows with the same Gram matrix.
 
 Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
-problem would not be linear), no affine free parameter, a blinding that mixes affine and
-nonlinear parameters, an inner normal matrix too ill-conditioned to invert reliably, or a
-solution whose affine parameters leave their prior bounds (the joint solve then finishes from
-here, honouring the bounds).
+problem would not be linear), no affine free parameter, a blinded problem (its blind directions
+mix affine and nonlinear parameters), joint offsets, or an inner normal matrix too
+ill-conditioned to invert reliably.  (The affine
+parameters' prior bounds are honoured by the inner solve itself; the caller still checks them and
+would finish jointly from there.)
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = 
 #: Smallest eigenvalue of the scaled inner normal matrix, relative to its largest, that is
 #: inverted; below it the joint solver (whose trust region copes with near-singular directions)
 #: takes over.
-MIN_RELATIVE_EIGENVALUE = 1e-14
+MIN_RELATIVE_EIGENVALUE = 1e-12
 MOMENTS = True
 #: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
 XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
@@ -542,7 +543,7 @@ def solve_separable(
     where variable projection does not apply (see the module docstring); the caller then solves
     the joint problem.
     """
-    if problem.projection is not None or not _rows_supported(problem, columns):
+    if problem.projection is not None or not _rows_supported(problem, start, columns):
         return None
     mask = affine_mask(problem)
     linear = mask[columns]
@@ -568,7 +569,7 @@ def solve_separable(
     # Only the Jacobian of the last evaluation is kept: trf asks for it at the point it has just
     # evaluated (and accepted).
     cache: dict[str, FloatArray] = {}
-    count = [0]
+    count = [2]  # the evaluations before and after least_squares'
 
     def fun(z: FloatArray) -> FloatArray:
         out = reduced.evaluate(z)
@@ -609,11 +610,14 @@ def solve_separable(
                 upper[linear])
 
 
-def _rows_supported(problem: CalibrationProblem, columns: NDArray[np.int64]) -> bool:
-    """Joint offsets (differenced through the kinematics) and references on anything but an
-    environment point are left to the joint solver."""
+def _rows_supported(
+    problem: CalibrationProblem, start: FloatArray, columns: NDArray[np.int64]
+) -> bool:
+    """Joint offsets (differenced through the kinematics; the evaluators use the stored link
+    poses, so also fixed non-zero ones) and references on anything but an environment point are
+    left to the joint solver."""
     offsets = np.arange(problem.offset_slice.start, problem.offset_slice.stop)
-    if np.isin(offsets, columns).any():
+    if np.isin(offsets, columns).any() or np.any(start[offsets]):
         return False
     return all(env.kind == "point" for _, _, env, _ in problem.reference_rows)
 
