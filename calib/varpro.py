@@ -21,12 +21,14 @@ coefficients are fixed moments of the link poses (`_EdgeMoments`), one BLAS prod
 solve; an evaluation then costs the same for a thousand samples as for a million, and the
 optimiser sees the residual compressed to a few rows with the same Gram matrix.
 
+The solve stops like scipy's ``ftol`` test, but taken on the Gauss-Newton model (`_converged`):
+near the optimum the measured change of the cost is below its rounding.
+
 Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
 problem would not be linear), no affine free parameter, a blinded problem (its blind directions
 mix affine and nonlinear parameters), joint offsets, or an inner normal matrix too
-ill-conditioned to invert reliably.  (The affine
-parameters' prior bounds are honoured by the inner solve itself; the caller still checks them and
-would finish jointly from there.)
+ill-conditioned to invert reliably.  The affine parameters' prior bounds are honoured by the
+inner solve itself (the caller still checks them, and would finish jointly from there).
 """
 
 from __future__ import annotations
@@ -69,7 +71,6 @@ AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = 
 #: inverted; below it the joint solver (whose trust region copes with near-singular directions)
 #: takes over.
 MIN_RELATIVE_EIGENVALUE = 1e-12
-MOMENTS = True
 #: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
 XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
 
@@ -555,7 +556,7 @@ def solve_separable(
         and problem.environments[(b.contact, b.session)].kind == "point"
         for b in problem.blocks
     )
-    kind = _EdgeMoments if edges and MOMENTS else _Reduced
+    kind = _EdgeMoments if edges else _Reduced
     reduced = kind(problem, start, columns, mask, scale, lower, upper)
     first = reduced.evaluate(start[columns[nonlinear]])
     if first is None:
