@@ -139,12 +139,20 @@ def test_sigint_while_reading_creates_no_output(big_csv: Path, tmp_path: Path) -
 
 def test_sigint_while_simulating_a_bag(tmp_path: Path) -> None:
     out = tmp_path / "sim.bag"
-    out.write_bytes(OLD_CONTENT)
-    process = _start(["simulate", "--geometry", str(SAMPLES / "puma_true.yaml"), "--truth",
-                      str(SAMPLES / "puma_truth.yaml"), "--session", "ref", "--samples",
-                      str(ROWS), "-o", str(out)], tmp_path)
-    _wait_for_temporary(process, tmp_path, out.name)
-    code, stderr = _interrupt(process)
+    samples = ROWS
+    for _attempt in range(3):
+        out.write_bytes(OLD_CONTENT)
+        process = _start(["simulate", "--geometry", str(SAMPLES / "puma_true.yaml"), "--truth",
+                          str(SAMPLES / "puma_truth.yaml"), "--session", "ref", "--samples",
+                          str(samples), "-o", str(out)], tmp_path)
+        _wait_for_temporary(process, tmp_path, out.name)
+        code, stderr = _interrupt(process)
+        if code != 0 or out.read_bytes() == OLD_CONTENT:
+            break
+        # The bag was finished before the signal landed (seen once in CI): the race was lost,
+        # not the property; try again with a longer write.  A run that ignored SIGINT would
+        # finish every time and fail below.
+        samples *= 2
     assert code != 0
     _assert_one_error_line(stderr)
     assert out.read_bytes() == OLD_CONTENT
