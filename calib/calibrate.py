@@ -49,7 +49,7 @@ from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, matches_
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
-from lcest.calib.varpro import FTOL, GTOL, XTOL, solve_separable
+from lcest.calib.varpro import FTOL, GTOL, XTOL, blinding_projection, solve_separable
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -508,7 +508,11 @@ def calibrate(
     # anchor of the blinding.
     ident = analyse(problem, fit.theta, columns, _sample_weights(problem, fit.theta, options))
     if options.hold_undetermined and ident.blind.shape[1]:
-        projection = ident.projection(problem.size)
+        projection = None
+        if options.solver == "separable":  # blind directions within the affine unknowns
+            projection = blinding_projection(problem, ident.blind, ident.columns, ident.scales)
+        if projection is None:
+            projection = ident.projection(problem.size)
         for _ in range(2):
             problem.blind(projection, fit.theta)
             fit = _run(problem, fit.theta, columns, options)

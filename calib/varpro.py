@@ -71,6 +71,8 @@ AFFINE_GROUPS: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = 
 #: inverted; below it the joint solver (whose trust region copes with near-singular directions)
 #: takes over.
 MIN_RELATIVE_EIGENVALUE = 1e-12
+#: A blind direction's nonlinear part below this fraction of it is dropped (`blinding_projection`).
+CLEAN_TOLERANCE = 1e-3
 #: least_squares tolerances, the same for every calibration solve (see calib.calibrate).
 XTOL, FTOL, GTOL = 1e-12, 1e-12, 1e-10
 
@@ -139,6 +141,9 @@ class _BlockColumns:
     shape_nonlinear_at: _Index
     env_nonlinear: _Index
     env_nonlinear_at: _Index
+    # blinded problems: d(sample parameters of this block's affine columns) / d(scaled affine
+    # unknowns) / sigma, (local, all affine); linear_at then covers all of them
+    mix: FloatArray | None = None
 
 
 
@@ -166,6 +171,14 @@ class _Reduced:
         non_at = np.full(problem.size, -1, dtype=np.int64)
         non_at[self.nonlinear] = np.arange(self.nonlinear.size)
         self.lin_at, self.non_at = lin_at, non_at
+        # Blinded (calib.identifiability): the samples see theta through the projection, which
+        # here keeps affine and nonlinear unknowns apart (`_blinding_separable`) but mixes the
+        # affine ones: d(sample parameters)/d(scaled affine unknowns).
+        self.mixing = (
+            None if problem.projection is None
+            else problem.projection[:, self.linear] * self.linear_scale[None, :]
+        )
+        everything = np.arange(self.linear.size)
         self.blocks = []
         for b in problem.blocks:
             shape_index = np.arange(problem.shape_slices[b.contact].start,
@@ -176,11 +189,17 @@ class _Reduced:
             shape_non = np.flatnonzero(non_at[shape_index] >= 0)
             env_non = np.flatnonzero(non_at[env_index] >= 0)
             at = np.r_[lin_at[shape_index[shape_lin]], lin_at[env_index[env_lin]]]
+            inverse_sigma = 1.0 / float(problem.sigmas[b.contact])
+            mix = None
+            if self.mixing is not None:
+                local = np.r_[shape_index[shape_lin], env_index[env_lin]]
+                mix = self.mixing[local] * inverse_sigma
+                at = everything
             self.blocks.append(_BlockColumns(
                 _compact(shape_lin), _compact(env_lin), shape_lin.size, at, np.ix_(at, at),
-                self.linear_scale[at] / problem.sigmas[b.contact],
+                self.linear_scale[at] * inverse_sigma,
                 _compact(shape_non), _compact(non_at[shape_index[shape_non]]),
-                _compact(env_non), _compact(non_at[env_index[env_non]]),
+                _compact(env_non), _compact(non_at[env_index[env_non]]), mix,
             ))
         # Rows that see one unknown each: references (environment points) and priors; a row's
         # residual is weight * (theta[index] - target).
@@ -255,10 +274,11 @@ class _Reduced:
         residuals = np.empty(problem.rows)
         jac = np.zeros((problem.rows, self.nonlinear.size))
         affine = []
+        seen = problem.sample_theta(theta)
         for b, cols in zip(problem.blocks, self.blocks):
             res = block_residual(
-                problem.shapes[b.contact], theta[problem.shape_slices[b.contact]],
-                problem.environments[(b.contact, b.session)], theta[b.env_slice], b.poses,
+                problem.shapes[b.contact], seen[problem.shape_slices[b.contact]],
+                problem.environments[(b.contact, b.session)], seen[b.env_slice], b.poses,
                 jacobian=True,
             )
             assert res.d_shape is not None and res.d_env is not None
@@ -270,10 +290,14 @@ class _Reduced:
             part = jac[b.rows]
             part[:, cols.shape_nonlinear_at] = d_shape[:, cols.shape_nonlinear] * weight
             part[:, cols.env_nonlinear_at] = d_env[:, cols.env_nonlinear] * weight
-            a = np.empty((rows, cols.linear_at.size))
-            a[:, : cols.n_shape_linear] = d_shape[:, cols.shape_linear]
-            a[:, cols.n_shape_linear :] = d_env[:, cols.env_linear]
-            a *= cols.linear_weight
+            if cols.mix is None:
+                a = np.empty((rows, cols.linear_at.size))
+                a[:, : cols.n_shape_linear] = d_shape[:, cols.shape_linear]
+                a[:, cols.n_shape_linear :] = d_env[:, cols.env_linear]
+                a *= cols.linear_weight
+            else:
+                a = np.concatenate([d_shape[:, cols.shape_linear], d_env[:, cols.env_linear]],
+                                   axis=1) @ cols.mix
             gram[cols.linear_pairs] += a.T @ a
             gradient[cols.linear_at] += a.T @ r
             affine.append(a)
@@ -365,9 +389,14 @@ class _EdgeMoments(_Reduced):
                 b.poses, env.point, np.asarray(edge.point, float),
                 np.asarray(edge.direction, float), shape.e1, shape.e2,
             )
+            unwhiten_free, linear_at = unwhiten[:, free], lin[free]
+            scale_at = self.linear_scale[lin[free]]
+            if self.mixing is not None:  # blinded: every affine unknown may move this block
+                unwhiten_free = unwhiten[:, free] @ (self.mixing[index[free]] / self.linear_scale)
+                linear_at = np.arange(self.linear.size)
+                scale_at = self.linear_scale
             self.moments.append(_BlockMoments(
-                tensor, along, unwhiten, unwhiten[:, free], index, free, lin[free],
-                self.linear_scale[lin[free]],
+                tensor, along, unwhiten, unwhiten_free, index, free, linear_at, scale_at,
                 np.flatnonzero(tilts >= 0), tilts[tilts >= 0],
                 1.0 / float(problem.sigmas[b.contact]),
             ))
@@ -377,7 +406,8 @@ class _EdgeMoments(_Reduced):
         theta = self.theta.copy()
         theta[self.nonlinear] = z
         k, n_lin = self.nonlinear.size, self.linear.size
-        frames = {c: _edge_projectors(shape, theta[problem.shape_slices[c]])
+        seen = problem.sample_theta(theta)
+        frames = {c: _edge_projectors(shape, seen[problem.shape_slices[c]])
                   for c, shape in enumerate(problem.shapes)}
         gram = np.zeros((n_lin, n_lin))
         gradient = np.zeros(n_lin)
@@ -386,7 +416,7 @@ class _EdgeMoments(_Reduced):
             # (6 x 6) sums of W^T P W over the samples, for each P of _edge_projectors
             q = (frames[b.contact] @ m.tensor).reshape(-1, 7, 7) * m.weight**2
             quads.append(q)
-            xi = m.unwhiten @ np.r_[theta[m.index], 1.0, m.along]
+            xi = m.unwhiten @ np.r_[seen[m.index], 1.0, m.along]
             gram[np.ix_(m.linear_at, m.linear_at)] += (
                 m.unwhiten_free.T @ q[0] @ m.unwhiten_free * np.outer(m.scale, m.scale)
             )
@@ -401,8 +431,9 @@ class _EdgeMoments(_Reduced):
         # Gram of Z = [J_n, r] and Z^T A at the new affine values
         zz = np.zeros((k + 1, k + 1))
         za = np.zeros((k + 1, n_lin))
+        seen = problem.sample_theta(theta)
         for m, q in zip(self.moments, quads):
-            xi = m.unwhiten @ np.r_[theta[m.index], 1.0, m.along]
+            xi = m.unwhiten @ np.r_[seen[m.index], 1.0, m.along]
             rows = np.r_[m.tilt_at, k]  # where this block's tilt columns and r go in Z
             tl = m.tilts
             t = tl.size
@@ -544,9 +575,11 @@ def solve_separable(
     where variable projection does not apply (see the module docstring); the caller then solves
     the joint problem.
     """
-    if problem.projection is not None or not _rows_supported(problem, start, columns):
+    if not _rows_supported(problem, start, columns):
         return None
     mask = affine_mask(problem)
+    if not _blinding_separable(problem, mask):
+        return None
     linear = mask[columns]
     if not np.any(linear):
         return None
@@ -609,6 +642,47 @@ def solve_separable(
               int(np.count_nonzero(nonlinear)), int(np.count_nonzero(linear)), count[0], message)
     return _fit(best, status, message, count[0], residuals, columns[linear], lower[linear],
                 upper[linear])
+
+
+def _blinding_separable(problem: CalibrationProblem, mask: NDArray[np.bool_]) -> bool:
+    """True when the blinding projection (if any) leaves the nonlinear unknowns alone: then the
+    samples' parameters are the nonlinear ones plus an affine map of the affine ones, and the
+    residuals stay affine in those (see `blinding_projection`)."""
+    projection = problem.projection
+    if projection is None:
+        return True
+    nonlinear = ~mask
+    return bool(
+        np.array_equal(projection[np.ix_(nonlinear, nonlinear)], np.eye(int(nonlinear.sum())))
+        and not np.any(projection[np.ix_(mask, nonlinear)])
+        and not np.any(projection[np.ix_(nonlinear, mask)])
+    )
+
+
+def blinding_projection(
+    problem: CalibrationProblem, blind: FloatArray, columns: NDArray[np.int64], scales: FloatArray
+) -> FloatArray | None:
+    """The projection of `Identifiability.projection` for blind directions that lie in the
+    affine unknowns, their negligible nonlinear components dropped; None when one has a real
+    nonlinear part (below ``CLEAN_TOLERANCE`` of the direction counts as negligible).
+
+    The directions a motion does not explore are found numerically: a combination of affine
+    unknowns (an edge offset and every contact point along a joint axis) comes out with ~1e-5 of
+    tilt in it from noise and the finite motion.  Without that the blinded problem keeps the
+    affine/nonlinear split exactly, and its re-solves can use variable projection too.
+    """
+    full = np.eye(problem.size)
+    if blind.shape[1] == 0:
+        return full
+    affine = affine_mask(problem)[columns]
+    for j in range(blind.shape[1]):
+        if np.linalg.norm(blind[~affine, j]) > CLEAN_TOLERANCE * np.linalg.norm(blind[:, j]):
+            return None
+    basis, _ = np.linalg.qr(blind[affine])
+    inside = columns[affine]
+    local = np.eye(inside.size) - basis @ basis.T
+    full[np.ix_(inside, inside)] = scales[affine, None] * local / scales[None, affine]
+    return full
 
 
 def _rows_supported(

@@ -181,9 +181,42 @@ def test_falls_back_where_it_does_not_apply() -> None:
     # nothing affine among the free columns
     tilts = np.flatnonzero(~affine_mask(problem))
     assert solve_separable(problem, start, tilts, lower[tilts], upper[tilts], scale[tilts], 200) is None
-    # a blinded problem (identifiability hold) goes to the joint solver
-    problem.blind(np.eye(problem.size), start)
+    # a blinding that mixes a tilt with an affine unknown goes to the joint solver
+    mask = affine_mask(problem)
+    tilt, offset = int(np.flatnonzero(~mask)[0]), int(np.flatnonzero(mask)[0])
+    mixing = np.eye(problem.size)
+    mixing[tilt, offset] = mixing[offset, tilt] = 0.1
+    problem.blind(mixing, start)
     assert solve_separable(problem, start, columns, lower, upper, scale, 200) is None
+
+
+@pytest.mark.parametrize(("shape_type", "kind"), [("edge", "point"), ("face", "point")])
+def test_blinded_problem_same_optimum_as_the_joint_solver(shape_type: str, kind: str) -> None:
+    """A blinding within the affine unknowns (as calibrate's hold of an undetermined edge offset
+    and the contact points along an axis): both evaluators solve it, to the joint optimum."""
+    from lcest.calib.varpro import blinding_projection
+
+    problem, start = problem_for(shape_type, kind)
+    columns = np.arange(problem.size)
+    mask = affine_mask(problem)
+    scales = np.array([problem.slots[i].parameter.scale for i in columns])
+    rng = np.random.default_rng(5)
+    direction = np.where(mask, rng.normal(size=problem.size), 0.0)
+    direction[~mask] = 1e-6  # the numerical residue a real analysis leaves in the tilts
+    direction /= np.linalg.norm(direction)
+    projection = blinding_projection(problem, direction[:, None], columns, scales)
+    assert projection is not None
+    anchor = start + rng.normal(scale=1e-3, size=problem.size) * mask
+    problem.blind(projection, anchor)
+    separable, joint = both(problem, anchor)
+    assert separable.cost == pytest.approx(joint.cost, rel=1e-9)  # type: ignore[attr-defined]
+    jac = problem.jacobian(joint.theta, columns)  # type: ignore[attr-defined]
+    std = np.sqrt(np.diag(np.linalg.pinv(jac.T @ jac)))
+    assert np.all(np.abs(separable.theta - joint.theta) < 1e-4 * std)  # type: ignore[attr-defined]
+    # a direction with a real tilt part is not cleaned: the caller keeps the whole projection
+    direction[~mask] = 0.3
+    assert blinding_projection(problem, direction[:, None] / np.linalg.norm(direction), columns,
+                               scales) is None
 
 
 def test_affine_only_problem_is_solved_in_closed_form() -> None:
