@@ -148,6 +148,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--logs", type=int, nargs="+", default=[3, 10, 30])
+    parser.add_argument("--whole", type=int, nargs="*", default=[],
+                        help="also time the whole calibrate at these log counts")
+    parser.add_argument("--leave-one-out", action="store_true",
+                        help="with --whole: include the leave-one-out check")
     parser.add_argument("--reference", action="store_true",
                         help="the paper's setting: one more log whose contact point is known "
                         "(1 mm std) as a reference")
@@ -198,6 +202,26 @@ def main() -> None:
                        + [log.after for log in results["joint 2-point"].logs])
     scale = np.maximum(np.abs(a), 1e-3)
     print(f"  calibrated geometry and points differ by {np.max(np.abs(a - n) / scale):.1e} relative")
+    for count in args.whole:
+        whole_at(count, args.samples, args.leave_one_out)
+
+
+def whole_at(count: int, samples: int, leave_one_out: bool) -> None:
+    """The whole calibrate on ``count`` logs, once each: calibrate's solver against the joint
+    trf with the analytic Jacobian in every solve (2-point there takes minutes at 30 logs)."""
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        logs, ruler = sessions(Path(tmp), samples, count)
+    line = []
+    for solver in ("separable", "joint"):
+        options = CalibrationOptions(leave_one_out=leave_one_out, solver=solver)  # type: ignore[arg-type]
+        start = time.perf_counter()
+        calibrate(ruler.contacts, logs, [], options)  # type: ignore[arg-type, attr-defined]
+        line.append(time.perf_counter() - start)
+    print(f"  whole calibrate, {count} logs x {samples}{', leave-one-out' if leave_one_out else ''}:"
+          f" calibrate's solver {line[0]:.2f} s, joint analytic {line[1]:.2f} s:"
+          f" {line[1] / line[0]:.1f}x")
 
 
 if __name__ == "__main__":

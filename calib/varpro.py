@@ -25,8 +25,8 @@ The solve stops like scipy's ``ftol`` test, but taken on the Gauss-Newton model 
 near the optimum the measured change of the cost is below its rounding.
 
 Where it does not apply the caller solves the joint problem as before: a robust loss (the inner
-problem would not be linear), no affine free parameter, a blinded problem (its blind directions
-mix affine and nonlinear parameters), joint offsets, or an inner normal matrix too
+problem would not be linear), no affine free parameter, a blinding that mixes affine and
+nonlinear parameters (see `blinding_projection`), joint offsets, or an inner normal matrix too
 ill-conditioned to invert reliably.  The affine parameters' prior bounds are honoured by the
 inner solve itself (the caller still checks them, and would finish jointly from there).
 """
