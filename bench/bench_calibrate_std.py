@@ -34,21 +34,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_calibrate import GEOMETRY  # the same ruler/true geometry file as the speed benchmark
 
 HERE = Path(__file__).resolve().parent
 SAMPLE_LOGS = HERE.parent / "sample_logs"
 REFERENCE_STD = 0.002  # m per axis
 TRUE_POINT = np.array([0.06, -0.045, 0.0])  # link-3 frame, m (both sets)
 TRUE_DIRECTION = np.array([0.0, 0.0, 1.0])
-GEOMETRY = """lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {{type: edge, point: {point}, direction: {direction}}}
-    environment: point
-    prior: {{point: 0.03, direction_deg: 5}}
-"""
 TEST_CONFIGS = [(0.0, -0.5, 2.6), (0.4, -0.3, 2.9), (-0.5, -0.6, 2.4), (0.9, -0.4, 2.7)]
 TEST_ALONG = [0.12, 0.33, 0.2, 0.28]
 

@@ -180,6 +180,34 @@ FOREARM_EDGE_SWEEP: dict[str, Any] = {
 }
 
 
+#: A Cartesian stage (prismatic x, y, z) with a three-axis wrist (rz, ry, rx) ending in ``tool``:
+#: a robot with both joint kinds, for box/mesh calibration and per-kind joint noise.
+STAGE_URDF = """<?xml version="1.0"?>
+<robot name="stage">
+  <link name="base"/><link name="sx"/><link name="sy"/><link name="sz"/>
+  <link name="yaw"/><link name="pitch"/><link name="tool"/>
+  <joint name="x" type="prismatic"><parent link="base"/><child link="sx"/>
+    <axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+  <joint name="y" type="prismatic"><parent link="sx"/><child link="sy"/>
+    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+  <joint name="z" type="prismatic"><parent link="sy"/><child link="sz"/>
+    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
+  <joint name="rz" type="revolute"><parent link="sz"/><child link="yaw"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
+  <joint name="ry" type="revolute"><parent link="yaw"/><child link="pitch"/>
+    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
+  <joint name="rx" type="revolute"><parent link="pitch"/><child link="tool"/>
+    <axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="session")
+def stage_urdf() -> str:
+    """URDF text of the Cartesian stage with a wrist (`STAGE_URDF`)."""
+    return STAGE_URDF
+
+
 @pytest.fixture(scope="session")
 def forearm_face_and_probe() -> str:
     """Contact list items of the forearm face and the wrist probe (`FOREARM_FACE_AND_PROBE`)."""

@@ -72,29 +72,9 @@ def test_no_moving_joint_no_noise() -> None:
     assert noise.revolute is None and noise.prismatic is None and noise.words() == "none"
 
 
-STAGE = """<?xml version="1.0"?>
-<robot name="stage">
-  <link name="base"/><link name="sx"/><link name="sy"/><link name="sz"/>
-  <link name="yaw"/><link name="pitch"/><link name="tool"/>
-  <joint name="x" type="prismatic"><parent link="base"/><child link="sx"/>
-    <axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="y" type="prismatic"><parent link="sx"/><child link="sy"/>
-    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="z" type="prismatic"><parent link="sy"/><child link="sz"/>
-    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="rz" type="revolute"><parent link="sz"/><child link="yaw"/>
-    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-  <joint name="ry" type="revolute"><parent link="yaw"/><child link="pitch"/>
-    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-  <joint name="rx" type="revolute"><parent link="pitch"/><child link="tool"/>
-    <axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-</robot>
-"""
-
-
-def test_stage_estimate_reports_both_kinds(tmp_path: Path) -> None:
+def test_stage_estimate_reports_both_kinds(tmp_path: Path, stage_urdf: str) -> None:
     """A tool face pressed on a point: the stage slides it, the wrist tilts it, z keeps contact."""
-    (tmp_path / "stage.urdf").write_text(STAGE)
+    (tmp_path / "stage.urdf").write_text(stage_urdf)
     path = tmp_path / "face.yaml"
     path.write_text(
         "lcest: 1\nrobot: stage.urdf\ncontacts:\n  - name: tool\n    link: tool\n"

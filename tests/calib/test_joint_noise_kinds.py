@@ -27,7 +27,6 @@ from .test_mesh_box import (
     THREE_FACES,
     TRUE_RPY,
     TRUE_XYZ,
-    URDF,
     sessions_of,
     write_box_stl,
     write_geometry,
@@ -38,9 +37,9 @@ NOISE = 0.02  # deg on the wrist, mm on the stage
 
 
 @pytest.fixture(scope="module")
-def box_stage(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def box_stage(tmp_path_factory: pytest.TempPathFactory, stage_urdf: str) -> Path:
     folder = tmp_path_factory.mktemp("stage_noise")
-    (folder / "stage.urdf").write_text(URDF)
+    (folder / "stage.urdf").write_text(stage_urdf)
     write_box_stl(folder / "box.stl", HALF)
     write_geometry(folder, "box_true.yaml", "box", TRUE_XYZ, TRUE_RPY)
     write_geometry(folder, "box_ruler.yaml", "box", RULER_XYZ, RULER_RPY)

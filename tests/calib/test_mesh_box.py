@@ -31,25 +31,6 @@ from lcest.jointlog import JointLog, LogSource
 from lcest.shapes import Box, ContactSpec, Mesh, Prior
 from lcest.simulate import SimulationOptions, simulate, truth_from_dict, write_simulated
 
-URDF = """<?xml version="1.0"?>
-<robot name="stage">
-  <link name="base"/><link name="sx"/><link name="sy"/><link name="sz"/>
-  <link name="yaw"/><link name="pitch"/><link name="tool"/>
-  <joint name="x" type="prismatic"><parent link="base"/><child link="sx"/>
-    <axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="y" type="prismatic"><parent link="sx"/><child link="sy"/>
-    <axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="z" type="prismatic"><parent link="sy"/><child link="sz"/>
-    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>
-  <joint name="rz" type="revolute"><parent link="sz"/><child link="yaw"/>
-    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-  <joint name="ry" type="revolute"><parent link="yaw"/><child link="pitch"/>
-    <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-  <joint name="rx" type="revolute"><parent link="pitch"/><child link="tool"/>
-    <axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="10" velocity="1"/></joint>
-</robot>
-"""
-
 HALF = np.array([0.1, 0.08, 0.06])  # half side lengths, metres
 TRUE_XYZ = np.array([0.05, 0.0, 0.02])  # box centre in the tool frame
 TRUE_RPY = np.zeros(3)
@@ -107,9 +88,9 @@ def write_geometry(folder: Path, name: str, kind: str, xyz: np.ndarray, rpy: np.
 
 
 @pytest.fixture(scope="module")
-def stage(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def stage(tmp_path_factory: pytest.TempPathFactory, stage_urdf: str) -> Path:
     folder = tmp_path_factory.mktemp("stage")
-    (folder / "stage.urdf").write_text(URDF)
+    (folder / "stage.urdf").write_text(stage_urdf)
     write_box_stl(folder / "box.stl", HALF)
     for kind in ("box", "mesh"):
         write_geometry(folder, f"{kind}_true.yaml", kind, TRUE_XYZ, TRUE_RPY)
