@@ -151,6 +151,11 @@ class CalibrationResult:
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
+    # the full posterior covariance of the free parameters (shape, joint offsets and environment,
+    # in the units of ``parameters``), labelled like `ParameterResult.label`: what the calibrated
+    # geometry file's ``covariance:`` blocks are cut from (lcest.geometry_std)
+    covariance_labels: tuple[str, ...] = ()
+    covariance: FloatArray | None = None
 
     def parameter(self, label: str) -> ParameterResult:
         return next(p for p in self.parameters if p.label == label)
@@ -590,6 +595,8 @@ def calibrate(
         undetermined_explicit=explicit,
         joint_noise=joint_noise,
         joint_noise_prismatic=prismatic_noise,
+        covariance_labels=tuple(labels),
+        covariance=covariance,
     )
 
 

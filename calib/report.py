@@ -87,6 +87,9 @@ def calibrated_geometry(
         metadata["held_at_prior"] = [
             {"parameter": p.name, "reason": p.reason} for p in mine if p.held
         ]
+        block = contact_covariance(result, spec.name)
+        if block is not None:
+            metadata["covariance"] = block
         provenance: dict[str, Any] = {
             "logs": list(logs),
             "date": date,
@@ -118,6 +121,31 @@ def calibrated_geometry(
     robot = robot_spec or (str(geometry.robot_path.resolve()) if geometry.robot_path else None)
     robot = robot or geometry.robot_spec
     return replace(geometry, path=output, robot_spec=robot, contacts=tuple(contacts))
+
+
+def contact_covariance(result: CalibrationResult, contact: str) -> dict[str, Any] | None:
+    """The ``covariance:`` block of one calibrated contact: its free shape parameters and the
+    joint offsets, with every correlation between them (`lcest.geometry_std.covariance_document`),
+    or None when calibrate kept no covariance.  Parameters whose variance is not finite (neither
+    data nor prior determine them) are left out: the block must be a valid covariance."""
+    from lcest.geometry_std import JOINT_OFFSET_PREFIX, covariance_document
+
+    if result.covariance is None:
+        return None
+    prefix = f"{contact}."
+    keep = [
+        i for i, label in enumerate(result.covariance_labels)
+        if (label.startswith(prefix) or label.startswith(JOINT_OFFSET_PREFIX))
+        and math.isfinite(float(result.covariance[i, i]))
+    ]
+    if not keep:
+        return None
+    names = [
+        label.removeprefix(prefix) if label.startswith(prefix) else label
+        for label in (result.covariance_labels[i] for i in keep)
+    ]
+    matrix = result.covariance[np.ix_(keep, keep)]
+    return covariance_document(names, 0.5 * (matrix + matrix.T))
 
 
 def _vector(v: FloatArray | None) -> list[float | None] | None:

@@ -79,7 +79,6 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     from lcest.estimate import (
         EstimateOptions,
         estimate_many,
-        geometry_uncertainty_notes,
         quality_failures,
     )
     from lcest.geometry import load_geometry
@@ -102,7 +101,6 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale,
     )
-    notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
     with progress(estimate_many(logs, geo, options, jobs=jobs), len(logs), "estimating") as bar:
@@ -117,7 +115,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 reasons.extend(gate)
                 # The report says why the gate failed, not only stderr (exit 3 keeps the report).
                 prefix = f"{result.log}: "
-                extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate] + notes
+                extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate]
                 results.append(replace(result, warnings=(*result.warnings, *extra)))
             if as_jsonl:
                 click.echo(dumps(results[-1].to_json(), indent=None))

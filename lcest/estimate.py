@@ -434,37 +434,6 @@ def estimate_many(
         yield from pool.map(_worker_estimate, tasks)
 
 
-def geometry_uncertainty_notes(geometry: Geometry, contact: str | None = None) -> list[str]:
-    """Warnings for contacts whose geometry file carries its own std (a calibrated file).
-
-    The estimate's covariance covers the joint noise of the log only; the uncertainty of the
-    shape itself is not propagated into it, so say how large it is.
-    """
-    notes = []
-    for spec in selected_contacts(geometry, contact):
-        stds = spec.metadata.get("std") if isinstance(spec.metadata, dict) else None
-        if not isinstance(stds, dict):
-            continue
-        lengths: list[float] = []
-        angles: list[float] = []
-        for key, value in stds.items():
-            values = value.values() if isinstance(value, dict) else [value]
-            numbers = [float(v) for v in values if isinstance(v, (int, float))]
-            (angles if key.endswith("_deg") else lengths).extend(numbers)
-        parts = []
-        if lengths:
-            parts.append(f"lengths up to {max(lengths) * 1000:.3g} mm")
-        if angles:
-            parts.append(f"directions up to {max(angles):.3g} deg")
-        if parts:
-            notes.append(
-                f"contact {spec.name}: the geometry file gives its own uncertainty "
-                f"({', '.join(parts)}); the std above covers the log's joint noise only and "
-                "does not include it"
-            )
-    return notes
-
-
 def _window_words(options: EstimateOptions) -> str:
     """``--start 50 s and the end of the log`` for messages about an empty window."""
     start = "the start of the log" if options.start_s is None else f"--start {options.start_s:g} s"

@@ -43,8 +43,10 @@ from lcest.shapes import (
 
 FORMAT_VERSION = 1
 # Keys calibrate writes into its output (per-parameter std, what it held at the prior, how the
-# file was made).  Accepted at the top level and per contact, kept verbatim in `metadata`.
-METADATA_KEYS: tuple[str, ...] = ("std", "held_at_prior", "provenance")
+# file was made, and per contact the full covariance of the refined parameters, which
+# `lcest.geometry_std` reads back).  Accepted at the top level and per contact, kept verbatim in
+# `metadata`.
+METADATA_KEYS: tuple[str, ...] = ("std", "held_at_prior", "provenance", "covariance")
 TOP_KEYS: tuple[str, ...] = ("lcest", "robot", "package_dirs", "joint_names", "contacts")
 CONTACT_KEYS: tuple[str, ...] = (
     "name", "link", "shape", "environment", "sigma", "prior", "free"
@@ -546,8 +548,15 @@ def _contact(check: _Checker, value: Any, key: str, base_dir: Path,
             names.append(item)
         free = tuple(names)
     metadata = {k: entry[k] for k in METADATA_KEYS if k in entry}
-    return ContactSpec(name=name, link=link, shape=shape, environment=environment,
+    spec = ContactSpec(name=name, link=link, shape=shape, environment=environment,
                        sigma=sigma, prior=prior, free=free, metadata=metadata)
+    if "covariance" in metadata:
+        from lcest.geometry_std import check_covariance
+
+        problem = check_covariance(metadata["covariance"], spec)
+        if problem is not None:
+            raise check.fail(_join(key, "covariance"), problem)
+    return spec
 
 
 def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> Geometry:

@@ -30,8 +30,9 @@ from numpy.typing import NDArray
 
 from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
 from lcest.errors import SolverError
+from lcest.geometry_std import geometry_uncertainty, shape_jacobian
 from lcest.results import ContactEstimate
-from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere, canonical_sign
+from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
 log = logging.getLogger(__name__)
 
@@ -284,6 +285,7 @@ def contact_estimate(
     joint_noise: float | None = None,
     joint_noise_prismatic: float | None = None,
     bias_note: str = "",
+    geometry_jacobian: FloatArray | None = None,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -295,8 +297,18 @@ def contact_estimate(
     ``covariance`` is the sandwich covariance, ``isotropic`` sigma^2 (J^T J)^-1 (both of the
     parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.  The
     ``bias*`` and ``joint_noise`` fields describe the errors-in-variables correction (`lcest.eiv`).
+    ``geometry_jacobian`` is ``J_g``, the derivative of the parameters with respect to the shape
+    parameters of `lcest.geometry_std.geometry_uncertainty` (``spec``'s); ``J_g Sigma_g J_g^T``
+    joins ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does
+    not depend on it.
     """
+    geometry = geometry_part(spec, geometry_jacobian)
+    if geometry.covariance is not None:
+        covariance = covariance + geometry.covariance
     covariance, std = mark_undetermined(covariance, weak)
+    covariance_geometry = geometry.covariance
+    if covariance_geometry is not None:
+        covariance_geometry, _ = mark_undetermined(covariance_geometry, weak)
     isotropic, _ = mark_undetermined(isotropic, weak)
     if weak_direction is None:
         weak_direction = canonical_sign(spread.vectors[:, 0])
@@ -333,7 +345,41 @@ def contact_estimate(
         joint_noise=joint_noise,
         joint_noise_prismatic=joint_noise_prismatic,
         bias_note=bias_note,
+        covariance_geometry=covariance_geometry,
+        geometry_uncertainty=geometry.source,
+        geometry_parameters=geometry.parameters,
+        geometry_note=geometry.note,
     )
+
+
+@dataclass(frozen=True)
+class GeometryPart:
+    """The geometry term of a covariance: ``J_g Sigma_g J_g^T`` (None: nothing added), where
+    ``Sigma_g`` came from, the shape parameters it covers and what was not propagated."""
+
+    covariance: FloatArray | None
+    source: str
+    parameters: tuple[str, ...] = ()
+    note: str = ""
+
+
+def geometry_part(spec: ContactSpec, jacobian: FloatArray | None) -> GeometryPart:
+    """`GeometryPart` of ``spec`` given the solver's ``J_g`` (None: the solver has none)."""
+    from lcest.geometry_std import GEOMETRY_EXACT, geometry_uncertainty, propagated
+
+    uncertainty = geometry_uncertainty(spec)
+    if uncertainty is None:
+        return GeometryPart(None, GEOMETRY_EXACT)
+    names = tuple(n for n, v in zip(uncertainty.names, np.diag(uncertainty.covariance)) if v > 0)
+    if jacobian is None:
+        return GeometryPart(
+            None,
+            uncertainty.source,
+            names,
+            f"the geometry's uncertainty is not propagated for {spec.shape.type} against "
+            f"{spec.environment}: the std covers the joint noise only",
+        )
+    return GeometryPart(propagated(uncertainty, jacobian), uncertainty.source, names, uncertainty.note)
 
 
 def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
@@ -403,6 +449,16 @@ class LinearAccumulator:
         self._p1w = np.zeros(10)  # sum w x_j x_k
         self._p1 = np.zeros(10)  # sum x_j x_k
         self._p2 = np.zeros((10, 10))  # sum w^2 (x_j x_k)(x_l x_m)
+        # the geometry's uncertainty (lcest.geometry_std): sums over weighted poses from which the
+        # closed-form solution can be re-solved exactly for any shape, kept only when the
+        # geometry states an uncertainty
+        self._geometry = geometry_uncertainty(spec)
+        self._gw = 0.0  # sum w
+        self._gR = np.zeros((3, 3))  # sum w R
+        self._gt = np.zeros(3)  # sum w t
+        self._gRR = np.zeros((9, 9))  # sum w vec(R) vec(R)^T  (vec row-major: [a*3 + j])
+        self._gRx = np.zeros((9, 3))  # sum w vec(R) (R^T t)^T (point), vec(R) t^T (plane, line)
+        self._gtt = np.zeros((3, 3))  # sum w t t^T (plane, line)
 
     @property
     def count(self) -> int:
@@ -456,6 +512,96 @@ class LinearAccumulator:
             self._update_moments(self._swept_points(rot, shifted), w)
         else:
             self._update_normal(rot, shifted, w)
+        if self._geometry is not None:
+            self._update_geometry(rot, shifted, w)
+
+    def _update_geometry(self, rot: FloatArray, shifted: FloatArray, w: FloatArray) -> None:
+        """Add a chunk to the pose sums the shape derivative is solved from."""
+        flat = rot.reshape(len(rot), 9)
+        unit = bool(np.all(w == 1.0))
+        weighted = flat if unit else flat * w[:, None]
+        self._gw += float(w.sum())
+        self._gR += column_sums(weighted).reshape(3, 3)
+        self._gt += w @ shifted
+        self._gRR += weighted.T @ flat
+        if self._swept:
+            self._gRx += weighted.T @ shifted
+            self._gtt += (shifted if unit else shifted * w[:, None]).T @ shifted
+        else:
+            local = np.einsum("nji,nj->ni", rot, shifted)  # R^T t
+            self._gRx += weighted.T @ local
+
+    def _point_from_sums(self, shape: Shape) -> FloatArray:
+        """The closed-form environment point (shifted world frame) with ``shape`` instead of the
+        contact's own, from the pose sums: exact, whatever the shape."""
+        rr = self._gRR.reshape(3, 3, 3, 3)  # [a, j, b, k] = sum w R_aj R_bk
+        rx = self._gRx.reshape(3, 3, 3)  # [a, j, k] = sum w R_aj (R^T t)_k
+        if isinstance(shape, Edge):
+            u, a = shape.direction, shape.point
+            normal = self._gw * np.eye(3) - np.einsum("ajbk,j,k->ab", rr, u, u)
+            rhs = (
+                self._gR @ a + self._gt - (self._gR @ u) * float(u @ a)
+                - np.einsum("ajk,j,k->a", rx, u, u)
+            )
+        elif isinstance(shape, Face):
+            n, a = shape.normal, shape.point
+            normal = np.einsum("ajbk,j,k->ab", rr, n, n)
+            rhs = (self._gR @ n) * float(n @ a) + np.einsum("ajk,j,k->a", rx, n, n)
+        else:
+            assert isinstance(shape, Point)
+            normal = self._gw * np.eye(3)
+            rhs = self._gR @ shape.point + self._gt
+        return np.asarray(pseudo_inverse(normal) @ rhs, dtype=np.float64)
+
+    def _moments_from_sums(self, shape: Shape) -> tuple[FloatArray, FloatArray, float]:
+        """Centroid, scatter (shifted world frame) and radius of the swept points of ``shape``
+        (a robot point or sphere centre), from the pose sums."""
+        if isinstance(shape, Sphere):
+            a, radius = np.asarray(shape.center, dtype=np.float64), float(shape.radius)
+        else:
+            assert isinstance(shape, Point)
+            a, radius = np.asarray(shape.point, dtype=np.float64), 0.0
+        rr = self._gRR.reshape(3, 3, 3, 3)
+        cross = np.einsum("ajb,j->ab", self._gRx.reshape(3, 3, 3), a)  # sum w (R a) t^T
+        second = np.einsum("ajbk,j,k->ab", rr, a, a) + cross + cross.T + self._gtt
+        centroid = (self._gR @ a + self._gt) / self._gw
+        scatter = second / self._gw - np.outer(centroid, centroid)
+        return centroid, 0.5 * (scatter + scatter.T), radius
+
+    def _plane_from_sums(
+        self, shape: Shape, normal: FloatArray, axes: tuple[FloatArray, FloatArray],
+        centroid: FloatArray, radius: float,
+    ) -> FloatArray:
+        """(tilt_1, tilt_2, offset) of the plane fitted with ``shape``, in the chart of the
+        estimate (``normal``, ``axes`` about ``centroid``, offset of a sphere's ``radius``)."""
+        moved, scatter, moved_radius = self._moments_from_sums(shape)
+        fitted = np.linalg.eigh(scatter)[1][:, 0]
+        scaled = fitted / float(fitted @ normal)  # normal + tilt_1 axis_1 + tilt_2 axis_2
+        return np.array([
+            scaled @ axes[0],
+            scaled @ axes[1],
+            float(scaled @ (moved - centroid)) - (moved_radius - radius),
+        ])
+
+    def _line_from_sums(
+        self, shape: Shape, direction: FloatArray, axes: tuple[FloatArray, FloatArray],
+        centroid: FloatArray,
+    ) -> FloatArray:
+        """(tilt_1, tilt_2, shift_1, shift_2) of the line fitted with ``shape``, in the chart of
+        the estimate (``direction``, ``axes`` about ``centroid``)."""
+        moved, scatter, _ = self._moments_from_sums(shape)
+        fitted = np.linalg.eigh(scatter)[1][:, 2]
+        scaled = fitted / float(fitted @ direction)
+        tilts = np.array([scaled @ axes[0], scaled @ axes[1]])
+        along = float(direction @ (moved - centroid))
+        shifts = np.array([axes[0] @ (moved - centroid), axes[1] @ (moved - centroid)]) - along * tilts
+        return np.concatenate([tilts, shifts])
+
+    def _shape_jacobian(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
+        """``J_g`` of the closed form (None when the geometry is taken as exact)."""
+        if self._geometry is None:
+            return None
+        return shape_jacobian(self._geometry, solution)
 
     def _keep_configurations(
         self, n: int, weights: FloatArray | None, configurations: FloatArray | None
@@ -658,6 +804,7 @@ class LinearAccumulator:
             joint_noise=None if found is None else found.joint_std,
             joint_noise_prismatic=None if found is None else found.prismatic_std,
             bias_note=note,
+            geometry_jacobian=self._shape_jacobian(self._point_from_sums),
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
@@ -747,6 +894,9 @@ class LinearAccumulator:
             plane=(normal, offset),
             link_point=_robot_point(spec),
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
+            geometry_jacobian=self._shape_jacobian(
+                lambda shape: self._plane_from_sums(shape, normal, (axis_1, axis_2), centroid, radius)
+            ),
         )
 
     def _estimate_line(self, sigma: float | None) -> ContactEstimate:
@@ -815,6 +965,9 @@ class LinearAccumulator:
             line=(world_centroid, direction),
             link_point=_robot_point(spec),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
+            geometry_jacobian=self._shape_jacobian(
+                lambda shape: self._line_from_sums(shape, direction, (axis_1, axis_2), centroid)
+            ),
         )
 
 

@@ -435,6 +435,23 @@ def _uncertainty(
     return covariance, sigma_used**2 * bread_inv, sigma_used, source, bread, weight
 
 
+def _shape_jacobian(
+    spec: ContactSpec, fit: _Fit, bread: FloatArray, residuals_with: Callable[[Shape], FloatArray]
+) -> FloatArray | None:
+    """``J_g`` of a converged fit (`lcest.geometry_std`): the Gauss-Newton step
+    ``-B^-1 J^T W r(shape)`` of the re-centred problem with a perturbed shape, differentiated
+    (the implicit-function derivative of the optimum); None when the geometry is taken as exact.
+    ``residuals_with(shape)`` evaluates the re-centred problem's residuals at zero with ``shape``.
+    """
+    from lcest.geometry_std import geometry_uncertainty, shape_jacobian
+
+    uncertainty = geometry_uncertainty(spec)
+    if uncertainty is None:
+        return None
+    step = pseudo_inverse(bread) @ (fit.jacobian * fit.weights[:, None]).T
+    return shape_jacobian(uncertainty, lambda shape: -(step @ residuals_with(shape)))
+
+
 # ----------------------------------------------------------------------------------------------
 # Solid shape against an environment point
 
@@ -560,6 +577,10 @@ def _solve_point(
                 f"{fmt_vec(direction)}; the contact position along it is undetermined (roll or "
                 f"tilt the link further, at least {needed:.2g} deg rms)"
             )
+    geometry_jacobian = _shape_jacobian(
+        spec, fit, bread,
+        lambda shape: _point_problem(shape, rot, shifted, np.zeros(3)).evaluate(fit.theta)[0],
+    )
     q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
     # a rolling contact wanders over the surface: report the surface point nearest its mean
     _, _, nearest = shape_distance(spec.shape, q)
@@ -585,6 +606,7 @@ def _solve_point(
         converged=fit.converged,
         iterations=fit.iterations,
         message="" if fit.converged else fit.message,
+        geometry_jacobian=geometry_jacobian,
     )
 
 
@@ -726,6 +748,12 @@ def _solve_plane(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
+        geometry_jacobian=_shape_jacobian(
+            spec, final, bread,
+            lambda moved: _plane_problem(moved, rot, shifted, normal, axes, pivot_plane).evaluate(
+                np.zeros(3)
+            )[0],
+        ),
     )
 
 
@@ -870,6 +898,14 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
+        geometry_jacobian=_shape_jacobian(
+            spec, final, bread,
+            lambda moved: _line_problem(
+                transform_points(rot, trans - origin, moved.point),  # type: ignore[attr-defined]
+                rotate_vectors(rot, moved.direction),  # type: ignore[attr-defined]
+                direction, axes, pivot,
+            ).evaluate(np.zeros(4))[0],
+        ),
     )
 
 

@@ -63,6 +63,7 @@ def format_contact(contact: ContactEstimate) -> list[str]:
             for name, s in zip(contact.parameter_names, contact.std)
         )
         lines.append(f"    std           {stds}")
+    lines.extend(_geometry_lines(contact))
     lines.append(
         f"    residual      rms distance {_mm(contact.rms_residual)}, sigma {_mm(contact.sigma)} "
         f"per direction ({'given' if contact.sigma_source == 'given' else 'from residuals'}), "
@@ -83,6 +84,34 @@ def format_contact(contact: ContactEstimate) -> list[str]:
         lines.append(f"    bias          {contact.bias_note}")
     if not contact.converged:
         lines.append(f"    converged     NO: {contact.message}")
+    return lines
+
+
+def _std_words(contact: ContactEstimate, stds: Any) -> str:
+    """Per axis (point) or per parameter: ``x 0.080 mm, ...`` / ``tilt_1 0.0012, ...``."""
+    if contact.position is not None:
+        return ", ".join(f"{'xyz'[i]} {_mm(s)}" for i, s in enumerate(stds))
+    return ", ".join(
+        f"{name} {'undetermined' if not math.isfinite(s) else f'{s:.3g}'}"
+        for name, s in zip(contact.parameter_names, stds)
+    )
+
+
+def _geometry_lines(contact: ContactEstimate) -> list[str]:
+    """How the std splits into joint noise and the geometry's own uncertainty."""
+    from lcest.geometry_std import GEOMETRY_EXACT, words
+
+    if contact.geometry_uncertainty == GEOMETRY_EXACT:
+        return ["    geometry      taken as exact (the geometry file states no prior and no "
+                "covariance): the std covers the joint noise only"]
+    lines = [f"    std noise     {_std_words(contact, contact.std_noise)}"]
+    if contact.covariance_geometry is not None:
+        lines.append(
+            f"    std geometry  {_std_words(contact, contact.std_geometry)} "
+            f"({words(contact.geometry_uncertainty)}: {', '.join(contact.geometry_parameters)})"
+        )
+    if contact.geometry_note:
+        lines.append(f"    geometry      {contact.geometry_note}")
     return lines
 
 

@@ -61,6 +61,35 @@ class ContactEstimate:
     joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
     joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
+    # the geometry's own uncertainty (lcest.geometry_std): ``covariance`` and ``std`` include
+    # ``covariance_geometry = J_g Sigma_g J_g^T`` (None: nothing added); ``geometry_uncertainty``
+    # says where Sigma_g came from ("prior" | "calibrated" | "exact"), ``geometry_parameters``
+    # names the shape parameters it covers, ``geometry_note`` what was not propagated
+    covariance_geometry: FloatArray | None = None
+    geometry_uncertainty: str = "exact"
+    geometry_parameters: tuple[str, ...] = ()
+    geometry_note: str = ""
+
+    @property
+    def std_geometry(self) -> FloatArray:
+        """The geometry's share of the std (units of ``std``): zeros when taken as exact,
+        infinite wherever ``std`` is."""
+        if self.covariance_geometry is None:
+            part = np.zeros_like(self.std)
+        else:
+            part = np.sqrt(np.clip(np.diag(self.covariance_geometry), 0.0, None))
+        return np.where(np.isfinite(self.std), part, np.inf)
+
+    @property
+    def std_noise(self) -> FloatArray:
+        """The std without the geometry term: joint noise and the bias correction's own
+        uncertainty (units of ``std``), infinite wherever ``std`` is."""
+        noise = self.covariance
+        if self.covariance_geometry is not None:
+            noise = self.covariance - self.covariance_geometry
+        with np.errstate(invalid="ignore"):
+            part = np.sqrt(np.clip(np.diag(noise), 0.0, None))
+        return np.where(np.isfinite(self.std), part, np.inf)
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -80,6 +109,13 @@ class ContactEstimate:
             {
                 "covariance": _list(self.covariance),
                 "std": _list(self.std),
+                "std_noise": _list(self.std_noise),
+                "std_geometry": _list(self.std_geometry),
+                "geometry_uncertainty": self.geometry_uncertainty,
+                "geometry_parameters": list(self.geometry_parameters),
+                "covariance_geometry": None
+                if self.covariance_geometry is None
+                else _list(self.covariance_geometry),
                 "parameters": list(self.parameter_names),
                 "rms_residual": float(self.rms_residual),
                 "sigma": float(self.sigma),
@@ -106,6 +142,8 @@ class ContactEstimate:
             out["joint_noise_mm"] = float(self.joint_noise_prismatic * 1e3)
         if self.bias_note:
             out["bias_note"] = self.bias_note
+        if self.geometry_note:
+            out["geometry_note"] = self.geometry_note
         if self.message:
             out["message"] = self.message
         return out
