@@ -18,11 +18,12 @@ numbers:
   estimate says so.
 
 ``J_g`` is the derivative of the reported environment parameters with respect to the shape
-parameters, by central differences of the solver's own solution: the closed forms re-solve from
-running sums that are exact functions of the shape (`lcest.linear.LinearAccumulator`), the
-nonlinear solvers take one Gauss-Newton step of the converged problem with the perturbed shape
-(the implicit-function derivative).  Either costs a few small matrix operations per parameter at
-the end, independent of the number of samples for the closed forms.
+parameters, by divided differences of the solver's own solution (`geometry_covariance`, which also
+keeps the second-order terms that matter at centimetre and degree errors): the closed forms
+re-solve from running sums that are exact functions of the shape
+(`lcest.linear.LinearAccumulator`), the nonlinear solvers take one Gauss-Newton step of the
+converged problem with the perturbed shape (the implicit-function derivative).  The closed forms
+cost a few 3x3 solves per parameter pair at the end, independent of the number of samples.
 
 What is not propagated: joint offsets that a calibrated covariance lists (the estimate does not
 apply calibrated offsets itself: they live in the URDF calibrate writes with ``--urdf-out``), and
@@ -51,11 +52,9 @@ GEOMETRY_SOURCES = (GEOMETRY_PRIOR, GEOMETRY_CALIBRATED, GEOMETRY_EXACT)
 #: Prefix of joint-offset parameters in a calibrated covariance (``joint_offset.joint2``, rad).
 JOINT_OFFSET_PREFIX = "joint_offset."
 
-#: Central-difference steps (m for lengths, rad for tilts and rotations).  The closed-form solution
-#: is a smooth rational function of the shape: the truncation error is ~step^2 relative to the
-#: curvature (1e-10), far below the rounding of the sums.
-LENGTH_STEP = 1e-5
-ANGLE_STEP = 1e-5
+#: Divided-difference step in whitened parameters (units of std): sqrt(3), the kurtosis of a
+#: Gaussian, makes the second-order scheme match its fourth moments (Norgaard et al. 2000).
+WHITENED_STEP = float(np.sqrt(3.0))
 
 #: Relative tolerance for a written covariance to count as symmetric and positive semi-definite.
 _PSD_TOLERANCE = 1e-9
@@ -80,18 +79,9 @@ class GeometryUncertainty:
         return tuple(self.model.names)
 
     @property
-    def active(self) -> NDArray[np.intp]:
-        """Indices of the parameters with a non-zero variance (the only ones differentiated)."""
-        return np.flatnonzero(np.diag(self.covariance) > 0.0)
-
-    def step(self, index: int) -> float:
-        return LENGTH_STEP if self.model.parameters[index].kind == "length" else ANGLE_STEP
-
-    def shape_at(self, index: int, offset: float) -> Shape:
-        """The contact's shape with parameter ``index`` moved by ``offset`` (its unit)."""
-        x = np.zeros(self.model.size)
-        x[index] = offset
-        return self.model.shape_at(x)  # type: ignore[no-any-return]
+    def uncertain(self) -> tuple[str, ...]:
+        """Names of the parameters with a non-zero variance."""
+        return tuple(n for n, v in zip(self.names, np.diag(self.covariance)) if v > 0.0)
 
 
 def geometry_uncertainty(spec: ContactSpec) -> GeometryUncertainty | None:
@@ -130,30 +120,52 @@ def geometry_uncertainty(spec: ContactSpec) -> GeometryUncertainty | None:
     return GeometryUncertainty(GEOMETRY_CALIBRATED, model, sigma_g, note)
 
 
-def shape_jacobian(
+def geometry_covariance(
     uncertainty: GeometryUncertainty, solution: Callable[[Shape], FloatArray]
 ) -> FloatArray:
-    """``J_g`` (p, k): d(solution)/d(shape parameters) by central differences over the
-    parameters with a non-zero variance (zero columns elsewhere).
+    """The geometry term of the covariance: ``E[e e^T]`` of the change ``e`` of
+    ``solution(shape)`` (the reported environment parameters solved with ``shape``) when the
+    shape parameters move by ``x ~ N(0, Sigma_g)``.
 
-    ``solution(shape)`` returns the reported environment parameters (p,) solved with ``shape``.
+    To first order that is ``J_g Sigma_g J_g^T``.  A ruler-measured shape is off by centimetres
+    and degrees, where the contact moves measurably non-linearly (an edge tilted about two axes at
+    once: the product of the tilts), so ``solution`` is differentiated by divided differences in
+    the whitened parameters ``x = L z`` (``L L^T = Sigma_g``) with steps of `WHITENED_STEP` (the
+    second-order divided-difference scheme of Norgaard, Poulsen and Ravn, 2000): gradients ``a_i``
+    and second derivatives ``B_ij`` (cross terms included) of a quadratic model, whose second
+    moment under ``z ~ N(0, I)`` is ``sum_i a_i a_i^T + 1/2 sum_ij B_ij B_ij^T + m m^T`` with the
+    mean change ``m = 1/2 sum_i B_ii``.  Exact for a solution quadratic in the shape parameters;
+    for a linear one it is ``J_g Sigma_g J_g^T``.  ``1 + 2 k^2`` solutions for ``k`` uncertain
+    parameter directions.
     """
-    columns: dict[int, FloatArray] = {}
-    for index in uncertainty.active:
-        h = uncertainty.step(int(index))
-        plus = np.asarray(solution(uncertainty.shape_at(int(index), h)), dtype=np.float64)
-        minus = np.asarray(solution(uncertainty.shape_at(int(index), -h)), dtype=np.float64)
-        columns[int(index)] = (plus - minus) / (2.0 * h)
-    size = len(next(iter(columns.values()))) if columns else 0
-    jacobian = np.zeros((size, uncertainty.model.size))
-    for index, column in columns.items():
-        jacobian[:, index] = column
-    return jacobian
+    values, vectors = np.linalg.eigh(uncertainty.covariance)
+    keep = values > max(float(values[-1]), 0.0) * 1e-12
+    root = vectors[:, keep] * np.sqrt(values[keep])
+    k = root.shape[1]
+    h = WHITENED_STEP
 
+    def at(z: FloatArray) -> FloatArray:
+        return np.asarray(solution(uncertainty.model.shape_at(root @ z)), dtype=np.float64)
 
-def propagated(uncertainty: GeometryUncertainty, jacobian: FloatArray) -> FloatArray:
-    """``J_g Sigma_g J_g^T``, symmetrised (units of the reported parameters, squared)."""
-    covariance = jacobian @ uncertainty.covariance @ jacobian.T
+    eye = np.eye(k)
+    centre = at(np.zeros(k))
+    plus = [at(h * eye[i]) for i in range(k)]
+    minus = [at(-h * eye[i]) for i in range(k)]
+    gradients = [(p - m) / (2.0 * h) for p, m in zip(plus, minus)]
+    second = np.zeros((k, k, len(centre)))
+    for i in range(k):
+        second[i, i] = (plus[i] + minus[i] - 2.0 * centre) / h**2
+        for j in range(i):
+            cross = (
+                at(h * (eye[i] + eye[j])) - at(h * (eye[i] - eye[j]))
+                - at(h * (eye[j] - eye[i])) + at(-h * (eye[i] + eye[j]))
+            ) / (4.0 * h**2)
+            second[i, j] = second[j, i] = cross
+    covariance = sum((np.outer(a, a) for a in gradients), np.zeros((len(centre),) * 2))
+    flat = second.reshape(k * k, -1)
+    covariance = covariance + 0.5 * flat.T @ flat
+    mean = 0.5 * np.einsum("iia->a", second)
+    covariance = covariance + np.outer(mean, mean)
     return np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64)
 
 
@@ -245,8 +257,7 @@ __all__ = [
     "check_covariance",
     "covariance_document",
     "geometry_uncertainty",
-    "propagated",
-    "shape_jacobian",
+    "geometry_covariance",
     "words",
 ]
 

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
 from lcest.errors import SolverError
-from lcest.geometry_std import geometry_uncertainty, shape_jacobian
+from lcest.geometry_std import geometry_covariance, geometry_uncertainty
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
@@ -285,7 +285,7 @@ def contact_estimate(
     joint_noise: float | None = None,
     joint_noise_prismatic: float | None = None,
     bias_note: str = "",
-    geometry_jacobian: FloatArray | None = None,
+    geometry_covariance: FloatArray | None = None,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -297,12 +297,12 @@ def contact_estimate(
     ``covariance`` is the sandwich covariance, ``isotropic`` sigma^2 (J^T J)^-1 (both of the
     parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.  The
     ``bias*`` and ``joint_noise`` fields describe the errors-in-variables correction (`lcest.eiv`).
-    ``geometry_jacobian`` is ``J_g``, the derivative of the parameters with respect to the shape
-    parameters of `lcest.geometry_std.geometry_uncertainty` (``spec``'s); ``J_g Sigma_g J_g^T``
-    joins ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does
-    not depend on it.
+    ``geometry_covariance`` is the geometry term (`lcest.geometry_std.geometry_covariance`, about
+    ``J_g Sigma_g J_g^T`` with ``spec``'s `lcest.geometry_std.geometry_uncertainty`); it joins
+    ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does not
+    depend on it.
     """
-    geometry = geometry_part(spec, geometry_jacobian)
+    geometry = geometry_part(spec, geometry_covariance)
     if geometry.covariance is not None:
         covariance = covariance + geometry.covariance
     covariance, std = mark_undetermined(covariance, weak)
@@ -363,15 +363,15 @@ class GeometryPart:
     note: str = ""
 
 
-def geometry_part(spec: ContactSpec, jacobian: FloatArray | None) -> GeometryPart:
-    """`GeometryPart` of ``spec`` given the solver's ``J_g`` (None: the solver has none)."""
-    from lcest.geometry_std import GEOMETRY_EXACT, geometry_uncertainty, propagated
+def geometry_part(spec: ContactSpec, covariance: FloatArray | None) -> GeometryPart:
+    """`GeometryPart` of ``spec`` given the solver's geometry term (None: the solver has none)."""
+    from lcest.geometry_std import GEOMETRY_EXACT
 
     uncertainty = geometry_uncertainty(spec)
     if uncertainty is None:
         return GeometryPart(None, GEOMETRY_EXACT)
-    names = tuple(n for n, v in zip(uncertainty.names, np.diag(uncertainty.covariance)) if v > 0)
-    if jacobian is None:
+    names = uncertainty.uncertain
+    if covariance is None:
         return GeometryPart(
             None,
             uncertainty.source,
@@ -379,7 +379,7 @@ def geometry_part(spec: ContactSpec, jacobian: FloatArray | None) -> GeometryPar
             f"the geometry's uncertainty is not propagated for {spec.shape.type} against "
             f"{spec.environment}: the std covers the joint noise only",
         )
-    return GeometryPart(propagated(uncertainty, jacobian), uncertainty.source, names, uncertainty.note)
+    return GeometryPart(covariance, uncertainty.source, names, uncertainty.note)
 
 
 def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
@@ -597,11 +597,11 @@ class LinearAccumulator:
         shifts = np.array([axes[0] @ (moved - centroid), axes[1] @ (moved - centroid)]) - along * tilts
         return np.concatenate([tilts, shifts])
 
-    def _shape_jacobian(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
-        """``J_g`` of the closed form (None when the geometry is taken as exact)."""
+    def _geometry_covariance(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
+        """The geometry term of the closed form ``solution`` (None: geometry taken as exact)."""
         if self._geometry is None:
             return None
-        return shape_jacobian(self._geometry, solution)
+        return geometry_covariance(self._geometry, solution)
 
     def _keep_configurations(
         self, n: int, weights: FloatArray | None, configurations: FloatArray | None
@@ -804,7 +804,7 @@ class LinearAccumulator:
             joint_noise=None if found is None else found.joint_std,
             joint_noise_prismatic=None if found is None else found.prismatic_std,
             bias_note=note,
-            geometry_jacobian=self._shape_jacobian(self._point_from_sums),
+            geometry_covariance=self._geometry_covariance(self._point_from_sums),
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
@@ -894,7 +894,7 @@ class LinearAccumulator:
             plane=(normal, offset),
             link_point=_robot_point(spec),
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
-            geometry_jacobian=self._shape_jacobian(
+            geometry_covariance=self._geometry_covariance(
                 lambda shape: self._plane_from_sums(shape, normal, (axis_1, axis_2), centroid, radius)
             ),
         )
@@ -965,7 +965,7 @@ class LinearAccumulator:
             line=(world_centroid, direction),
             link_point=_robot_point(spec),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
-            geometry_jacobian=self._shape_jacobian(
+            geometry_covariance=self._geometry_covariance(
                 lambda shape: self._line_from_sums(shape, direction, (axis_1, axis_2), centroid)
             ),
         )

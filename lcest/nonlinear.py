@@ -435,21 +435,22 @@ def _uncertainty(
     return covariance, sigma_used**2 * bread_inv, sigma_used, source, bread, weight
 
 
-def _shape_jacobian(
+def _geometry_covariance(
     spec: ContactSpec, fit: _Fit, bread: FloatArray, residuals_with: Callable[[Shape], FloatArray]
 ) -> FloatArray | None:
-    """``J_g`` of a converged fit (`lcest.geometry_std`): the Gauss-Newton step
-    ``-B^-1 J^T W r(shape)`` of the re-centred problem with a perturbed shape, differentiated
-    (the implicit-function derivative of the optimum); None when the geometry is taken as exact.
-    ``residuals_with(shape)`` evaluates the re-centred problem's residuals at zero with ``shape``.
+    """The geometry term of a converged fit (`lcest.geometry_std.geometry_covariance`) with the
+    solution of a perturbed shape taken as the Gauss-Newton step ``-B^-1 J^T W r(shape)`` of the
+    re-centred problem (to first order the implicit-function derivative of the optimum); None
+    when the geometry is taken as exact.  ``residuals_with(shape)`` evaluates the re-centred
+    problem's residuals with ``shape``.
     """
-    from lcest.geometry_std import geometry_uncertainty, shape_jacobian
+    from lcest.geometry_std import geometry_covariance, geometry_uncertainty
 
     uncertainty = geometry_uncertainty(spec)
     if uncertainty is None:
         return None
     step = pseudo_inverse(bread) @ (fit.jacobian * fit.weights[:, None]).T
-    return shape_jacobian(uncertainty, lambda shape: -(step @ residuals_with(shape)))
+    return geometry_covariance(uncertainty, lambda shape: -(step @ residuals_with(shape)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -577,7 +578,7 @@ def _solve_point(
                 f"{fmt_vec(direction)}; the contact position along it is undetermined (roll or "
                 f"tilt the link further, at least {needed:.2g} deg rms)"
             )
-    geometry_jacobian = _shape_jacobian(
+    geometry_covariance = _geometry_covariance(
         spec, fit, bread,
         lambda shape: _point_problem(shape, rot, shifted, np.zeros(3)).evaluate(fit.theta)[0],
     )
@@ -606,7 +607,7 @@ def _solve_point(
         converged=fit.converged,
         iterations=fit.iterations,
         message="" if fit.converged else fit.message,
-        geometry_jacobian=geometry_jacobian,
+        geometry_covariance=geometry_covariance,
     )
 
 
@@ -748,7 +749,7 @@ def _solve_plane(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
-        geometry_jacobian=_shape_jacobian(
+        geometry_covariance=_geometry_covariance(
             spec, final, bread,
             lambda moved: _plane_problem(moved, rot, shifted, normal, axes, pivot_plane).evaluate(
                 np.zeros(3)
@@ -898,7 +899,7 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
-        geometry_jacobian=_shape_jacobian(
+        geometry_covariance=_geometry_covariance(
             spec, final, bread,
             lambda moved: _line_problem(
                 transform_points(rot, trans - origin, moved.point),  # type: ignore[attr-defined]

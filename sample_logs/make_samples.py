@@ -64,7 +64,10 @@ def _vec(values: object) -> str:
     return "[" + ", ".join(repr(round(float(v), 12)) for v in values) + "]"  # type: ignore[attr-defined]
 
 
-def _geometry_text(point: tuple[float, ...], direction: tuple[float, ...], title: str) -> str:
+def _geometry_text(point: tuple[float, ...], direction: tuple[float, ...], title: str,
+                   prior: str | None = None) -> str:
+    # the prior says how far the shape may be off: the ruler file has one (estimate adds it to the
+    # std, calibrate starts from it), the true file describes the exact simulated shape
     return f"""\
 # {title}
 lcest: 1
@@ -74,8 +77,7 @@ contacts:
     link: link3
     shape: {{type: edge, point: {_vec(point)}, direction: {_vec(direction)}}}
     environment: point
-    prior: {{point: 0.03, direction_deg: 5}}
-"""
+""" + (f"    prior: {prior}\n" if prior else "")
 
 
 def _joints_text(values: dict[str, float]) -> str:
@@ -136,7 +138,8 @@ def make_samples(out: Path) -> list[Path]:
         "True PUMA 560 forearm edge (what the sample logs were simulated with)."))
     (out / "puma_ruler.yaml").write_text(_geometry_text(
         RULER_EDGE_POINT, RULER_EDGE_DIRECTION,
-        "Ruler-measured forearm edge: 2.5 cm off in-plane, 3 cm along the edge, tilted 3 and 2 deg."))
+        "Ruler-measured forearm edge: 2.5 cm off in-plane, 3 cm along the edge, tilted 3 and 2 deg.",
+        prior="{point: 0.03, direction_deg: 5}"))
     geometry = load_geometry(out / "puma_true.yaml")
 
     # The arm-rest points: where the edge is at each start pose, `along` metres down the forearm.

@@ -6,4 +6,3 @@ contacts:
     link: link3
     shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0.0, 0.0, 1.0]}
     environment: point
-    prior: {point: 0.03, direction_deg: 5}
