@@ -123,6 +123,26 @@ UR5_PLANE_SESSION = {
                          "wrist_2_joint": [-0.3, 0.3]},
                "solve": ["shoulder_lift_joint"], "cycles": 2},
 }
+#: A probe at the PUMA wrist centre (link 3) against a horizontal plane: joints 1 and 2 sweep,
+#: joint 3 keeps the contact.  The tip error tilts the plane 100 times more about one in-plane axis
+#: than the other, so the chart of the tilts turns with the data (see BENCHMARKS.md).
+PUMA_PLANE = """\
+lcest: 1
+robot: puma560
+contacts:
+  - name: probe
+    link: link3
+    shape: {type: point, point: [0.0, 0.0, 0.4318]}
+    environment: plane
+    sigma: 0.0003
+    prior: {point: 0.01}
+"""
+PUMA_PLANE_SESSION = {
+    "name": "plane", "contact": "probe", "environment": {"touch": {"normal": [0.0, 0.0, 1.0]}},
+    "motion": {"start": {"joint1": 0.2, "joint2": 0.5, "joint3": -1.2},
+               "sweep": {"joint1": [-0.4, 0.4], "joint2": [-0.2, 0.2]}, "solve": ["joint3"],
+               "cycles": 2},
+}
 CALIBRATE_LOGS = ("puma_ref.csv", "puma_b.bag", "puma_c_ros2", "puma_d.csv", "puma_e.mcap")
 
 
@@ -180,6 +200,9 @@ def cases(folder: Path, names: list[str]) -> list[Case]:
             text = UR5_PLANE.format(urdf=ur5_urdf())
             made.append(Case(name, load_geometry(_write(folder, "plane.yaml", text)),
                              UR5_PLANE_SESSION))
+        elif name == "puma_plane":
+            made.append(Case(name, load_geometry(_write(folder, "puma_plane.yaml", PUMA_PLANE)),
+                             PUMA_PLANE_SESSION))
         elif name == "puma_calibrated":
             made.append(Case(name, calibrated_puma(folder), PUMA_SESSION))
         else:
@@ -307,7 +330,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--seed", type=int, default=12)
     parser.add_argument("--case", action="append",
-                        choices=["puma_edge", "ur5_face", "ur5_plane", "puma_calibrated"])
+                        choices=["puma_edge", "ur5_face", "ur5_plane", "puma_plane",
+                                 "puma_calibrated"])
     parser.add_argument("--overhead", action="store_true")
     parser.add_argument("--resimulate", action="store_true",
                         help="true shape drawn around the file's, one simulated log per run")
@@ -319,7 +343,7 @@ def main() -> None:
             print(f"{samples:>7} samples: exact {t['exact'] * 1e3:.2f} ms, with prior "
                   f"{t['prior'] * 1e3:.2f} ms, overhead {t['prior'] / t['exact'] - 1:+.0%}")
         return
-    names = args.case or ["puma_edge", "ur5_face", "ur5_plane", "puma_calibrated"]
+    names = args.case or ["puma_edge", "ur5_face", "ur5_plane", "puma_plane", "puma_calibrated"]
     with tempfile.TemporaryDirectory() as folder:
         for case in cases(Path(folder), names):
             start = time.perf_counter()
