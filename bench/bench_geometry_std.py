@@ -298,30 +298,47 @@ def monte_carlo(case: Case, runs: int, seed: int, samples: int = SAMPLES,
 
 
 def overhead(samples: int, repeats: int) -> dict[str, float]:
-    """Seconds of an estimate from link poses with and without the geometry term (same poses)."""
+    """Best-of-``repeats`` CPU seconds of the whole estimate of one log (kinematics, running sums,
+    errors-in-variables correction) with the geometry taken as exact and with the prior, and of
+    the closed form alone from the same link poses."""
     from lcest.linear import LinearAccumulator
     from lcest.solve import finish_streaming
 
     folder = Path(tempfile.mkdtemp())
     geometry = load_geometry(_write(folder, "puma.yaml", PUMA_TRUE))
     spec = geometry.contacts[0]
-    exact = dataclasses.replace(spec, prior=None)
+    exact_spec = dataclasses.replace(spec, prior=None)
+    exact = dataclasses.replace(geometry, contacts=(exact_spec,))
     truth = truth_from_dict({"lcest": 1, "sessions": [PUMA_SESSION]})
     sim = simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=NOISE_DEG))
+    joint_log = _joint_log(sim, sim.position)
     robot = geometry.require_robot()
     rotations, translations = robot.frame_poses(
-        spec.link, robot.configurations(_joint_log(sim, sim.position), geometry.joint_names))
+        spec.link, robot.configurations(joint_log, geometry.joint_names))
+
+    def best(job: Any) -> float:
+        times = []
+        for _ in range(repeats):  # CPU time: the machine is shared, wall time drifts
+            start = time.process_time()
+            job()
+            times.append(time.process_time() - start)
+        return min(times)
+
+    def closed_form(contact: Any) -> None:
+        accumulator = LinearAccumulator(contact)
+        for first in range(0, samples, 65536):
+            accumulator.update(rotations[first:first + 65536], translations[first:first + 65536])
+        finish_streaming(accumulator)
+
     timings: dict[str, float] = {}
-    for label, contact in (("exact", exact), ("prior", spec)):
-        best = math.inf
-        for _ in range(repeats):
-            start = time.perf_counter()
-            accumulator = LinearAccumulator(contact)
-            for first in range(0, samples, 65536):
-                accumulator.update(rotations[first:first + 65536], translations[first:first + 65536])
-            finish_streaming(accumulator)
-            best = min(best, time.perf_counter() - start)
-        timings[label] = best
+    for _ in range(2):  # interleaved, so drifting machine load hits both alike
+        for label, job in (
+            ("estimate exact", lambda: estimate_joint_log(joint_log, exact)),
+            ("estimate prior", lambda: estimate_joint_log(joint_log, geometry)),
+            ("closed form exact", lambda: closed_form(exact_spec)),
+            ("closed form prior", lambda: closed_form(spec)),
+        ):
+            timings[label] = min(timings.get(label, math.inf), best(job))
     return timings
 
 
@@ -338,10 +355,12 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     if args.overhead:
-        for samples, repeats in ((1000, 50), (100_000, 5)):
+        for samples, repeats in ((1000, 30), (100_000, 5)):
             t = overhead(samples, repeats)
-            print(f"{samples:>7} samples: exact {t['exact'] * 1e3:.2f} ms, with prior "
-                  f"{t['prior'] * 1e3:.2f} ms, overhead {t['prior'] / t['exact'] - 1:+.0%}")
+            for what in ("estimate", "closed form"):
+                exact, prior = t[f"{what} exact"], t[f"{what} prior"]
+                print(f"{samples:>7} samples, {what:>11}: exact {exact * 1e3:8.2f} ms, with prior "
+                      f"{prior * 1e3:8.2f} ms, ratio {prior / exact:.2f}")
         return
     names = args.case or ["puma_edge", "ur5_face", "ur5_plane", "puma_plane", "puma_calibrated"]
     with tempfile.TemporaryDirectory() as folder:

@@ -121,7 +121,10 @@ def geometry_uncertainty(spec: ContactSpec) -> GeometryUncertainty | None:
 
 
 def geometry_covariance(
-    uncertainty: GeometryUncertainty, solution: Callable[[Shape], FloatArray]
+    uncertainty: GeometryUncertainty,
+    solution: Callable[[Shape], FloatArray],
+    *,
+    second_order: bool = True,
 ) -> FloatArray:
     """The geometry term of the covariance: ``E[e e^T]`` of the change ``e`` of
     ``solution(shape)`` (the reported environment parameters solved with ``shape``) when the
@@ -137,6 +140,13 @@ def geometry_covariance(
     mean change ``m = 1/2 sum_i B_ii``.  Exact for a solution quadratic in the shape parameters;
     for a linear one it is ``J_g Sigma_g J_g^T``.  ``1 + 2 k^2`` solutions for ``k`` uncertain
     parameter directions.
+
+    ``second_order=False`` keeps the first-order term ``sum_i a_i a_i^T`` only (``2 k``
+    solutions).  For planes and lines: their tilts are coordinates in a chart whose axes follow
+    the swept points, so the products of shape errors that a second derivative in a fixed chart
+    sees are not errors of the reported tilts (measured on a PUMA probe against a plane, whose tip
+    error tilts the plane a hundred times more about one axis than the other: std 2.2 times the
+    Monte Carlo spread of one tilt with them, 0.96 without; bench/bench_geometry_std.py).
     """
     values, vectors = np.linalg.eigh(uncertainty.covariance)
     keep = values > max(float(values[-1]), 0.0) * 1e-12
@@ -152,6 +162,9 @@ def geometry_covariance(
     plus = [at(h * eye[i]) for i in range(k)]
     minus = [at(-h * eye[i]) for i in range(k)]
     gradients = [(p - m) / (2.0 * h) for p, m in zip(plus, minus)]
+    covariance = sum((np.outer(a, a) for a in gradients), np.zeros((len(centre),) * 2))
+    if not second_order:
+        return np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64)
     second = np.zeros((k, k, len(centre)))
     for i in range(k):
         second[i, i] = (plus[i] + minus[i] - 2.0 * centre) / h**2
@@ -161,7 +174,6 @@ def geometry_covariance(
                 - at(h * (eye[j] - eye[i])) + at(-h * (eye[i] + eye[j]))
             ) / (4.0 * h**2)
             second[i, j] = second[j, i] = cross
-    covariance = sum((np.outer(a, a) for a in gradients), np.zeros((len(centre),) * 2))
     flat = second.reshape(k * k, -1)
     covariance = covariance + 0.5 * flat.T @ flat
     mean = 0.5 * np.einsum("iia->a", second)

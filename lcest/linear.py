@@ -505,24 +505,30 @@ class LinearAccumulator:
         shifted = trans - self._origin
         self._count += n
         self._weight += float(w.sum())
-        self._link_origin += column_sums(shifted)
-        self._rot_sum += column_sums(rot.reshape(n, 9)).reshape(3, 3).T
+        origin_sum = column_sums(shifted)
+        rotation_sum = column_sums(rot.reshape(n, 9))
+        self._link_origin += origin_sum
+        self._rot_sum += rotation_sum.reshape(3, 3).T
         self._rot_trans += shifted.reshape(-1) @ rot.reshape(-1, 3)  # sum R_i^T t_i
         if self._swept:
             self._update_moments(self._swept_points(rot, shifted), w)
         else:
             self._update_normal(rot, shifted, w)
         if self._geometry is not None:
-            self._update_geometry(rot, shifted, w)
+            self._update_geometry(rot, shifted, w, rotation_sum, origin_sum)
 
-    def _update_geometry(self, rot: FloatArray, shifted: FloatArray, w: FloatArray) -> None:
-        """Add a chunk to the pose sums the shape derivative is solved from."""
+    def _update_geometry(
+        self, rot: FloatArray, shifted: FloatArray, w: FloatArray, rotation_sum: FloatArray,
+        origin_sum: FloatArray,
+    ) -> None:
+        """Add a chunk to the pose sums the shape derivative is solved from (``rotation_sum``
+        and ``origin_sum``: the chunk's unweighted sums of R and t, already computed)."""
         flat = rot.reshape(len(rot), 9)
         unit = bool(np.all(w == 1.0))
         weighted = flat if unit else flat * w[:, None]
-        self._gw += float(w.sum())
-        self._gR += column_sums(weighted).reshape(3, 3)
-        self._gt += w @ shifted
+        self._gw += float(len(rot)) if unit else float(w.sum())
+        self._gR += (rotation_sum if unit else column_sums(weighted)).reshape(3, 3)
+        self._gt += origin_sum if unit else w @ shifted
         self._gRR += weighted.T @ flat
         if self._swept:
             self._gRx += weighted.T @ shifted
@@ -534,24 +540,26 @@ class LinearAccumulator:
     def _point_from_sums(self, shape: Shape) -> FloatArray:
         """The closed-form environment point (shifted world frame) with ``shape`` instead of the
         contact's own, from the pose sums: exact, whatever the shape."""
-        rr = self._gRR.reshape(3, 3, 3, 3)  # [a, j, b, k] = sum w R_aj R_bk
-        rx = self._gRx.reshape(3, 3, 3)  # [a, j, k] = sum w R_aj (R^T t)_k
+        if isinstance(shape, Point):
+            return np.asarray((self._gR @ shape.point + self._gt) / self._gw, dtype=np.float64)
         if isinstance(shape, Edge):
-            u, a = shape.direction, shape.point
-            normal = self._gw * np.eye(3) - np.einsum("ajbk,j,k->ab", rr, u, u)
-            rhs = (
-                self._gR @ a + self._gt - (self._gR @ u) * float(u @ a)
-                - np.einsum("ajk,j,k->a", rx, u, u)
-            )
-        elif isinstance(shape, Face):
-            n, a = shape.normal, shape.point
-            normal = np.einsum("ajbk,j,k->ab", rr, n, n)
-            rhs = (self._gR @ n) * float(n @ a) + np.einsum("ajk,j,k->a", rx, n, n)
+            u, a = np.asarray(shape.direction, dtype=np.float64), shape.point
         else:
-            assert isinstance(shape, Point)
-            normal = self._gw * np.eye(3)
-            rhs = self._gR @ shape.point + self._gt
-        return np.asarray(pseudo_inverse(normal) @ rhs, dtype=np.float64)
+            assert isinstance(shape, Face)
+            u, a = np.asarray(shape.normal, dtype=np.float64), shape.point
+        # [a, j, b, k] = sum w R_aj R_bk, contracted with u over k then j: sum w (R u)(R u)^T
+        turned = (self._gRR.reshape(3, 3, 3, 3) @ u).transpose(0, 2, 1) @ u
+        seen = (self._gRx @ u).reshape(3, 3) @ u  # sum w (R u)(u . R^T t)
+        if isinstance(shape, Edge):
+            normal = self._gw * np.eye(3) - turned
+            rhs = self._gR @ a + self._gt - (self._gR @ u) * float(u @ a) - seen
+        else:
+            normal = turned
+            rhs = (self._gR @ u) * float(u @ a) + seen
+        try:
+            return np.asarray(np.linalg.solve(normal, rhs), dtype=np.float64)
+        except np.linalg.LinAlgError:  # a motion that leaves a direction entirely free
+            return np.asarray(pseudo_inverse(normal) @ rhs, dtype=np.float64)
 
     def _moments_from_sums(self, shape: Shape) -> tuple[FloatArray, FloatArray, float]:
         """Centroid, scatter (shifted world frame) and radius of the swept points of ``shape``
@@ -598,10 +606,12 @@ class LinearAccumulator:
         return np.concatenate([tilts, shifts])
 
     def _geometry_covariance(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
-        """The geometry term of the closed form ``solution`` (None: geometry taken as exact)."""
+        """The geometry term of the closed form ``solution`` (None: geometry taken as exact);
+        to second order for an environment point, to first for a plane's or line's tilts
+        (`lcest.geometry_std.geometry_covariance`)."""
         if self._geometry is None:
             return None
-        return geometry_covariance(self._geometry, solution)
+        return geometry_covariance(self._geometry, solution, second_order=not self._swept)
 
     def _keep_configurations(
         self, n: int, weights: FloatArray | None, configurations: FloatArray | None

@@ -450,7 +450,10 @@ def _geometry_covariance(
     if uncertainty is None:
         return None
     step = pseudo_inverse(bread) @ (fit.jacobian * fit.weights[:, None]).T
-    return geometry_covariance(uncertainty, lambda shape: -(step @ residuals_with(shape)))
+    return geometry_covariance(
+        uncertainty, lambda shape: -(step @ residuals_with(shape)),
+        second_order=spec.environment == "point",  # tilts of planes and lines: first order
+    )
 
 
 # ----------------------------------------------------------------------------------------------

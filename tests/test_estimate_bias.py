@@ -79,7 +79,12 @@ def test_monte_carlo_z_scores_are_centred_after_the_correction(geometry, clean) 
     assert np.max(np.abs(z_raw.mean(axis=0))) > 3.0, z_raw.mean(axis=0)
     # ... with it every axis is centred within the Monte Carlo noise, and the std stays honest
     assert np.all(np.abs(z.mean(axis=0)) < tolerance), z.mean(axis=0)
-    assert np.all(z.std(axis=0, ddof=1) < 1.5), z.std(axis=0, ddof=1)
+    # Two-sided: here the bias is ~4.5 std, so the std it reports is dominated by what it keeps
+    # of the bias (`BIAS_UNCERTAINTY`, 10 %: z spread ~0.9 on the biased axes).  The spread of
+    # RUNS z-scores is known to ~18 %: below 0.45 the std is too large (10 times the bias
+    # uncertainty gives ~0.2), above 1.5 too small.
+    spread = z.std(axis=0, ddof=1)
+    assert np.all((spread > 0.45) & (spread < 1.5)), spread
 
 
 @pytest.mark.slow

@@ -384,3 +384,34 @@ def test_a_bad_covariance_block_is_refused_naming_the_key(tmp_path: Path, block:
     result = run_cli("estimate", samples_dir() / "puma_ref.csv", "--geometry", path)
     assert result.exit_code == 1 and result.stdout == ""
     assert result.stderr.count("\n") == 1 and result.stderr.startswith("lcest: error: ")
+
+
+def test_followed_updates_carry_the_geometry_term_as_the_batch_estimate(tmp_path: Path) -> None:
+    """`lcest estimate --follow` solves from the same running sums: every update, with its bias
+    recomputed or carried over, has the batch estimate's geometry term and total std."""
+    import io
+
+    from lcest.follow import FollowOptions, FollowUpdate, follow
+
+    geometry = _geometry(tmp_path, "edge.yaml", EDGE_PRIOR)
+    sim = _simulated(geometry, EDGE_SESSION, samples=2100, noise_deg=0.05)
+    path = tmp_path / "sweep.csv"
+    write_log(path, sim.stamps_ns, sim.joint_names, sim.position, format="csv")
+    updates: list[FollowUpdate] = []
+    follow("-", geometry, FollowOptions(contact="forearm_edge", every_n=700), updates.append,
+           stdin=io.BytesIO(path.read_bytes()))
+    assert [u.samples for u in updates][:3] == [700, 1400, 2100]  # and the final update
+    assert any(u.bias_carried for u in updates)  # the carried path is covered too
+    for update in updates:
+        head = JointLog(stamps_ns=sim.stamps_ns[:update.samples], joint_names=sim.joint_names,
+                        position=sim.position[:update.samples], velocity=None, effort=None,
+                        source=LogSource(path="head", format="csv"))
+        batch = estimate_joint_log(head, geometry).contacts[0]
+        online = update.contacts[0].estimate
+        assert online.geometry_uncertainty == GEOMETRY_PRIOR
+        assert online.covariance_geometry is not None and batch.covariance_geometry is not None
+        np.testing.assert_allclose(online.covariance_geometry, batch.covariance_geometry,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(online.std, batch.std, rtol=0.02)
+        np.testing.assert_allclose(online.std**2, online.std_noise**2 + online.std_geometry**2,
+                                   rtol=1e-9)

@@ -65,13 +65,18 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
             points.append(np.asarray(sim.environment.point, dtype=np.float64))
         refs = [ReferencePoint("mc3", "forearm_edge", points[3], 0.002)]
         result = calibrate(ruler.contacts, sessions, refs, CalibrationOptions(leave_one_out=False))
+        # the same sessions calibrated without the correction: what the bias really did, measured
+        # independently of the prediction it is compared with
+        plain = calibrate(ruler.contacts, sessions, refs,
+                          CalibrationOptions(leave_one_out=False, correct_bias=False))
         truth_offsets = true_offsets(result.shapes[0])
         offset = np.array([p.offset for p in result.parameters])
         std = np.array([p.std for p in result.parameters])
         b = np.array([p.bias for p in result.parameters])
-        raw_std = std  # the bias estimate's own variance in it is ~1e-3 of the whole
-        raw_error.append(offset + b - truth_offsets)
-        raw_z.append((offset + b - truth_offsets) / raw_std)
+        raw_offset = np.array([p.offset for p in plain.parameters])
+        raw_std = np.array([p.std for p in plain.parameters])
+        raw_error.append(raw_offset - truth_offsets)
+        raw_z.append((raw_offset - truth_offsets) / raw_std)
         corrected_z.append((offset - truth_offsets) / std)
         bias.append(b)
         contact_z.append([(log.after - p) / log.after_std for log, p in zip(result.logs, points)])
@@ -88,8 +93,8 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
     for axis in (0, 2):
         assert abs(raw[axis]) > 2.0, raw
         assert abs(fixed[axis]) < 1.0, fixed
-    # the formula predicts the Monte Carlo's mean error: within 3 standard errors plus 15 % of
-    # itself (it is second order)
+    # the formula predicts the mean error of the uncorrected runs: within 3 standard errors plus
+    # 15 % of itself (it is second order)
     mean_error = np.mean(raw_error, axis=0)
     spread = np.std(raw_error, axis=0, ddof=1) / math.sqrt(RUNS)
     predicted = np.mean(bias, axis=0)
