@@ -52,9 +52,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from lcest.calib.params import shape_model
 from scipy.stats import chi2
 
-from lcest.calib.params import shape_model
 from lcest.estimate import estimate_joint_log
 from lcest.geometry import Geometry, _shape_document, load_geometry
 from lcest.geometry_std import geometry_uncertainty

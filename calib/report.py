@@ -135,7 +135,7 @@ def contact_covariance(result: CalibrationResult, contact: str) -> dict[str, Any
     prefix = f"{contact}."
     keep = [
         i for i, label in enumerate(result.covariance_labels)
-        if (label.startswith(prefix) or label.startswith(JOINT_OFFSET_PREFIX))
+        if label.startswith((prefix, JOINT_OFFSET_PREFIX))
         and math.isfinite(float(result.covariance[i, i]))
     ]
     if not keep:

@@ -268,8 +268,8 @@ __all__ = [
     "GeometryUncertainty",
     "check_covariance",
     "covariance_document",
-    "geometry_uncertainty",
     "geometry_covariance",
+    "geometry_uncertainty",
     "words",
 ]
 

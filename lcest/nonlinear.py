@@ -876,6 +876,14 @@ def _solve_edge_line(
                 f"{MIN_DIRECTION_SPREAD:.2g}); every line in that plane fits (turn the edge about "
                 f"the line as well as along it)"
             )
+    def line_residuals(moved: Shape) -> FloatArray:
+        """The re-centred problem's residuals with the edge ``moved`` (geometry term)."""
+        assert isinstance(moved, Edge)
+        return _line_problem(
+            transform_points(rot, trans - origin, moved.point), rotate_vectors(rot, moved.direction),
+            direction, axes, pivot,
+        ).evaluate(np.zeros(4))[0]
+
     # the least constrained direction in the unscaled parameters (tilts in rad, shifts in m)
     weak_direction = canonical_sign(spread.vectors[:, 0] / scale)
     weak_direction /= np.linalg.norm(weak_direction)
@@ -902,14 +910,7 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
-        geometry_covariance=_geometry_covariance(
-            spec, final, bread,
-            lambda moved: _line_problem(
-                transform_points(rot, trans - origin, moved.point),  # type: ignore[attr-defined]
-                rotate_vectors(rot, moved.direction),  # type: ignore[attr-defined]
-                direction, axes, pivot,
-            ).evaluate(np.zeros(4))[0],
-        ),
+        geometry_covariance=_geometry_covariance(spec, final, bread, line_residuals),
     )
 
 

@@ -12,8 +12,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, link_poses, load_window
 from lcest.formats.writers import write_log
+
+from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, link_poses, load_window
 from lcest.geometry import load_geometry
 from lcest.solve import solve_contact
 

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from lcest.calib.params import shape_model
+from lcest.formats.writers import write_log
+
 from lcest.demo import samples_dir
 from lcest.errors import GeometryError
 from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, load_window
-from lcest.formats.writers import write_log
 from lcest.geometry import Geometry, load_geometry
 from lcest.geometry_std import (
     GEOMETRY_CALIBRATED,
@@ -77,7 +77,8 @@ contacts:
     environment: point
     prior: {point: 0.003, radius: 0.002}
 """
-CHI2_95_3 = 7.814727903251178  # chi-square quantile, 3 degrees of freedom, 95 %
+CHI2_95_3 = 7.814727903251178  # chi-square quantiles, 95 %, 3 and 4 degrees of freedom
+CHI2_95_4 = 9.487729036781154
 
 
 def _geometry(tmp_path: Path, name: str, text: str) -> Geometry:
@@ -263,7 +264,7 @@ def test_a_calibrated_covariance_with_correlations_is_used_whole(tmp_path: Path)
     assert uncertainty is not None and uncertainty.source == GEOMETRY_CALIBRATED
     np.testing.assert_allclose(uncertainty.covariance, covariance)
     sim = _simulated(geometry, EDGE_SESSION)
-    errors, stds, noise, coverage = _monte_carlo(geometry, sim, seed=7)
+    errors, stds, _, coverage = _monte_carlo(geometry, sim, seed=7)
     spread = errors.std(axis=0, ddof=1)
     ratio = stds.mean(axis=0) / spread
     assert np.all((ratio > RATIO_LOW) & (ratio < RATIO_HIGH)), ratio
@@ -415,3 +416,56 @@ def test_followed_updates_carry_the_geometry_term_as_the_batch_estimate(tmp_path
         np.testing.assert_allclose(online.std, batch.std, rtol=0.02)
         np.testing.assert_allclose(online.std**2, online.std_noise**2 + online.std_geometry**2,
                                    rtol=1e-9)
+
+
+def _line_error(estimate: ContactEstimate, line_point: np.ndarray,
+                line_direction: np.ndarray) -> np.ndarray:
+    """Estimate minus truth in the line's reported parameters (tilt_1, tilt_2, shift_1,
+    shift_2), in the estimate's own chart (axes and pivot as its message prints them)."""
+    from lcest.shapes import perpendicular_basis
+
+    assert estimate.line is not None
+    pivot, direction = estimate.line
+    axis_1 = perpendicular_basis(direction, canonical=True)[0]
+    axis_2 = np.cross(direction, axis_1)
+    true = line_direction * (1.0 if line_direction @ direction > 0 else -1.0)
+    scaled = true / float(true @ direction)
+    tilts = np.array([scaled @ axis_1, scaled @ axis_2])
+    # the true line's point where it crosses the plane through the pivot across the estimate
+    crossing = line_point + scaled * float(direction @ (pivot - line_point))
+    shifts = np.array([axis_1 @ (crossing - pivot), axis_2 @ (crossing - pivot)])
+    return -np.concatenate([tilts, shifts])
+
+
+@pytest.mark.slow
+def test_edge_against_line_carries_the_geometry_term(tmp_path: Path) -> None:
+    """An edge sliding along a world line (trust-region path): its true point and direction are
+    the file's moved by errors drawn from the prior; the std matches the Monte Carlo spread."""
+    from lcest.solve import solve_contact
+
+    text = EDGE.replace("environment: point", "environment: line") + (
+        "    prior: {point: 0.003, direction_deg: 1}\n")
+    geometry = _geometry(tmp_path, "edge_line.yaml", text)
+    spec = geometry.contacts[0]
+    model = shape_model(spec)
+    rng = np.random.default_rng(12)
+    n = 400  # fewer samples: the misfit counted in the noise part too shows (README)
+    line_direction = np.array([1.0, 0.3, 0.1]) / np.linalg.norm([1.0, 0.3, 0.1])
+    line_point = np.array([0.3, 0.2, 0.5])
+    prior_std = np.array([0.003, 0.003, math.tan(math.radians(1)), math.tan(math.radians(1))])
+    errors, stds, inside = [], [], []
+    for _ in range(RUNS):
+        phase, rotations = _sweep(rng, n)
+        true_edge = model.shape_at(prior_std * rng.normal(size=4))
+        edge_direction = np.einsum("nij,j->ni", rotations, true_edge.direction)  # type: ignore[attr-defined]
+        contact = line_point + np.outer(0.15 * np.sin(0.8 * phase), line_direction)
+        along = 0.08 * np.cos(1.7 * phase)
+        translations = (contact - np.einsum("nij,j->ni", rotations, true_edge.point)  # type: ignore[attr-defined]
+                        - along[:, None] * edge_direction + 1e-4 * rng.normal(size=(n, 3)))
+        estimate = solve_contact(spec, rotations, translations, sigma=1e-4)
+        assert estimate.identifiable and estimate.converged, estimate.identifiability
+        error = _line_error(estimate, line_point, line_direction)
+        errors.append(error)
+        stds.append(estimate.std)
+        inside.append(float(error @ np.linalg.solve(estimate.covariance, error)) <= CHI2_95_4)
+    _check_spread(np.array(errors), np.array(stds), inside)
