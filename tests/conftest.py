@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,6 +19,19 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_LOGS = Path(os.environ.get("LCEST_REAL_LOGS", REPO.parent / "shared" / "real_logs"))
+
+
+@pytest.fixture(autouse=True)
+def _lcest_logger_reset():
+    """Give every test the library's own ``lcest`` logger (no handler, propagating).
+
+    An in-process CLI run (a test's or a session fixture's) installs the CLI's stderr handler
+    with ``propagate = False``; left in place, a later test's ``caplog`` sees no library warning.
+    """
+    logger = logging.getLogger("lcest")
+    logger.handlers[:] = []
+    logger.setLevel(logging.NOTSET)
+    logger.propagate = True
 
 
 @pytest.fixture(scope="session")
