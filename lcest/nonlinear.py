@@ -16,24 +16,19 @@ points, the Pluecker-coordinate line through all edges) and refined with scipy's
 (trf, analytic Jacobians).  The covariance is the sandwich ``B^-1 M B^-1 n/(n-p)`` with the
 Jacobian at the optimum, as in `lcest.linear`.
 
-Mesh distances come from coal (a BVH of the triangles against a tiny sphere per sample).  coal
-treats the mesh as a triangle soup, so its distance is positive inside too; the sign comes from the
-generalised winding number of the (closed) mesh computed with numpy.
+Mesh distances come from coal, signed by the pseudo-normal of the nearest feature (`lcest.mesh`).
 """
 
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
-from lcest.errors import GeometryError, SolverError
+from lcest.errors import SolverError
 from lcest.linear import (
     LINE_PARAMETERS,
     MIN_DIRECTION_SPREAD,
@@ -56,6 +51,7 @@ from lcest.linear import (
     sandwich,
     transform_points,
 )
+from lcest.mesh import load_mesh, mesh_distance, mesh_pose
 from lcest.results import ContactEstimate
 from lcest.shapes import (
     Box,
@@ -88,9 +84,6 @@ NONLINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
         ("edge", "line"),
     }
 )
-
-#: Radius (m) of the probe sphere coal measures mesh distances with; far below any contact noise.
-PROBE_RADIUS = 1e-9
 
 #: Weight below which a robust loss counts a sample as down-weighted.
 DOWNWEIGHT_LIMIT = 0.5
@@ -151,105 +144,6 @@ def box_distance(shape: Box, q: FloatArray) -> tuple[FloatArray, FloatArray, Flo
     return distance, grad, nearest_local @ shape.rotation.T + shape.translation
 
 
-@dataclass(frozen=True)
-class MeshData:
-    """A loaded mesh: coal BVH, vertices (V, 3), triangles (T, 3), convex-hull vertices."""
-
-    bvh: object
-    vertices: FloatArray
-    triangles: NDArray[np.int64]
-    hull: FloatArray
-
-
-@lru_cache(maxsize=8)
-def _load_mesh_cached(path: str, scale: tuple[float, float, float]) -> MeshData:
-    import coal
-    from scipy.spatial import ConvexHull, QhullError
-
-    if not os.path.isfile(path):
-        raise GeometryError(path, "mesh file not found")
-    try:
-        bvh = coal.MeshLoader().load(path, np.asarray(scale, dtype=np.float64))
-        vertices = np.array(bvh.vertices(), dtype=np.float64)
-        triangles = np.array(
-            [[int(tri[k]) for k in range(3)] for tri in map(bvh.tri_indices, range(bvh.num_tris))],
-            dtype=np.int64,
-        ).reshape(-1, 3)
-    except (RuntimeError, ValueError, IndexError) as exc:
-        raise GeometryError(path, f"coal could not load the mesh ({exc})") from None
-    if len(triangles) == 0 or not np.isfinite(vertices).all():
-        raise GeometryError(path, "the mesh has no triangles or non-finite vertices")
-    try:
-        hull = vertices[ConvexHull(vertices).vertices]
-    except (QhullError, ValueError) as exc:
-        raise GeometryError(path, f"the mesh is flat or degenerate ({exc})") from None
-    return MeshData(bvh, vertices, triangles, hull)
-
-
-def load_mesh(shape: Mesh) -> MeshData:
-    """The mesh of ``shape`` loaded with coal (cached by file and scale)."""
-    scale = tuple(float(v) for v in np.broadcast_to(np.asarray(shape.scale, dtype=np.float64), 3))
-    return _load_mesh_cached(os.fspath(shape.file), (scale[0], scale[1], scale[2]))
-
-
-def winding_number(mesh: MeshData, q: FloatArray, chunk_cells: int = 2_000_000) -> FloatArray:
-    """Generalised winding number of a closed mesh at points ``q`` (1 inside, 0 outside).
-
-    Sum of the triangles' signed solid angles (Van Oosterom and Strackee) over 4 pi.
-    """
-    tri = mesh.vertices[mesh.triangles]  # (T, 3, 3)
-    out = np.empty(len(q))
-    step = max(1, chunk_cells // max(len(tri), 1))
-    for start in range(0, len(q), step):
-        rel = tri[None, :, :, :] - q[start : start + step, None, None, :]  # (m, T, 3, 3)
-        a, b, c = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
-        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
-        det = np.einsum("mti,mti->mt", a, np.cross(b, c))
-        den = (
-            la * lb * lc
-            + np.einsum("mti,mti->mt", a, b) * lc
-            + np.einsum("mti,mti->mt", b, c) * la
-            + np.einsum("mti,mti->mt", c, a) * lb
-        )
-        out[start : start + step] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
-    return out
-
-
-def _mesh_pose(shape: Mesh) -> tuple[FloatArray, FloatArray]:
-    """The mesh's origin: rotation (mesh -> link frame) and translation (link frame, metres)."""
-    return (np.asarray(shape.rotation, dtype=np.float64),
-            np.asarray(shape.translation, dtype=np.float64))
-
-
-def mesh_distance(shape: Mesh, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Signed distance, gradient and nearest point for a mesh (coal distance, winding-number sign).
-
-    ``q`` and the results are in the link frame; the query runs in the mesh file's frame (``q``
-    moved by the inverse of the mesh origin), the gradient and nearest point are turned back.
-    One coal call per point: coal has no batched point query; acceptable on the mesh path only.
-    """
-    import coal
-
-    mesh = load_mesh(shape)
-    rotation, translation = _mesh_pose(shape)
-    q = (np.asarray(q, dtype=np.float64) - translation) @ rotation  # R^T (q - t), mesh frame
-    probe = coal.Sphere(PROBE_RADIUS)
-    request = coal.DistanceRequest()
-    identity = coal.Transform3s()
-    place = coal.Transform3s()
-    nearest = np.empty_like(q)
-    for index, point in enumerate(q):
-        place.setTranslation(point)
-        result = coal.DistanceResult()
-        coal.distance(mesh.bvh, identity, probe, place, request, result)
-        nearest[index] = result.getNearestPoint1()
-    unit_v, unsigned = _safe_unit(q - nearest)
-    inside = winding_number(mesh, q) > 0.5
-    sign = np.where(inside, -1.0, 1.0)
-    # outside the gradient points away from the surface; inside towards it (distance rises there)
-    return sign * unsigned, (sign[:, None] * unit_v) @ rotation.T, nearest @ rotation.T + translation
-
-
 def shape_distance(shape: Shape, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Signed distance of link-frame points ``q`` to a solid shape, gradient, nearest point."""
     if isinstance(shape, Sphere):
@@ -277,7 +171,7 @@ def support_points(shape: Shape, normals: FloatArray) -> FloatArray:
         corner = -np.where(local >= 0.0, 1.0, -1.0) * half
         return corner @ shape.rotation.T + shape.translation
     if isinstance(shape, Mesh):
-        rotation, translation = _mesh_pose(shape)
+        rotation, translation = mesh_pose(shape)
         hull = load_mesh(shape).hull @ rotation.T + translation  # link frame
         out = np.empty_like(normals)
         step = max(1, 4_000_000 // len(hull))
@@ -297,7 +191,7 @@ def shape_centre(shape: Shape) -> FloatArray:
     if isinstance(shape, Box):
         return np.asarray(shape.translation, dtype=np.float64)
     if isinstance(shape, Mesh):
-        rotation, translation = _mesh_pose(shape)
+        rotation, translation = mesh_pose(shape)
         return np.asarray(rotation @ load_mesh(shape).hull.mean(axis=0) + translation,
                           dtype=np.float64)
     raise SolverError(None, f"{shape.type} has no centre")
@@ -363,7 +257,12 @@ class _Fit:
 
 
 def _run(
-    problem: _Problem, start: FloatArray, loss: Loss, f_scale: float | None, sigma: float | None
+    problem: _Problem,
+    start: FloatArray,
+    loss: Loss,
+    f_scale: float | None,
+    sigma: float | None,
+    max_nfev: int = 200,
 ) -> _Fit:
     """least_squares (trf) from ``start``; a robust loss is run after a plain fit sets its scale."""
     from scipy.optimize import least_squares
@@ -380,7 +279,7 @@ def _run(
             xtol=1e-12,
             ftol=1e-12,
             gtol=1e-12,
-            max_nfev=200,
+            max_nfev=max_nfev,
         )
         return np.asarray(result.x), bool(result.status > 0), int(result.nfev), str(result.message)
 
@@ -479,7 +378,7 @@ def mesh_bounding_box(shape: Mesh) -> Box:
     """The mesh's bounding box in its own (file) frame, placed in the link frame like the mesh."""
     vertices = load_mesh(shape).vertices
     low, high = vertices.min(axis=0), vertices.max(axis=0)
-    rotation, translation = _mesh_pose(shape)
+    rotation, translation = mesh_pose(shape)
     return Box(size=high - low, rotation=rotation,
                translation=rotation @ (0.5 * (low + high)) + translation)
 
@@ -521,6 +420,35 @@ def _best_start(problem: _Problem, starts: list[FloatArray]) -> FloatArray:
     return starts[int(np.argmin(costs))]
 
 
+#: Samples (evenly spaced in time, so they span the sweep) on which every candidate start is
+#: polished before the best is refined on all samples.
+START_SAMPLES = 128
+
+#: Evaluations each candidate gets on those samples: enough to fall into its basin.
+START_EVALUATIONS = 30
+
+
+def _polished_start(
+    spec: ContactSpec, rot: FloatArray, shifted: FloatArray, sigma: float | None
+) -> FloatArray:
+    """The best of the candidate starts: curved shapes and meshes have local minima.
+
+    The candidates (`_point_starts`) are solved and polished on `START_SAMPLES` of the samples
+    only (a mesh distance costs a coal query per sample), so trying every face and edge of a box
+    or of a mesh's bounding box costs a fraction of one full fit, however long the log.
+    """
+    subset = np.unique(np.linspace(0, len(rot) - 1, min(len(rot), START_SAMPLES)).astype(np.intp))
+    rot, shifted = rot[subset], shifted[subset]
+    starts = _point_starts(spec, rot, shifted)
+    if len(starts) == 1:
+        return starts[0]
+    problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
+    polished = [
+        _run(problem, start, "linear", None, sigma, max_nfev=START_EVALUATIONS) for start in starts
+    ]
+    return min(polished, key=lambda fit: float(np.sum(fit.residuals**2))).theta
+
+
 def _solve_point(
     spec: ContactSpec,
     rot: FloatArray,
@@ -534,16 +462,7 @@ def _solve_point(
     n = len(rot)
     check_samples(n, 3, spec.name)
     problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
-    starts = _point_starts(spec, rot, shifted)
-    if len(starts) > 1:
-        # polish each candidate briefly, keep the best: curved shapes have local minima
-        polished = []
-        for start in starts:
-            fit = _run(problem, start, "linear", None, sigma)
-            polished.append((float(np.sum(fit.residuals**2)), fit.theta))
-        start = min(polished, key=lambda item: item[0])[1]
-    else:
-        start = starts[0]
+    start = _polished_start(spec, rot, shifted, sigma)
     fit = _run(problem, start, loss, f_scale, sigma)
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(fit, sigma, spec.name)
     spread = Spread.of(bread, weight)

@@ -15,14 +15,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from lcest.errors import GeometryError
-from lcest.nonlinear import (
-    box_distance,
-    capsule_distance,
-    load_mesh,
-    mesh_distance,
-    support_points,
-    winding_number,
-)
+from lcest.mesh import load_mesh, mesh_distance, winding_number
+from lcest.nonlinear import box_distance, capsule_distance, support_points
 from lcest.shapes import Box, Capsule, ContactSpec, Edge, Mesh, Sphere
 from lcest.solve import solve_contact
 
