@@ -420,11 +420,14 @@ def _best_start(problem: _Problem, starts: list[FloatArray]) -> FloatArray:
     return starts[int(np.argmin(costs))]
 
 
-#: Samples (evenly spaced in time, so they span the sweep) on which every candidate start is
-#: polished before the best is refined on all samples.
-START_SAMPLES = 128
+#: Samples (evenly spaced in time, so they span the sweep) on which the candidate starts are
+#: solved and polished before the best is refined on all samples.
+START_SAMPLES = 64
 
-#: Evaluations each candidate gets on those samples: enough to fall into its basin.
+#: Evaluations every candidate gets on those samples (enough to show which basin it is in), and
+#: how many of the best then get `START_EVALUATIONS` more to settle in theirs.
+START_PROBE_EVALUATIONS = 8
+START_FINALISTS = 3
 START_EVALUATIONS = 30
 
 
@@ -443,10 +446,20 @@ def _polished_start(
     if len(starts) == 1:
         return starts[0]
     problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
-    polished = [
-        _run(problem, start, "linear", None, sigma, max_nfev=START_EVALUATIONS) for start in starts
+
+    def cost(fit: _Fit) -> float:
+        return float(np.sum(fit.residuals**2))
+
+    probed = sorted(
+        (_run(problem, start, "linear", None, sigma, max_nfev=START_PROBE_EVALUATIONS)
+         for start in starts),
+        key=cost,
+    )
+    finalists = [
+        _run(problem, fit.theta, "linear", None, sigma, max_nfev=START_EVALUATIONS)
+        for fit in probed[:START_FINALISTS]
     ]
-    return min(polished, key=lambda fit: float(np.sum(fit.residuals**2))).theta
+    return min(finalists, key=cost).theta
 
 
 def _solve_point(
