@@ -293,7 +293,7 @@ def _run(
             scale = float(f_scale)
         theta, converged, more, message = fit(theta, loss, scale)
         iterations += more
-    residuals, jacobian = problem.evaluate(theta)
+    residuals, jacobian = problem._get(theta)  # least_squares' last evaluation, usually cached
     weights = robust_weights(residuals, loss, scale)
     return _Fit(theta, residuals, jacobian, weights, converged, iterations, message, scale, loss != "linear")
 
@@ -440,11 +440,12 @@ def _polished_start(
     only (a mesh distance costs a coal query per sample), so trying every face and edge of a box
     or of a mesh's bounding box costs a fraction of one full fit, however long the log.
     """
+    if isinstance(spec.shape, Sphere):
+        # one candidate, the closed-form sphere fit: on every sample, it is the better start
+        return _point_starts(spec, rot, shifted)[0]
     subset = np.unique(np.linspace(0, len(rot) - 1, min(len(rot), START_SAMPLES)).astype(np.intp))
     rot, shifted = rot[subset], shifted[subset]
     starts = _point_starts(spec, rot, shifted)
-    if len(starts) == 1:
-        return starts[0]
     problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
 
     def cost(fit: _Fit) -> float:
