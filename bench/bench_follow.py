@@ -1,8 +1,10 @@
 """Benchmark ``lcest estimate --follow -`` on a pipe against a naive streaming baseline.
 
-The producer is a ``python -c`` process that copies a pre-written wide CSV (a PUMA 560 forearm
-sweep, ``time`` as ``sec.nnnnnnnnn`` and six joints) to its stdout in 64 kB writes, so the pipe,
-not the producer, is what the consumer waits on.  The consumers:
+The log is a real contact session: `lcest.simulate` of the bundled sample's session ``ref`` (the
+PUMA 560 forearm edge pressed on the arm rest while joint 2 sweeps, 0.02 deg joint noise), written
+as a wide CSV (``time`` and six joints, 17 significant digits) and cached under ``bench/out/``.
+The producer is a ``python -c`` process that copies it to its stdout in 64 kB writes, so the
+pipe, not the producer, is what the consumer waits on.  The consumers:
 
 * **lcest**: ``lcest estimate --follow - --contact forearm_edge --every 100000`` (linear path:
   edge against an environment point), the real console entry point.
@@ -10,13 +12,14 @@ not the producer, is what the consumer waits on.  The consumers:
   ``float()`` per cell, forward kinematics and `LinearAccumulator.update` per sample, an estimate
   every 100000 samples.  Same libraries, same answer, no batching.
 
-Reported: samples per second of wall time and of the consumer's own CPU time (``os.wait4``), with
+Reported: the std lcest reached and its error against the simulated truth at every update (the
+"how long must I log" curve), samples per second of wall time and of the consumer's own CPU time (``os.wait4``), with
 the start-up cost (imports, robot model) measured on a 1000-sample run and taken out for the
 steady-state figure.  Peak resident memory of the consumer is printed for the 1000-sample and the
 full run (constant memory: they must match).  The machine's load average is printed too: on a
 shared machine wall time includes waiting for a core, CPU time does not.
 
-Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000] [--digits 17]``.
+Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000]``.
 """
 
 from __future__ import annotations
@@ -77,29 +80,26 @@ print(acc.estimate().position.tolist())
 """
 
 
-def write_sweep(path: Path, samples: int, digits: int, seed: int = 0) -> None:
-    """A wide CSV of a slow PUMA sweep with joint noise, ``digits`` significant digits."""
-    rng = np.random.default_rng(seed)
-    start_ns = 1_700_000_000_000_000_000
-    block = 100_000
-    with path.open("w") as handle:
-        handle.write("time,joint1,joint2,joint3,joint4,joint5,joint6\n")
-        for lo in range(0, samples, block):
-            i = np.arange(lo, min(lo + block, samples))
-            phase = i * 2e-4
-            joints = np.column_stack([
-                0.2 + 0.05 * np.sin(0.7 * phase),
-                0.3 + 0.15 * np.sin(phase),
-                -1.9 + 0.1 * np.cos(1.3 * phase),
-                np.zeros((i.size, 3)),
-            ]) + rng.normal(0.0, np.deg2rad(0.05), (i.size, 6))
-            stamps = start_ns + i * 1_000_000
-            seconds = (stamps // 1_000_000_000).astype(str)
-            nanos = np.char.zfill((stamps % 1_000_000_000).astype(str), 9)
-            text = np.char.add(np.char.add(seconds, "."), nanos)
-            cells = np.char.mod(f"%.{digits}g", joints)
-            rows = np.column_stack([text, cells])
-            handle.write("\n".join(",".join(row) for row in rows) + "\n")
+OUT = Path(__file__).resolve().parent / "out"
+
+
+def write_session(path: Path, samples: int, seed: int = 0) -> np.ndarray:
+    """The sample session ``ref`` simulated with ``samples`` contact samples; its true point."""
+    from importlib import resources
+
+    from lcest.geometry import load_geometry
+    from lcest.simulate import SimulationOptions, load_truth, simulate, write_simulated
+
+    samples_dir = Path(str(resources.files("lcest.sample_logs")))
+    truth = load_truth(samples_dir / "puma_truth.yaml")
+    cached = OUT / f"follow_ref_{samples}_{seed}.csv"
+    simulated = simulate(load_geometry(samples_dir / "puma_true.yaml"), truth,
+                         SimulationOptions(samples=samples, noise_deg=0.02, seed=seed), session="ref")
+    if not cached.exists():
+        OUT.mkdir(exist_ok=True)
+        write_simulated(simulated, cached)
+    path.write_bytes(cached.read_bytes())
+    return np.asarray(simulated.environment.point, dtype=np.float64)
 
 
 def run_pipe(csv_path: Path, consumer: list[str]) -> dict[str, float]:
@@ -124,10 +124,10 @@ def run_pipe(csv_path: Path, consumer: list[str]) -> dict[str, float]:
     producer.wait()
     if process.returncode not in (0, 3):  # 3: a short run need not be identifiable
         raise SystemExit(f"consumer failed ({process.returncode}): {err.decode()[-2000:]}")
-    last = out.decode().strip().splitlines()[-1]
+    lines = out.decode().strip().splitlines()
     watcher.join()
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
-            "max_rss_mb": peak_kb[0] / 1024, "last": last}  # type: ignore[dict-item]
+            "max_rss_mb": peak_kb[0] / 1024, "last": lines[-1], "lines": lines}  # type: ignore[dict-item]
 
 
 def _watch_peak(pid: int, peak_kb: list[int]) -> None:
@@ -149,12 +149,11 @@ def _watch_peak(pid: int, peak_kb: list[int]) -> None:
         time.sleep(0.02)
 
 
-def measure(name: str, consumer: list[str], folder: Path, samples: int,
-            digits: int) -> dict[str, float]:
+def measure(name: str, consumer: list[str], folder: Path, samples: int) -> dict[str, float]:
     small = folder / f"{name}_small.csv"
     big = folder / f"{name}_{samples}.csv"
-    write_sweep(small, 1000, digits)
-    write_sweep(big, samples, digits)
+    write_session(small, 1000)
+    write_session(big, samples)
     startup = run_pipe(small, consumer)
     full = run_pipe(big, consumer)
     steady_wall = max(full["wall_s"] - startup["wall_s"], 1e-9)
@@ -172,6 +171,7 @@ def measure(name: str, consumer: list[str], folder: Path, samples: int,
         "samples_per_s_steady_wall": (samples - 1000) / steady_wall,
         "samples_per_s_steady_cpu": (samples - 1000) / steady_cpu,
         "last_line": full["last"],  # type: ignore[dict-item]
+        "lines": full["lines"],  # type: ignore[dict-item]
     }
 
 
@@ -179,8 +179,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--naive-samples", type=int, default=20_000)
-    parser.add_argument("--digits", type=int, default=17,
-                        help="significant digits per joint value (17: lossless, as lcest convert)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args()
     lcest = Path(sys.executable).with_name("lcest")
@@ -191,13 +189,14 @@ def main() -> None:
         load_before = os.getloadavg()
         ours = measure("lcest", [str(lcest), "estimate", "--follow", "-", "-g", str(geometry),
                                  "--contact", "forearm_edge", "--every", "100000"],
-                       folder, args.samples, args.digits)
+                       folder, args.samples)
         naive = measure("naive", [sys.executable, "-c", NAIVE, str(geometry)], folder,
-                        args.naive_samples, args.digits)
+                        args.naive_samples)
+        truth = write_session(folder / "truth.csv", 1000)
         load_after = os.getloadavg()
     final = json.loads(ours["last_line"])  # type: ignore[arg-type]
     position = np.array(final["contacts"][0]["position"])
-    figures = {"lcest": ours, "naive": naive, "digits": args.digits,
+    figures = {"lcest": ours, "naive": naive,
                "load_average_1min": [load_before[0], load_after[0]], "cpus": os.cpu_count()}
     print(f"{'consumer':8} {'samples':>9} {'wall s':>8} {'cpu s':>7} {'startup s':>9} "
           f"{'samples/s wall':>15} {'steady wall':>12} {'steady cpu':>11} {'peak MB':>13}")
@@ -210,6 +209,20 @@ def main() -> None:
     print(f"speed-up (steady cpu): {speedup:.0f}x;"
           f" load average {load_before[0]:.1f} -> {load_after[0]:.1f} on {os.cpu_count()} cpus;"
           f" final position {np.array2string(position, precision=5)} m after {final['samples']} samples")
+    print("the std reached over time (lcest's updates; error against the simulated truth):")
+    print(f"{'samples':>9} {'largest std mm':>15} {'error mm':>9} {'error / std':>12}")
+    for line in ours["lines"]:  # type: ignore[union-attr]
+        update = json.loads(line)
+        contact = update["contacts"][0]
+        if contact.get("position") is None or contact.get("std") is None:
+            continue
+        error = np.abs(np.array(contact["position"]) - truth)
+        std = np.array(contact["std"], dtype=float)
+        print(f"{update['samples']:9d} {1e3 * std.max():15.4f} {1e3 * np.linalg.norm(error):9.4f} "
+              f"{np.max(error / std):12.2f}")
+    naive_position = np.array(json.loads(naive["last_line"]))  # type: ignore[arg-type]
+    print(f"naive final error {1e3 * np.linalg.norm(naive_position - truth):.4f} mm after "
+          f"{naive['samples']} samples (no errors-in-variables correction)")
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=2, default=float) + "\n")
 
