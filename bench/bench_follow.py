@@ -15,9 +15,9 @@ pipe, not the producer, is what the consumer waits on.  The consumers:
 Reported: the std lcest reached and its error against the simulated truth at every update (the
 "how long must I log" curve), samples per second of wall time and of the consumer's own CPU time
 (``os.wait4``), with the start-up cost (imports, robot model) measured on a 1000-sample run and
-taken out for the steady-state figure.  Peak resident memory of the consumer is printed for the 1000-sample and the
-full run (constant memory: they must match).  The machine's load average is printed too: on a
-shared machine wall time includes waiting for a core, CPU time does not.
+taken out for the steady-state figure.  Peak resident memory of the consumer is printed for the
+1000-sample and the full run (constant memory: they must match).  The machine's load average is
+printed too: on a shared machine wall time includes waiting for a core, CPU time does not.
 
 Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000]``.
 """
