@@ -6,9 +6,13 @@ imported only by the functions that need them.
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+# A library logs and leaves the handling to its user: without a handler of theirs, nothing shows.
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 __all__ = ["JointLog", "LcestError", "__version__", "estimate_log", "load_geometry", "read_log"]
 
