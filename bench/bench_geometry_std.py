@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from lcest.calib.params import shape_model
 from scipy.stats import chi2
 
@@ -68,24 +69,21 @@ SAMPLE_LOGS = HERE.parent / "sample_logs"
 SAMPLES = 1000
 NOISE_DEG = 0.02
 
+
+def puma_session(name: str) -> dict[str, Any]:
+    """A session of the sample truth file with joint 1 solving too (a tilted edge leaves the
+    plane of motion)."""
+    truth = yaml.safe_load((SAMPLE_LOGS / "puma_truth.yaml").read_text())
+    session = next(s for s in truth["sessions"] if s["name"] == name)
+    session["motion"]["solve"] = ["joint1", *session["motion"]["solve"]]
+    return {k: v for k, v in session.items() if k != "logs"}
+
+
 #: PUMA sample session d (sample_logs/puma_truth.yaml), joint 1 solving with joint 3 so that a
 #: tilted edge keeps its contact.
-PUMA_SESSION = {
-    "name": "d", "contact": "forearm_edge",
-    "environment": {"point": [0.640178161082, 0.492943801052, 0.6989885017]},
-    "motion": {"start": {"joint1": 0.9, "joint2": 0.15, "joint3": -1.6, "joint4": 0.5},
-               "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint1", "joint3"]},
-}
-PUMA_TRUE = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0.0, 0.0, 1.0]}
-    environment: point
-    prior: {point: 0.03, direction_deg: 5}
-"""
+PUMA_SESSION = puma_session("d")
+#: The true sample edge (sample_logs/puma_true.yaml) with the ruler file's prior.
+PUMA_TRUE = (SAMPLE_LOGS / "puma_true.yaml").read_text() + "    prior: {point: 0.03, direction_deg: 5}\n"
 UR5_START = {"shoulder_pan_joint": 0.0, "shoulder_lift_joint": -1.2, "elbow_joint": 1.5,
              "wrist_1_joint": -1.9, "wrist_2_joint": -1.57, "wrist_3_joint": 0.0}
 UR5_FACE = """\

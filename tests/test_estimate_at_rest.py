@@ -18,16 +18,12 @@ from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, li
 from lcest.geometry import load_geometry
 from lcest.solve import solve_contact
 
-PROBE = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: probe
-    link: link3
-    shape: {type: point, point: [0.0, 0.0, 0.4318]}
-    environment: point
-    prior: {point: 0.002}
-"""
+#: A probe 10 cm out of the PUMA wrist (link 6) touching an environment point.
+PROBE = (
+    "lcest: 1\nrobot: puma560\ncontacts:\n"
+    "  - {name: probe, link: link6, shape: {type: point, point: [0.0, 0.0, 0.1]},"
+    " environment: point, prior: {point: 0.002}}\n"
+)
 NAMES = tuple(f"joint{i}" for i in range(1, 7))
 
 
@@ -55,7 +51,7 @@ def test_at_rest_overrides_the_solvers_verdict(tmp_path: Path) -> None:
         estimate_log(joint_log.source.path, geometry).contacts[0],  # the streamed path
     ):
         assert not contact.identifiable
-        assert contact.identifiability.startswith("not identifiable: the joints that move link3")
+        assert contact.identifiability.startswith("not identifiable: the joints that move link6")
         assert "the robot was at rest" in contact.identifiability
         assert np.all(np.isinf(contact.std)) and math.isinf(contact.weak_std)
         assert np.all(np.isinf(contact.std_noise)) and np.all(np.isinf(contact.std_geometry))

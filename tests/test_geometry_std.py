@@ -39,24 +39,24 @@ NOISE_DEG = 0.02
 #: the reported std over the Monte Carlo spread: 3.3 standard errors of a 60-run spread
 RATIO_LOW, RATIO_HIGH = 0.7, 1.3
 
-EDGE = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0.0, 0.0, 1.0]}
-    environment: point
-"""
-#: the ruler file's prior
+#: The true sample edge (sample_logs/puma_true.yaml), as exact, and with the ruler file's prior.
+EDGE = (samples_dir() / "puma_true.yaml").read_text()
 EDGE_PRIOR = EDGE + "    prior: {point: 0.03, direction_deg: 5}\n"
-#: sample session d, joint 1 solving too so that a tilted edge keeps the contact
-EDGE_SESSION = {
-    "name": "d", "contact": "forearm_edge",
-    "environment": {"point": [0.640178161082, 0.492943801052, 0.6989885017]},
-    "motion": {"start": {"joint1": 0.9, "joint2": 0.15, "joint3": -1.6, "joint4": 0.5},
-               "sweep": {"joint2": [-0.15, 0.15]}, "solve": ["joint1", "joint3"]},
-}
+
+
+def _edge_session() -> dict:
+    """Sample session d (sample_logs/puma_truth.yaml) with joint 1 solving too, so that a
+    tilted edge keeps the contact."""
+    import yaml
+
+    truth = yaml.safe_load((samples_dir() / "puma_truth.yaml").read_text())
+    session = next(s for s in truth["sessions"] if s["name"] == "d")
+    session["motion"]["solve"] = ["joint1", "joint3"]
+    session.pop("logs")
+    return session
+
+
+EDGE_SESSION = _edge_session()
 PLANE = """\
 lcest: 1
 robot: puma560
