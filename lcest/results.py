@@ -21,6 +21,8 @@ class ContactEstimate:
     ``covariance`` is the covariance of the reported parameters: for a point the 3x3 position
     covariance; for a plane and a line the covariance of ``parameter_names`` (local tangent-space
     parameters, see there).  ``std`` is per world axis for a point and per parameter otherwise.
+    Both are the total: the log's joint noise (``std_noise``) and the geometry's own uncertainty
+    (``covariance_geometry``, ``std_geometry``; `lcest.geometry_std`).
     ``identifiable`` is decided from the spread of the motion (eigenvalues of the normal matrix
     against the number of samples), not from the std; ``identifiability`` says why in words.
     """
