@@ -21,6 +21,9 @@ from lcest.cli.options import (
 @solve_options()
 @click.option("--require-std", type=POSITIVE_METRES, default=None,
               metavar="M", help="Exit 3 when any std exceeds M metres.")
+@click.option("--allow-misfit", is_flag=True,
+              help="Do not fail the quality gate (exit 3) when the residuals do not fit the "
+              "joint-noise model; the verdict is still printed.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
 @click.option("-o", "--output", default=None, metavar="REPORT.json",
@@ -45,14 +48,15 @@ from lcest.cli.options import (
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
-             require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
+             require_std: float | None, allow_misfit: bool, as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
-    solver did not converge, or a std exceeds --require-std.
+    solver did not converge, the residuals do not fit the joint-noise model (the geometry does
+    not fit the log; --allow-misfit keeps exit 0), or a std exceeds --require-std.
 
     With --follow, LOG is one growing CSV or mcap file (or - for CSV on stdin); the linear
     estimates are updated from running sums and printed as one JSON line per update.
@@ -67,6 +71,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
                          "--loss": None if loss == "linear" else loss,
                          "--require-std": require_std, "--json": as_json, "-o": output,
+                         "--allow-misfit": allow_misfit,
                          "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
         )
         return
@@ -113,7 +118,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 click.echo(f"lcest: error: {result.error}", err=True)
                 results.append(result)
             else:
-                gate = quality_failures([result], require_std)
+                gate = quality_failures([result], require_std, allow_misfit=allow_misfit)
                 reasons.extend(gate)
                 # The report says why the gate failed, not only stderr (exit 3 keeps the report).
                 prefix = f"{result.log}: "

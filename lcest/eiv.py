@@ -366,6 +366,14 @@ def _gradients_and_residuals(
     return residual, residual
 
 
+def residual_vectors_at_point(
+    shape: Shape, rotations: FloatArray, translations: FloatArray, point: FloatArray
+) -> FloatArray:
+    """Per-sample residual vectors ``r_i`` (n, components) of an edge, face or robot point against
+    the environment point ``point`` (world, metres): what `lcest.fit` tests for whiteness."""
+    return _gradients_and_residuals(shape, rotations, translations, point)[1]
+
+
 def white_noise_fit(
     residuals: FloatArray, previous_residuals: FloatArray, sensitivity: FloatArray, components: int
 ) -> tuple[JointNoise, float, float]:
@@ -466,12 +474,13 @@ def describe_bias(found: PointBias, std: FloatArray) -> str:
     amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
     worst = int(np.argmax(ratio))
     if not found.trusted:
+        # the misfit verdict itself is `ContactEstimate.fit` (lcest.fit); this says what it
+        # means for the bias
         return (
-            f"the residuals are mostly not joint noise (only {100.0 * found.white_fraction:.0f} % "
-            f"of their scatter is white; the rest is {found.misfit_rms * 1e3:.3g} mm rms): the "
-            f"geometry or the contact model does not fit, so the errors-in-variables bias "
-            f"estimate ({amount} from joint noise {found.noise.words()}; subtracted, its full "
-            f"size kept in the std) is not trusted"
+            f"errors-in-variables bias estimate not trusted ({amount} from joint noise "
+            f"{found.noise.words()}; subtracted, its full size kept in the std): only "
+            f"{100.0 * found.white_fraction:.0f} % of the residual scatter is white, the "
+            f"geometry or the contact model does not fit (see fit)"
         )
     if not np.any(ratio > BIAS_NOTE):
         return ""

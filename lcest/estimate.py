@@ -107,9 +107,31 @@ def finish_accumulator(
     from lcest.solve import finish_streaming
 
     if not options.correct_bias:
-        return replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
-    motion = LinkMotion(geometry.require_robot(), contact.link)
-    return finish_streaming(accumulator, sigma=sigma, motion=motion)
+        estimate = replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+    else:
+        motion = LinkMotion(geometry.require_robot(), contact.link)
+        estimate = finish_streaming(accumulator, sigma=sigma, motion=motion)
+    return with_fit_from_reservoir(estimate, accumulator, geometry, contact)
+
+
+def with_fit_from_reservoir(
+    estimate: ContactEstimate,
+    accumulator: LinearAccumulator,
+    geometry: Geometry,
+    contact: ContactSpec,
+) -> ContactEstimate:
+    """``estimate`` with its misfit test (`lcest.fit`) over the accumulator's reservoir of
+    consecutive sample pairs (none when it kept no configurations)."""
+    from lcest.fit import check_reservoir
+
+    reservoir = accumulator.reservoir
+    if reservoir is None:
+        return estimate
+    robot = geometry.require_robot()
+    check = check_reservoir(
+        contact, estimate, reservoir, lambda q: robot.frame_poses(contact.link, q)
+    )
+    return replace(estimate, fit=check)
 
 
 def link_pose_chunks(
@@ -172,6 +194,7 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
+    from lcest.fit import check_estimate
     from lcest.linear import LinearAccumulator, is_linear
     from lcest.solve import solve_contact
 
@@ -187,7 +210,7 @@ def estimate_joint_log(
                 # The closed forms need only running sums: stream the poses through them.
                 accumulator = LinearAccumulator(contact)
                 feed_accumulator(
-                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
+                    accumulator, q, geometry, contact, with_configurations=True
                 )
                 estimate = finish_accumulator(accumulator, geometry, contact, sigma, options)
             else:
@@ -200,6 +223,9 @@ def estimate_joint_log(
                     loss=options.loss,
                     f_scale=options.f_scale,
                     keep_residuals=options.keep_residuals,
+                )
+                estimate = replace(
+                    estimate, fit=check_estimate(contact, estimate, rotations, translations)
                 )
         except SolverError as exc:
             raise _contact_error(joint_log.source.path, contact, exc) from None
@@ -314,7 +340,7 @@ def _estimate_streaming(
         for contact, accumulator in zip(contacts, accumulators):
             try:
                 feed_accumulator(
-                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
+                    accumulator, q, geometry, contact, with_configurations=True
                 )
             except SolverError as exc:
                 raise _contact_error(used.source.path, contact, exc) from None
@@ -360,13 +386,20 @@ def _contact_error(path: str, contact: ContactSpec, exc: SolverError) -> SolverE
 
 
 def quality_failures(
-    results: Sequence[LogEstimate], require_std: float | None = None
+    results: Sequence[LogEstimate],
+    require_std: float | None = None,
+    *,
+    allow_misfit: bool = False,
 ) -> list[str]:
-    """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, std."""
+    """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, the
+    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std."""
     reasons = []
     for result in results:
         for contact in result.contacts:
             where = f"{result.log}: {contact.name}"
+            misfit = contact.fit is not None and not contact.fit.consistent
+            if misfit and not allow_misfit and contact.identifiable and contact.fit is not None:
+                reasons.append(f"{where}: {contact.fit.verdict()}")
             if not contact.identifiable:
                 reasons.append(f"{where}: {contact.identifiability}")
             elif not contact.converged:

@@ -409,6 +409,12 @@ class LinearAccumulator:
         """Samples accumulated so far."""
         return self._count
 
+    @property
+    def reservoir(self) -> SampleReservoir | None:
+        """The kept consecutive configuration pairs (`lcest.eiv.SampleReservoir`), None when a
+        chunk came without configurations; the misfit test (`lcest.fit`) reads them too."""
+        return self._reservoir
+
     def update(
         self,
         rotations: FloatArray,
@@ -461,7 +467,7 @@ class LinearAccumulator:
         self, n: int, weights: FloatArray | None, configurations: FloatArray | None
     ) -> None:
         """Offer a chunk's configurations to the reservoir (before ``_count`` moves on)."""
-        if self._joint_values_missing or self._swept:
+        if self._joint_values_missing:
             return
         if configurations is None or weights is not None:
             self._joint_values_missing, self._reservoir = True, None

@@ -77,6 +77,7 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if contact.link_point is not None:
         lines.append(f"    link point    {_vec(contact.link_point)} m in {contact.link}")
     lines.append(f"    verdict       {contact.identifiability}")
+    lines.extend(format_fit(contact))
     if contact.bias_note and (
         contact.bias_corrected or contact.samples_used >= UNCORRECTED_NOTE_SAMPLES
     ):
@@ -84,6 +85,13 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if not contact.converged:
         lines.append(f"    converged     NO: {contact.message}")
     return lines
+
+
+def format_fit(contact: ContactEstimate) -> list[str]:
+    """The misfit test's line (`lcest.fit`): its verdict, or that it was not run."""
+    if contact.fit is None:
+        return []
+    return [f"    fit           {contact.fit.verdict()}"]
 
 
 def format_estimates(results: Sequence[LogEstimate]) -> str:

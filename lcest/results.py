@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from lcest.fit import FitCheck
 
 FloatArray = NDArray[np.float64]
 
@@ -61,6 +64,9 @@ class ContactEstimate:
     joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
     joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
+    # the misfit test of the residuals against the joint-noise model (lcest.fit); None when it
+    # was not run (too few samples, or no configurations kept)
+    fit: FitCheck | None = None
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -108,6 +114,7 @@ class ContactEstimate:
             out["bias_note"] = self.bias_note
         if self.message:
             out["message"] = self.message
+        out["fit"] = None if self.fit is None else self.fit.to_json()
         return out
 
 
