@@ -30,6 +30,10 @@ class SessionComparison:
     ruler_std: float
     true_std: float
     calibrated_error: float | None = None
+    # whether the residuals passed the misfit test (lcest.fit) with each geometry; None: not run
+    ruler_fits: bool | None = None
+    true_fits: bool | None = None
+    calibrated_fits: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,11 @@ def samples_dir() -> Path:
 
 def _error(position: np.ndarray | None, truth: np.ndarray) -> float:
     return float("nan") if position is None else float(np.linalg.norm(position - truth))
+
+
+def _fits(contact: Any) -> bool | None:
+    """Whether the contact's residuals passed the misfit test (None: it was not run)."""
+    return None if contact.fit is None else bool(contact.fit.consistent)
 
 
 def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
@@ -100,6 +109,9 @@ def run_demo(output_dir: str | os.PathLike[str] | None = None) -> DemoResult:
                 ruler_std=float(np.max(rc.std)),
                 true_std=float(np.max(tc.std)),
                 calibrated_error=None if after is None else _error(after, point),
+                ruler_fits=_fits(rc),
+                true_fits=_fits(tc),
+                calibrated_fits=_fits(c.contacts[0]),
             )
         )
     if output_dir is not None:
@@ -191,6 +203,26 @@ def format_demo(result: DemoResult) -> str:
     after = [c.calibrated_error for c in result.sessions if c.calibrated_error is not None]
     if after:
         lines.append(f"  calibrated:     within {max(after) * 1000:.1f} mm (the paper reached 4 mm)")
+    lines.extend(_fit_summary(result))
     lines.extend(f"  note: {n}" for n in result.calibration_notes)
     lines.extend(f"  wrote {o}" for o in result.outputs)
     return "\n".join(lines)
+
+
+def _fit_summary(result: DemoResult) -> list[str]:
+    """The misfit test's count per geometry: what ``lcest estimate`` would gate on (exit 3)."""
+    parts = []
+    for label, fits in (
+        ("ruler", [c.ruler_fits for c in result.sessions]),
+        ("true", [c.true_fits for c in result.sessions]),
+        ("calibrated", [c.calibrated_fits for c in result.sessions]),
+    ):
+        tested = [f for f in fits if f is not None]
+        if tested:
+            parts.append(f"{label} {sum(tested)} of {len(tested)}")
+    if not parts:
+        return []
+    return [
+        f"  misfit test:    residuals consistent with joint noise: {', '.join(parts)} logs "
+        "(lcest estimate exits 3 on a log that fails; the demo itself exits 0)"
+    ]

@@ -241,10 +241,31 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
         tables=[Table(("log", "contact", "condition of S", "eigenvalues of S / n",
                        "weakest direction", "std along it", "verdict"), tuple(details))],
     )
-    sections = [overview, observability]
+    sections = [overview, observability, *fit_sections(results)]
     if problems:
         sections.append(Section("Warnings", paragraphs=problems))
     return sections
+
+
+def fit_sections(results: Sequence[LogEstimate]) -> list[Section]:
+    """The misfit test's verdict per contact (`lcest.fit`), when it ran on any."""
+    rows = [
+        (Path(result.log).name, contact.name, "yes" if contact.fit.consistent else "NO",
+         _mm(contact.fit.smooth_rms), f"{contact.fit.statistic:.3g}",
+         f"{contact.fit.p_value:.2g}", contact.fit.verdict())
+        for result in results for contact in result.contacts if contact.fit is not None
+    ]
+    if not rows:
+        return []
+    return [Section(
+        "Does the geometry fit?",
+        paragraphs=["The residuals are tested against the joint-noise model: joint noise is "
+                    "independent from sample to sample, a wrong geometry or contact model leaves "
+                    "a part that is smooth in time (the lag-1 whiteness test of lcest.fit). A "
+                    "log that fails fails the quality gate (exit 3) unless --allow-misfit."],
+        tables=[Table(("log", "contact", "fits", "smooth part", "z", "p", "verdict"),
+                      tuple(rows))],
+    )]
 
 
 # --------------------------------------------------------------------------------------------
