@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
+from lcest.fit import FitCheck, series_check
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -88,6 +89,9 @@ class CalibrationOptions:
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
+    # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
+    # while they are a minority (`calibrate_checked`)
+    check_fit: bool = True
 
 
 @dataclass(frozen=True)
@@ -125,6 +129,7 @@ class LogResult:
     reference: FloatArray | None = None
     loo: FloatArray | None = None  # environment from geometry calibrated on the other logs
     loo_rms: float | None = None
+    fit: FitCheck | None = None  # misfit test of the residuals after the fit (lcest.fit)
 
 
 @dataclass(frozen=True)
@@ -149,6 +154,9 @@ class CalibrationResult:
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
+    # logs left out of the fit because their residuals failed the misfit test (with that test's
+    # result in ``fit``, from the fit that still included them); empty when none was
+    excluded: tuple[LogResult, ...] = ()
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
 
@@ -449,6 +457,9 @@ def calibrate(
     options = options or CalibrationOptions()
     if not sessions:
         raise SolverError(source, "calibrate needs at least one log")
+    if options.check_fit:
+        return calibrate_checked(specs, sessions, references, options, source=source,
+                                 joint_names=joint_names)
     shapes = build_shapes(specs, options.free, source)
     for spec in specs:
         check_pair(spec.shape.type, spec.environment, spec.name, source)
@@ -593,6 +604,49 @@ def calibrate(
     )
 
 
+def calibrate_checked(
+    specs: Sequence[ContactSpec],
+    sessions: Sequence[Session],
+    references: Sequence[ReferencePoint] = (),
+    options: CalibrationOptions | None = None,
+    *,
+    source: str | None = None,
+    joint_names: Sequence[str] = (),
+) -> CalibrationResult:
+    """`calibrate`, then the misfit test (`lcest.fit`) on every log's residuals; while the logs
+    that fail are fewer than half of all logs, the one that fails worst (largest statistic) is
+    left out and the rest refitted.  The logs left out are in ``excluded``; failing logs that are
+    not a minority stay in (the geometry or contact model, not one log, is then suspect: the
+    caller's quality gate names them).  Leave-one-out runs once, on the final fit."""
+    options = replace(options or CalibrationOptions(), check_fit=False)
+    kept = list(sessions)
+    excluded: list[LogResult] = []
+
+    def run(chosen: Sequence[Session]) -> CalibrationResult:
+        names = {s.log for s in chosen}
+        return calibrate(specs, chosen, [r for r in references if r.log in names],
+                         replace(options, leave_one_out=False), source=source,
+                         joint_names=joint_names)
+
+    result = run(kept)
+    while True:
+        failing = [item for item in result.logs if item.fit is not None and not item.fit.consistent]
+        failing_logs = {item.log for item in failing}
+        if not failing or 2 * (len(failing_logs) + len(excluded)) >= len(sessions):
+            break
+        worst = max(failing, key=lambda item: item.fit.statistic if item.fit else 0.0)
+        log.info("%s: %s; calibrating without it", worst.log, worst.fit.verdict() if worst.fit else "")
+        excluded.extend(item for item in failing if item.log == worst.log)
+        kept = [s for s in kept if s.log != worst.log]
+        result = run(kept)
+    if options.leave_one_out and len(kept) >= 2:
+        names = {s.log for s in kept}
+        logs = _leave_one_out(specs, kept, [r for r in references if r.log in names], options,
+                              list(result.logs), source, joint_names)
+        result = replace(result, logs=tuple(logs))
+    return replace(result, excluded=tuple(excluded))
+
+
 def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:
     mask = np.ones(problem.size, dtype=bool)
     for shape, where in zip(shapes, problem.shape_slices):
@@ -647,8 +701,10 @@ def _log_results(
         distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
         weights = _loss_weights(distance, options.loss, options.f_scale)
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
+        times = session.times_s if session.times_s is not None and len(session.times_s) == len(r1) else None
         out.append(
             LogResult(
+                fit=series_check(r1, times),
                 log=session.log,
                 contact=shape.contact,
                 environment=env.kind,

@@ -77,6 +77,7 @@ class Session:
     kinematics: JointKinematics | None = None
     joint_axes: Mapping[str, Mapping[str, FloatArray]] | None = None  # contact -> joint -> axis
     motion: JointMotion | None = None
+    times_s: FloatArray | None = None  # per sample, s from the first (where a residual jump is)
 
 
 @dataclass(frozen=True)

@@ -300,6 +300,7 @@ def log_document(item: LogResult) -> dict[str, Any]:
             "change_from_calibrated": change_document(loo),
             "rms": item.loo_rms,
         }
+    out["fit"] = None if item.fit is None else item.fit.to_json()
     return out
 
 
@@ -367,6 +368,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             },
         },
         "logs": [log_document(item) for item in result.logs],
+        "excluded": [log_document(item) for item in result.excluded],
     }
 
 
@@ -448,6 +450,7 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{Path(item.log).name:<28} {item.contact:<14} {shift:>{width}} "
             f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
+    lines.extend(fit_lines(result))
     notes = [p.note for p in result.parameters if p.free and p.note]
     if notes:
         lines.append("")
@@ -469,6 +472,15 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         lines.append("")
         lines.append(f"wrote {output}")
     return "\n".join(lines) + "\n"
+
+
+def fit_lines(result: CalibrationResult) -> list[str]:
+    """The misfit test's findings (`lcest.fit`): logs left out of the fit, logs that fail."""
+    lines = [f"{Path(item.log).name}: {item.fit.verdict()}; left out of the fit"
+             for item in result.excluded if item.fit is not None]
+    lines += [f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+              for item in result.logs if item.fit is not None and not item.fit.consistent]
+    return ["", *lines] if lines else []
 
 
 def write_report(directory: Path, result: CalibrationResult, output: str | None) -> None:

@@ -106,7 +106,8 @@ def session_from_joint_log(
     poses = {c.name: robot.frame_poses(c.link, q) for c in chosen}
     axes = {c.name: joint_axes(robot, values, c.link) for c in chosen}
     kinematics = RobotKinematics(robot, values, tuple(offset_joints)) if offset_joints else None
-    return Session(name, poses, kinematics, axes, RobotMotion(robot, values))
+    times = (joint_log.stamps_ns - joint_log.stamps_ns[0]) * 1e-9 if len(joint_log) else None
+    return Session(name, poses, kinematics, axes, RobotMotion(robot, values), times_s=times)
 
 
 def load_sessions(

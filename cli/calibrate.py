@@ -40,21 +40,27 @@ from lcest.cli.options import make_read_options, read_options
               help="With --joint-offsets: write the URDF with corrected joint origins (the "
               "calibrated geometry then uses it).")
 @click.option("--no-leave-one-out", is_flag=True, help="Skip the leave-one-log-out check.")
+@click.option("--allow-misfit", is_flag=True,
+              help="Do not fail the quality gate (exit 3) when logs that stay in the fit do not "
+              "fit the joint-noise model; the verdict is still printed.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @read_options
 def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str | None,
               report_dir: str | None, free: str | None, contact: str | None, loss: str,
               f_scale: float, sigma: float | None, start: float | None, end: float | None,
               joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
-              no_leave_one_out: bool, as_json: bool, topic: str | None, time_source: str,
+              no_leave_one_out: bool, allow_misfit: bool, as_json: bool, topic: str | None, time_source: str,
               angle_unit: str) -> None:
     """Refine the link geometry of NOMINAL.yaml and every LOG's contact point jointly.
 
     Starts from each log solved with the nominal geometry, then optimises shape parameters and
     contact points together (priors from the geometry file, references from --reference).
     Combinations the motion cannot determine are named, held at their prior, and the report says
-    what would resolve them.  Exits 3 (after writing everything) when the fit did not converge or
-    a parameter named in --free could not be determined.
+    what would resolve them.  Every log's residuals are then tested against the joint-noise model:
+    a log that fails (a slip, a different contact) is named and left out of the fit while such
+    logs are a minority.  Exits 3 (after writing everything) when the fit did not converge, a
+    parameter named in --free could not be determined, or logs that stay in the fit do not fit
+    (unless --allow-misfit).
     """
     from lcest.calib.calibrate import CalibrationOptions
     from lcest.calib.report import render_text, result_document
@@ -122,5 +128,10 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         f"{gap.log}: contact {gap.contact}: {gap.words}"
         for gap in result.identifiability.environment_gaps
     )
+    if not allow_misfit:
+        reasons.extend(
+            f"{item.log}: {item.contact}: {item.fit.verdict()}"
+            for item in result.logs if item.fit is not None and not item.fit.consistent
+        )
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

@@ -442,9 +442,12 @@ def calibration_document(result: Any) -> dict[str, Any]:
                 "reference": _finite(e.reference),
                 "leave_one_out": _finite(e.loo),
                 "leave_one_out_rms": _finite(e.loo_rms),
+                "fit": None if getattr(e, "fit", None) is None else e.fit.to_json(),
             }
             for e in result.logs
         ],
+        "excluded": [{"log": e.log, "contact": e.contact, "fit": e.fit.to_json()}
+                     for e in getattr(result, "excluded", ()) if e.fit is not None],
         "confounds": [
             {"parameters": list(c.parameters), "words": c.words, "recommendation": c.recommendation}
             for c in result.confounds
@@ -493,6 +496,9 @@ def calibration_sections(result: Any) -> list[Section]:
     findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]
+    from lcest.calib.report import fit_lines
+
+    findings += [line for line in fit_lines(result) if line]
     if not findings:
         findings = ["Every shape parameter combination is determined by the logs."]
     verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
