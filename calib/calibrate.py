@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
-from lcest.fit import FitCheck, series_check
+from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -529,6 +529,9 @@ def calibrate(
             fit = _run(problem, fit.theta, columns, options)
     held = list(ident.hold) if options.hold_undetermined else []
     final_ident = ident
+    # the least-squares optimum, where the misfit test reads the residuals (the bias correction
+    # below moves off it on purpose, which a log's residuals would show as a smooth part)
+    optimum = fit.theta.copy()
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
     bias_covariance = np.zeros((columns.size, columns.size))
@@ -570,6 +573,7 @@ def calibrate(
     labels = [problem.slots[int(i)].label for i in columns]
     correlations = tuple(correlated_pairs(covariance, labels))
     logs = _log_results(problem, fit.theta, before, std_of, references, options)
+    logs = _with_fit(problem, optimum, logs)
     if options.leave_one_out and len(sessions) >= 2:
         logs = _leave_one_out(specs, sessions, references, options, logs, source, joint_names)
     refined = tuple(
@@ -701,10 +705,8 @@ def _log_results(
         distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
         weights = _loss_weights(distance, options.loss, options.f_scale)
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
-        times = session.times_s if session.times_s is not None and len(session.times_s) == len(r1) else None
         out.append(
             LogResult(
-                fit=series_check(r1, times),
                 log=session.log,
                 contact=shape.contact,
                 environment=env.kind,
@@ -718,6 +720,18 @@ def _log_results(
                 reference=refs.get((session.log, shape.contact)),
             )
         )
+    return out
+
+
+def _with_fit(problem: CalibrationProblem, theta: FloatArray, logs: list[LogResult]) -> list[LogResult]:
+    """``logs`` (in block order) with the misfit test (`lcest.fit`, at `CALIBRATE_ALPHA`) of
+    each block's residuals at ``theta`` (time order; the session's times say where a jump is)."""
+    out = []
+    for b, residuals, item in zip(problem.blocks, problem.block_residuals(theta), logs):
+        times = problem.sessions[b.session].times_s
+        usable = times is not None and len(times) == len(residuals)
+        check = series_check(residuals, times if usable else None, alpha=CALIBRATE_ALPHA)
+        out.append(replace(item, fit=check))
     return out
 
 

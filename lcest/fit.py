@@ -41,7 +41,7 @@ Units: residuals and rms in metres, times in seconds.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -61,6 +61,12 @@ TEST_NAME = "lag-1 whiteness"
 #: asymptotically normal; 1e-3 keeps false alarms with the true geometry below 1 % with margin
 #: for the finite-sample and fitted-parameter corrections (bench/bench_misfit.py measured them).
 ALPHA = 1e-3
+#: The level calibrate uses on each log after the fit (`lcest.calib.calibrate`): stricter, because
+#: a calibrated geometry is a MAP fit over all logs with priors and held parameters, not each
+#: log's own least-squares fit, so a log that sees a held or prior-pulled parameter keeps a small
+#: smooth part (z up to about 4 in 60 runs at 0.15 deg joint noise on the calib test sessions);
+#: a slip gives z near 20.
+CALIBRATE_ALPHA = 1e-6
 #: Fewer pairs than this and the normal approximation is not trusted: no test (``fit`` null).
 MIN_PAIRS = 20
 #: `find_jump`: a step counts when it is this many times the largest step elsewhere in the log
@@ -103,7 +109,8 @@ class FitCheck:
     standard-normal ``z``; ``p_value`` its one-sided p-value (small: a smooth part is there);
     ``smooth_rms`` the smooth part's rms per sample (m, 0 when there is none); ``pairs`` the
     consecutive-sample pairs it used; ``jump`` a step found in the residual time series (only
-    computed where the whole series is at hand, as in calibrate; None otherwise or when none).
+    computed where the whole series is at hand, as in calibrate; None otherwise or when none);
+    ``alpha`` the level (`ALPHA`, or `CALIBRATE_ALPHA` in calibrate).
     """
 
     consistent: bool
@@ -113,6 +120,7 @@ class FitCheck:
     smooth_rms: float
     pairs: int
     jump: Jump | None = None
+    alpha: float = ALPHA  # the level it was run at: inconsistent when p_value < alpha
 
     def to_json(self) -> dict[str, Any]:
         """JSON ``fit`` object: every field set (``jump`` null when none was found)."""
@@ -123,6 +131,7 @@ class FitCheck:
             "p_value": float(self.p_value),
             "smooth_rms": float(self.smooth_rms),
             "pairs": int(self.pairs),
+            "alpha": float(self.alpha),
             "jump": None if self.jump is None else self.jump.to_json(),
             "verdict": self.verdict(),
         }
@@ -168,7 +177,7 @@ def whiteness_check(
     p_value = float(ndtr(-statistic))
     smooth = math.sqrt(max(total / pairs, 0.0))
     consistent = not (p_value < alpha and smooth >= MISFIT_FLOOR)
-    return FitCheck(consistent, TEST_NAME, float(statistic), p_value, smooth, pairs)
+    return FitCheck(consistent, TEST_NAME, float(statistic), p_value, smooth, pairs, alpha=alpha)
 
 
 def series_check(
@@ -189,10 +198,7 @@ def series_check(
     if check is None or check.consistent:
         return check
     jump = find_jump(series, times_s)
-    return check if jump is None else FitCheck(
-        check.consistent, check.test, check.statistic, check.p_value, check.smooth_rms,
-        check.pairs, jump,
-    )
+    return check if jump is None else replace(check, jump=jump)
 
 
 def find_jump(residuals: FloatArray, times_s: FloatArray | None = None) -> Jump | None:
@@ -238,7 +244,8 @@ def residual_vectors(
     spec: ContactSpec, estimate: ContactEstimate, rotations: FloatArray, translations: FloatArray
 ) -> FloatArray:
     """Per-sample residual vectors (n, c) of ``estimate`` at link poses (world, metres), whose
-    components are zero-mean under the noise model.
+    components are zero-mean under the noise model; at the least-squares solution (a corrected
+    errors-in-variables bias added back).
 
     Edge, face and robot point against an environment point: the residual vector of the closed
     form (`lcest.eiv`); a robot point against a line: its offset normal to the line; anything
@@ -249,6 +256,9 @@ def residual_vectors(
     from lcest.shapes import Point
     from lcest.solve import signed_distances
 
+    if estimate.bias_corrected and estimate.bias is not None and estimate.position is not None:
+        # at the least-squares point: the correction moves off it on purpose
+        estimate = replace(estimate, position=estimate.position + estimate.bias)
     if estimate.position is not None and spec.shape.type in ("edge", "face", "point"):
         return residual_vectors_at_point(spec.shape, rotations, translations, estimate.position)
     if estimate.line is not None and isinstance(spec.shape, Point):

@@ -250,7 +250,8 @@ def test_cli_ruler_geometry_exits_3_with_the_verdict(run_cli, tmp_path) -> None:
     for result in document["results"]:
         fit = result["contacts"][0]["fit"]
         assert set(fit) == {"consistent", "test", "statistic", "p_value", "smooth_rms", "pairs",
-                            "jump", "verdict"}
+                            "alpha", "jump", "verdict"}
+        assert fit["alpha"] == ALPHA and fit["jump"] is None
         assert fit["consistent"] is False and fit["test"] == TEST_NAME
         assert fit["p_value"] < ALPHA and 2e-4 < fit["smooth_rms"] < 5e-3
 
