@@ -11,6 +11,8 @@ streamed running sums and their reservoir of sample pairs, as ``lcest estimate``
   change along the sweep), and with a noise std that itself ramps from half to twice that along
   the log ("ramp": heteroscedastic in time as well).  ``--long`` adds runs of a long log, where
   the test uses the reservoir's subset of pairs.
+* "stated": white noise, with ``--joint-noise`` stated at its true value, so that the residuals'
+  size is tested too (z of that test reported).
 * Detection: the geometry changed by an error of ``size`` in a direction the motion observes.
   An error is a shape-point offset (link frame) plus, for an edge or a face, a tilt of its
   direction or normal expressed as the displacement it makes at the contact point; the observed
@@ -21,6 +23,11 @@ streamed running sums and their reservoir of sample pairs, as ``lcest estimate``
 
     OPENBLAS_NUM_THREADS=1 python bench/bench_misfit.py                # 200 false-alarm runs
     OPENBLAS_NUM_THREADS=1 python bench/bench_misfit.py --runs 50 --detect-runs 20 --json
+    OPENBLAS_NUM_THREADS=1 python bench/bench_misfit.py --runs 0 --long 0 --calibrate-runs 40
+
+``--calibrate-runs``: calibrate's per-log check (at `lcest.fit.CALIBRATE_ALPHA`) on seeded
+calibrations of the five sample sessions from the ruler geometry, with a noisy reference, at
+``--noise-deg`` and at 0.15 deg: logs left out or failing although every log is good.
 """
 
 from __future__ import annotations
@@ -119,11 +126,12 @@ def joint_log(case: Case, position: np.ndarray) -> Any:
                     source=LogSource(path=case.name, format="csv"))
 
 
-def estimate(case: Case, geometry: Any, position: np.ndarray) -> Any:
+def estimate(case: Case, geometry: Any, position: np.ndarray,
+             joint_noise: float | None = None) -> Any:
     from lcest.estimate import EstimateOptions, estimate_joint_log
 
     result = estimate_joint_log(joint_log(case, position), geometry,
-                                EstimateOptions(contact=case.contact))
+                                EstimateOptions(contact=case.contact, joint_noise=joint_noise))
     return result.contacts[0]
 
 
@@ -135,13 +143,15 @@ def noisy(case: Case, rng: np.random.Generator, noise_deg: float, ramp: bool) ->
     return np.asarray(clean + rng.normal(size=clean.shape) * scale[:, None])
 
 
-def false_alarms(case: Case, runs: int, noise_deg: float, ramp: bool, seed: int) -> dict[str, Any]:
+def false_alarms(case: Case, runs: int, noise_deg: float, ramp: bool, seed: int,
+                 stated: float | None = None) -> dict[str, Any]:
+    """With ``stated``: ``--joint-noise stated`` too (z of the rms test reported)."""
     rng = np.random.default_rng(seed)
     z, failed = [], 0
     for _ in range(runs):
-        contact = estimate(case, case.geometry, noisy(case, rng, noise_deg, ramp))
+        contact = estimate(case, case.geometry, noisy(case, rng, noise_deg, ramp), stated)
         assert contact.fit is not None
-        z.append(contact.fit.statistic)
+        z.append(contact.fit.statistic if stated is None else contact.fit.rms.statistic)
         failed += not contact.fit.consistent
     values = np.array(z)
     return {"runs": runs, "false_alarms": failed, "rate": failed / runs,
@@ -231,6 +241,44 @@ def detection(case: Case, runs: int, noise_deg: float, seed: int) -> list[dict[s
     return rows
 
 
+def calibrate_false_alarms(runs: int, samples: int, noise_deg: float, seed: int) -> dict[str, Any]:
+    """Seeded calibrations of the five sample sessions (ruler geometry, the reference of session
+    ref): logs whose check fails after the fit (left out, or failing the gate)."""
+    from lcest.calib.calibrate import CalibrationOptions, calibrate
+    from lcest.calib.problem import ReferencePoint
+    from lcest.calib.sessions import session_from_joint_log
+
+    from lcest.demo import samples_dir
+    from lcest.geometry import load_geometry
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    true = load_geometry(samples_dir() / "puma_true.yaml")
+    ruler = load_geometry(samples_dir() / "puma_ruler.yaml")
+    truth = load_truth(samples_dir() / "puma_truth.yaml")
+    clean = [simulate(true, truth, SimulationOptions(samples=samples, noise_deg=0.0), session=s.name)
+             for s in truth.sessions]
+    reference = np.asarray(truth.session("ref").environment.point)  # type: ignore[union-attr]
+    rng = np.random.default_rng(seed)
+    checked = failed = excluded = 0
+    z: list[float] = []
+    for _ in range(runs):
+        sessions = []
+        for sim in clean:
+            case = Case(sim.session, ruler, "forearm_edge", sim)
+            sessions.append(session_from_joint_log(joint_log(case, noisy(case, rng, noise_deg, False)),
+                                                   ruler, name=sim.session))
+        measured = reference + rng.normal(size=3) * 0.002
+        result = calibrate(ruler.contacts, sessions,
+                           [ReferencePoint("ref", "forearm_edge", measured, 0.002)],
+                           CalibrationOptions(leave_one_out=False))
+        checked += len(result.logs) + len(result.excluded)
+        excluded += len(result.excluded)
+        failed += sum(1 for item in result.logs if item.fit is not None and not item.fit.consistent)
+        z += [item.fit.statistic for item in (*result.logs, *result.excluded) if item.fit]
+    return {"runs": runs, "logs_checked": checked, "excluded": excluded, "failed_in_fit": failed,
+            "z_mean": float(np.mean(z)), "z_std": float(np.std(z, ddof=1)), "z_max": float(np.max(z))}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--samples", type=int, default=1200)
@@ -239,29 +287,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise-deg", type=float, default=0.02)
     parser.add_argument("--long", type=int, default=20000,
                         help="samples of the long-log false-alarm runs (0: none)")
+    parser.add_argument("--calibrate-runs", type=int, default=0,
+                        help="seeded calibrations of the five sample sessions (0: none)")
     parser.add_argument("--seed", type=int, default=12)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     report: dict[str, Any] = {"noise_deg": args.noise_deg, "samples": args.samples, "cases": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for case in cases(args.samples, Path(tmp)):
+        for case in cases(args.samples, Path(tmp)) if args.runs else []:
             entry = {
                 "case": case.name,
                 "white": false_alarms(case, args.runs, args.noise_deg, False, args.seed),
                 "ramp": false_alarms(case, args.runs, args.noise_deg, True, args.seed + 1),
+                "stated": false_alarms(case, args.runs, args.noise_deg, False, args.seed + 4,
+                                       stated=args.noise_deg),
                 "detection": detection(case, args.detect_runs, args.noise_deg, args.seed + 2),
             }
             report["cases"].append(entry)
             if not args.json:
                 _print_case(entry)
-        if args.long:
+        if args.long and args.runs:
             for case in cases(args.long, Path(tmp))[::2]:
                 entry = {"case": f"{case.name}, {args.long} samples",
                          "white": false_alarms(case, args.runs, args.noise_deg, False, args.seed)}
                 report["cases"].append(entry)
                 if not args.json:
                     _print_case(entry)
+    for noise in sorted({args.noise_deg, 0.15}) if args.calibrate_runs else ():
+        found = calibrate_false_alarms(args.calibrate_runs, args.samples, noise, args.seed + 3)
+        report[f"calibrate_{noise:g}_deg"] = found
+        if not args.json:
+            print(f"calibrate, five sample sessions at {noise:g} deg: {found['excluded']} of "
+                  f"{found['logs_checked']} logs left out, {found['failed_in_fit']} failing in the "
+                  f"fit, z mean {found['z_mean']:+.2f} std {found['z_std']:.2f} max "
+                  f"{found['z_max']:.2f} ({found['runs']} runs)")
     report["seconds"] = time.perf_counter() - started
     if args.json:
         json.dump(report, sys.stdout, indent=2)
@@ -273,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print_case(entry: dict[str, Any]) -> None:
     print(entry["case"])
-    for label in ("white", "ramp"):
+    for label in ("white", "ramp", "stated"):
         if label in entry:
             f = entry[label]
             print(f"  false alarms ({label} noise): {f['false_alarms']} of {f['runs']} "

@@ -24,6 +24,9 @@ from lcest.cli.options import (
 @click.option("--allow-misfit", is_flag=True,
               help="Do not fail the quality gate (exit 3) when the residuals do not fit the "
               "joint-noise model; the verdict is still printed.")
+@click.option("--joint-noise", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="DEG", help="Joint noise std you know (deg; mm for prismatic joints): the "
+              "misfit test also checks the residuals' size against it.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
 @click.option("-o", "--output", default=None, metavar="REPORT.json",
@@ -48,7 +51,8 @@ from lcest.cli.options import (
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
-             require_std: float | None, allow_misfit: bool, as_json: bool, as_jsonl: bool, output: str | None,
+             require_std: float | None, allow_misfit: bool, joint_noise: float | None,
+             as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
@@ -71,7 +75,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
                          "--loss": None if loss == "linear" else loss,
                          "--require-std": require_std, "--json": as_json, "-o": output,
-                         "--allow-misfit": allow_misfit,
+                         "--allow-misfit": allow_misfit, "--joint-noise": joint_noise,
                          "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
         )
         return
@@ -105,7 +109,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     options = EstimateOptions(
         read=make_read_options(topic, time_source, angle_unit),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
-        f_scale=f_scale,
+        f_scale=f_scale, joint_noise=joint_noise,
     )
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []

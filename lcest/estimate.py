@@ -21,6 +21,7 @@ from lcest.jointlog import JointLog
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
+    from lcest.fit import JointNoiseStd
     from lcest.geometry import Geometry
     from lcest.linear import LinearAccumulator
     from lcest.shapes import ContactSpec
@@ -54,6 +55,16 @@ class EstimateOptions:
     # correct the errors-in-variables bias of environment points (lcest.eiv); the plain-loss
     # closed forms only
     correct_bias: bool = True
+    # joint-noise std the user states (--joint-noise: deg for revolute joints, mm for prismatic):
+    # the misfit test then checks the residuals' size against it too (lcest.fit.rms_check)
+    joint_noise: float | None = None
+
+    @property
+    def stated_joint_noise(self) -> JointNoiseStd | None:
+        """`joint_noise` in rad and m, None when not stated."""
+        from lcest.fit import JointNoiseStd
+
+        return None if self.joint_noise is None else JointNoiseStd.from_deg_mm(self.joint_noise)
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -111,7 +122,8 @@ def finish_accumulator(
     else:
         motion = LinkMotion(geometry.require_robot(), contact.link)
         estimate = finish_streaming(accumulator, sigma=sigma, motion=motion)
-    return with_fit_from_reservoir(estimate, accumulator, geometry, contact)
+    return with_fit_from_reservoir(estimate, accumulator, geometry, contact,
+                                   options.stated_joint_noise)
 
 
 def with_fit_from_reservoir(
@@ -119,18 +131,19 @@ def with_fit_from_reservoir(
     accumulator: LinearAccumulator,
     geometry: Geometry,
     contact: ContactSpec,
+    joint_noise: JointNoiseStd | None = None,
 ) -> ContactEstimate:
     """``estimate`` with its misfit test (`lcest.fit`) over the accumulator's reservoir of
-    consecutive sample pairs (none when it kept no configurations)."""
+    consecutive sample pairs (none when it kept no configurations), against ``joint_noise``
+    too when given."""
+    from lcest.eiv import LinkMotion
     from lcest.fit import check_reservoir
 
     reservoir = accumulator.reservoir
     if reservoir is None:
         return estimate
-    robot = geometry.require_robot()
-    check = check_reservoir(
-        contact, estimate, reservoir, lambda q: robot.frame_poses(contact.link, q)
-    )
+    motion = LinkMotion(geometry.require_robot(), contact.link)
+    check = check_reservoir(contact, estimate, reservoir, motion, joint_noise=joint_noise)
     return replace(estimate, fit=check)
 
 
@@ -194,6 +207,7 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
+    from lcest.eiv import LinkMotion
     from lcest.fit import check_estimate
     from lcest.linear import LinearAccumulator, is_linear
     from lcest.solve import solve_contact
@@ -224,9 +238,9 @@ def estimate_joint_log(
                     f_scale=options.f_scale,
                     keep_residuals=options.keep_residuals,
                 )
-                estimate = replace(
-                    estimate, fit=check_estimate(contact, estimate, rotations, translations)
-                )
+                fit = check_estimate(contact, estimate, q, LinkMotion(robot, contact.link),
+                                     joint_noise=options.stated_joint_noise)
+                estimate = replace(estimate, fit=fit)
         except SolverError as exc:
             raise _contact_error(joint_log.source.path, contact, exc) from None
         note = motion_note(joint_log, geometry, contact)

@@ -47,7 +47,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import MISFIT_FLOOR, RESERVOIR_SIZE, SampleReservoir, residual_vectors_at_point
+from lcest.eiv import (
+    JOINT_STEP,
+    MISFIT_FLOOR,
+    RESERVOIR_SIZE,
+    LinkMotion,
+    SampleReservoir,
+    residual_vectors_at_point,
+    turns_link,
+)
 
 if TYPE_CHECKING:
     from lcest.results import ContactEstimate
@@ -57,6 +65,8 @@ FloatArray = NDArray[np.float64]
 
 #: Name of the test, as JSON ``fit.test`` gives it.
 TEST_NAME = "lag-1 whiteness"
+#: ... and of the size test against ``--joint-noise`` (`rms_check`), when the user states it.
+RMS_TEST_NAME = "rms against the stated joint noise"
 #: One-sided level of the test: a log fails when ``p_value < ALPHA``.  The statistic is
 #: asymptotically normal; 1e-3 keeps false alarms with the true geometry below 1 % with margin
 #: for the finite-sample and fitted-parameter corrections (bench/bench_misfit.py measured them).
@@ -102,6 +112,24 @@ class Jump:
 
 
 @dataclass(frozen=True)
+class RmsCheck:
+    """The residuals' size against the joint noise the user stated (`rms_check`): ``statistic``
+    standard-normal ``z``, one-sided ``p_value``, the residual ``rms`` and the ``expected_rms``
+    that noise makes (m, per sample), ``consistent`` when not significantly larger."""
+
+    statistic: float
+    p_value: float
+    rms: float
+    expected_rms: float
+    consistent: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"statistic": float(self.statistic), "p_value": float(self.p_value),
+                "rms": float(self.rms), "expected_rms": float(self.expected_rms),
+                "consistent": bool(self.consistent)}
+
+
+@dataclass(frozen=True)
 class FitCheck:
     """The result of the misfit test on one contact in one log (see the module docstring).
 
@@ -121,6 +149,7 @@ class FitCheck:
     pairs: int
     jump: Jump | None = None
     alpha: float = ALPHA  # the level it was run at: inconsistent when p_value < alpha
+    rms: RmsCheck | None = None  # the size test against --joint-noise (None: no noise stated)
 
     def to_json(self) -> dict[str, Any]:
         """JSON ``fit`` object: every field set (``jump`` null when none was found)."""
@@ -132,14 +161,18 @@ class FitCheck:
             "smooth_rms": float(self.smooth_rms),
             "pairs": int(self.pairs),
             "alpha": float(self.alpha),
+            "rms": None if self.rms is None else self.rms.to_json(),
             "jump": None if self.jump is None else self.jump.to_json(),
             "verdict": self.verdict(),
         }
 
     def evidence(self) -> str:
-        """``z = 45.1, p < 1e-300`` / ``z = 0.41, p = 0.34``."""
-        p = "p < 1e-300" if self.p_value < 1e-300 else f"p = {self.p_value:.2g}"
-        return f"{self.test} z = {self.statistic:.3g}, {p}"
+        """``lag-1 whiteness z = 45.1, p < 1e-300`` (and the rms test's, when it ran)."""
+        words = f"{TEST_NAME} z = {self.statistic:.3g}, {_p_words(self.p_value)}"
+        if self.rms is not None:
+            words += (f"; {RMS_TEST_NAME} z = {self.rms.statistic:.3g}, "
+                      f"{_p_words(self.rms.p_value)}")
+        return words
 
     def verdict(self) -> str:
         """One line in plain words: the misfit verdict, or that the residuals are joint noise."""
@@ -147,10 +180,22 @@ class FitCheck:
             return f"the residuals are consistent with joint noise ({self.evidence()})"
         if self.jump is not None:
             return f"{self.jump.words()} ({self.evidence()})"
+        white_failed = self.p_value < self.alpha and self.smooth_rms >= MISFIT_FLOOR
+        if self.rms is not None and not self.rms.consistent and not white_failed:
+            return (
+                f"the residuals are {self.rms.rms / self.rms.expected_rms:.2g} times the rms the "
+                f"stated joint noise makes ({self.rms.rms * 1e3:.2g} mm against "
+                f"{self.rms.expected_rms * 1e3:.2g} mm; {self.evidence()}): the geometry does not "
+                f"fit this log, or the noise is larger than --joint-noise; run lcest calibrate"
+            )
         return (
             f"the geometry does not fit this log: the residuals have a "
             f"{self.smooth_rms * 1e3:.2g} mm smooth part ({self.evidence()}); run lcest calibrate"
         )
+
+
+def _p_words(p_value: float) -> str:
+    return "p < 1e-300" if p_value < 1e-300 else f"p = {p_value:.2g}"
 
 
 def whiteness_check(
@@ -274,26 +319,102 @@ def residual_vectors(
 def check_estimate(
     spec: ContactSpec,
     estimate: ContactEstimate,
-    rotations: FloatArray,
-    translations: FloatArray,
+    configurations: FloatArray,
+    motion: LinkMotion,
+    *,
+    joint_noise: JointNoiseStd | None = None,
 ) -> FitCheck | None:
-    """`series_check` of ``estimate``'s residuals at every sample's link pose (time order)."""
-    return series_check(residual_vectors(spec, estimate, rotations, translations))
+    """`check_reservoir` over every sample's configuration (n, nq), in time order: the same
+    pairs a streamed estimate keeps."""
+    reservoir = SampleReservoir(RESERVOIR_SIZE)
+    reservoir.add(0, np.asarray(configurations, dtype=np.float64))
+    return check_reservoir(spec, estimate, reservoir, motion, joint_noise=joint_noise)
 
 
 def check_reservoir(
     spec: ContactSpec,
     estimate: ContactEstimate,
     reservoir: SampleReservoir,
-    link_poses: Any,
+    motion: LinkMotion,
+    *,
+    joint_noise: JointNoiseStd | None = None,
 ) -> FitCheck | None:
     """`whiteness_check` of ``estimate``'s residuals at a reservoir of consecutive
-    configuration pairs (what a streamed estimate keeps); ``link_poses(q)`` gives the link's
-    world (rotations, translations) at configurations ``q``."""
+    configuration pairs (what a streamed estimate keeps), and with ``joint_noise`` (the stds
+    the user states) `rms_check` too, each at half of `ALPHA` (so that together they keep it).
+    ``motion`` is the contact link's kinematics (`lcest.eiv.LinkMotion`)."""
     previous, current = reservoir.pairs()
     if len(current) < MIN_PAIRS:
         return None
-    return whiteness_check(
-        residual_vectors(spec, estimate, *link_poses(current)),
-        residual_vectors(spec, estimate, *link_poses(previous)),
-    )
+    residuals = residual_vectors(spec, estimate, *motion.poses(current))
+    before = residual_vectors(spec, estimate, *motion.poses(previous))
+    if joint_noise is None:
+        return whiteness_check(residuals, before)
+    white = whiteness_check(residuals, before, alpha=ALPHA / 2)
+    assert white is not None
+    sensitivity = joint_sensitivity(spec, estimate, current, motion)
+    return rms_check(white, residuals, sensitivity, joint_noise, alpha=ALPHA / 2)
+
+
+@dataclass(frozen=True)
+class JointNoiseStd:
+    """Joint-noise stds the user states: ``revolute`` rad, ``prismatic`` m."""
+
+    revolute: float
+    prismatic: float
+
+    @classmethod
+    def from_deg_mm(cls, value: float) -> JointNoiseStd:
+        """``--joint-noise VALUE``: degrees for revolute joints, millimetres for prismatic ones
+        (the convention of ``lcest simulate --noise-deg``)."""
+        return cls(math.radians(value), value * 1e-3)
+
+
+def joint_sensitivity(
+    spec: ContactSpec, estimate: ContactEstimate, configurations: FloatArray, motion: LinkMotion,
+    *, step: float = JOINT_STEP,
+) -> FloatArray:
+    """Per sample and joint kind ``sum_k |d r_i / d q_k|^2`` (n, 2: revolute in m^2/rad^2,
+    prismatic in m^2/m^2), central differences in each joint that moves the link."""
+    sensitivity = np.zeros((len(configurations), 2))
+    for joint in motion.moving:
+        plus = motion.shifted_poses(configurations, joint, step)
+        minus = motion.shifted_poses(configurations, joint, -step)
+        kind = 0 if turns_link(plus[0], minus[0], step) else 1
+        slope = (residual_vectors(spec, estimate, *plus)
+                 - residual_vectors(spec, estimate, *minus)) / (2.0 * step)
+        sensitivity[:, kind] += np.einsum("nc,nc->n", slope, slope)
+    return sensitivity
+
+
+def rms_check(
+    white: FitCheck,
+    residuals: FloatArray,
+    sensitivity: FloatArray,
+    joint_noise: JointNoiseStd,
+    *,
+    alpha: float = ALPHA / 2,
+) -> FitCheck:
+    """``white`` (the whiteness test) combined with a test of the residuals' size against the
+    stated joint noise: ``E|r_i|^2 = sigma_rev^2 s_i,rev + sigma_pri^2 s_i,pri`` under the noise
+    model (``sensitivity`` (n, 2) from `joint_sensitivity`), so ``u_i = |r_i|^2 - E|r_i|^2`` has
+    mean zero and ``z = sum u_i / sqrt(sum u_i^2)`` is standard normal, however the expected
+    size changes along the sweep.  One-sided: residuals larger than the noise makes fail (smaller
+    ones mean the stated noise is pessimistic, not that the geometry is wrong).  The result keeps
+    the whiteness test's ``statistic`` and ``p_value``, adds this one as ``rms`` and names both
+    in ``test``; it is inconsistent when either fails.
+    """
+    from scipy.special import ndtr
+
+    squared = np.einsum("nc,nc->n", residuals, residuals)
+    variances = np.array([joint_noise.revolute**2, joint_noise.prismatic**2])
+    expected = sensitivity @ variances
+    excess = squared - expected
+    spread = math.sqrt(float(excess @ excess))
+    statistic = float(excess.sum()) / spread if spread > 0.0 else 0.0
+    p_value = float(ndtr(-statistic))
+    rms, expected_rms = math.sqrt(float(squared.mean())), math.sqrt(float(expected.mean()))
+    size = RmsCheck(statistic, p_value, rms, expected_rms,
+                    not (p_value < alpha and rms - expected_rms >= MISFIT_FLOOR))
+    return replace(white, consistent=white.consistent and size.consistent,
+                   test=f"{TEST_NAME} and {RMS_TEST_NAME}", rms=size)

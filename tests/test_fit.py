@@ -233,11 +233,13 @@ def test_quality_gate_names_the_misfit_unless_allowed(true_geometry) -> None:
 
 def test_cli_ruler_geometry_exits_3_with_the_verdict(run_cli, tmp_path) -> None:
     logs = [SAMPLES / name for name in ("puma_b.bag", "puma_d.csv", "puma_e.mcap")]
-    ruler = run_cli("estimate", *logs, "--geometry", SAMPLES / "puma_ruler.yaml",
-                    "--report", tmp_path / "report")
+    ruler = run_cli("estimate", *logs, "--geometry", SAMPLES / "puma_ruler.yaml")
     assert ruler.exit_code == 3, ruler
     assert ruler.stdout.count("fit           the geometry does not fit this log") == 3
     assert "quality gate failed" in ruler.stderr and "smooth part" in ruler.stderr
+    reported = run_cli("estimate", logs[1], "--geometry", SAMPLES / "puma_ruler.yaml",
+                       "--report", tmp_path / "report")
+    assert reported.exit_code == 3, reported
     report = (tmp_path / "report" / "report.md").read_text()
     assert "Does the geometry fit?" in report and "the geometry does not fit this log" in report
     assert "the geometry does not fit this log" in (tmp_path / "report" / "report.html").read_text()
@@ -250,8 +252,8 @@ def test_cli_ruler_geometry_exits_3_with_the_verdict(run_cli, tmp_path) -> None:
     for result in document["results"]:
         fit = result["contacts"][0]["fit"]
         assert set(fit) == {"consistent", "test", "statistic", "p_value", "smooth_rms", "pairs",
-                            "alpha", "jump", "verdict"}
-        assert fit["alpha"] == ALPHA and fit["jump"] is None
+                            "alpha", "rms", "jump", "verdict"}
+        assert fit["alpha"] == ALPHA and fit["jump"] is None and fit["rms"] is None
         assert fit["consistent"] is False and fit["test"] == TEST_NAME
         assert fit["p_value"] < ALPHA and 2e-4 < fit["smooth_rms"] < 5e-3
 
@@ -330,3 +332,31 @@ def test_cli_calibrate_says_which_log_was_left_out_and_fails_on_a_majority(run_c
                       "-o", tmp_path / "e.yaml", "--no-leave-one-out", "--allow-misfit")
     assert allowed.exit_code == 0, allowed
     assert "a slip?" in allowed.stdout
+
+
+def test_stated_joint_noise_tests_the_residuals_size_both_ways(true_geometry, clean_b) -> None:
+    """--joint-noise: the true 0.02 deg passes (z of the size test about standard normal over
+    runs), half of it fails with the rms verdict, and the whiteness verdict still leads for a
+    misfitting geometry."""
+    rng = np.random.default_rng(10)
+    z = []
+    for _ in range(20):
+        noisy = clean_b.clean_position + rng.normal(size=clean_b.clean_position.shape) * math.radians(0.02)
+        joint_log = _joint_log(clean_b, noisy)
+        stated = estimate_joint_log(joint_log, true_geometry,
+                                    EstimateOptions(joint_noise=0.02)).contacts[0].fit
+        assert stated is not None and stated.consistent and stated.rms is not None
+        assert stated.rms.expected_rms == pytest.approx(stated.rms.rms, rel=0.1)
+        z.append(stated.rms.statistic)
+        low = estimate_joint_log(joint_log, true_geometry,
+                                 EstimateOptions(joint_noise=0.01)).contacts[0].fit
+        assert low is not None and not low.consistent and low.rms is not None
+        assert not low.rms.consistent
+        assert "times the rms the stated joint noise makes" in low.verdict()
+        assert low.rms.rms / low.rms.expected_rms == pytest.approx(2.0, rel=0.1)
+    assert abs(float(np.mean(z))) < 3 / math.sqrt(20) + 0.2 and 0.5 < float(np.std(z)) < 1.6
+    # the huber path states it too; with a wrong geometry the smooth part is what is said
+    wrong = estimate_joint_log(joint_log, _tilted(true_geometry, 0.005),
+                               EstimateOptions(joint_noise=0.02, loss="huber")).contacts[0].fit
+    assert wrong is not None and not wrong.consistent and wrong.rms is not None
+    assert "smooth part" in wrong.verdict() and "rms against the stated joint noise" in wrong.test
