@@ -22,6 +22,9 @@
    products of residual gradients plus the prior/reference information), as for estimate, plus
    the variance of the bias estimate itself.
 6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+7. Misfit check (:mod:`lcest.fit`, before leave-one-out): every log's residuals at the optimum are
+   tested against the joint-noise model; a log that fails (a slip, another contact) is left out
+   and the rest refitted while such logs are a minority (``excluded``).
 
 Gauges are removed by construction (see :mod:`lcest.calib.params`): the position along an
 infinite edge and within an infinite face are not parameters.
@@ -90,7 +93,7 @@ class CalibrationOptions:
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
     # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
-    # while they are a minority (`calibrate_checked`)
+    # while they are a minority (`_calibrate_checked`)
     check_fit: bool = True
 
 
@@ -458,8 +461,7 @@ def calibrate(
     if not sessions:
         raise SolverError(source, "calibrate needs at least one log")
     if options.check_fit:
-        return calibrate_checked(specs, sessions, references, options, source=source,
-                                 joint_names=joint_names)
+        return _calibrate_checked(specs, sessions, references, options, source, joint_names)
     shapes = build_shapes(specs, options.free, source)
     for spec in specs:
         check_pair(spec.shape.type, spec.environment, spec.name, source)
@@ -608,21 +610,15 @@ def calibrate(
     )
 
 
-def calibrate_checked(
-    specs: Sequence[ContactSpec],
-    sessions: Sequence[Session],
-    references: Sequence[ReferencePoint] = (),
-    options: CalibrationOptions | None = None,
-    *,
-    source: str | None = None,
-    joint_names: Sequence[str] = (),
-) -> CalibrationResult:
+def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session],
+                       references: Sequence[ReferencePoint], options: CalibrationOptions,
+                       source: str | None, joint_names: Sequence[str]) -> CalibrationResult:
     """`calibrate`, then the misfit test (`lcest.fit`) on every log's residuals; while the logs
     that fail are fewer than half of all logs, the one that fails worst (largest statistic) is
     left out and the rest refitted.  The logs left out are in ``excluded``; failing logs that are
     not a minority stay in (the geometry or contact model, not one log, is then suspect: the
     caller's quality gate names them).  Leave-one-out runs once, on the final fit."""
-    options = replace(options or CalibrationOptions(), check_fit=False)
+    options = replace(options, check_fit=False)
     kept = list(sessions)
     excluded: list[LogResult] = []
 
