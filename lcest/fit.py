@@ -16,8 +16,10 @@ uncorrelated with each other (a martingale difference sequence), so the self-nor
 
 is asymptotically standard normal under the noise model.  A smooth part ``s`` adds ``|s|^2`` to
 every ``c_i``: ``z`` grows like ``sqrt(pairs) |s|^2 / noise^2``.  The test is one-sided (a smooth
-misfit makes ``z`` large and positive; negative ``z`` is the alternating noise of a filter or
-noise, never a misfit), ``p_value = P(N(0, 1) >= z)``, and a log fails at ``p_value < ALPHA``.
+misfit makes ``z`` large and positive; a negative ``z`` is noise that alternates in sign, never
+a misfit), ``p_value = P(N(0, 1) >= z)``, and a log fails at ``p_value < ALPHA``.  The residuals
+are those of the least-squares solution (an errors-in-variables correction, which moves off it
+on purpose, is added back first).
 The smooth part's size is ``smooth_rms = sqrt(max(mean c_i, 0))`` (m): the rms per sample of what
 consecutive residuals share.  A smooth part below `lcest.eiv.MISFIT_FLOOR` (a micrometre) never
 fails the test: it is below any contact model's accuracy.
@@ -29,11 +31,18 @@ needs no residual kept per sample and gives the same answer as a whole-log one. 
 longer log do not overlap (in practice), which keeps the ``c_i`` independent.  False-alarm and
 detection rates are measured in ``bench/bench_misfit.py`` (figures in BENCHMARKS.md).
 
+When the user states the joint noise (``--joint-noise``), `rms_check` also tests the residuals'
+size against what that noise makes through the kinematics (``E|r_i|^2 = sigma_q^2 s_i``, ``s_i``
+the residual's squared sensitivity to the moving joints), self-normalised and one-sided the same
+way; each test then runs at ``ALPHA / 2``.
+
+calibrate tests each log at `CALIBRATE_ALPHA` and says where the residuals jump (`find_jump`).
+
 What the test assumes: joint noise that is white in time.  Encoder values filtered before logging
 (correlated noise) read as a smooth part too; ``--allow-misfit`` keeps the exit code 0 for them.
 
 A slip (the contact point moving on the object in the middle of a log) leaves a step in the
-residual time series; `find_jump` locates it, for calibrate's per-log check.
+residual time series; `find_jump` locates it where the whole series is at hand.
 
 Units: residuals and rms in metres, times in seconds.
 """
