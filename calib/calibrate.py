@@ -22,6 +22,9 @@
    products of residual gradients plus the prior/reference information), as for estimate, plus
    the variance of the bias estimate itself.
 6. Leave-one-log-out: each log re-estimated with geometry calibrated on the others.
+7. Misfit check (:mod:`lcest.fit`, before leave-one-out): every log's residuals at the optimum are
+   tested against the joint-noise model; a log that fails (a slip, another contact) is left out
+   and the rest refitted while such logs are a minority (``excluded``).
 
 Gauges are removed by construction (see :mod:`lcest.calib.params`): the position along an
 infinite edge and within an infinite face are not parameters.
@@ -54,6 +57,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
+from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -88,6 +92,9 @@ class CalibrationOptions:
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
+    # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
+    # while they are a minority (`_calibrate_checked`)
+    check_fit: bool = True
 
 
 @dataclass(frozen=True)
@@ -125,6 +132,7 @@ class LogResult:
     reference: FloatArray | None = None
     loo: FloatArray | None = None  # environment from geometry calibrated on the other logs
     loo_rms: float | None = None
+    fit: FitCheck | None = None  # misfit test of the residuals after the fit (lcest.fit)
 
 
 @dataclass(frozen=True)
@@ -149,6 +157,9 @@ class CalibrationResult:
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
+    # logs left out of the fit because their residuals failed the misfit test (with that test's
+    # result in ``fit``, from the fit that still included them); empty when none was
+    excluded: tuple[LogResult, ...] = ()
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
     # the full posterior covariance of the free parameters (shape, joint offsets and environment,
@@ -454,6 +465,8 @@ def calibrate(
     options = options or CalibrationOptions()
     if not sessions:
         raise SolverError(source, "calibrate needs at least one log")
+    if options.check_fit:
+        return _calibrate_checked(specs, sessions, references, options, source, joint_names)
     shapes = build_shapes(specs, options.free, source)
     for spec in specs:
         check_pair(spec.shape.type, spec.environment, spec.name, source)
@@ -523,6 +536,9 @@ def calibrate(
             fit = _run(problem, fit.theta, columns, options)
     held = list(ident.hold) if options.hold_undetermined else []
     final_ident = ident
+    # the least-squares optimum, where the misfit test reads the residuals (the bias correction
+    # below moves off it on purpose, which a log's residuals would show as a smooth part)
+    optimum = fit.theta.copy()
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
     bias_covariance = np.zeros((columns.size, columns.size))
@@ -564,6 +580,7 @@ def calibrate(
     labels = [problem.slots[int(i)].label for i in columns]
     correlations = tuple(correlated_pairs(covariance, labels))
     logs = _log_results(problem, fit.theta, before, std_of, references, options)
+    logs = _with_fit(problem, optimum, logs)
     if options.leave_one_out and len(sessions) >= 2:
         logs = _leave_one_out(specs, sessions, references, options, logs, source, joint_names)
     refined = tuple(
@@ -598,6 +615,43 @@ def calibrate(
         covariance_labels=tuple(labels),
         covariance=covariance,
     )
+
+
+def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session],
+                       references: Sequence[ReferencePoint], options: CalibrationOptions,
+                       source: str | None, joint_names: Sequence[str]) -> CalibrationResult:
+    """`calibrate`, then the misfit test (`lcest.fit`) on every log's residuals; while the logs
+    that fail are fewer than half of all logs, the one that fails worst (largest statistic) is
+    left out and the rest refitted.  The logs left out are in ``excluded``; failing logs that are
+    not a minority stay in (the geometry or contact model, not one log, is then suspect: the
+    caller's quality gate names them).  Leave-one-out runs once, on the final fit."""
+    options = replace(options, check_fit=False)
+    kept = list(sessions)
+    excluded: list[LogResult] = []
+
+    def run(chosen: Sequence[Session]) -> CalibrationResult:
+        names = {s.log for s in chosen}
+        return calibrate(specs, chosen, [r for r in references if r.log in names],
+                         replace(options, leave_one_out=False), source=source,
+                         joint_names=joint_names)
+
+    result = run(kept)
+    while True:
+        failing = [item for item in result.logs if item.fit is not None and not item.fit.consistent]
+        failing_logs = {item.log for item in failing}
+        if not failing or 2 * (len(failing_logs) + len(excluded)) >= len(sessions):
+            break
+        worst = max(failing, key=lambda item: item.fit.statistic if item.fit else 0.0)
+        log.info("%s: %s; calibrating without it", worst.log, worst.fit.verdict() if worst.fit else "")
+        excluded.extend(item for item in failing if item.log == worst.log)
+        kept = [s for s in kept if s.log != worst.log]
+        result = run(kept)
+    if options.leave_one_out and len(kept) >= 2:
+        names = {s.log for s in kept}
+        logs = _leave_one_out(specs, kept, [r for r in references if r.log in names], options,
+                              list(result.logs), source, joint_names)
+        result = replace(result, logs=tuple(logs))
+    return replace(result, excluded=tuple(excluded))
 
 
 def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:
@@ -669,6 +723,18 @@ def _log_results(
                 reference=refs.get((session.log, shape.contact)),
             )
         )
+    return out
+
+
+def _with_fit(problem: CalibrationProblem, theta: FloatArray, logs: list[LogResult]) -> list[LogResult]:
+    """``logs`` (in block order) with the misfit test (`lcest.fit`, at `CALIBRATE_ALPHA`) of
+    each block's residuals at ``theta`` (time order; the session's times say where a jump is)."""
+    out = []
+    for b, residuals, item in zip(problem.blocks, problem.block_residuals(theta), logs):
+        times = problem.sessions[b.session].times_s
+        usable = times is not None and len(times) == len(residuals)
+        check = series_check(residuals, times if usable else None, alpha=CALIBRATE_ALPHA)
+        out.append(replace(item, fit=check))
     return out
 
 

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from lcest.fit import FitCheck
 
 FloatArray = NDArray[np.float64]
 
@@ -63,6 +66,9 @@ class ContactEstimate:
     joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
     joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
+    # the misfit test of the residuals against the joint-noise model (lcest.fit); None when it
+    # was not run (too few samples, or no configurations kept)
+    fit: FitCheck | None = None
     # the geometry's own uncertainty (lcest.geometry_std): ``covariance`` and ``std`` include
     # ``covariance_geometry = J_g Sigma_g J_g^T`` (None: nothing added); ``geometry_uncertainty``
     # says where Sigma_g came from ("prior" | "calibrated" | "exact"), ``geometry_parameters``
@@ -148,6 +154,7 @@ class ContactEstimate:
             out["geometry_note"] = self.geometry_note
         if self.message:
             out["message"] = self.message
+        out["fit"] = None if self.fit is None else self.fit.to_json()
         return out
 
 
