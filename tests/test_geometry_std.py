@@ -349,10 +349,14 @@ def test_the_ruler_case_no_longer_passes_a_tight_require_std(tmp_path: Path, run
     passes the same gate."""
     samples = samples_dir()
     report = tmp_path / "ruler.json"
+    # --allow-misfit: the std alone fails the gate (the misfit test would too, lcest.fit)
     ruler = run_cli("estimate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
-                    "--require-std", "0.005", "-o", report)
+                    "--require-std", "0.005", "--allow-misfit", "-o", report)
     assert ruler.exit_code == 3, ruler
-    assert "exceeds --require-std" in ruler.stderr
+    assert "exceeds --require-std" in ruler.stderr and "does not fit" not in ruler.stderr
+    loose = run_cli("estimate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
+                    "--require-std", "0.1", "--allow-misfit")
+    assert loose.exit_code == 0, loose  # the geometry term is 27-42 mm, not more
     assert "std geometry" in ruler.stdout and "from the geometry file's prior" in ruler.stdout
     import json
 
