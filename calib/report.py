@@ -138,6 +138,8 @@ def contact_covariance(result: CalibrationResult, contact: str) -> dict[str, Any
         if label.startswith((prefix, JOINT_OFFSET_PREFIX))
         and math.isfinite(float(result.covariance[i, i]))
     ]
+    # and any whose row is not finite, so the block always loads back as a covariance
+    keep = [i for i in keep if np.isfinite(result.covariance[i, keep]).all()]
     if not keep:
         return None
     names = [
