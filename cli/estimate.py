@@ -5,6 +5,8 @@ from __future__ import annotations
 import click
 from lcest.cli.options import (
     POSITIVE_METRES,
+    POSITIVE_NEWTONS,
+    Vector3,
     make_read_options,
     progress,
     read_options,
@@ -42,12 +44,29 @@ from lcest.cli.options import (
               help="With --follow: stop after S seconds without new data.")
 @click.option("--poll", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
               help="With --follow: seconds between checks of a file for new data (default 0.1).")
+@click.option("--force", type=POSITIVE_NEWTONS, default=None, metavar="N",
+              help="Per contact: joint torques commanding N newtons at the estimated point, and "
+              "the force error its 95 % position uncertainty implies (JSON 'impact').")
+@click.option("--force-direction", type=Vector3(nonzero=True), default=None, metavar="X,Y,Z",
+              help="With --force: the force's world direction (default: the contact normal, "
+              "where the shape defines one).")
+@click.option("--at", "at_s", type=float, default=None, metavar="T",
+              help="With --force: the configuration at T s from log start (default: the "
+              "window's last sample).")
+@click.option("--urdf-out", default=None, metavar="ROBOT.urdf",
+              help="Write the robot's URDF plus a fixed frame contact_NAME per contact at its "
+              "estimated link point (one LOG).")
+@click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
+              help="Estimate the logs on this dask.distributed scheduler (tcp://host:8786) "
+              "instead of local processes; needs pip install 'lcest[dask]'.")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
+             force: float | None, force_direction: tuple[float, float, float] | None,
+             at_s: float | None, urdf_out: str | None, dask_address: str | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
@@ -67,7 +86,8 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
                          "--loss": None if loss == "linear" else loss,
                          "--require-std": require_std, "--json": as_json, "-o": output,
-                         "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
+                         "--jobs": None if jobs == 1 else jobs, "--report": report_dir,
+                         "--force": force, "--urdf-out": urdf_out, "--dask": dask_address},
         )
         return
     from dataclasses import replace
@@ -94,18 +114,40 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         check_output_path(output, inputs=logs)
     if report_dir is not None:
         check_output_folder(report_dir)
+    if force is None and (force_direction is not None or at_s is not None):
+        raise click.UsageError("--force-direction and --at need --force N")
+    if urdf_out is not None:
+        if len(logs) != 1:
+            raise click.UsageError("--urdf-out writes the frames of one log; give one LOG")
+        check_output_path(urdf_out, inputs=logs)
+    if dask_address is not None and jobs > 1:
+        raise click.UsageError("--dask and --jobs are exclusive: the scheduler's workers run "
+                               "the logs")
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
+    impact = None
+    if force is not None:
+        from lcest.estimate import selected_contacts
+        from lcest.impact import ImpactRequest, direction_required
+
+        needs = [c.name for c in selected_contacts(geo, contact) if direction_required(c)]
+        if needs and force_direction is None:
+            raise click.UsageError(
+                f"--force: contact(s) {', '.join(needs)} define no contact normal; give "
+                "--force-direction x,y,z"
+            )
+        impact = ImpactRequest(force, force_direction, at_s)
     options = EstimateOptions(
         read=make_read_options(topic, time_source, angle_unit),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
-        f_scale=f_scale,
+        f_scale=f_scale, impact=impact,
     )
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
-    with progress(estimate_many(logs, geo, options, jobs=jobs), len(logs), "estimating") as bar:
+    runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
+    with progress(runs, len(logs), "estimating") as bar:
         for result in bar:
             if result.error is not None:
                 if len(logs) == 1:
@@ -134,6 +176,11 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         from lcest.reportdir import write_estimate_report
 
         write_estimate_report(report_dir, results, geo, options)
+    if urdf_out is not None and results and results[0].error is None:
+        from lcest.impact import write_contact_urdf
+
+        for warning in write_contact_urdf(urdf_out, geo, results[0]):
+            click.echo(f"lcest: warning: {warning}", err=True)
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")

@@ -112,3 +112,39 @@ def progress(items: Any, length: int, label: str) -> Any:
     if quiet or length < 2 or not sys.stderr.isatty():
         return contextlib.nullcontext(items)
     return click.progressbar(items, length=length, label=label, file=sys.stderr)
+
+
+class PositiveNewtons(PositiveMetres):
+    """A force in newtons that must be finite and > 0 (``--force``)."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        newtons = click.FloatRange.convert(self, value, param, ctx)
+        if not math.isfinite(newtons):
+            self.fail(f"{value!r} is not a finite number of newtons.", param, ctx)
+        return newtons
+
+
+class Vector3(click.ParamType):
+    """Three finite comma-separated numbers ``x,y,z`` (world frame); ``nonzero`` refuses 0,0,0."""
+
+    name = "x,y,z"
+
+    def __init__(self, *, nonzero: bool = False) -> None:
+        self.nonzero = nonzero
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, tuple):
+            return value
+        try:
+            numbers = tuple(float(v) for v in str(value).split(","))
+        except ValueError:
+            self.fail(f"{value!r} is not three comma-separated numbers x,y,z.", param, ctx)
+        if len(numbers) != 3 or not all(math.isfinite(v) for v in numbers):
+            self.fail(f"{value!r} is not three finite comma-separated numbers x,y,z.", param, ctx)
+        if self.nonzero and not any(numbers):
+            self.fail(f"{value!r} is the zero vector; a direction needs a length.", param, ctx)
+        return numbers
+
+
+#: ``--force N``: newtons, finite and > 0.
+POSITIVE_NEWTONS = PositiveNewtons()

@@ -22,6 +22,7 @@ from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
     from lcest.geometry import Geometry
+    from lcest.impact import ImpactRequest
     from lcest.linear import LinearAccumulator
     from lcest.shapes import ContactSpec
 
@@ -54,6 +55,8 @@ class EstimateOptions:
     # correct the errors-in-variables bias of environment points (lcest.eiv); the plain-loss
     # closed forms only
     correct_bias: bool = True
+    # estimate --force: the joint torques and force error per contact (lcest.impact)
+    impact: ImpactRequest | None = None
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -248,6 +251,10 @@ def estimate_log(
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    if options.impact is not None:
+        from lcest.impact import estimate_with_impact
+
+        return estimate_with_impact(path, geo, options, chunk_messages)
     contacts = _streamable_contacts(geo, options)
     if contacts:
         try:
@@ -400,6 +407,14 @@ def _worker_estimate(job: tuple[str, str, EstimateOptions]) -> LogEstimate:
         return failed_estimate(path, exc)
 
 
+def _cluster_estimate(path: str, geometry: Geometry, options: EstimateOptions) -> LogEstimate:
+    """Dask task: `_worker_estimate` with the geometry the client loaded (sent once per worker)."""
+    try:
+        return estimate_log(path, geometry, options)
+    except LcestError as exc:
+        return failed_estimate(path, exc)
+
+
 def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
     """The error record that stands for a log that could not be estimated."""
     return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
@@ -411,13 +426,22 @@ def estimate_many(
     options: EstimateOptions | None = None,
     *,
     jobs: int = 1,
+    dask: str | None = None,
 ) -> Iterator[LogEstimate]:
     """Estimate each log, yielding results in input order as soon as each is ready.
 
     A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
-    others.  ``jobs > 1`` uses a process pool; results are identical to ``jobs == 1``.
+    others.  ``jobs > 1`` uses a process pool, ``dask`` (a scheduler address) the workers of a
+    ``dask.distributed`` cluster (`lcest.cluster`); results are identical to ``jobs == 1``.
     """
     options = options or EstimateOptions()
+    if dask is not None:
+        from lcest.cluster import dask_map
+
+        # the geometry travels once per worker (its robot reloads there from the same file)
+        yield from dask_map(_cluster_estimate, [os.fspath(p) for p in paths], dask,
+                            geometry=geometry, options=options)
+        return
     if jobs <= 1 or len(paths) <= 1:
         for path in paths:
             try:

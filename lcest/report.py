@@ -83,6 +83,8 @@ def format_contact(contact: ContactEstimate) -> list[str]:
         lines.append(f"    bias          {contact.bias_note}")
     if not contact.converged:
         lines.append(f"    converged     NO: {contact.message}")
+    if contact.impact is not None:
+        lines.extend(contact.impact.lines())
     return lines
 
 

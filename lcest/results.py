@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from lcest.impact import ContactImpact
 
 FloatArray = NDArray[np.float64]
 
@@ -61,6 +64,7 @@ class ContactEstimate:
     joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
     joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
+    impact: ContactImpact | None = None  # estimate --force: torques and force error (lcest.impact)
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -108,6 +112,8 @@ class ContactEstimate:
             out["bias_note"] = self.bias_note
         if self.message:
             out["message"] = self.message
+        if self.impact is not None:
+            out["impact"] = self.impact.to_json()
         return out
 
 

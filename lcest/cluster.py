@@ -1,0 +1,70 @@
+"""Per-log work on a ``dask.distributed`` scheduler (``--dask ADDRESS``), in input order.
+
+``dask[distributed]`` is an optional extra (``pip install 'lcest[dask]'``), imported only here
+and only when a scheduler address is given.  The workers must be able to import lcest and read
+the logs and geometry files by the paths given (a shared file system, or the same paths on every
+worker).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TypeVar
+
+from lcest.errors import LcestError
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+#: Seconds to wait for the scheduler before giving up with a clear error.
+CONNECT_TIMEOUT_S = 10.0
+
+MISSING_EXTRA = (
+    "--dask needs dask.distributed, which is not installed; install it with "
+    "pip install 'lcest[dask]'"
+)
+
+
+def _client(address: str) -> Any:
+    """A ``distributed.Client`` connected to ``address``; `LcestError` when it cannot be."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise LcestError(None, MISSING_EXTRA) from None
+    try:
+        return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        raise LcestError(
+            address, f"cannot connect to the dask scheduler ({exc}); is it running?"
+        ) from None
+
+
+def dask_map(
+    func: Callable[..., R], items: Sequence[T], address: str, **shared: Any
+) -> Iterator[R]:
+    """``func(item, **shared)`` of every item, run on the scheduler at ``address``, yielded in
+    input order.
+
+    ``shared`` values (a geometry, options) are sent to every worker once (``scatter`` with
+    broadcast), not once per task.  Every item is submitted at once (the scheduler balances them
+    over its workers); results come back one by one in input order, each released once yielded.
+    An exception raised by ``func`` on a worker is raised here (lcest's per-log tasks return
+    error records instead).
+    """
+    client = _client(address)
+    try:
+        log.info("dask: %d tasks on %s (%d workers)", len(items), address,
+                 len(client.scheduler_info().get("workers", {})))
+        scattered = {
+            key: client.scatter(value, broadcast=True, hash=False) for key, value in shared.items()
+        }
+        futures = client.map(func, list(items), pure=False, **scattered)
+        for future in futures:
+            result = future.result()
+            future.release()
+            yield result
+    finally:
+        client.close()
