@@ -53,6 +53,7 @@ from lcest.calib.varpro import FTOL, GTOL, XTOL, blinding_projection, solve_sepa
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from lcest.cluster import ordered_map
 from lcest.errors import SolverError
 from lcest.shapes import ContactSpec
 
@@ -88,6 +89,9 @@ class CalibrationOptions:
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
+    # a dask.distributed scheduler address: the per-log linear starts and the leave-one-out
+    # solves run on its workers (lcest.cluster); None runs them here
+    dask: str | None = None
 
 
 @dataclass(frozen=True)
@@ -467,7 +471,12 @@ def calibrate(
             poses = BlockPoses.from_poses(*session.poses[spec.name])
             if poses.count < 3:
                 raise SolverError(session.log, f"contact {spec.name}: {poses.count} samples; need more")
-            environments[(c, j)] = nominal_environment(shape, spec.environment, poses, log=session.log)
+    starts = ordered_map(_session_starts, sessions, options.dask, specs=specs, shapes=shapes)
+    for j, found in enumerate(starts):
+        if isinstance(found, _Failure):
+            raise SolverError(found.path, found.message)
+        for c, environment in enumerate(found):
+            environments[(c, j)] = environment
     given = options.sigma
     sigmas = [given if given is not None else spec.sigma for spec in specs]
     sigma_source = "given" if all(s is not None for s in sigmas) else "residuals"
@@ -593,6 +602,29 @@ def calibrate(
     )
 
 
+@dataclass(frozen=True)
+class _Failure:
+    """A `SolverError` as a value, so it comes back from a worker process (LcestError's own
+    constructor does not survive pickling)."""
+
+    path: str | None
+    message: str
+
+
+def _session_starts(
+    session: Session, specs: Sequence[ContactSpec], shapes: Sequence[ShapeModel]
+) -> list[EnvironmentModel] | _Failure:
+    """The paper's start of one log: each contact's environment with the nominal shape."""
+    out = []
+    for spec, shape in zip(specs, shapes):
+        poses = BlockPoses.from_poses(*session.poses[spec.name])
+        try:
+            out.append(nominal_environment(shape, spec.environment, poses, log=session.log))
+        except SolverError as exc:
+            return _Failure(exc.path, exc.message)
+    return out
+
+
 def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:
     mask = np.ones(problem.size, dtype=bool)
     for shape, where in zip(shapes, problem.shape_slices):
@@ -665,6 +697,24 @@ def _log_results(
     return out
 
 
+def _calibrate_without(
+    j: int,
+    specs: Sequence[ContactSpec],
+    sessions: Sequence[Session],
+    references: Sequence[ReferencePoint],
+    options: CalibrationOptions,
+    source: str | None,
+    joint_names: Sequence[str],
+) -> CalibrationResult | _Failure:
+    """Leave-one-out task: the calibration on every log but the ``j``-th."""
+    others = [s for k, s in enumerate(sessions) if k != j]
+    refs = [r for r in references if r.log != sessions[j].log]
+    try:
+        return calibrate(specs, others, refs, options, source=source, joint_names=joint_names)
+    except SolverError as exc:
+        return _Failure(exc.path, exc.message)
+
+
 def _leave_one_out(
     specs: Sequence[ContactSpec],
     sessions: Sequence[Session],
@@ -676,15 +726,16 @@ def _leave_one_out(
 ) -> list[LogResult]:
     """Each log's environment re-estimated with geometry calibrated on the other logs."""
 
-    sub_options = replace(options, leave_one_out=False, explicit_free=())
+    sub_options = replace(options, leave_one_out=False, explicit_free=(), dask=None)
     out = list(logs)
-    for j, session in enumerate(sessions):
-        others = [s for k, s in enumerate(sessions) if k != j]
-        refs = [r for r in references if r.log != session.log]
-        try:
-            sub = calibrate(specs, others, refs, sub_options, source=source, joint_names=joint_names)
-        except SolverError as exc:
-            log.info("leave-one-out without %s failed: %s", session.log, exc)
+    solves = ordered_map(
+        _calibrate_without, range(len(sessions)), options.dask, specs=specs, sessions=sessions,
+        references=references, options=sub_options, source=source, joint_names=joint_names,
+    )
+    for session, sub in zip(sessions, solves):
+        if isinstance(sub, _Failure):
+            log.info("leave-one-out without %s failed: %s", session.log,
+                     SolverError(sub.path, sub.message))
             continue
         for c, spec in enumerate(sub.contacts):
             nominal = shape_model(spec, source=source)

@@ -41,13 +41,16 @@ from lcest.cli.options import make_read_options, read_options
               "calibrated geometry then uses it).")
 @click.option("--no-leave-one-out", is_flag=True, help="Skip the leave-one-log-out check.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
+@click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
+              help="Run the per-log linear starts and leave-one-out solves on this "
+              "dask.distributed scheduler; needs pip install 'lcest[dask]'.")
 @read_options
 def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str | None,
               report_dir: str | None, free: str | None, contact: str | None, loss: str,
               f_scale: float, sigma: float | None, start: float | None, end: float | None,
               joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
-              no_leave_one_out: bool, as_json: bool, topic: str | None, time_source: str,
-              angle_unit: str) -> None:
+              no_leave_one_out: bool, as_json: bool, dask_address: str | None,
+              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Refine the link geometry of NOMINAL.yaml and every LOG's contact point jointly.
 
     Starts from each log solved with the nominal geometry, then optimises shape parameters and
@@ -92,6 +95,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         joint_offset_prior_deg=joint_offset_prior,
         leave_one_out=not no_leave_one_out,
         explicit_free=free_names or (),
+        dask=dask_address,
     )
     result = calibrate_logs(
         logs, geo, reference=reference, output=output, options=options, read=read,

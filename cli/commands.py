@@ -7,6 +7,7 @@ from lcest.cli.calibrate import calibrate
 from lcest.cli.convert import convert
 from lcest.cli.demo import demo
 from lcest.cli.estimate import estimate
+from lcest.cli.impact import impact
 from lcest.cli.info import info
 from lcest.cli.plot import plot
 from lcest.cli.simulate import simulate
@@ -19,4 +20,5 @@ ALL: tuple[click.Command, ...] = (
     plot,
     demo,
     calibrate,
+    impact,
 )

@@ -58,8 +58,10 @@ def dask_map(
     try:
         log.info("dask: %d tasks on %s (%d workers)", len(items), address,
                  len(client.scheduler_info().get("workers", {})))
+        # scatter a one-item list: a bare list or dict would be scattered item by item
         scattered = {
-            key: client.scatter(value, broadcast=True, hash=False) for key, value in shared.items()
+            key: client.scatter([value], broadcast=True, hash=False)[0]
+            for key, value in shared.items()
         }
         futures = client.map(func, list(items), pure=False, **scattered)
         for future in futures:
@@ -68,3 +70,13 @@ def dask_map(
             yield result
     finally:
         client.close()
+
+
+def ordered_map(
+    func: Callable[..., R], items: Sequence[T], address: str | None, **shared: Any
+) -> Iterator[R]:
+    """``func(item, **shared)`` per item in input order: here when ``address`` is None, else on
+    the dask scheduler there (`dask_map`)."""
+    if address is None:
+        return (func(item, **shared) for item in items)
+    return dask_map(func, items, address, **shared)
