@@ -1,0 +1,277 @@
+"""lcest.impact: point Jacobians, the static force model, the force error over the position
+ellipsoid, the paper's assumed-point comparison on the PUMA samples, contact frames in a URDF."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from lcest.estimate import EstimateOptions, estimate_log
+from lcest.geometry import load_geometry
+from lcest.impact import (
+    CONFIDENCE,
+    RMS_DRAWS,
+    ImpactRequest,
+    actual_forces,
+    compare_assumed,
+    contact_frames_urdf,
+    contact_normal,
+    direction_required,
+    ellipsoid_radius,
+    point_jacobian,
+    shifted_jacobians,
+    uncertainty_force_error,
+)
+from lcest.report import estimate_document
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+#: The sample sessions and their true arm-rest points (sample_logs/puma_truth.yaml).
+TRUTH = {
+    "puma_ref.csv": [0.660062975124, -0.19505, 0.712039984337],
+    "puma_b.bag": [0.678063886594, 0.148169698995, 0.760731915001],
+    "puma_c_ros2": [0.489520754309, -0.453080092423, 0.573277631385],
+    "puma_d.csv": [0.640178161082, 0.492943801052, 0.6989885017],
+    "puma_e.mcap": [0.248743658834, -0.627238335075, 0.884271806706],
+}
+
+
+@pytest.fixture(scope="module")
+def puma():
+    return load_geometry(SAMPLES / "puma_true.yaml")
+
+
+@pytest.fixture(scope="module")
+def ref_estimate(puma):
+    return estimate_log(SAMPLES / "puma_ref.csv", puma, EstimateOptions(impact=ImpactRequest(10.0)))
+
+
+def _fk_point(robot, values, link, link_point):
+    q = robot.q_from_joint_values(np.atleast_2d(values))
+    rotations, translations = robot.frame_poses(link, q)
+    return np.einsum("nij,j->ni", rotations, link_point) + translations
+
+
+def test_point_jacobian_is_the_derivative_of_the_point_position(puma, stage_urdf, tmp_path):
+    """Central differences of lcest's forward kinematics (an independent path) give the same
+    3 x joints matrix, on the PUMA forearm and on a stage with prismatic and revolute joints."""
+    rng = np.random.default_rng(3)
+    (tmp_path / "stage.urdf").write_text(stage_urdf)
+    (tmp_path / "stage.yaml").write_text(
+        "lcest: 1\nrobot: stage.urdf\ncontacts:\n  - name: tip\n    link: tool\n"
+        "    shape: {type: point, point: [0.1, 0.02, -0.03]}\n    environment: point\n"
+    )
+    stage = load_geometry(tmp_path / "stage.yaml")
+    for geometry, link in ((puma, "link3"), (stage, "tool")):
+        robot = geometry.require_robot()
+        values = rng.uniform(-1.0, 1.0, len(robot.joint_names))
+        link_point = np.array([0.06, -0.045, 0.25])
+        q = robot.q_from_joint_values(values[None, :])[0]
+        linear, angular = point_jacobian(robot, q, link, link_point)
+        step = 1e-6
+        numeric = np.column_stack([
+            (_fk_point(robot, values + step * e, link, link_point)
+             - _fk_point(robot, values - step * e, link, link_point))[0] / (2 * step)
+            for e in np.eye(len(values))
+        ])
+        np.testing.assert_allclose(linear, numeric, atol=1e-8)
+        # the angular part is the same for every point of the link: a shift moves only linear
+        shift = np.array([[0.0, 0.0, 0.2], [0.01, -0.03, 0.0]])
+        moved = shifted_jacobians(linear, angular, shift)
+        rotation = robot.frame_poses(link, q[None, :])[0][0]
+        for offset, jac in zip(shift, moved):
+            direct, _ = point_jacobian(robot, q, link, link_point + rotation.T @ offset)
+            np.testing.assert_allclose(jac, direct, atol=1e-12)
+
+
+def test_actual_force_balances_the_torques(puma, stage_urdf, tmp_path):
+    """Three joints moving the link: J_true^T F_actual = tau exactly, and F_actual = F when the
+    point is right.  Six joints (stage tool): the least-squares normal equations hold."""
+    robot = puma.require_robot()
+    q = robot.q_from_joint_values(np.array([[0.1, 0.3, -1.9, 0.2, 0.3, 0.1]]))[0]
+    force = np.array([0.0, -6.0, -8.0])
+    right, _ = point_jacobian(robot, q, "link3", np.array([0.06, -0.045, 0.25]))
+    wrong, _ = point_jacobian(robot, q, "link3", np.array([0.06, -0.045, 0.45]))
+    torques = wrong.T @ force
+    actual = actual_forces(right[None], torques)[0]
+    np.testing.assert_allclose(right.T @ actual, torques, atol=1e-12)
+    assert np.linalg.norm(actual - force) > 1.0  # 20 cm along the forearm matters
+    np.testing.assert_allclose(actual_forces(right[None], right.T @ force)[0], force, atol=1e-12)
+
+    (tmp_path / "stage.urdf").write_text(stage_urdf)
+    (tmp_path / "stage.yaml").write_text(
+        "lcest: 1\nrobot: stage.urdf\ncontacts:\n  - name: tip\n    link: tool\n"
+        "    shape: {type: point, point: [0.1, 0, 0]}\n    environment: point\n"
+        "  - name: carriage\n    link: sz\n"
+        "    shape: {type: point, point: [0.1, 0, 0]}\n    environment: point\n"
+    )
+    stage = load_geometry(tmp_path / "stage.yaml").require_robot()
+    qs = stage.q_from_joint_values(np.array([[0.1, -0.2, 0.3, 0.4, 0.5, 0.6]]))[0]
+    tip_true, _ = point_jacobian(stage, qs, "tool", np.array([0.1, 0.0, 0.0]))
+    tip_assumed, _ = point_jacobian(stage, qs, "tool", np.array([0.3, 0.05, 0.0]))
+    tau = tip_assumed.T @ force
+    actual = actual_forces(tip_true[None], tau)[0]
+    np.testing.assert_allclose(tip_true @ (tip_true.T @ actual - tau), 0.0, atol=1e-12)
+    assert np.linalg.norm(tip_true.T @ actual - tau) > 1e-3  # over-determined: not balanced
+    # a pure translation stage has no lever arm: any assumed point gives the exact force
+    carriage_true, _ = point_jacobian(stage, qs, "sz", np.array([0.1, 0.0, 0.0]))
+    carriage_assumed, _ = point_jacobian(stage, qs, "sz", np.array([0.4, -0.3, 0.2]))
+    np.testing.assert_allclose(
+        actual_forces(carriage_true[None], carriage_assumed.T @ force)[0], force, atol=1e-12
+    )
+
+
+def _gain(spec, link_point, rotation, linear, angular, force):
+    """d(force error vector)/d(environment shift), by central differences of the exact model."""
+    step = 1e-7
+    torques = linear.T @ force
+    columns = []
+    for e in np.eye(3):
+        forces = []
+        for sign in (1, -1):
+            seen = link_point + rotation.T @ (sign * step * e)
+            moved = spec.shape.point + ((seen - spec.shape.point) @ spec.shape.direction) \
+                * spec.shape.direction
+            offset = rotation @ (moved - link_point)
+            forces.append(actual_forces(shifted_jacobians(linear, angular, offset[None]),
+                                        torques)[0])
+        columns.append((forces[0] - forces[1]) / (2 * step))
+    return np.column_stack(columns)
+
+
+@pytest.mark.parametrize("scale", [1.0, 9.0])
+def test_force_error_matches_the_linearised_ellipsoid(puma, scale):
+    """For a small covariance the error is linear in the shift: worst = r sigma_max(G C^1/2),
+    rms^2 = tr(G C G^T) E[chi2_3 | chi2_3 <= r^2] / 3, both closed forms, at two covariance
+    scales (a wrong radius, scale or truncation fails either way: too large or too small)."""
+    robot = puma.require_robot()
+    spec = puma.contacts[0]
+    values = np.array([0.0, 0.3, -1.9, 0.0, 0.3, 0.0])
+    q = robot.q_from_joint_values(values[None, :])
+    rotation = robot.frame_poses("link3", q)[0][0]
+    link_point = np.array([0.06, -0.045, 0.25])
+    linear, angular = point_jacobian(robot, q[0], "link3", link_point)
+    force = 10.0 * rotation @ np.array([0.8, -0.6, 0.0])
+    # sub-0.1 mm: the second-order term (shift / lever arm, 25 cm) stays below 1e-3 relative
+    covariance = scale * (np.diag([4e-10, 1e-10, 2.5e-11]) + 1e-11)
+    found = uncertainty_force_error(spec, link_point, covariance, rotation, linear, angular, force)
+    gain = _gain(spec, link_point, rotation, linear, angular, force) / np.linalg.norm(force)
+    values_c, vectors_c = np.linalg.eigh(covariance)
+    root = vectors_c * np.sqrt(values_c)
+    radius = math.sqrt(chi2.ppf(CONFIDENCE, 3))
+    assert radius == pytest.approx(ellipsoid_radius())
+    worst = radius * np.linalg.svd(gain @ root, compute_uv=False)[0]
+    assert found.worst == pytest.approx(worst, rel=1e-3)
+    truncated = chi2.cdf(radius**2, 5) / chi2.cdf(radius**2, 3)  # E[chi2_3 | inside] / 3
+    rms = math.sqrt(np.trace(gain @ covariance @ gain.T) * truncated)
+    # the rms comes from RMS_DRAWS * 0.95 draws: its relative std is about 1/sqrt(2 N) for a
+    # one-dimensional error (an edge moves the contact along itself only)
+    tolerance = 4.0 / math.sqrt(2 * RMS_DRAWS * CONFIDENCE)
+    assert abs(found.rms / rms - 1.0) < tolerance
+    assert found.rms < found.worst
+
+
+def test_default_direction_follows_the_shape(puma, forearm_edge_geometry, forearm_face_and_probe,
+                                             tmp_path, ref_estimate):
+    """Edge: normal to the edge, outward from the link axis; face: the outward normal; a point
+    against a point: none (--force-direction required)."""
+    robot = puma.require_robot()
+    contact = ref_estimate.contacts[0]
+    impact = contact.impact
+    q = robot.q_from_joint_values(impact.joint_values[None, :])
+    rotation, translation = (a[0] for a in robot.frame_poses("link3", q))
+    np.testing.assert_allclose(impact.force / 10.0, rotation @ np.array([0.8, -0.6, 0.0]),
+                               atol=1e-12)
+    (tmp_path / "g.yaml").write_text(
+        forearm_edge_geometry + forearm_face_and_probe
+        + "  - name: tip\n    link: link6\n    shape: {type: point, point: [0, 0, 0.1]}\n"
+        "    environment: point\n"
+        "  - name: through_axis\n    link: link3\n"
+        "    shape: {type: edge, point: [0, 0, 0.1], direction: [0, 0, 1]}\n"
+        "    environment: point\n"
+    )
+    geometry = load_geometry(tmp_path / "g.yaml")
+    face = geometry.contact("forearm_face")
+    found = contact_normal(face, replace(contact, name="forearm_face"), np.zeros(3), rotation,
+                           translation)
+    assert found is not None
+    np.testing.assert_allclose(found[0], rotation[:, 0], atol=1e-12)
+    assert [direction_required(c) for c in geometry.contacts] == [False, False, False, True, True]
+
+
+def test_paper_comparison_on_the_puma_samples(puma, ref_estimate):
+    """The paper's experiment: assuming the contact 20 cm along the edge from the true one misses
+    the commanded force by over 50 % (the paper measured over 50 %); the estimate's own 95 %
+    uncertainty implies well under 1 %, and the true point lies within it."""
+    document = estimate_document([ref_estimate])
+    impact = ref_estimate.contacts[0].impact
+    robot = puma.require_robot()
+    q = robot.q_from_joint_values(impact.joint_values[None, :])
+    rotation = robot.frame_poses("link3", q)[0][0]
+    edge = rotation @ puma.contacts[0].shape.direction
+    truth = np.array(TRUTH["puma_ref.csv"])
+    for along in (0.2, -0.2):
+        off = compare_assumed(puma, document, truth + along * edge, source="est.json")
+        assert off.offset == pytest.approx(0.2, abs=0.002)
+        assert 0.5 < off.force_error < 2.0
+        assert off.residual_torque < 1e-9
+    at_truth = compare_assumed(puma, document, truth, source="est.json")
+    own = impact.force_error
+    assert own is not None and own.worst < 0.01 and own.rms < own.worst
+    assert at_truth.force_error <= own.worst
+    # a controller told the estimate's own point gets the commanded force back
+    exact = compare_assumed(puma, document, impact.point, source="est.json")
+    assert exact.force_error < 1e-9
+
+
+def test_impact_at_a_chosen_time_and_outside_the_window(puma):
+    from lcest.errors import LcestError
+
+    options = EstimateOptions(start_s=2.0, end_s=8.0, impact=ImpactRequest(5.0, (0, 0, -1), 3.0))
+    result = estimate_log(SAMPLES / "puma_ref.csv", puma, options)
+    impact = result.contacts[0].impact
+    assert impact.time_s == pytest.approx(3.0, abs=0.006) and impact.direction_source == "given"
+    np.testing.assert_allclose(impact.force, [0.0, 0.0, -5.0])
+    np.testing.assert_allclose(impact.torques, impact.jacobian.T @ impact.force)
+    with pytest.raises(LcestError, match="outside the window"):
+        estimate_log(SAMPLES / "puma_ref.csv", puma,
+                     replace(options, impact=ImpactRequest(5.0, (0, 0, -1), 9.0)))
+
+
+def test_contact_frames_keep_the_source_text_and_load_in_pinocchio(puma, ref_estimate, tmp_path):
+    """The frame's world position at every logged configuration is the estimated link point's,
+    its z axis the edge's outward normal, its x axis the edge; the source text is kept."""
+    import pinocchio as pin
+
+    from lcest.formats import read_log
+
+    source = (Path(__file__).resolve().parents[1] / "lcest" / "data" / "puma560.urdf").read_text()
+    source = source.replace('<robot name="puma560"',
+                            '<robot xmlns:xacro="http://www.ros.org/wiki/xacro" name="puma560"', 1)
+    assert "xmlns:xacro" in source
+    text, warnings = contact_frames_urdf(puma, ref_estimate, source, "puma560.urdf")
+    assert not warnings
+    head = source[: source.rfind("</robot>")]
+    assert text.startswith(head) and text.endswith(source[len(head):])
+    path = tmp_path / "with_contact.urdf"
+    path.write_text(text)
+    model = pin.buildModelFromUrdf(str(path))
+    data = model.createData()
+    frame = model.getFrameId("contact_forearm_edge")
+    robot = puma.require_robot()
+    joint_log = read_log(SAMPLES / "puma_ref.csv")
+    q = robot.configurations(joint_log)[::100]
+    rotations, translations = robot.frame_poses("link3", q)
+    link_point = ref_estimate.contacts[0].link_point
+    normal = np.array([0.8, -0.6, 0.0])
+    for qi, rotation, translation in zip(q, rotations, translations):
+        pin.framesForwardKinematics(model, data, qi)
+        placement = data.oMf[frame]
+        np.testing.assert_allclose(placement.translation, rotation @ link_point + translation,
+                                   atol=1e-12)
+        np.testing.assert_allclose(placement.rotation[:, 2], rotation @ normal, atol=1e-9)
+        np.testing.assert_allclose(placement.rotation[:, 0], rotation @ [0, 0, 1], atol=1e-9)
