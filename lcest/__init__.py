@@ -10,11 +10,14 @@ from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = ["JointLog", "LcestError", "__version__", "estimate_log", "load_geometry", "read_log"]
+__all__ = [
+    "JointLog", "LcestError", "__version__", "estimate_log", "estimate_many", "load_geometry",
+    "read_log",
+]
 
 if TYPE_CHECKING:
     from lcest.errors import LcestError
-    from lcest.estimate import estimate_log
+    from lcest.estimate import estimate_log, estimate_many
     from lcest.formats import read_log
     from lcest.geometry import load_geometry
     from lcest.jointlog import JointLog
@@ -24,6 +27,7 @@ _LAZY = {
     "LcestError": ("lcest.errors", "LcestError"),
     "read_log": ("lcest.formats", "read_log"),
     "estimate_log": ("lcest.estimate", "estimate_log"),
+    "estimate_many": ("lcest.estimate", "estimate_many"),
     "load_geometry": ("lcest.geometry", "load_geometry"),
 }
 

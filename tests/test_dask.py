@@ -35,15 +35,16 @@ def corrupt_log(tmp_path_factory):
 
 
 def test_estimate_many_on_dask_equals_the_local_run(scheduler, corrupt_log):
-    from lcest.estimate import EstimateOptions, estimate_many
-    from lcest.geometry import load_geometry
+    """The README's library use: ``lcest.estimate_many(paths, geometry, dask=ADDRESS)``."""
+    import lcest
+    from lcest.estimate import EstimateOptions
     from lcest.impact import ImpactRequest
 
-    geometry = load_geometry(GEOMETRY)
+    geometry = lcest.load_geometry(GEOMETRY)
     options = EstimateOptions(impact=ImpactRequest(10.0))
     paths = [str(p) for p in (LOGS[0], corrupt_log, *LOGS[1:])]
-    local = [r.to_json() for r in estimate_many(paths, geometry, options, jobs=1)]
-    remote = [r.to_json() for r in estimate_many(paths, geometry, options, dask=scheduler)]
+    local = [r.to_json() for r in lcest.estimate_many(paths, geometry, options, jobs=1)]
+    remote = [r.to_json() for r in lcest.estimate_many(paths, geometry, options, dask=scheduler)]
     assert remote == local
     assert [r["log"] for r in remote] == paths
     assert "error" in remote[1] and all("error" not in r for r in remote[:1] + remote[2:])
