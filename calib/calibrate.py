@@ -462,10 +462,11 @@ def calibrate(
             raise SolverError(source, "--joint-offsets needs the robot kinematics of every log")
         prior = math.radians(options.joint_offset_prior_deg)
         offsets = [Parameter(name, "angle", prior) for name in joint_names]
-    # 1. the paper's start: each log solved with the nominal geometry
+    # 1. the paper's start: each log solved with the nominal geometry (per log, on the dask
+    # workers with options.dask)
     environments: dict[tuple[int, int], EnvironmentModel] = {}
-    for c, (spec, shape) in enumerate(zip(specs, shapes)):
-        for j, session in enumerate(sessions):
+    for spec in specs:
+        for session in sessions:
             if spec.name not in session.poses:
                 raise SolverError(session.log, f"no link poses for contact {spec.name}")
             poses = BlockPoses.from_poses(*session.poses[spec.name])

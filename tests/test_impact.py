@@ -246,7 +246,6 @@ def test_contact_frames_keep_the_source_text_and_load_in_pinocchio(puma, ref_est
     """The frame's world position at every logged configuration is the estimated link point's,
     its z axis the edge's outward normal, its x axis the edge; the source text is kept."""
     import pinocchio as pin
-
     from lcest.formats import read_log
 
     source = (Path(__file__).resolve().parents[1] / "lcest" / "data" / "puma560.urdf").read_text()
