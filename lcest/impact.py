@@ -795,7 +795,7 @@ def _has_relative_mesh(text: str) -> bool:
     import re
 
     return any(not name.startswith(("package://", "file://", "/"))
-               for name in re.findall(r'filename="([^"]+)"', text))
+               for name in re.findall(r'<mesh\b[^>]*\bfilename="([^"]+)"', text))
 
 
 def _fmt(vector: FloatArray) -> str:
