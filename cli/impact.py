@@ -55,28 +55,4 @@ def impact(geometry: str, estimate_path: str, assumed: tuple[float, float, float
     if as_json:
         click.echo(dumps({"lcest": 1, "impact": result.to_json()}))
         return
-    own = result.estimate.force_error
-    magnitude = float(np.linalg.norm(result.force))
-    lines = [
-        f"{result.log}: {result.contact}",
-        f"  assumed point   {_vec(result.assumed_point)} m (world), "
-        f"{result.offset * 1000:.1f} mm from the estimated contact",
-        f"  commanded       {magnitude:g} N along {_vec(result.force / magnitude, '{:+.3f}')}",
-        f"  received        {_vec(result.actual_force, '{:+.3f}')} N at the estimated point",
-        f"  force error     {100 * result.force_error:.3g} % with the assumed point",
-    ]
-    if own is not None:
-        lines.append(
-            f"  with estimate   {100 * own.worst:.3g} % worst, {100 * own.rms:.3g} % rms over its "
-            f"{100 * own.confidence:g} % position ellipsoid"
-        )
-    elif result.estimate.note:
-        lines.append(f"  with estimate   {result.estimate.note}")
-    if result.residual_torque > 1e-9 * max(1.0, magnitude):
-        lines.append(f"  unbalanced      {result.residual_torque:.3g} N m of torque the contact "
-                     "cannot balance (the arm would move)")
-    click.echo("\n".join(lines))
-
-
-def _vec(values: object, fmt: str = "{:+.5f}") -> str:
-    return "(" + ", ".join(fmt.format(float(v)) for v in values) + ")"  # type: ignore[attr-defined]
+    click.echo("\n".join(result.lines()))

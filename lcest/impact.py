@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,11 +38,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, ModelError
+from lcest.report import _vec
 from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Sphere
 
 if TYPE_CHECKING:
     from lcest.estimate import EstimateOptions
     from lcest.geometry import Geometry
+    from lcest.jointlog import JointLog
     from lcest.results import ContactEstimate, LogEstimate
     from lcest.robot import RobotModel
 
@@ -135,7 +138,7 @@ class ContactImpact:
         magnitude = float(np.linalg.norm(self.force))
         torques = ", ".join(f"{n} {t:+.3g}" for n, t in zip(self.joint_names, self.torques))
         lines = [
-            f"    impact        {magnitude:g} N along {_fmt(self.force / magnitude)} "
+            f"    impact        {magnitude:g} N along {_vec(self.force / magnitude, '{:+.3f}')} "
             f"({self.direction_source}) at t = {self.time_s:.3f} s",
             f"    torques       {torques} (N m; N for prismatic joints)",
         ]
@@ -178,6 +181,30 @@ class AssumedComparison:
             "residual_torque": float(self.residual_torque),
             "estimate": self.estimate.to_json(),
         }
+
+    def lines(self) -> list[str]:
+        """The human report of ``lcest impact``."""
+        own = self.estimate.force_error
+        magnitude = float(np.linalg.norm(self.force))
+        lines = [
+            f"{self.log}: {self.contact}",
+            f"  assumed point   {_vec(self.assumed_point)} m (world), "
+            f"{self.offset * 1000:.1f} mm from the estimated contact",
+            f"  commanded       {magnitude:g} N along {_vec(self.force / magnitude, '{:+.3f}')}",
+            f"  received        {_vec(self.actual_force, '{:+.3f}')} N at the estimated point",
+            f"  force error     {100 * self.force_error:.3g} % with the assumed point",
+        ]
+        if own is not None:
+            lines.append(
+                f"  with estimate   {100 * own.worst:.3g} % worst, {100 * own.rms:.3g} % rms over "
+                f"its {100 * own.confidence:g} % position ellipsoid"
+            )
+        elif self.estimate.note:
+            lines.append(f"  with estimate   {self.estimate.note}")
+        if self.residual_torque > 1e-9 * max(1.0, magnitude):
+            lines.append(f"  unbalanced      {self.residual_torque:.3g} N m of torque the contact "
+                         "cannot balance (the arm would move)")
+        return lines
 
 
 # ------------------------------------------------------------------------------- kinematics
@@ -487,42 +514,79 @@ def contact_impact(
 # ------------------------------------------------------------------------------ per log
 def configuration_at(
     path: str | os.PathLike[str], geometry: Geometry, options: EstimateOptions,
-    at_s: float | None,
+    at_s: float | None, *, chunk_messages: int | None = None,
 ) -> tuple[FloatArray, float, int]:
     """Joint values (robot.joint_names order), time (s from log start) and window index of the
     window's sample nearest ``at_s`` (None: its last sample); `LcestError` if ``at_s`` is
-    outside the window."""
-    from lcest.formats import read_log
+    outside the window.
 
-    joint_log = read_log(path, options.read)
-    if len(joint_log) == 0:
-        raise LcestError(path, "the log has no samples")
-    origin = int(joint_log.stamps_ns[0])
-    window = joint_log.window(options.start_s, options.end_s)
-    if len(window) == 0:
+    The log is streamed chunk by chunk (`lcest.formats.iter_log_chunks`) keeping one candidate
+    sample, so memory stays bounded like the streamed estimate's.
+    """
+    from lcest.formats import DEFAULT_CHUNK_MESSAGES, WholeReadRequired, iter_log_chunks, read_log
+
+    def chunks() -> Iterator[JointLog]:
+        try:
+            yield from iter_log_chunks(path, options.read,
+                                       chunk_messages=chunk_messages or DEFAULT_CHUNK_MESSAGES)
+        except WholeReadRequired:
+            raise _Restart from None
+
+    try:
+        return _nearest_sample(path, geometry, options, at_s, chunks())
+    except _Restart:
+        return _nearest_sample(path, geometry, options, at_s, iter([read_log(path, options.read)]))
+
+
+class _Restart(Exception):
+    """The chunked read found it needs the whole log: start over with `read_log`."""
+
+
+def _nearest_sample(
+    path: str | os.PathLike[str], geometry: Geometry, options: EstimateOptions,
+    at_s: float | None, chunks: Iterator[JointLog],
+) -> tuple[FloatArray, float, int]:
+    origin: int | None = None
+    best: tuple[float, float, int, JointLog] | None = None  # (distance, time, index, sample)
+    seen = 0
+    first_time = last_time = math.nan
+    for chunk in chunks:
+        if len(chunk) == 0:
+            continue
+        if origin is None:
+            origin = int(chunk.stamps_ns[0])
+        window = chunk.window(options.start_s, options.end_s, origin_ns=origin)
+        if len(window) == 0:
+            continue
+        times = (window.stamps_ns - origin).astype(np.float64) * 1e-9
+        if seen == 0:
+            first_time = float(times[0])
+        last_time = float(times[-1])
+        k = len(window) - 1 if at_s is None else int(np.argmin(np.abs(times - at_s)))
+        distance = 0.0 if at_s is None else abs(float(times[k]) - at_s)
+        if best is None or distance <= best[0]:
+            best = (distance, float(times[k]), seen + k, window.take(np.array([k])))
+        seen += len(window)
+    if best is None:
         raise LcestError(path, "no samples in the window for --force")
-    times = (window.stamps_ns - origin).astype(np.float64) * 1e-9
-    if at_s is None:
-        index = len(window) - 1
-    else:
-        if not times[0] - 1e-9 <= at_s <= times[-1] + 1e-9:
-            raise LcestError(path, f"--at {at_s:g} s is outside the window used "
-                             f"({times[0]:.3f} to {times[-1]:.3f} s from the log start)")
-        index = int(np.argmin(np.abs(times - at_s)))
+    if at_s is not None and not first_time - 1e-9 <= at_s <= last_time + 1e-9:
+        raise LcestError(path, f"--at {at_s:g} s is outside the window used "
+                         f"({first_time:.3f} to {last_time:.3f} s from the log start)")
     robot = geometry.require_robot()
-    q = robot.configurations(window.take(np.array([index])), geometry.joint_names)
-    return robot.joint_values_from_q(q)[0], float(times[index]), index
+    q = robot.configurations(best[3], geometry.joint_names)
+    return robot.joint_values_from_q(q)[0], best[1], best[2]
 
 
 def with_impacts(
     result: LogEstimate, path: str | os.PathLike[str], geometry: Geometry,
-    options: EstimateOptions,
+    options: EstimateOptions, *, chunk_messages: int | None = None,
 ) -> LogEstimate:
     """``result`` with every contact's ``impact`` for ``options.impact`` (a warning for a
     contact without a link point)."""
     request = options.impact
     assert request is not None
-    values, time_s, sample = configuration_at(path, geometry, options, request.at_s)
+    values, time_s, sample = configuration_at(path, geometry, options, request.at_s,
+                                              chunk_messages=chunk_messages)
     robot = geometry.require_robot()
     contacts = []
     warnings = list(result.warnings)
@@ -549,7 +613,7 @@ def estimate_with_impact(
 
     result = estimate_log(path, geometry, replace(options, impact=None),
                           chunk_messages=chunk_messages)
-    return with_impacts(result, path, geometry, options)
+    return with_impacts(result, path, geometry, options, chunk_messages=chunk_messages)
 
 
 # ------------------------------------------------------------------- an assumed contact point
@@ -599,13 +663,12 @@ def compare_assumed(
     true_linear, _ = point_jacobian(robot, q[0], spec.link, link_point)
     torques = assumed_linear.T @ commanded
     actual = actual_forces(true_linear[None], torques)[0]
-    from lcest.results import ContactEstimate
-
-    estimate = _estimate_from_json(contact, spec, source, ContactEstimate)
+    estimate = _estimate_from_json(contact, spec, source)
+    unit = commanded / np.linalg.norm(commanded)
     own = contact_impact(
         spec, estimate, robot, values,
         ImpactRequest(float(np.linalg.norm(commanded)),
-                      tuple(float(v) for v in commanded / np.linalg.norm(commanded))),  # type: ignore[arg-type]
+                      (float(unit[0]), float(unit[1]), float(unit[2]))),
         time_s=float(impact.get("time", 0.0)), sample=int(impact.get("sample", 0)),
     )
     assert own is not None
@@ -648,17 +711,18 @@ def _pick(
     return chosen[0]
 
 
-def _estimate_from_json(
-    contact: dict[str, Any], spec: ContactSpec, source: str, cls: Any
-) -> ContactEstimate:
-    """The parts of a `ContactEstimate` the force error needs, read back from its JSON."""
+def _estimate_from_json(contact: dict[str, Any], spec: ContactSpec, source: str) -> ContactEstimate:
+    """The parts of a `ContactEstimate` the force error needs, read back from its JSON (the
+    fields it does not need are placeholders: this object is not reported)."""
+    from lcest.results import ContactEstimate
+
     try:
         position = contact.get("position")
         plane = contact.get("plane")
         covariance = np.array(
             [[math.inf if v is None else float(v) for v in row] for row in contact["covariance"]]
         )
-        estimate: ContactEstimate = cls(
+        estimate = ContactEstimate(
             name=spec.name, link=spec.link, environment=spec.environment,
             shape_type=spec.shape.type, samples_used=int(contact.get("samples_used", 0)),
             covariance=covariance, std=np.sqrt(np.clip(np.diag(covariance), 0, None)),
@@ -796,7 +860,3 @@ def _has_relative_mesh(text: str) -> bool:
 
     return any(not name.startswith(("package://", "file://", "/"))
                for name in re.findall(r'<mesh\b[^>]*\bfilename="([^"]+)"', text))
-
-
-def _fmt(vector: FloatArray) -> str:
-    return "(" + ", ".join(f"{v:+.3f}" for v in vector) + ")"

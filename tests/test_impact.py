@@ -274,3 +274,24 @@ def test_contact_frames_keep_the_source_text_and_load_in_pinocchio(puma, ref_est
                                    atol=1e-12)
         np.testing.assert_allclose(placement.rotation[:, 2], rotation @ normal, atol=1e-9)
         np.testing.assert_allclose(placement.rotation[:, 0], rotation @ [0, 0, 1], atol=1e-9)
+
+
+@pytest.mark.parametrize("log", ["puma_e.mcap", "puma_ref.csv"])
+def test_configuration_is_found_in_chunks_as_in_the_whole_log(puma, log):
+    """Streamed in chunks of 97 messages, the chosen sample is the whole log's, at the window's
+    end and at a time inside it."""
+    from lcest.formats import read_log
+    from lcest.impact import configuration_at
+
+    whole = read_log(SAMPLES / log)
+    times = (whole.stamps_ns - whole.stamps_ns[0]) * 1e-9
+    robot = puma.require_robot()
+    for at_s, window in ((None, (1.0, 7.0)), (4.321, (1.0, 7.0)), (None, (None, None))):
+        options = EstimateOptions(start_s=window[0], end_s=window[1])
+        values, time_s, sample = configuration_at(SAMPLES / log, puma, options, at_s,
+                                                  chunk_messages=97)
+        inside = np.flatnonzero((times >= (window[0] or 0)) & (times <= (window[1] or np.inf)))
+        k = inside[-1] if at_s is None else inside[np.argmin(np.abs(times[inside] - at_s))]
+        assert time_s == pytest.approx(times[k]) and sample == k - inside[0]
+        expected = robot.joint_values_from_q(robot.configurations(whole.take(np.array([k]))))[0]
+        np.testing.assert_array_equal(values, expected)
