@@ -201,6 +201,26 @@ def test_default_direction_follows_the_shape(puma, forearm_edge_geometry, forear
     assert found is not None
     np.testing.assert_allclose(found[0], rotation[:, 0], atol=1e-12)
     assert [direction_required(c) for c in geometry.contacts] == [False, False, False, True, True]
+    # a robot point on a plane pushes into the plane, from the link frame origin's side
+    probe = geometry.contact("probe")
+    up = np.array([0.0, 0.0, 1.0])
+    for offset, expected in ((translation[2] + 1.0, up), (translation[2] - 1.0, -up)):
+        on_plane = replace(contact, environment="plane", position=None, plane=(up, offset))
+        found = contact_normal(probe, on_plane, probe.shape.point, rotation, translation)
+        assert found is not None
+        np.testing.assert_allclose(found[0], expected)
+
+
+def test_solid_shapes_push_along_their_outward_normal(forearm_edge_geometry, forearm_capsule,
+                                                      tmp_path, ref_estimate):
+    (tmp_path / "g.yaml").write_text(forearm_edge_geometry + forearm_capsule)
+    capsule = load_geometry(tmp_path / "g.yaml").contact("forearm_capsule")
+    rotation = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    outward = np.array([0.6, 0.8, 0.0])
+    surface = np.array([0.0, 0.0, 0.2]) + capsule.shape.radius * outward
+    found = contact_normal(capsule, ref_estimate.contacts[0], surface, rotation, np.zeros(3))
+    assert found is not None
+    np.testing.assert_allclose(found[0], rotation @ outward, atol=1e-12)
 
 
 def test_paper_comparison_on_the_puma_samples(puma, ref_estimate):
