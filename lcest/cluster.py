@@ -35,11 +35,30 @@ def _client(address: str) -> Any:
     except ImportError:
         raise LcestError(None, MISSING_EXTRA) from None
     try:
+        _probe(address)
         return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError, TypeError) as exc:
         raise LcestError(
             address, f"cannot connect to the dask scheduler ({exc}); is it running?"
         ) from None
+
+
+def _probe(address: str) -> None:
+    """Open and close a plain TCP connection to a ``tcp://`` scheduler first.
+
+    A ``Client`` that fails to connect lingers and, when collected, spends another 20 s trying
+    to close and prints a traceback; a refused or unresolvable address is better caught here.
+    """
+    import socket
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    scheme, location = parse_address(address)
+    if scheme != "tcp":
+        return
+    host, port = parse_host_port(location)
+    with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+        pass
 
 
 def dask_map(
