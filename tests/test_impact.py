@@ -315,3 +315,40 @@ def test_configuration_is_found_in_chunks_as_in_the_whole_log(puma, log):
         assert time_s == pytest.approx(times[k]) and sample == k - inside[0]
         expected = robot.joint_values_from_q(robot.configurations(whole.take(np.array([k]))))[0]
         np.testing.assert_array_equal(values, expected)
+
+
+#: An arm with a continuous shoulder (two q entries, one velocity) and a finger coupled to the
+#: elbow by a mimic joint (no column of its own).
+MIMIC_ARM = """<?xml version="1.0"?>
+<robot name="gripper_arm">
+  <link name="base"/><link name="upper"/><link name="lower"/><link name="finger"/>
+  <joint name="shoulder" type="continuous"><parent link="base"/><child link="upper"/>
+    <origin xyz="0 0 0.2"/><axis xyz="0 0 1"/></joint>
+  <joint name="elbow" type="revolute"><parent link="upper"/><child link="lower"/>
+    <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="1" velocity="1"/>
+  </joint>
+  <joint name="coupled" type="revolute"><parent link="lower"/><child link="finger"/>
+    <origin xyz="0.25 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="1" velocity="1"/>
+    <mimic joint="elbow" multiplier="-0.5" offset="0.1"/></joint>
+</robot>
+"""
+
+
+def test_point_jacobian_with_continuous_and_mimic_joints(tmp_path):
+    """One column per logged joint; the mimic finger's motion is in the elbow's column."""
+    (tmp_path / "arm.urdf").write_text(MIMIC_ARM)
+    (tmp_path / "arm.yaml").write_text(
+        "lcest: 1\nrobot: arm.urdf\ncontacts:\n  - name: tip\n    link: finger\n"
+        "    shape: {type: point, point: [0.1, 0.0, 0.02]}\n    environment: point\n"
+    )
+    robot = load_geometry(tmp_path / "arm.yaml").require_robot()
+    assert robot.joint_names == ("shoulder", "elbow") and robot.nq == 3
+    values, link_point, step = np.array([0.4, 0.3]), np.array([0.1, 0.0, 0.02]), 1e-6
+    numeric = np.column_stack([
+        (_fk_point(robot, values + step * e, "finger", link_point)
+         - _fk_point(robot, values - step * e, "finger", link_point))[0] / (2 * step)
+        for e in np.eye(2)
+    ])
+    q = robot.q_from_joint_values(values[None, :])[0]
+    linear, _ = point_jacobian(robot, q, "finger", link_point)
+    np.testing.assert_allclose(linear, numeric, atol=1e-8)
