@@ -415,28 +415,28 @@ def uncertainty_force_error(
     root = _square_root(covariance)
     radius = ellipsoid_radius()
 
-    def errors(world_shifts: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def received(world_shifts: FloatArray) -> FloatArray:
+        """Forces (m, 3) the contact receives when the environment point is shifted so."""
         moved = project_on_shape(spec, link_point + world_shifts @ rotation)  # R^T shift, rows
         offsets = (moved - link_point) @ rotation.T  # back to world axes
-        actual = actual_forces(shifted_jacobians(linear, angular, offsets), torques)
-        return np.linalg.norm(actual - force, axis=1) / np.linalg.norm(force), offsets
+        return actual_forces(shifted_jacobians(linear, angular, offsets), torques)
 
-    # the linearised error map d(error vector)/d(shift), for the surface's worst direction
+    def errors(world_shifts: FloatArray) -> FloatArray:
+        return np.linalg.norm(received(world_shifts) - force, axis=1) / np.linalg.norm(force)
+
+    # the linearised map d(received force)/d(shift) gives the surface's worst direction
     step = 1e-6
-    probes = np.vstack([np.eye(3) * step, -np.eye(3) * step])
-    moved = project_on_shape(spec, link_point + probes @ rotation)
-    offsets = (moved - link_point) @ rotation.T
-    actual = actual_forces(shifted_jacobians(linear, angular, offsets), torques)
+    actual = received(np.vstack([np.eye(3) * step, -np.eye(3) * step]))
     gain = ((actual[:3] - actual[3:]) / (2 * step)).T  # (3 force, 3 shift)
     _, _, vt = np.linalg.svd(gain @ root)
     surface = np.vstack([_fibonacci_sphere(SURFACE_POINTS), vt[0], -vt[0]])
     shifts = radius * surface @ root.T
-    worst_errors, _ = errors(shifts)
+    worst_errors = errors(shifts)
     k = int(np.argmax(worst_errors))
     rng = np.random.default_rng(RMS_SEED)
     draws = rng.standard_normal((RMS_DRAWS, 3))
     inside = draws[np.einsum("ij,ij->i", draws, draws) <= radius**2]
-    rms_errors, _ = errors(inside @ root.T)
+    rms_errors = errors(inside @ root.T)
     return ForceError(
         worst=float(worst_errors[k]),
         rms=float(np.sqrt(np.mean(rms_errors**2))),
