@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 GEOMETRY = SAMPLES / "puma_true.yaml"
 LOGS = [SAMPLES / name for name in ("puma_ref.csv", "puma_b.bag", "puma_c_ros2", "puma_d.csv",

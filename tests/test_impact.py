@@ -301,6 +301,7 @@ def test_configuration_is_found_in_chunks_as_in_the_whole_log(puma, log):
     """Streamed in chunks of 97 messages, the chosen sample is the whole log's, at the window's
     end and at a time inside it."""
     from lcest.formats import read_log
+
     from lcest.impact import configuration_at
 
     whole = read_log(SAMPLES / log)
