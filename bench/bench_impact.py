@@ -6,7 +6,15 @@ then the force error of an open-loop controller that assumes the contact 20 cm a
 from the true point (both ways), of one that assumes the true point, and the worst / rms error
 the estimate's own 95 % position ellipsoid implies.  Prints a Markdown table.
 
+With ``--runs N`` also a Monte Carlo of the ``ref`` session: N seeded simulations (1200
+samples, 0.02 deg joint noise), each estimated with ``--force 10``; the force error the
+estimate really makes (controller at the estimate, contact at the truth) against the one its
+uncertainty predicts: the rms over runs against the mean predicted rms (which is over the
+Gaussian truncated to the ellipsoid, so 0.936 of the untruncated rms for this 1-D error),
+and how often the real error stays under the predicted worst case.
+
     python bench/bench_impact.py
+    python bench/bench_impact.py --runs 200
 """
 
 from __future__ import annotations
@@ -18,8 +26,62 @@ import numpy as np
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 
 
+def monte_carlo(runs: int) -> None:
+    import tempfile
+    from dataclasses import replace
+
+    import numpy as np
+    from lcest.formats.writers import write_log
+
+    from lcest.estimate import EstimateOptions, estimate_log
+    from lcest.geometry import load_geometry
+    from lcest.impact import (
+        ImpactRequest,
+        actual_forces,
+        contact_link_point,
+        point_jacobian,
+    )
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    geometry = load_geometry(SAMPLES / "puma_true.yaml")
+    robot = geometry.require_robot()
+    spec = geometry.contacts[0]
+    truth = load_truth(SAMPLES / "puma_truth.yaml")
+    real, predicted_rms, worst = [], [], []
+    with tempfile.TemporaryDirectory() as folder:
+        for seed in range(1000, 1000 + runs):
+            log = simulate(geometry, truth, SimulationOptions(samples=1200, seed=seed),
+                           session="ref")
+            path = Path(folder) / f"run_{seed}.csv"
+            write_log(path, log.stamps_ns, log.joint_names, log.position, format="csv")
+            result = estimate_log(path, geometry, EstimateOptions(impact=ImpactRequest(10.0)))
+            estimate = result.contacts[0]
+            impact = estimate.impact
+            # the controller commands tau at the estimated point; the contact is at the truth
+            q = robot.q_from_joint_values(impact.joint_values[None, :])
+            rotations, translations = robot.frame_poses(spec.link, q)
+            true_estimate = replace(estimate, position=log.environment.point)
+            true_point = contact_link_point(spec, true_estimate, rotations[0], translations[0])
+            true_jacobian, _ = point_jacobian(robot, q[0], spec.link, true_point)
+            received = actual_forces(true_jacobian[None], impact.torques)[0]
+            real.append(np.linalg.norm(received - impact.force) / np.linalg.norm(impact.force))
+            predicted_rms.append(impact.force_error.rms)
+            worst.append(impact.force_error.worst)
+    real_a, rms_a, worst_a = (np.array(v) for v in (real, predicted_rms, worst))
+    print(f"\nMonte Carlo, ref session, {runs} runs:")
+    print(f"  rms of the real force error over runs: {100 * np.sqrt(np.mean(real_a**2)):.4f} %")
+    print(f"  mean predicted rms (truncated at 95 %): {100 * rms_a.mean():.4f} %")
+    print(f"  real error <= predicted worst: {np.mean(real_a <= worst_a):.3f} of runs")
+
+
 def main() -> None:
+    import argparse
+
     import yaml
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=0)
+    runs = parser.parse_args().runs
 
     from lcest.estimate import EstimateOptions, estimate_log
     from lcest.geometry import load_geometry
@@ -44,6 +106,8 @@ def main() -> None:
         own = impact.force_error
         print(f"| {log} | {100 * errors[0]:.1f} % | {100 * errors[1]:.1f} % | "
               f"{100 * errors[2]:.3f} % | {100 * own.worst:.3f} % | {100 * own.rms:.3f} % |")
+    if runs:
+        monte_carlo(runs)
 
 
 if __name__ == "__main__":
