@@ -353,3 +353,39 @@ def test_point_jacobian_with_continuous_and_mimic_joints(tmp_path):
     q = robot.q_from_joint_values(values[None, :])[0]
     linear, _ = point_jacobian(robot, q, "finger", link_point)
     np.testing.assert_allclose(linear, numeric, atol=1e-8)
+
+
+def test_predicted_force_error_matches_the_real_one_over_seeded_sessions(puma, tmp_path):
+    """The real force error (controller at the estimate, contact at the truth) over 16 seeded
+    simulations of the ref session has the rms the estimate's uncertainty predicts (its rms is
+    over the Gaussian truncated to the 95 % ellipsoid: for an edge's 1-D error 0.936 of the
+    plain rms).  The tolerance is 3 standard errors of an rms of 16 draws, both ways.
+    bench/bench_impact.py --runs 200 is the full version."""
+    from lcest.formats.writers import write_log
+
+    from lcest.impact import contact_link_point
+    from lcest.simulate import SimulationOptions, load_truth, simulate
+
+    robot = puma.require_robot()
+    spec = puma.contacts[0]
+    truth = load_truth(SAMPLES / "puma_truth.yaml")
+    runs = 16
+    real, predicted = [], []
+    for seed in range(500, 500 + runs):
+        simulated = simulate(puma, truth, SimulationOptions(samples=600, seed=seed), session="ref")
+        path = tmp_path / f"run_{seed}.csv"
+        write_log(path, simulated.stamps_ns, simulated.joint_names, simulated.position,
+                  format="csv")
+        result = estimate_log(path, puma, EstimateOptions(impact=ImpactRequest(10.0)))
+        estimate = result.contacts[0]
+        impact = estimate.impact
+        q = robot.q_from_joint_values(impact.joint_values[None, :])
+        rotations, translations = robot.frame_poses(spec.link, q)
+        at_truth = replace(estimate, position=simulated.environment.point)
+        true_point = contact_link_point(spec, at_truth, rotations[0], translations[0])
+        true_jacobian, _ = point_jacobian(robot, q[0], spec.link, true_point)
+        received = actual_forces(true_jacobian[None], impact.torques)[0]
+        real.append(np.linalg.norm(received - impact.force) / 10.0)
+        predicted.append(impact.force_error.rms / 0.936)
+    ratio = math.sqrt(np.mean(np.square(real))) / math.sqrt(np.mean(np.square(predicted)))
+    assert abs(ratio - 1.0) < 3.0 / math.sqrt(2 * runs), ratio
