@@ -3,8 +3,9 @@
 For each sample log (true geometry ``puma_true.yaml``, true arm-rest points from
 ``puma_truth.yaml``): ``estimate --force 10`` (default direction: normal to the edge, outward),
 then the force error of an open-loop controller that assumes the contact 20 cm along the edge
-from the true point (both ways), of one that assumes the true point, and the worst / rms error
-the estimate's own 95 % position ellipsoid implies.  Prints a Markdown table.
+from the true point (both ways), the error the estimate really makes (commanded at the estimated
+point, contact at the true one), and the worst / rms error the estimate's own 95 % position
+ellipsoid implies.  Prints a Markdown table.
 
 With ``--runs N`` also a Monte Carlo of the ``ref`` session: N seeded simulations (1200
 samples, 0.02 deg joint noise), each estimated with ``--force 10``; the force error the
@@ -28,19 +29,13 @@ SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 
 def monte_carlo(runs: int) -> None:
     import tempfile
-    from dataclasses import replace
 
     import numpy as np
     from lcest.formats.writers import write_log
 
     from lcest.estimate import EstimateOptions, estimate_log
     from lcest.geometry import load_geometry
-    from lcest.impact import (
-        ImpactRequest,
-        actual_forces,
-        contact_link_point,
-        point_jacobian,
-    )
+    from lcest.impact import ImpactRequest, force_error_at
     from lcest.simulate import SimulationOptions, load_truth, simulate
 
     geometry = load_geometry(SAMPLES / "puma_true.yaml")
@@ -58,13 +53,7 @@ def monte_carlo(runs: int) -> None:
             estimate = result.contacts[0]
             impact = estimate.impact
             # the controller commands tau at the estimated point; the contact is at the truth
-            q = robot.q_from_joint_values(impact.joint_values[None, :])
-            rotations, translations = robot.frame_poses(spec.link, q)
-            true_estimate = replace(estimate, position=log.environment.point)
-            true_point = contact_link_point(spec, true_estimate, rotations[0], translations[0])
-            true_jacobian, _ = point_jacobian(robot, q[0], spec.link, true_point)
-            received = actual_forces(true_jacobian[None], impact.torques)[0]
-            real.append(np.linalg.norm(received - impact.force) / np.linalg.norm(impact.force))
+            real.append(force_error_at(spec, robot, estimate, log.environment.point))
             predicted_rms.append(impact.force_error.rms)
             worst.append(impact.force_error.worst)
     real_a, rms_a, worst_a = (np.array(v) for v in (real, predicted_rms, worst))
@@ -85,13 +74,14 @@ def main() -> None:
 
     from lcest.estimate import EstimateOptions, estimate_log
     from lcest.geometry import load_geometry
-    from lcest.impact import ImpactRequest, compare_assumed
+    from lcest.impact import ImpactRequest, compare_assumed, force_error_at
     from lcest.report import estimate_document
 
     geometry = load_geometry(SAMPLES / "puma_true.yaml")
     robot = geometry.require_robot()
     truth = yaml.safe_load((SAMPLES / "puma_truth.yaml").read_text())
-    print("| log | +20 cm | -20 cm | assumed = true point | estimate worst (95 %) | estimate rms |")
+    print("| log | +20 cm | -20 cm | real error of the estimate | estimate worst (95 %) | "
+          "estimate rms |")
     print("|---|---|---|---|---|---|")
     for session in truth["sessions"]:
         point = np.array(session["environment"]["point"])
@@ -102,7 +92,8 @@ def main() -> None:
         q = robot.q_from_joint_values(impact.joint_values[None, :])
         edge = robot.frame_poses("link3", q)[0][0] @ geometry.contacts[0].shape.direction
         errors = [compare_assumed(geometry, document, point + s * edge, source=log).force_error
-                  for s in (0.2, -0.2, 0.0)]
+                  for s in (0.2, -0.2)]
+        errors.append(force_error_at(geometry.contacts[0], robot, result.contacts[0], point))
         own = impact.force_error
         print(f"| {log} | {100 * errors[0]:.1f} % | {100 * errors[1]:.1f} % | "
               f"{100 * errors[2]:.3f} % | {100 * own.worst:.3f} % | {100 * own.rms:.3f} % |")

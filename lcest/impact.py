@@ -511,6 +511,27 @@ def contact_impact(
     )
 
 
+def force_error_at(
+    spec: ContactSpec, robot: RobotModel, estimate: ContactEstimate, environment_point: FloatArray
+) -> float:
+    """The force error of ``estimate.impact``'s torques when the environment point really is
+    ``environment_point`` (world, m): the contact there (seen from the link at the impact's
+    configuration, projected onto the shape) receives ``pinv(J_true^T) tau``.  For checking a
+    predicted `ForceError` against a known truth (simulations, a measured point)."""
+    impact = estimate.impact
+    if impact is None:
+        raise ValueError(f"contact {spec.name} has no impact (estimate with --force)")
+    q = robot.q_from_joint_values(impact.joint_values[None, :])
+    rotations, translations = robot.frame_poses(spec.link, q)
+    at_truth = replace(estimate, position=np.asarray(environment_point, dtype=np.float64))
+    true_point = contact_link_point(spec, at_truth, rotations[0], translations[0])
+    if true_point is None:
+        raise ValueError(f"contact {spec.name} has no contact point on the link")
+    true_jacobian, _ = point_jacobian(robot, q[0], spec.link, true_point)
+    received = actual_forces(true_jacobian[None], impact.torques)[0]
+    return float(np.linalg.norm(received - impact.force) / np.linalg.norm(impact.force))
+
+
 # ------------------------------------------------------------------------------ per log
 def configuration_at(
     path: str | os.PathLike[str], geometry: Geometry, options: EstimateOptions,

@@ -23,6 +23,7 @@ from lcest.impact import (
     contact_normal,
     direction_required,
     ellipsoid_radius,
+    force_error_at,
     point_jacobian,
     shifted_jacobians,
     uncertainty_force_error,
@@ -226,7 +227,7 @@ def test_solid_shapes_push_along_their_outward_normal(forearm_edge_geometry, for
 def test_paper_comparison_on_the_puma_samples(puma, ref_estimate):
     """The paper's experiment: assuming the contact 20 cm along the edge from the true one misses
     the commanded force by over 50 % (the paper measured over 50 %); the estimate's own 95 %
-    uncertainty implies well under 1 %, and the true point lies within it."""
+    uncertainty implies well under 1 %, and the error it really makes is within that."""
     document = estimate_document([ref_estimate])
     impact = ref_estimate.contacts[0].impact
     robot = puma.require_robot()
@@ -239,10 +240,10 @@ def test_paper_comparison_on_the_puma_samples(puma, ref_estimate):
         assert off.offset == pytest.approx(0.2, abs=0.002)
         assert 0.5 < off.force_error < 2.0
         assert off.residual_torque < 1e-9
-    at_truth = compare_assumed(puma, document, truth, source="est.json")
     own = impact.force_error
     assert own is not None and own.worst < 0.01 and own.rms < own.worst
-    assert at_truth.force_error <= own.worst
+    # the error the estimate really makes (commanded at it, contact at the truth)
+    assert force_error_at(puma.contacts[0], robot, ref_estimate.contacts[0], truth) <= own.worst
     # a controller told the estimate's own point gets the commanded force back
     exact = compare_assumed(puma, document, impact.point, source="est.json")
     assert exact.force_error < 1e-9
@@ -363,7 +364,7 @@ def test_predicted_force_error_matches_the_real_one_over_seeded_sessions(puma, t
     bench/bench_impact.py --runs 200 is the full version."""
     from lcest.formats.writers import write_log
 
-    from lcest.impact import contact_link_point
+    from lcest.impact import force_error_at
     from lcest.simulate import SimulationOptions, load_truth, simulate
 
     robot = puma.require_robot()
@@ -378,14 +379,7 @@ def test_predicted_force_error_matches_the_real_one_over_seeded_sessions(puma, t
                   format="csv")
         result = estimate_log(path, puma, EstimateOptions(impact=ImpactRequest(10.0)))
         estimate = result.contacts[0]
-        impact = estimate.impact
-        q = robot.q_from_joint_values(impact.joint_values[None, :])
-        rotations, translations = robot.frame_poses(spec.link, q)
-        at_truth = replace(estimate, position=simulated.environment.point)
-        true_point = contact_link_point(spec, at_truth, rotations[0], translations[0])
-        true_jacobian, _ = point_jacobian(robot, q[0], spec.link, true_point)
-        received = actual_forces(true_jacobian[None], impact.torques)[0]
-        real.append(np.linalg.norm(received - impact.force) / 10.0)
-        predicted.append(impact.force_error.rms / 0.936)
+        real.append(force_error_at(spec, robot, estimate, simulated.environment.point))
+        predicted.append(estimate.impact.force_error.rms / 0.936)
     ratio = math.sqrt(np.mean(np.square(real))) / math.sqrt(np.mean(np.square(predicted)))
     assert abs(ratio - 1.0) < 3.0 / math.sqrt(2 * runs), ratio
