@@ -7,7 +7,9 @@ import re
 import click
 from lcest.cli.options import make_read_options, read_options, solve_options
 
-KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
+from lcest.plots.kinds import KINDS
+
+KIND_CHOICES = tuple(KINDS)
 
 
 def _parse_size(
@@ -31,10 +33,7 @@ def _parse_size(
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--kind", type=click.Choice(KIND_CHOICES), default="sensing", show_default=True,
-              help="sensing: poses of the contact shape and the estimate (the paper's Fig. 5); "
-                   "residuals: distances per sample; observability: eigenvalues and the weakest "
-                   "direction; calibration: calibrates G.yaml on the logs (as lcest calibrate) and shows "
-                   "contacts before/after, parameter changes and identifiability.")
+              help="; ".join(f"{k.name}: {k.help}" for k in KINDS.values()) + ".")
 @click.option("-o", "--output", required=True, metavar="FIG.png|svg|pdf",
               help="Figure file; the format follows the extension ('-': PNG on stdout).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
@@ -63,18 +62,24 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     The figure is written headless (no display needed) and deterministically: the same inputs
     give the same bytes for SVG and PDF.
     """
+    if kind == "calibration" and f_scale is not None:
+        raise click.UsageError(
+            "--f-scale (metres) applies to the estimate kinds; --kind calibration runs lcest "
+            "calibrate with its own robust-loss scale (see lcest calibrate --f-scale)"
+        )
     import matplotlib
 
     matplotlib.use("Agg")
 
-    from lcest import plots
     from lcest.atomic import check_output_path
     from lcest.estimate import EstimateOptions
     from lcest.geometry import load_geometry
+    from lcest.plots import FigureOptions, PlotRequest, figure_format
+    from lcest.plots import plot as draw
 
     if output != "-":
         check_output_path(output, inputs=logs)
-        plots.figure_format(output)
+        figure_format(output)
     elif stdout_format is None:
         stdout_format = "png"
     geo = load_geometry(geometry)
@@ -85,12 +90,8 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale, keep_residuals=True,
     )
-    figure_options = plots.FigureOptions(size=size, dpi=dpi, format=stdout_format)
-    truths = plots.truth_points(truth, logs, geo) if truth is not None else None
-    if kind == "calibration":
-        plots.render_calibration(logs, geo, output, options=options,
-                                 figure_options=figure_options, reference=reference,
-                                 calibrated=calibrated, truths=truths)
-        return
-    _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
-    plots.render(kind, traces, output, options=figure_options)
+    draw(kind, PlotRequest(
+        logs=logs, geometry=geo, options=options, output=output,
+        figure=FigureOptions(size=size, dpi=dpi, format=stdout_format),
+        truth=truth, reference=reference, calibrated=calibrated,
+    ))
