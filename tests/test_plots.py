@@ -251,7 +251,7 @@ def test_residual_figure_plots_the_residuals_and_marks_outliers(trace):
     flagged = next(v for k, v in lines.items() if k.startswith("down-weighted"))
     np.testing.assert_allclose(flagged.get_xdata(), trace.times_s[[10, 200]])
     # Edge against point: unsigned 2-component distances; the 68.3 % line is sigma * chi(2).
-    bound = next(v for k, v in lines.items() if k.startswith("68.3 %"))
+    bound = next(v for k, v in lines.items() if "model 68.3 % below" in k)
     assert bound.get_ydata()[0] == pytest.approx(
         trace.estimate.sigma * 1000 * math.sqrt(-2 * math.log(1 - 0.6827)), rel=1e-6)
     assert ax_time.get_ylabel() == "distance (mm)" and "(s)" in ax_time.get_xlabel()
@@ -277,16 +277,24 @@ def test_downweighted_mask_takes_the_largest_residuals():
     assert plots.downweighted_mask(r, 10).all()
 
 
-def test_observability_figure_draws_the_eigenvalues_and_threshold(trace):
+def test_observability_figure_draws_the_turning_angles_and_threshold_in_degrees(trace):
+    """Edge against point: the bars are the rms turning angles asin(sqrt(eigenvalue of S / n))
+    in degrees, the threshold the solver's 0.5 deg, as the verdict's words say (not rad^2)."""
     figure = _figure("observability", [trace], size=(8, 7))
     ax = figure.axes[0]
     heights = sorted(p.get_height() for p in ax.patches)
-    np.testing.assert_allclose(heights, np.sort(trace.estimate.eigenvalues), rtol=1e-12)
+    want = np.degrees(np.arcsin(np.sqrt(np.clip(np.sort(trace.estimate.eigenvalues), 0, 1))))
+    np.testing.assert_allclose(heights, want, rtol=1e-12)
     assert ax.get_yscale() == "log"
-    threshold = plots.identifiability_threshold(trace.estimate)
-    assert threshold is not None
+    assert ax.get_ylabel().endswith("(deg)") and "rad" not in ax.get_ylabel()
     dashed = [line for line in ax.get_lines() if "threshold" in str(line.get_label())]
-    assert dashed and dashed[0].get_ydata()[0] == pytest.approx(threshold)
+    assert dashed and dashed[0].get_ydata()[0] == pytest.approx(0.5, rel=1e-3)
+    assert dashed[0].get_label() == "identifiability threshold (0.5 deg)"
+    # the same threshold the solver uses, in the same unit as its verdict text ("needs 0.5")
+    from lcest import linear
+
+    assert math.degrees(math.asin(math.sqrt(linear.MIN_DIRECTION_SPREAD))) == pytest.approx(
+        dashed[0].get_ydata()[0])
 
 
 def test_face_and_point_shapes_draw_as_patches_and_trails():

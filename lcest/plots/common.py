@@ -116,12 +116,14 @@ class ViewPlane:
 
     ``normal`` is the viewing direction (the direction the motion explored least).
     ``spread`` holds the PCA variances (m^2) along basis u, v and the normal.
+    ``origin_words`` names the origin in panel titles ("the estimate", ...).
     """
 
     origin: FloatArray
     basis: FloatArray  # (3, 2), world frame
     normal: FloatArray
     spread: FloatArray
+    origin_words: str = "the sweep's centre"
 
     def project(self, points: FloatArray) -> FloatArray:
         """World points (..., 3) -> view coordinates (..., 2), metres."""
@@ -287,12 +289,16 @@ def view_plane(
     *,
     origin: FloatArray | None = None,
     edge_on_normal: FloatArray | None = None,
+    along: FloatArray | None = None,
+    origin_words: str | None = None,
 ) -> ViewPlane:
     """The best plane of motion: PCA of the swept geometry (largest two variances span the view).
 
     With ``edge_on_normal`` (an estimated environment plane's normal) the view instead contains
     that normal and the main direction of motion within the plane, so the plane is seen edge-on
-    and the distances to it are visible.  ``origin`` defaults to the centroid of the sweep.
+    and the distances to it are visible; ``along`` (with ``edge_on_normal``) picks the first view
+    axis instead of the main direction of motion.  ``origin`` defaults to the centroid of the
+    sweep; ``origin_words`` names it in panel titles.
     """
     points = sweep.points
     centroid = points.mean(axis=0)
@@ -304,7 +310,8 @@ def view_plane(
     if edge_on_normal is not None:
         n = np.asarray(edge_on_normal, dtype=np.float64)
         n = n / np.linalg.norm(n)
-        in_plane = vectors[:, 0] - (vectors[:, 0] @ n) * n
+        first = vectors[:, 0] if along is None else np.asarray(along, dtype=np.float64)
+        in_plane = first - (first @ n) * n
         if np.linalg.norm(in_plane) < 1e-9:
             in_plane = vectors[:, 1] - (vectors[:, 1] @ n) * n
         u = in_plane / np.linalg.norm(in_plane)
@@ -316,7 +323,8 @@ def view_plane(
         normal = np.cross(u, v)
     spread = np.array([basis[:, 0] @ scatter @ basis[:, 0], basis[:, 1] @ scatter @ basis[:, 1],
                        normal @ scatter @ normal])
-    return ViewPlane(origin=o, basis=basis, normal=normal, spread=spread)
+    words = origin_words or ("the sweep's centre" if origin is None else "the estimate")
+    return ViewPlane(origin=o, basis=basis, normal=normal, spread=spread, origin_words=words)
 
 
 def projected_ellipse(
@@ -435,17 +443,40 @@ def draw_sweep_3d(
         artist = ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=sweep.times_s[idx],  # type: ignore[misc]
                             cmap=_cmap(), norm=norm, s=6, label=_drawn_label(sweep, len(idx)))
     center = None if estimate is None else estimate_center(estimate)
+    shown = [sweep.points]
+    if estimate is not None and estimate.plane is not None:
+        patch = plane_patch(estimate.plane, sweep.points)
+        ax.add_collection3d(Poly3DCollection(  # type: ignore[attr-defined]
+            [patch], facecolors=_EST_COLOR, alpha=0.15, edgecolors=_EST_COLOR, linewidths=0.8,
+            label="estimated plane"))
+        shown.append(patch)
     if center is not None:
         ax.scatter(*center, color=_EST_COLOR, marker="*", s=120, depthshade=False,  # type: ignore[misc]
                    label="estimated contact", zorder=5)
     if truth is not None:
         ax.scatter(*np.asarray(truth), color=_TRUTH_COLOR, marker="X", s=70,  # type: ignore[misc]
                    depthshade=False, label="true contact", zorder=6)
-    _equal_3d(ax, sweep.points if center is None else np.vstack([sweep.points, center]))
+    if center is not None:
+        shown.append(center[None, :])
+    _equal_3d(ax, np.vstack(shown))
     ax.set_xlabel("world x (m)")
     ax.set_ylabel("world y (m)")
     ax.set_zlabel("world z (m)")  # type: ignore[attr-defined]
     return artist
+
+
+def plane_patch(plane: tuple[FloatArray, float], points: FloatArray) -> FloatArray:
+    """(4, 3) corners of the square of ``plane`` (unit normal n, offset h: n.x = h) under the
+    ``points`` (world, metres): centred below their centroid, as wide as their spread."""
+    normal = np.asarray(plane[0], dtype=np.float64)
+    normal = normal / np.linalg.norm(normal)
+    centre = points.mean(axis=0)
+    foot = centre - (normal @ centre - float(plane[1])) * normal
+    t1, t2 = perpendicular_basis(normal)
+    flat = points - centre
+    half = max(float(np.max(np.abs(flat @ t1))), float(np.max(np.abs(flat @ t2))), 0.01) * 1.1
+    return np.array([foot + half * (a * t1 + b * t2)
+                     for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
 
 
 def _equal_3d(ax: Axes, points: FloatArray) -> None:
@@ -470,11 +501,33 @@ def _cmap() -> Any:
 
 
 def trace_view(trace: ContactTrace, sweep: Sweep) -> ViewPlane:
-    """The view plane for a trace: the plane of motion, edge-on for plane environments."""
+    """The view plane for a trace: the plane of motion, centred on the estimate.
+
+    An environment plane is seen edge-on, with the origin on it below the sweep's centre (the
+    plane is then the line v = 0).  A robot face is seen edge-on too (the view contains its mean
+    normal and the direction the normal turned), so its poses are lines crossing at the contact
+    rather than overlapping squares.
+    """
     estimate = trace.estimate
+    if estimate.plane is not None:
+        normal = np.asarray(estimate.plane[0], dtype=np.float64)
+        normal = normal / np.linalg.norm(normal)
+        centre = sweep.anchors.mean(axis=0)
+        foot = centre - (normal @ centre - float(estimate.plane[1])) * normal
+        return view_plane(sweep, origin=foot, edge_on_normal=normal,
+                          origin_words="point of the estimated plane below the sweep")
     origin = estimate_center(estimate)
-    normal = np.asarray(estimate.plane[0]) if estimate.plane is not None else None
-    return view_plane(sweep, origin=origin, edge_on_normal=normal)
+    words = "point of the estimated line" if estimate.position is None else None
+    if isinstance(trace.contact.shape, Face) and len(sweep) > 2:
+        normals = np.einsum("nij,j->ni", trace.rotations, trace.contact.shape.normal)
+        mean = normals.mean(axis=0)
+        if np.linalg.norm(mean) > 1e-9:
+            mean = mean / np.linalg.norm(mean)
+            turned = normals - mean
+            _, _, rows = np.linalg.svd(turned - turned.mean(axis=0), full_matrices=False)
+            return view_plane(sweep, origin=origin, edge_on_normal=mean, along=rows[0],
+                              origin_words=words)
+    return view_plane(sweep, origin=origin, origin_words=words)
 
 
 def trace_sweep(trace: ContactTrace, *, half_length: float | None = None) -> Sweep:

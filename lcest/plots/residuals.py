@@ -20,19 +20,27 @@ def residual_bounds(sigma: float, components: int) -> list[tuple[str, float, flo
     """Reference lines (label, low, high) in metres for residuals of ``components`` components.
 
     Signed residuals: +-sigma and +-3 sigma.  Unsigned distances (k > 1): the chi(k) * sigma
-    quantiles holding the same share of samples (68.3 % and 99.7 %), from zero.
+    quantiles holding the same share of samples (68.3 % and 99.7 %), from zero.  The labels say
+    what the noise model predicts; `observed_share` counts what the log did.
     """
     if components <= 1:
-        return [(f"±1 sigma ({sigma * 1000:.3g} mm)", -sigma, sigma),
-                (f"±3 sigma ({3 * sigma * 1000:.3g} mm)", -3 * sigma, 3 * sigma)]
+        return [(f"±1 sigma ({sigma * 1000:.3g} mm): model 68.3 % within", -sigma, sigma),
+                (f"±3 sigma ({3 * sigma * 1000:.3g} mm): model 99.7 % within",
+                 -3 * sigma, 3 * sigma)]
     from scipy.stats import chi
 
     bounds = []
     for share in (0.6827, 0.9973):
         high = float(chi.ppf(share, components)) * sigma
-        bounds.append((f"{share:.1%} of samples below ({high * 1000:.3g} mm)".replace("%", " %"),
+        bounds.append((f"{high * 1000:.3g} mm: model {share:.1%} below".replace("%", " %"),
                        0.0, high))
     return bounds
+
+
+def observed_share(residuals: FloatArray, low: float, high: float) -> float:
+    """Share of ``residuals`` inside [low, high] (fraction, 0-1): what the log did."""
+    r = np.asarray(residuals, dtype=np.float64)
+    return float(np.mean((r >= low) & (r <= high))) if r.size else math.nan
 
 
 def draw_residuals_time(
@@ -51,8 +59,10 @@ def draw_residuals_time(
     r_mm = np.asarray(residuals, dtype=np.float64) * 1000.0
     ax.plot(times_s, r_mm, color="#1f77b4", linewidth=0.5, marker=".", markersize=2,
             label="signed distance" if components == 1 else "distance (unsigned)")
-    for (label, low, high), style in zip(residual_bounds(sigma, components), ("--", ":"),
+    for (model, low, high), style in zip(residual_bounds(sigma, components), ("--", ":"),
                                          strict=True):
+        seen = observed_share(residuals, low, high)
+        label = f"{model}, observed {seen * 100:.1f} %"
         ax.axhline(high * 1000, color="0.3", linestyle=style, linewidth=0.9, label=label)
         if low < 0:
             ax.axhline(low * 1000, color="0.3", linestyle=style, linewidth=0.9)
@@ -87,15 +97,15 @@ def draw_residual_histogram(
     low = -reach if components == 1 else 0.0
     bins = [float(b) for b in np.linspace(low, reach, 41)]
     ax.hist(np.clip(r_mm, low, reach), bins=bins, orientation="horizontal", density=True,
-            color="#1f77b4", alpha=0.6, label="residuals")
+            color="#1f77b4", alpha=0.6, label="observed")
     if s_mm > 0:
         y = np.linspace(low, reach, 200)
         if components == 1:
             density, law = norm.pdf(y, scale=s_mm), f"N(0, {s_mm:.3g} mm)"
         else:
             density = chi.pdf(y, components, scale=s_mm)
-            law = f"{s_mm:.3g} mm × chi({components}) (isotropic noise)"
-        ax.plot(density, y, color="0.2", linewidth=1.0, label=law)
+            law = f"{s_mm:.3g} mm × chi({components})"
+        ax.plot(density, y, color="0.2", linewidth=1.0, label=f"model: {law}")
     ax.set_xlabel("density (1/mm)")
     ax.set_ylabel("signed distance (mm)" if components == 1 else "distance (mm)")
 
@@ -116,7 +126,7 @@ def residuals_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:
         draw_residual_histogram(ax_h, trace.residuals, est.sigma, components=k,
                                 outliers=trace.outliers)
         ax_h.set_title("distribution", fontsize=9)
-        ax_h.legend(loc="upper right", framealpha=0.85)
+        ax_h.legend(loc="upper right", framealpha=0.85, fontsize=7)
     figure.suptitle("Distance between robot shape and environment at the estimate, per sample")
 
 
