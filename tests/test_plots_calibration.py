@@ -89,7 +89,7 @@ def test_plot_draws_the_numbers_lcest_calibrate_prints(sample_folder, run_cli, m
         ax = titled(figure, title)
         names = [t.get_text() for t in ax.get_yticklabels()]
         assert names and all(by_label[n]["unit"] == unit for n in names)
-        xs = {int(round(line.get_ydata()[0])): float(line.get_xdata()[0])
+        xs = {round(line.get_ydata()[0]): float(line.get_xdata()[0])
               for line in ax.get_lines() if line.get_marker() == "o"}
         for y, name in enumerate(names):
             assert xs[y] == pytest.approx(to_unit(by_label[name]["offset"]), rel=1e-12)
@@ -101,7 +101,7 @@ def test_plot_draws_the_numbers_lcest_calibrate_prints(sample_folder, run_cli, m
     for title in ("Length", "Angle"):
         ax = titled(figure, title)
         names = [t.get_text() for t in ax.get_yticklabels()]
-        xs = {int(round(line.get_ydata()[0])): float(line.get_xdata()[0])
+        xs = {round(line.get_ydata()[0]): float(line.get_xdata()[0])
               for line in ax.get_lines() if line.get_marker() == "o"}
         for y, name in enumerate(names):
             assert xs[y] == pytest.approx(printed[name], abs=0.006)  # printed to 0.01 / 0.001
@@ -202,7 +202,7 @@ def test_millimetres_and_degrees_are_on_separate_axes_with_their_units():
     assert [t.get_text() for t in ax_len.get_yticklabels()] == [
         "forearm_edge.point.y", "forearm_edge.point.x"]
     assert [t.get_text() for t in ax_ang.get_yticklabels()] == ["forearm_edge.direction.x"]
-    markers = {int(round(line.get_ydata()[0])): line for line in ax_len.get_lines()
+    markers = {round(line.get_ydata()[0]): line for line in ax_len.get_lines()
                if line.get_marker() == "o"}
     assert markers[1].get_xdata()[0] == pytest.approx(-25.0)
     assert markers[0].get_color() == "0.6"  # held at its prior: grey

@@ -10,10 +10,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-from .test_plots import EDGE, edge_point_estimate, sensing_poses
 
 from lcest import linear, plots
 from lcest.shapes import ContactSpec, Face, Sphere
+
+from .test_plots import EDGE, edge_point_estimate, sensing_poses
 
 TABLE = 0.5  # world z of the table plane, metres
 RADIUS = 0.03
@@ -88,6 +89,7 @@ def test_a_sphere_on_a_plane_shows_the_plane_the_ball_and_each_distance(ball):
     np.testing.assert_allclose(offsets[:, 1], ball.residuals[drawn] * 1000, rtol=1e-12)
     assert ax_zoom.get_ylabel() == "signed distance from the estimated plane (mm)"
     low, high = ax_zoom.get_ylim()
+    assert low == pytest.approx(-high)
     assert high >= np.max(np.abs(ball.residuals)) * 1000 and high < 5.0  # millimetres, not 30
     labels = [t.get_text() for t in ax_zoom.get_legend().get_texts()]
     assert any(label.startswith("±1 sigma (0.2 mm") for label in labels), labels
@@ -181,7 +183,7 @@ def test_observability_legends_stay_off_the_3d_panels(ball):
         for cube in cubes:
             assert not box.overlaps(cube.get_window_extent(renderer)), ax.get_title()
     # one bar panel per unit: degrees for the edge, millimetres for the plane
-    bars = {a.get_ylabel()[-5:] for a in figure.axes if a.name == "rectilinear"}
+    bars = {a.get_ylabel().rsplit(" ", 1)[-1] for a in figure.axes if a.name == "rectilinear"}
     assert bars == {"(deg)", "(mm)"}
 
 
