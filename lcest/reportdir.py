@@ -64,7 +64,8 @@ class Section:
     paragraphs: list[str] = field(default_factory=list)
     tables: list[Table] = field(default_factory=list)
     figures: list[FigureRef] = field(default_factory=list)
-    code: list[str] = field(default_factory=list)  # preformatted blocks (YAML), after tables
+    code: list[str] = field(default_factory=list)  # preformatted blocks, after tables
+    code_language: str = "yaml"  # of the blocks, for Markdown fences
 
 
 @dataclass
@@ -93,7 +94,7 @@ def render_markdown(document: Document) -> str:
             lines.extend("| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows)
             lines.append("")
         for block in section.code:
-            lines.extend(["```yaml", block.rstrip("\n"), "```", ""])
+            lines.extend([f"```{section.code_language}", block.rstrip("\n"), "```", ""])
         for figure in section.figures:
             lines.extend([f"![{figure.caption}]({figure.file})", "", f"*{figure.caption}*", ""])
     return "\n".join(lines).rstrip() + "\n"
@@ -109,7 +110,8 @@ th { background: #eee; } td.num { text-align: right; font-variant-numeric: tabul
 tr.bad td { background: #fde8e8; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.85em; color: #555; }
-pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto; }
+pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto;
+      white-space: pre-wrap; }
 """
 
 _NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s))?$|^∞$|^n/a$")
@@ -178,6 +180,49 @@ def _slug(text: str) -> str:
     return stem or "log"
 
 
+#: Result fields that carry words for the reader (a verdict, a warning, a note, a reason):
+#: every such field of a result and of the objects inside it is rendered, whatever its name
+#: before the suffix, so a field added later (``misfit_note``, ``warnings``, ...) shows up in
+#: the report without an edit here.
+_WORDS_FIELD = re.compile(r"(^|_)(warning|warnings|note|notes|verdict|verdicts|message|reason"
+                          r"|words|recommendation|identifiability)$")
+#: Fields whose words are already in a table cell or carry no news on their own.
+_WORDS_SKIP = frozenset({"message"})
+
+
+def result_notes(obj: Any, *, skip: frozenset[str] = _WORDS_SKIP, depth: int = 0) -> list[str]:
+    """Every verdict, warning and note in ``obj`` (a result dataclass) and the dataclasses it
+    holds (contacts, parameters, logs, confounds, ...), in field order, each once.
+
+    A field counts when its name ends in one of `_WORDS_FIELD`'s words and it holds a non-empty
+    string or a sequence of strings.  Entries of nested objects are prefixed with the object's
+    ``name``/``label``/``log`` when it has one, so the reader knows what they are about.
+    """
+    from dataclasses import fields, is_dataclass
+
+    if depth > 3 or not is_dataclass(obj) or isinstance(obj, type):
+        return []
+    found: list[str] = []
+    for f in fields(obj):
+        value = getattr(obj, f.name, None)
+        if _WORDS_FIELD.search(f.name) and f.name not in skip:
+            if isinstance(value, str) and value.strip():
+                found.append(value.strip())
+            elif isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value):
+                found.extend(v.strip() for v in value if v.strip())
+            continue
+        children = value if isinstance(value, (tuple, list)) else (value,)
+        for child in children:
+            if not is_dataclass(child) or isinstance(child, type):
+                continue
+            owner = next((str(getattr(child, k)) for k in ("label", "name", "log")
+                          if isinstance(getattr(child, k, None), str)), "")
+            owner = Path(owner).name if owner == getattr(child, "log", None) else owner
+            for note in result_notes(child, skip=skip, depth=depth + 1):
+                found.append(f"{owner}: {note}" if owner and not note.startswith(owner) else note)
+    return list(dict.fromkeys(found))
+
+
 def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...]:
     """One table row: log, contact, estimate, std, residual, identifiability."""
     if contact.position is not None:
@@ -231,7 +276,7 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
                 _vec(contact.weak_direction, 2), _mm(contact.weak_std),
                 contact.identifiability,
             ))
-        problems.extend(f"{Path(result.log).name}: {w}" for w in result.warnings)
+        problems.extend(f"{Path(result.log).name}: {n}" for n in result_notes(result))
     overview = Section("Contacts", tables=[Table(ESTIMATE_HEADERS, tuple(rows))])
     observability = Section(
         "Observability",
@@ -243,8 +288,18 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
     )
     sections = [overview, observability]
     if problems:
-        sections.append(Section("Warnings", paragraphs=problems))
+        sections.append(Section("Verdicts, warnings and notes", paragraphs=problems))
+    from lcest.report import format_estimates
+
+    sections.append(text_output_section("lcest estimate", format_estimates(results)))
     return sections
+
+
+def text_output_section(command: str, text: str) -> Section:
+    """The command's own text output, verbatim: whatever the text says, the report says."""
+    return Section(f"Text output of {command}", paragraphs=[
+        f"What {command} printed for this run, every verdict and warning included."],
+        code=[text], code_language="text")
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,8 +342,9 @@ def _write_figures(
         plots.render("observability", traces, folder / name, options=options)
         images[name] = (folder / name).read_bytes()
         sections.append(Section("Figures: observability", figures=[FigureRef(
-            name, "Eigenvalues of each log's normal matrix against the identifiability "
-                  "threshold, and the least constrained world direction.")]))
+            name, "What each log's motion explored (how far it turned the shape, or moved the "
+                  "contact over the environment) against the identifiability threshold in the "
+                  "same unit, and the least constrained direction.")]))
     return sections, images
 
 
@@ -450,7 +506,7 @@ def calibration_sections(result: Any) -> list[Section]:
         status = "held at prior" if p.held else ("free" if p.free else "fixed")
         params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std), status, p.reason))
     # A plane's or line's change is a distance and a tilt, each with its unit (calib.report).
-    from lcest.calib.report import log_cells
+    from lcest.calib.report import log_cells, render_text
 
     logs = []
     for e in result.logs:
@@ -512,7 +568,23 @@ def calibration_sections(result: Any) -> list[Section]:
             ],
         ),
         Section("Identifiability", paragraphs=findings),
+        Section("Verdicts, warnings and notes", paragraphs=calibration_notes(result)),
+        text_output_section("lcest calibrate", render_text(result)),
     ]
+
+
+def calibration_notes(result: Any) -> list[str]:
+    """The fit's verdict, then every warning, reason and note the result carries
+    (`result_notes`: parameters held at their prior and why, bias notes, confounds, logs the
+    motion does not determine, leave-one-out and misfit warnings, ...), and the gauges."""
+    from lcest.calib.report import gauges
+
+    verdict = ("The joint refinement converged." if result.converged
+               else f"The joint refinement did NOT converge: {result.message}")
+    held = [p.label for p in result.parameters if p.held]
+    if held:
+        verdict += f" Held at their prior (not determined by the data): {', '.join(held)}."
+    return [verdict, *result_notes(result), *(f"gauge: {g}" for g in gauges(result))]
 
 
 def write_calibration_report(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import html
 import json
 import re
 from pathlib import Path
@@ -159,3 +160,220 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     page = (out / "report.html").read_text()
     png = (out / "calibration.png").read_bytes()
     assert base64.b64encode(png).decode() in page
+
+
+def _with_extra_field(obj, name: str, value):
+    """``obj`` as an instance of a subclass with one more field: a result as another helper's
+    change (a misfit verdict, a leave-one-out warning) would make it, unknown to this module."""
+    from dataclasses import fields, make_dataclass
+
+    cls = make_dataclass(f"With_{name}", [(name, type(value), value)], bases=(type(obj),),
+                         frozen=True)
+    return cls(**{f.name: getattr(obj, f.name) for f in fields(obj)}, **{name: value})
+
+
+def test_estimate_report_carries_every_verdict_warning_and_note(estimated, tmp_path):
+    """Identifiability verdicts, warnings, bias notes, and fields the report has never heard of
+    (a ``misfit_note`` on a contact, a ``loo_warnings`` tuple on a log) all reach report.md and
+    report.html; the command's text output is there verbatim too."""
+    from dataclasses import replace
+
+    from lcest.report import format_estimates
+
+    _, geometry, options, result, _ = estimated
+    contact = _with_extra_field(
+        replace(result.contacts[0], bias_note="bias 0.8 std on y: corrected"),
+        "misfit_note", "residuals are 3.1 times sigma: the noise model does not fit")
+    result = replace(result, contacts=(contact,),
+                     warnings=("sorted 3 out-of-order samples", "quality gate: misfit"))
+    result = _with_extra_field(result, "loo_warnings", ("leave-one-out: 13 mm from the others",))
+    out = tmp_path / "report"
+    write_estimate_report(out, [result], geometry, options, dpi=30)
+    md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
+    expected = [contact.identifiability, "bias 0.8 std on y: corrected",
+                "residuals are 3.1 times sigma: the noise model does not fit",
+                "sorted 3 out-of-order samples", "quality gate: misfit",
+                "leave-one-out: 13 mm from the others"]
+    verdicts = md.split("## Verdicts, warnings and notes", 1)[1].split("\n## ", 1)[0]
+    for text in expected:
+        assert text in verdicts, text
+        assert html.escape(text) in page, text
+    # every line the text output prints is in the report, as printed
+    for line in format_estimates([result]).splitlines():
+        assert line in md and html.escape(line) in page, line
+
+
+@pytest.mark.slow
+def test_calibration_report_carries_held_parameters_and_every_warning(tmp_path, monkeypatch):
+    """A real calibrate of the sample logs, then: a parameter held at its prior with its reason,
+    a warning field unknown to the report (as leave-one-out outliers will be); each appears in
+    the report's verdicts, and calibrate's whole text output is in it as printed."""
+    from dataclasses import replace
+
+    from lcest.calib.calibrate import CalibrationOptions
+    from lcest.calib.report import render_text
+    from lcest.calib.run import calibrate_logs
+
+    from lcest.reportdir import write_calibration_report
+
+    monkeypatch.chdir(SAMPLES)
+    logs = ["puma_ref.csv", "puma_d.csv"]
+    result = calibrate_logs(logs, "puma_ruler.yaml", reference="puma_reference.yaml",
+                            options=CalibrationOptions(leave_one_out=False))
+    first = result.parameters[1]
+    held = replace(first, held=True, reason="confounded with every log's contact point")
+    result = replace(result, parameters=(result.parameters[0], held, *result.parameters[2:]))
+    result = _with_extra_field(result, "warnings",
+                               ("puma_ref.csv: leave-one-out prediction 13 mm from the others",))
+    out = tmp_path / "calib_report"
+    write_calibration_report(out, result, dpi=30)
+    md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
+    verdicts = md.split("## Verdicts, warnings and notes", 1)[1].split("\n## ", 1)[0]
+    for text in (f"Held at their prior (not determined by the data): {held.label}.",
+                 f"{held.label}: confounded with every log's contact point",
+                 "puma_ref.csv: leave-one-out prediction 13 mm from the others",
+                 "The joint refinement converged."):
+        assert text in verdicts, text
+        assert html.escape(text) in page, text
+    for line in render_text(result).splitlines():
+        assert line in md and html.escape(line) in page, line
+
+
+# ----------------------------------------------------------------------------------------------
+# report.html in a real browser (headless Chromium)
+
+#: Instrumentation put at the top of <head> of a copy of the page: collects script errors,
+#: console.error calls and failed loads, and after load writes every image's size and the
+#: errors into the DOM, which --dump-dom prints.
+_PROBE = """<script>
+window.__lcestErrors = [];
+window.addEventListener('error', function (e) {
+  var t = e.target;
+  window.__lcestErrors.push(t && t.tagName ? 'failed to load ' + t.tagName : 'error: ' + e.message);
+}, true);
+var __lcestConsoleError = console.error;
+console.error = function () {
+  window.__lcestErrors.push('console.error: ' + Array.prototype.join.call(arguments, ' '));
+  __lcestConsoleError.apply(console, arguments);
+};
+window.addEventListener('load', function () {
+  var images = [];
+  for (var i = 0; i < document.images.length; i++) {
+    var im = document.images[i];
+    images.push({complete: im.complete, width: im.naturalWidth, height: im.naturalHeight});
+  }
+  var out = document.createElement('pre');
+  out.id = 'lcest-browser-check';
+  out.textContent = JSON.stringify({images: images, errors: window.__lcestErrors,
+                                    text: document.body.innerText.length});
+  document.body.appendChild(out);
+});
+</script>"""
+
+
+def _browser() -> str:
+    """The headless browser: Debian's ``chromium`` (or Chrome).  Missing: skip, or fail on CI."""
+    import os
+    import shutil
+
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        found = shutil.which(name)
+        if found:
+            return found
+    reason = ("no Chromium or Chrome on PATH (Debian: apt-get install chromium; .ci/run "
+              "installs it when missing)")
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI=true: {reason}")
+    pytest.skip(reason)
+
+
+def _chromium(browser: str, tmp_path: Path, *args: str) -> tuple[str, str]:
+    import subprocess
+
+    profile = tmp_path / f"profile{len(list(tmp_path.glob('profile*')))}"
+    done = subprocess.run(
+        [browser, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
+         "--disable-extensions", "--disable-dev-shm-usage", f"--user-data-dir={profile}", *args],
+        capture_output=True, text=True, timeout=300, check=False,  # a hang guard, not a limit
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout, done.stderr
+
+
+def browser_check(page: Path, tmp_path: Path) -> dict:
+    """Open ``page`` in headless Chromium: (1) a copy with `_PROBE` reports each image's natural
+    size and every error; (2) the page itself, as is, is screenshot with console logging on.
+    Returns {"images", "errors", "text", "console", "screenshot"}."""
+    browser = _browser()
+    probed = tmp_path / f"probed_{page.name}"
+    text = page.read_text(encoding="utf-8")
+    probed.write_text(text.replace("<head>", "<head>" + _PROBE, 1), encoding="utf-8")
+    dom, _ = _chromium(browser, tmp_path, "--virtual-time-budget=10000", "--dump-dom",
+                       probed.as_uri())
+    match = re.search(r'<pre id="lcest-browser-check">(.*?)</pre>', dom, re.S)
+    assert match, "the page never finished loading (no load event)"
+    found = json.loads(html.unescape(match.group(1)))
+    shot = tmp_path / f"{page.stem}.png"
+    _, log = _chromium(browser, tmp_path, "--hide-scrollbars", "--window-size=1400,2400",
+                       "--enable-logging=stderr", "--v=0", f"--screenshot={shot}", page.as_uri())
+    # Chromium logs the page's console as "...:CONSOLE(line)] "message", source: ..."
+    found["console"] = [line for line in log.splitlines() if ":CONSOLE" in line
+                        and re.search(r"Uncaught|Error|error|Failed", line)]
+    found["screenshot"] = shot
+    return found
+
+
+def assert_page_renders(found: dict, figures: int) -> None:
+    """Every figure loaded, no error in the page or its console, a screenshot that is not blank."""
+    from matplotlib.image import imread
+
+    assert len(found["images"]) == figures, found["images"]
+    for image in found["images"]:
+        assert image["complete"] and image["width"] > 0 and image["height"] > 0, image
+    assert found["errors"] == [] and found["console"] == [], (found["errors"], found["console"])
+    assert found["text"] > 500  # tables and words, not an empty body
+    pixels = imread(found["screenshot"])[..., :3]
+    ink = np.mean(np.any(pixels < 0.9, axis=-1))  # share of pixels that are not white
+    assert pixels.std() > 0.05 and 0.01 < ink < 0.95, (pixels.std(), ink)
+
+
+def test_report_html_renders_in_a_browser(estimated, tmp_path):
+    """The estimate report in headless Chromium: 3 figures load, no errors, not blank."""
+    _, geometry, options, result, _ = estimated
+    out = tmp_path / "report"
+    write_estimate_report(out, [result], geometry, options, dpi=40)
+    found = browser_check(out / "report.html", tmp_path)
+    assert_page_renders(found, figures=3)
+    # kept for a human to look at: LCEST_SCREENSHOTS=DIR copies it there
+    import os
+    import shutil
+
+    if os.environ.get("LCEST_SCREENSHOTS"):
+        shutil.copy(found["screenshot"], Path(os.environ["LCEST_SCREENSHOTS"]) / "report.png")
+
+
+def test_the_browser_check_sees_a_broken_figure_and_a_script_error(estimated, tmp_path):
+    """The same checks on a page with a truncated image and a failing script, and on a blank
+    page: each failure is caught (a check that cannot fail proves nothing)."""
+    _, geometry, options, result, _ = estimated
+    out = tmp_path / "report"
+    write_estimate_report(out, [result], geometry, options, dpi=40)
+    page = (out / "report.html").read_text(encoding="utf-8")
+    broken = tmp_path / "broken.html"
+    start = page.index("data:image/png;base64,") + len("data:image/png;base64,")
+    broken.write_text(page[:start] + "iVBORw0KGgo" + page[start + 4000:].replace(
+        "</body>", "<script>lcestNoSuchFunction();</script></body>", 1), encoding="utf-8")
+    found = browser_check(broken, tmp_path)
+    assert [image["width"] for image in found["images"]].count(0) == 1
+    assert any("lcestNoSuchFunction" in e for e in found["errors"]), found["errors"]
+    assert any("lcestNoSuchFunction" in line for line in found["console"]), found["console"]
+    with pytest.raises(AssertionError):
+        assert_page_renders(found, figures=3)
+    blank = tmp_path / "blank.html"
+    blank.write_text("<!DOCTYPE html><html><head></head><body></body></html>", encoding="utf-8")
+    found = browser_check(blank, tmp_path)
+    with pytest.raises(AssertionError):
+        assert_page_renders(found, figures=0)
+    from matplotlib.image import imread
+
+    assert imread(found["screenshot"]).std() < 0.01  # a white page is seen as uniform
