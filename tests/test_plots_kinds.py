@@ -176,12 +176,16 @@ def test_observability_legends_stay_off_the_3d_panels(ball):
     renderer = figure.canvas.get_renderer()
     cubes = [a for a in figure.axes if a.name == "3d"]
     assert len(cubes) == 2
-    for ax in figure.axes:
-        legend = ax.get_legend()
-        assert legend is not None
+    legends = [ax.get_legend() for ax in figure.axes if ax.get_legend()] + figure.legends
+    assert len(legends) == 3  # one per bar panel, one for the 3-D row
+    for legend in legends:
         box = legend.get_window_extent(renderer)
         for cube in cubes:
-            assert not box.overlaps(cube.get_window_extent(renderer)), ax.get_title()
+            assert not box.overlaps(cube.get_window_extent(renderer))
+    (row,) = figure.legends
+    labels = [t.get_text() for t in row.get_texts()]
+    # the per-panel sample counts are not claimed for every panel
+    assert "edge poses" in labels and "estimated plane" in labels and "weakest direction" in labels
     # one bar panel per unit: degrees for the edge, millimetres for the plane
     bars = {a.get_ylabel().rsplit(" ", 1)[-1] for a in figure.axes if a.name == "rectilinear"}
     assert bars == {"(deg)", "(mm)"}

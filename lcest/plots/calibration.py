@@ -332,8 +332,8 @@ def calibration_figure(figure: Figure, data: CalibrationPlotData, *, title: str 
         ax_change.legend(loc="best", ncols=3, framealpha=0.9, fontsize=7)
         ax_error = figure.add_subplot(grid[0, 1])
         drawn = draw_point_errors(ax_error, data.points)
-        words = {"reference": "references", "truth": "truth", "check": "re-estimate"}
-        against = ", ".join(words[d] for d in drawn)
+        names = {"reference": "references", "truth": "truth", "check": "re-estimate"}
+        against = ", ".join(names[d] for d in drawn)
         ax_error.set_title(
             f"Calibrated point against {against} (mm)" if drawn
             else "Calibrated point: 95 % interval per world axis (no reference or truth given)"

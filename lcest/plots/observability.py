@@ -4,6 +4,7 @@ identifiability threshold, and the least constrained direction in 3-D."""
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -209,9 +210,15 @@ def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None
         verdict = "identifiable" if trace.estimate.identifiable else "NOT identifiable"
         ax3.set_title(f"{Path(trace.log).name}: {trace.contact.name}, {verdict}\n"
                       f"{weakest_words(trace.estimate)}", fontsize=8)
-        # Under the cube, not over it.
-        ax3.legend(loc="upper center", bbox_to_anchor=(0.5, -0.02), fontsize=7, framealpha=0.85,
-                   ncols=2)
+    # One legend for the 3-D row, under it: a legend inside a cube hides the sweep.
+    entries: dict[str, object] = {}
+    for ax3 in (a for a in figure.axes if a.name == "3d"):
+        for handle, label in zip(*ax3.get_legend_handles_labels(), strict=True):
+            # "edge poses (1200 samples), 150 drawn": the counts belong to one panel only
+            entries.setdefault(re.sub(r" \(\d+.*$", "", label) if count > 1 else label, handle)
+    if entries:
+        figure.legend(list(entries.values()), list(entries), loc="outside lower center",
+                      ncols=min(len(entries), 4), fontsize=7, framealpha=0.85)
     figure.suptitle("Observability of the contact from the logged motion")
 
 
