@@ -25,6 +25,7 @@ from lcest.plots.common import (
 from lcest.results import ContactEstimate
 
 if TYPE_CHECKING:
+    from matplotlib.artist import Artist
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
@@ -211,7 +212,7 @@ def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None
         ax3.set_title(f"{Path(trace.log).name}: {trace.contact.name}, {verdict}\n"
                       f"{weakest_words(trace.estimate)}", fontsize=8)
     # One legend for the 3-D row, under it: a legend inside a cube hides the sweep.
-    entries: dict[str, object] = {}
+    entries: dict[str, Artist] = {}
     for ax3 in (a for a in figure.axes if a.name == "3d"):
         for handle, label in zip(*ax3.get_legend_handles_labels(), strict=True):
             # "edge poses (1200 samples), 150 drawn": the counts belong to one panel only
