@@ -494,14 +494,17 @@ def calibration_document(result: Any) -> dict[str, Any]:
 
 def calibration_sections(result: Any) -> list[Section]:
     """Parameter and per-log tables, and the identifiability findings in words."""
+    from lcest.plots.calibration import parameter_in_units
+
     params = []
     for p in result.parameters:
-        scale, unit = (1000.0, "mm") if p.kind == "length" else (180.0 / math.pi, "deg")
+        unit = "mm" if p.kind == "length" else "deg"
 
-        def fmt(value: float | None, scale: float = scale, unit: str = unit) -> str:
+        # angles are tangents of the tilt: degrees(atan(.)), as calibrate's text prints them
+        def fmt(value: float | None, kind: str = p.kind, unit: str = unit) -> str:
             if value is None or not math.isfinite(value):
                 return "∞" if value is not None else "n/a"
-            return f"{value * scale:+.3g} {unit}".lstrip("+")
+            return f"{parameter_in_units(value, kind):+.3g} {unit}".lstrip("+")
 
         status = "held at prior" if p.held else ("free" if p.free else "fixed")
         params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std), status, p.reason))

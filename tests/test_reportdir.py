@@ -377,3 +377,24 @@ def test_the_browser_check_sees_a_broken_figure_and_a_script_error(estimated, tm
     from matplotlib.image import imread
 
     assert imread(found["screenshot"]).std() < 0.01  # a white page is seen as uniform
+
+
+@pytest.mark.slow
+def test_calibration_report_html_renders_in_a_browser(tmp_path, monkeypatch):
+    """The calibrate report (written by `lcest calibrate --report`) in headless Chromium."""
+    from lcest.cli.main import main
+
+    monkeypatch.chdir(SAMPLES)
+    out = tmp_path / "calib_report"
+    with pytest.raises(SystemExit) as done:
+        main(["calibrate", "puma_ref.csv", "puma_d.csv", "--geometry", "puma_ruler.yaml",
+              "--reference", "puma_reference.yaml", "-o", str(tmp_path / "calibrated.yaml"),
+              "--report", str(out), "--no-leave-one-out"])
+    assert done.value.code in (0, None)
+    found = browser_check(out / "report.html", tmp_path)
+    assert_page_renders(found, figures=1)
+    import os
+    import shutil
+
+    if os.environ.get("LCEST_SCREENSHOTS"):
+        shutil.copy(found["screenshot"], Path(os.environ["LCEST_SCREENSHOTS"]) / "calib_report.png")
