@@ -190,7 +190,8 @@ def test_estimate_report_carries_every_verdict_warning_and_note(estimated, tmp_p
     out = tmp_path / "report"
     write_estimate_report(out, [result], geometry, options, dpi=30)
     md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
-    expected = [contact.identifiability, "bias 0.8 std on y: corrected",
+    assert contact.fit is not None  # the misfit test ran: its verdict is reported too
+    expected = [contact.fit.verdict(), contact.identifiability, "bias 0.8 std on y: corrected",
                 "residuals are 3.1 times sigma: the noise model does not fit",
                 "sorted 3 out-of-order samples", "quality gate: misfit",
                 "leave-one-out: 13 mm from the others"]
