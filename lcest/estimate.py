@@ -23,6 +23,7 @@ from lcest.results import ContactEstimate, LogEstimate
 if TYPE_CHECKING:
     from lcest.fit import JointNoiseStd
     from lcest.geometry import Geometry
+    from lcest.impact import ImpactRequest
     from lcest.linear import LinearAccumulator
     from lcest.shapes import ContactSpec
 
@@ -65,6 +66,8 @@ class EstimateOptions:
         from lcest.fit import JointNoiseStd
 
         return None if self.joint_noise is None else JointNoiseStd.from_deg_mm(self.joint_noise)
+    # estimate --force: the joint torques and force error per contact (lcest.impact)
+    impact: ImpactRequest | None = None
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -288,6 +291,10 @@ def estimate_log(
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    if options.impact is not None:
+        from lcest.impact import estimate_with_impact
+
+        return estimate_with_impact(path, geo, options, chunk_messages)
     contacts = _streamable_contacts(geo, options)
     if contacts:
         try:
@@ -447,6 +454,14 @@ def _worker_estimate(job: tuple[str, str, EstimateOptions]) -> LogEstimate:
         return failed_estimate(path, exc)
 
 
+def _cluster_estimate(path: str, geometry: Geometry, options: EstimateOptions) -> LogEstimate:
+    """Dask task: `_worker_estimate` with the geometry the client loaded (sent once per worker)."""
+    try:
+        return estimate_log(path, geometry, options)
+    except LcestError as exc:
+        return failed_estimate(path, exc)
+
+
 def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
     """The error record that stands for a log that could not be estimated."""
     return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
@@ -458,13 +473,22 @@ def estimate_many(
     options: EstimateOptions | None = None,
     *,
     jobs: int = 1,
+    dask: str | None = None,
 ) -> Iterator[LogEstimate]:
     """Estimate each log, yielding results in input order as soon as each is ready.
 
     A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
-    others.  ``jobs > 1`` uses a process pool; results are identical to ``jobs == 1``.
+    others.  ``jobs > 1`` uses a process pool, ``dask`` (a scheduler address) the workers of a
+    ``dask.distributed`` cluster (`lcest.cluster`); results are identical to ``jobs == 1``.
     """
     options = options or EstimateOptions()
+    if dask is not None:
+        from lcest.cluster import dask_map
+
+        # the geometry travels once per worker (its robot reloads there from the same file)
+        yield from dask_map(_cluster_estimate, [os.fspath(p) for p in paths], dask,
+                            geometry=geometry, options=options)
+        return
     if jobs <= 1 or len(paths) <= 1:
         for path in paths:
             try:

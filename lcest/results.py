@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from lcest.fit import FitCheck
+    from lcest.impact import ContactImpact
 
 FloatArray = NDArray[np.float64]
 
@@ -69,6 +70,7 @@ class ContactEstimate:
     # the misfit test of the residuals against the joint-noise model (lcest.fit); None when it
     # was not run (too few samples, or no configurations kept)
     fit: FitCheck | None = None
+    impact: ContactImpact | None = None  # estimate --force: torques and force error (lcest.impact)
     # the geometry's own uncertainty (lcest.geometry_std): ``covariance`` and ``std`` include
     # ``covariance_geometry = J_g Sigma_g J_g^T`` (None: nothing added); ``geometry_uncertainty``
     # says where Sigma_g came from ("prior" | "calibrated" | "exact"), ``geometry_parameters``
@@ -155,6 +157,8 @@ class ContactEstimate:
         if self.message:
             out["message"] = self.message
         out["fit"] = None if self.fit is None else self.fit.to_json()
+        if self.impact is not None:
+            out["impact"] = self.impact.to_json()
         return out
 
 
