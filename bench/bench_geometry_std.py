@@ -25,7 +25,9 @@ Cases (``--case``):
 - ``ur5_plane``: UR5 probe tip (12 cm out of the flange) against a plane, ``prior: {point:
   0.01}``, shoulder and wrist sweeping;
 - ``puma_calibrated``: the PUMA edge with the covariance a real ``lcest calibrate`` run on the
-  five sample logs and the reference writes (full matrix, correlations), errors drawn from it.
+  five sample logs and the reference writes (full matrix, correlations), errors drawn from it;
+- ``puma_calibrated_offsets``: the same with ``--joint-offsets``: the covariance covers the
+  offsets of joints 1-3 too, and each run's log is off by the drawn offset errors.
 
 Run: ``python bench/bench_geometry_std.py [--runs 200] [--case NAME ...]``; ``--overhead`` measures
 the cost of the geometry term (sums kept while streaming, differences at the end) on 1000 and
@@ -167,15 +169,16 @@ def _write(folder: Path, name: str, text: str) -> Path:
     return path
 
 
-def calibrated_puma(folder: Path) -> Geometry:
+def calibrated_puma(folder: Path, *extra: str) -> Geometry:
     """A geometry file calibrate wrote from the five sample logs and the reference, with its
-    shape replaced by the true edge (the runs move it by errors drawn from the covariance)."""
-    out = folder / "calibrated.yaml"
+    shape replaced by the true edge (the runs move it by errors drawn from the covariance).
+    ``extra``: more calibrate options (``--joint-offsets``)."""
+    out = folder / f"calibrated{len(extra)}.yaml"
     subprocess.run(
         [sys.executable, "-m", "lcest.cli.main", "calibrate",
          *[str(SAMPLE_LOGS / log) for log in CALIBRATE_LOGS],
          "--geometry", str(SAMPLE_LOGS / "puma_ruler.yaml"),
-         "--reference", str(SAMPLE_LOGS / "puma_reference.yaml"), "-o", str(out)],
+         "--reference", str(SAMPLE_LOGS / "puma_reference.yaml"), "-o", str(out), *extra],
         check=True, capture_output=True,
     )
     calibrated = load_geometry(out)
@@ -203,6 +206,8 @@ def cases(folder: Path, names: list[str]) -> list[Case]:
                              PUMA_PLANE_SESSION))
         elif name == "puma_calibrated":
             made.append(Case(name, calibrated_puma(folder), PUMA_SESSION))
+        elif name == "puma_calibrated_offsets":
+            made.append(Case(name, calibrated_puma(folder, "--joint-offsets"), PUMA_SESSION))
         else:
             raise SystemExit(f"unknown case {name}")
     return made
@@ -254,13 +259,24 @@ def monte_carlo(case: Case, runs: int, seed: int, samples: int = SAMPLES,
     assert uncertainty is not None
     truth = truth_from_dict({"lcest": 1, "sessions": [case.session]})
     sim = simulate(case.geometry, truth, SimulationOptions(samples=samples, noise_deg=0.0))
-    values, vectors = np.linalg.eigh(uncertainty.covariance)
+    # shape parameters, then calibrated joint offsets (if any), with their cross-covariance
+    full = uncertainty.covariance
+    if uncertainty.offsets:
+        assert uncertainty.offset_covariance is not None and uncertainty.offset_cross is not None
+        full = np.block([[full, uncertainty.offset_cross],
+                         [uncertainty.offset_cross.T, uncertainty.offset_covariance]])
+        if resimulate:
+            raise SystemExit("--resimulate does not draw joint offsets")
+    offset_columns = [sim.joint_names.index(j) for j in uncertainty.offsets]
+    values, vectors = np.linalg.eigh(full)
     root = vectors * np.sqrt(np.clip(values, 0.0, None))
+    size = uncertainty.model.size
     rng = np.random.default_rng(seed)
     errors, stds, d2 = [], [], []
     noise_rad = math.radians(noise_deg)
     for run in range(runs):
-        delta = root @ rng.normal(size=len(values))
+        draw = root @ rng.normal(size=len(values))
+        delta, offset_error = draw[:size], draw[size:]
         moved = shape_model(spec).shape_at(delta)
         if resimulate:
             geometry = case.geometry
@@ -275,6 +291,8 @@ def monte_carlo(case: Case, runs: int, seed: int, samples: int = SAMPLES,
             geometry = dataclasses.replace(
                 case.geometry, contacts=(dataclasses.replace(spec, shape=moved),))
             q_log = sim.clean_position + rng.normal(size=sim.clean_position.shape) * noise_rad
+            # the calibrated offsets are off by their error: the log's joints are off by it
+            q_log[:, offset_columns] += offset_error
         estimate = estimate_joint_log(_joint_log(sim, q_log), geometry).contacts[0]
         error = error_vector(estimate, sim, geometry, q_log)
         errors.append(error)
@@ -346,7 +364,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=12)
     parser.add_argument("--case", action="append",
                         choices=["puma_edge", "ur5_face", "ur5_plane", "puma_plane",
-                                 "puma_calibrated"])
+                                 "puma_calibrated", "puma_calibrated_offsets"])
     parser.add_argument("--overhead", action="store_true")
     parser.add_argument("--resimulate", action="store_true",
                         help="true shape drawn around the file's, one simulated log per run")
@@ -360,7 +378,8 @@ def main() -> None:
                 print(f"{samples:>7} samples, {what:>11}: exact {exact * 1e3:8.2f} ms, with prior "
                       f"{prior * 1e3:8.2f} ms, ratio {prior / exact:.2f}")
         return
-    names = args.case or ["puma_edge", "ur5_face", "ur5_plane", "puma_plane", "puma_calibrated"]
+    names = args.case or ["puma_edge", "ur5_face", "ur5_plane", "puma_plane", "puma_calibrated",
+                          "puma_calibrated_offsets"]
     with tempfile.TemporaryDirectory() as folder:
         for case in cases(Path(folder), names):
             start = time.perf_counter()

@@ -397,6 +397,39 @@ def white_noise_fit(
     return noise, fraction, float(rest)
 
 
+def joint_offset_jacobian(
+    shape: Shape,
+    point: FloatArray,
+    normal_inverse: FloatArray,
+    samples: int,
+    reservoir: SampleReservoir,
+    motion: LinkMotion,
+    joints: tuple[int, ...],
+    *,
+    step: float = JOINT_STEP,
+) -> FloatArray:
+    """d(environment point)/d(a common offset of each of ``joints``) (3, len(joints)), metres per
+    rad (or per metre for a prismatic joint): the closed form's implicit derivative
+    ``-S^-1 sum_i d g_i / d q_j`` at ``point`` (world, metres), the sum over all ``samples``
+    taken as ``samples`` times the mean over the reservoir (a smooth function of the pose, like
+    the bias: `RESERVOIR_SIZE` samples give it to a few per cent).  ``joints`` are columns of
+    ``motion.robot.joint_names``; a joint that does not move the link gives a zero column.
+    """
+    _, configurations = reservoir.pairs()
+    columns = []
+    for joint in joints:
+        if joint not in motion.moving:
+            columns.append(np.zeros(3))
+            continue
+        g_plus, _ = _gradients_and_residuals(
+            shape, *motion.shifted_poses(configurations, joint, step), point)
+        g_minus, _ = _gradients_and_residuals(
+            shape, *motion.shifted_poses(configurations, joint, -step), point)
+        slope = (g_plus - g_minus) / (2.0 * step)
+        columns.append(-normal_inverse @ (samples * slope.mean(axis=0)))
+    return np.column_stack(columns) if columns else np.zeros((3, 0))
+
+
 def point_bias(
     shape: Shape,
     point: FloatArray,

@@ -25,9 +25,13 @@ re-solve from running sums that are exact functions of the shape
 converged problem with the perturbed shape (the implicit-function derivative).  The closed forms
 cost a few 3x3 solves per parameter pair at the end, independent of the number of samples.
 
-What is not propagated: joint offsets that a calibrated covariance lists (the estimate does not
-apply calibrated offsets itself: they live in the URDF calibrate writes with ``--urdf-out``), and
-the dependence of the errors-in-variables correction on the shape (second order).
+Joint offsets a calibrated covariance lists (``joint_offset.<joint>``, with ``calibrate
+--joint-offsets``; the offsets themselves live in the URDF calibrate writes with ``--urdf-out``)
+join to first order where the estimate keeps joint values: the closed forms against an environment
+point, whose derivative with respect to a common offset of a joint is estimated from the
+errors-in-variables reservoir (`lcest.eiv.joint_offset_jacobian`).  Elsewhere the report says
+they are not propagated.  Not propagated either: the dependence of the errors-in-variables
+correction on the shape (second order).
 """
 
 from __future__ import annotations
@@ -55,6 +59,9 @@ JOINT_OFFSET_PREFIX = "joint_offset."
 #: Divided-difference step in whitened parameters (units of std): sqrt(3), the kurtosis of a
 #: Gaussian, makes the second-order scheme match its fourth moments (Norgaard et al. 2000).
 WHITENED_STEP = float(np.sqrt(3.0))
+#: Central-difference step of `first_order_jacobian`, as a fraction of a parameter's scale
+#: (its prior, or the no-prior scale: centimetres, degrees): far inside the linear range.
+STEP_FRACTION = 1e-3
 
 #: Relative tolerance for a written covariance to count as symmetric and positive semi-definite.
 _PSD_TOLERANCE = 1e-9
@@ -73,6 +80,11 @@ class GeometryUncertainty:
     model: Any  # lcest.calib.params.ShapeModel (imported lazily: calib depends on lcest)
     covariance: FloatArray
     note: str = ""
+    # calibrated joint offsets (model joint names, rad): their covariance and their
+    # cross-covariance with the shape parameters (rows: ``model.parameters``)
+    offsets: tuple[str, ...] = ()
+    offset_covariance: FloatArray | None = None
+    offset_cross: FloatArray | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -80,8 +92,10 @@ class GeometryUncertainty:
 
     @property
     def uncertain(self) -> tuple[str, ...]:
-        """Names of the parameters with a non-zero variance."""
-        return tuple(n for n, v in zip(self.names, np.diag(self.covariance)) if v > 0.0)
+        """Names of the parameters with a non-zero variance (joint offsets as
+        ``joint_offset.<joint>``)."""
+        shape = tuple(n for n, v in zip(self.names, np.diag(self.covariance)) if v > 0.0)
+        return shape + tuple(JOINT_OFFSET_PREFIX + joint for joint in self.offsets)
 
 
 def geometry_uncertainty(spec: ContactSpec) -> GeometryUncertainty | None:
@@ -108,16 +122,59 @@ def geometry_uncertainty(spec: ContactSpec) -> GeometryUncertainty | None:
     sigma_g[where, :] = 0.0
     sigma_g[:, where] = 0.0
     sigma_g[np.ix_(where, where)] = matrix[np.ix_(rows, rows)]
-    skipped = [name for name in names if name not in index]
-    note = ""
-    if skipped:
-        note = (
-            f"the calibrated covariance of {', '.join(skipped)} is not propagated (apply "
-            "calibrated joint offsets through the URDF calibrate writes with --urdf-out)"
-        )
-    if not np.any(np.diag(sigma_g) > 0.0):
+    offset_rows = [k for k, name in enumerate(names) if name.startswith(JOINT_OFFSET_PREFIX)]
+    offsets = tuple(names[k].removeprefix(JOINT_OFFSET_PREFIX) for k in offset_rows)
+    offset_covariance = matrix[np.ix_(offset_rows, offset_rows)] if offsets else None
+    offset_cross = np.zeros((model.size, len(offsets))) if offsets else None
+    if offset_cross is not None:
+        offset_cross[where, :] = matrix[np.ix_(rows, offset_rows)]
+    if not np.any(np.diag(sigma_g) > 0.0) and not offsets:
         return None
-    return GeometryUncertainty(GEOMETRY_CALIBRATED, model, sigma_g, note)
+    return GeometryUncertainty(GEOMETRY_CALIBRATED, model, sigma_g, "", offsets,
+                               offset_covariance, offset_cross)
+
+
+#: ``ContactEstimate.geometry_note`` when calibrated joint offsets cannot be propagated.
+OFFSETS_NOT_PROPAGATED = (
+    "the calibrated covariance of the joint offsets ({joints}) is not propagated here ({why}): "
+    "the std leaves their uncertainty out"
+)
+
+
+def with_joint_offsets(
+    uncertainty: GeometryUncertainty,
+    covariance: FloatArray,
+    shape_jacobian: FloatArray,
+    offset_jacobian: FloatArray,
+) -> FloatArray:
+    """The geometry term with the calibrated joint offsets: ``covariance`` (of the shape
+    parameters) plus ``J_o Sigma_oo J_o^T`` and both cross terms ``J_s Sigma_so J_o^T``.
+
+    ``shape_jacobian`` (p, k) is d(solution)/d(shape parameters), ``offset_jacobian`` (p, m)
+    d(solution)/d(joint offsets, rad), columns in the order of ``uncertainty.offsets``.
+    """
+    assert uncertainty.offset_covariance is not None and uncertainty.offset_cross is not None
+    cross = shape_jacobian @ uncertainty.offset_cross @ offset_jacobian.T
+    total = covariance + offset_jacobian @ uncertainty.offset_covariance @ offset_jacobian.T
+    total = total + cross + cross.T
+    return np.asarray(0.5 * (total + total.T), dtype=np.float64)
+
+
+def first_order_jacobian(
+    uncertainty: GeometryUncertainty, solution: Callable[[Shape], FloatArray]
+) -> FloatArray:
+    """d(solution)/d(shape parameters) (p, k) by central differences of `STEP_FRACTION` of each
+    parameter's scale (zero columns for a shape taken as exact there)."""
+    columns = []
+    for index, parameter in enumerate(uncertainty.model.parameters):
+        x = np.zeros(uncertainty.model.size)
+        h = STEP_FRACTION * parameter.scale
+        x[index] = h
+        plus = np.asarray(solution(uncertainty.model.shape_at(x)), dtype=np.float64)
+        x[index] = -h
+        minus = np.asarray(solution(uncertainty.model.shape_at(x)), dtype=np.float64)
+        columns.append((plus - minus) / (2.0 * h))
+    return np.column_stack(columns)
 
 
 def geometry_covariance(
@@ -150,6 +207,8 @@ def geometry_covariance(
     """
     values, vectors = np.linalg.eigh(uncertainty.covariance)
     keep = values > max(float(values[-1]), 0.0) * 1e-12
+    if not keep.any():  # only joint offsets are uncertain
+        keep = values > 0.0
     root = vectors[:, keep] * np.sqrt(values[keep])
     k = root.shape[1]
     h = WHITENED_STEP
@@ -265,11 +324,14 @@ __all__ = [
     "GEOMETRY_EXACT",
     "GEOMETRY_PRIOR",
     "GEOMETRY_SOURCES",
+    "OFFSETS_NOT_PROPAGATED",
     "GeometryUncertainty",
     "check_covariance",
     "covariance_document",
+    "first_order_jacobian",
     "geometry_covariance",
     "geometry_uncertainty",
+    "with_joint_offsets",
     "words",
 ]
 

@@ -28,9 +28,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
+from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
 from lcest.errors import SolverError
-from lcest.geometry_std import geometry_covariance, geometry_uncertainty
+from lcest.geometry_std import (
+    first_order_jacobian,
+    geometry_covariance,
+    geometry_uncertainty,
+    with_joint_offsets,
+)
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
@@ -286,6 +291,7 @@ def contact_estimate(
     joint_noise_prismatic: float | None = None,
     bias_note: str = "",
     geometry_covariance: FloatArray | None = None,
+    joint_offsets_propagated: bool = False,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -300,9 +306,10 @@ def contact_estimate(
     ``geometry_covariance`` is the geometry term (`lcest.geometry_std.geometry_covariance`, about
     ``J_g Sigma_g J_g^T`` with ``spec``'s `lcest.geometry_std.geometry_uncertainty`); it joins
     ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does not
-    depend on it.
+    depend on it.  ``joint_offsets_propagated``: whether it includes the calibrated joint offsets
+    the geometry lists (if any); if not, the result says so.
     """
-    geometry = geometry_part(spec, geometry_covariance)
+    geometry = geometry_part(spec, geometry_covariance, joint_offsets_propagated)
     if geometry.covariance is not None:
         covariance = covariance + geometry.covariance
     covariance, std = mark_undetermined(covariance, weak)
@@ -363,14 +370,25 @@ class GeometryPart:
     note: str = ""
 
 
-def geometry_part(spec: ContactSpec, covariance: FloatArray | None) -> GeometryPart:
-    """`GeometryPart` of ``spec`` given the solver's geometry term (None: the solver has none)."""
-    from lcest.geometry_std import GEOMETRY_EXACT
+def geometry_part(
+    spec: ContactSpec, covariance: FloatArray | None, joint_offsets_propagated: bool = False
+) -> GeometryPart:
+    """`GeometryPart` of ``spec`` given the solver's geometry term (None: the solver has none)
+    and whether it includes the calibrated joint offsets."""
+    from lcest.geometry_std import GEOMETRY_EXACT, JOINT_OFFSET_PREFIX, OFFSETS_NOT_PROPAGATED
 
     uncertainty = geometry_uncertainty(spec)
     if uncertainty is None:
         return GeometryPart(None, GEOMETRY_EXACT)
     names = uncertainty.uncertain
+    note = uncertainty.note
+    if uncertainty.offsets and not joint_offsets_propagated:
+        names = tuple(n for n in names if not n.startswith(JOINT_OFFSET_PREFIX))
+        note = OFFSETS_NOT_PROPAGATED.format(
+            joints=", ".join(uncertainty.offsets),
+            why="only the closed forms against an environment point, with joint values and the "
+            "errors-in-variables correction on, carry them",
+        )
     if covariance is None:
         return GeometryPart(
             None,
@@ -379,7 +397,7 @@ def geometry_part(spec: ContactSpec, covariance: FloatArray | None) -> GeometryP
             f"the geometry's uncertainty is not propagated for {spec.shape.type} against "
             f"{spec.environment}: the std covers the joint noise only",
         )
-    return GeometryPart(covariance, uncertainty.source, names, uncertainty.note)
+    return GeometryPart(covariance, uncertainty.source, names, note)
 
 
 def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
@@ -611,6 +629,29 @@ class LinearAccumulator:
         shifts = np.array([axes[0] @ (moved - centroid), axes[1] @ (moved - centroid)]) - along * tilts
         return np.concatenate([tilts, shifts])
 
+    def _point_geometry(
+        self, p_raw: FloatArray, normal_inverse: FloatArray, samples: int, motion: LinkMotion | None
+    ) -> tuple[FloatArray | None, bool]:
+        """The geometry term of an environment point (shifted world frame ``p_raw``, before any
+        bias correction) and whether it includes the calibrated joint offsets: those need the
+        reservoir of joint values and the link's kinematics (``motion``)."""
+        term = self._geometry_covariance(self._point_from_sums)
+        uncertainty = self._geometry
+        if (
+            term is None or uncertainty is None or not uncertainty.offsets or motion is None
+            or self._reservoir is None or not len(self._reservoir)
+        ):
+            return term, False
+        assert self._origin is not None
+        names = motion.robot.joint_names
+        joints = tuple(names.index(j) if j in names else -1 for j in uncertainty.offsets)
+        offset_jacobian = joint_offset_jacobian(
+            self.spec.shape, p_raw + self._origin, normal_inverse, samples, self._reservoir,
+            motion, joints,
+        )
+        shape_jacobian = first_order_jacobian(uncertainty, self._point_from_sums)
+        return with_joint_offsets(uncertainty, term, shape_jacobian, offset_jacobian), True
+
     def _geometry_covariance(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
         """The geometry term of the closed form ``solution`` (None: geometry taken as exact);
         to second order for an environment point, to first for a plane's or line's tilts
@@ -782,6 +823,7 @@ class LinearAccumulator:
                 if value < MIN_DIRECTION_SPREAD:
                     weak.append(canonical_sign(vector))
                     notes.append(_direction_note(spec.shape.type, value, weak[-1]))
+        geometry_term, offsets_propagated = self._point_geometry(p, S_inv, n, motion)
         found = None
         note = NO_BIAS_UNDETERMINED if weak else NO_JOINT_VALUES
         if not weak and motion is not None and self._reservoir is not None and len(self._reservoir):
@@ -820,7 +862,8 @@ class LinearAccumulator:
             joint_noise=None if found is None else found.joint_std,
             joint_noise_prismatic=None if found is None else found.prismatic_std,
             bias_note=note,
-            geometry_covariance=self._geometry_covariance(self._point_from_sums),
+            geometry_covariance=geometry_term,
+            joint_offsets_propagated=offsets_propagated,
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:

@@ -473,3 +473,44 @@ def test_edge_against_line_carries_the_geometry_term(tmp_path: Path) -> None:
         stds.append(estimate.std)
         inside.append(float(error @ np.linalg.solve(estimate.covariance, error)) <= CHI2_95_4)
     _check_spread(np.array(errors), np.array(stds), inside)
+
+
+def test_calibrated_joint_offsets_join_the_geometry_term(tmp_path: Path) -> None:
+    """A covariance over the edge and the offsets of joints 2 and 3, correlated as calibrate's
+    are: each run's file is off by the drawn shape error and its log by the drawn offset errors;
+    the std matches the spread.  The robust loss (no joint values in its closed forms) says the
+    offsets are left out."""
+    names = ["point.x", "point.y", "direction.x", "direction.y", "joint_offset.joint2",
+             "joint_offset.joint3"]
+    std = np.array([0.002, 0.001, 0.004, 0.002, 0.002, 0.003])
+    correlation = np.eye(6)
+    correlation[0, 4] = correlation[4, 0] = 0.6
+    correlation[2, 5] = correlation[5, 2] = -0.7
+    covariance = correlation * np.outer(std, std)
+    geometry = _geometry(tmp_path, "offsets.yaml", _with_covariance(names, covariance))
+    spec = geometry.contacts[0]
+    sim = _simulated(geometry, EDGE_SESSION)
+    columns = [sim.joint_names.index("joint2"), sim.joint_names.index("joint3")]
+    values, vectors = np.linalg.eigh(covariance)
+    root = vectors * np.sqrt(values)
+    rng = np.random.default_rng(21)
+    errors, stds, inside = [], [], []
+    for _ in range(RUNS):
+        draw = root @ rng.normal(size=6)
+        moved = shape_model(spec).shape_at(draw[:4])
+        off = dataclasses.replace(geometry, contacts=(dataclasses.replace(spec, shape=moved),))
+        q_log = sim.clean_position + rng.normal(size=sim.clean_position.shape) * math.radians(
+            NOISE_DEG)
+        q_log[:, columns] += draw[4:]
+        estimate = estimate_joint_log(_joint_log(sim, q_log), off).contacts[0]
+        assert estimate.geometry_parameters == tuple(names) and not estimate.geometry_note
+        assert estimate.position is not None
+        error = estimate.position - np.asarray(sim.environment.point)
+        errors.append(error)
+        stds.append(estimate.std)
+        inside.append(float(error @ np.linalg.solve(estimate.covariance, error)) <= CHI2_95_3)
+    _check_spread(np.array(errors), np.array(stds), inside)
+    robust = estimate_joint_log(_joint_log(sim, sim.clean_position), geometry,
+                                EstimateOptions(loss="huber")).contacts[0]
+    assert "joint offsets (joint2, joint3) is not propagated" in robust.geometry_note
+    assert robust.geometry_parameters == tuple(names[:4])
