@@ -398,22 +398,16 @@ def white_noise_fit(
 
 
 def joint_offset_jacobian(
-    shape: Shape,
-    point: FloatArray,
-    normal_inverse: FloatArray,
-    samples: int,
-    reservoir: SampleReservoir,
-    motion: LinkMotion,
-    joints: tuple[int, ...],
-    *,
-    step: float = JOINT_STEP,
+    motion: LinkMotion, joints: tuple[int, ...], shape: Shape, point: FloatArray,
+    reservoir: SampleReservoir, scaled_inverse: FloatArray, *, step: float = JOINT_STEP,
 ) -> FloatArray:
     """d(environment point)/d(a common offset of each of ``joints``) (3, len(joints)), metres per
     rad (or per metre for a prismatic joint): the closed form's implicit derivative
-    ``-S^-1 sum_i d g_i / d q_j`` at ``point`` (world, metres), the sum over all ``samples``
-    taken as ``samples`` times the mean over the reservoir (a smooth function of the pose, like
-    the bias: `RESERVOIR_SIZE` samples give it to a few per cent).  ``joints`` are columns of
-    ``motion.robot.joint_names``; a joint that does not move the link gives a zero column.
+    ``-S^-1 sum_i d g_i / d q_j`` at ``point`` (world, metres), the sum over all samples taken as
+    their count times the mean over the reservoir (a smooth function of the pose, like the bias:
+    `RESERVOIR_SIZE` samples give it to a few per cent); ``scaled_inverse`` is that count times
+    ``S^-1``.  ``joints`` are columns of ``motion.robot.joint_names``; a joint that does not move
+    the link gives a zero column.
     """
     _, configurations = reservoir.pairs()
     columns = []
@@ -426,7 +420,7 @@ def joint_offset_jacobian(
         g_minus, _ = _gradients_and_residuals(
             shape, *motion.shifted_poses(configurations, joint, -step), point)
         slope = (g_plus - g_minus) / (2.0 * step)
-        columns.append(-normal_inverse @ (samples * slope.mean(axis=0)))
+        columns.append(-scaled_inverse @ slope.mean(axis=0))
     return np.column_stack(columns) if columns else np.zeros((3, 0))
 
 

@@ -646,8 +646,8 @@ class LinearAccumulator:
         names = motion.robot.joint_names
         joints = tuple(names.index(j) if j in names else -1 for j in uncertainty.offsets)
         offset_jacobian = joint_offset_jacobian(
-            self.spec.shape, p_raw + self._origin, normal_inverse, samples, self._reservoir,
-            motion, joints,
+            motion, joints, self.spec.shape, p_raw + self._origin, self._reservoir,
+            samples * normal_inverse,
         )
         shape_jacobian = first_order_jacobian(uncertainty, self._point_from_sums)
         return with_joint_offsets(uncertainty, term, shape_jacobian, offset_jacobian), True
