@@ -112,8 +112,25 @@ class ContactEstimate:
 
 
 @dataclass(frozen=True)
+class EpisodeSpan:
+    """Where a contact episode of a long log lies (`lcest.segment`): its number, its first and
+    last sample's times (seconds from the first sample of the log, the clock of ``--start`` and
+    ``--end``), its samples and the group of episodes at the same environment feature."""
+
+    index: int
+    start_s: float
+    end_s: float
+    samples: int
+    group: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"index": self.index, "start": self.start_s, "end": self.end_s,
+                "samples": self.samples, "group": self.group}
+
+
+@dataclass(frozen=True)
 class LogEstimate:
-    """All contacts estimated from one log."""
+    """All contacts estimated from one log (or one episode of it, ``episode`` set)."""
 
     log: str
     topic: str | None
@@ -121,6 +138,7 @@ class LogEstimate:
     contacts: tuple[ContactEstimate, ...]
     warnings: tuple[str, ...] = ()
     error: str | None = None  # set instead of contacts when the log failed (batch runs)
+    episode: EpisodeSpan | None = None  # the episode estimated (estimate --segments auto)
 
     @property
     def identifiable(self) -> bool:
@@ -136,6 +154,8 @@ class LogEstimate:
         }
         if self.error is not None:
             out["error"] = self.error
+        if self.episode is not None:
+            out["episode"] = self.episode.to_json()
         return out
 
 

@@ -184,8 +184,36 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class Slip:
+    """The contact point jumps: at ``at_s`` (s from the log start) the environment point moves
+    by ``shift`` (world frame, metres) and the contact continues there."""
+
+    at_s: float
+    shift: FloatArray
+
+
+@dataclass(frozen=True)
+class EpisodeTruth:
+    """One contact episode of a long log: in contact from ``start_s`` to ``end_s`` (s from the
+    log start; the first sample in contact and the first one after it), at ``environment`` (or
+    ``touch``), with ``motion``, and an optional ``slip``."""
+
+    start_s: float
+    end_s: float
+    environment: EnvironmentTruth | None
+    touch: Touch | None
+    motion: Motion
+    slip: Slip | None = None
+
+
+@dataclass(frozen=True)
 class SessionTruth:
-    """One simulated log: which contact, its true shape and environment, and the motion."""
+    """One simulated log: which contact, its true shape and environment, and the motion.
+
+    A session with ``episodes`` instead describes a long log of several contact episodes with
+    approach (``approach_s`` seconds before each), release (as long, after each) and free motion
+    between them; its ``environment``, ``touch`` and ``motion`` are then the first episode's.
+    """
 
     name: str
     contact: str | None
@@ -195,6 +223,9 @@ class SessionTruth:
     motion: Motion
     extra_joints: Mapping[str, float] = field(default_factory=dict)
     logs: tuple[str, ...] = ()  # file names of the logs made from this session (informative)
+    episodes: tuple[EpisodeTruth, ...] | None = None
+    approach_s: float = 0.5  # episodes: seconds of approach before and of release after each
+    duration_s: float | None = None  # episodes: seconds of the log (default: 1 s after the last)
 
 
 @dataclass(frozen=True)
@@ -240,6 +271,25 @@ class SimulationOptions:
 
 
 @dataclass(frozen=True)
+class SimulatedEpisode:
+    """Where an episode of a simulated long log lies, in samples of the log.
+
+    ``approach_index``: first sample of its approach; ``start_index``/``stop_index``: its contact
+    samples ``[start, stop)``; ``release_index``: first sample after its release.  A slip splits
+    the contact at ``slip_index``; ``environments`` are the true features before and after it
+    (one without a slip).
+    """
+
+    index: int
+    approach_index: int
+    start_index: int
+    stop_index: int
+    release_index: int
+    slip_index: int | None
+    environments: tuple[EnvironmentTruth, ...]
+
+
+@dataclass(frozen=True)
 class SimulatedLog:
     """A simulated joint log and its ground truth.
 
@@ -260,6 +310,7 @@ class SimulatedLog:
     environment: EnvironmentTruth
     session: str
     max_contact_error: float
+    episodes: tuple[SimulatedEpisode, ...] = ()
 
     def model_values(self, robot: RobotModel, joint_map: Mapping[str, str], *,
                      clean: bool = False) -> FloatArray:
@@ -276,7 +327,10 @@ def _plain(vector: FloatArray) -> list[float]:
 
 # ------------------------------------------------------------------------- truth file parsing
 _TOP_KEYS = ("lcest", "rate_hz", "start_time", "sessions")
-_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs")
+_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs",
+                 "episodes", "approach", "duration")
+_EPISODE_KEYS = ("start", "end", "environment", "motion", "slip")
+_SLIP_KEYS = ("at", "shift")
 _MOTION_KEYS = ("start", "sweep", "solve", "cycles")
 _ENV_KEYS = ("point", "plane", "line", "touch")
 _TOUCH_KEYS = ("along", "link_point", "normal", "direction")
@@ -430,6 +484,11 @@ def truth_from_dict(data: Mapping[str, Any], path: Path | None = None) -> Truth:
 
 def _parse_session(parser: _Parser, value: object, key: str, index: int,
                    base_dir: Path) -> SessionTruth:
+    if isinstance(value, dict) and "episodes" in value:
+        return _parse_episode_session(parser, value, key, index, base_dir)
+    for episode_key in ("approach", "duration"):
+        if isinstance(value, dict) and episode_key in value:
+            raise parser.fail(f"{key}.{episode_key}", "only for a session with episodes:")
     body = parser.mapping(value, key, _SESSION_KEYS, ("environment", "motion"))
     name = body.get("name", f"session{index + 1}")
     if not isinstance(name, str) or not name:
@@ -445,6 +504,82 @@ def _parse_session(parser: _Parser, value: object, key: str, index: int,
     if not isinstance(logs, list) or not all(isinstance(name, str) for name in logs):
         raise parser.fail(f"{key}.logs", f"expected a list of file names, got {_kind(logs)}")
     return SessionTruth(name, contact, shape, environment, touch, motion, extra, tuple(logs))
+
+
+def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, index: int,
+                           base_dir: Path) -> SessionTruth:
+    """A session of several episodes (see the module docstring, "Long logs")."""
+    for single in ("environment", "motion"):
+        if single in value:
+            raise parser.fail(f"{key}.{single}", "a session with episodes: gives environment and "
+                              "motion per episode")
+    allowed = tuple(k for k in _SESSION_KEYS if k not in ("environment", "motion"))
+    plain = {k: v for k, v in value.items() if k not in ("episodes", "approach", "duration")}
+    body = parser.mapping(value, key, allowed)
+    episodes_value = body["episodes"]
+    if not isinstance(episodes_value, list) or not episodes_value:
+        raise parser.fail(f"{key}.episodes", f"expected a non-empty list, got "
+                          f"{_kind(episodes_value)}")
+    approach = parser.number(body.get("approach", 0.5), f"{key}.approach", non_negative=True)
+    duration = (parser.number(body["duration"], f"{key}.duration", positive=True)
+                if "duration" in body else None)
+    episodes = tuple(_parse_episode(parser, item, f"{key}.episodes[{j}]")
+                     for j, item in enumerate(episodes_value))
+    previous_end = 0.0
+    for j, episode in enumerate(episodes):
+        where = f"{key}.episodes[{j}]"
+        earliest = previous_end + (approach if j else 0.0) + approach
+        if episode.start_s < earliest - 1e-9:
+            raise parser.fail(f"{where}.start", f"{episode.start_s:g} s leaves no room for the "
+                              f"{approach:g} s approach" + (" after the previous release"
+                                                            if j else " after the log start")
+                              + f"; start at {earliest:g} s or later")
+        previous_end = episode.end_s
+    if duration is not None and duration < previous_end + approach - 1e-9:
+        raise parser.fail(f"{key}.duration", f"{duration:g} s ends before the last release "
+                          f"({previous_end + approach:g} s)")
+    first = episodes[0]
+    plain.update({"environment": {}, "motion": {}})
+    session = _parse_session_common(parser, plain, key, index, base_dir)
+    return dataclasses.replace(session, environment=first.environment, touch=first.touch,
+                               motion=first.motion, episodes=episodes, approach_s=approach,
+                               duration_s=duration)
+
+
+def _parse_session_common(parser: _Parser, body: dict[str, Any], key: str, index: int,
+                          base_dir: Path) -> SessionTruth:
+    """Name, contact, shape, extra joints and logs of a session with episodes."""
+    name = body.get("name", f"session{index + 1}")
+    if not isinstance(name, str) or not name:
+        raise parser.fail(f"{key}.name", f"expected a non-empty string, got {_kind(name)}")
+    contact = body.get("contact")
+    if contact is not None and not isinstance(contact, str):
+        raise parser.fail(f"{key}.contact", f"expected a contact name, got {_kind(contact)}")
+    shape = parser.shape(body["shape"], f"{key}.shape", base_dir) if "shape" in body else None
+    extra = _joint_values(parser, body.get("extra_joints", {}), f"{key}.extra_joints")
+    logs = body.get("logs", [])
+    if not isinstance(logs, list) or not all(isinstance(n, str) for n in logs):
+        raise parser.fail(f"{key}.logs", f"expected a list of file names, got {_kind(logs)}")
+    return SessionTruth(name, contact, shape, None, None, Motion({}, {}), extra, tuple(logs))
+
+
+def _parse_episode(parser: _Parser, value: object, key: str) -> EpisodeTruth:
+    body = parser.mapping(value, key, _EPISODE_KEYS, ("start", "end", "environment", "motion"))
+    start = parser.number(body["start"], f"{key}.start", non_negative=True)
+    end = parser.number(body["end"], f"{key}.end", positive=True)
+    if end <= start:
+        raise parser.fail(f"{key}.end", f"must be after start ({start:g} s), got {end:g} s")
+    environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
+    motion = _parse_motion(parser, body["motion"], f"{key}.motion")
+    slip = None
+    if "slip" in body:
+        slip_body = parser.mapping(body["slip"], f"{key}.slip", _SLIP_KEYS, _SLIP_KEYS)
+        at = parser.number(slip_body["at"], f"{key}.slip.at")
+        if not start < at < end:
+            raise parser.fail(f"{key}.slip.at", f"must lie inside the episode ({start:g} to "
+                              f"{end:g} s), got {at:g} s")
+        slip = Slip(at, parser.vector(slip_body["shift"], f"{key}.slip.shift"))
+    return EpisodeTruth(start, end, environment, touch, motion, slip)
 
 
 def _parse_environment(parser: _Parser, value: object,
@@ -716,6 +851,8 @@ def simulate(
     chosen = truth.session(session, contact)
     if chosen.contact is None and contact is not None:
         chosen = dataclasses.replace(chosen, contact=contact)
+    if chosen.episodes is not None:
+        return _simulate_episodes(geometry, truth, chosen, options)
     plan = _plan(geometry, truth, chosen)
     clean_contact, max_error = _contact_phase(plan, options.samples, truth.path, chosen.name)
     approach = _approach_phase(plan, round(options.approach_s * truth.rate_hz), truth.path)
@@ -725,20 +862,7 @@ def simulate(
     in_contact = np.zeros(clean.shape[0], dtype=bool)
     in_contact[n_approach:] = True
 
-    rng = np.random.default_rng(options.seed)
-    scale = np.array([
-        1e-3 if _is_prismatic(plan.robot, name) else math.pi / 180.0
-        for name in plan.robot.joint_names
-    ])
-    noisy = clean + rng.normal(size=clean.shape) * (options.noise_deg * scale)
-    outlier = np.zeros(clean.shape[0], dtype=bool)
-    n_outliers = round(options.outliers * options.samples)
-    if n_outliers:
-        picked = n_approach + rng.choice(options.samples, size=n_outliers, replace=False)
-        outlier[picked] = True
-        moving = [plan.robot.joint_names.index(j) for j in plan.robot.joints_moving(plan.spec.link)]
-        jumps = rng.normal(size=(n_outliers, len(moving))) * (OUTLIER_JUMP_DEG * scale[moving])
-        noisy[picked[:, None], np.asarray(moving)[None, :]] += jumps
+    noisy, outlier = _add_noise(plan, clean, in_contact, options)
 
     names, columns_noisy, columns_clean = _log_columns(geometry, chosen, noisy, clean)
     period_ns = round(1e9 / truth.rate_hz)
@@ -757,6 +881,28 @@ def simulate(
         session=chosen.name,
         max_contact_error=max_error,
     )
+
+
+def _add_noise(plan: _Plan, clean: FloatArray, in_contact: NDArray[np.bool_],
+               options: SimulationOptions) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Joint noise on every sample and outlier jumps on a fraction of the contact samples."""
+    rng = np.random.default_rng(options.seed)
+    scale = np.array([
+        1e-3 if _is_prismatic(plan.robot, name) else math.pi / 180.0
+        for name in plan.robot.joint_names
+    ])
+    noisy = clean + rng.normal(size=clean.shape) * (options.noise_deg * scale)
+    outlier = np.zeros(clean.shape[0], dtype=bool)
+    contact_samples = np.flatnonzero(in_contact)
+    n_outliers = round(options.outliers * len(contact_samples))
+    if n_outliers:
+        picked = contact_samples[rng.choice(len(contact_samples), size=n_outliers,
+                                            replace=False)]
+        outlier[picked] = True
+        moving = [plan.robot.joint_names.index(j) for j in plan.robot.joints_moving(plan.spec.link)]
+        jumps = rng.normal(size=(n_outliers, len(moving))) * (OUTLIER_JUMP_DEG * scale[moving])
+        noisy[picked[:, None], np.asarray(moving)[None, :]] += jumps
+    return noisy, outlier
 
 
 def _check_options(path: Path | None, options: SimulationOptions) -> None:
@@ -1059,3 +1205,154 @@ def write_simulated(
     fmt = format_for_path(path, format)
     return write_log(path, simulated.stamps_ns, simulated.joint_names, simulated.position,
                      format=fmt, topic=topic, ros2_storage=ros2_storage)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------ long logs
+def smooth_path(start: FloatArray, end: FloatArray, samples: int) -> FloatArray:
+    """(samples, nj) joint values moving from ``start`` to ``end`` with a smoothstep in time,
+    both ends excluded (free motion between two configurations, rad or m)."""
+    s = (np.arange(samples) + 1.0) / (samples + 1.0)
+    ease = s * s * (3.0 - 2.0 * s)
+    return start[None] + ease[:, None] * (end - start)[None]
+
+
+def _away_path(plan: _Plan, environment: EnvironmentTruth, config: FloatArray, samples: int,
+               path: Path | None, *, release: bool) -> FloatArray:
+    """(samples, nj) approach onto (or, ``release``, away from) ``config`` in contact.
+
+    Every joint that moves the contact link takes part: the path runs along the minimum-norm
+    joint direction that moves the contact residual by `APPROACH_DISTANCE` equally along each
+    direction the joints can move it (for an edge on a point both directions normal to the
+    edge), eased by a smoothstep.  So the shape leaves the feature diagonally instead of sliding
+    within the plane of the sensing motion, where a short approach would itself look like a
+    stationary contact.
+    """
+    if samples <= 0:
+        return np.empty((0, config.size))
+    robot = plan.robot
+    moving = [robot.joint_names.index(j) for j in robot.joints_moving(plan.spec.link)]
+    constraint = ContactConstraint(robot, plan.spec.link, plan.spec.shape, environment, moving)
+    _, jac = constraint.jacobian(config[None])
+    _, singular, vt = np.linalg.svd(jac[0])
+    if singular[0] < 1e-9:
+        raise GeometryError(path, "the joints do not move the contact point; no approach")
+    rank = int(np.sum(singular > singular[0] * 1e-6))
+    direction = (vt[:rank].T / singular[:rank]).sum(axis=1)
+    if jac.shape[1] == 1 and (jac[0] @ direction)[0] < 0:
+        direction = -direction  # scalar signed distances: stay outside (d > 0)
+    delta = np.zeros(config.size)
+    delta[np.asarray(moving)] = APPROACH_DISTANCE * direction / math.sqrt(rank)
+    s = (np.arange(samples) + 1.0) / samples if release else np.arange(samples) / samples
+    ease = s * s * (3.0 - 2.0 * s)
+    values = config[None] + ((ease if release else 1.0 - ease))[:, None] * delta[None]
+    distance = constraint.distance(values)
+    if np.any(distance <= 0.0) or (jac.shape[1] == 1 and np.any(constraint.residual(values) < 0)):
+        raise GeometryError(path, "an approach or release path would cross the contact; "
+                            "shorten approach: or check the start configuration")
+    return values
+
+
+def _episode_plan(geometry: Geometry, truth: Truth, session: SessionTruth, index: int,
+                  environment: EnvironmentTruth | None, touch: Touch | None,
+                  motion: Motion) -> _Plan:
+    """`_plan` of one episode, its errors naming the episode."""
+    sub = dataclasses.replace(session, environment=environment, touch=touch, motion=motion,
+                              episodes=None)
+    position = next(i for i, s in enumerate(truth.sessions) if s.name == session.name)
+    try:
+        return _plan(geometry, truth, sub)
+    except GeometryError as exc:
+        prefix = f"sessions[{position}]"
+        message = exc.message.replace(prefix, f"{prefix}.episodes[{index}]", 1)
+        raise GeometryError(truth.path, message) from None
+
+
+def _simulate_episodes(geometry: Geometry, truth: Truth, session: SessionTruth,
+                       options: SimulationOptions) -> SimulatedLog:
+    """A long log: for each episode approach, contact (with its slip), release; free motion
+    between them; at rest before the first approach and after the last release."""
+    assert session.episodes is not None
+    rate, path = truth.rate_hz, truth.path
+    approach_n = round(session.approach_s * rate)
+    pieces: list[FloatArray] = []
+    contact_mask: list[NDArray[np.bool_]] = []
+    episodes: list[SimulatedEpisode] = []
+    cursor = 0
+    worst = 0.0
+    first_plan: _Plan | None = None
+    for index, episode in enumerate(session.episodes):
+        where = f"episode {index}"
+        plan = _episode_plan(geometry, truth, session, index, episode.environment, episode.touch,
+                             episode.motion)
+        first_plan = first_plan or plan
+        start_i, stop_i = round(episode.start_s * rate), round(episode.end_s * rate)
+        samples = stop_i - start_i
+        if samples < 2:
+            raise GeometryError(path, f"{where}: {samples} samples in contact at {rate:g} Hz; "
+                                "make it longer")
+        contact, error = _contact_phase(plan, samples, path, f"{session.name} {where}")
+        environments = [plan.environment]
+        slip_i = None
+        if episode.slip is not None:
+            if plan.environment.kind != "point":
+                raise GeometryError(path, f"{where}.slip: a slip moves an environment point; "
+                                    f"contact {plan.spec.name} is against a "
+                                    f"{plan.environment.kind}")
+            assert plan.environment.point is not None
+            slip_i = round(episode.slip.at_s * rate)
+            if not start_i + 2 <= slip_i <= stop_i - 2:
+                raise GeometryError(path, f"{where}.slip.at: leaves fewer than 2 samples on a "
+                                    "side of the slip")
+            moved = EnvironmentTruth("point", point=plan.environment.point + episode.slip.shift)
+            after_plan = _episode_plan(geometry, truth, session, index, moved, None,
+                                       episode.motion)
+            after, after_error = _contact_phase(after_plan, samples, path,
+                                                f"{session.name} {where} after its slip")
+            contact = np.concatenate([contact[:slip_i - start_i], after[slip_i - start_i:]])
+            error = max(error, after_error)
+            environments.append(moved)
+        worst = max(worst, error)
+        approach = _away_path(plan, environments[0], contact[0], approach_n, path, release=False)
+        release = _away_path(plan, environments[-1], contact[-1], approach_n, path, release=True)
+        approach_i = start_i - approach_n
+        if pieces:
+            previous_end = pieces[-1][-1]
+            pieces.append(smooth_path(previous_end, approach[0] if approach_n else contact[0],
+                                      approach_i - cursor))
+        else:
+            rest = approach[0] if approach_n else contact[0]
+            pieces.append(np.repeat(rest[None], approach_i, axis=0))
+        contact_mask.append(np.zeros(approach_i - cursor, dtype=bool))
+        pieces += [approach, contact, release]
+        contact_mask += [np.zeros(approach_n, dtype=bool), np.ones(samples, dtype=bool),
+                         np.zeros(approach_n, dtype=bool)]
+        cursor = stop_i + approach_n
+        episodes.append(SimulatedEpisode(index, approach_i, start_i, stop_i, cursor, slip_i,
+                                         tuple(environments)))
+    assert first_plan is not None
+    total = (round(session.duration_s * rate) if session.duration_s is not None
+             else cursor + round(rate))
+    pieces.append(np.repeat(pieces[-1][-1:], total - cursor, axis=0))
+    contact_mask.append(np.zeros(total - cursor, dtype=bool))
+    clean = np.concatenate(pieces)
+    in_contact = np.concatenate(contact_mask)
+    _warn_limits(first_plan.robot, clean, session.name)
+    noisy, outlier = _add_noise(first_plan, clean, in_contact, options)
+    names, columns_noisy, columns_clean = _log_columns(geometry, session, noisy, clean)
+    period_ns = round(1e9 / rate)
+    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
+    log.info("simulated %s: %d samples, %d episodes, contact error %.2g m", session.name,
+             clean.shape[0], len(episodes), worst)
+    return SimulatedLog(
+        stamps_ns=stamps,
+        joint_names=names,
+        position=columns_noisy,
+        clean_position=columns_clean,
+        in_contact=in_contact,
+        outlier=outlier,
+        spec=first_plan.spec,
+        environment=first_plan.environment,
+        session=session.name,
+        max_contact_error=worst,
+        episodes=tuple(episodes),
+    )

@@ -1,0 +1,837 @@
+"""Contact episodes in a long log (`lcest segment`): where the motion fits one stationary contact.
+
+A session's log holds approaches, touches (maybe at several points, maybe the same point again),
+slips, releases and free motion between them.  This module splits it into *episodes* (windows in
+which every sample is consistent with one stationary contact of the chosen shape) and *free*
+stretches, and estimates each episode with the same library function as
+``lcest estimate --start/--end`` (`lcest.estimate.estimate_joint_log`).
+
+Window costs in O(1)
+--------------------
+The closed forms of `lcest.linear` need only sums over samples.  Here the per-sample terms are
+kept as prefix sums, so for any window ``[a, b)`` the sums are two subtractions and the minimised
+sum of squared residuals (SSE) follows in O(1):
+
+* environment point (edge, face, robot point against it): with ``S = sum G^T G``,
+  ``b = sum G^T h`` and ``c = sum h^T h`` (`LinearAccumulator`'s sums),
+  ``SSE = c - b^T S^+ b``;
+* environment plane (robot point or sphere swept over it): ``SSE = n * lambda_min`` of the swept
+  points' scatter; environment line: ``n * (lambda_0 + lambda_1)``.
+
+The identifiability test of `lcest.linear` (the motion turned the edge or face by at least
+`MIN_DIRECTION_SPREAD`, or swept the point over `MIN_SPATIAL_SPREAD` and ``SPREAD_PER_SIGMA``
+sigma) comes from the same sums.
+
+The model and its penalty
+-------------------------
+Each sample is either explained by a contact episode (a Gaussian distance residual of std sigma,
+the estimate's own model) or by *free motion*.  In units of ``SSE / sigma^2`` (minus twice the
+log-likelihood) the cost of a labelling is
+
+* per contact episode ``[a, b)``: ``SSE(a, b) / sigma^2 + penalty``, allowed only when it holds at
+  least ``--min-duration`` of samples and its motion makes the contact identifiable;
+* per free sample: ``FREE_RATIO^2 * k`` (``k`` residual components per sample).
+
+So a stretch is free when its best single-contact fit has an rms residual per component above
+``FREE_RATIO`` sigma (the ratio at which `lcest.linear` warns that the model does not fit), or when
+it does not determine a contact at all (the robot at rest, or moving too little).  The penalty per
+episode is BIC's: ``(p + 1) * log(n)`` for an episode's ``p`` parameters and its boundary, i.e.
+``(p + 1) sigma^2 log n`` in SSE units.  It keeps one stationary contact from being cut in two
+(splitting an episode gains a chi-squared with ``p`` degrees of freedom, far below ``4 log n``)
+while a slip of a few noise levels is worth many times more.
+
+sigma is the user's (``--sigma`` or the geometry file) or estimated robustly: the log is cut into
+short windows of `window_samples` samples; in each, ``SSE / (k w - p)`` estimates sigma^2 when the
+window is in contact or at rest and overestimates it otherwise, so the lower quartile of these,
+divided by the lower quartile of ``chi2(k w - p) / (k w - p)``, is unbiased as long as at least a
+quarter of the windows are in contact or at rest, and only too large (conservative: fewer, longer
+episodes) otherwise.
+
+The search
+----------
+`ruptures` offers PELT with custom costs, but its interface calls a Python ``error(start, end)``
+method for every (candidate, end) pair, and PELT only prunes a candidate when a change point
+beats it: inside an episode of L samples none does, so its candidate set grows to L and the
+search becomes O(L^2) Python calls (10^10 for a 1M-sample log of a few long episodes).  Instead
+the search here is an exact dynamic programme over a small set of candidate boundaries:
+
+1. the log is covered by windows of ``w`` samples at a step of ``w / 2``; a window *fits* when its
+   rms residual is below ``FREE_RATIO`` sigma.  Every episode boundary (a touch, a release, a
+   slip) lies where windows stop fitting or start fitting again, so the ends of runs of fitting
+   windows are the candidates; inside a run, binary segmentation adds the best split wherever it
+   gains more than the penalty (a contact that drifts without slipping);
+2. the optimal labelling over those candidates (free, or episode with its penalty) is found by
+   dynamic programming, exactly, in O(K^2) for K candidates (a few per episode);
+3. each boundary is then moved to the best sample within a window of it, with the O(1) costs.
+
+All of it is vectorised: the work is O(n) numpy for the prefix sums and windows plus O(K^2) for
+the programme, independent of how long the episodes are.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lcest.errors import LcestError, SolverError
+from lcest.linear import (
+    MIN_DIRECTION_SPREAD,
+    MIN_SPATIAL_SPREAD,
+    SPREAD_PER_SIGMA,
+    is_linear,
+    rotate_vectors,
+    transform_points,
+    validate_poses,
+)
+from lcest.results import EpisodeSpan, LogEstimate
+from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
+
+if TYPE_CHECKING:
+    from lcest.estimate import EstimateOptions
+    from lcest.geometry import Geometry
+    from lcest.jointlog import JointLog
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+#: A stretch is free motion when its best single-contact fit leaves an rms residual per component
+#: above this many sigma.  Contact episodes sit at 1.0 +- 0.1 (noise that varies along the sweep
+#: included); an approach or release whose motion happens to keep the edge in the sensing plane
+#: fits a stationary point to 2.5-2.8 sigma over half a second (PUMA forearm edge, measured),
+#: so 2 separates them with a margin both ways.
+FREE_RATIO = 2.0
+#: Fewest identifiable noise windows for sigma to come from them alone (see `robust_sigma`).
+MIN_SIGMA_WINDOWS = 8
+#: Shortest episode when the user does not say (seconds): a sensing motion lasts seconds.
+DEFAULT_MIN_DURATION_S = 0.5
+#: Fewest samples of a noise window and of an episode, whatever the rate.
+MIN_WINDOW = 10
+#: Quantile of the window variances that estimates sigma^2 (see the module docstring).
+SIGMA_QUANTILE = 0.25
+#: Episodes whose points differ by less than this many combined std on every axis are grouped.
+GROUP_STDS = 3.0
+#: Passes of the sample-level boundary refinement.
+REFINE_PASSES = 3
+#: Depth of the binary segmentation inside one run of fitting windows.
+MAX_SPLIT_DEPTH = 6
+
+Kind = Literal["contact", "free"]
+
+
+# ----------------------------------------------------------------------------------------------
+# O(1) window costs from prefix sums
+
+
+def _pair_products(vectors: FloatArray) -> FloatArray:
+    """Per row the 6 unique products (xx, xy, xz, yy, yz, zz) of a 3-vector."""
+    x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
+    return np.column_stack([x * x, x * y, x * z, y * y, y * z, z * z])
+
+
+def _symmetric(six: FloatArray) -> FloatArray:
+    """(m, 3, 3) symmetric matrices from their 6 unique entries (m, 6)."""
+    out = np.empty((len(six), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = six[:, 0], six[:, 1], six[:, 2]
+    out[:, 1, 1], out[:, 1, 2], out[:, 2, 2] = six[:, 3], six[:, 4], six[:, 5]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = six[:, 1], six[:, 2], six[:, 4]
+    return out
+
+
+@dataclass(frozen=True)
+class WindowFit:
+    """Best single-contact fit of many windows at once: SSE (m^2), identifiable, samples."""
+
+    sse: FloatArray
+    identifiable: NDArray[np.bool_]
+    samples: IntArray
+
+
+class WindowCosts:
+    """Prefix sums of one linear contact's per-sample terms: any window's fit in O(1).
+
+    Rotations (n, 3, 3) map link to world, translations (n, 3) are world metres.  The terms are
+    those `lcest.linear.LinearAccumulator` sums (environment point: ``G^T G`` through the
+    direction products, ``G^T h`` and ``h^T h``; plane and line: the moments of the swept
+    points), in coordinates shifted by the mean link origin so the sums stay small.
+    """
+
+    def __init__(self, spec: ContactSpec, rotations: FloatArray, translations: FloatArray) -> None:
+        if not is_linear(spec):
+            raise SolverError(
+                None,
+                f"contact {spec.name}: segmenting needs a closed form; {spec.shape.type} against "
+                f"{spec.environment} has none (use an edge, face or point against a point, or a "
+                "point or sphere against a plane or line)",
+            )
+        rot, trans = validate_poses(rotations, translations)
+        self.spec = spec
+        self.size = len(rot)
+        self.origin = trans.mean(axis=0) if len(trans) else np.zeros(3)
+        shifted = trans - self.origin
+        shape = spec.shape
+        if spec.environment == "point":
+            self.components = {"edge": 2, "face": 1, "point": 3}[shape.type]
+            self.parameters = 3
+            terms = self._point_terms(shape, rot, shifted)
+        else:
+            self.components = 1 if spec.environment == "plane" else 2
+            self.parameters = 3 if spec.environment == "plane" else 4
+            centre = shape.center if isinstance(shape, Sphere) else shape.point  # type: ignore[union-attr]
+            points = transform_points(rot, shifted, np.asarray(centre, dtype=np.float64))
+            terms = np.hstack([_pair_products(points), points])
+        self._prefix = np.zeros((self.size + 1, terms.shape[1]))
+        np.cumsum(terms, axis=0, out=self._prefix[1:])
+
+    @staticmethod
+    def _point_terms(shape: Any, rot: FloatArray, shifted: FloatArray) -> FloatArray:
+        """Columns: 6 direction products, g = G^T h (3), h^T h (1)."""
+        if isinstance(shape, Edge):
+            edge_point = transform_points(rot, shifted, shape.point)
+            direction = rotate_vectors(rot, shape.direction)
+            along = np.einsum("na,na->n", direction, edge_point)
+            g = edge_point - direction * along[:, None]
+            hh = np.einsum("na,na->n", edge_point, edge_point) - along**2
+            return np.hstack([_pair_products(direction), g, hh[:, None]])
+        if isinstance(shape, Face):
+            face_point = transform_points(rot, shifted, shape.point)
+            normal = rotate_vectors(rot, shape.normal)
+            offset = np.einsum("na,na->n", normal, face_point)
+            return np.hstack([_pair_products(normal), normal * offset[:, None], (offset**2)[:, None]])
+        assert isinstance(shape, Point)
+        x = transform_points(rot, shifted, shape.point)
+        zeros = np.zeros((len(x), 6))
+        return np.hstack([zeros, x, np.einsum("na,na->n", x, x)[:, None]])
+
+    def fit(self, starts: IntArray, stops: IntArray, sigma: float) -> WindowFit:
+        """Fits of the windows ``[starts[i], stops[i])`` (sample indices, stops > starts)."""
+        a = np.asarray(starts, dtype=np.intp)
+        b = np.asarray(stops, dtype=np.intp)
+        sums = self._prefix[b] - self._prefix[a]
+        n = (b - a).astype(np.float64)
+        if self.spec.environment == "point":
+            return self._fit_point(sums, n, b - a)
+        return self._fit_swept(sums, n, b - a, sigma)
+
+    def _fit_point(self, sums: FloatArray, n: FloatArray, samples: IntArray) -> WindowFit:
+        kind = self.spec.shape.type
+        eye = np.eye(3)[None]
+        products = _symmetric(sums[:, :6])
+        if kind == "edge":
+            normal = n[:, None, None] * eye - products
+        elif kind == "face":
+            normal = products
+        else:
+            normal = n[:, None, None] * eye
+        b, c = sums[:, 6:9], sums[:, 9]
+        values, vectors = np.linalg.eigh(normal)
+        tol = np.maximum(values[:, -1:], 0.0) * 1e-12
+        projected = np.einsum("mij,mi->mj", vectors, b)
+        safe = np.where(values > tol, values, 1.0)
+        explained = np.where(values > tol, projected**2 / safe, 0.0).sum(axis=1)
+        sse = np.maximum(c - explained, 0.0)
+        if kind == "point":
+            identifiable = np.ones(len(n), dtype=bool)
+        else:
+            identifiable = values[:, 0] / np.maximum(n, 1.0) >= MIN_DIRECTION_SPREAD
+        return WindowFit(sse, identifiable, samples)
+
+    def _fit_swept(self, sums: FloatArray, n: FloatArray, samples: IntArray,
+                   sigma: float) -> WindowFit:
+        safe_n = np.maximum(n, 1.0)
+        mean = sums[:, 6:9] / safe_n[:, None]
+        scatter = _symmetric(sums[:, :6]) / safe_n[:, None, None] - np.einsum("mi,mj->mij", mean, mean)
+        values = np.clip(np.linalg.eigvalsh(scatter), 0.0, None)
+        needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma)
+        if self.spec.environment == "plane":
+            sse = n * values[:, 0]
+            identifiable = np.sqrt(values[:, 1]) >= needed
+        else:
+            sse = n * (values[:, 0] + values[:, 1])
+            identifiable = np.sqrt(values[:, 2]) >= needed
+        return WindowFit(sse, identifiable, samples)
+
+    def best_feature(self, start: int, stop: int) -> tuple[FloatArray, ...]:
+        """The best-fitting feature of ``[start, stop)`` in shifted coordinates: ``(point,)``,
+        ``(normal, offset)`` or ``(point, direction)``."""
+        sums = self._prefix[stop] - self._prefix[start]
+        n = float(stop - start)
+        if self.spec.environment == "point":
+            kind = self.spec.shape.type
+            products = _symmetric(sums[None, :6])[0]
+            normal = {"edge": n * np.eye(3) - products, "face": products}.get(kind, n * np.eye(3))
+            return (np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ sums[6:9],)
+        mean = sums[6:9] / n
+        scatter = _symmetric(sums[None, :6])[0] / n - np.outer(mean, mean)
+        vectors = np.linalg.eigh(scatter)[1]
+        if self.spec.environment == "plane":
+            return (vectors[:, 0], np.array(vectors[:, 0] @ mean))
+        return (mean, vectors[:, 2])
+
+    def sse_against(self, starts: IntArray, stops: IntArray,
+                    feature: tuple[FloatArray, ...]) -> FloatArray:
+        """SSE (m^2) of windows ``[starts, stops)`` against a fixed feature (`best_feature`)."""
+        sums = self._prefix[np.asarray(stops)] - self._prefix[np.asarray(starts)]
+        n = (np.asarray(stops) - np.asarray(starts)).astype(np.float64)
+        if self.spec.environment == "point":
+            (point,) = feature
+            kind = self.spec.shape.type
+            products = _symmetric(sums[:, :6])
+            eye = np.eye(3)[None]
+            normal = {"edge": n[:, None, None] * eye - products, "face": products}.get(
+                kind, n[:, None, None] * eye)
+            quadratic = np.einsum("i,mij,j->m", point, normal, point)
+            return np.maximum(sums[:, 9] - 2.0 * sums[:, 6:9] @ point + quadratic, 0.0)
+        moments = _symmetric(sums[:, :6])
+        if self.spec.environment == "plane":
+            normal_vector, offset = feature
+            h = float(offset)
+            value = (np.einsum("i,mij,j->m", normal_vector, moments, normal_vector)
+                     - 2.0 * h * sums[:, 6:9] @ normal_vector + h * h * n)
+            return np.maximum(value, 0.0)
+        point, direction = feature
+        projector = np.eye(3) - np.outer(direction, direction)
+        value = (np.einsum("ij,mji->m", projector, moments)
+                 - 2.0 * sums[:, 6:9] @ (projector @ point) + n * float(point @ projector @ point))
+        return np.maximum(value, 0.0)
+
+    def sse(self, start: int, stop: int) -> float:
+        """Minimised SSE (m^2) of one window ``[start, stop)``."""
+        return float(self.fit(np.array([start]), np.array([stop]), 1.0).sse[0])
+
+
+def window_samples(rate_hz: float, min_samples: int) -> int:
+    """Samples per noise/fit window: half the shortest episode, at least `MIN_WINDOW`."""
+    del rate_hz
+    return max(MIN_WINDOW, min_samples // 2)
+
+
+def robust_sigma(costs: WindowCosts, window: int) -> float:
+    """sigma (m) from the lower quartile of short windows' residual variances (module docstring)."""
+    from scipy.stats import chi2
+
+    starts = np.arange(0, max(costs.size - window, 0) + 1, max(window // 2, 1))
+    if len(starts) == 0 or costs.size < window:
+        raise SolverError(None, f"contact {costs.spec.name}: {costs.size} samples are too few to "
+                          f"segment (need at least {window})")
+    fit = costs.fit(starts, starts + window, 1.0)
+    dof = costs.components * window - costs.parameters
+    # windows at rest fit any point to the noise of that pose, which can be a fraction of the
+    # noise along a sweep: only windows whose motion determines a contact, when there are enough
+    use = fit.identifiable if int(fit.identifiable.sum()) >= MIN_SIGMA_WINDOWS else slice(None)
+    variances = fit.sse[use] / dof
+    quantile = float(np.quantile(variances, SIGMA_QUANTILE))
+    scale = float(chi2.ppf(SIGMA_QUANTILE, dof)) / dof
+    return math.sqrt(max(quantile / scale, 0.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# The search
+
+
+@dataclass(frozen=True)
+class _Problem:
+    costs: WindowCosts
+    sigma: float
+    free_cost: float  # per sample, units of SSE / sigma^2
+    penalty: float  # per episode, same units
+    min_samples: int
+
+    def segment_cost(self, kind: Kind, starts: IntArray, stops: IntArray) -> FloatArray:
+        """Cost of segments ``[starts, stops)`` labelled ``kind`` (inf where not allowed)."""
+        starts = np.asarray(starts, dtype=np.intp)
+        stops = np.asarray(stops, dtype=np.intp)
+        length = (stops - starts).astype(np.float64)
+        if kind == "free":
+            return np.where(length >= 0, self.free_cost * length, np.inf)
+        out = np.full(len(starts), np.inf)
+        ok = (stops - starts) >= self.min_samples
+        if ok.any():
+            fit = self.costs.fit(starts[ok], stops[ok], self.sigma)
+            value = fit.sse / self.sigma**2 + self.penalty
+            out[ok] = np.where(fit.identifiable, value, np.inf)
+        return out
+
+
+def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """(first, last + 1) index pairs of the runs of True in ``mask``."""
+    padded = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return [(int(edges[i]), int(edges[i + 1])) for i in range(0, len(edges), 2)]
+
+
+def _split_candidates(problem: _Problem, start: int, stop: int, step: int, depth: int,
+                      out: list[int]) -> None:
+    """Binary segmentation of ``[start, stop)``: add the best split while it beats the penalty."""
+    if depth >= MAX_SPLIT_DEPTH or stop - start < 2 * problem.min_samples:
+        return
+    splits = np.arange(start + problem.min_samples, stop - problem.min_samples + 1, step)
+    if len(splits) == 0:
+        return
+    costs = problem.costs
+    whole = costs.sse(start, stop)
+    left = costs.fit(np.full(len(splits), start), splits, problem.sigma).sse
+    right = costs.fit(splits, np.full(len(splits), stop), problem.sigma).sse
+    gain = (whole - left - right) / problem.sigma**2
+    best = int(np.argmax(gain))
+    if gain[best] <= problem.penalty:
+        return
+    split = int(splits[best])
+    out.append(split)
+    _split_candidates(problem, start, split, step, depth + 1, out)
+    _split_candidates(problem, split, stop, step, depth + 1, out)
+
+
+def _candidates(problem: _Problem, window: int) -> IntArray:
+    """Sample indices where a boundary may lie (0 and n included), step 1 of the search."""
+    n = problem.costs.size
+    step = max(window // 2, 1)
+    starts = np.arange(0, max(n - window, 0) + 1, step)
+    fit = problem.costs.fit(starts, starts + window, problem.sigma)
+    fits = fit.sse / problem.sigma**2 < problem.free_cost * window
+    found = [0, n]
+    for first, last in _runs(fits):
+        run_start, run_stop = int(starts[first]), int(starts[last - 1] + window)
+        if last == len(starts):
+            run_stop = n
+        found += [run_start, run_stop]
+        _split_candidates(problem, run_start, run_stop, step, 0, found)
+    return np.unique(np.clip(np.asarray(found, dtype=np.intp), 0, n))
+
+
+def _programme(problem: _Problem, candidates: IntArray) -> list[tuple[int, int, Kind]]:
+    """Optimal labelling over the candidate boundaries (exact dynamic programme, O(K^2))."""
+    count = len(candidates)
+    best = np.full(count, np.inf)
+    best[0] = 0.0
+    back = np.zeros(count, dtype=np.intp)
+    label: list[Kind] = ["free"] * count
+    for j in range(1, count):
+        previous = candidates[:j]
+        stops = np.full(j, candidates[j])
+        free = best[:j] + problem.segment_cost("free", previous, stops)
+        contact = best[:j] + problem.segment_cost("contact", previous, stops)
+        i_free, i_contact = int(np.argmin(free)), int(np.argmin(contact))
+        if contact[i_contact] < free[i_free]:
+            best[j], back[j], label[j] = contact[i_contact], i_contact, "contact"
+        else:
+            best[j], back[j], label[j] = free[i_free], i_free, "free"
+    pieces: list[tuple[int, int, Kind]] = []
+    j = count - 1
+    while j > 0:
+        i = int(back[j])
+        pieces.append((int(candidates[i]), int(candidates[j]), label[j]))
+        j = i
+    return _merge_free(pieces[::-1])
+
+
+def _merge_free(pieces: list[tuple[int, int, Kind]]) -> list[tuple[int, int, Kind]]:
+    """Neighbouring free pieces as one; empty pieces dropped."""
+    merged: list[tuple[int, int, Kind]] = []
+    for start, stop, kind in pieces:
+        if stop <= start:
+            continue
+        if merged and kind == "free" and merged[-1][2] == "free":
+            merged[-1] = (merged[-1][0], stop, "free")
+        else:
+            merged.append((start, stop, kind))
+    return merged
+
+
+def _refine(problem: _Problem, pieces: list[tuple[int, int, Kind]],
+            reach: int) -> list[tuple[int, int, Kind]]:
+    """Move every boundary to the best sample within ``reach`` of it (step 3 of the search)."""
+    pieces = list(pieces)
+    for _ in range(REFINE_PASSES):
+        moved = False
+        for k in range(len(pieces) - 1):
+            (a, x, left), (_, b, right) = pieces[k], pieces[k + 1]
+            low = max(a + (problem.min_samples if left == "contact" else 0), x - reach)
+            high = min(b - (problem.min_samples if right == "contact" else 0), x + reach)
+            if high <= low:
+                continue
+            trial = np.arange(low, high + 1)
+            total = (problem.segment_cost(left, np.full(len(trial), a), trial)
+                     + problem.segment_cost(right, trial, np.full(len(trial), b)))
+            if not np.isfinite(total).any():
+                continue
+            best = int(trial[int(np.argmin(total))])
+            if best != x:
+                pieces[k], pieces[k + 1] = (a, best, left), (best, b, right)
+                moved = True
+        pieces = _merge_free(pieces)
+        if not moved:
+            break
+    return pieces
+
+
+def _consistent(problem: _Problem, start: int, stop: int, window: int,
+                depth: int = 0) -> list[tuple[int, int]]:
+    """The parts of a contact piece in which every window fits the piece's own feature.
+
+    A piece's total cost can hide a stretch that does not fit it: samples at rest fit any point
+    on the edge almost exactly, so a rest after a release makes the release look like part of an
+    episode.  So the residual of every window of ``window`` samples (at a step of a quarter
+    window) is measured against the piece's best feature, in O(1) from the prefix sums; windows
+    above `FREE_RATIO` sigma are cut out and what remains is checked again (feature re-fitted)
+    as long as it keeps the minimum length and is identifiable.
+    """
+    if stop - start < problem.min_samples or depth > MAX_SPLIT_DEPTH:
+        return []
+    costs = problem.costs
+    if not costs.fit(np.array([start]), np.array([stop]), problem.sigma).identifiable[0]:
+        return []
+    feature = costs.best_feature(start, stop)
+    width = min(window, stop - start)
+    starts = np.arange(start, stop - width + 1, max(width // 4, 1))
+    sse = costs.sse_against(starts, starts + width, feature)
+    limit = (FREE_RATIO * problem.sigma) ** 2 * costs.components * width
+    good = sse <= limit
+    if good.all():
+        return [(start, stop)]
+    parts: list[tuple[int, int]] = []
+    for first, last in _runs(good):
+        part_start = start if first == 0 else int(starts[first])
+        part_stop = stop if last == len(starts) else int(starts[last - 1] + width)
+        parts += _consistent(problem, part_start, part_stop, window, depth + 1)
+    return parts
+
+
+def _check_pieces(problem: _Problem, pieces: list[tuple[int, int, Kind]],
+                  window: int) -> list[tuple[int, int, Kind]]:
+    """`_consistent` on every contact piece; what it cuts out becomes free motion."""
+    out: list[tuple[int, int, Kind]] = []
+    for start, stop, kind in pieces:
+        if kind == "free":
+            out.append((start, stop, kind))
+            continue
+        cursor = start
+        for part_start, part_stop in _consistent(problem, start, stop, window):
+            out += [(cursor, part_start, "free"), (part_start, part_stop, "contact")]
+            cursor = part_stop
+        out.append((cursor, stop, "free"))
+    return _merge_free(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# Results
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A stretch of the log: ``kind`` free or contact, samples ``[start_index, stop_index)``,
+    times in seconds from the first sample of the log (``end_s`` is the last sample's time),
+    and the index of its episode (None for free motion)."""
+
+    kind: Kind
+    start_index: int
+    stop_index: int
+    start_s: float
+    end_s: float
+    episode: int | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "start": self.start_s,
+            "end": self.end_s,
+            "start_index": self.start_index,
+            "stop_index": self.stop_index,
+            "samples": self.stop_index - self.start_index,
+            "episode": self.episode,
+        }
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One contact episode and its estimate (`LogEstimate` of its window, with ``episode`` set)."""
+
+    span: EpisodeSpan
+    contact: str
+    start_index: int
+    stop_index: int
+    estimate: LogEstimate
+    rms_ratio: float  # rms residual per component over sigma of the segmentation
+
+    def to_json(self) -> dict[str, Any]:
+        out = self.span.to_json()
+        out.update({"contact": self.contact, "start_index": self.start_index,
+                    "stop_index": self.stop_index, "rms_ratio": self.rms_ratio,
+                    "estimate": self.estimate.contacts[0].to_json()})
+        return out
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Episodes and free stretches of one contact in one log."""
+
+    log: str
+    topic: str | None
+    contact: str
+    samples: int
+    duration_s: float
+    sigma: float  # metres
+    sigma_source: str  # "given" | "windows"
+    penalty: float  # per episode, units of SSE / sigma^2
+    free_ratio: float
+    min_samples: int
+    window: int
+    segments: tuple[Segment, ...]
+    episodes: tuple[Episode, ...]
+    warnings: tuple[str, ...] = ()
+
+    def groups(self) -> list[list[int]]:
+        """Episode indices per group (groups numbered by their first episode)."""
+        members: dict[int, list[int]] = {}
+        for episode in self.episodes:
+            members.setdefault(episode.span.group, []).append(episode.span.index)
+        return [members[g] for g in sorted(members)]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "log": self.log,
+            "topic": self.topic,
+            "contact": self.contact,
+            "samples": self.samples,
+            "duration": self.duration_s,
+            "sigma": self.sigma,
+            "sigma_source": self.sigma_source,
+            "penalty": self.penalty,
+            "free_ratio": self.free_ratio,
+            "min_samples": self.min_samples,
+            "window_samples": self.window,
+            "segments": [s.to_json() for s in self.segments],
+            "episodes": [e.to_json() for e in self.episodes],
+            "groups": [{"index": i, "episodes": g} for i, g in enumerate(self.groups())],
+            "warnings": list(self.warnings),
+        }
+
+
+def _same_feature(first: LogEstimate, second: LogEstimate) -> bool:
+    """Whether two episodes touched the same environment feature within `GROUP_STDS` combined std.
+
+    Points: every world axis within the combined std.  Planes: normals within the combined tilt
+    std and offsets within the combined offset std.  Lines: directions within the combined tilt
+    std and each line's point within the combined shift std of the other line.
+    """
+    a, b = first.contacts[0], second.contacts[0]
+    combined = np.sqrt(a.std**2 + b.std**2)
+    if not np.isfinite(combined).all():
+        return False
+    if a.position is not None and b.position is not None:
+        return bool(np.all(np.abs(a.position - b.position) <= GROUP_STDS * combined))
+    if a.plane is not None and b.plane is not None:
+        angle = math.acos(float(np.clip(a.plane[0] @ b.plane[0], -1.0, 1.0)))
+        return (angle <= GROUP_STDS * float(np.hypot(combined[0], combined[1]))
+                and abs(a.plane[1] - b.plane[1]) <= GROUP_STDS * float(combined[2]))
+    if a.line is not None and b.line is not None:
+        angle = math.acos(float(np.clip(abs(a.line[1] @ b.line[1]), 0.0, 1.0)))
+        offset = b.line[0] - a.line[0]
+        distance = float(np.linalg.norm(offset - a.line[1] * (offset @ a.line[1])))
+        return (angle <= GROUP_STDS * float(np.hypot(combined[0], combined[1]))
+                and distance <= GROUP_STDS * float(np.hypot(combined[2], combined[3])))
+    return False
+
+
+def group_episodes(estimates: Sequence[LogEstimate]) -> list[int]:
+    """Group index per episode: episodes at the same feature (`_same_feature`), transitively,
+    share a group; groups are numbered in the order of their first episode."""
+    parent = list(range(len(estimates)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(len(estimates)):
+        for j in range(i + 1, len(estimates)):
+            if _same_feature(estimates[i], estimates[j]):
+                parent[root(j)] = root(i)
+    numbers: dict[int, int] = {}
+    return [numbers.setdefault(root(i), len(numbers)) for i in range(len(estimates))]
+
+
+# ----------------------------------------------------------------------------------------------
+# Entry points
+
+
+@dataclass(frozen=True)
+class SegmentOptions:
+    """How to segment: the estimate options (reader, contact, window, sigma) and the shortest
+    episode in seconds."""
+
+    estimate: EstimateOptions | None = None
+    min_duration_s: float = DEFAULT_MIN_DURATION_S
+
+
+def _rate_hz(stamps_ns: NDArray[np.int64]) -> float:
+    if len(stamps_ns) < 2:
+        return 1.0
+    period = float(np.median(np.diff(stamps_ns))) * 1e-9
+    return 1.0 / period if period > 0 else 1.0
+
+
+def segment_contact(
+    joint_log: JointLog,
+    geometry: Geometry,
+    contact: ContactSpec,
+    options: SegmentOptions | None = None,
+    *,
+    origin_ns: int | None = None,
+) -> Segmentation:
+    """Episodes of ``contact`` in ``joint_log`` (read and windowed), each estimated.
+
+    Times are seconds from ``origin_ns`` (default: the first sample), the clock of
+    ``lcest estimate --start/--end``.  Raises `SolverError` for contacts without a closed form
+    and logs too short to segment.
+    """
+    from lcest.estimate import EstimateOptions, estimate_joint_log, link_pose_chunks
+
+    options = options or SegmentOptions()
+    estimate_options = replace(options.estimate or EstimateOptions(), contact=contact.name,
+                               start_s=None, end_s=None)
+    if not (math.isfinite(options.min_duration_s) and options.min_duration_s >= 0):
+        raise LcestError(None, f"--min-duration must be >= 0 seconds, got {options.min_duration_s}")
+    robot = geometry.require_robot()
+    q = robot.configurations(joint_log, geometry.joint_names)
+    chunks = list(link_pose_chunks(q, geometry, contact))
+    rotations = np.concatenate([c[0] for c in chunks]) if chunks else np.empty((0, 3, 3))
+    translations = np.concatenate([c[1] for c in chunks]) if chunks else np.empty((0, 3))
+    costs = WindowCosts(contact, rotations, translations)
+    del rotations, translations, chunks
+    rate = _rate_hz(joint_log.stamps_ns)
+    min_samples = max(MIN_WINDOW, math.ceil(options.min_duration_s * rate))
+    window = window_samples(rate, min_samples)
+    sigma = estimate_options.sigma if estimate_options.sigma is not None else contact.sigma
+    if sigma is not None:
+        sigma_source = "given"
+        if costs.size < window:
+            raise SolverError(None, f"contact {contact.name}: {costs.size} samples are too few "
+                              f"to segment (need at least {window})")
+    else:
+        sigma_source = "windows"
+        sigma = robust_sigma(costs, window)
+    warnings: list[str] = list(joint_log.warnings)
+    if not sigma > 0:
+        # noise-free data: any positive floor keeps the costs finite; misfits are still infinite
+        sigma = 1e-12
+        warnings.append("the residuals of short windows are zero (noise-free data); sigma set "
+                        "to 1e-12 m")
+    problem = _Problem(
+        costs=costs,
+        sigma=float(sigma),
+        free_cost=FREE_RATIO**2 * costs.components,
+        penalty=(costs.parameters + 1) * math.log(max(costs.size, 2)),
+        min_samples=min_samples,
+    )
+    candidates = _candidates(problem, window)
+    pieces = _refine(problem, _programme(problem, candidates), reach=window)
+    pieces = _check_pieces(problem, pieces, window)
+    log.info("contact %s: %d candidate boundaries, %d pieces, sigma %.3g mm (%s)", contact.name,
+             len(candidates), len(pieces), problem.sigma * 1e3, sigma_source)
+
+    origin = int(joint_log.stamps_ns[0]) if origin_ns is None else origin_ns
+    times = (joint_log.stamps_ns - origin).astype(np.float64) * 1e-9
+    estimates: list[LogEstimate] = []
+    spans: list[tuple[int, int, float]] = []
+    for start, stop, kind in pieces:
+        if kind != "contact":
+            continue
+        window_log = joint_log.take(np.arange(start, stop))
+        result = estimate_joint_log(window_log, geometry, estimate_options)
+        estimates.append(result)
+        sse = costs.sse(start, stop)
+        rms = math.sqrt(sse / max(costs.components * (stop - start), 1))
+        spans.append((start, stop, rms / problem.sigma))
+    groups = group_episodes(estimates)
+    episodes: list[Episode] = []
+    for index, ((start, stop, ratio), result, group) in enumerate(
+            zip(spans, estimates, groups, strict=True)):
+        span = EpisodeSpan(index=index, start_s=float(times[start]), end_s=float(times[stop - 1]),
+                           samples=stop - start, group=group)
+        episodes.append(Episode(span, contact.name, start, stop,
+                                replace(result, episode=span), ratio))
+    segments: list[Segment] = []
+    episode_index = 0
+    for start, stop, kind in pieces:
+        number = None
+        if kind == "contact":
+            number, episode_index = episode_index, episode_index + 1
+        segments.append(Segment(kind, start, stop, float(times[start]), float(times[stop - 1]),
+                                number))
+    return Segmentation(
+        log=joint_log.source.path,
+        topic=joint_log.source.topic,
+        contact=contact.name,
+        samples=len(joint_log),
+        duration_s=float(times[-1] - times[0]) if len(times) else 0.0,
+        sigma=problem.sigma,
+        sigma_source=sigma_source,
+        penalty=problem.penalty,
+        free_ratio=FREE_RATIO,
+        min_samples=min_samples,
+        window=window,
+        segments=tuple(segments),
+        episodes=tuple(episodes),
+        warnings=tuple(warnings),
+    )
+
+
+def segment_joint_log(
+    joint_log: JointLog,
+    geometry: Geometry,
+    options: SegmentOptions | None = None,
+    *,
+    origin_ns: int | None = None,
+) -> list[Segmentation]:
+    """`segment_contact` for every selected contact (``options.estimate.contact`` or all)."""
+    from lcest.estimate import EstimateOptions, selected_contacts
+
+    options = options or SegmentOptions()
+    name = (options.estimate or EstimateOptions()).contact
+    results = []
+    for contact in selected_contacts(geometry, name):
+        try:
+            results.append(segment_contact(joint_log, geometry, contact, options,
+                                           origin_ns=origin_ns))
+        except SolverError as exc:
+            prefix = f"contact {contact.name}: "
+            message = exc.message if exc.message.startswith(prefix) else prefix + exc.message
+            raise SolverError(joint_log.source.path, message) from None
+    return results
+
+
+def segment_log(
+    path: str,
+    geometry: Geometry,
+    options: SegmentOptions | None = None,
+) -> list[Segmentation]:
+    """Read ``path`` (cut to ``options.estimate``'s --start/--end) and segment it.
+
+    Times stay measured from the first sample of the whole log, so an episode's ``start`` and
+    ``end`` given to ``lcest estimate --start/--end`` select exactly its samples.
+    """
+    from lcest.estimate import EstimateOptions, load_window
+    from lcest.formats import read_log
+
+    options = options or SegmentOptions()
+    estimate_options = options.estimate or EstimateOptions()
+    if estimate_options.start_s is None and estimate_options.end_s is None:
+        joint_log = read_log(path, estimate_options.read)
+        origin = int(joint_log.stamps_ns[0]) if len(joint_log) else None
+    else:
+        whole = read_log(path, estimate_options.read)
+        origin = int(whole.stamps_ns[0]) if len(whole) else None
+        joint_log = load_window(path, estimate_options) if len(whole) == 0 else whole.window(
+            estimate_options.start_s, estimate_options.end_s)
+        if len(joint_log) == 0:
+            joint_log = load_window(path, estimate_options)  # raises its "no samples" error
+    return segment_joint_log(joint_log, geometry, options, origin_ns=origin)
