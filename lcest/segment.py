@@ -111,7 +111,7 @@ FREE_RATIO = 2.0
 #: Fewest identifiable noise windows for sigma to come from them alone (see `robust_sigma`).
 MIN_SIGMA_WINDOWS = 8
 #: Shortest episode when the user does not say (seconds): a sensing motion lasts seconds.
-DEFAULT_MIN_DURATION_S = 0.5
+DEFAULT_MIN_DURATION_S = 1.0
 #: Fewest samples of a noise window and of an episode, whatever the rate.
 MIN_WINDOW = 10
 #: Quantile of the window variances that estimates sigma^2 (see the module docstring).
@@ -356,8 +356,21 @@ class _Problem:
         if ok.any():
             fit = self.costs.fit(starts[ok], stops[ok], self.sigma)
             value = fit.sse / self.sigma**2 + self.penalty
-            out[ok] = np.where(fit.identifiable, value, np.inf)
+            out[ok] = np.where(fit.identifiable & self.halves_identifiable(starts[ok], stops[ok]),
+                               value, np.inf)
         return out
+
+    def halves_identifiable(self, starts: IntArray, stops: IntArray) -> NDArray[np.bool_]:
+        """Whether each half of every window determines the contact on its own.
+
+        An episode must be identifiable throughout, not only as a whole: a stretch at rest fits
+        any point on the edge (any plane through the point) to below the noise, so rest joined
+        to a short approach or release would otherwise pass as an episode, identifiable only
+        thanks to the approach's turn.
+        """
+        middle = (starts + stops) // 2
+        first = self.costs.fit(starts, middle, self.sigma).identifiable
+        return first & self.costs.fit(middle, stops, self.sigma).identifiable
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -486,7 +499,7 @@ def _consistent(problem: _Problem, start: int, stop: int, window: int,
     if stop - start < problem.min_samples or depth > MAX_SPLIT_DEPTH:
         return []
     costs = problem.costs
-    if not costs.fit(np.array([start]), np.array([stop]), problem.sigma).identifiable[0]:
+    if not np.isfinite(problem.segment_cost("contact", np.array([start]), np.array([stop]))[0]):
         return []
     feature = costs.best_feature(start, stop)
     width = min(window, stop - start)
@@ -513,8 +526,14 @@ def _check_pieces(problem: _Problem, pieces: list[tuple[int, int, Kind]],
             out.append((start, stop, kind))
             continue
         cursor = start
-        for part_start, part_stop in _consistent(problem, start, stop, window):
-            out += [(cursor, part_start, "free"), (part_start, part_stop, "contact")]
+        parts = _consistent(problem, start, stop, window)
+        for k, (part_start, part_stop) in enumerate(parts):
+            # neighbouring parts around one misfitting window overlap: meet half way
+            if k + 1 < len(parts) and parts[k + 1][0] < part_stop:
+                part_stop = (parts[k + 1][0] + part_stop) // 2
+                parts[k + 1] = (part_stop, parts[k + 1][1])
+            out += [(cursor, max(part_start, cursor), "free"),
+                    (max(part_start, cursor), part_stop, "contact")]
             cursor = part_stop
         out.append((cursor, stop, "free"))
     return _merge_free(out)
@@ -734,7 +753,7 @@ def segment_contact(
     )
     candidates = _candidates(problem, window)
     pieces = _refine(problem, _programme(problem, candidates), reach=window)
-    pieces = _check_pieces(problem, pieces, window)
+    pieces = _refine(problem, _check_pieces(problem, pieces, window), reach=window)
     log.info("contact %s: %d candidate boundaries, %d pieces, sigma %.3g mm (%s)", contact.name,
              len(candidates), len(pieces), problem.sigma * 1e3, sigma_source)
 

@@ -116,6 +116,9 @@ MIN_KNOTS = 100
 POLISH_LIMIT = 250_000
 #: Distance (m) from the contact at which the approach phase starts.
 APPROACH_DISTANCE = 0.03
+#: How far (rad, or m for prismatic joints) free motion between episodes detours off the straight
+#: line in joint space (`_free_leg`).
+FREE_DETOUR = 0.2
 #: Standard deviation of an outlier jump: degrees for revolute joints, millimetres for prismatic.
 OUTLIER_JUMP_DEG = 5.0
 
@@ -1216,6 +1219,21 @@ def smooth_path(start: FloatArray, end: FloatArray, samples: int) -> FloatArray:
     return start[None] + ease[:, None] * (end - start)[None]
 
 
+def _free_leg(plan: _Plan, start: FloatArray, end: FloatArray, samples: int) -> FloatArray:
+    """Free motion from ``start`` to ``end`` through a detour: every joint that moves the contact
+    link goes `FREE_DETOUR` rad (or m) off the straight line half way, alternating in sign, so
+    the move is no rotation about one axis (which a face touching a point on that axis, or an
+    edge crossing it, could not tell from a contact)."""
+    robot = plan.robot
+    moving = [robot.joint_names.index(j) for j in robot.joints_moving(plan.spec.link)]
+    via = 0.5 * (start + end)
+    via[moving] += FREE_DETOUR * np.where(np.arange(len(moving)) % 2 == 0, 1.0, -1.0)
+    first = samples // 2
+    return np.concatenate([smooth_path(start, via, first), via[None],
+                           smooth_path(via, end, samples - first - 1)]) if samples > 0 else (
+        np.empty((0, start.size)))
+
+
 def _away_path(plan: _Plan, environment: EnvironmentTruth, config: FloatArray, samples: int,
                path: Path | None, *, release: bool) -> FloatArray:
     """(samples, nj) approach onto (or, ``release``, away from) ``config`` in contact.
@@ -1316,9 +1334,8 @@ def _simulate_episodes(geometry: Geometry, truth: Truth, session: SessionTruth,
         release = _away_path(plan, environments[-1], contact[-1], approach_n, path, release=True)
         approach_i = start_i - approach_n
         if pieces:
-            previous_end = pieces[-1][-1]
-            pieces.append(smooth_path(previous_end, approach[0] if approach_n else contact[0],
-                                      approach_i - cursor))
+            pieces.append(_free_leg(plan, pieces[-1][-1], approach[0] if approach_n else
+                                    contact[0], approach_i - cursor))
         else:
             rest = approach[0] if approach_n else contact[0]
             pieces.append(np.repeat(rest[None], approach_i, axis=0))
