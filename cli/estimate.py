@@ -42,12 +42,18 @@ from lcest.cli.options import (
               help="With --follow: stop after S seconds without new data.")
 @click.option("--poll", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
               help="With --follow: seconds between checks of a file for new data (default 0.1).")
+@click.option("--segments", type=click.Choice(["auto"]), default=None,
+              help="auto: find the contact episodes of each log (as lcest segment) and estimate "
+                   "each; one result per episode, with its times in 'episode'.")
+@click.option("--min-duration", type=click.FloatRange(min=0), default=None, metavar="S",
+              help="With --segments: shortest episode in seconds (default 1).")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
+             segments: str | None, min_duration: float | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
@@ -57,7 +63,11 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     With --follow, LOG is one growing CSV or mcap file (or - for CSV on stdin); the linear
     estimates are updated from running sums and printed as one JSON line per update.
     """
+    if segments is None and min_duration is not None:
+        raise click.UsageError("--min-duration needs --segments auto")
     if follow or any(v is not None for v in (every, every_s, until_std, timeout, poll)):
+        if segments is not None:
+            raise click.UsageError("--segments does not work with --follow")
         from lcest.cli.follow import run_follow
 
         run_follow(
@@ -105,7 +115,14 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
-    with progress(estimate_many(logs, geo, options, jobs=jobs), len(logs), "estimating") as bar:
+    source = estimate_many(logs, geo, options, jobs=jobs)
+    if segments is not None:
+        from lcest.segment import DEFAULT_MIN_DURATION_S, SegmentOptions, episode_estimates
+
+        source = episode_estimates(logs, geo, SegmentOptions(
+            estimate=options,
+            min_duration_s=DEFAULT_MIN_DURATION_S if min_duration is None else min_duration))
+    with progress(source, len(logs), "estimating") as bar:
         for result in bar:
             if result.error is not None:
                 if len(logs) == 1:
@@ -114,6 +131,8 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 results.append(result)
             else:
                 gate = quality_failures([result], require_std)
+                if segments is not None and result.episode is None:
+                    gate.append(f"{result.log}: no contact episode found")
                 reasons.extend(gate)
                 # The report says why the gate failed, not only stderr (exit 3 keeps the report).
                 prefix = f"{result.log}: "

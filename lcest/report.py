@@ -95,6 +95,10 @@ def format_estimates(results: Sequence[LogEstimate]) -> str:
             continue
         head = f"{result.log}  ({result.samples_used} samples"
         head += f", topic {result.topic})" if result.topic else ")"
+        if result.episode is not None:
+            span = result.episode
+            head += (f"  episode {span.index} (group {span.group}): {span.start_s:.3f} to "
+                     f"{span.end_s:.3f} s")
         lines = [head]
         for contact in result.contacts:
             lines.extend(format_contact(contact))

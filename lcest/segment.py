@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -854,3 +854,83 @@ def segment_log(
         if len(joint_log) == 0:
             joint_log = load_window(path, estimate_options)  # raises its "no samples" error
     return segment_joint_log(joint_log, geometry, options, origin_ns=origin)
+
+
+def episode_estimates(
+    paths: Sequence[str],
+    geometry: Geometry,
+    options: SegmentOptions | None = None,
+) -> Iterator[LogEstimate]:
+    """``lcest estimate --segments auto``: one `LogEstimate` per episode of every log, in order.
+
+    Each has ``episode`` set and one contact.  A log without an episode gives one result without
+    contacts that says so in its warnings; a log that fails gives one with ``error`` set (as
+    `lcest.estimate.estimate_many` does), so batch runs go on.
+    """
+    for path in paths:
+        try:
+            segmentations = segment_log(path, geometry, options)
+        except LcestError as exc:
+            yield LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
+            continue
+        found = False
+        for segmentation in segmentations:
+            for episode in segmentation.episodes:
+                found = True
+                yield replace(episode.estimate, log=path)
+        if not found:
+            first = segmentations[0]
+            names = ", ".join(s.contact for s in segmentations)
+            yield LogEstimate(
+                log=path, topic=first.topic, samples_used=first.samples, contacts=(),
+                warnings=(*first.warnings, f"{NO_EPISODE}: no stretch of the log is consistent "
+                          f"with one stationary contact ({names})"),
+            )
+
+
+#: Warning (and quality-gate reason) of a log in which segmenting found no contact episode.
+NO_EPISODE = "no contact episode found"
+
+
+def format_segmentations(results: Sequence[Segmentation]) -> str:
+    """The human table of ``lcest segment``: the timeline, then each episode's estimate."""
+    from lcest.report import format_contact
+
+    blocks = []
+    for result in results:
+        source = "given" if result.sigma_source == "given" else "from short windows"
+        groups = len(result.groups())
+        lines = [
+            f"{result.log}  contact {result.contact}: {result.samples} samples over "
+            f"{result.duration_s:.3f} s, sigma {result.sigma * 1e3:.3f} mm ({source}); "
+            f"{len(result.episodes)} episode{'s' * (len(result.episodes) != 1)} in {groups} "
+            f"group{'s' * (groups != 1)}"
+        ]
+        for segment in result.segments:
+            what = "free motion" if segment.episode is None else (
+                f"episode {segment.episode} (group "
+                f"{result.episodes[segment.episode].span.group})")
+            lines.append(f"  {segment.start_s:10.3f} - {segment.end_s:10.3f} s  "
+                         f"{segment.stop_index - segment.start_index:8d} samples  {what}")
+        for episode in result.episodes:
+            span = episode.span
+            lines.append("")
+            lines.append(f"  episode {span.index}: --start {_floor_us(span.start_s)} --end "
+                         f"{_ceil_us(span.end_s)} "
+                         f"({span.samples} samples, group {span.group}, rms residual "
+                         f"{episode.rms_ratio:.2f} sigma)")
+            lines.extend("  " + line for line in format_contact(episode.estimate.contacts[0]))
+        lines.extend(f"  warning: {w}" for w in result.warnings)
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
+
+
+def _floor_us(seconds: float) -> str:
+    """``seconds`` rounded down to the microsecond: as ``--start`` it keeps the episode's first
+    sample (a shorter figure than the float's repr, the same samples at any rate below 1 MHz)."""
+    return f"{math.floor(seconds * 1e6 + 1e-6) / 1e6:.6f}".rstrip("0").rstrip(".")
+
+
+def _ceil_us(seconds: float) -> str:
+    """``seconds`` rounded up to the microsecond (for ``--end``, see `_floor_us`)."""
+    return f"{math.ceil(seconds * 1e6 - 1e-6) / 1e6:.6f}".rstrip("0").rstrip(".")
