@@ -7,7 +7,7 @@ import re
 import click
 from lcest.cli.options import make_read_options, read_options, solve_options
 
-KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
+KIND_CHOICES = ("sensing", "residuals", "calibration", "observability", "segments")
 
 
 def _parse_size(
@@ -34,7 +34,8 @@ def _parse_size(
               help="sensing: poses of the contact shape and the estimate (the paper's Fig. 5); "
                    "residuals: distances per sample; observability: eigenvalues and the weakest "
                    "direction; calibration: calibrates G.yaml on the logs (as lcest calibrate) and shows "
-                   "contacts before/after, parameter changes and identifiability.")
+                   "contacts before/after, parameter changes and identifiability; segments: "
+                   "the contact episodes of a long log on the time axis (as lcest segment).")
 @click.option("-o", "--output", required=True, metavar="FIG.png|svg|pdf",
               help="Figure file; the format follows the extension ('-': PNG on stdout).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
@@ -91,6 +92,15 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
         plots.render_calibration(logs, geo, output, options=options,
                                  figure_options=figure_options, reference=reference,
                                  calibrated=calibrated, truths=truths)
+        return
+    if kind == "segments":
+        from dataclasses import replace
+
+        from lcest.plot_segments import render_segments
+        from lcest.segment import SegmentOptions
+
+        render_segments(logs, geo, output, figure_options=figure_options, options=SegmentOptions(
+            estimate=replace(options, keep_residuals=False, loss="linear")))
         return
     _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
     plots.render(kind, traces, output, options=figure_options)

@@ -828,6 +828,24 @@ def segment_joint_log(
     return results
 
 
+def read_for_segmenting(path: str, options: SegmentOptions | None = None) -> tuple[JointLog, int]:
+    """The log at ``path`` cut to ``options.estimate``'s --start/--end, and the stamp (ns) of
+    the whole log's first sample, from which episode times are measured."""
+    from lcest.estimate import EstimateOptions, load_window
+    from lcest.formats import read_log
+
+    estimate_options = (options or SegmentOptions()).estimate or EstimateOptions()
+    whole = read_log(path, estimate_options.read)
+    if len(whole) == 0:
+        return load_window(path, estimate_options), 0  # raises its "no samples" error
+    joint_log = whole.window(estimate_options.start_s, estimate_options.end_s)
+    if len(joint_log) == 0:
+        raise LcestError(path, f"no samples between --start {estimate_options.start_s} s and "
+                         f"--end {estimate_options.end_s} s (the log spans 0 to "
+                         f"{whole.duration_s:.3f} s)")
+    return joint_log, int(whole.stamps_ns[0])
+
+
 def segment_log(
     path: str,
     geometry: Geometry,
@@ -838,21 +856,7 @@ def segment_log(
     Times stay measured from the first sample of the whole log, so an episode's ``start`` and
     ``end`` given to ``lcest estimate --start/--end`` select exactly its samples.
     """
-    from lcest.estimate import EstimateOptions, load_window
-    from lcest.formats import read_log
-
-    options = options or SegmentOptions()
-    estimate_options = options.estimate or EstimateOptions()
-    if estimate_options.start_s is None and estimate_options.end_s is None:
-        joint_log = read_log(path, estimate_options.read)
-        origin = int(joint_log.stamps_ns[0]) if len(joint_log) else None
-    else:
-        whole = read_log(path, estimate_options.read)
-        origin = int(whole.stamps_ns[0]) if len(whole) else None
-        joint_log = load_window(path, estimate_options) if len(whole) == 0 else whole.window(
-            estimate_options.start_s, estimate_options.end_s)
-        if len(joint_log) == 0:
-            joint_log = load_window(path, estimate_options)  # raises its "no samples" error
+    joint_log, origin = read_for_segmenting(path, options)
     return segment_joint_log(joint_log, geometry, options, origin_ns=origin)
 
 
