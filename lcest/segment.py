@@ -72,7 +72,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -108,12 +108,17 @@ IntArray = NDArray[np.intp]
 #: fits a stationary point to 2.5-2.8 sigma over half a second (PUMA forearm edge, measured),
 #: so 2 separates them with a margin both ways.
 FREE_RATIO = 2.0
-#: Fewest identifiable noise windows for sigma to come from them alone (see `robust_sigma`).
-MIN_SIGMA_WINDOWS = 8
 #: Shortest episode when the user does not say (seconds): a sensing motion lasts seconds.
-DEFAULT_MIN_DURATION_S = 1.0
+DEFAULT_MIN_DURATION_S = 2.0
 #: Fewest samples of a noise window and of an episode, whatever the rate.
 MIN_WINDOW = 10
+#: Samples per window of the sigma estimate: short, so that even free motion fits to its noise
+#: over most of them (its misfit grows with the window's length; see `robust_sigma`).
+SIGMA_WINDOW = 12
+#: The drifting-point blocks' sigma, which fits free motion too, bounds the estimate from above
+#: by this factor: on the PUMA forearm edge it measured 0.6 of the contact noise in contact and
+#: 0.7-1.0 in fast free motion, where stationary windows overestimate it 5-30 times.
+SIGMA_CAP = 2.0
 #: Quantile of the window variances that estimates sigma^2 (see the module docstring).
 SIGMA_QUANTILE = 0.25
 #: Episodes whose points differ by less than this many combined std on every axis are grouped.
@@ -130,10 +135,12 @@ Kind = Literal["contact", "free"]
 # O(1) window costs from prefix sums
 
 
-def _pair_products(vectors: FloatArray) -> FloatArray:
+def _pair_products(vectors: FloatArray, out: FloatArray | None = None) -> FloatArray:
     """Per row the 6 unique products (xx, xy, xz, yy, yz, zz) of a 3-vector."""
-    x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
-    return np.column_stack([x * x, x * y, x * z, y * y, y * z, z * z])
+    out = np.empty((len(vectors), 6)) if out is None else out
+    for column, (j, k) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        np.multiply(vectors[:, j], vectors[:, k], out=out[:, column])
+    return out
 
 
 def _symmetric(six: FloatArray) -> FloatArray:
@@ -177,38 +184,46 @@ class WindowCosts:
         self.origin = trans.mean(axis=0) if len(trans) else np.zeros(3)
         shifted = trans - self.origin
         shape = spec.shape
+        # the per-sample terms are written into the prefix-sum array and summed in place: on
+        # a million samples every extra (n, 10) array costs as much as the sums themselves
         if spec.environment == "point":
             self.components = {"edge": 2, "face": 1, "point": 3}[shape.type]
             self.parameters = 3
-            terms = self._point_terms(shape, rot, shifted)
+            self._prefix = np.zeros((self.size + 1, 10))
+            self._point_terms(shape, rot, shifted, self._prefix[1:])
         else:
             self.components = 1 if spec.environment == "plane" else 2
             self.parameters = 3 if spec.environment == "plane" else 4
             centre = shape.center if isinstance(shape, Sphere) else shape.point  # type: ignore[union-attr]
             points = transform_points(rot, shifted, np.asarray(centre, dtype=np.float64))
-            terms = np.hstack([_pair_products(points), points])
-        self._prefix = np.zeros((self.size + 1, terms.shape[1]))
-        np.cumsum(terms, axis=0, out=self._prefix[1:])
+            self._prefix = np.zeros((self.size + 1, 9))
+            _pair_products(points, out=self._prefix[1:, :6])
+            self._prefix[1:, 6:9] = points
+        self._noise = self._noise_variances(self._prefix[1:], min(SIGMA_WINDOW, max(self.size, 1)))
+        np.cumsum(self._prefix[1:], axis=0, out=self._prefix[1:])
 
     @staticmethod
-    def _point_terms(shape: Any, rot: FloatArray, shifted: FloatArray) -> FloatArray:
-        """Columns: 6 direction products, g = G^T h (3), h^T h (1)."""
+    def _point_terms(shape: Any, rot: FloatArray, shifted: FloatArray, terms: FloatArray) -> None:
+        """Fill ``terms`` (n, 10): 6 direction products, g = G^T h (3), h^T h (1)."""
+        if isinstance(shape, Point):
+            x = transform_points(rot, shifted, shape.point)
+            terms[:, 6:9] = x
+            terms[:, 9] = np.einsum("na,na->n", x, x)
+            return
+        assert isinstance(shape, (Edge, Face))
+        vector = shape.direction if isinstance(shape, Edge) else shape.normal
+        point = transform_points(rot, shifted, shape.point)
+        direction = rotate_vectors(rot, vector)
+        _pair_products(direction, out=terms[:, :6])
+        along = np.einsum("na,na->n", direction, point)
         if isinstance(shape, Edge):
-            edge_point = transform_points(rot, shifted, shape.point)
-            direction = rotate_vectors(rot, shape.direction)
-            along = np.einsum("na,na->n", direction, edge_point)
-            g = edge_point - direction * along[:, None]
-            hh = np.einsum("na,na->n", edge_point, edge_point) - along**2
-            return np.hstack([_pair_products(direction), g, hh[:, None]])
-        if isinstance(shape, Face):
-            face_point = transform_points(rot, shifted, shape.point)
-            normal = rotate_vectors(rot, shape.normal)
-            offset = np.einsum("na,na->n", normal, face_point)
-            return np.hstack([_pair_products(normal), normal * offset[:, None], (offset**2)[:, None]])
-        assert isinstance(shape, Point)
-        x = transform_points(rot, shifted, shape.point)
-        zeros = np.zeros((len(x), 6))
-        return np.hstack([zeros, x, np.einsum("na,na->n", x, x)[:, None]])
+            # g = (I - U U^T) A, h^T h = |A|^2 - (U.A)^2
+            np.subtract(point, direction * along[:, None], out=terms[:, 6:9])
+            terms[:, 9] = np.einsum("na,na->n", point, point) - along**2
+        else:
+            # g = N (N.X), h^T h = (N.X)^2
+            np.multiply(direction, along[:, None], out=terms[:, 6:9])
+            terms[:, 9] = along**2
 
     def fit(self, starts: IntArray, stops: IntArray, sigma: float) -> WindowFit:
         """Fits of the windows ``[starts[i], stops[i])`` (sample indices, stops > starts)."""
@@ -232,7 +247,9 @@ class WindowCosts:
             normal = n[:, None, None] * eye
         b, c = sums[:, 6:9], sums[:, 9]
         values, vectors = np.linalg.eigh(normal)
-        tol = np.maximum(values[:, -1:], 0.0) * 1e-12
+        # a direction the motion did not explore (the edge turned by under MIN_DIRECTION_SPREAD)
+        # is not fitted: there the point would only chase the noise's own turns of the edge
+        tol = (n * MIN_DIRECTION_SPREAD)[:, None] if kind != "point" else np.zeros((len(n), 1))
         projected = np.einsum("mij,mi->mj", vectors, b)
         safe = np.where(values > tol, values, 1.0)
         explained = np.where(values > tol, projected**2 / safe, 0.0).sum(axis=1)
@@ -257,6 +274,58 @@ class WindowCosts:
             sse = n * (values[:, 0] + values[:, 1])
             identifiable = np.sqrt(values[:, 2]) >= needed
         return WindowFit(sse, identifiable, samples)
+
+    def noise_variances(self) -> tuple[FloatArray, int]:
+        """`_noise_variances` of `SIGMA_WINDOW`-sample blocks (computed with the sums)."""
+        return self._noise
+
+    def _noise_variances(self, per_sample: FloatArray, window: int) -> tuple[FloatArray, int]:
+        """Residual variance (m^2) of each block of ``window`` samples under a model that fits
+        any smooth motion, and its degrees of freedom.
+
+        Environment point: the point may drift linearly in time within the block (6 parameters),
+        which a free motion's instantaneous best point does to first order, so even fast free
+        motion fits to about its noise; a plane or a line is fitted as it is (a swept curve is
+        planar to second and straight to first order over a few samples).  The blocks are
+        summed directly, with time centred in each, not through the prefix sums: centring
+        global time sums would cancel most of their digits.
+        """
+        blocks = max(self.size // window, 1)
+        terms = per_sample[:blocks * window].reshape(blocks, window, -1)
+        if self.spec.environment != "point":
+            sums = terms.sum(axis=1)
+            mean = sums[:, 6:9] / window
+            scatter = _symmetric(sums[:, :6]) / window - np.einsum("mi,mj->mij", mean, mean)
+            values = np.clip(np.linalg.eigvalsh(scatter), 0.0, None)
+            sse = window * (values[:, 0] if self.spec.environment == "plane"
+                            else values[:, 0] + values[:, 1])
+            dof = self.components * window - self.parameters
+            return sse / dof, dof
+        t = (np.arange(window) - 0.5 * (window - 1)) / window
+        sums = [np.einsum("w,bwc->bc", t**power, terms) for power in range(3)]
+        kind = self.spec.shape.type
+        eye = np.eye(3)[None]
+        weights = [float((t**power).sum()) for power in range(3)]
+
+        def normal(k: int) -> FloatArray:
+            products = _symmetric(sums[k][:, :6])
+            if kind == "edge":
+                return weights[k] * eye - products
+            if kind == "face":
+                return products
+            return np.broadcast_to(weights[k] * eye, (blocks, 3, 3))
+
+        matrix = np.empty((blocks, 6, 6))
+        matrix[:, :3, :3], matrix[:, :3, 3:] = normal(0), normal(1)
+        matrix[:, 3:, :3], matrix[:, 3:, 3:] = normal(1), normal(2)
+        rhs = np.hstack([sums[0][:, 6:9], sums[1][:, 6:9]])
+        values, vectors = np.linalg.eigh(matrix)
+        # directions the block's motion does not determine are left out, not fitted to noise
+        kept = values > window * MIN_DIRECTION_SPREAD
+        projected = np.einsum("mij,mi->mj", vectors, rhs)
+        explained = np.where(kept, projected**2 / np.where(kept, values, 1.0), 0.0).sum(axis=1)
+        dof = self.components * window - kept.sum(axis=1)
+        return np.maximum(sums[0][:, 9] - explained, 0.0) / dof, int(np.median(dof))
 
     def best_feature(self, start: int, stop: int) -> tuple[FloatArray, ...]:
         """The best-fitting feature of ``[start, stop)`` in shifted coordinates: ``(point,)``,
@@ -314,22 +383,35 @@ def window_samples(rate_hz: float, min_samples: int) -> int:
 
 
 def robust_sigma(costs: WindowCosts, window: int) -> float:
-    """sigma (m) from the lower quartile of short windows' residual variances (module docstring)."""
-    from scipy.stats import chi2
+    """sigma (m) of the distance residual, robustly from the log itself (module docstring).
 
-    starts = np.arange(0, max(costs.size - window, 0) + 1, max(window // 2, 1))
-    if len(starts) == 0 or costs.size < window:
+    The lower quartile of the residual variances of windows of ``window`` samples that
+    determine a stationary contact, over the same quartile of ``chi2(dof) / dof``: unbiased
+    while at least a quarter of those windows are in contact.  A log mostly in free motion has
+    few such windows and their quartile is far above the noise, so the estimate is capped at
+    `SIGMA_CAP` times the same quartile of `SIGMA_WINDOW`-sample blocks fitted with a drifting
+    point (`WindowCosts.noise_variances`), which fit free motion about as well as contact.
+    """
+    if costs.size < window:
         raise SolverError(None, f"contact {costs.spec.name}: {costs.size} samples are too few to "
                           f"segment (need at least {window})")
+    starts = np.arange(0, costs.size - window + 1, max(window // 2, 1))
     fit = costs.fit(starts, starts + window, 1.0)
-    dof = costs.components * window - costs.parameters
-    # windows at rest fit any point to the noise of that pose, which can be a fraction of the
-    # noise along a sweep: only windows whose motion determines a contact, when there are enough
-    use = fit.identifiable if int(fit.identifiable.sum()) >= MIN_SIGMA_WINDOWS else slice(None)
-    variances = fit.sse[use] / dof
+    stationary = fit.sse[fit.identifiable] / (costs.components * window - costs.parameters)
+    drifting, dof = costs.noise_variances()
+    cap = SIGMA_CAP * _quartile_sigma(drifting, dof)
+    if len(stationary) == 0:
+        return cap
+    return min(_quartile_sigma(stationary, costs.components * window - costs.parameters), cap)
+
+
+def _quartile_sigma(variances: FloatArray, dof: int) -> float:
+    """sigma from the `SIGMA_QUANTILE` quantile of residual variances with ``dof`` each."""
+    from scipy.special import gammaincinv  # the chi2 quantile without importing scipy.stats
+
     quantile = float(np.quantile(variances, SIGMA_QUANTILE))
-    scale = float(chi2.ppf(SIGMA_QUANTILE, dof)) / dof
-    return math.sqrt(max(quantile / scale, 0.0))
+    chi2_quantile = 2.0 * float(gammaincinv(0.5 * dof, SIGMA_QUANTILE))
+    return math.sqrt(max(quantile / (chi2_quantile / dof), 0.0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -659,6 +741,28 @@ def _same_feature(first: LogEstimate, second: LogEstimate) -> bool:
     return False
 
 
+def _merge_same_feature(
+    pieces: list[tuple[int, int, Kind]],
+    estimate: Callable[[int, int], LogEstimate],
+) -> tuple[list[tuple[int, int, Kind]], list[LogEstimate | None]]:
+    """Estimate the contact pieces; join neighbours without free motion between them whose
+    estimates agree (`_same_feature`): one stationary contact, cut only because with tens of
+    thousands of samples the penalty no longer covers the model's small imperfections (the
+    sweep-dependent errors-in-variables bias).  A slip moves the point by far more than the std.
+    Returns the pieces and their estimates (None for free pieces)."""
+    results: list[LogEstimate | None] = [
+        estimate(a, b) if kind == "contact" else None for a, b, kind in pieces]
+    k = 0
+    while k + 1 < len(pieces):
+        first, second = results[k], results[k + 1]
+        if first is not None and second is not None and _same_feature(first, second):
+            pieces[k:k + 2] = [(pieces[k][0], pieces[k + 1][1], "contact")]
+            results[k:k + 2] = [estimate(pieces[k][0], pieces[k][1])]
+        else:
+            k += 1
+    return pieces, results
+
+
 def group_episodes(estimates: Sequence[LogEstimate]) -> list[int]:
     """Group index per episode: episodes at the same feature (`_same_feature`), transitively,
     share a group; groups are numbered in the order of their first episode."""
@@ -759,13 +863,17 @@ def segment_contact(
 
     origin = int(joint_log.stamps_ns[0]) if origin_ns is None else origin_ns
     times = (joint_log.stamps_ns - origin).astype(np.float64) * 1e-9
+
+    def estimate_piece(start: int, stop: int) -> LogEstimate:
+        return estimate_joint_log(joint_log.take(np.arange(start, stop)), geometry,
+                                  estimate_options)
+
+    pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece)
     estimates: list[LogEstimate] = []
     spans: list[tuple[int, int, float]] = []
-    for start, stop, kind in pieces:
-        if kind != "contact":
+    for (start, stop, kind), result in zip(pieces, piece_estimates, strict=True):
+        if result is None:
             continue
-        window_log = joint_log.take(np.arange(start, stop))
-        result = estimate_joint_log(window_log, geometry, estimate_options)
         estimates.append(result)
         sse = costs.sse(start, stop)
         rms = math.sqrt(sse / max(costs.components * (stop - start), 1))

@@ -96,6 +96,7 @@ from lcest.shapes import (
 
 if TYPE_CHECKING:
     from lcest.geometry import Geometry
+    from lcest.jointlog import JointLog
     from lcest.robot import RobotModel
 
 log = logging.getLogger(__name__)
@@ -106,6 +107,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_RATE_HZ = 100.0
 #: UNIX time of the first sample when the truth file does not say (2023-11-14).
 DEFAULT_START_TIME_S = 1_700_000_000.0
+DEFAULT_START_TIME_NS = round(DEFAULT_START_TIME_S * 1e9)
 #: Without noise every polished sample touches to within this distance (m).
 CONTACT_TOLERANCE = 1e-10
 #: Most samples solved one after another by continuation; denser logs are interpolated.
@@ -890,10 +892,7 @@ def _add_noise(plan: _Plan, clean: FloatArray, in_contact: NDArray[np.bool_],
                options: SimulationOptions) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Joint noise on every sample and outlier jumps on a fraction of the contact samples."""
     rng = np.random.default_rng(options.seed)
-    scale = np.array([
-        1e-3 if _is_prismatic(plan.robot, name) else math.pi / 180.0
-        for name in plan.robot.joint_names
-    ])
+    scale = _noise_scale(plan.robot)
     noisy = clean + rng.normal(size=clean.shape) * (options.noise_deg * scale)
     outlier = np.zeros(clean.shape[0], dtype=bool)
     contact_samples = np.flatnonzero(in_contact)
@@ -906,6 +905,50 @@ def _add_noise(plan: _Plan, clean: FloatArray, in_contact: NDArray[np.bool_],
         jumps = rng.normal(size=(n_outliers, len(moving))) * (OUTLIER_JUMP_DEG * scale[moving])
         noisy[picked[:, None], np.asarray(moving)[None, :]] += jumps
     return noisy, outlier
+
+
+def _noise_scale(robot: RobotModel) -> FloatArray:
+    """Per model joint: radians per degree (revolute) or metres per millimetre (prismatic)."""
+    return np.array([1e-3 if _is_prismatic(robot, name) else math.pi / 180.0
+                     for name in robot.joint_names])
+
+
+def free_motion(
+    geometry: Geometry,
+    waypoints: Sequence[Mapping[str, float]],
+    samples_per_leg: int,
+    *,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    noise_deg: float = 0.02,
+    seed: int = 0,
+) -> JointLog:
+    """A log of free motion only (no contact): smoothstep legs between consecutive
+    ``waypoints`` (joint name -> value, rad or m; joints not listed are 0), ``samples_per_leg``
+    samples each, with the joint noise of `simulate`.  For checks that nothing is found in it."""
+    from lcest.jointlog import JointLog, LogSource
+
+    robot = geometry.require_robot()
+    joint_map = dict(geometry.joint_names)
+    columns = {name: i for i, name in enumerate(robot.joint_names)}
+    stops = []
+    for k, waypoint in enumerate(waypoints):
+        values = np.zeros(len(robot.joint_names))
+        for name, value in waypoint.items():
+            values[columns[_model_joint(robot, joint_map, name, f"waypoints[{k}].{name}",
+                                        None)]] = value
+        stops.append(values)
+    if len(stops) < 2 or samples_per_leg < 1:
+        raise GeometryError(None, "free motion needs at least 2 waypoints and 1 sample per leg")
+    legs = [np.concatenate([stops[k][None], smooth_path(stops[k], stops[k + 1],
+                                                        samples_per_leg - 1)])
+            for k in range(len(stops) - 1)]
+    clean = np.concatenate([*legs, stops[-1][None]])
+    rng = np.random.default_rng(seed)
+    noisy = clean + rng.normal(size=clean.shape) * (noise_deg * _noise_scale(robot))
+    reverse = {model: logged for logged, model in joint_map.items()}
+    stamps = DEFAULT_START_TIME_NS + round(1e9 / rate_hz) * np.arange(len(clean), dtype=np.int64)
+    return JointLog(stamps, tuple(reverse.get(j, j) for j in robot.joint_names), noisy, None,
+                    None, LogSource(path="free-motion", format="simulated"))
 
 
 def _check_options(path: Path | None, options: SimulationOptions) -> None:

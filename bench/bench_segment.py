@@ -1,0 +1,171 @@
+"""`lcest segment`: speed on a 1M-sample log, boundary and point accuracy, false episodes.
+
+(a) speed: a simulated PUMA 560 forearm-edge log of N samples (default 1 000 000, 1 kHz) with
+    five episodes (one with a slip), approaches, releases and free motion between them, held in
+    memory; times one ``estimate_joint_log`` pass over the whole log (the baseline: reading
+    excluded from both) and ``segment_joint_log`` (segmenting plus estimating every episode), in
+    the same run.  Target (issue 15): under 20 s; the ratio is reported.
+(b) accuracy: ``--logs`` seeded 100 Hz logs of the same layout; per episode (a slip splits one
+    into two) the largest boundary error in samples and the largest |error| / std of the point.
+    Targets: boundaries within 10 samples, points within 3 std.
+(c) false episodes: ``--free`` seeded logs of pure free motion (random waypoints of joints 1-5,
+    smoothstep legs of 2 s); the share of logs in which any episode is found.  Target: < 1 %.
+
+    python bench/bench_segment.py                       # all three, 1M samples, 20 + 100 logs
+    python bench/bench_segment.py --samples 200000 --logs 5 --free 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+GEOMETRY = HERE.parent / "sample_logs" / "puma_true.yaml"
+
+#: Start configurations of the bundled sample sessions (sample_logs/puma_truth.yaml).
+STARTS = [
+    {"joint1": 0.0, "joint2": 0.3, "joint3": -1.9, "joint5": 0.3},
+    {"joint1": 0.5, "joint2": 0.5, "joint3": -2.2, "joint5": 0.3},
+    {"joint1": -0.45, "joint2": -0.1, "joint3": -1.35, "joint5": 0.3},
+    {"joint1": 0.9, "joint2": 0.15, "joint3": -1.6, "joint4": 0.5},
+    {"joint1": -0.9, "joint2": 0.6, "joint3": -2.0, "joint6": 1.0},
+]
+
+
+def long_truth(rate_hz: float, contact_s: float, free_s: float, approach_s: float = 0.5,
+               cycles: float = 2.0) -> dict[str, Any]:
+    """Five forearm-edge episodes of ``contact_s`` seconds, ``free_s`` apart; the first slips
+    2 cm upwards half way."""
+    episodes = []
+    start = 1.0
+    for k, configuration in enumerate(STARTS):
+        episode: dict[str, Any] = {
+            "start": start, "end": start + contact_s,
+            "environment": {"touch": {"along": 0.25}},
+            "motion": {"start": configuration, "sweep": {"joint2": [-0.15, 0.15]},
+                       "solve": ["joint3"], "cycles": cycles},
+        }
+        if k == 0:
+            episode["slip"] = {"at": start + contact_s / 2, "shift": [0.0, 0.0, 0.02]}
+        episodes.append(episode)
+        start += contact_s + 2 * approach_s + free_s
+    return {"lcest": 1, "rate_hz": rate_hz, "sessions": [
+        {"name": "long", "contact": "forearm_edge", "approach": approach_s, "episodes": episodes}]}
+
+
+def simulate_long(truth: dict[str, Any], seed: int) -> tuple[Any, Any, Any]:
+    from lcest.geometry import load_geometry
+    from lcest.jointlog import JointLog, LogSource
+    from lcest.simulate import SimulationOptions, simulate, truth_from_dict
+
+    geometry = load_geometry(GEOMETRY)
+    sim = simulate(geometry, truth_from_dict(truth), SimulationOptions(noise_deg=0.02, seed=seed))
+    joint_log = JointLog(sim.stamps_ns, sim.joint_names, sim.position, None, None,
+                         LogSource(path="long", format="simulated"))
+    return geometry, sim, joint_log
+
+
+def true_pieces(sim: Any) -> list[tuple[int, int, np.ndarray]]:
+    """(start, stop, point) of every stationary contact of a simulated long log."""
+    pieces = []
+    for episode in sim.episodes:
+        cuts = [episode.start_index, *([episode.slip_index] if episode.slip_index else []),
+                episode.stop_index]
+        for k in range(len(cuts) - 1):
+            pieces.append((cuts[k], cuts[k + 1], episode.environments[k].point))
+    return pieces
+
+
+def speed(samples: int) -> dict[str, float]:
+    from lcest.estimate import estimate_joint_log
+    from lcest.segment import segment_joint_log
+
+    rate = 1000.0
+    free_s = 4.0
+    contact_s = (samples / rate - 1.0 - 5 * (1.0 + free_s)) / 5
+    geometry, sim, joint_log = simulate_long(long_truth(rate, contact_s, free_s, cycles=4), 0)
+    begin = time.perf_counter()
+    estimate_joint_log(joint_log, geometry)
+    estimate_s = time.perf_counter() - begin
+    begin = time.perf_counter()
+    result = segment_joint_log(joint_log, geometry)[0]
+    segment_s = time.perf_counter() - begin
+    worst = max((abs(a - e.start_index), abs(b - e.stop_index)) for (a, b, _), e in
+                zip(true_pieces(sim), result.episodes, strict=False))
+    print(f"speed: {len(joint_log)} samples, {len(result.episodes)} episodes found "
+          f"({len(true_pieces(sim))} true, worst boundary error {max(worst)} samples)")
+    print(f"  estimate (one pass) {estimate_s:6.2f} s")
+    print(f"  segment             {segment_s:6.2f} s   ratio {segment_s / estimate_s:.2f}")
+    return {"estimate_s": estimate_s, "segment_s": segment_s}
+
+
+def accuracy(logs: int) -> None:
+    from lcest.segment import segment_joint_log
+
+    boundary, z_worst, missed = [], [], 0
+    for seed in range(logs):
+        geometry, sim, joint_log = simulate_long(long_truth(100.0, 6.0, 2.0), 1000 + seed)
+        found = segment_joint_log(joint_log, geometry)[0].episodes
+        truth = true_pieces(sim)
+        if len(found) != len(truth):
+            missed += 1
+            continue
+        for (a, b, point), episode in zip(truth, found, strict=True):
+            contact = episode.estimate.contacts[0]
+            boundary.append(max(abs(a - episode.start_index), abs(b - episode.stop_index)))
+            z_worst.append(float(np.max(np.abs(contact.position - point) / contact.std)))
+    z = np.array(z_worst)
+    print(f"accuracy: {logs} logs, {len(boundary)} episodes; {missed} logs with a wrong count")
+    print(f"  boundary error (samples): median {np.median(boundary):.0f}, max {max(boundary)}")
+    print(f"  point |error|/std, worst axis: median {np.median(z):.2f}, max {z.max():.2f}, "
+          f"over 3: {np.mean(z > 3):.1%} of episodes (3 axes each: ~0.8 % expected)")
+
+
+def free_motion_rate(logs: int) -> None:
+    from lcest.geometry import load_geometry
+    from lcest.segment import segment_joint_log
+    from lcest.simulate import free_motion
+
+    geometry = load_geometry(GEOMETRY)
+    false = []
+    for seed in range(logs):
+        joint_log = free_motion(geometry, random_waypoints(seed), 200, seed=seed)
+        if segment_joint_log(joint_log, geometry)[0].episodes:
+            false.append(seed)
+    print(f"free motion: episodes found in {len(false)} of {logs} logs "
+          f"({len(false) / logs:.1%}); seeds {false}")
+
+
+def random_waypoints(seed: int, count: int = 5) -> list[dict[str, float]]:
+    """PUMA configurations for free motion: joints 1-5 uniform over a working range."""
+    rng = np.random.default_rng(seed)
+    return [{"joint1": rng.uniform(-1, 1), "joint2": rng.uniform(-0.5, 0.7),
+             "joint3": rng.uniform(-2.5, -1.2), "joint4": rng.uniform(-1, 1),
+             "joint5": rng.uniform(-1, 1)} for _ in range(count)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=1_000_000)
+    parser.add_argument("--logs", type=int, default=20)
+    parser.add_argument("--free", type=int, default=100)
+    args = parser.parse_args()
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, text=True,
+                            capture_output=True).stdout.strip()
+    print(f"commit {commit}")
+    if args.samples:
+        speed(args.samples)
+    if args.logs:
+        accuracy(args.logs)
+    if args.free:
+        free_motion_rate(args.free)
+
+
+if __name__ == "__main__":
+    main()
