@@ -371,6 +371,15 @@ class WindowCosts:
                  - 2.0 * sums[:, 6:9] @ (projector @ point) + n * float(point @ projector @ point))
         return np.maximum(value, 0.0)
 
+    def centroid(self, start: int, stop: int) -> FloatArray:
+        """World position (m) of the mean swept point of ``[start, stop)`` (plane, line): the
+        pivot of a plane's offset std.  Environment points need none: the log's mean link
+        origin is returned."""
+        if self.spec.environment == "point":
+            return np.asarray(self.origin, dtype=np.float64)
+        sums = self._prefix[stop] - self._prefix[start]
+        return np.asarray(sums[6:9] / max(stop - start, 1) + self.origin, dtype=np.float64)
+
     def sse(self, start: int, stop: int) -> float:
         """Minimised SSE (m^2) of one window ``[start, stop)``."""
         return float(self.fit(np.array([start]), np.array([stop]), 1.0).sse[0])
@@ -715,12 +724,15 @@ class Segmentation:
         }
 
 
-def _same_feature(first: LogEstimate, second: LogEstimate) -> bool:
+def _same_feature(first: LogEstimate, second: LogEstimate,
+                  pivots: tuple[FloatArray, FloatArray] | None = None) -> bool:
     """Whether two episodes touched the same environment feature within `GROUP_STDS` combined std.
 
     Points: every world axis within the combined std.  Planes: normals within the combined tilt
-    std and offsets within the combined offset std.  Lines: directions within the combined tilt
-    std and each line's point within the combined shift std of the other line.
+    std, and the two planes' heights at the midpoint of their ``pivots`` (the centroids of the
+    swept points, where each offset std holds; world metres) within the combined std there.
+    Lines: directions within the combined tilt std and each line's point within the combined
+    shift std of the other line.
     """
     a, b = first.contacts[0], second.contacts[0]
     combined = np.sqrt(a.std**2 + b.std**2)
@@ -730,8 +742,16 @@ def _same_feature(first: LogEstimate, second: LogEstimate) -> bool:
         return bool(np.all(np.abs(a.position - b.position) <= GROUP_STDS * combined))
     if a.plane is not None and b.plane is not None:
         angle = math.acos(float(np.clip(a.plane[0] @ b.plane[0], -1.0, 1.0)))
-        return (angle <= GROUP_STDS * float(np.hypot(combined[0], combined[1]))
-                and abs(a.plane[1] - b.plane[1]) <= GROUP_STDS * float(combined[2]))
+        if angle > GROUP_STDS * float(np.hypot(combined[0], combined[1])):
+            return False
+        if pivots is None:
+            return abs(a.plane[1] - b.plane[1]) <= GROUP_STDS * float(combined[2])
+        middle = 0.5 * (pivots[0] + pivots[1])
+        gap = (a.plane[1] - a.plane[0] @ middle) - (b.plane[1] - b.plane[0] @ middle)
+        lever = [float(np.linalg.norm(middle - pivot)) for pivot in pivots]
+        variance = sum(e.std[2] ** 2 + (arm * max(e.std[0], e.std[1])) ** 2
+                       for e, arm in zip((a, b), lever, strict=True))
+        return abs(gap) <= GROUP_STDS * math.sqrt(variance)
     if a.line is not None and b.line is not None:
         angle = math.acos(float(np.clip(abs(a.line[1] @ b.line[1]), 0.0, 1.0)))
         offset = b.line[0] - a.line[0]
@@ -744,6 +764,7 @@ def _same_feature(first: LogEstimate, second: LogEstimate) -> bool:
 def _merge_same_feature(
     pieces: list[tuple[int, int, Kind]],
     estimate: Callable[[int, int], LogEstimate],
+    centroid: Callable[[int, int], FloatArray],
 ) -> tuple[list[tuple[int, int, Kind]], list[LogEstimate | None]]:
     """Estimate the contact pieces; join neighbours without free motion between them whose
     estimates agree (`_same_feature`): one stationary contact, cut only because with tens of
@@ -755,7 +776,8 @@ def _merge_same_feature(
     k = 0
     while k + 1 < len(pieces):
         first, second = results[k], results[k + 1]
-        if first is not None and second is not None and _same_feature(first, second):
+        pivots = (centroid(*pieces[k][:2]), centroid(*pieces[k + 1][:2]))
+        if first is not None and second is not None and _same_feature(first, second, pivots):
             pieces[k:k + 2] = [(pieces[k][0], pieces[k + 1][1], "contact")]
             results[k:k + 2] = [estimate(pieces[k][0], pieces[k][1])]
         else:
@@ -763,9 +785,11 @@ def _merge_same_feature(
     return pieces, results
 
 
-def group_episodes(estimates: Sequence[LogEstimate]) -> list[int]:
-    """Group index per episode: episodes at the same feature (`_same_feature`), transitively,
-    share a group; groups are numbered in the order of their first episode."""
+def group_episodes(estimates: Sequence[LogEstimate],
+                   pivots: Sequence[FloatArray] | None = None) -> list[int]:
+    """Group index per episode: episodes at the same feature (`_same_feature`, with each
+    episode's swept-point centroid as pivot when given), transitively, share a group; groups are
+    numbered in the order of their first episode."""
     parent = list(range(len(estimates)))
 
     def root(i: int) -> int:
@@ -776,7 +800,8 @@ def group_episodes(estimates: Sequence[LogEstimate]) -> list[int]:
 
     for i in range(len(estimates)):
         for j in range(i + 1, len(estimates)):
-            if _same_feature(estimates[i], estimates[j]):
+            pair = None if pivots is None else (pivots[i], pivots[j])
+            if _same_feature(estimates[i], estimates[j], pair):
                 parent[root(j)] = root(i)
     numbers: dict[int, int] = {}
     return [numbers.setdefault(root(i), len(numbers)) for i in range(len(estimates))]
@@ -868,7 +893,7 @@ def segment_contact(
         return estimate_joint_log(joint_log.take(np.arange(start, stop)), geometry,
                                   estimate_options)
 
-    pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece)
+    pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece, costs.centroid)
     estimates: list[LogEstimate] = []
     spans: list[tuple[int, int, float]] = []
     for (start, stop, kind), result in zip(pieces, piece_estimates, strict=True):
@@ -878,7 +903,8 @@ def segment_contact(
         sse = costs.sse(start, stop)
         rms = math.sqrt(sse / max(costs.components * (stop - start), 1))
         spans.append((start, stop, rms / problem.sigma))
-    groups = group_episodes(estimates)
+    pivots = [costs.centroid(start, stop) for start, stop, _ in spans]
+    groups = group_episodes(estimates, pivots)
     episodes: list[Episode] = []
     for index, ((start, stop, ratio), result, group) in enumerate(
             zip(spans, estimates, groups, strict=True)):
