@@ -74,13 +74,21 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     feature = simulated.environment.to_yaml()
     (kind, value), = feature.items()
     where = "stdout" if output == "-" else written
+    episodes = f" in {len(simulated.episodes)} episodes" if simulated.episodes else ""
     click.echo(
         f"{where}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
-        f"contact, {int(simulated.outlier.sum())} outliers) of session {simulated.session}; "
+        f"contact{episodes}, {int(simulated.outlier.sum())} outliers) of session "
+        f"{simulated.session}; "
         f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
         f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m",
         err=output == "-",
     )
+    rate = truth_file.rate_hz
+    for episode in simulated.episodes:
+        slip = ("" if episode.slip_index is None
+                else f", slip at {episode.slip_index / rate:.3f} s")
+        click.echo(f"  episode {episode.index}: contact {episode.start_index / rate:.3f} to "
+                   f"{episode.stop_index / rate:.3f} s{slip}", err=output == "-")
 
 
 def _fmt(value: object) -> str:

@@ -1066,9 +1066,15 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
 def _floor_us(seconds: float) -> str:
     """``seconds`` rounded down to the microsecond: as ``--start`` it keeps the episode's first
     sample (a shorter figure than the float's repr, the same samples at any rate below 1 MHz)."""
-    return f"{math.floor(seconds * 1e6 + 1e-6) / 1e6:.6f}".rstrip("0").rstrip(".")
+    value = math.floor(seconds * 1e6) / 1e6
+    if value > seconds:
+        value -= 1e-6
+    return f"{value:.6f}".rstrip("0").rstrip(".")
 
 
 def _ceil_us(seconds: float) -> str:
     """``seconds`` rounded up to the microsecond (for ``--end``, see `_floor_us`)."""
-    return f"{math.ceil(seconds * 1e6 - 1e-6) / 1e6:.6f}".rstrip("0").rstrip(".")
+    value = math.ceil(seconds * 1e6) / 1e6
+    if value < seconds:
+        value += 1e-6
+    return f"{value:.6f}".rstrip("0").rstrip(".")
