@@ -157,7 +157,7 @@ def main() -> None:
     parser.add_argument("--free", type=int, default=100)
     args = parser.parse_args()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, text=True,
-                            capture_output=True).stdout.strip()
+                            capture_output=True, check=False).stdout.strip()
     print(f"commit {commit}")
     if args.samples:
         speed(args.samples)

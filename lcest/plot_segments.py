@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.segment import FREE_RATIO, Segmentation, WindowCosts
+from lcest.segment import Segmentation, WindowCosts
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -618,14 +618,15 @@ def _check_pieces(problem: _Problem, pieces: list[tuple[int, int, Kind]],
             continue
         cursor = start
         parts = _consistent(problem, start, stop, window)
-        for k, (part_start, part_stop) in enumerate(parts):
+        for k, (part_start, part_end) in enumerate(parts):
+            stop_here = part_end
             # neighbouring parts around one misfitting window overlap: meet half way
-            if k + 1 < len(parts) and parts[k + 1][0] < part_stop:
-                part_stop = (parts[k + 1][0] + part_stop) // 2
-                parts[k + 1] = (part_stop, parts[k + 1][1])
+            if k + 1 < len(parts) and parts[k + 1][0] < part_end:
+                stop_here = (parts[k + 1][0] + part_end) // 2
+                parts[k + 1] = (stop_here, parts[k + 1][1])
             out += [(cursor, max(part_start, cursor), "free"),
-                    (max(part_start, cursor), part_stop, "contact")]
-            cursor = part_stop
+                    (max(part_start, cursor), stop_here, "contact")]
+            cursor = stop_here
         out.append((cursor, stop, "free"))
     return _merge_free(out)
 
@@ -747,9 +748,9 @@ def _same_feature(first: LogEstimate, second: LogEstimate,
         if pivots is None:
             return abs(a.plane[1] - b.plane[1]) <= GROUP_STDS * float(combined[2])
         middle = 0.5 * (pivots[0] + pivots[1])
-        gap = (a.plane[1] - a.plane[0] @ middle) - (b.plane[1] - b.plane[0] @ middle)
+        gap = float((a.plane[1] - a.plane[0] @ middle) - (b.plane[1] - b.plane[0] @ middle))
         lever = [float(np.linalg.norm(middle - pivot)) for pivot in pivots]
-        variance = sum(e.std[2] ** 2 + (arm * max(e.std[0], e.std[1])) ** 2
+        variance = sum(float(e.std[2]) ** 2 + (arm * float(max(e.std[0], e.std[1]))) ** 2
                        for e, arm in zip((a, b), lever, strict=True))
         return abs(gap) <= GROUP_STDS * math.sqrt(variance)
     if a.line is not None and b.line is not None:
@@ -896,7 +897,7 @@ def segment_contact(
     pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece, costs.centroid)
     estimates: list[LogEstimate] = []
     spans: list[tuple[int, int, float]] = []
-    for (start, stop, kind), result in zip(pieces, piece_estimates, strict=True):
+    for (start, stop, _), result in zip(pieces, piece_estimates, strict=True):
         if result is None:
             continue
         estimates.append(result)

@@ -1305,7 +1305,7 @@ def _away_path(plan: _Plan, environment: EnvironmentTruth, config: FloatArray, s
     delta[np.asarray(moving)] = APPROACH_DISTANCE * direction / math.sqrt(rank)
     s = (np.arange(samples) + 1.0) / samples if release else np.arange(samples) / samples
     ease = s * s * (3.0 - 2.0 * s)
-    values = config[None] + ((ease if release else 1.0 - ease))[:, None] * delta[None]
+    values = config[None] + (ease if release else 1.0 - ease)[:, None] * delta[None]
     distance = constraint.distance(values)
     if np.any(distance <= 0.0) or (jac.shape[1] == 1 and np.any(constraint.residual(values) < 0)):
         raise GeometryError(path, "an approach or release path would cross the contact; "

@@ -198,7 +198,8 @@ def _linear_specs() -> str:
 lcest: 1
 robot: puma560
 contacts:
-  - {name: edge, link: link3, shape: {type: edge, point: [0.06, -0.045, 0], direction: [0, 0, 1]}, environment: point}
+  - {name: edge, link: link3, environment: point,
+     shape: {type: edge, point: [0.06, -0.045, 0], direction: [0, 0, 1]}}
   - {name: face, link: link3, shape: {type: face, point: [0.06, 0, 0], normal: [1, 0, 0]}, environment: point}
   - {name: tip, link: link6, shape: {type: point, point: [0, 0, 0.1]}, environment: point}
   - {name: probe, link: link6, shape: {type: point, point: [0, 0, 0.1]}, environment: plane}
@@ -303,7 +304,7 @@ def test_ur5_plane_touched_twice_is_one_group(ur5):
                                         ur5_episode(9.0, 15.0, 0.6, table, sweep)],
                                        contact="probe"))
     sim = simulate(ur5, truth, SimulationOptions(noise_deg=0.02, seed=8))
-    segmentation = [s for s in segment_joint_log(as_log(sim), ur5) if s.contact == "probe"][0]
+    segmentation = next(s for s in segment_joint_log(as_log(sim), ur5) if s.contact == "probe")
     check_against_truth(segmentation, sim, ur5)
     assert [e.span.group for e in segmentation.episodes] == [0, 0]
 

@@ -125,6 +125,7 @@ def test_estimate_segments_auto_gives_one_result_per_episode(run_cli, long_log):
 
 def test_estimate_segments_auto_without_contact_fails_the_gate(run_cli, tmp_path):
     from lcest.formats.writers import write_log
+
     from lcest.geometry import load_geometry
     from lcest.simulate import free_motion
 
