@@ -43,6 +43,22 @@ without either the shape's own point (edge, face, point) is used.  For a ``plane
 is given explicitly instead, the start configuration only needs to be near the contact: it is first
 moved onto it along the ``solve`` joints.
 
+Long logs
+---------
+A session may give ``episodes:`` instead of ``environment:`` and ``motion:``: a long log with
+several contact episodes (``lcest segment``'s test data).  Each episode has ``start`` and ``end``
+(seconds from the log start: its first sample in contact and the first after it), an
+``environment`` and a ``motion`` as a session has (the sweep runs over the episode), and
+optionally ``slip: {at: S, shift: [dx, dy, dz]}``: at S seconds the environment point jumps by
+the shift (world, metres) and the contact goes on there (the solve joints move onto it; point
+environments only).  The session may add ``approach`` (seconds of approach before and of release
+after each episode, default 0.5) and ``duration`` (seconds of log, default 1 s after the last
+release).  So the truth file records every boundary; `SimulatedLog.episodes` gives them in
+samples.  Before the first approach the robot rests where it starts, after the last release
+where it ends; between episodes it moves freely, smoothly through a detour (`_free_leg`).
+Approaches and releases move every joint of the contact link along the minimum-norm direction
+off the contact (`_away_path`).  ``--samples`` and ``--approach`` do not apply to such sessions.
+
 How the motion is made
 ----------------------
 The swept joints follow ``offset = high * sin(phi)`` while ``sin(phi) >= 0`` and ``-low * sin(phi)``
