@@ -25,17 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from lcest.simulate import load_truth
+
 HERE = Path(__file__).resolve().parent
 GEOMETRY = HERE.parent / "sample_logs" / "puma_true.yaml"
 
-#: Start configurations of the bundled sample sessions (sample_logs/puma_truth.yaml).
-STARTS = [
-    {"joint1": 0.0, "joint2": 0.3, "joint3": -1.9, "joint5": 0.3},
-    {"joint1": 0.5, "joint2": 0.5, "joint3": -2.2, "joint5": 0.3},
-    {"joint1": -0.45, "joint2": -0.1, "joint3": -1.35, "joint5": 0.3},
-    {"joint1": 0.9, "joint2": 0.15, "joint3": -1.6, "joint4": 0.5},
-    {"joint1": -0.9, "joint2": 0.6, "joint3": -2.0, "joint6": 1.0},
-]
+#: Start configurations of the bundled sample sessions (the motions that made sample_logs/).
+STARTS = [dict(session.motion.start)
+          for session in load_truth(HERE.parent / "sample_logs" / "puma_truth.yaml").sessions]
 
 
 def long_truth(rate_hz: float, contact_s: float, free_s: float, approach_s: float = 0.5,

@@ -883,13 +883,19 @@ def simulate(
     in_contact = np.zeros(clean.shape[0], dtype=bool)
     in_contact[n_approach:] = True
 
-    noisy, outlier = _add_noise(plan, clean, in_contact, options)
-
-    names, columns_noisy, columns_clean = _log_columns(geometry, chosen, noisy, clean)
-    period_ns = round(1e9 / truth.rate_hz)
-    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
     log.info("simulated %s: %d samples (%d approach), contact error %.2g m", chosen.name,
              clean.shape[0], n_approach, max_error)
+    return _noisy_log(geometry, truth, chosen, plan, clean, in_contact, options, max_error)
+
+
+def _noisy_log(geometry: Geometry, truth: Truth, session: SessionTruth, plan: _Plan,
+               clean: FloatArray, in_contact: NDArray[np.bool_], options: SimulationOptions,
+               max_error: float, episodes: tuple[SimulatedEpisode, ...] = ()) -> SimulatedLog:
+    """The `SimulatedLog` of clean joint values: noise and outliers added, log columns, stamps."""
+    noisy, outlier = _add_noise(plan, clean, in_contact, options)
+    names, columns_noisy, columns_clean = _log_columns(geometry, session, noisy, clean)
+    period_ns = round(1e9 / truth.rate_hz)
+    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
     return SimulatedLog(
         stamps_ns=stamps,
         joint_names=names,
@@ -899,8 +905,9 @@ def simulate(
         outlier=outlier,
         spec=plan.spec,
         environment=plan.environment,
-        session=chosen.name,
+        session=session.name,
         max_contact_error=max_error,
+        episodes=episodes,
     )
 
 
@@ -1413,22 +1420,7 @@ def _simulate_episodes(geometry: Geometry, truth: Truth, session: SessionTruth,
     clean = np.concatenate(pieces)
     in_contact = np.concatenate(contact_mask)
     _warn_limits(first_plan.robot, clean, session.name)
-    noisy, outlier = _add_noise(first_plan, clean, in_contact, options)
-    names, columns_noisy, columns_clean = _log_columns(geometry, session, noisy, clean)
-    period_ns = round(1e9 / rate)
-    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
     log.info("simulated %s: %d samples, %d episodes, contact error %.2g m", session.name,
              clean.shape[0], len(episodes), worst)
-    return SimulatedLog(
-        stamps_ns=stamps,
-        joint_names=names,
-        position=columns_noisy,
-        clean_position=columns_clean,
-        in_contact=in_contact,
-        outlier=outlier,
-        spec=first_plan.spec,
-        environment=first_plan.environment,
-        session=session.name,
-        max_contact_error=worst,
-        episodes=tuple(episodes),
-    )
+    return _noisy_log(geometry, truth, session, first_plan, clean, in_contact, options, worst,
+                      tuple(episodes))

@@ -16,19 +16,14 @@ from lcest.geometry import load_geometry
 from lcest.jointlog import JointLog, LogSource
 from lcest.linear import accumulate
 from lcest.segment import SegmentOptions, WindowCosts, robust_sigma, segment_joint_log
-from lcest.simulate import SimulationOptions, free_motion, simulate, truth_from_dict
+from lcest.simulate import SimulationOptions, free_motion, load_truth, simulate, truth_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
 PUMA = REPO / "sample_logs" / "puma_true.yaml"
 
-#: Start configurations of three bundled sample sessions (sample_logs/puma_truth.yaml).
-PUMA_STARTS = [
-    {"joint1": 0.0, "joint2": 0.3, "joint3": -1.9, "joint5": 0.3},
-    {"joint1": 0.5, "joint2": 0.5, "joint3": -2.2, "joint5": 0.3},
-    {"joint1": -0.45, "joint2": -0.1, "joint3": -1.35, "joint5": 0.3},
-    {"joint1": 0.9, "joint2": 0.15, "joint3": -1.6, "joint4": 0.5},
-    {"joint1": -0.9, "joint2": 0.6, "joint3": -2.0, "joint6": 1.0},
-]
+#: Start configurations of the bundled sample sessions (the motions that made sample_logs/).
+PUMA_STARTS = [dict(session.motion.start)
+               for session in load_truth(REPO / "sample_logs" / "puma_truth.yaml").sessions]
 
 
 def puma_episode(start: float, end: float, configuration: dict[str, float],
