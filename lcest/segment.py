@@ -247,9 +247,11 @@ class WindowCosts:
             normal = n[:, None, None] * eye
         b, c = sums[:, 6:9], sums[:, 9]
         values, vectors = np.linalg.eigh(normal)
-        # a direction the motion did not explore (the edge turned by under MIN_DIRECTION_SPREAD)
-        # is not fitted: there the point would only chase the noise's own turns of the edge
-        tol = (n * MIN_DIRECTION_SPREAD)[:, None] if kind != "point" else np.zeros((len(n), 1))
+        # the closed form's pseudo-inverse (`lcest.linear.pseudo_inverse`): every direction is
+        # fitted, so a window at rest fits below the noise (the point slides along the edge to
+        # where the noise turns it least); `_Problem.halves_identifiable` keeps rest out of
+        # episodes
+        tol = np.maximum(values[:, -1:], 0.0) * 1e-12
         projected = np.einsum("mij,mi->mj", vectors, b)
         safe = np.where(values > tol, values, 1.0)
         explained = np.where(values > tol, projected**2 / safe, 0.0).sum(axis=1)

@@ -219,10 +219,6 @@ def test_window_sums_equal_the_accumulators(tmp_path, puma):
             window = accumulate(spec, rotations[start:stop], translations[start:stop]).estimate()
             n = stop - start
             closed_form = n * window.rms_residual**2
-            if spec.environment == "point" and not window.identifiable:
-                # a direction the motion did not explore is not fitted here (only noise there)
-                assert costs.sse(start, stop) > closed_form
-                continue
             assert costs.sse(start, stop) == pytest.approx(closed_form, rel=1e-6)
             feature = costs.best_feature(start, stop)
             if window.position is not None:
