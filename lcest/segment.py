@@ -475,10 +475,15 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 
 def _split_candidates(problem: _Problem, start: int, stop: int, step: int, depth: int,
                       out: list[int]) -> None:
-    """Binary segmentation of ``[start, stop)``: add the best split while it beats the penalty."""
-    if depth >= MAX_SPLIT_DEPTH or stop - start < 2 * problem.min_samples:
+    """Binary segmentation of ``[start, stop)``: add the best split while it beats the penalty.
+
+    Splits may fall anywhere (a step from either end): a run of fitting windows can begin with
+    the last samples of an approach, and the split that cuts them off leaves a piece too short
+    for an episode, which the programme then labels free.
+    """
+    if depth >= MAX_SPLIT_DEPTH or stop - start < 2 * step:
         return
-    splits = np.arange(start + problem.min_samples, stop - problem.min_samples + 1, step)
+    splits = np.arange(start + step, stop - step + 1, step)
     if len(splits) == 0:
         return
     costs = problem.costs
