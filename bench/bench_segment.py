@@ -79,7 +79,7 @@ def true_pieces(sim: Any) -> list[tuple[int, int, np.ndarray]]:
     return pieces
 
 
-def speed(samples: int) -> dict[str, float]:
+def speed(samples: int, repeats: int = 2) -> dict[str, float]:
     from lcest.estimate import estimate_joint_log
     from lcest.segment import segment_joint_log
 
@@ -87,17 +87,24 @@ def speed(samples: int) -> dict[str, float]:
     free_s = 4.0
     contact_s = (samples / rate - 1.0 - 5 * (1.0 + free_s)) / 5
     geometry, sim, joint_log = simulate_long(long_truth(rate, contact_s, free_s, cycles=4), 0)
-    begin = time.perf_counter()
-    estimate_joint_log(joint_log, geometry)
-    estimate_s = time.perf_counter() - begin
-    begin = time.perf_counter()
-    result = segment_joint_log(joint_log, geometry)[0]
-    segment_s = time.perf_counter() - begin
-    worst = max((abs(a - e.start_index), abs(b - e.stop_index)) for (a, b, _), e in
+    # warm-up on a slice (lazy imports), then the best of `repeats` alternating runs of each:
+    # the machine is shared, and the minimum is the least disturbed measurement
+    head = joint_log.take(np.arange(20_000))
+    estimate_joint_log(head, geometry)
+    segment_joint_log(head, geometry)
+    estimate_s = segment_s = float("inf")
+    for _ in range(repeats):
+        begin = time.perf_counter()
+        estimate_joint_log(joint_log, geometry)
+        estimate_s = min(estimate_s, time.perf_counter() - begin)
+        begin = time.perf_counter()
+        result = segment_joint_log(joint_log, geometry)[0]
+        segment_s = min(segment_s, time.perf_counter() - begin)
+    worst = max(max(abs(a - e.start_index), abs(b - e.stop_index)) for (a, b, _), e in
                 zip(true_pieces(sim), result.episodes, strict=False))
-    print(f"speed: {len(joint_log)} samples, {len(result.episodes)} episodes found "
-          f"({len(true_pieces(sim))} true, worst boundary error {max(worst)} samples)")
-    print(f"  estimate (one pass) {estimate_s:6.2f} s")
+    print(f"speed: {len(joint_log)} samples at {rate:g} Hz, {len(result.episodes)} episodes "
+          f"found ({len(true_pieces(sim))} true, worst boundary error {worst} samples)")
+    print(f"  estimate (one pass) {estimate_s:6.2f} s   (best of {repeats})")
     print(f"  segment             {segment_s:6.2f} s   ratio {segment_s / estimate_s:.2f}")
     return {"estimate_s": estimate_s, "segment_s": segment_s}
 

@@ -29,23 +29,30 @@ the estimate's own model) or by *free motion*.  In units of ``SSE / sigma^2`` (m
 log-likelihood) the cost of a labelling is
 
 * per contact episode ``[a, b)``: ``SSE(a, b) / sigma^2 + penalty``, allowed only when it holds at
-  least ``--min-duration`` of samples and its motion makes the contact identifiable;
+  least ``--min-duration`` of samples and each of its halves makes the contact identifiable on
+  its own (a robot at rest fits any point on its edge below the noise; joined to a short approach
+  it would otherwise pass as an episode);
 * per free sample: ``FREE_RATIO^2 * k`` (``k`` residual components per sample).
 
 So a stretch is free when its best single-contact fit has an rms residual per component above
-``FREE_RATIO`` sigma (the ratio at which `lcest.linear` warns that the model does not fit), or when
-it does not determine a contact at all (the robot at rest, or moving too little).  The penalty per
-episode is BIC's: ``(p + 1) * log(n)`` for an episode's ``p`` parameters and its boundary, i.e.
-``(p + 1) sigma^2 log n`` in SSE units.  It keeps one stationary contact from being cut in two
-(splitting an episode gains a chi-squared with ``p`` degrees of freedom, far below ``4 log n``)
-while a slip of a few noise levels is worth many times more.
+``FREE_RATIO`` (2) sigma, or when it does not determine a contact at all (the robot at rest, or
+moving too little).  The penalty per episode is BIC's: ``(p + 1) * log(n)`` for an episode's
+``p`` parameters and its boundary, i.e. ``(p + 1) sigma^2 log n`` in SSE units.  It keeps one
+stationary contact from being cut in two (splitting an episode gains a chi-squared with ``p``
+degrees of freedom, far below ``4 log n``) while a slip of a few noise levels is worth many times
+more.  Two more rules make an episode *one stationary contact*: every window of it must fit the
+episode's own feature within ``FREE_RATIO`` sigma (what does not is cut out as free,
+`_consistent`), and neighbouring episodes whose estimates agree within `GROUP_STDS` combined std
+are joined (`_merge_same_feature`; over tens of thousands of samples the penalty no longer covers
+the model's small imperfections).
 
-sigma is the user's (``--sigma`` or the geometry file) or estimated robustly: the log is cut into
-short windows of `window_samples` samples; in each, ``SSE / (k w - p)`` estimates sigma^2 when the
-window is in contact or at rest and overestimates it otherwise, so the lower quartile of these,
-divided by the lower quartile of ``chi2(k w - p) / (k w - p)``, is unbiased as long as at least a
-quarter of the windows are in contact or at rest, and only too large (conservative: fewer, longer
-episodes) otherwise.
+sigma is the user's (``--sigma`` or the geometry file) or estimated robustly (`robust_sigma`):
+in windows of `window_samples` samples that determine a contact, ``SSE / (k w - p)`` estimates
+sigma^2 in contact and overestimates it in free motion, so the lower quartile of these, divided
+by the lower quartile of ``chi2(k w - p) / (k w - p)``, is unbiased while at least a quarter of
+them are in contact.  A log mostly in free motion would inflate it, so it is capped at
+`SIGMA_CAP` times the same quartile of `SIGMA_WINDOW`-sample blocks fitted with a linearly
+drifting point, which fit free motion about as well as contact.
 
 The search
 ----------
@@ -62,7 +69,8 @@ the search here is an exact dynamic programme over a small set of candidate boun
    gains more than the penalty (a contact that drifts without slipping);
 2. the optimal labelling over those candidates (free, or episode with its penalty) is found by
    dynamic programming, exactly, in O(K^2) for K candidates (a few per episode);
-3. each boundary is then moved to the best sample within a window of it, with the O(1) costs.
+3. each boundary is then moved to the best sample within a window of it, with the O(1) costs;
+   then the consistency cut and the joining above, and the boundaries are refined once more.
 
 All of it is vectorised: the work is O(n) numpy for the prefix sums and windows plus O(K^2) for
 the programme, independent of how long the episodes are.
@@ -387,9 +395,8 @@ class WindowCosts:
         return float(self.fit(np.array([start]), np.array([stop]), 1.0).sse[0])
 
 
-def window_samples(rate_hz: float, min_samples: int) -> int:
-    """Samples per noise/fit window: half the shortest episode, at least `MIN_WINDOW`."""
-    del rate_hz
+def window_samples(min_samples: int) -> int:
+    """Samples per fit window: half the shortest episode, at least `MIN_WINDOW`."""
     return max(MIN_WINDOW, min_samples // 2)
 
 
@@ -865,7 +872,7 @@ def segment_contact(
     del rotations, translations, chunks
     rate = _rate_hz(joint_log.stamps_ns)
     min_samples = max(MIN_WINDOW, math.ceil(options.min_duration_s * rate))
-    window = window_samples(rate, min_samples)
+    window = window_samples(min_samples)
     sigma = estimate_options.sigma if estimate_options.sigma is not None else contact.sigma
     if sigma is not None:
         sigma_source = "given"
