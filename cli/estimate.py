@@ -46,7 +46,7 @@ from lcest.cli.options import (
               help="auto: find the contact episodes of each log (as lcest segment) and estimate "
                    "each; one result per episode, with its times in 'episode'.")
 @click.option("--min-duration", type=click.FloatRange(min=0), default=None, metavar="S",
-              help="With --segments: shortest episode in seconds (default 1).")
+              help="With --segments: shortest episode in seconds (default 2).")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,

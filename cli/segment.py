@@ -13,7 +13,7 @@ from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
 @click.option("--min-duration", type=click.FloatRange(min=0), default=None, metavar="S",
-              help="Shortest episode in seconds (default 1; at least 10 samples).")
+              help="Shortest episode in seconds (default 2; at least 10 samples).")
 @click.option("--sigma", type=POSITIVE_METRES, default=None, metavar="M",
               help="Distance noise std in metres (default: the geometry file's, else from short "
                    "windows of the log).")

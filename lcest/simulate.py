@@ -511,20 +511,10 @@ def _parse_session(parser: _Parser, value: object, key: str, index: int,
         if isinstance(value, dict) and episode_key in value:
             raise parser.fail(f"{key}.{episode_key}", "only for a session with episodes:")
     body = parser.mapping(value, key, _SESSION_KEYS, ("environment", "motion"))
-    name = body.get("name", f"session{index + 1}")
-    if not isinstance(name, str) or not name:
-        raise parser.fail(f"{key}.name", f"expected a non-empty string, got {_kind(name)}")
-    contact = body.get("contact")
-    if contact is not None and not isinstance(contact, str):
-        raise parser.fail(f"{key}.contact", f"expected a contact name, got {_kind(contact)}")
-    shape = parser.shape(body["shape"], f"{key}.shape", base_dir) if "shape" in body else None
+    session = _parse_session_common(parser, body, key, index, base_dir)
     environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
     motion = _parse_motion(parser, body["motion"], f"{key}.motion")
-    extra = _joint_values(parser, body.get("extra_joints", {}), f"{key}.extra_joints")
-    logs = body.get("logs", [])
-    if not isinstance(logs, list) or not all(isinstance(name, str) for name in logs):
-        raise parser.fail(f"{key}.logs", f"expected a list of file names, got {_kind(logs)}")
-    return SessionTruth(name, contact, shape, environment, touch, motion, extra, tuple(logs))
+    return dataclasses.replace(session, environment=environment, touch=touch, motion=motion)
 
 
 def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, index: int,
@@ -535,7 +525,6 @@ def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, ind
             raise parser.fail(f"{key}.{single}", "a session with episodes: gives environment and "
                               "motion per episode")
     allowed = tuple(k for k in _SESSION_KEYS if k not in ("environment", "motion"))
-    plain = {k: v for k, v in value.items() if k not in ("episodes", "approach", "duration")}
     body = parser.mapping(value, key, allowed)
     episodes_value = body["episodes"]
     if not isinstance(episodes_value, list) or not episodes_value:
@@ -560,8 +549,7 @@ def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, ind
         raise parser.fail(f"{key}.duration", f"{duration:g} s ends before the last release "
                           f"({previous_end + approach:g} s)")
     first = episodes[0]
-    plain.update({"environment": {}, "motion": {}})
-    session = _parse_session_common(parser, plain, key, index, base_dir)
+    session = _parse_session_common(parser, body, key, index, base_dir)
     return dataclasses.replace(session, environment=first.environment, touch=first.touch,
                                motion=first.motion, episodes=episodes, approach_s=approach,
                                duration_s=duration)
@@ -569,7 +557,8 @@ def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, ind
 
 def _parse_session_common(parser: _Parser, body: dict[str, Any], key: str, index: int,
                           base_dir: Path) -> SessionTruth:
-    """Name, contact, shape, extra joints and logs of a session with episodes."""
+    """A session's name, contact, shape, extra joints and logs (its environment, touch and
+    motion are filled in by the caller)."""
     name = body.get("name", f"session{index + 1}")
     if not isinstance(name, str) or not name:
         raise parser.fail(f"{key}.name", f"expected a non-empty string, got {_kind(name)}")
