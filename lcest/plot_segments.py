@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,7 +26,7 @@ if TYPE_CHECKING:
 
     from lcest.geometry import Geometry
     from lcest.jointlog import JointLog
-    from lcest.plots import FigureOptions
+    from lcest.plots import FigureOptions, PlotRequest
     from lcest.segment import SegmentOptions
 
 FloatArray = NDArray[np.float64]
@@ -163,3 +164,17 @@ def render_segments(
         figure = new_figure(size, figure_options.dpi)
         segments_figure(figure, data)
     save_figure(figure, path, dpi=figure_options.dpi, fmt=figure_options.format)
+
+
+def plot(request: PlotRequest) -> Path:
+    """``lcest plot --kind segments``: segment the request's logs with its reading, window and
+    sigma options (the plain closed forms, whatever loss it names) and save the figure."""
+    from dataclasses import replace
+
+    from lcest.segment import SegmentOptions
+
+    options = SegmentOptions(estimate=replace(request.options, keep_residuals=False,
+                                              loss="linear"))
+    render_segments(request.logs, request.geometry, request.output, options=options,
+                    figure_options=request.figure)
+    return Path(request.output)
