@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from lcest.calib.problem import Session
@@ -100,9 +100,13 @@ def session_from_joint_log(
 ) -> Session:
     """A calibration session from an already read (and windowed) joint log."""
     robot = geometry.require_robot()
-    values = robot.joint_values_from_q(robot.configurations(joint_log, geometry.joint_names))
-    q = robot.q_from_joint_values(values)
     chosen = [c for c in geometry.contacts if contacts is None or c.name in contacts]
+    q = robot.configurations(
+        joint_log, geometry.joint_names, fixed=geometry.fixed_joint_values(),
+        frames=[c.link for c in chosen] or None,
+    )
+    values = robot.joint_values_from_q(q)
+    q = robot.q_from_joint_values(values)
     poses = {c.name: robot.frame_poses(c.link, q) for c in chosen}
     axes = {c.name: joint_axes(robot, values, c.link) for c in chosen}
     kinematics = RobotKinematics(robot, values, tuple(offset_joints)) if offset_joints else None
@@ -124,6 +128,10 @@ def load_sessions(
     from lcest.estimate import EstimateOptions, load_window
 
     opts = options if isinstance(options, EstimateOptions) else EstimateOptions()
+    chosen = [c.name for c in geometry.contacts if contacts is None or c.name in contacts]
+    opts = replace(opts, read=geometry.read_options(
+        opts.read, chosen[0] if len(chosen) == 1 else None
+    ))
     return [
         session_from_joint_log(
             load_window(path, opts), geometry, name=os.fspath(path),

@@ -47,7 +47,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
               f_scale: float, sigma: float | None, start: float | None, end: float | None,
               joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
               no_leave_one_out: bool, as_json: bool, topic: str | None, time_source: str,
-              angle_unit: str) -> None:
+              angle_unit: str | None) -> None:
     """Refine the link geometry of NOMINAL.yaml and every LOG's contact point jointly.
 
     Starts from each log solved with the nominal geometry, then optimises shape parameters and
@@ -81,7 +81,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         raise click.UsageError("--free needs at least one parameter name")
     geo = load_geometry(geometry)
     read = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit), start_s=start, end_s=end
+        read=make_read_options(topic, time_source, angle_unit, geo), start_s=start, end_s=end
     )
     options = CalibrationOptions(
         free=free_names,

@@ -12,7 +12,7 @@ from lcest.cli.options import make_read_options, read_options
 @click.option("--joints", default=None, metavar="a,b,..", help="Only these joints, in this order.")
 @read_options
 def convert(log: str, output: str, joints: str | None, topic: str | None, time_source: str,
-            angle_unit: str) -> None:
+            angle_unit: str | None) -> None:
     """Write LOG as wide CSV: time (s), then one column per joint (rad or m)."""
     from lcest.formats import read_log
 

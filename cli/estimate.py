@@ -48,7 +48,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
              require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
-             topic: str | None, time_source: str, angle_unit: str) -> None:
+             topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
@@ -98,7 +98,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
     options = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit),
+        read=make_read_options(topic, time_source, angle_unit, geo, contact),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale,
     )

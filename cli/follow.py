@@ -30,7 +30,7 @@ def run_follow(
     sigma: float | None,
     topic: str | None,
     time_source: str,
-    angle_unit: str,
+    angle_unit: str | None,
     unsupported: dict[str, Any],
 ) -> None:
     """Follow ``logs[0]`` and print updates; raise QualityGateFailed for exit 3.

@@ -12,7 +12,7 @@ from lcest.cli.options import make_read_options, read_options
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @read_options
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
-def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str,
+def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str | None,
          as_json: bool) -> None:
     """Format, storage, topics, joint names, samples, time span, rate and warnings of each LOG."""
     from lcest.loginfo import format_summary, summarise

@@ -35,13 +35,17 @@ POSITIVE_METRES = PositiveMetres()
 
 
 def read_options(func: F) -> F:
-    """``--topic``, ``--time-source`` and ``--angle-unit``: how to read a log."""
+    """``--topic``, ``--time-source`` and ``--angle-unit``: how to read a log.
+
+    The command receives ``angle_unit`` as "rad", "deg" or None (not given: the geometry file's
+    ``angle_unit:``, else radians).
+    """
     func = click.option(
         "--angle-unit",
         type=click.Choice(["rad", "deg"]),
-        default="rad",
-        show_default=True,
-        help="Unit of the joint columns of CSV logs; deg converts every joint column.",
+        default=None,
+        help="Unit of revolute joint positions in the log, every format (default: the geometry "
+        "file's angle_unit:, else rad). Prismatic joints stay in metres.",
     )(func)
     func = click.option(
         "--time-source",
@@ -96,10 +100,16 @@ def solve_options(loss_help: str = "Robust loss against outliers.") -> Callable[
     return decorate
 
 
-def make_read_options(topic: str | None, time_source: str, angle_unit: str) -> Any:
+def make_read_options(
+    topic: str | None, time_source: str, angle_unit: str | None,
+    geometry: Any | None = None, contact: str | None = None,
+) -> Any:
+    """The `ReadOptions` of the read options; with a loaded ``geometry``, completed from it (its
+    ``angle_unit:`` unless --angle-unit is given, its prismatic and needed joints)."""
     from lcest.formats import ReadOptions
 
-    return ReadOptions(topic=topic, time_source=time_source, angle_unit=angle_unit)  # type: ignore[arg-type]
+    read = ReadOptions(topic=topic, time_source=time_source, angle_unit=angle_unit)  # type: ignore[arg-type]
+    return read if geometry is None else geometry.read_options(read, contact)
 
 
 def progress(items: Any, length: int, label: str) -> Any:

@@ -57,7 +57,7 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
          truth: str | None, calibrated: str | None, reference: str | None, dpi: int,
          size: tuple[float, float] | None, stdout_format: str | None, start: float | None,
          end: float | None, sigma: float | None, loss: str, f_scale: float | None,
-         topic: str | None, time_source: str, angle_unit: str) -> None:
+         topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Draw a figure of the contact estimate of each LOG with the geometry G.yaml.
 
     The figure is written headless (no display needed) and deterministically: the same inputs
@@ -81,7 +81,7 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
     options = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit),
+        read=make_read_options(topic, time_source, angle_unit, geo, contact),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale, keep_residuals=True,
     )

@@ -175,7 +175,8 @@ class _ChunkJoiner:
                 return None
         part = normalise(
             batches, raw.source, time_source=self.options.time_source,
-            angle_unit=self.options.angle_unit, file_time=raw.file_time,
+            angle_unit=self.options.angle_unit, linear_joints=self.options.linear_joints,
+            required_joints=self.options.required_joints, file_time=raw.file_time,
             log_notes=False, allow_empty=True,
         )
         if self.order is None:

@@ -53,11 +53,20 @@ class LogInfo:
 
 @dataclass(frozen=True)
 class ReadOptions:
-    """Choices the user makes when reading a log."""
+    """Choices the user makes when reading a log, and what the robot model says about its joints.
+
+    ``angle_unit``: the unit of revolute joint positions in the log (None: not stated, radians;
+    a geometry file's ``angle_unit:`` fills it in, see `lcest.geometry.Geometry.read_options`).
+    ``linear_joints``: log names of prismatic joints, never converted from degrees.
+    ``required_joints``: log names of the joints the contacts need (None: every joint); samples
+    that carry them are kept when a joint appears or disappears partway through the log.
+    """
 
     topic: str | None = None
     time_source: TimeSource = "auto"
-    angle_unit: Literal["rad", "deg"] = "rad"
+    angle_unit: Literal["rad", "deg"] | None = None
+    linear_joints: frozenset[str] = frozenset()
+    required_joints: frozenset[str] | None = None
 
 
 class Reader(Protocol):

@@ -138,7 +138,8 @@ class CsvReader:
             batches,
             source,
             time_source=options.time_source,
-            angle_unit=options.angle_unit,
+            angle_unit=options.angle_unit, linear_joints=options.linear_joints,
+            required_joints=options.required_joints,
             file_time=not has_stamp,
             warnings=notes,
         )

@@ -81,7 +81,8 @@ def normalise_decoded(decoded: DecodedJointStates, source: LogSource, options: R
         decoded.batches,
         source,
         time_source=options.time_source,
-        angle_unit=options.angle_unit,
+        angle_unit=options.angle_unit, linear_joints=options.linear_joints,
+            required_joints=options.required_joints,
         counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
     )
 

@@ -151,7 +151,8 @@ class McapReader:
             batches,
             _source(path, chosen.name, usable),
             time_source=options.time_source,
-            angle_unit=options.angle_unit,
+            angle_unit=options.angle_unit, linear_joints=options.linear_joints,
+            required_joints=options.required_joints,
             counts=NormalisationCounts(skipped_layout_fallbacks=slow),
             warnings=notes,
         )

@@ -72,7 +72,7 @@ def link_poses(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World-frame rotation (n, 3, 3) and translation (n, 3) of the contact's link per sample."""
     robot = geometry.require_robot()
-    q = robot.configurations(joint_log, geometry.joint_names)
+    q = geometry.configurations(joint_log, contact.name)
     return robot.frame_poses(contact.link, q)
 
 
@@ -179,7 +179,7 @@ def estimate_joint_log(
     results: list[ContactEstimate] = []
     warnings = list(joint_log.warnings)
     robot = geometry.require_robot()
-    q = robot.configurations(joint_log, geometry.joint_names)
+    q = geometry.configurations(joint_log, options.contact)
     for contact in selected_contacts(geometry, options.contact):
         sigma = options.sigma if options.sigma is not None else contact.sigma
         try:
@@ -248,6 +248,7 @@ def estimate_log(
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    options = replace(options, read=geo.read_options(options.read, options.contact))
     contacts = _streamable_contacts(geo, options)
     if contacts:
         try:
@@ -296,7 +297,7 @@ def _estimate_streaming(
     from lcest.formats import iter_log_chunks
     from lcest.linear import LinearAccumulator
 
-    robot = geometry.require_robot()
+    geometry.require_robot()  # load the model before the first chunk
     accumulators = [LinearAccumulator(contact) for contact in contacts]
     first_ns: int | None = None
     last: JointLog | None = None
@@ -310,7 +311,7 @@ def _estimate_streaming(
         used = chunk.window(options.start_s, options.end_s, origin_ns=first_ns)
         if len(used) == 0:
             continue
-        q = robot.configurations(used, geometry.joint_names)
+        q = geometry.configurations(used, options.contact)
         for contact, accumulator in zip(contacts, accumulators):
             try:
                 feed_accumulator(

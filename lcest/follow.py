@@ -146,7 +146,8 @@ class FollowOptions:
     sigma: float | None = None
     topic: str | None = None
     time_source: TimeSource = "auto"
-    angle_unit: Literal["rad", "deg"] = "rad"
+    angle_unit: Literal["rad", "deg"] | None = None  # None: the geometry's angle_unit:, or rad
+    linear_joints: frozenset[str] = frozenset()  # log names of prismatic joints (never converted)
 
     def __post_init__(self) -> None:
         if self.every_n is not None and self.every_s is not None:
@@ -329,7 +330,10 @@ class OnlineEstimator:
             effort=None,
             source=self.source,
         )
-        self._pending.append(self._robot.configurations(chunk, self.geometry.joint_names))
+        self._pending.append(self._robot.configurations(
+            chunk, self.geometry.joint_names, fixed=self.geometry.fixed_joint_values(),
+            frames=self._links,
+        ))
         self._pending_samples += n
         if self._pending_samples >= PENDING_SAMPLES:
             self._flush()
@@ -889,7 +893,9 @@ class _Intake:
             stamps = self._stamps(batch, file_time)
             position = np.asarray(position, dtype=np.float64)
             if self._options.angle_unit == "deg":
-                position = np.deg2rad(position)
+                angular = np.array([n not in self._options.linear_joints for n in names])
+                position = position.copy()
+                position[:, angular] = np.deg2rad(position[:, angular])
             keep = np.ones(stamps.size, dtype=bool)
             if self._use_header and not file_time:
                 zero = batch.header_ns == 0
@@ -1009,8 +1015,11 @@ def follow(
     bad input, truncation or replacement of the file, and for too few samples at the end.
     """
     from lcest.estimate import selected_contacts
+    from lcest.formats import ReadOptions
 
     options = options or FollowOptions()
+    read = geometry.read_options(ReadOptions(angle_unit=options.angle_unit), options.contact)
+    options = replace(options, angle_unit=read.angle_unit, linear_joints=read.linear_joints)
     contacts = selected_contacts(geometry, options.contact)
     feed, parser = _open(source, options, stdin)
     name = feed.path if isinstance(feed.path, str) else str(feed.path)

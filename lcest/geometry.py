@@ -25,6 +25,8 @@ import yaml
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, ModelError
+from lcest.formats.base import ReadOptions
+from lcest.jointlog import JointLog
 from lcest.robot import BUILTIN_ROBOTS, RobotModel, load_robot
 from lcest.shapes import (
     ENVIRONMENTS,
@@ -45,7 +47,10 @@ FORMAT_VERSION = 1
 # Keys calibrate writes into its output (per-parameter std, what it held at the prior, how the
 # file was made).  Accepted at the top level and per contact, kept verbatim in `metadata`.
 METADATA_KEYS: tuple[str, ...] = ("std", "held_at_prior", "provenance")
-TOP_KEYS: tuple[str, ...] = ("lcest", "robot", "package_dirs", "joint_names", "contacts")
+TOP_KEYS: tuple[str, ...] = (
+    "lcest", "robot", "package_dirs", "joint_names", "angle_unit", "fixed_joints", "contacts"
+)
+ANGLE_UNITS: tuple[str, ...] = ("rad", "deg")
 CONTACT_KEYS: tuple[str, ...] = (
     "name", "link", "shape", "environment", "sigma", "prior", "free"
 )
@@ -239,6 +244,12 @@ class Geometry:
     joint_names: Mapping[str, str]
     contacts: tuple[ContactSpec, ...]
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    # ``angle_unit:``: the unit of revolute joints in the logs and in ``fixed_joints`` (None:
+    # not stated, radians; ``--angle-unit`` overrides it for the logs)
+    angle_unit: str | None = None
+    # ``fixed_joints:``: model joint name -> value (angle_unit for revolute joints, m for
+    # prismatic) for joints the logs lack
+    fixed_joints: Mapping[str, float] = field(default_factory=dict)
 
     def contact(self, name: str) -> ContactSpec:
         """The contact called ``name`` (`GeometryError` listing the names there are)."""
@@ -263,10 +274,44 @@ class Geometry:
         """The robot model, loading (and checking links and joint names against) it if needed."""
         if self.robot is None:
             robot = _load_model(self.path, self.robot_spec, self.package_dirs)
-            _check_against_model(self.path, robot, self.contacts, self.joint_names)
+            _check_against_model(
+                self.path, robot, self.contacts, self.joint_names, self.fixed_joints
+            )
             object.__setattr__(self, "robot", robot)  # a cache: frozen for users, set once here
         assert self.robot is not None
         return self.robot
+
+    def _frames(self, contact: str | None) -> list[str]:
+        """Links of the selected contacts (all of them when ``contact`` names none of them)."""
+        links = [c.link for c in self.contacts if contact is None or c.name == contact]
+        return links or [c.link for c in self.contacts]
+
+    def read_options(self, read: ReadOptions, contact: str | None = None) -> ReadOptions:
+        """``read`` completed for this geometry's robot (`RobotModel.read_options`): the file's
+        ``angle_unit:`` unless ``read`` states one, prismatic and required joints by log name."""
+        return self.require_robot().read_options(
+            read, self.joint_names, self._frames(contact),
+            self.angle_unit,  # type: ignore[arg-type]  # checked against ANGLE_UNITS on load
+        )
+
+    def fixed_joint_values(self) -> dict[str, float]:
+        """``fixed_joints:`` in the model's units (rad, m), converted from ``angle_unit:``."""
+        robot = self.require_robot()
+        kinds = dict(zip(robot.joint_names, robot.joint_kinds))
+        to_model = math.pi / 180 if self.angle_unit == "deg" else 1.0
+        return {name: value * (1.0 if kinds[name] == "prismatic" else to_model)
+                for name, value in self.fixed_joints.items()}
+
+    def configurations(
+        self, joint_log: JointLog, contact: str | None = None
+    ) -> NDArray[np.float64]:
+        """Pinocchio configurations (n, nq) of ``joint_log`` (`RobotModel.configurations`):
+        joints mapped by ``joint_names:``, those the log lacks held at ``fixed_joints:`` or 0,
+        only the joints moving the selected contacts' links required."""
+        return self.require_robot().configurations(
+            joint_log, self.joint_names, fixed=self.fixed_joint_values(),
+            frames=self._frames(contact),
+        )
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Geometry):
@@ -299,8 +344,9 @@ def _check_against_model(
     robot: RobotModel,
     contacts: Sequence[ContactSpec],
     joint_names: Mapping[str, str],
+    fixed_joints: Mapping[str, float] | None = None,
 ) -> None:
-    """Links must be frames of the model, mapped joint names must be its log joints."""
+    """Links must be frames of the model, mapped and fixed joint names must be its log joints."""
     for index, spec in enumerate(contacts):
         try:
             robot.check_frame(spec.link, str(path))
@@ -316,6 +362,16 @@ def _check_against_model(
                 path,
                 f"joint_names.{log_name}: {model_name!r} is not a joint of robot {robot.name} "
                 f"that takes a log value; {hint}",
+            )
+    for model_name in fixed_joints or {}:
+        if model_name not in robot.joint_names:
+            close = difflib.get_close_matches(model_name, robot.joint_names, n=3, cutoff=0.5)
+            hint = f"close matches: {', '.join(close)}" if close else (
+                f"its joints are {', '.join(robot.joint_names)}"
+            )
+            raise GeometryError(
+                path, f"fixed_joints.{model_name}: not a joint of robot {robot.name} that takes "
+                f"a log value; {hint}",
             )
 
 
@@ -589,6 +645,17 @@ def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> G
         given[model_text] = log_text
         joint_names[log_text] = model_text
 
+    angle_unit = data.get("angle_unit")
+    if angle_unit is not None and angle_unit not in ANGLE_UNITS:
+        raise check.fail("angle_unit", f"expected rad or deg, got {angle_unit!r}")
+    fixed_value = data.get("fixed_joints") or {}
+    if not isinstance(fixed_value, dict):
+        raise check.fail("fixed_joints", "expected a mapping of model joint name: value")
+    fixed_joints = {
+        check.text(name, f"fixed_joints.{name}"): check.number(value, f"fixed_joints.{name}")
+        for name, value in fixed_value.items()
+    }
+
     contacts_value = data["contacts"]
     if not isinstance(contacts_value, list) or not contacts_value:
         raise check.fail("contacts", "expected a non-empty list of contacts")
@@ -607,7 +674,7 @@ def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> G
     robot = None
     if load_model:
         robot = _load_model(file, robot_spec, package_dirs)
-        _check_against_model(file, robot, contacts, joint_names)
+        _check_against_model(file, robot, contacts, joint_names, fixed_joints)
     metadata = {k: data[k] for k in METADATA_KEYS if k in data}
     return Geometry(
         path=file,
@@ -617,6 +684,8 @@ def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> G
         joint_names=joint_names,
         contacts=tuple(contacts),
         metadata=metadata,
+        angle_unit=angle_unit,
+        fixed_joints=fixed_joints,
     )
 
 
@@ -709,6 +778,10 @@ def _document(geometry: Geometry, base_dir: Path | None) -> dict[str, Any]:
         document["package_dirs"] = [_relative(d, base_dir) for d in geometry.package_dirs]
     if geometry.joint_names:
         document["joint_names"] = dict(geometry.joint_names)
+    if geometry.angle_unit is not None:
+        document["angle_unit"] = geometry.angle_unit
+    if geometry.fixed_joints:
+        document["fixed_joints"] = {k: float(v) for k, v in geometry.fixed_joints.items()}
     contacts = []
     for spec in geometry.contacts:
         entry: dict[str, Any] = {

@@ -190,13 +190,32 @@ def _stamps_for(batches: list[JointBatch], time_source: TimeSource) -> tuple[
     return [b.log_ns.astype(np.int64) for b in batches], "log", zero
 
 
+@dataclass(frozen=True)
+class _Merged:
+    """What `_merge_partial` built, and what it left out (for the warnings)."""
+
+    names: tuple[str, ...]
+    stamps: IntArray
+    position: FloatArray
+    velocity: FloatArray | None
+    effort: FloatArray | None
+    messages: int  # messages merged
+    dropped_samples: int  # stamps outside the span where every needed joint has data
+    dropped_span_ns: tuple[int, int] | None  # first and last dropped stamp
+    missing_there: tuple[str, ...]  # needed joints absent at the dropped stamps
+    dropped_joints: tuple[tuple[str, int, int], ...]  # unneeded joints left out: (name, t0, t1)
+
+
 def _merge_partial(
-    batches: list[JointBatch], stamps: list[IntArray]
-) -> tuple[tuple[str, ...], IntArray, FloatArray, FloatArray | None, FloatArray | None, int]:
+    batches: list[JointBatch], stamps: list[IntArray], required: frozenset[str] | None = None
+) -> _Merged:
     """Merge batches whose name lists differ onto one time base.
 
-    The common time base is the union of all stamps inside the span where every joint has data;
-    each joint is linearly interpolated from its own samples (sorted by time).
+    The common time base is the union of all stamps inside the span where every needed joint
+    (``required``, log names; None or none of them in the log: every joint) has data; each
+    joint is linearly interpolated from its own samples (sorted by time).  A joint that is not
+    needed and does not cover that span (a gripper driver started after the arm driver) is left
+    out of the log rather than cutting the span, and reported in ``dropped_joints``.
     """
     names: list[str] = []
     for batch in batches:
@@ -226,12 +245,28 @@ def _merge_partial(
             None if vel is None else vel[keep],
             None if eff is None else eff[keep],
         )
-    lo = max(int(s[0][0]) for s in series.values())
-    hi = min(int(s[0][-1]) for s in series.values())
+    needed = [n for n in names if required is None or n in required] or names
+    lo = max(int(series[n][0][0]) for n in needed)
+    hi = min(int(series[n][0][-1]) for n in needed)
     all_t = np.unique(np.concatenate(stamps))
-    base = all_t[(all_t >= lo) & (all_t <= hi)]
+    inside = (all_t >= lo) & (all_t <= hi)
+    base = all_t[inside]
     if base.size == 0:
         raise LogReadError(None, "the publishers' joint name lists never overlap in time")
+    dropped_joints = tuple(
+        (n, int(series[n][0][0]), int(series[n][0][-1])) for n in names
+        if n not in needed and (int(series[n][0][0]) > lo or int(series[n][0][-1]) < hi)
+    )
+    if dropped_joints:
+        left_out = {d[0] for d in dropped_joints}
+        names = [n for n in names if n not in left_out]
+    outside = all_t[~inside]
+    missing_there: tuple[str, ...] = ()
+    if outside.size:
+        missing_there = tuple(
+            n for n in needed
+            if int(series[n][0][0]) > all_t[0] or int(series[n][0][-1]) < all_t[-1]
+        )
     base_f = (base - base[0]).astype(np.float64)
     out_pos = np.empty((base.size, len(names)))
     out_vel = np.full((base.size, len(names)), np.nan)
@@ -245,7 +280,12 @@ def _merge_partial(
         if eff is not None:
             out_eff[:, col] = np.interp(base_f, tf, eff)
     merged = sum(len(b.header_ns) for b in batches)
-    return tuple(names), base, out_pos, _drop_all_nan(out_vel), _drop_all_nan(out_eff), merged
+    return _Merged(
+        names=tuple(names), stamps=base, position=out_pos, velocity=_drop_all_nan(out_vel),
+        effort=_drop_all_nan(out_eff), messages=merged, dropped_samples=int(outside.size),
+        dropped_span_ns=(int(outside[0]), int(outside[-1])) if outside.size else None,
+        missing_there=missing_there, dropped_joints=dropped_joints,
+    )
 
 
 def _interp_angle(at: FloatArray, t: FloatArray, values: FloatArray) -> FloatArray:
@@ -293,7 +333,9 @@ def normalise(
     source: LogSource,
     *,
     time_source: TimeSource = "auto",
-    angle_unit: Literal["rad", "deg"] = "rad",
+    angle_unit: Literal["rad", "deg"] | None = "rad",
+    linear_joints: frozenset[str] = frozenset(),
+    required_joints: frozenset[str] | None = None,
     file_time: bool = False,
     counts: NormalisationCounts | None = None,
     warnings: list[str] | None = None,
@@ -302,8 +344,13 @@ def normalise(
 ) -> JointLog:
     """Build a sorted, de-duplicated, finite `JointLog` from decoded batches.
 
-    ``file_time`` marks logs whose only clock is the file's own (CSV): the time source is then
-    reported as ``"file"``.  ``counts`` and ``warnings`` carry what the reader already noticed.
+    ``angle_unit`` is the unit of the logged positions and velocities (None: radians);
+    ``"deg"`` converts every column but those named in ``linear_joints`` (prismatic joints, in
+    metres whatever the angle unit).  ``required_joints`` (log names) are the joints the caller
+    needs: when partial name lists are merged, samples are kept wherever these have data, and
+    other joints that start late or end early are left out (see `_merge_partial`); None needs
+    every joint.  ``file_time`` marks logs whose only clock is the file's own (CSV): the time
+    source is then reported as ``"file"``.  ``counts`` and ``warnings`` carry what the reader already noticed.
     Raises `LogReadError` (naming ``source.path``) when nothing usable remains.  Chunked reads
     pass ``log_notes=False`` (their notes are logged once for the whole log) and
     ``allow_empty=True`` (a chunk of only NaN rows is an empty log, not an error).
@@ -336,21 +383,36 @@ def normalise(
         pos = np.concatenate([b.position for b in ordered]).astype(np.float64, copy=False)
         vel = _stack([b.velocity for b in ordered], rows, k)
         eff = _stack([b.effort for b in ordered], rows, k)
+        if len(ordered) > 1:
+            # Batches group messages by name order, not by arrival: a publisher that changes its
+            # name order interleaves batches.  Put the rows back in the order they were logged
+            # (log time), so only samples that really arrived out of order are counted as such.
+            arrival = np.argsort(np.concatenate([b.log_ns for b in ordered]), kind="stable")
+            t, pos = t[arrival], pos[arrival]
+            vel = None if vel is None else vel[arrival]
+            eff = None if eff is None else eff[arrival]
         order_known = False
     else:
         try:
-            names, t, pos, vel, eff, merged = _merge_partial(batches, stamps)
+            combined = _merge_partial(batches, stamps, required_joints)
         except LogReadError as exc:
             raise LogReadError(source.path, _where(source) + exc.message) from None
+        names, t, pos = combined.names, combined.stamps, combined.position
+        vel, eff, merged = combined.velocity, combined.effort, combined.messages
         notes.append(
             f"merged {merged} messages with partial joint lists from {len(name_sets)} "
             "publishers onto a common time base (linear interpolation)"
         )
+        notes.extend(_merge_notes(combined, min(int(x.min()) for x in stamps)))
         order_known = True
 
     if angle_unit == "deg":
-        pos = np.deg2rad(pos)
-        vel = None if vel is None else np.deg2rad(vel)
+        angular = np.array([n not in linear_joints for n in names], dtype=bool)
+        pos = pos.copy()
+        pos[:, angular] = np.deg2rad(pos[:, angular])
+        if vel is not None:
+            vel = vel.copy()
+            vel[:, angular] = np.deg2rad(vel[:, angular])
 
     finite = np.isfinite(pos).all(axis=1)
     non_finite = int(finite.size - np.count_nonzero(finite))
@@ -408,6 +470,25 @@ def normalise(
         counts=final_counts,
         warnings=tuple(notes),
     )
+
+
+def _merge_notes(merged: _Merged, origin_ns: int) -> list[str]:
+    """Warnings for what merging partial name lists left out: samples, with their time span
+    (s after the log's first message, ``origin_ns``), and joints the caller does not need."""
+    notes = []
+    if merged.dropped_samples and merged.dropped_span_ns is not None:
+        first, last = ((v - origin_ns) * 1e-9 for v in merged.dropped_span_ns)
+        lacking = f" that lack {', '.join(merged.missing_there)}" if merged.missing_there else ""
+        notes.append(
+            f"dropped {merged.dropped_samples} samples{lacking}, from {first:.3f} s to "
+            f"{last:.3f} s after the first message"
+        )
+    for name, start_ns, end_ns in merged.dropped_joints:
+        notes.append(
+            f"left out joint {name}: logged only from {(start_ns - origin_ns) * 1e-9:.3f} s to "
+            f"{(end_ns - origin_ns) * 1e-9:.3f} s after the first message, and not needed here"
+        )
+    return notes
 
 
 def drop_notes(counts: NormalisationCounts) -> list[str]:

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import ModelError
+from lcest.formats.base import ReadOptions
 from lcest.jointlog import JointLog
 
 log = logging.getLogger(__name__)
@@ -43,6 +44,17 @@ _WORLD_ALIASES: tuple[str, ...] = ("world", "universe")
 _BLOCK = 1 << 13
 
 _Kind = Literal["revolute", "continuous", "prismatic"]
+
+#: A revolute joint value beyond this many turns (rad) is not an angle in radians: a real log
+#: never winds an arm joint more than a turn or two, while degrees read as radians reach tens
+#: to hundreds (90 deg read as 90 rad is over 14 turns).  Continuous joints have no limit: this
+#: is their only check.
+PLAUSIBLE_TURNS = 3.0
+
+#: How far beyond its URDF limit a revolute joint value may be (rad) before it is taken for a
+#: unit mistake: 90 deg.  Real logs exceed limits by encoder offsets and soft-limit overshoot,
+#: hundredths of a radian, never a quarter turn.
+LIMIT_SLACK = math.pi / 2
 
 # pinocchio joint model short names -> (kind, fixed axis or None when the model stores its axis)
 _JOINT_KINDS: dict[str, tuple[_Kind, tuple[float, float, float] | None]] = {
@@ -124,6 +136,7 @@ class RobotModel:
         self._plans: dict[int, _ChainPlan | None] = {}
 
         names: list[str] = []
+        kinds: list[_Kind] = []
         q_slots: list[tuple[int, int]] = []  # (idx_q, nq) per log joint
         lower: list[float] = []
         upper: list[float] = []
@@ -153,6 +166,7 @@ class RobotModel:
             kind, _axis = kind_axis
             self._steps[jid] = self._step(jid, joint, kind, _axis, q_index=int(joint.idx_q))
             names.append(jname)
+            kinds.append(kind)
             q_slots.append((int(joint.idx_q), int(joint.nq)))
             if kind == "continuous":
                 lower.append(-math.inf)
@@ -161,6 +175,8 @@ class RobotModel:
                 lower.append(float(model.lowerPositionLimit[joint.idx_q]))
                 upper.append(float(model.upperPositionLimit[joint.idx_q]))
         self.joint_names: tuple[str, ...] = tuple(names)
+        #: kind of each of ``joint_names``: "revolute", "continuous" or "prismatic"
+        self.joint_kinds: tuple[_Kind, ...] = tuple(kinds)
         self._q_slots = tuple(q_slots)
         self._one_value_per_q = all(idx == col and nq == 1 for col, (idx, nq) in enumerate(q_slots))
         self._joint_ids = {n: int(model.getJointId(n)) for n in names}
@@ -280,15 +296,62 @@ class RobotModel:
         moving |= {self._mimic_master[j] for j in support if j in self._mimic_master}
         return tuple(n for n in self.joint_names if self._joint_ids[n] in moving)
 
+    def joints_moving_any(self, frames: Sequence[str] | None) -> tuple[str, ...]:
+        """`joints_moving` of every frame in ``frames``, in model order (None: every joint)."""
+        if frames is None:
+            return self.joint_names
+        moving = {name for frame in frames for name in self.joints_moving(frame)}
+        return tuple(n for n in self.joint_names if n in moving)
+
+    def read_options(
+        self,
+        read: ReadOptions,
+        joint_map: Mapping[str, str] | None = None,
+        frames: Sequence[str] | None = None,
+        angle_unit: Literal["rad", "deg"] | None = None,
+    ) -> ReadOptions:
+        """``read`` completed with what this model knows about the log's joints.
+
+        Prismatic joints become ``linear_joints`` (never converted from degrees) and the joints
+        moving ``frames`` become ``required_joints``, both by their log names (``joint_map``:
+        log name -> model name).  ``angle_unit`` (a geometry file's ``angle_unit:``) is used
+        when ``read`` states none.
+        """
+        from dataclasses import replace
+
+        reverse = {model: logged for logged, model in (joint_map or {}).items()}
+        linear = frozenset(
+            reverse.get(n, n) for n, kind in zip(self.joint_names, self.joint_kinds)
+            if kind == "prismatic"
+        )
+        required = None if frames is None else frozenset(
+            reverse.get(n, n) for n in self.joints_moving_any(frames)
+        )
+        return replace(
+            read,
+            angle_unit=read.angle_unit if read.angle_unit is not None else angle_unit,
+            linear_joints=read.linear_joints | linear,
+            required_joints=required if read.required_joints is None else read.required_joints,
+        )
+
     # --------------------------------------------------------------------------- configurations
     def configurations(
-        self, joint_log: JointLog, joint_map: Mapping[str, str] | None = None
+        self,
+        joint_log: JointLog,
+        joint_map: Mapping[str, str] | None = None,
+        *,
+        fixed: Mapping[str, float] | None = None,
+        frames: Sequence[str] | None = None,
     ) -> FloatArray:
         """Pinocchio configurations ``(n, nq)`` for every sample of ``joint_log``.
 
         ``joint_map`` maps log joint names to model joint names (the geometry file's
         ``joint_names:``); unmapped log names are taken as model names.  Log joints the model does
-        not have are ignored; model joints the log lacks raise `ModelError` naming them.
+        not have are ignored.  Model joints the log lacks are held at ``fixed[name]`` (rad or m,
+        the geometry file's ``fixed_joints:``) or 0, unless they move one of ``frames`` (None:
+        every model joint is needed): those raise `ModelError` naming them.  Revolute values far
+        outside any plausible range (`PLAUSIBLE_TURNS`, `LIMIT_SLACK`) raise `ModelError`
+        suggesting the log is in degrees.
         """
         mapping = dict(joint_map or {})
         column_of: dict[str, int] = {}
@@ -305,20 +368,65 @@ class RobotModel:
                 )
             column_of[model_name] = col
             given_by[model_name] = log_name
-        missing = [n for n in self.joint_names if n not in column_of]
+        needed = set(self.joints_moving_any(frames))
+        missing = [n for n in self.joint_names if n not in column_of and n in needed]
         if missing:
             reverse = {m: lg for lg, m in mapping.items()}
             shown = [f"{n} (mapped from {reverse[n]})" if n in reverse else n for n in missing]
+            moved = "" if frames is None else f", which move {', '.join(dict.fromkeys(frames))}"
             raise ModelError(
                 joint_log.source.path,
-                f"the log lacks model joint(s) {', '.join(shown)} of robot {self.name}; the log "
-                f"has {', '.join(joint_log.joint_names) or 'no joints'}; map log names to model "
-                "names with joint_names: in the geometry file",
+                f"the log lacks model joint(s) {', '.join(shown)} of robot {self.name}{moved}; "
+                f"the log has {', '.join(joint_log.joint_names) or 'no joints'}; map log names "
+                "to model names with joint_names: in the geometry file",
             )
-        columns = [column_of[n] for n in self.joint_names]
-        if self._one_value_per_q:  # one copy, straight from the log's columns
+        columns = [column_of.get(n, -1) for n in self.joint_names]
+        self._check_plausible(joint_log, columns)
+        held = {n: float((fixed or {}).get(n, 0.0)) for n in self.joint_names if n not in column_of}
+        if not held and self._one_value_per_q:  # one copy, straight from the log's columns
             return np.ascontiguousarray(joint_log.position[:, columns], dtype=np.float64)
-        return self.q_from_joint_values(joint_log.position[:, columns])
+        values = np.empty((len(joint_log), len(self.joint_names)), dtype=np.float64)
+        for index, (name, column) in enumerate(zip(self.joint_names, columns)):
+            values[:, index] = held[name] if column < 0 else joint_log.position[:, column]
+        return self.q_from_joint_values(values)
+
+    def _check_plausible(self, joint_log: JointLog, columns: Sequence[int]) -> None:
+        """Raise `ModelError` when a logged revolute joint is far outside any plausible range.
+
+        ``columns``: the log column of each model joint (-1: not in the log).
+        """
+        if len(joint_log) == 0:
+            return
+        worst: tuple[float, str, str] | None = None  # (excess, joint, what)
+        low = joint_log.position.min(axis=0)
+        high = joint_log.position.max(axis=0)
+        turns_limit = PLAUSIBLE_TURNS * 2 * math.pi
+        for index, column in enumerate(columns):
+            kind = self.joint_kinds[index]
+            if column < 0 or kind == "prismatic":
+                continue
+            name = self.joint_names[index]
+            lo, hi = float(low[column]), float(high[column])
+            reach = lo if abs(lo) > abs(hi) else hi
+            excess = abs(reach) - turns_limit
+            what = f"{reach:.4g} rad ({abs(reach) / (2 * math.pi):.3g} turns)"
+            lower, upper = float(self.lower_limits[index]), float(self.upper_limits[index])
+            if kind == "revolute" and math.isfinite(lower) and math.isfinite(upper) and upper > lower:
+                beyond = max(lower - lo, hi - upper) - LIMIT_SLACK
+                if beyond > excess:
+                    excess = beyond
+                    value = lo if lower - lo > hi - upper else hi
+                    what = (f"{value:.4g} rad, far outside its limits [{lower:.3g}, {upper:.3g}] "
+                            "rad")
+            if excess > 0 and (worst is None or excess > worst[0]):
+                worst = (excess, name, what)
+        if worst is not None:
+            raise ModelError(
+                joint_log.source.path,
+                f"joint {worst[1]} reaches {worst[2]}: not an angle in radians; if the log is "
+                "in degrees, read it with --angle-unit deg (or angle_unit: deg in the geometry "
+                "file)",
+            )
 
     def q_from_joint_values(self, values: FloatArray) -> FloatArray:
         """``(n, len(joint_names))`` joint values (rad, m) -> ``(n, nq)`` pinocchio q."""
