@@ -15,10 +15,20 @@ from lcest.cli.options import make_read_options, read_options
 def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str | None,
          as_json: bool) -> None:
     """Format, storage, topics, joint names, samples, time span, rate and warnings of each LOG."""
-    from lcest.loginfo import format_summary, summarise
+    from lcest.loginfo import NoJointStateError, format_summary, summarise, topic_lines
 
     options = make_read_options(topic, time_source, angle_unit)
-    summaries = [summarise(log, options) for log in logs]
+    summaries = []
+    for log in logs:
+        try:
+            summaries.append(summarise(log, options))
+        except NoJointStateError as exc:
+            if as_json:  # stdout stays one JSON document: name them in the error instead
+                raise exc.complete() from None
+            click.echo("\n".join([f"{log}", "  topics (no sensor_msgs/JointState)",
+                                   *topic_lines(exc.info.topics),
+                                   *(f"  warning      {w}" for w in exc.info.warnings)]))
+            raise exc.listed() from None
     if as_json:
         click.echo(json.dumps({"lcest": 1, "logs": summaries}, indent=2))
     else:

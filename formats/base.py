@@ -133,18 +133,25 @@ class ChunkedReader(Reader, Protocol):
 LISTED_TOPICS = 8
 
 
-def describe_topics(topics: tuple[TopicInfo, ...] | list[TopicInfo]) -> str:
+#: How `describe_topics` says it left topics out; ``lcest info`` lists them all.
+MORE_TOPICS = " and {rest} more (lcest info lists them all)"
+
+
+def describe_topics(
+    topics: tuple[TopicInfo, ...] | list[TopicInfo], limit: int | None = LISTED_TOPICS
+) -> str:
     """``/a (sensor_msgs/msg/JointState, 10 messages), /b (...)`` for error messages.
 
-    JointState topics come first; past `LISTED_TOPICS` the rest are counted, not listed, so the
-    message stays one readable line for bags with a hundred topics.
+    JointState topics come first; past ``limit`` (None: no limit) the rest are counted, not
+    listed, so the message stays one readable line for bags with a hundred topics.
     """
     if not topics:
         return "none"
     ordered = sorted(topics, key=lambda t: not t.is_joint_state)
-    shown = ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in ordered[:LISTED_TOPICS])
-    rest = len(ordered) - LISTED_TOPICS
-    return shown + (f" and {rest} more (lcest info lists them all)" if rest > 0 else "")
+    limit = len(ordered) if limit is None else limit
+    shown = ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in ordered[:limit])
+    rest = len(ordered) - limit
+    return shown + (MORE_TOPICS.format(rest=rest) if rest > 0 else "")
 
 
 def choose_topic(path: Path | str, topics: tuple[TopicInfo, ...], requested: str | None) -> TopicInfo:

@@ -24,7 +24,7 @@ import struct
 import sys
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -97,6 +97,119 @@ def _explain(exc: BaseException) -> str:
         f"cannot read the ROS 2 bag ({type(exc).__name__}: {text}); the bag is truncated, "
         "corrupt or not a ROS 2 bag: copy or record it again"
     )
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: Newest metadata.yaml version rosbags reads.
+_MAX_METADATA_VERSION = 9
+_STORAGE_IDS = ("sqlite3", "mcap")
+_FIX_METADATA = "fix metadata.yaml, or read the storage file inside the folder directly"
+
+
+def _metadata_problem(directory: Path) -> str | None:
+    """What is wrong in ``directory/metadata.yaml`` (None: nothing rosbags would refuse).
+
+    rosbags refuses these with its own words, which lcest would have to pass on as "the bag is
+    truncated or corrupt"; here each says which key of metadata.yaml is wrong, since the data
+    itself may be fine (the storage file reads directly).
+    """
+    import yaml
+
+    meta = directory / "metadata.yaml"
+    try:
+        text = meta.read_bytes().decode("utf-8")
+        document = yaml.safe_load(text)
+    except UnicodeDecodeError as exc:
+        return f"metadata.yaml is not UTF-8 text (byte {exc.start} is 0x{exc.object[exc.start]:02x})"
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or "not valid YAML"
+        return f"metadata.yaml is not valid YAML{where} ({problem})"
+    except OSError as exc:
+        return f"cannot read metadata.yaml: {exc.strerror or exc}"
+    info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
+    if not isinstance(info, dict):
+        return "metadata.yaml has no rosbag2_bagfile_information mapping"
+    version = info.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or not (
+        1 <= version <= _MAX_METADATA_VERSION
+    ):
+        return (f"metadata.yaml says version: {version!r}; ROS 2 bags go up to version "
+                f"{_MAX_METADATA_VERSION}")
+    storage_id = info.get("storage_identifier")
+    if storage_id not in _STORAGE_IDS:
+        return (f"metadata.yaml says storage_identifier: {storage_id!r}; expected sqlite3 or "
+                "mcap")
+    files = info.get("relative_file_paths")
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return "metadata.yaml has no list of relative_file_paths"
+    compressed_files = str(info.get("compression_mode") or "").lower() == "file"
+    for name in files:
+        file = directory / Path(name).name
+        if not file.is_file():
+            return f"metadata.yaml lists storage file {name}, which is not in the folder"
+        if compressed_files:
+            continue
+        with file.open("rb") as handle:
+            head = handle.read(16)
+        actual = ("mcap" if head.startswith(_MCAP_MAGIC)
+                  else "sqlite3" if head.startswith(SQLITE_MAGIC) else None)
+        if actual is not None and actual != storage_id:
+            return (f"metadata.yaml says storage_identifier: {storage_id}, but {file.name} is an "
+                    f"{actual} file")
+    topics = info.get("topics_with_message_count")
+    if not isinstance(topics, list):
+        return "metadata.yaml has no list of topics_with_message_count"
+    for index, entry in enumerate(topics):
+        meta_topic = entry.get("topic_metadata") if isinstance(entry, dict) else None
+        if not isinstance(meta_topic, dict) or not isinstance(entry.get("message_count"), int):
+            return (f"metadata.yaml topics_with_message_count[{index}] lacks topic_metadata or "
+                    "message_count")
+        missing = [k for k in ("name", "type", "serialization_format") if k not in meta_topic]
+        if missing:
+            return (f"metadata.yaml topics_with_message_count[{index}].topic_metadata lacks "
+                    f"{', '.join(missing)}")
+        if meta_topic["serialization_format"] != "cdr":
+            return (f"metadata.yaml says topic {meta_topic['name']} has serialization_format: "
+                    f"{meta_topic['serialization_format']!r}; lcest reads only cdr")
+    mode = str(info.get("compression_mode") or "").lower()
+    if mode not in ("", "none") and info.get("compression_format") != "zstd":
+        return (f"metadata.yaml says compression_format: {info.get('compression_format')!r} "
+                f"with compression_mode: {mode}; only zstd exists")
+    for key, inner in (("duration", "nanoseconds"), ("starting_time", "nanoseconds_since_epoch")):
+        value = info.get(key)
+        if not isinstance(value, dict) or not isinstance(value.get(inner), int):
+            return f"metadata.yaml lacks {key}.{inner}"
+    if not isinstance(info.get("message_count"), int):
+        return "metadata.yaml lacks message_count"
+    return None
+
+
+def _interrupted_mcap(directory: Path) -> Path | None:
+    """The storage file of a bag folder whose recording was interrupted: one .mcap file without
+    its closing magic (the recorder never wrote the summary).  None otherwise."""
+    if not directory.is_dir():
+        return None
+    files = _storage_files(directory)
+    if len(files) != 1 or files[0].suffix.lower() != ".mcap":
+        return None
+    try:
+        with files[0].open("rb") as handle:
+            head = handle.read(len(_MCAP_MAGIC))
+            size = handle.seek(0, 2)
+            if size < 2 * len(_MCAP_MAGIC):
+                return files[0] if head == _MCAP_MAGIC else None
+            handle.seek(size - len(_MCAP_MAGIC))
+            tail = handle.read(len(_MCAP_MAGIC))
+    except OSError:
+        return None
+    return files[0] if head == _MCAP_MAGIC and tail != _MCAP_MAGIC else None
+
+
+def _recovered_note(file: Path) -> str:
+    return (f"{file.name} was not closed (an interrupted recording): read it as a bare mcap "
+            "file, without metadata.yaml")
 
 
 def _storage_files(directory: Path) -> list[Path]:
@@ -399,6 +512,9 @@ def _open(path: Path, stack: ExitStack) -> _Bag:
     from rosbags.rosbag2 import Reader
     from rosbags.rosbag2.storage_mcap import McapReader
 
+    problem = _metadata_problem(path)
+    if problem is not None:
+        raise LogReadError(path, f"{problem}; {_FIX_METADATA}")
     reader = Reader(path)
     reader.open()
     stack.callback(reader.close)
@@ -436,12 +552,31 @@ class Rosbag2Reader:
 
     def inspect(self, path: Path) -> LogInfo:
         """Topics and counts from the storage files; metadata disagreements as warnings."""
+        recovered = _interrupted_mcap(path)
+        if recovered is not None:
+            from lcest.formats.mcap import McapReader
+
+            with _naming_folder(path, recovered):
+                info = McapReader().inspect(recovered)
+            return LogInfo(str(path), self.format, "mcap", info.topics,
+                           (_recovered_note(recovered), *info.warnings))
         with _opened(path) as bag:
             topics = bag.topics()
         return LogInfo(str(path), self.format, bag.storage, topics, tuple(bag.warnings))
 
     def read(self, path: Path, options: ReadOptions) -> JointLog:
         """The normalised joints of the (single, or ``options.topic``) JointState topic."""
+        recovered = _interrupted_mcap(path)
+        if recovered is not None:
+            from lcest.formats.mcap import McapReader
+
+            log.warning("%s: %s", path, _recovered_note(recovered))
+            with _naming_folder(path, recovered):
+                joint_log = McapReader().read(recovered, options)
+            return replace(
+                joint_log, source=_folder_source(path, joint_log.source),
+                warnings=(_recovered_note(recovered), *joint_log.warnings),
+            )
         with _opened(path) as bag:
             chosen, source = _choose(path, bag, options)
             log_ns, blobs = bag.raw_messages(chosen.name)
@@ -456,6 +591,16 @@ class Rosbag2Reader:
         self, path: Path, options: ReadOptions, chunk_messages: int
     ) -> Iterator[RawChunk]:
         """`read` in pieces of ``chunk_messages`` messages, a storage chunk or block at a time."""
+        recovered = _interrupted_mcap(path)
+        if recovered is not None:
+            from lcest.formats.mcap import McapReader
+
+            note = (_recovered_note(recovered),)  # logged with the log's notes at the end
+            with _naming_folder(path, recovered):
+                for raw in McapReader().read_chunks(recovered, options, chunk_messages):
+                    yield replace(raw, source=_folder_source(path, raw.source),
+                                  warnings=(*note, *raw.warnings))
+            return
         with _opened(path) as bag:
             chosen, source = _choose(path, bag, options)
             for warning in bag.warnings:
@@ -469,6 +614,22 @@ class Rosbag2Reader:
                 yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
                     skipped_layout_fallbacks=decoded.slow_path))
         _check_count(path, chosen, got)
+
+
+@contextmanager
+def _naming_folder(path: Path, file: Path) -> Iterator[None]:
+    """Errors from reading the storage ``file`` of the bag folder ``path`` name the folder (what
+    the user gave) and the file."""
+    try:
+        yield
+    except LcestError as exc:
+        raise type(exc)(path, f"{file.name} (not closed: an interrupted recording): "
+                        f"{exc.message}") from None
+
+
+def _folder_source(path: Path, source: LogSource) -> LogSource:
+    """The source of a log read from the storage file of the bag folder ``path``."""
+    return replace(source, path=str(path), format="rosbag2", storage="mcap")
 
 
 def _choose(path: Path, bag: _Bag, options: ReadOptions) -> tuple[TopicInfo, LogSource]:

@@ -8,9 +8,43 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lcest.errors import LogReadError
 from lcest.formats import ReadOptions, WholeReadRequired, detect_reader, iter_log_chunks
-from lcest.formats.base import LogInfo
+from lcest.formats.base import LISTED_TOPICS, MORE_TOPICS, LogInfo, TopicInfo, describe_topics
 from lcest.jointlog import JointLog
+
+
+class NoJointStateError(LogReadError):
+    """A log with topics but none of them JointState: the reader's message, and every topic.
+
+    The reader's one-line message names the first `LISTED_TOPICS` topics and counts the rest;
+    `listed` is that message for a caller that prints `topic_lines` above it, `complete` names
+    every topic itself (JSON output, which keeps stdout one document).
+    """
+
+    def __init__(self, error: LogReadError, info: LogInfo) -> None:
+        super().__init__(error.path, error.message)
+        self.info = info
+
+    def _with(self, rest: str) -> LogReadError:
+        shown = describe_topics(self.info.topics)
+        message = self.message.replace(shown, rest) if shown in self.message else self.message
+        return LogReadError(self.path, message)
+
+    def listed(self) -> LogReadError:
+        rest = len(self.info.topics) - LISTED_TOPICS
+        short = describe_topics(self.info.topics).replace(
+            MORE_TOPICS.format(rest=rest), f" and {rest} more (all listed above)"
+        )
+        return self._with(short)
+
+    def complete(self) -> LogReadError:
+        return self._with(describe_topics(self.info.topics, limit=None))
+
+
+def topic_lines(topics: tuple[TopicInfo, ...]) -> list[str]:
+    """``name  type  N messages`` lines of every topic, for `format_summary` and error listings."""
+    return [f"     {t.name}  {t.msgtype}  {t.count} messages" for t in topics]
 
 
 def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) -> dict[str, Any]:
@@ -24,9 +58,14 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     p = Path(os.fspath(path))
     info: LogInfo = reader.inspect(p) if os.fspath(path) != "-" else LogInfo("-", "csv", None, ())
     try:
-        span = _Span.of(iter_log_chunks(path, options))
-    except WholeReadRequired:
-        span = _Span.of([reader.read(p, options)])
+        try:
+            span = _Span.of(iter_log_chunks(path, options))
+        except WholeReadRequired:
+            span = _Span.of([reader.read(p, options)])
+    except LogReadError as exc:
+        if info.topics and not any(t.is_joint_state for t in info.topics) and options.topic is None:
+            raise NoJointStateError(exc, info) from None
+        raise
     last = span.last
     duration = float(span.end_ns - span.start_ns) * 1e-9 if span.samples > 1 else 0.0
     return {

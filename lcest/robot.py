@@ -56,6 +56,9 @@ PLAUSIBLE_TURNS = 3.0
 #: hundredths of a radian, never a quarter turn.
 LIMIT_SLACK = math.pi / 2
 
+#: Share of a joint's samples that may be implausible (spikes, glitches) before the log is refused.
+IMPLAUSIBLE_SHARE = 0.05
+
 # pinocchio joint model short names -> (kind, fixed axis or None when the model stores its axis)
 _JOINT_KINDS: dict[str, tuple[_Kind, tuple[float, float, float] | None]] = {
     "JointModelRX": ("revolute", (1.0, 0.0, 0.0)),
@@ -391,42 +394,43 @@ class RobotModel:
         return self.q_from_joint_values(values)
 
     def _check_plausible(self, joint_log: JointLog, columns: Sequence[int]) -> None:
-        """Raise `ModelError` when a logged revolute joint is far outside any plausible range.
+        """Raise `ModelError` when a logged revolute joint is mostly outside any plausible range.
 
-        ``columns``: the log column of each model joint (-1: not in the log).
+        ``columns``: the log column of each model joint (-1: not in the log).  A joint is
+        implausible when more than `IMPLAUSIBLE_SHARE` of its samples lie beyond
+        `PLAUSIBLE_TURNS` turns or more than `LIMIT_SLACK` beyond its URDF limits: a few
+        spikes are outliers for the robust loss, a degrees log is off in most samples.
         """
-        if len(joint_log) == 0:
+        n = len(joint_log)
+        angular = [i for i, c in enumerate(columns) if c >= 0 and self.joint_kinds[i] != "prismatic"]
+        if n == 0 or not angular:
             return
-        worst: tuple[float, str, str] | None = None  # (excess, joint, what)
-        low = joint_log.position.min(axis=0)
-        high = joint_log.position.max(axis=0)
-        turns_limit = PLAUSIBLE_TURNS * 2 * math.pi
-        for index, column in enumerate(columns):
-            kind = self.joint_kinds[index]
-            if column < 0 or kind == "prismatic":
-                continue
-            name = self.joint_names[index]
-            lo, hi = float(low[column]), float(high[column])
-            reach = lo if abs(lo) > abs(hi) else hi
-            excess = abs(reach) - turns_limit
-            what = f"{reach:.4g} rad ({abs(reach) / (2 * math.pi):.3g} turns)"
-            lower, upper = float(self.lower_limits[index]), float(self.upper_limits[index])
-            if kind == "revolute" and math.isfinite(lower) and math.isfinite(upper) and upper > lower:
-                beyond = max(lower - lo, hi - upper) - LIMIT_SLACK
-                if beyond > excess:
-                    excess = beyond
-                    value = lo if lower - lo > hi - upper else hi
-                    what = (f"{value:.4g} rad, far outside its limits [{lower:.3g}, {upper:.3g}] "
-                            "rad")
-            if excess > 0 and (worst is None or excess > worst[0]):
-                worst = (excess, name, what)
-        if worst is not None:
-            raise ModelError(
-                joint_log.source.path,
-                f"joint {worst[1]} reaches {worst[2]}: not an angle in radians; if the log is "
-                "in degrees, read it with --angle-unit deg (or angle_unit: deg in the geometry "
-                "file)",
-            )
+        turns = PLAUSIBLE_TURNS * 2 * math.pi
+        lower, upper = self.lower_limits[angular], self.upper_limits[angular]
+        limited = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
+        low = np.where(limited, np.maximum(lower - LIMIT_SLACK, -turns), -turns)
+        high = np.where(limited, np.minimum(upper + LIMIT_SLACK, turns), turns)
+        values = joint_log.position[:, [columns[i] for i in angular]]
+        outside = np.count_nonzero((values < low) | (values > high), axis=0)
+        share = outside / n
+        worst = int(np.argmax(share))
+        if share[worst] <= IMPLAUSIBLE_SHARE:
+            return
+        index = angular[worst]
+        column = values[:, worst]
+        reach = float(column[np.argmax(np.abs(column))])
+        if limited[worst]:
+            where = (f", far outside its limits [{lower[worst]:.3g}, {upper[worst]:.3g}] rad in "
+                     f"{share[worst]:.0%} of the samples")
+        else:
+            where = (f" ({abs(reach) / (2 * math.pi):.3g} turns; more than {PLAUSIBLE_TURNS:g} "
+                     f"turns in {share[worst]:.0%} of the samples)")
+        raise ModelError(
+            joint_log.source.path,
+            f"joint {self.joint_names[index]} reaches {reach:.4g} rad{where}: not an angle in "
+            "radians; if the log is in degrees, read it with --angle-unit deg (or angle_unit: "
+            "deg in the geometry file)",
+        )
 
     def q_from_joint_values(self, values: FloatArray) -> FloatArray:
         """``(n, len(joint_names))`` joint values (rad, m) -> ``(n, nq)`` pinocchio q."""

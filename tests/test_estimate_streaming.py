@@ -210,8 +210,9 @@ def test_errors_are_those_of_the_whole_log_path(tmp_path: Path, geometry: Geomet
         estimate_log(bag, geometry, bad_topic, chunk_messages=10)
     assert str(streamed.value) == str(whole.value)
     sample = read_log(path)
-    partial = write_log(tmp_path / "five.mcap", sample.stamps_ns, sample.joint_names[:5],
-                        sample.position[:, :5], format="mcap")
+    # joint 3 moves link 3: a log without it cannot be estimated (joints 4-6 are not needed)
+    partial = write_log(tmp_path / "two.mcap", sample.stamps_ns, sample.joint_names[:2],
+                        sample.position[:, :2], format="mcap")
     with pytest.raises(LcestError) as whole:
         whole_log_estimate(partial, geometry)
     with pytest.raises(LcestError) as streamed:

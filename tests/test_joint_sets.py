@@ -233,16 +233,23 @@ def test_degrees_log_is_refused_and_read_with_angle_unit_deg(
 
 def test_plausible_range_rules(ur5: RobotModel, tmp_path: Path) -> None:
     names = ur5.joint_names
-    values = random_values(ur5, names, 20, seed=7)
+    values = random_values(ur5, names, 100, seed=7)
     ur5.configurations(joint_log(names, values))  # radians within the limits pass
-    # 57 deg of elbow read as 57 rad: far beyond the elbow's +-pi
+    # the elbow in degrees (read as radians): far beyond its +-pi in most samples
     bad = values.copy()
-    bad[3, 2] = 57.0
-    with pytest.raises(ModelError, match=r"arm.csv: joint elbow_joint reaches 57 rad, far outside "
-                       r"its limits \[-3.14, 3.14\] rad: not an angle in radians; if the log is in "
-                       r"degrees, read it with --angle-unit deg \(or angle_unit: deg in the "
-                       r"geometry file\)$"):
+    bad[:, 2] = np.linspace(20.0, 57.0, 100)
+    with pytest.raises(ModelError, match=r"^arm.csv: joint elbow_joint reaches 57 rad, far outside "
+                       r"its limits \[-3.14, 3.14\] rad in 100% of the samples: not an angle in "
+                       r"radians; if the log is in degrees, read it with --angle-unit deg \(or "
+                       r"angle_unit: deg in the geometry file\)$"):
         ur5.configurations(joint_log(names, bad))
+    # a few spikes (the real PlotJuggler export has one of 10 rad) are outliers, not a unit
+    spiky = values.copy()
+    spiky[[3, 50, 90], 2] = 10.0
+    ur5.configurations(joint_log(names, spiky))
+    spiky[:6, 2] = 10.0  # 6 % of the samples: refused
+    with pytest.raises(ModelError, match=r"joint elbow_joint reaches 10 rad, .* in 8% of"):
+        ur5.configurations(joint_log(names, spiky))
     # a continuous joint has no limit: only the few-turns rule applies
     urdf = tmp_path / "wheel.urdf"
     urdf.write_text("""<?xml version="1.0"?><robot name="wheel"><link name="base"/>
@@ -255,12 +262,13 @@ def test_plausible_range_rules(ur5: RobotModel, tmp_path: Path) -> None:
     wheel = load_robot(str(urdf), tmp_path)
     wheel.configurations(joint_log(("spin", "lift"), np.array([[15.0, 0.5], [-15.0, 1.2]])))
     assert 15.0 < PLAUSIBLE_TURNS * 2 * np.pi < 25.0
-    with pytest.raises(ModelError, match=r"joint spin reaches 25 rad \(3\.98 turns\)"):
+    with pytest.raises(ModelError, match=r"joint spin reaches 25 rad \(3\.98 turns; more than 3 "
+                       r"turns in 100% of the samples\): not an angle"):
         wheel.configurations(joint_log(("spin", "lift"), np.array([[25.0, 0.5]])))
     # a limited joint: far (more than 90 deg) beyond its limit is refused, slightly beyond not
     wheel.configurations(joint_log(("spin", "lift"), np.array([[0.0, 1.0 + np.pi / 2 - 0.01]])))
     with pytest.raises(ModelError, match=r"joint lift reaches 2\.6 rad, far outside its limits "
-                       r"\[-1, 1\] rad"):
+                       r"\[-1, 1\] rad in 100% of the samples"):
         wheel.configurations(joint_log(("spin", "lift"), np.array([[0.0, 2.6]])))
 
 

@@ -42,7 +42,9 @@ def test_reordered_names_are_mapped_by_name():
     assert out.joint_names == ("a", "b")
     np.testing.assert_array_equal(out.stamps_ns - T0, [0, 10, 20])
     np.testing.assert_array_equal(out.column("a"), [1.0, 1.05, 1.1])
-    assert out.counts.out_of_order == 1
+    # logged in stamp order (log time 5, 15, 25): a name-order change is not an out-of-order
+    # sample (issue 14, section 7)
+    assert out.counts.out_of_order == 0 and not out.warnings
 
 
 def test_out_of_order_sorted_and_duplicates_counted():

@@ -233,4 +233,17 @@ def test_truncated_and_bit_flipped_copies_via_the_cli(run_cli: Any, tmp_path: Pa
             assert_refused(result, target)
             assert not out.exists()
         outcomes.append(result.exit_code)
-    assert outcomes[:3] == [1, 1, 1]  # truncations are always refused
+        if kind == "ros2-mcap-dir" and index < 3:
+            # an interrupted recording: the folder reads what the bare file reads
+            bare = tmp_path / f"bare{index}.mcap"
+            bare.write_bytes(copy)
+            bare_out = tmp_path / f"bare{index}.csv"
+            bare_result = run_cli("convert", bare, "-o", bare_out)
+            assert bare_result.exit_code == result.exit_code, (bare_result, result)
+            if result.exit_code == 0:
+                assert out.read_text() == bare_out.read_text()
+                assert "was not closed (an interrupted recording)" in result.stderr
+    if kind == "ros2-mcap-dir":
+        assert outcomes[:2] == [1, 1] and outcomes[2] == 0  # complete chunks recovered
+    else:
+        assert outcomes[:3] == [1, 1, 1]  # truncations are always refused

@@ -313,9 +313,15 @@ def test_sniff_claims_directories_and_sqlite_only(tmp_path: Path) -> None:
 def test_broken_metadata_yaml(tmp_path: Path, reader: Rosbag2Reader) -> None:
     messages, _ = sweep_messages(5)
     bag = write_bag(tmp_path / "bag", "sqlite3", {"/js": messages})
-    for text in ("rosbag2_bagfile_information: [", "something_else: 1\n", ""):
+    for text, problem in (
+        ("rosbag2_bagfile_information: [", r"metadata.yaml is not valid YAML at line 1 \(expected "
+         r"the node content, but found '<stream end>'\)"),
+        ("something_else: 1\n", "metadata.yaml has no rosbag2_bagfile_information mapping"),
+        ("", "metadata.yaml has no rosbag2_bagfile_information mapping"),
+    ):
         (bag / "metadata.yaml").write_text(text)
-        with pytest.raises(LogReadError, match="cannot read the ROS 2 bag"):
+        with pytest.raises(LogReadError, match=f"^{bag}: {problem}; fix metadata.yaml, or read "
+                           "the storage file inside the folder directly$"):
             reader.read(bag, ReadOptions())
 
 
