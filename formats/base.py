@@ -9,6 +9,7 @@ Third-party exceptions never leave a reader: they are re-raised as `LogReadError
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +128,36 @@ class ChunkedReader(Reader, Protocol):
         message bytes is held at a time.
         """
         ...
+
+
+def describe_damage(exc: BaseException) -> str:
+    """What a third-party exception raised on a damaged file says about the file, in words.
+
+    Parsers fail on damage in their own terms ("unpack_from requires a buffer of at least
+    16726552 bytes", a bare ``UnicodeDecodeError``, ``AssertionError``); a user needs to know
+    what is wrong with the file, not which call failed.  Readable messages from the bag
+    libraries themselves (rosbags' ``ReaderError``, sqlite's) are kept, without the type name.
+    """
+    import struct
+
+    text = " ".join(str(exc).split())
+    lowered = text.lower()
+    if isinstance(exc, MemoryError):
+        return "a record claims an impossible size"
+    if isinstance(exc, struct.error) or ("unpack" in lowered and "buffer" in lowered):
+        return "a record claims more bytes than the file holds (a length field is damaged)"
+    if isinstance(exc, UnicodeError):
+        return "a name or message definition is not valid UTF-8 text"
+    if isinstance(exc, OverflowError):
+        return "a length or offset field holds a value too large to be real"
+    if "decompress" in lowered or "lz4" in lowered or "zstd" in lowered or "bz2" in lowered:
+        return "a compressed chunk does not decompress (its bytes are damaged)"
+    if isinstance(exc, (AssertionError, IndexError, KeyError, TypeError, AttributeError,
+                        EOFError)) or not text:
+        return "its records are inconsistent (a header, length or index entry is damaged)"
+    # rosbags wraps some causes as a one-element tuple: "...: ('Header could not be read.',)"
+    text = re.sub(r"\('([^']*)',\)", r"\1", re.sub(r'\("([^"]*)",\)', r"\1", text))
+    return text.rstrip(".")
 
 
 #: Topics listed by name in an error message before the rest are only counted.

@@ -45,6 +45,7 @@ from lcest.formats.base import (
     TopicInfo,
     WholeReadRequired,
     choose_topic,
+    describe_damage,
     is_joint_state,
 )
 from mcap.data_stream import ReadDataStream
@@ -308,7 +309,8 @@ def _parse(record_class: Any, body: bytes, what: str) -> Any:
     try:
         return record_class.read(_StrictStream(body))
     except (McapError, struct.error, UnicodeDecodeError, ValueError, OverflowError) as exc:
-        raise _Corrupt(f"malformed {what} record ({type(exc).__name__})") from None
+        why = ("it ends early" if isinstance(exc, EndOfFile) else describe_damage(exc))
+        raise _Corrupt(f"malformed {what} record ({why})") from None
 
 
 class _McapFile:
@@ -784,8 +786,10 @@ def _decompress(chunk: Any, offset: int) -> bytes:
             raise _Corrupt(f"the chunk at byte {offset} uses unsupported compression {compression!r}")
     except _Corrupt:
         raise
-    except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4: undecodable bytes
-        raise _Corrupt(f"the chunk at byte {offset} does not decompress ({exc})") from None
+    except Exception:  # zstandard.ZstdError, RuntimeError from lz4: undecodable bytes
+        raise _Corrupt(
+            f"the chunk at byte {offset} does not decompress: its {compression} data is damaged"
+        ) from None
     if len(data) != chunk.uncompressed_size:
         raise _Corrupt(f"the chunk at byte {offset} decompresses to the wrong size")
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
@@ -848,7 +852,8 @@ def _check_msg_schema(schema: Any, encoding: str) -> str | None:
         name = normalize_msgtype(schema.name)
         types = get_types_from_msg(schema.data.decode("utf-8"), name)
     except (TypesysError, UnicodeDecodeError, ValueError, TypeError, IndexError) as exc:
-        return f"its {schema.encoding} schema does not parse ({type(exc).__name__})"
+        why = str(exc) if isinstance(exc, TypesysError) else describe_damage(exc)
+        return f"its {schema.encoding} schema does not parse ({why})"
     known = set(types) | _builtin_types()
     for _consts, fields in types.values():
         for field_name, desc in fields:

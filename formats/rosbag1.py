@@ -22,6 +22,7 @@ from lcest.formats.base import (
     ReadOptions,
     TopicInfo,
     choose_topic,
+    describe_damage,
     is_joint_state,
 )
 from lcest.formats.jointstate import decode_joint_states, normalise_decoded
@@ -67,10 +68,8 @@ def _explain(exc: BaseException) -> str:
         )
     if "magic" in lowered or "version" in lowered:
         return f"not a readable ROS 1 bag ({text}); lcest reads bag format 2.0"
-    if isinstance(exc, MemoryError):
-        text = "a record claims an impossible size"
     return (
-        f"cannot read the ROS 1 bag ({type(exc).__name__}: {text}); the file is truncated or "
+        f"cannot read the ROS 1 bag: {describe_damage(exc)}; the file is truncated or "
         "corrupt: if the recording was interrupted `rosbag reindex` may recover it, otherwise "
         "record or copy it again"
     )

@@ -36,6 +36,7 @@ from lcest.formats.base import (
     TopicInfo,
     WholeReadRequired,
     choose_topic,
+    describe_damage,
     is_joint_state,
 )
 from lcest.formats.jointstate import collect_raw, decode_joint_states, normalise_decoded
@@ -90,11 +91,8 @@ def _damage_errors() -> tuple[type[BaseException], ...]:
 
 def _explain(exc: BaseException) -> str:
     """One line saying what is wrong with the bag and what to do."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    if isinstance(exc, MemoryError):
-        text = "a record claims an impossible size"
     return (
-        f"cannot read the ROS 2 bag ({type(exc).__name__}: {text}); the bag is truncated, "
+        f"cannot read the ROS 2 bag: {describe_damage(exc)}; the bag is truncated, "
         "corrupt or not a ROS 2 bag: copy or record it again"
     )
 
@@ -124,7 +122,7 @@ def _metadata_problem(directory: Path) -> str | None:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "not valid YAML"
+        problem = getattr(exc, "problem", None) or getattr(exc, "reason", None) or "unreadable"
         return f"metadata.yaml is not valid YAML{where} ({problem})"
     except OSError as exc:
         return f"cannot read metadata.yaml: {exc.strerror or exc}"
@@ -132,6 +130,8 @@ def _metadata_problem(directory: Path) -> str | None:
     if not isinstance(info, dict):
         return "metadata.yaml has no rosbag2_bagfile_information mapping"
     version = info.get("version")
+    if version is None:
+        return "metadata.yaml lacks version"
     if not isinstance(version, int) or isinstance(version, bool) or not (
         1 <= version <= _MAX_METADATA_VERSION
     ):

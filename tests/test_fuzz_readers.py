@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import re
 import resource
 import signal
 import sys
@@ -118,11 +119,20 @@ def _verdict(mutant: Any, outcome: Any) -> str:
             f"{outcome.detail}")
 
 
+#: Parser-internal text that must not reach the user (issue 14, section 7): struct's "unpack_from
+#: requires a buffer of at least ...", codec errors, exception class names, rosbags' tuple reprs.
+RAW_TEXT = re.compile(r"unpack_from|unpack requires|codec can't|\b[A-Z]\w*(Error|Exception)\b"
+                      r"|\('|',\)|LZ4F_|ERROR_")
+
+
 def _assert_good(mutant: Any, outcome: Any) -> None:
     # A caught MemoryError under the address-space limit still ended in one LcestError line: the
     # user-visible contract holds (the RSS check of `bounded_memory` catches real blow-ups).
     clean_memory = outcome.outcome == "memory" and outcome.extra.get("clean")
     assert outcome.outcome in fz.GOOD_OUTCOMES or clean_memory, _verdict(mutant, outcome)
+    if outcome.outcome != "ok":
+        # what is wrong with the file, in words: no parser-internal text
+        assert not RAW_TEXT.search(outcome.detail), _verdict(mutant, outcome)
 
 
 def _random_cases() -> list[Any]:
