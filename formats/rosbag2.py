@@ -570,9 +570,9 @@ class Rosbag2Reader:
         if recovered is not None:
             from lcest.formats.mcap import McapReader
 
-            log.warning("%s: %s", path, _recovered_note(recovered))
             with _naming_folder(path, recovered):
                 joint_log = McapReader().read(recovered, options)
+            log.warning("%s: %s", path, _recovered_note(recovered))
             return replace(
                 joint_log, source=_folder_source(path, joint_log.source),
                 warnings=(_recovered_note(recovered), *joint_log.warnings),
