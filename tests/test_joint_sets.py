@@ -445,3 +445,60 @@ def test_pinocchio_agrees_that_fingers_do_not_move_link7(panda: RobotModel) -> N
     for name in panda.joint_names:
         column = model.joints[model.getJointId(name)].idx_v
         assert (np.abs(jacobian[:, column]).max() > 1e-9) == (name in moving), name
+
+
+def test_panda_estimate_from_a_log_without_fingers_and_wrist(tmp_path: Path, run_cli: Any) -> None:
+    """End to end on the real Panda URDF: a log carrying joints 1-5 only estimates a contact on
+    link 5 (fingers and joints 6-7 held at 0), near the simulated truth."""
+    import csv
+    import json
+
+    urdf = example_robot_data() / "panda_description" / "urdf" / "panda.urdf"
+    geometry = tmp_path / "panda.yaml"
+    geometry.write_text(f"""lcest: 1
+robot: {urdf}
+contacts:
+  - name: forearm_edge
+    link: panda_link5
+    shape: {{type: edge, point: [0.0, 0.05, 0.0], direction: [0, 0, 1]}}
+    environment: point
+""")
+    (tmp_path / "truth.yaml").write_text("""lcest: 1
+sessions:
+  - contact: forearm_edge
+    environment: {touch: {along: -0.1}}
+    motion:
+      start: {panda_joint1: 0.1, panda_joint2: 0.3, panda_joint3: 0.0, panda_joint4: -1.8}
+      sweep: {panda_joint4: [-0.3, 0.3]}
+      solve: [panda_joint2]
+""")
+    full = tmp_path / "panda.csv"
+    made = run_cli("simulate", "--geometry", geometry, "--truth", tmp_path / "truth.yaml",
+                   "-o", full, "--samples", 300, "--seed", 3)
+    assert made.exit_code == 0, made
+    rows = list(csv.reader(full.open()))
+    keep = [i for i, name in enumerate(rows[0])
+            if "finger" not in name and name not in ("panda_joint6", "panda_joint7")]
+    assert [rows[0][i] for i in keep] == ["time", *(f"panda_joint{j}" for j in range(1, 6))]
+    short = tmp_path / "arm5.csv"
+    with short.open("w", newline="") as handle:
+        csv.writer(handle).writerows([[row[i] for i in keep] for row in rows])
+    # the touch point is derived by simulate: read it back from its summary line
+    summary = made.stdout + made.stderr
+    point = np.array([float(v) for v in summary.split("against point [")[1].split("]")[0]
+                      .split(",")])
+    result = run_cli("estimate", short, "--geometry", geometry, "--json")
+    assert result.exit_code == 0, result
+    contact = json.loads(result.stdout)["results"][0]["contacts"][0]
+    error = np.abs(np.asarray(contact["position"]) - point)
+    assert np.all(error < 5 * np.asarray(contact["std"])), (error, contact["std"])
+    # a log without joint 4, which moves link 5, is refused naming it
+    no4 = tmp_path / "no4.csv"
+    with no4.open("w", newline="") as handle:
+        csv.writer(handle).writerows([[row[i] for i in keep if rows[0][i] != "panda_joint4"]
+                                      for row in rows])
+    refused = run_cli("estimate", no4, "--geometry", geometry)
+    assert refused.exit_code == 1
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"lcest: error: {no4}: the log lacks model "
+                                                   "joint(s) panda_joint4 of robot"), refused
