@@ -21,6 +21,11 @@ def convert(log: str, output: str, joints: str | None, topic: str | None, time_s
 
     if output != "-":
         check_output_path(output, inputs=(log,))
-    joint_log = read_log(log, make_read_options(topic, time_source, angle_unit))
+    from dataclasses import replace
+
     selected = None if joints is None else tuple(j.strip() for j in joints.split(",") if j.strip())
+    read = make_read_options(topic, time_source, angle_unit)
+    if selected:  # a joint appearing partway through the log cuts only when it is selected
+        read = replace(read, required_joints=frozenset(selected))
+    joint_log = read_log(log, read)
     write_wide_csv(joint_log, output, selected)

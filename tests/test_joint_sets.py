@@ -398,6 +398,13 @@ def test_joint_appearing_mid_log_keeps_the_samples_the_contact_needs(
     info = run_cli("info", bag)
     assert info.exit_code == 0, info
     assert "warning      dropped 100 samples that lack joint4, joint5, joint6" in info.stdout
+    # convert --joints needs only the joints it writes
+    out = tmp_path / "arm.csv"
+    converted = run_cli("convert", bag, "-o", out, "--joints", "joint1,joint2")
+    assert converted.exit_code == 0, converted
+    assert len(out.read_text().splitlines()) == 201
+    assert "left out joint joint3" not in converted.stderr  # joint3 covers the whole log
+    assert "left out joint joint4" in converted.stderr
 
 
 def test_name_order_changing_between_messages_is_not_out_of_order(tmp_path: Path) -> None:
