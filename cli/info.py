@@ -25,7 +25,8 @@ def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit:
         except NoJointStateError as exc:
             if as_json:  # stdout stays one JSON document: name them in the error instead
                 raise exc.complete() from None
-            click.echo("\n".join([f"{log}", "  topics (no sensor_msgs/JointState)",
+            heading = ("no sensor_msgs/JointState" if topic is None else f"no topic {topic}")
+            click.echo("\n".join([f"{log}", f"  topics ({heading})",
                                    *topic_lines(exc.info.topics),
                                    *(f"  warning      {w}" for w in exc.info.warnings)]))
             raise exc.listed() from None

@@ -15,7 +15,8 @@ from lcest.jointlog import JointLog
 
 
 class NoJointStateError(LogReadError):
-    """A log with topics but none of them JointState: the reader's message, and every topic.
+    """A log with topics but none of them JointState (or not the ``--topic`` asked for): the
+    reader's message, and every topic.
 
     The reader's one-line message names the first `LISTED_TOPICS` topics and counts the rest;
     `listed` is that message for a caller that prints `topic_lines` above it, `complete` names
@@ -63,7 +64,11 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         except WholeReadRequired:
             span = _Span.of([reader.read(p, options)])
     except LogReadError as exc:
-        if info.topics and not any(t.is_joint_state for t in info.topics) and options.topic is None:
+        wanted = options.topic
+        if info.topics and (
+            (wanted is None and not any(t.is_joint_state for t in info.topics))
+            or (wanted is not None and all(t.name != wanted for t in info.topics))
+        ):
             raise NoJointStateError(exc, info) from None
         raise
     last = span.last

@@ -430,6 +430,12 @@ def test_name_order_changing_between_messages_is_not_out_of_order(tmp_path: Path
     np.testing.assert_array_equal(log.stamps_ns, stamps)
     columns = [log.joint_names.index(name) for name in ("a", "b", "c")]
     np.testing.assert_array_equal(log.position[:, columns], position)
+    from lcest.formats import iter_log_chunks
+
+    chunks = list(iter_log_chunks(bag, chunk_messages=16))  # estimate's streaming read
+    assert len(chunks) == 4 and not chunks[-1].warnings
+    assert chunks[-1].counts.out_of_order == 0 and chunks[-1].counts.stale_across_chunks == 0
+    np.testing.assert_array_equal(np.concatenate([c.stamps_ns for c in chunks]), stamps)
     # a sample that really arrives late is still counted (and sorted)
     late = normalise(
         [JointBatch(("a", "b"), np.array([10, 30], dtype=np.int64), np.array([1, 2]),

@@ -152,6 +152,13 @@ def test_info_lists_every_topic_of_a_log_without_joint_state(tmp_path: Path, run
     assert as_json.stdout == "" and "more" not in message
     for name in topics:
         assert f"{name} (std_msgs/msg/String, 1 messages)" in message
+    # a --topic that does not exist: the same full listing
+    missing = run_cli("info", bag, "--topic", "/joint_states")
+    message = one_line_error(missing, bag)
+    assert message.startswith("topic /joint_states does not exist; topics: ")
+    assert message.endswith("and 3 more (all listed above)"), message
+    assert "  topics (no topic /joint_states)" in missing.stdout
+    assert all(f"     {name}  std_msgs/msg/String" in missing.stdout for name in topics)
 
 
 # ---------------------------------------------------------------------------- damage in words
