@@ -241,10 +241,31 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
         tables=[Table(("log", "contact", "condition of S", "eigenvalues of S / n",
                        "weakest direction", "std along it", "verdict"), tuple(details))],
     )
-    sections = [overview, observability]
+    sections = [overview, observability, *fit_sections(results)]
     if problems:
         sections.append(Section("Warnings", paragraphs=problems))
     return sections
+
+
+def fit_sections(results: Sequence[LogEstimate]) -> list[Section]:
+    """The misfit test's verdict per contact (`lcest.fit`), when it ran on any."""
+    rows = [
+        (Path(result.log).name, contact.name, "yes" if contact.fit.consistent else "NO",
+         _mm(contact.fit.smooth_rms), f"{contact.fit.statistic:.3g}",
+         f"{contact.fit.p_value:.2g}", contact.fit.verdict())
+        for result in results for contact in result.contacts if contact.fit is not None
+    ]
+    if not rows:
+        return []
+    return [Section(
+        "Does the geometry fit?",
+        paragraphs=["The residuals are tested against the joint-noise model: joint noise is "
+                    "independent from sample to sample, a wrong geometry or contact model leaves "
+                    "a part that is smooth in time (the lag-1 whiteness test of lcest.fit). A "
+                    "log that fails fails the quality gate (exit 3) unless --allow-misfit."],
+        tables=[Table(("log", "contact", "fits", "smooth part", "z", "p", "verdict"),
+                      tuple(rows))],
+    )]
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,9 +442,12 @@ def calibration_document(result: Any) -> dict[str, Any]:
                 "reference": _finite(e.reference),
                 "leave_one_out": _finite(e.loo),
                 "leave_one_out_rms": _finite(e.loo_rms),
+                "fit": None if getattr(e, "fit", None) is None else e.fit.to_json(),
             }
             for e in result.logs
         ],
+        "excluded": [{"log": e.log, "contact": e.contact, "fit": e.fit.to_json()}
+                     for e in getattr(result, "excluded", ()) if e.fit is not None],
         "confounds": [
             {"parameters": list(c.parameters), "words": c.words, "recommendation": c.recommendation}
             for c in result.confounds
@@ -472,6 +496,9 @@ def calibration_sections(result: Any) -> list[Section]:
     findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]
+    from lcest.calib.report import fit_lines
+
+    findings += [line for line in fit_lines(result) if line]
     if not findings:
         findings = ["Every shape parameter combination is determined by the logs."]
     verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
