@@ -58,6 +58,8 @@ LIMIT_SLACK = math.pi / 2
 
 #: Share of a joint's samples that may be implausible (spikes, glitches) before the log is refused.
 IMPLAUSIBLE_SHARE = 0.05
+#: Samples (evenly spaced) on which that share is estimated.
+PLAUSIBILITY_SAMPLES = 4096
 
 # pinocchio joint model short names -> (kind, fixed axis or None when the model stores its axis)
 _JOINT_KINDS: dict[str, tuple[_Kind, tuple[float, float, float] | None]] = {
@@ -398,8 +400,9 @@ class RobotModel:
 
         ``columns``: the log column of each model joint (-1: not in the log).  A joint is
         implausible when more than `IMPLAUSIBLE_SHARE` of its samples lie beyond
-        `PLAUSIBLE_TURNS` turns or more than `LIMIT_SLACK` beyond its URDF limits: a few
-        spikes are outliers for the robust loss, a degrees log is off in most samples.
+        `PLAUSIBLE_TURNS` turns or more than `LIMIT_SLACK` beyond its URDF limits (estimated on
+        `PLAUSIBILITY_SAMPLES` evenly spaced samples): a few spikes are outliers for the robust
+        loss, a degrees log is off in most samples.
         """
         n = len(joint_log)
         angular = [i for i, c in enumerate(columns) if c >= 0 and self.joint_kinds[i] != "prismatic"]
@@ -410,14 +413,17 @@ class RobotModel:
         limited = np.isfinite(lower) & np.isfinite(upper) & (upper > lower)
         low = np.where(limited, np.maximum(lower - LIMIT_SLACK, -turns), -turns)
         high = np.where(limited, np.minimum(upper + LIMIT_SLACK, turns), turns)
-        values = joint_log.position[:, [columns[i] for i in angular]]
+        # The share is estimated on evenly spaced samples: a degrees log is off in most of them,
+        # and the check costs the same for a million samples as for a few thousand.
+        step = max(1, n // PLAUSIBILITY_SAMPLES)
+        values = joint_log.position[::step][:, [columns[i] for i in angular]]
         outside = np.count_nonzero((values < low) | (values > high), axis=0)
-        share = outside / n
+        share = outside / values.shape[0]
         worst = int(np.argmax(share))
         if share[worst] <= IMPLAUSIBLE_SHARE:
             return
         index = angular[worst]
-        column = values[:, worst]
+        column = joint_log.position[:, columns[index]]  # the error path: the whole column
         reach = float(column[np.argmax(np.abs(column))])
         if limited[worst]:
             where = (f", far outside its limits [{lower[worst]:.3g}, {upper[worst]:.3g}] rad in "

@@ -336,15 +336,11 @@ contacts:
 
 
 # ------------------------------------------------------------------------- joints appearing late
-def write_growing_bag(path: Path, n: int, late: tuple[str, ...], seed: int) -> np.ndarray:
-    """A ROS 2 bag (rosbags writer) whose first half carries joints 1-3, the rest 1-3 + ``late``
-    (a wrist driver started after the arm driver); returns the positions of joints 1-6."""
-    rng = np.random.default_rng(seed)
-    position = np.column_stack([
-        0.2 + 0.01 * rng.normal(size=n), 0.3 + 0.15 * np.sin(np.linspace(0, 6, n)),
-        -1.9 + 0.1 * np.cos(np.linspace(0, 6, n)), 0.05 * rng.normal(size=(n, 3)),
-    ])
-    stamps = 1_700_000_000 * 10**9 + np.arange(n, dtype=np.int64) * 10_000_000
+def write_growing_bag(path: Path, stamps: np.ndarray, position: np.ndarray,
+                      late: tuple[str, ...]) -> None:
+    """A ROS 2 bag (rosbags writer) of PUMA joint ``position`` (n, 6) whose first half carries
+    joints 1-3, the rest 1-3 + ``late`` (a wrist driver started after the arm driver)."""
+    n = len(stamps)
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3)
     with writer:
         connection = writer.add_connection("/joint_states", JOINT_STATE, typestore=ROS2)
@@ -356,19 +352,25 @@ def write_growing_bag(path: Path, n: int, late: tuple[str, ...], seed: int) -> n
             message = ROS2.types[JOINT_STATE](header, list(names), position[i, columns],
                                               np.zeros(0), np.zeros(0))
             writer.write(connection, int(stamp), bytes(ROS2.serialize_cdr(message, JOINT_STATE)))
-    return position
 
 
 def test_joint_appearing_mid_log_keeps_the_samples_the_contact_needs(
-    tmp_path: Path, run_cli: Any, forearm_edge_geometry: str, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, run_cli: Any, simulate_session: Any, forearm_edge_sweep: dict[str, Any]
 ) -> None:
     import json
 
+    import yaml
     from lcest.formats import read_log
     from lcest.formats.base import ReadOptions
 
+    session = simulate_session(yaml.safe_dump(forearm_edge_sweep), "sweep.csv", samples=200,
+                               seed=8)
+    simulated = session.simulated
+    assert simulated.joint_names == PUMA_JOINTS and len(simulated.stamps_ns) == 200
+    stamps = simulated.stamps_ns - simulated.stamps_ns[0] + 1_700_000_000 * 10**9
+    position = simulated.position
     bag = tmp_path / "growing"
-    position = write_growing_bag(bag, 200, PUMA_JOINTS[3:], seed=8)
+    write_growing_bag(bag, stamps, position, PUMA_JOINTS[3:])
     # nothing said about which joints are needed: all are, the first half is dropped, loudly
     whole = read_log(bag)
     assert len(whole) == 100 and whole.joint_names == PUMA_JOINTS
@@ -381,16 +383,19 @@ def test_joint_appearing_mid_log_keeps_the_samples_the_contact_needs(
     assert ("left out joint joint4: logged only from 1.000 s to 1.990 s after the first message, "
             "and not needed here") in kept.warnings
 
-    geometry = tmp_path / "geo.yaml"
-    geometry.write_text(forearm_edge_geometry)
+    geometry = session.geometry_file
     result = run_cli("estimate", bag, "--geometry", geometry, "--json")
     assert result.exit_code == 0, result
     document = json.loads(result.stdout)["results"][0]
     assert document["samples_used"] == 200
+    # the same estimate as from the complete CSV log of the session
+    full = json.loads(run_cli("estimate", session.log, "--geometry", geometry, "--json").stdout)
+    np.testing.assert_allclose(document["contacts"][0]["position"],
+                               full["results"][0]["contacts"][0]["position"], atol=1e-9)
     # a contact on link 6 needs the wrist: the first half is dropped and the warning says so
     probe = tmp_path / "probe.yaml"
-    probe.write_text(forearm_edge_geometry.replace("link: link3", "link: link6"))
-    result = run_cli("estimate", bag, "--geometry", probe, "--json")
+    probe.write_text(geometry.read_text().replace("link: link3", "link: link6"))
+    result = run_cli("estimate", bag, "--geometry", probe, "--json")  # (no contact there: exit 3)
     document = json.loads(result.stdout)["results"][0]
     assert document["samples_used"] == 100
     assert any("dropped 100 samples that lack joint4, joint5, joint6" in w
