@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from lcest.fit import FitCheck
+    from lcest.impact import ContactImpact
 
 FloatArray = NDArray[np.float64]
 
@@ -67,6 +68,7 @@ class ContactEstimate:
     # the misfit test of the residuals against the joint-noise model (lcest.fit); None when it
     # was not run (too few samples, or no configurations kept)
     fit: FitCheck | None = None
+    impact: ContactImpact | None = None  # estimate --force: torques and force error (lcest.impact)
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -115,6 +117,8 @@ class ContactEstimate:
         if self.message:
             out["message"] = self.message
         out["fit"] = None if self.fit is None else self.fit.to_json()
+        if self.impact is not None:
+            out["impact"] = self.impact.to_json()
         return out
 
 
