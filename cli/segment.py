@@ -27,7 +27,7 @@ from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
 @read_options
 def segment(log_path: str, geometry: str, contact: str | None, min_duration: float | None,
             sigma: float | None, start: float | None, end: float | None, as_json: bool,
-            output: str | None, topic: str | None, time_source: str, angle_unit: str) -> None:
+            output: str | None, topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Split LOG into contact episodes and free motion, and estimate each episode.
 
     An episode is a stretch in which every sample fits one stationary contact of the contact's
@@ -51,7 +51,7 @@ def segment(log_path: str, geometry: str, contact: str | None, min_duration: flo
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
     options = SegmentOptions(
-        estimate=EstimateOptions(read=make_read_options(topic, time_source, angle_unit),
+        estimate=EstimateOptions(read=make_read_options(topic, time_source, angle_unit, geo, contact),
                                  contact=contact, start_s=start, end_s=end, sigma=sigma),
         min_duration_s=DEFAULT_MIN_DURATION_S if min_duration is None else min_duration,
     )
