@@ -65,6 +65,11 @@ from lcest.cli.options import (
 @click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
               help="Estimate the logs on this dask.distributed scheduler (tcp://host:8786) "
               "instead of local processes; needs pip install 'lcest[dask]'.")
+@click.option("--segments", type=click.Choice(["auto"]), default=None,
+              help="auto: find the contact episodes of each log (as lcest segment) and estimate "
+                   "each; one result per episode, with its times in 'episode'.")
+@click.option("--min-duration", type=click.FloatRange(min=0), default=None, metavar="S",
+              help="With --segments: shortest episode in seconds (default 2).")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
@@ -74,7 +79,8 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
              until_std: float | None, timeout: float | None, poll: float | None,
              force: float | None, force_direction: tuple[float, float, float] | None,
              at_s: float | None, urdf_out: str | None, dask_address: str | None,
-             topic: str | None, time_source: str, angle_unit: str) -> None:
+             segments: str | None, min_duration: float | None,
+             topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
@@ -84,7 +90,11 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     With --follow, LOG is one growing CSV or mcap file (or - for CSV on stdin); the linear
     estimates are updated from running sums and printed as one JSON line per update.
     """
+    if segments is None and min_duration is not None:
+        raise click.UsageError("--min-duration needs --segments auto")
     if follow or any(v is not None for v in (every, every_s, until_std, timeout, poll)):
+        if segments is not None:
+            raise click.UsageError("--segments does not work with --follow")
         from lcest.cli.follow import run_follow
 
         run_follow(
@@ -128,6 +138,8 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         if len(logs) != 1:
             raise click.UsageError("--urdf-out writes the frames of one log; give one LOG")
         check_output_path(urdf_out, inputs=logs)
+    if segments is not None and dask_address is not None:
+        raise click.UsageError("--segments runs in this process; drop --dask")
     if dask_address is not None and jobs > 1:
         raise click.UsageError("--dask and --jobs are exclusive: the scheduler's workers run "
                                "the logs")
@@ -147,13 +159,20 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             )
         impact = ImpactRequest(force, force_direction, at_s)
     options = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit),
+        read=make_read_options(topic, time_source, angle_unit, geo, contact),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale, joint_noise=joint_noise, impact=impact,
     )
     results: list[LogEstimate] = []
     reasons: list[str] = []
-    runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
+    if segments is not None:
+        from lcest.segment import DEFAULT_MIN_DURATION_S, SegmentOptions, episode_estimates
+
+        runs = episode_estimates(logs, geo, SegmentOptions(
+            estimate=options,
+            min_duration_s=DEFAULT_MIN_DURATION_S if min_duration is None else min_duration))
+    else:
+        runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
     with progress(runs, len(logs), "estimating") as bar:
         for result in bar:
             if result.error is not None:
@@ -163,6 +182,8 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 results.append(result)
             else:
                 gate = quality_failures([result], require_std, allow_misfit=allow_misfit)
+                if segments is not None and result.episode is None:
+                    gate.append(f"{result.log}: no contact episode found")
                 reasons.extend(gate)
                 # The report says why the gate failed, not only stderr (exit 3 keeps the report).
                 prefix = f"{result.log}: "

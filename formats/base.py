@@ -9,6 +9,7 @@ Third-party exceptions never leave a reader: they are re-raised as `LogReadError
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,11 +54,20 @@ class LogInfo:
 
 @dataclass(frozen=True)
 class ReadOptions:
-    """Choices the user makes when reading a log."""
+    """Choices the user makes when reading a log, and what the robot model says about its joints.
+
+    ``angle_unit``: the unit of revolute joint positions in the log (None: not stated, radians;
+    a geometry file's ``angle_unit:`` fills it in, see `lcest.geometry.Geometry.read_options`).
+    ``linear_joints``: log names of prismatic joints, never converted from degrees.
+    ``required_joints``: log names of the joints the contacts need (None: every joint); samples
+    that carry them are kept when a joint appears or disappears partway through the log.
+    """
 
     topic: str | None = None
     time_source: TimeSource = "auto"
-    angle_unit: Literal["rad", "deg"] = "rad"
+    angle_unit: Literal["rad", "deg"] | None = None
+    linear_joints: frozenset[str] = frozenset()
+    required_joints: frozenset[str] | None = None
 
 
 class Reader(Protocol):
@@ -120,22 +130,59 @@ class ChunkedReader(Reader, Protocol):
         ...
 
 
+def describe_damage(exc: BaseException) -> str:
+    """What a third-party exception raised on a damaged file says about the file, in words.
+
+    Parsers fail on damage in their own terms ("unpack_from requires a buffer of at least
+    16726552 bytes", a bare ``UnicodeDecodeError``, ``AssertionError``); a user needs to know
+    what is wrong with the file, not which call failed.  Readable messages from the bag
+    libraries themselves (rosbags' ``ReaderError``, sqlite's) are kept, without the type name.
+    """
+    import struct
+
+    text = " ".join(str(exc).split())
+    lowered = text.lower()
+    if isinstance(exc, MemoryError):
+        return "a record claims an impossible size"
+    if isinstance(exc, struct.error) or ("unpack" in lowered and "buffer" in lowered):
+        return "a record claims more bytes than the file holds (a length field is damaged)"
+    if isinstance(exc, UnicodeError):
+        return "a name or message definition is not valid UTF-8 text"
+    if isinstance(exc, OverflowError):
+        return "a length or offset field holds a value too large to be real"
+    if "decompress" in lowered or "lz4" in lowered or "zstd" in lowered or "bz2" in lowered:
+        return "a compressed chunk does not decompress (its bytes are damaged)"
+    if isinstance(exc, (AssertionError, IndexError, KeyError, TypeError, AttributeError,
+                        EOFError)) or not text:
+        return "its records are inconsistent (a header, length or index entry is damaged)"
+    # rosbags wraps some causes as a one-element tuple: "...: ('Header could not be read.',)"
+    text = re.sub(r"\('([^']*)',\)", r"\1", re.sub(r'\("([^"]*)",\)', r"\1", text))
+    return text.rstrip(".")
+
+
 #: Topics listed by name in an error message before the rest are only counted.
 LISTED_TOPICS = 8
 
 
-def describe_topics(topics: tuple[TopicInfo, ...] | list[TopicInfo]) -> str:
+#: How `describe_topics` says it left topics out; ``lcest info`` lists them all.
+MORE_TOPICS = " and {rest} more (lcest info lists them all)"
+
+
+def describe_topics(
+    topics: tuple[TopicInfo, ...] | list[TopicInfo], limit: int | None = LISTED_TOPICS
+) -> str:
     """``/a (sensor_msgs/msg/JointState, 10 messages), /b (...)`` for error messages.
 
-    JointState topics come first; past `LISTED_TOPICS` the rest are counted, not listed, so the
-    message stays one readable line for bags with a hundred topics.
+    JointState topics come first; past ``limit`` (None: no limit) the rest are counted, not
+    listed, so the message stays one readable line for bags with a hundred topics.
     """
     if not topics:
         return "none"
     ordered = sorted(topics, key=lambda t: not t.is_joint_state)
-    shown = ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in ordered[:LISTED_TOPICS])
-    rest = len(ordered) - LISTED_TOPICS
-    return shown + (f" and {rest} more (lcest info lists them all)" if rest > 0 else "")
+    limit = len(ordered) if limit is None else limit
+    shown = ", ".join(f"{t.name} ({t.msgtype}, {t.count} messages)" for t in ordered[:limit])
+    rest = len(ordered) - limit
+    return shown + (MORE_TOPICS.format(rest=rest) if rest > 0 else "")
 
 
 def choose_topic(path: Path | str, topics: tuple[TopicInfo, ...], requested: str | None) -> TopicInfo:
