@@ -45,20 +45,14 @@ from lcest.shapes import (
 
 FORMAT_VERSION = 1
 # Keys calibrate writes into its output (per-parameter std, what it held at the prior, how the
-<<<<<<< HEAD
 # file was made, and per contact the full covariance of the refined parameters, which
 # `lcest.geometry_std` reads back).  Accepted at the top level and per contact, kept verbatim in
 # `metadata`.
 METADATA_KEYS: tuple[str, ...] = ("std", "held_at_prior", "provenance", "covariance")
-TOP_KEYS: tuple[str, ...] = ("lcest", "robot", "package_dirs", "joint_names", "contacts")
-=======
-# file was made).  Accepted at the top level and per contact, kept verbatim in `metadata`.
-METADATA_KEYS: tuple[str, ...] = ("std", "held_at_prior", "provenance")
 TOP_KEYS: tuple[str, ...] = (
     "lcest", "robot", "package_dirs", "joint_names", "angle_unit", "fixed_joints", "contacts"
 )
 ANGLE_UNITS: tuple[str, ...] = ("rad", "deg")
->>>>>>> main
 CONTACT_KEYS: tuple[str, ...] = (
     "name", "link", "shape", "environment", "sigma", "prior", "free"
 )
