@@ -128,36 +128,6 @@ def _block_terms(
     return out_r, out_g
 
 
-def joint_noise_variance(
-    scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
-) -> float:
-    """sigma_q^2 of one joint kind from per-sample ``|r_i|^2`` and ``sum_k |d r_i / d q_k|^2``.
-
-    Mean ratio over the samples within NOISE_INLIER predicted stds, iterated from a median start
-    (:func:`lcest.eiv.joint_noise_fit` with one kind), so that a few joint jumps do not inflate it
-    a thousandfold (the correction is for Gaussian noise; jumps are the robust loss's business).
-    ``components`` independent residual components per sample and ``fitted`` parameters
-    correct the degrees of freedom.
-    """
-    return joint_noise_estimate(scatter, sensitivity, components, fitted)[0]
-
-
-def joint_noise_estimate(
-    scatter: FloatArray, sensitivity: FloatArray, components: int, fitted: int
-) -> tuple[float, float]:
-    """:func:`joint_noise_variance` and the relative variance of that estimate (dimensionless):
-    about ``2 / (samples * components)`` for Gaussian residuals, more when the per-sample scatter
-    is uneven.  Zero when the noise cannot be estimated (then neither can the bias).
-    """
-    kinds = np.zeros((len(sensitivity), 2))
-    kinds[:, 0] = sensitivity
-    noise = joint_noise_fit(scatter, kinds, components=components, fitted=fitted)
-    variance = noise.revolute or 0.0
-    if not variance > 0.0:
-        return 0.0, 0.0
-    return variance, float(noise.covariance[0, 0]) / variance**2
-
-
 def eiv_bias(
     problem: CalibrationProblem,
     theta: FloatArray,

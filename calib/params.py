@@ -404,11 +404,6 @@ def _groups(names: list[str]) -> list[str]:
     return groups + [n for n in names if "." in n] + ["all"]
 
 
-def refined_spec(spec: ContactSpec, model: ShapeModel, x: FloatArray) -> ContactSpec:
-    """``spec`` with its shape replaced by the shape at offsets ``x``."""
-    return replace(spec, shape=model.shape_at(x))
-
-
 # --------------------------------------------------------------------------------------------
 # Environment features (one per contact and log, world frame)
 

@@ -13,13 +13,13 @@ It is a valid ``--geometry`` input for ``lcest estimate``.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import math
-import xml.etree.ElementTree as ET
+import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+from xml.parsers import expat
 
 import numpy as np
 from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
@@ -471,14 +471,6 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(directory: Path, result: CalibrationResult, output: str | None) -> None:
-    """Fill an (already temporary, see atomic_directory) report folder."""
-    (directory / "report.json").write_text(
-        json.dumps(result_document(result, output), indent=2, allow_nan=False) + "\n"
-    )
-    (directory / "report.txt").write_text(render_text(result, output))
-
-
 # ----------------------------------------------------------------------------------- URDF
 
 
@@ -494,31 +486,118 @@ def corrected_urdf(source: Path, offsets: Mapping[str, float]) -> str:
     The true angle is the logged one plus the offset, so ``origin * Rot(axis, q + o)`` becomes
     ``(origin * Rot(axis, o)) * Rot(axis, q)``: the origin's rotation gains ``Rot(axis, o)``.
     Prismatic offsets move the origin along the axis instead.
+
+    Only the kinematic joints (``/robot/joint``) are edited, never a ``<transmission>``'s or a
+    ``<gazebo>`` block's ``<joint>`` of the same name.  The file is edited as text: only the
+    ``xyz`` / ``rpy`` attributes of those joints' ``<origin>`` change (an origin is added to a
+    joint without one), so comments, namespaces, formatting and everything else stay as they were.
     """
     try:
-        tree = ET.parse(source)
-    except (ET.ParseError, OSError) as exc:
+        data = source.read_bytes()
+        joints = _kinematic_joints(data)
+    except (OSError, expat.ExpatError) as exc:
         raise ModelError(source, f"cannot read the robot's URDF to correct it: {exc}") from None
-    joints = {j.get("name"): j for j in tree.getroot().iter("joint")}
+    edits: list[tuple[int, int, bytes]] = []
     for name, offset in offsets.items():
         joint = joints.get(name)
         if joint is None:
-            raise ModelError(source, f"joint {name} is not in the URDF")
-        origin = joint.find("origin")
-        if origin is None:
-            origin = ET.SubElement(joint, "origin")
-        xyz = np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
-        rotation = rpy_matrix(np.array([float(v) for v in (origin.get("rpy") or "0 0 0").split()]))
-        axis_el = joint.find("axis")
-        axis = np.array([float(v) for v in ((axis_el.get("xyz") if axis_el is not None else None)
-                                            or "1 0 0").split()])
-        if joint.get("type") == "prismatic":
+            raise ModelError(source, f"joint {name} is not a joint of the URDF's <robot>")
+        if joint.start_tag.endswith(b"/>"):
+            raise ModelError(source, f"joint {name} is an empty element; it has no axis or origin")
+        xyz = np.array([float(v) for v in joint.origin.get("xyz", "0 0 0").split()])
+        rotation = rpy_matrix(np.array([float(v) for v in joint.origin.get("rpy", "0 0 0").split()]))
+        axis = np.array([float(v) for v in (joint.axis or "1 0 0").split()])
+        if joint.kind == "prismatic":
             xyz = xyz + rotation @ (axis / np.linalg.norm(axis)) * offset
         else:
             rotation = rotation @ _axis_rotation(axis, offset)
-        origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
-        origin.set("rpy", " ".join(repr(float(v)) for v in matrix_rpy(rotation)))
-    return ET.tostring(tree.getroot(), encoding="unicode", xml_declaration=True) + "\n"
+        values = {"xyz": " ".join(repr(float(v) + 0.0) for v in xyz),  # + 0.0: no "-0.0"
+                  "rpy": " ".join(repr(float(v) + 0.0) for v in matrix_rpy(rotation))}
+        if joint.origin_span is None:
+            attributes = " ".join(f'{key}="{value}"' for key, value in values.items())
+            at = joint.start + len(joint.start_tag)
+            edits.append((at, at, f"<origin {attributes}/>".encode()))
+        else:
+            begin, end = joint.origin_span
+            edits.append((begin, end, _set_attributes(data[begin:end], values)))
+    for begin, end, text in sorted(edits, reverse=True):
+        data = data[:begin] + text + data[end:]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ModelError(source, f"the URDF is not UTF-8 text ({exc}); save it as UTF-8") from None
+
+
+@dataclass
+class _JointTags:
+    """Where a kinematic joint's tags are in the URDF bytes, and what they say."""
+
+    start: int  # byte offset of ``<joint``
+    start_tag: bytes
+    kind: str
+    origin: dict[str, str] = field(default_factory=dict)
+    origin_span: tuple[int, int] | None = None  # the ``<origin ...>`` start tag
+    axis: str | None = None
+
+
+def _tag_end(data: bytes, begin: int) -> int:
+    """Index just past the ``>`` closing the tag that starts at ``begin`` (quotes respected)."""
+    quote = 0
+    for i in range(begin, len(data)):
+        c = data[i]
+        if quote:
+            if c == quote:
+                quote = 0
+        elif c in b"\"'":
+            quote = c
+        elif c == ord(">"):
+            return i + 1
+    raise expat.ExpatError("unterminated tag")
+
+
+def _kinematic_joints(data: bytes) -> dict[str, _JointTags]:
+    """The ``/robot/joint`` elements of a URDF by name, with their ``origin`` and ``axis``."""
+    parser = expat.ParserCreate()
+    stack: list[str] = []
+    joints: dict[str, _JointTags] = {}
+    current: list[_JointTags] = []
+
+    def start(tag: str, attributes: dict[str, str]) -> None:
+        begin = parser.CurrentByteIndex
+        if stack == ["robot"] and tag == "joint":
+            joint = _JointTags(begin, data[begin:_tag_end(data, begin)], attributes.get("type", ""))
+            joints[attributes.get("name", "")] = joint
+            current[:] = [joint]
+        elif len(stack) == 2 and current and stack[1] == "joint":
+            if tag == "origin" and current[0].origin_span is None:
+                current[0].origin = dict(attributes)
+                current[0].origin_span = (begin, _tag_end(data, begin))
+            elif tag == "axis":
+                current[0].axis = attributes.get("xyz")
+        stack.append(tag)
+
+    def end(tag: str) -> None:
+        stack.pop()
+        if len(stack) == 1:
+            current.clear()
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.Parse(data, True)
+    return joints
+
+
+def _set_attributes(tag: bytes, values: Mapping[str, str]) -> bytes:
+    """A start tag with the given attributes' values replaced, or added before its end."""
+    text = tag.decode("latin-1")  # byte for byte: whatever the file's encoding
+    for key, value in values.items():
+        found = re.search(rf"\s{key}\s*=\s*([\"'])(.*?)\1", text, re.DOTALL)
+        if found is not None:
+            text = text[: found.start(2)] + value + text[found.end(2):]
+        else:
+            close = len(text) - (2 if text.endswith("/>") else 1)
+            text = f"{text[:close].rstrip()} {key}=\"{value}\"{text[close:]}"
+    return text.encode("latin-1")
 
 
 def robot_urdf_path(geometry: Geometry) -> Path:

@@ -55,7 +55,7 @@ def calibrate_logs(
     if urdf_out is not None:
         offsets = {name: value for name, (value, _) in result.joint_offsets.items()}
         text = corrected_urdf(robot_urdf_path(geo), offsets)
-        with atomic_open(urdf_out, "w") as handle:
+        with atomic_open(urdf_out, "w", encoding="utf-8") as handle:
             handle.write(text)
         robot_spec = str(Path(urdf_out).resolve())
     if output is not None:

@@ -516,11 +516,6 @@ def _box_starts(spec: ContactSpec, box: Box, rot: FloatArray, shifted: FloatArra
     return starts
 
 
-def _best_start(problem: _Problem, starts: list[FloatArray]) -> FloatArray:
-    costs = [float(np.sum(problem.residuals(s) ** 2)) for s in starts]
-    return starts[int(np.argmin(costs))]
-
-
 def _solve_point(
     spec: ContactSpec,
     rot: FloatArray,

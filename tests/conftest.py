@@ -34,6 +34,18 @@ def real_logs() -> Path:
     return REAL_LOGS
 
 
+@pytest.fixture(scope="session")
+def example_robot_data() -> Path:
+    """The ``robots`` folder of the example-robot-data package (real URDFs with meshes and
+    transmissions; a test dependency, so its absence is a failure, not a skip)."""
+    from importlib.metadata import distribution
+
+    folder = Path(str(distribution("example-robot-data").locate_file(
+        "cmeel.prefix/share/example-robot-data/robots")))
+    assert folder.is_dir(), f"example-robot-data has no robots folder at {folder}"
+    return folder
+
+
 
 
 class CliResult:

@@ -134,8 +134,6 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     from lcest.geometry import load_geometry
     from lcest.reportdir import write_calibration_report
 
-    if not (SAMPLES / "puma_ruler.yaml").exists():
-        pytest.skip("sample logs not generated")
     geometry = load_geometry(SAMPLES / "puma_ruler.yaml")
     spec = geometry.contacts[0]
     options = EstimateOptions(end_s=5.0)

@@ -55,16 +55,7 @@ COMMANDS: dict[str, tuple[str, Callable[[Path], list[Any]]]] = {
 NEVER_REPLACED = {"simulate-ros2"}
 
 
-def _registered(name: str) -> bool:
-    from lcest.cli.commands import ALL
-
-    return any(command.name == name for command in ALL)
-
-
 def _command(name: str) -> tuple[str, Callable[[Path], list[Any]]]:
-    verb = name.split("-", maxsplit=1)[0]
-    if not _registered(verb):
-        pytest.skip(f"`lcest {verb}` is not registered yet")
     return COMMANDS[name]
 
 
@@ -308,8 +299,6 @@ REPORT_COMMANDS: dict[str, Callable[[Path], list[Any]]] = {
 
 
 def _report_command(name: str) -> Callable[[Path], list[Any]]:
-    if not _registered(name):
-        pytest.skip(f"`lcest {name}` is not registered yet")
     return REPORT_COMMANDS[name]
 
 

@@ -149,8 +149,6 @@ SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
 
 @pytest.mark.slow
 def test_calibration_kind_on_the_sample_sessions(run_cli, tmp_path):
-    if not (SAMPLES / "puma_ruler.yaml").exists():
-        pytest.skip("sample logs not generated")
     out = tmp_path / "calibration.svg"
     result = run_cli("plot", SAMPLES / "puma_ref.csv", SAMPLES / "puma_d.csv",
                      "-g", SAMPLES / "puma_ruler.yaml", "--kind", "calibration",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
 
 import numpy as np
@@ -66,17 +65,15 @@ def test_seed_gives_identical_bytes(run_cli, files):
 
 
 @pytest.mark.parametrize(
-    "name,extra,module",
-    [("s.bag", (), "rosbag1"), ("s.mcap", (), "mcap"), ("s_bag", (), "rosbag2"),
-     ("s_db", ("--ros2-storage", "sqlite3"), "rosbag2"), ("s.log", ("--format", "csv"), "csv")],
+    "name,extra",
+    [("s.bag", ()), ("s.mcap", ()), ("s_bag", ()), ("s_db", ("--ros2-storage", "sqlite3")),
+     ("s.log", ("--format", "csv"))],
 )
-def test_every_format_reads_back(run_cli, files, name, extra, module):
+def test_every_format_reads_back(run_cli, files, name, extra):
     out = files / name
     result = run_cli(*_args(files, out, "--samples", "120", "--noise-deg", "0", *extra))
     assert result.exit_code == 0, result
     assert out.exists()
-    if importlib.util.find_spec(f"lcest.formats.{module}") is None:
-        pytest.skip(f"reader lcest.formats.{module} is not in the tree yet")
     from lcest.formats import read_log
 
     joint_log = read_log(out)

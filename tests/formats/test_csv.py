@@ -295,11 +295,6 @@ def test_real_echo_csv_matches_the_ros1_bag(real_logs: Path) -> None:
     assert from_csv.joint_names == tuple(f"joint_{i}" for i in range(6))
     assert from_csv.position[0, 0] == 5.08752096556  # the injected spikes survive
     assert from_csv.position[1411, 3] == 10.0
-    pytest.importorskip("rosbags.rosbag1")
-    try:
-        from lcest.formats.rosbag1 import Rosbag1Reader  # noqa: F401
-    except ImportError:
-        pytest.skip("formats/rosbag1.py (the other helper's) is not there yet")
     from_bag = read_log(real_logs / "ros1" / "plotjuggler_fake_joint_state.bag")
     assert from_bag.joint_names == from_csv.joint_names
     np.testing.assert_array_equal(from_csv.stamps_ns, from_bag.stamps_ns)

@@ -592,10 +592,6 @@ def test_real_ros2_bag_mcap_file_read_bare(real_logs: Path) -> None:
     joint_log = read_log(path)
     assert joint_log.source.topic == "/test/sensor_msgs/joint_state"
     assert joint_log.joint_names == ("joint1", "joint2", "joint3")
-    try:
-        from lcest.formats.rosbag2 import Rosbag2Reader  # noqa: F401
-    except ImportError:
-        pytest.skip("formats/rosbag2.py (the other helper's) is not there yet")
     from_bag = read_log(folder)
     np.testing.assert_array_equal(joint_log.stamps_ns, from_bag.stamps_ns)
     np.testing.assert_array_equal(joint_log.position, from_bag.position)

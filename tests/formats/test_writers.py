@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -155,23 +154,17 @@ def test_csv_is_wide_and_exact(tmp_path):
     np.testing.assert_array_equal(values, position)
 
 
-def _have_reader(module: str) -> bool:
-    return importlib.util.find_spec(f"lcest.formats.{module}") is not None
-
-
 @pytest.mark.parametrize(
-    "name,fmt,storage,module",
+    "name,fmt,storage",
     [
-        ("log.csv", "csv", "mcap", "csv"),
-        ("log.bag", "bag", "mcap", "rosbag1"),
-        ("bag_mcap", "ros2", "mcap", "rosbag2"),
-        ("bag_sqlite", "ros2", "sqlite3", "rosbag2"),
-        ("log.mcap", "mcap", "mcap", "mcap"),
+        ("log.csv", "csv", "mcap"),
+        ("log.bag", "bag", "mcap"),
+        ("bag_mcap", "ros2", "mcap"),
+        ("bag_sqlite", "ros2", "sqlite3"),
+        ("log.mcap", "mcap", "mcap"),
     ],
 )
-def test_every_format_reads_back_through_lcest(tmp_path, name, fmt, storage, module):
-    if not all(_have_reader(m) for m in ("csv", "rosbag1", "rosbag2", "mcap")):
-        pytest.skip("lcest's readers are not all in the tree yet (formats/*.py)")
+def test_every_format_reads_back_through_lcest(tmp_path, name, fmt, storage):
     from lcest.formats import read_log
 
     stamps, position, velocity, _ = _log()
