@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -42,6 +42,7 @@ from lcest.calib.identifiability import (
     EnvironmentGap,
     Identifiability,
     analyse,
+    at_rest,
     correlated_pairs,
     describe_slot,
 )
@@ -54,6 +55,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
+from lcest.nonlinear import F_SCALE_SIGMAS
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -71,11 +73,12 @@ JOINT_OFFSET_PRIOR_DEG = 0.5
 
 @dataclass(frozen=True)
 class CalibrationOptions:
-    """How to calibrate.  ``f_scale`` is in units of sigma."""
+    """How to calibrate.  ``f_scale`` is the robust loss scale in metres, as for estimate (None:
+    :data:`lcest.nonlinear.F_SCALE_SIGMAS` times each contact's sigma)."""
 
     free: tuple[str, ...] | None = None  # parameter names/groups; qualified "contact.name" too
     loss: Loss = "linear"
-    f_scale: float = 3.0
+    f_scale: float | None = None
     sigma: float | None = None  # metres; overrides every contact's sigma
     joint_offsets: bool = False
     joint_offset_prior_deg: float = JOINT_OFFSET_PRIOR_DEG
@@ -149,6 +152,8 @@ class CalibrationResult:
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
+    # logs left out because the robot did not move in them: log -> words (calib.identifiability)
+    motionless: Mapping[str, str] = field(default_factory=dict)
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
 
@@ -251,6 +256,45 @@ def _curvature_weights(distance: FloatArray, loss: Loss, f_scale: float) -> Floa
     return np.ones_like(z)
 
 
+def _robust_scale(problem: CalibrationProblem, f_scale: float | None, contact: int) -> float:
+    """The robust loss scale of one contact's samples in units of its sigma (the residuals are
+    whitened by it); ``f_scale`` is in metres (None: F_SCALE_SIGMAS sigmas)."""
+    if f_scale is None:
+        return F_SCALE_SIGMAS
+    return float(f_scale / problem.sigmas[contact])
+
+
+def _scipy_loss(problem: CalibrationProblem, loss: Loss, f_scale: float | None) -> Callable[
+        [FloatArray], FloatArray]:
+    """``loss`` for least_squares with a scale per residual row: each contact's samples get
+    :func:`_robust_scale`, references and priors (in their own std) F_SCALE_SIGMAS.
+
+    ``rho_c(z) = c^2 rho(z / c^2)`` with ``z = f^2`` (least_squares then runs with f_scale 1)."""
+    scale = np.full(problem.rows, F_SCALE_SIGMAS)
+    for b in problem.blocks:
+        scale[b.rows] = _robust_scale(problem, f_scale, b.contact)
+    c2 = scale**2
+
+    def rho(z: FloatArray) -> FloatArray:
+        u = z / c2
+        out = np.empty((3, z.size))
+        if loss == "huber":
+            inside = u <= 1.0
+            root = np.sqrt(np.where(inside, 1.0, u))  # only used beyond the scale (u > 1)
+            out[0] = np.where(inside, u, 2.0 * root - 1.0)
+            out[1] = np.where(inside, 1.0, 1.0 / root)
+            out[2] = np.where(inside, 0.0, -0.5 / root**3)
+        else:
+            out[0] = np.log1p(u)
+            out[1] = 1.0 / (1.0 + u)
+            out[2] = -1.0 / (1.0 + u) ** 2
+        out[0] *= c2
+        out[2] /= c2
+        return out
+
+    return rho
+
+
 def _sample_weights(
     problem: CalibrationProblem, theta: FloatArray, options: CalibrationOptions
 ) -> list[FloatArray] | None:
@@ -260,7 +304,8 @@ def _sample_weights(
     out = []
     for b, r in zip(problem.blocks, problem.block_residuals(theta)):
         distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-        out.append(_curvature_weights(distance, options.loss, options.f_scale))
+        out.append(_curvature_weights(distance, options.loss,
+                                      _robust_scale(problem, options.f_scale, b.contact)))
     return out
 
 
@@ -309,8 +354,8 @@ def _run(
         bounds=(lower, upper),
         method="trf",
         x_scale=scale,
-        loss=options.loss,
-        f_scale=options.f_scale,
+        loss=options.loss if options.loss == "linear" else _scipy_loss(problem, options.loss,
+                                                                       options.f_scale),
         max_nfev=options.max_nfev,
         xtol=XTOL,
         ftol=FTOL,
@@ -324,7 +369,7 @@ def _run(
 
 def _information(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
-    f_scale: float,
+    f_scale: float | None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, int]:
     """Bread (weighted normal matrix incl. priors and references, from the loss curvature), the
     samples' meat (per-sample outer products of residual gradients), the prior/reference
@@ -341,8 +386,9 @@ def _information(
         r = residuals[b.rows].reshape(b.poses.count, b.components)
         distance = np.linalg.norm(r, axis=1)
         # M-estimator sandwich: bread from the loss curvature, meat from its gradient rho'.
-        curvature = _curvature_weights(distance, loss, f_scale)
-        weight = _loss_weights(distance, loss, f_scale)
+        scale = _robust_scale(problem, f_scale, b.contact)
+        curvature = _curvature_weights(distance, loss, scale)
+        weight = _loss_weights(distance, loss, scale)
         flat = rows.reshape(-1, p) * np.repeat(np.sqrt(curvature), b.components)[:, None]
         bread += flat.T @ flat
         gradients = np.einsum("nk,nkp->np", r * weight[:, None], rows)
@@ -356,7 +402,7 @@ def _information(
 
 def _sandwich(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
-    f_scale: float, bias_covariance: FloatArray | None = None,
+    f_scale: float | None, bias_covariance: FloatArray | None = None,
 ) -> FloatArray:
     """Sandwich covariance of ``theta[columns]`` (units of the parameters).
 
@@ -399,7 +445,8 @@ def _correct_bias(
         rho = []
         for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
             scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-            rho.append(_loss_weights(scaled, options.loss, options.f_scale))
+            rho.append(_loss_weights(scaled, options.loss,
+                                     _robust_scale(problem, options.f_scale, b.contact)))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
         return fit, np.zeros(columns.size), np.zeros((columns.size, columns.size)), {}, {}
@@ -449,6 +496,23 @@ def calibrate(
     options = options or CalibrationOptions()
     if not sessions:
         raise SolverError(source, "calibrate needs at least one log")
+    # A log at rest locates nothing and, left in, lets its contact point and the shape drift
+    # (kilometres): it is left out and named, unless a reference point makes it informative.
+    with_reference = {r.log for r in references}
+    links = {spec.name: spec.link for spec in specs}
+    motionless: dict[str, str] = {}
+    for session in sessions:
+        if session.log not in with_reference:
+            words = at_rest({c: p for c, p in session.poses.items() if c in links}, links)
+            if words:
+                motionless[session.log] = words
+    if motionless and len(motionless) == len(sessions):
+        raise SolverError(source, "no log moved the robot: " + "; ".join(
+            f"{name}: {words}" for name, words in motionless.items())
+            + "; log a sensing sweep while the contact holds")
+    sessions = [s for s in sessions if s.log not in motionless]
+    for name, words in motionless.items():
+        log.info("%s: %s; left out of the calibration", name, words)  # the gate says it
     shapes = build_shapes(specs, options.free, source)
     for spec in specs:
         check_pair(spec.shape.type, spec.environment, spec.name, source)
@@ -590,6 +654,7 @@ def calibrate(
         undetermined_explicit=explicit,
         joint_noise=joint_noise,
         joint_noise_prismatic=prismatic_noise,
+        motionless=motionless,
     )
 
 
@@ -645,7 +710,8 @@ def _log_results(
         session = problem.sessions[b.session]
         env = problem.environments[(b.contact, b.session)]
         distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
-        weights = _loss_weights(distance, options.loss, options.f_scale)
+        weights = _loss_weights(distance, options.loss,
+                                _robust_scale(problem, options.f_scale, b.contact))
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
         out.append(
             LogResult(
@@ -679,6 +745,8 @@ def _leave_one_out(
     sub_options = replace(options, leave_one_out=False, explicit_free=())
     out = list(logs)
     for j, session in enumerate(sessions):
+        if not any(item.log == session.log for item in out):
+            continue  # left out of the fit (at rest): nothing to check
         others = [s for k, s in enumerate(sessions) if k != j]
         refs = [r for r in references if r.log != session.log]
         try:

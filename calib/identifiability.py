@@ -22,13 +22,17 @@ Reference points are independent measurements, so their information always count
 
 from __future__ import annotations
 
+import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from lcest.calib.params import ShapeModel
 from lcest.calib.problem import CalibrationProblem, Slot
 from numpy.typing import NDArray
+
+from lcest.linear import MIN_DIRECTION_SPREAD, MIN_SPATIAL_SPREAD
 
 FloatArray = NDArray[np.float64]
 
@@ -106,6 +110,43 @@ class Identifiability:
     @property
     def identifiable(self) -> bool:
         return not self.confounds and not self.environment_gaps
+
+
+#: A link whose rms turn (rad) and rms travel (m) about its mean pose stay below both of these
+#: did not move: the same floors as estimate's (``lcest.linear``: a 0.5 deg turn, 1 mm of travel),
+#: well above the jitter of joint noise at rest (0.02 deg: ~0.03 deg and ~0.3 mm on a PUMA
+#: forearm) and far below any sensing sweep (degrees, centimetres).
+REST_TURN = float(np.sqrt(MIN_DIRECTION_SPREAD))
+REST_TRAVEL = MIN_SPATIAL_SPREAD
+
+
+def link_motion(rotations: FloatArray, translations: FloatArray) -> tuple[float, float]:
+    """The rms turn (rad) and rms travel (m) of a link's poses about their mean pose."""
+    from scipy.spatial.transform import Rotation
+
+    turns = Rotation.from_matrix(rotations)
+    angles = (turns.mean().inv() * turns).magnitude()
+    travel = translations - translations.mean(axis=0)
+    return (float(np.sqrt(np.mean(angles**2))),
+            float(np.sqrt(np.mean(np.einsum("ni,ni->n", travel, travel)))))
+
+
+def at_rest(poses: Mapping[str, tuple[FloatArray, FloatArray]], links: Mapping[str, str]) -> str:
+    """Words for a log whose every contact link stayed still (empty when one moved).
+
+    ``poses``: per contact the link's rotations (n, 3, 3) and translations (n, 3), world frame;
+    ``links``: contact -> link name, for the words.
+    """
+    words = []
+    for contact, (rotations, translations) in poses.items():
+        turn, travel = link_motion(rotations, translations)
+        if turn >= REST_TURN or travel >= REST_TRAVEL:
+            return ""
+        words.append(f"{links.get(contact, contact)} turned {math.degrees(turn):.2g} deg and "
+                     f"moved {travel * 1e3:.2g} mm rms")
+    if not words:
+        return ""
+    return f"the robot did not move ({'; '.join(dict.fromkeys(words))})"
 
 
 def _pinv_sym(matrix: FloatArray) -> FloatArray:

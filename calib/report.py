@@ -64,6 +64,35 @@ def _grouped(parameters: Sequence[ParameterResult], attribute: str) -> dict[str,
     return out
 
 
+def quality_gate(result: CalibrationResult) -> list[str]:
+    """Why the calibration fails its quality gate (``lcest calibrate`` exits 3); empty: passed.
+
+    The fit did not converge; parameters named in ``--free`` were not determined; a log was at
+    rest (left out); a log's contact feature is not determined by its motion.  Each reason names
+    its log once.
+    """
+    reasons = []
+    if not result.converged:
+        reasons.append(f"the fit did not converge ({result.message})")
+    if result.undetermined_explicit:
+        reasons.append(
+            "parameters named in --free are not determined by the data and were held at their "
+            f"prior: {', '.join(result.undetermined_explicit)}"
+        )
+    reasons.extend(f"{Path(log).name}: {words}; left out of the calibration"
+                   for log, words in result.motionless.items())
+    # A log whose contact point the motion does not determine is not a calibration anyone should
+    # use: the output is written, the gate fails.  (The words name the log.)
+    reasons.extend(gap.words for gap in result.identifiability.environment_gaps)
+    return reasons
+
+
+def gate_document(result: CalibrationResult) -> dict[str, Any]:
+    """JSON ``quality_gate``: ``{passed: bool, reasons: [str]}`` (:func:`quality_gate`)."""
+    reasons = quality_gate(result)
+    return {"passed": not reasons, "reasons": reasons}
+
+
 def calibrated_geometry(
     geometry: Geometry,
     result: CalibrationResult,
@@ -75,6 +104,7 @@ def calibrated_geometry(
 ) -> Geometry:
     """The geometry to write: refined contacts with std, held_at_prior and provenance."""
     refined = {spec.name: spec for spec in result.contacts}
+    gate = gate_document(result)
     date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
     contacts = []
     for spec in geometry.contacts:
@@ -93,7 +123,10 @@ def calibrated_geometry(
             "lcest_version": __version__,
             "sigma": float(result.sigmas[spec.name]),
             "sigma_source": result.sigma_source,
-            "converged": bool(result.converged),
+            # converged and passed the quality gate: a calibration that exits 3 is never
+            # "converged: true"
+            "converged": bool(result.converged) and gate["passed"],
+            "quality_gate": gate,
         }
         # the geometry format keeps only std / held_at_prior / provenance, so the correction
         # is recorded with how the file was made
@@ -306,6 +339,7 @@ def log_document(item: LogResult) -> dict[str, Any]:
 def result_document(result: CalibrationResult, output: str | None = None) -> dict[str, Any]:
     """The JSON document of a calibration (``lcest calibrate --json`` and report.json)."""
     ident = result.identifiability
+    gate = gate_document(result)
     parameters = []
     for p in result.parameters:
         entry: dict[str, Any] = {
@@ -329,7 +363,10 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
         "lcest": 1,
         "calibration": {
             "output": output,
-            "converged": result.converged,
+            # the fit converged and the quality gate passed (exit 0); the optimiser's own
+            # verdict is in status / message
+            "converged": bool(result.converged) and gate["passed"],
+            "quality_gate": gate,
             "status": result.status,
             "message": result.message,
             "evaluations": result.nfev,
@@ -355,6 +392,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
                 for c in result.confounds
             ],
             "environment_gaps": [g.words for g in result.environment_gaps],
+            "motionless": [{"log": log, "words": words} for log, words in result.motionless.items()],
             "gauges": gauges(result),
             "singular_values": _vector(ident.singular_values),
             "motion_information": _vector(ident.motion_information),
@@ -408,8 +446,13 @@ def gauges(result: CalibrationResult) -> list[str]:
 def render_text(result: CalibrationResult, output: str | None = None) -> str:
     """The human summary printed on stdout."""
     lines = []
+    gate = quality_gate(result)
     state = "converged" if result.converged else f"did NOT converge ({result.message})"
+    if result.converged and gate:
+        state = "converged but FAILED its quality gate (see below)"
     lines.append(f"calibration {state} in {result.nfev} evaluations")
+    for name, words in result.motionless.items():
+        lines.append(f"  {Path(name).name}: {words}; left out")
     for name, sigma in result.sigmas.items():
         noise = result.joint_noise.get(name)
         linear = result.joint_noise_prismatic.get(name)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import click
-from lcest.cli.options import make_read_options, read_options
+from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
 
 
 @click.command(
@@ -26,8 +26,8 @@ from lcest.cli.options import make_read_options, read_options
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
 @click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
               show_default=True, help="Robust loss against outlier samples.")
-@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=3.0,
-              show_default=True, metavar="K", help="Robust loss scale in sigmas.")
+@click.option("--f-scale", type=POSITIVE_METRES, default=None, metavar="M",
+              help="Robust loss scale in metres, as for estimate (default: 3 sigma).")
 @click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
               help="Distance noise std in metres (default: the file's, else from residuals).")
 @click.option("--start", type=float, default=None, metavar="S", help="Window start (s).")
@@ -44,7 +44,7 @@ from lcest.cli.options import make_read_options, read_options
 @read_options
 def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str | None,
               report_dir: str | None, free: str | None, contact: str | None, loss: str,
-              f_scale: float, sigma: float | None, start: float | None, end: float | None,
+              f_scale: float | None, sigma: float | None, start: float | None, end: float | None,
               joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
               no_leave_one_out: bool, as_json: bool, topic: str | None, time_source: str,
               angle_unit: str) -> None:
@@ -57,7 +57,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     a parameter named in --free could not be determined.
     """
     from lcest.calib.calibrate import CalibrationOptions
-    from lcest.calib.report import render_text, result_document
+    from lcest.calib.report import quality_gate, render_text, result_document
     from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
@@ -108,19 +108,6 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         click.echo(dumps(result_document(result, output)))
     elif output != "-":
         click.echo(render_text(result, output), nl=False)
-    reasons = []
-    if not result.converged:
-        reasons.append(f"the fit did not converge ({result.message})")
-    if result.undetermined_explicit:
-        reasons.append(
-            "parameters named in --free are not determined by the data and were held at their "
-            f"prior: {', '.join(result.undetermined_explicit)}"
-        )
-    # A log whose contact point the motion does not determine (a robot at rest) is not a
-    # calibration anyone should use: the output is written, the gate fails.
-    reasons.extend(
-        f"{gap.log}: contact {gap.contact}: {gap.words}"
-        for gap in result.identifiability.environment_gaps
-    )
+    reasons = quality_gate(result)
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

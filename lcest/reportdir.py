@@ -382,9 +382,13 @@ def _feature_fields(entry: Any) -> dict[str, Any]:
 
 def calibration_document(result: Any) -> dict[str, Any]:
     """The ``report.json`` of a calibration: parameters, per-log points, identifiability."""
+    from lcest.calib.report import gate_document
+
+    gate = gate_document(result)
     return {
         "lcest": 1,
-        "converged": bool(result.converged),
+        "converged": bool(result.converged) and gate["passed"],  # never true with exit 3
+        "quality_gate": gate,
         "message": result.message,
         "nfev": int(result.nfev),
         "cost": _finite(result.cost),
@@ -469,7 +473,9 @@ def calibration_sections(result: Any) -> list[Section]:
             )
         )
     findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
-    findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
+    findings += [f"{Path(name).name}: {words}; left out of the calibration"
+                 for name, words in result.motionless.items()]
+    findings += [g.words for g in result.environment_gaps]  # the words name the log
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]
     if not findings:

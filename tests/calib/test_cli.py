@@ -178,3 +178,74 @@ def test_a_log_at_rest_fails_the_gate_but_keeps_the_output(
     assert result.exit_code == 3, result
     assert "rest.csv" in result.stderr and "quality gate failed" in result.stderr
     assert out.is_file()
+    # one short line naming the log once; the log is left out, so no kilometre "moved"
+    (line,) = [line for line in result.stderr.splitlines() if "quality gate failed" in line]
+    assert line.count("rest.csv") == 1 and "did not move" in line and "left out" in line
+    assert "rest.csv" not in result.stdout.split("log ", 1)[1].split("\n\n")[0]
+    # exit 3 never says converged: the geometry file's provenance and the JSON agree
+    provenance = yaml.safe_load(out.read_text())["contacts"][0]["provenance"]
+    assert provenance["converged"] is False
+    assert provenance["quality_gate"]["passed"] is False
+    assert any("rest.csv" in r for r in provenance["quality_gate"]["reasons"])
+    as_json = run_cli(  # type: ignore[operator]
+        "calibrate", rest, *csvs(logs)[:2], "--geometry", str(logs / "ruler.yaml"),
+        "-o", str(tmp_path / "again.yaml"), "--no-leave-one-out", "--json",
+    )
+    assert as_json.exit_code == 3
+    calibration = json.loads(as_json.stdout)["calibration"]
+    assert calibration["converged"] is False and calibration["status"] > 0
+    assert [m["log"] for m in calibration["motionless"]] == [str(rest)]
+    assert [item["log"] for item in json.loads(as_json.stdout)["logs"]] == csvs(logs)[:2]
+
+
+def test_a_passing_calibration_says_converged_everywhere(
+    logs: Path, run_cli: object, tmp_path: Path
+) -> None:
+    out = tmp_path / "calibrated.yaml"
+    result = run_cli(  # type: ignore[operator]
+        "calibrate", *csvs(logs), "--geometry", str(logs / "ruler.yaml"), "--reference",
+        str(logs / "ref.yaml"), "-o", str(out), "--no-leave-one-out", "--json",
+    )
+    assert result.exit_code == 0, result.stderr
+    assert json.loads(result.stdout)["calibration"]["quality_gate"] == {"passed": True,
+                                                                       "reasons": []}
+    assert json.loads(result.stdout)["calibration"]["converged"] is True
+    assert yaml.safe_load(out.read_text())["contacts"][0]["provenance"]["converged"] is True
+
+
+def test_no_log_moved_is_an_error(logs: Path, run_cli: object, tmp_path: Path) -> None:
+    moving = (logs / "session0.csv").read_text().splitlines()
+    rest = tmp_path / "still.csv"
+    rest.write_text("\n".join([moving[0], *[",".join([f"{1700000000 + k * 0.01:.9f}",
+                                                     *moving[1].split(",")[1:]])
+                                           for k in range(50)]]) + "\n")
+    out = tmp_path / "calibrated.yaml"
+    result = run_cli(  # type: ignore[operator]
+        "calibrate", rest, "--geometry", str(logs / "ruler.yaml"), "-o", str(out),
+    )
+    assert result.exit_code == 1, result
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("lcest: error:") and "no log moved the robot" in line
+    assert not out.exists()
+
+
+def test_f_scale_is_in_metres_like_estimates(logs: Path, run_cli: object, tmp_path: Path) -> None:
+    """``--f-scale M`` is metres: at half the noise sigma most samples are down-weighted
+    (Huber weight < 1/2 beyond 2 f_scale: about 60 % of two-component Gaussian residuals), at
+    ten sigma almost none; read as sigmas, 0.5 sigma in metres would down-weight every sample."""
+    plain = run_cli(  # type: ignore[operator]
+        "calibrate", *csvs(logs)[:2], "--geometry", str(logs / "ruler.yaml"),
+        "-o", str(tmp_path / "plain.yaml"), "--no-leave-one-out", "--json")
+    sigma = json.loads(plain.stdout)["calibration"]["sigma"]["forearm_edge"]
+
+    def downweighted(f_scale: float) -> float:
+        result = run_cli(  # type: ignore[operator]
+            "calibrate", *csvs(logs)[:2], "--geometry", str(logs / "ruler.yaml"),
+            "-o", str(tmp_path / "robust.yaml"), "--no-leave-one-out", "--json",
+            "--loss", "huber", "--f-scale", repr(f_scale))
+        assert result.exit_code in (0, 3), result
+        items = json.loads(result.stdout)["logs"]
+        return sum(i["downweighted"] for i in items) / sum(i["samples"] for i in items)
+
+    assert 0.4 < downweighted(0.5 * sigma) < 0.8
+    assert downweighted(10 * sigma) < 0.01
