@@ -67,6 +67,11 @@ PRIOR_BOUND = 5.0
 #: Sigma re-estimation stops when it changes by less than this fraction.
 SIGMA_TOLERANCE = 0.1
 SIGMA_PASSES = 4
+#: A log whose leave-one-out prediction is further than this many combined std from its
+#: calibrated feature is named in a warning.
+LOO_DISAGREES = 3.0
+#: ... and whose excess is at least this share of the largest one (`loo_disagreeing`).
+LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
 
@@ -128,6 +133,33 @@ class LogResult:
     reference: FloatArray | None = None
     loo: FloatArray | None = None  # environment from geometry calibrated on the other logs
     loo_rms: float | None = None
+    # distance (m) of ``loo`` from the log's feature solved the same way with the geometry
+    # calibrated on every log, and its std (m) from both calibrations (`_loo_std`)
+    loo_shift: float | None = None
+    loo_std: float | None = None
+
+    @property
+    def loo_z(self) -> float | None:
+        """``loo_shift`` in units of its std (None without a leave-one-out check)."""
+        if self.loo_shift is None or self.loo_std is None:
+            return None
+        return self.loo_shift / self.loo_std if self.loo_std > 0 else math.inf
+
+
+def loo_disagreeing(logs: Sequence[LogResult]) -> list[LogResult]:
+    """The logs whose leave-one-out prediction disagrees with the others: beyond LOO_DISAGREES
+    combined std, and among the worst (at least LOO_WORST of the largest excess of the same
+    contact).  One inconsistent log also moves the geometry the others are predicted with, so
+    they show a smaller excess; naming them too would blame the consistent logs."""
+    out = []
+    for item in logs:
+        z = item.loo_z
+        if z is None or not z > LOO_DISAGREES:
+            continue
+        worst = max((o.loo_z or 0.0) for o in logs if o.contact == item.contact)
+        if z >= LOO_WORST * worst:
+            out.append(item)
+    return out
 
 
 @dataclass(frozen=True)
@@ -152,10 +184,15 @@ class CalibrationResult:
     joint_offsets: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     undetermined_explicit: tuple[str, ...] = ()
     joint_noise: Mapping[str, float] = field(default_factory=dict)  # contact -> sigma_q, rad
-    # logs left out because the robot did not move in them: log -> words (calib.identifiability)
-    motionless: Mapping[str, str] = field(default_factory=dict)
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
+    # the full posterior covariance of the free parameters (shape, joint offsets and environment,
+    # in the units of ``parameters``), labelled like `ParameterResult.label`: what the calibrated
+    # geometry file's ``covariance:`` blocks are cut from (lcest.geometry_std)
+    covariance_labels: tuple[str, ...] = ()
+    covariance: FloatArray | None = None
+    # logs left out because the robot did not move in them: log -> words (calib.identifiability)
+    motionless: Mapping[str, str] = field(default_factory=dict)
 
     def parameter(self, label: str) -> ParameterResult:
         return next(p for p in self.parameters if p.label == label)
@@ -623,8 +660,6 @@ def calibrate(
     labels = [problem.slots[int(i)].label for i in columns]
     correlations = tuple(correlated_pairs(covariance, labels))
     logs = _log_results(problem, fit.theta, before, std_of, references, options)
-    if options.leave_one_out and len(sessions) >= 2:
-        logs = _leave_one_out(specs, sessions, references, options, logs, source, joint_names)
     refined = tuple(
         replace(spec, shape=shape.shape_at(fit.theta[problem.shape_slices[c]]))
         for c, (spec, shape) in enumerate(zip(specs, shapes))
@@ -634,7 +669,7 @@ def calibrate(
         problem.slots[i].parameter.name: (float(fit.theta[i]), float(std_of.get(i, math.inf)))
         for i in range(problem.offset_slice.start, problem.offset_slice.stop)
     }
-    return CalibrationResult(
+    result = CalibrationResult(
         contacts=refined,
         shapes=tuple(shapes),
         parameters=tuple(params),
@@ -654,8 +689,14 @@ def calibrate(
         undetermined_explicit=explicit,
         joint_noise=joint_noise,
         joint_noise_prismatic=prismatic_noise,
+        covariance_labels=tuple(labels),
+        covariance=covariance,
         motionless=motionless,
     )
+    if options.leave_one_out and len(sessions) >= 2:
+        result = replace(result, logs=tuple(_leave_one_out(
+            specs, sessions, references, options, logs, source, joint_names, result)))
+    return result
 
 
 def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:
@@ -731,6 +772,79 @@ def _log_results(
     return out
 
 
+def _loo_std(
+    item: LogResult,
+    predicted: FloatArray,
+    baseline: FloatArray,
+    spec: ContactSpec,
+    sub: CalibrationResult,
+    full: CalibrationResult,
+    poses: BlockPoses,
+    source: str | None,
+) -> float:
+    """Std (m) of ``loo_shift``: the distance between a log's leave-one-out prediction and its
+    feature ``baseline`` solved the same way with the geometry calibrated on every log.
+
+    Both come from the same samples of the log through two geometries, the one calibrated
+    without the log (``sub``) and the one with it (``full``), so only the geometries' difference
+    moves it.  For efficient estimates ``Cov(theta_sub - theta_full) = Cov(theta_sub) -
+    Cov(theta_full)`` (Hausman); carried to the distance by the feature's sensitivity to each
+    shape parameter (the log's feature re-solved with that parameter moved by its std).  The
+    log's own noise, ``sigma^2 (J^T J)^-1`` of its feature, is added as a floor (it is common to
+    both and mostly cancels).  Infinite when a parameter's std is."""
+    kind = item.environment
+    nominal = shape_model(spec, source=source)
+    labels = [p.label for p in sub.parameters if p.contact == spec.name and p.free]
+    if not labels or sub.covariance is None or full.covariance is None:
+        return math.inf
+    sub_at = [sub.covariance_labels.index(label) for label in labels]
+    full_at = [full.covariance_labels.index(label) for label in labels]
+    difference = (sub.covariance[np.ix_(sub_at, sub_at)]
+                  - full.covariance[np.ix_(full_at, full_at)])
+    if not np.all(np.isfinite(difference)):
+        return math.inf
+    # direction of the distance: a point's move, a plane's normal (its offset), a line's move
+    # across it
+    step = np.asarray(predicted[:3] - baseline[:3], dtype=np.float64)
+    if kind == "line":
+        along = baseline[3:] / np.linalg.norm(baseline[3:])
+        step = step - (step @ along) * along
+    u = step / max(float(np.linalg.norm(step)), 1e-300)
+    env = nominal_environment(nominal, spec.environment, poses, log=item.log)
+    here = _env_vector(env, np.zeros(env.size))
+
+    def along_distance(vector: FloatArray) -> float:
+        if kind == "plane":  # signed offset change with the normals turned the same way
+            sign = 1.0 if float(vector[:3] @ here[:3]) >= 0 else -1.0
+            return float(sign * vector[3] - here[3])
+        return float(u @ (vector[:3] - here[:3]))
+
+    sensitivity = np.zeros(len(labels))
+    for k, label in enumerate(labels):
+        scale = math.sqrt(max(float(sub.covariance[sub_at[k], sub_at[k]]), 0.0))
+        if scale == 0.0:
+            continue
+        x = np.zeros(nominal.size)
+        x[nominal.names.index(sub.parameter(label).name)] = scale
+        moved = shape_model(replace(spec, shape=nominal.shape_at(x)), source=source)
+        shifted = nominal_environment(moved, spec.environment, poses, log=item.log)
+        sensitivity[k] = along_distance(_env_vector(shifted, np.zeros(shifted.size))) / scale
+    geometry = max(float(sensitivity @ difference @ sensitivity), 0.0)
+    res = block_residual(nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses,
+                         jacobian=True)
+    assert res.d_env is not None
+    jac = res.d_env.reshape(-1, env.size)
+    sigma2 = float(np.sum(res.residuals**2)) / max(jac.shape[0] - env.size, 1)
+    noise = sigma2 * np.linalg.pinv(jac.T @ jac)
+    if kind == "point":
+        own = float(u @ noise @ u)
+    elif kind == "plane":
+        own = float(noise[0, 0])
+    else:
+        own = 0.5 * float(noise[0, 0] + noise[1, 1])
+    return math.sqrt(geometry + own)
+
+
 def _leave_one_out(
     specs: Sequence[ContactSpec],
     sessions: Sequence[Session],
@@ -739,8 +853,13 @@ def _leave_one_out(
     logs: list[LogResult],
     source: str | None,
     joint_names: Sequence[str],
+    full: CalibrationResult | None = None,
 ) -> list[LogResult]:
-    """Each log's environment re-estimated with geometry calibrated on the other logs."""
+    """Each log's environment re-estimated with geometry calibrated on the other logs.
+
+    With the calibration on every log (``full``) each prediction is also compared with the log's
+    feature solved the same way with that geometry (``loo_shift``, ``loo_std``: `_loo_std`), so
+    that a log the others disagree with is named."""
 
     sub_options = replace(options, leave_one_out=False, explicit_free=())
     out = list(logs)
@@ -768,7 +887,21 @@ def _leave_one_out(
             index = next(
                 k for k, item in enumerate(out) if item.log == session.log and item.contact == specs[c].name
             )
-            out[index] = replace(
-                out[index], loo=_env_vector(env, np.zeros(env.size)), loo_rms=_rms(r)
-            )
+            predicted = _env_vector(env, np.zeros(env.size))
+            out[index] = replace(out[index], loo=predicted, loo_rms=_rms(r))
+            mine = [s for s in (full.contacts if full else ()) if s.name == spec.name]
+            if full is not None and mine:
+                from lcest.calib.report import feature_change
+
+                # the same solve with the calibrated geometry: both without the joint-noise
+                # bias correction, so only the geometries differ
+                with_all = nominal_environment(shape_model(mine[0], source=source),
+                                               spec.environment, poses, log=session.log)
+                baseline = _env_vector(with_all, np.zeros(with_all.size))
+                shift = feature_change(spec.environment, baseline, predicted)
+                out[index] = replace(
+                    out[index], loo_shift=abs(shift.distance),
+                    loo_std=_loo_std(out[index], predicted, baseline, spec, sub, full, poses,
+                                     source),
+                )
     return out

@@ -22,7 +22,7 @@ from typing import Any
 from xml.parsers import expat
 
 import numpy as np
-from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
+from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult, loo_disagreeing
 from numpy.typing import NDArray
 
 from lcest import __version__
@@ -297,7 +297,33 @@ def log_cells(item: LogResult) -> dict[str, str]:
     }
 
 
-def log_document(item: LogResult) -> dict[str, Any]:
+#: Why a log's leave-one-out prediction can disagree with the others' calibration.
+LOO_CAUSES = (
+    "a slip during the log, a contact at another place (or on another part of the link) than "
+    "the shape describes, or a wrong topic or joint mapping"
+)
+
+
+def loo_warnings(result: CalibrationResult) -> list[str]:
+    """One warning per log whose leave-one-out prediction disagrees with its calibrated feature
+    by more than LOO_DISAGREES combined std, with the other logs' disagreement beside it."""
+    out = []
+    for item in loo_disagreeing(result.logs):
+        if item.loo_shift is None or item.loo_std is None:
+            continue
+        others = [o.loo_shift for o in result.logs
+                  if o.loo_shift is not None and o.log != item.log and o.contact == item.contact]
+        beside = f"; the other logs: at most {_mm_text(max(others))}" if others else ""
+        out.append(
+            f"{Path(item.log).name}: calibrated without it, the other logs put its "
+            f"{item.contact} contact {_mm_text(item.loo_shift)} away from where the calibration "
+            f"with it does ({item.loo_shift / item.loo_std:.0f} combined std{beside}): this log "
+            f"disagrees with the others; likely {LOO_CAUSES}. Check it, or calibrate without it"
+        )
+    return out
+
+
+def log_document(item: LogResult, disagrees: bool = False) -> dict[str, Any]:
     """One log's entry of the JSON document.
 
     ``before`` / ``after`` are the feature vectors, ``after_std`` the raw per-parameter std (the
@@ -332,6 +358,12 @@ def log_document(item: LogResult) -> dict[str, Any]:
             "distance_to_calibrated": _finite(abs(loo.distance)),
             "change_from_calibrated": change_document(loo),
             "rms": item.loo_rms,
+            # from_calibrated_geometry (m): the prediction's distance from the log's feature
+            # solved the same way with the geometry calibrated on every log; combined_std (m):
+            # its std from both calibrations; disagrees: above LOO_DISAGREES of it (a warning)
+            "from_calibrated_geometry": None if item.loo_shift is None else _finite(item.loo_shift),
+            "combined_std": None if item.loo_std is None else _finite(item.loo_std),
+            "disagrees": disagrees,
         }
     return out
 
@@ -393,6 +425,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             ],
             "environment_gaps": [g.words for g in result.environment_gaps],
             "motionless": [{"log": log, "words": words} for log, words in result.motionless.items()],
+            "warnings": loo_warnings(result),
             "gauges": gauges(result),
             "singular_values": _vector(ident.singular_values),
             "motion_information": _vector(ident.motion_information),
@@ -404,7 +437,8 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
                 for name, (value, std) in result.joint_offsets.items()
             },
         },
-        "logs": [log_document(item) for item in result.logs],
+        "logs": [log_document(item, any(item is d for d in loo_disagreeing(result.logs)))
+                 for item in result.logs],
     }
 
 
@@ -491,6 +525,10 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{Path(item.log).name:<28} {item.contact:<14} {shift:>{width}} "
             f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
+    warnings = loo_warnings(result)
+    if warnings:
+        lines.append("")
+        lines.extend(f"warning: {w}" for w in warnings)
     notes = [p.note for p in result.parameters if p.free and p.note]
     if notes:
         lines.append("")

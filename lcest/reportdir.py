@@ -382,9 +382,11 @@ def _feature_fields(entry: Any) -> dict[str, Any]:
 
 def calibration_document(result: Any) -> dict[str, Any]:
     """The ``report.json`` of a calibration: parameters, per-log points, identifiability."""
-    from lcest.calib.report import gate_document
+    from lcest.calib.calibrate import loo_disagreeing
+    from lcest.calib.report import gate_document, loo_warnings
 
     gate = gate_document(result)
+    disagreeing = loo_disagreeing(result.logs)
     return {
         "lcest": 1,
         "converged": bool(result.converged) and gate["passed"],  # never true with exit 3
@@ -425,6 +427,9 @@ def calibration_document(result: Any) -> dict[str, Any]:
                 "reference": _finite(e.reference),
                 "leave_one_out": _finite(e.loo),
                 "leave_one_out_rms": _finite(e.loo_rms),
+                "leave_one_out_shift": _finite(e.loo_shift),
+                "leave_one_out_std": _finite(e.loo_std),
+                "leave_one_out_disagrees": any(e is d for d in disagreeing),
             }
             for e in result.logs
         ],
@@ -435,6 +440,7 @@ def calibration_document(result: Any) -> dict[str, Any]:
         "environment_gaps": [
             {"log": g.log, "contact": g.contact, "words": g.words} for g in result.environment_gaps
         ],
+        "warnings": loo_warnings(result),
         "singular_values": _finite(result.identifiability.singular_values),
         "correlations": [{"a": a, "b": b, "correlation": _finite(r)} for a, b, r in result.correlations],
     }
@@ -472,7 +478,10 @@ def calibration_sections(result: Any) -> list[Section]:
                 _mm(e.rms_after),
             )
         )
-    findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
+    from lcest.calib.report import loo_warnings
+
+    findings = [f"Warning: {w}" for w in loo_warnings(result)]
+    findings += [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
     findings += [f"{Path(name).name}: {words}; left out of the calibration"
                  for name, words in result.motionless.items()]
     findings += [g.words for g in result.environment_gaps]  # the words name the log

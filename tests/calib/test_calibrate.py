@@ -126,7 +126,7 @@ def test_leave_one_out_shows_what_the_reference_log_contributes(
     assert 0.005 < distances[3] < 0.015, distances
 
 
-def test_a_log_at_rest_is_reported_not_identifiable(
+def test_a_log_at_rest_is_left_out_and_named(
     puma_experiment: PumaExperiment, puma_sessions: list[object]
 ) -> None:
     from lcest.calib.sessions import session_from_joint_log
@@ -143,7 +143,11 @@ def test_a_log_at_rest_is_reported_not_identifiable(
     )
     rest = session_from_joint_log(joint_log, load_geometry(puma_experiment.ruler_yaml), name="rest")
     result = run(puma_experiment, [*puma_sessions[:3], rest], reference=False)
-    gaps = [g for g in result.environment_gaps if g.log == "rest"]
-    assert gaps, result.environment_gaps
-    assert "not determined" in gaps[0].words
-    assert not [g for g in result.environment_gaps if g.log != "rest"]
+    # left out and named, so it cannot drag the shape or its own point (by kilometres, it did)
+    assert list(result.motionless) == ["rest"]
+    assert result.motionless["rest"].startswith("the robot did not move (link3 turned")
+    assert [item.log for item in result.logs] == ["session0", "session1", "session2"]
+    assert not result.environment_gaps
+    without = run(puma_experiment, list(puma_sessions[:3]), reference=False)
+    for p, q in zip(result.parameters, without.parameters):
+        assert p.offset == q.offset and p.held == q.held
