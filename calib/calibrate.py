@@ -619,15 +619,30 @@ def calibrate(
             fit = _run(problem, fit.theta, columns, options)
     held = list(ident.hold) if options.hold_undetermined else []
     final_ident = ident
+    # Held means held: the blinding keeps each undetermined combination at the prior, yet the
+    # parameter named for it could still move within the determined ones (by millimetres with one
+    # log).  It is set to its prior (nominal) value and the rest refitted around it; along the
+    # undetermined combination the data barely change.
+    fitted = columns
+    if held:
+        theta = fit.theta.copy()
+        theta[held] = 0.0
+        fitted = np.array([c for c in columns if c not in held], dtype=np.int64)
+        # the joint solver: variable projection solves every affine unknown in closed form,
+        # the held one included
+        fit = _run(problem, theta, fitted, replace(options, solver="joint"))
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
     bias_covariance = np.zeros((columns.size, columns.size))
     joint_noise: dict[str, float] = {}
     prismatic_noise: dict[str, float] = {}
     if options.correct_bias:
-        fit, bias, bias_covariance, joint_noise, prismatic_noise = _correct_bias(
-            problem, fit, columns, options
+        fit, fitted_bias, fitted_covariance, joint_noise, prismatic_noise = _correct_bias(
+            problem, fit, fitted, options
         )
+        at = np.searchsorted(columns, fitted)
+        bias[at] = fitted_bias
+        bias_covariance[np.ix_(at, at)] = fitted_covariance
     covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale, bias_covariance)
     raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     std_of = dict(zip(columns.tolist(), raw_std))

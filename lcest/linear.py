@@ -61,9 +61,30 @@ MIN_DIRECTION_SPREAD = float(np.deg2rad(0.5) ** 2)
 #: centimetres; this absolute floor matters when sigma is tiny (noise-free simulations).
 MIN_SPATIAL_SPREAD = 1e-3
 
-#: The rms spread of swept points must also exceed this many sigma: at rest the spread equals the
-#: noise, so the ratio is ~1; a sweep that fits a plane reliably gives a ratio in the tens.
+#: The rms spread of swept points must also exceed this many times the jitter joint noise gives
+#: them: at rest the spread equals the jitter, so the ratio is ~1; a sweep that fits a plane
+#: reliably gives a ratio in the tens.  The jitter is the part of the residuals that is white from
+#: sample to sample (`white_scatter`), never sigma: a wrong geometry inflates sigma (the ruler
+#: geometry failed a log the true geometry passed), not the jitter, so the verdict is the
+#: motion's alone.
 SPREAD_PER_SIGMA = 10.0
+
+
+def white_scatter(residuals: FloatArray) -> float:
+    """Per-component std of the part of time-ordered residuals (n,) or (n, k) that is white from
+    sample to sample: ``sqrt(sum |r_i - r_(i-1)|^2 / (2 (n - 1) k))`` (von Neumann).  Joint
+    noise is white; a misfit of the geometry is smooth along the sweep and barely adds."""
+    r = np.asarray(residuals, dtype=np.float64).reshape(len(residuals), -1)
+    if len(r) < 2:
+        return 0.0
+    steps = np.diff(r, axis=0)
+    return float(np.sqrt(np.sum(steps * steps) / (2.0 * steps.size)))
+
+
+def spread_needed(jitter: float) -> float:
+    """The rms spread (m) swept points must reach across a plane or along a line, given the
+    jitter (m, `white_scatter`) joint noise gives the residuals."""
+    return max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * jitter)
 
 #: An axis (or parameter) whose share of an undetermined direction exceeds sin(10 deg) is reported
 #: with an infinite std: a finite number there would be a confident-looking guess.
@@ -284,6 +305,7 @@ def contact_estimate(
     joint_noise: float | None = None,
     joint_noise_prismatic: float | None = None,
     bias_note: str = "",
+    spread_needed: float | None = None,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -333,6 +355,7 @@ def contact_estimate(
         joint_noise=joint_noise,
         joint_noise_prismatic=joint_noise_prismatic,
         bias_note=bias_note,
+        spread_needed=spread_needed,
     )
 
 
@@ -403,6 +426,11 @@ class LinearAccumulator:
         self._p1w = np.zeros(10)  # sum w x_j x_k
         self._p1 = np.zeros(10)  # sum x_j x_k
         self._p2 = np.zeros((10, 10))  # sum w^2 (x_j x_k)(x_l x_m)
+        # successive differences of the swept points (time order, across chunks): the white
+        # jitter the plane/line verdict compares the spread with (`white_scatter`)
+        self._last_point: FloatArray | None = None
+        self._steps = np.zeros((3, 3))  # sum of d d^T, d = x_i - x_(i-1)
+        self._step_count = 0
 
     @property
     def count(self) -> int:
@@ -548,6 +576,11 @@ class LinearAccumulator:
         return QQ, np.einsum("aj,b->ajb", eye, self._g1) - uug
 
     def _update_moments(self, points: FloatArray, w: FloatArray) -> None:
+        chain = points if self._last_point is None else np.vstack([self._last_point, points])
+        steps = np.diff(chain, axis=0)
+        self._steps += steps.T @ steps
+        self._step_count += len(steps)
+        self._last_point = points[-1].copy()
         x = np.hstack([points, np.ones((len(points), 1))])
         products = _products(x, _PAIRS4)
         unit = bool(np.all(w == 1.0))
@@ -672,6 +705,13 @@ class LinearAccumulator:
         assert isinstance(shape, Point)
         return np.asarray(shape.point, dtype=np.float64).copy()
 
+    def _jitter(self, *directions: FloatArray) -> float:
+        """Per-component white jitter (m) of the swept points along ``directions`` (unit)."""
+        if self._step_count == 0:
+            return 0.0
+        total = sum(float(d @ self._steps @ d) for d in directions)
+        return float(np.sqrt(max(total, 0.0) / (2.0 * self._step_count * len(directions))))
+
     def _centroid_scatter(self) -> tuple[FloatArray, FloatArray]:
         W = self._moment2[3, 3]
         centroid = self._moment2[:3, 3] / W
@@ -714,7 +754,7 @@ class LinearAccumulator:
         spread = Spread.of(bread, self._weight)
 
         in_plane = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]  # rms along axis_1, axis_2
-        needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+        needed = spread_needed(self._jitter(normal))
         what = "sphere centres" if radius else "swept points"
         weak, notes = plane_tilt_weak(
             in_plane,
@@ -747,6 +787,7 @@ class LinearAccumulator:
             plane=(normal, offset),
             link_point=_robot_point(spec),
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
+            spread_needed=needed,
         )
 
     def _estimate_line(self, sigma: float | None) -> ContactEstimate:
@@ -785,7 +826,7 @@ class LinearAccumulator:
         spread = Spread.of(bread, self._weight)
 
         extent = float(np.sqrt(max(values[2], 0.0)))
-        needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+        needed = spread_needed(self._jitter(axis_1, axis_2))
         weak: list[FloatArray] = []
         notes: list[str] = []
         if extent < needed:
@@ -815,6 +856,7 @@ class LinearAccumulator:
             line=(world_centroid, direction),
             link_point=_robot_point(spec),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
+            spread_needed=needed,
         )
 
 

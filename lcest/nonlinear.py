@@ -37,9 +37,7 @@ from lcest.errors import GeometryError, SolverError
 from lcest.linear import (
     LINE_PARAMETERS,
     MIN_DIRECTION_SPREAD,
-    MIN_SPATIAL_SPREAD,
     PLANE_PARAMETERS,
-    SPREAD_PER_SIGMA,
     FloatArray,
     Spread,
     accumulate,
@@ -54,7 +52,9 @@ from lcest.linear import (
     resolve_sigma,
     rotate_vectors,
     sandwich,
+    spread_needed,
     transform_points,
+    white_scatter,
 )
 from lcest.results import ContactEstimate
 from lcest.shapes import (
@@ -688,7 +688,7 @@ def _solve_plane(
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     spread = Spread.of(bread, weight)
     extents = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]
-    needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    needed = spread_needed(white_scatter(residuals.reshape(n, -1)))
     weak, notes = plane_tilt_weak(
         extents,
         axes,
@@ -721,6 +721,7 @@ def _solve_plane(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
+        spread_needed=needed,
     )
 
 
@@ -822,7 +823,7 @@ def _solve_edge_line(
     # normal component, so the spread threshold of point contacts applies
     scale = np.array([max(reach, _EPS), max(reach, _EPS), 1.0, 1.0])
     spread = Spread.of(bread / np.outer(scale, scale), weight)
-    needed_mm = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    needed_mm = spread_needed(white_scatter(residuals.reshape(len(rot), -1)))
     weak: list[FloatArray] = []
     notes: list[str] = []
     if reach < needed_mm:
@@ -865,6 +866,7 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
+        spread_needed=needed_mm,
     )
 
 

@@ -918,7 +918,7 @@ def identifiability_threshold(estimate: ContactEstimate) -> float | None:
 
     Edges and faces against a point: the angular spread `lcest.linear.MIN_DIRECTION_SPREAD`
     (rad^2).  Points against a plane or line: the squared rms spread of the swept points the
-    solver requires, ``max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma)^2`` (m^2), which the tilt
+    solver requires, ``spread_needed^2`` (m^2, from the residuals' white jitter), which the tilt
     eigenvalues are compared with.  A robot point against a point has no motion requirement.
     """
     try:
@@ -929,6 +929,8 @@ def identifiability_threshold(estimate: ContactEstimate) -> float | None:
         if estimate.shape_type in ("edge", "face", "capsule"):
             return float(linear.MIN_DIRECTION_SPREAD)
         return None
+    if estimate.spread_needed is not None:  # what the solver's verdict used
+        return float(estimate.spread_needed) ** 2
     needed = max(float(linear.MIN_SPATIAL_SPREAD), float(linear.SPREAD_PER_SIGMA) * estimate.sigma)
     return needed**2
 

@@ -61,6 +61,9 @@ class ContactEstimate:
     joint_noise: float | None = None  # rad: the revolute joints' noise std the bias used
     joint_noise_prismatic: float | None = None  # m: the prismatic joints' noise std the bias used
     bias_note: str = ""  # plain words: a large bias, or why it was not estimated
+    # m: the rms spread of the swept points a plane or line verdict required (from the white
+    # jitter of the residuals, lcest.linear.spread_needed); None for other environments
+    spread_needed: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""

@@ -6,7 +6,9 @@ Truth comes from seeded simulations (tests/calib/conftest.py); tolerances are th
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,3 +153,26 @@ def test_a_log_at_rest_is_left_out_and_named(
     without = run(puma_experiment, list(puma_sessions[:3]), reference=False)
     for p, q in zip(result.parameters, without.parameters):
         assert p.offset == q.offset and p.held == q.held
+
+
+def test_with_one_log_held_parameters_stay_at_the_prior(run_cli: object, tmp_path: Path) -> None:
+    """One sample log determines little: what it cannot determine is held, and held means the
+    nominal value (change 0, said so), not millimetres fitted within the determined combinations
+    (point.x moved -11.5 mm while "held at prior"); the log's fit stays as good."""
+    samples = Path(__file__).resolve().parents[2] / "sample_logs"
+    out = tmp_path / "one.yaml"
+    result = run_cli(  # type: ignore[operator]
+        "calibrate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
+        "-o", out, "--json")
+    assert result.exit_code == 0, result
+    document = json.loads(result.stdout)
+    held = [p for p in document["calibration"]["parameters"] if p["held_at_prior"]]
+    assert {p["name"] for p in held} == {"point.x", "point.y"}
+    assert all(p["offset"] == 0.0 for p in held)
+    (log,) = document["logs"]
+    assert log["rms_after"] < 0.35e-3  # 0.33 mm, as when the held parameters could move
+    text = run_cli(  # type: ignore[operator]
+        "calibrate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
+        "-o", out)
+    lines = [line for line in text.stdout.splitlines() if "held at prior" in line]
+    assert len(lines) == 2 and all("+0.00 mm" in line for line in lines)
