@@ -621,16 +621,12 @@ def calibrate(
     final_ident = ident
     # Held means held: the blinding keeps each undetermined combination at the prior, yet the
     # parameter named for it could still move within the determined ones (by millimetres with one
-    # log).  It is set to its prior (nominal) value and the rest refitted around it; along the
-    # undetermined combination the data barely change.
+    # log).  Moving along the undetermined combinations (shape change and the environment change
+    # absorbing it) sets each held parameter to its prior (nominal) value; the data barely see it.
     fitted = columns
     if held:
-        theta = fit.theta.copy()
-        theta[held] = 0.0
+        fit = replace(fit, theta=_at_prior(fit.theta, ident, held))
         fitted = np.array([c for c in columns if c not in held], dtype=np.int64)
-        # the joint solver: variable projection solves every affine unknown in closed form,
-        # the held one included
-        fit = _run(problem, theta, fitted, replace(options, solver="joint"))
     # 4. the errors-in-variables bias of the optimum (joint noise through nonlinear kinematics)
     bias = np.zeros(columns.size)
     bias_covariance = np.zeros((columns.size, columns.size))
@@ -712,6 +708,18 @@ def calibrate(
         result = replace(result, logs=tuple(_leave_one_out(
             specs, sessions, references, options, logs, source, joint_names, result)))
     return result
+
+
+def _at_prior(theta: FloatArray, ident: Identifiability, held: Sequence[int]) -> FloatArray:
+    """``theta`` moved along the undetermined combinations until every held parameter is 0."""
+    directions = np.column_stack([c.direction for c in ident.confounds if c.direction is not None])
+    rows = [int(np.flatnonzero(ident.columns == i)[0]) for i in held]
+    out = theta.copy()
+    if directions.shape[1] == len(held):
+        amounts = np.linalg.lstsq(directions[rows], theta[list(held)], rcond=None)[0]
+        out[ident.columns] -= directions @ amounts
+    out[list(held)] = 0.0
+    return out
 
 
 def _free_mask(problem: CalibrationProblem, shapes: Sequence[ShapeModel]) -> NDArray[np.bool_]:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from lcest.calib.params import ShapeModel
@@ -72,6 +72,9 @@ class Confound:
     data_std: float  # std of the combination from the data alone, in prior stds (inf: none)
     words: str
     recommendation: str
+    # the combination in physical units over ``Identifiability.columns``: the shared parameters'
+    # change and the environment change that absorbs it (what moving along it leaves unchanged)
+    direction: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -217,10 +220,14 @@ def analyse(
             # much of the shape change's effect on each log's residuals it absorbs.
             absorbing = -(h_ee_inv @ (h_se.T @ vector))
             absorbed = _absorbed(problem, whitened, shared, env, vector, absorbing)
-            confounds.append(
+            along = np.zeros(n)
+            along[shared] = vector * scales[shared]
+            along[env] = absorbing * scales[env]
+            confounds.append(replace(
                 _confound(problem, vector, order, shared_cols, value,
-                          absorbing * scales[env], columns[env], absorbed)
-            )
+                          absorbing * scales[env], columns[env], absorbed),
+                direction=along,
+            ))
     gaps = _environment_gaps(problem, genuine, columns)
     motion = np.sort(values)[::-1]
     return Identifiability(
