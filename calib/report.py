@@ -68,8 +68,8 @@ def quality_gate(result: CalibrationResult) -> list[str]:
     """Why the calibration fails its quality gate (``lcest calibrate`` exits 3); empty: passed.
 
     The fit did not converge; parameters named in ``--free`` were not determined; a log was at
-    rest (left out); a log's contact feature is not determined by its motion.  Each reason names
-    its log once.
+    rest (left out); a log's contact feature is not determined by its motion; a log that stays in
+    the fit fails the misfit test (unless ``allow_misfit``).  Each reason names its log once.
     """
     reasons = []
     if not result.converged:
@@ -84,6 +84,11 @@ def quality_gate(result: CalibrationResult) -> list[str]:
     # A log whose contact point the motion does not determine is not a calibration anyone should
     # use: the output is written, the gate fails.  (The words name the log.)
     reasons.extend(gap.words for gap in result.identifiability.environment_gaps)
+    if not result.allow_misfit:  # logs that stay in the fit and fail the misfit test (lcest.fit)
+        reasons.extend(
+            f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+            for item in result.logs if item.fit is not None and not item.fit.consistent
+        )
     return reasons
 
 
@@ -365,6 +370,7 @@ def log_document(item: LogResult, disagrees: bool = False) -> dict[str, Any]:
             "combined_std": None if item.loo_std is None else _finite(item.loo_std),
             "disagrees": disagrees,
         }
+    out["fit"] = None if item.fit is None else item.fit.to_json()
     return out
 
 
@@ -439,6 +445,7 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
         },
         "logs": [log_document(item, any(item is d for d in loo_disagreeing(result.logs)))
                  for item in result.logs],
+        "excluded": [log_document(item) for item in result.excluded],
     }
 
 
@@ -525,6 +532,7 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{Path(item.log).name:<28} {item.contact:<14} {shift:>{width}} "
             f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
+    lines.extend(fit_lines(result))
     warnings = loo_warnings(result)
     if warnings:
         lines.append("")
@@ -550,6 +558,15 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         lines.append("")
         lines.append(f"wrote {output}")
     return "\n".join(lines) + "\n"
+
+
+def fit_lines(result: CalibrationResult) -> list[str]:
+    """The misfit test's findings (`lcest.fit`): logs left out of the fit, logs that fail."""
+    lines = [f"{Path(item.log).name}: {item.fit.verdict()}; left out of the fit"
+             for item in result.excluded if item.fit is not None]
+    lines += [f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+              for item in result.logs if item.fit is not None and not item.fit.consistent]
+    return ["", *lines] if lines else []
 
 
 # ----------------------------------------------------------------------------------- URDF

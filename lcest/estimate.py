@@ -21,7 +21,9 @@ from lcest.jointlog import JointLog
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
+    from lcest.fit import JointNoiseStd
     from lcest.geometry import Geometry
+    from lcest.impact import ImpactRequest
     from lcest.linear import LinearAccumulator
     from lcest.shapes import ContactSpec
 
@@ -54,6 +56,18 @@ class EstimateOptions:
     # correct the errors-in-variables bias of environment points (lcest.eiv); the plain-loss
     # closed forms only
     correct_bias: bool = True
+    # joint-noise std the user states (--joint-noise: deg for revolute joints, mm for prismatic):
+    # the misfit test then checks the residuals' size against it too (lcest.fit.rms_check)
+    joint_noise: float | None = None
+
+    @property
+    def stated_joint_noise(self) -> JointNoiseStd | None:
+        """`joint_noise` in rad and m, None when not stated."""
+        from lcest.fit import JointNoiseStd
+
+        return None if self.joint_noise is None else JointNoiseStd.from_deg_mm(self.joint_noise)
+    # estimate --force: the joint torques and force error per contact (lcest.impact)
+    impact: ImpactRequest | None = None
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -107,9 +121,33 @@ def finish_accumulator(
     from lcest.solve import finish_streaming
 
     if not options.correct_bias:
-        return replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+        estimate = replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+    else:
+        motion = LinkMotion(geometry.require_robot(), contact.link)
+        estimate = finish_streaming(accumulator, sigma=sigma, motion=motion)
+    return with_fit_from_reservoir(estimate, accumulator, geometry, contact,
+                                   options.stated_joint_noise)
+
+
+def with_fit_from_reservoir(
+    estimate: ContactEstimate,
+    accumulator: LinearAccumulator,
+    geometry: Geometry,
+    contact: ContactSpec,
+    joint_noise: JointNoiseStd | None = None,
+) -> ContactEstimate:
+    """``estimate`` with its misfit test (`lcest.fit`) over the accumulator's reservoir of
+    consecutive sample pairs (none when it kept no configurations), against ``joint_noise``
+    too when given."""
+    from lcest.eiv import LinkMotion
+    from lcest.fit import check_reservoir
+
+    reservoir = accumulator.reservoir
+    if reservoir is None:
+        return estimate
     motion = LinkMotion(geometry.require_robot(), contact.link)
-    return finish_streaming(accumulator, sigma=sigma, motion=motion)
+    check = check_reservoir(contact, estimate, reservoir, motion, joint_noise=joint_noise)
+    return replace(estimate, fit=check)
 
 
 def link_pose_chunks(
@@ -172,6 +210,8 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
+    from lcest.eiv import LinkMotion
+    from lcest.fit import check_estimate
     from lcest.linear import LinearAccumulator, is_linear
     from lcest.solve import solve_contact
 
@@ -187,7 +227,7 @@ def estimate_joint_log(
                 # The closed forms need only running sums: stream the poses through them.
                 accumulator = LinearAccumulator(contact)
                 feed_accumulator(
-                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
+                    accumulator, q, geometry, contact, with_configurations=True
                 )
                 estimate = finish_accumulator(accumulator, geometry, contact, sigma, options)
             else:
@@ -201,6 +241,9 @@ def estimate_joint_log(
                     f_scale=options.f_scale,
                     keep_residuals=options.keep_residuals,
                 )
+                fit = check_estimate(contact, estimate, q, LinkMotion(robot, contact.link),
+                                     joint_noise=options.stated_joint_noise)
+                estimate = replace(estimate, fit=fit)
         except SolverError as exc:
             raise _contact_error(joint_log.source.path, contact, exc) from None
         note = motion_note(joint_log, geometry, contact)
@@ -248,6 +291,10 @@ def estimate_log(
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    if options.impact is not None:
+        from lcest.impact import estimate_with_impact
+
+        return estimate_with_impact(path, geo, options, chunk_messages)
     contacts = _streamable_contacts(geo, options)
     if contacts:
         try:
@@ -314,7 +361,7 @@ def _estimate_streaming(
         for contact, accumulator in zip(contacts, accumulators):
             try:
                 feed_accumulator(
-                    accumulator, q, geometry, contact, with_configurations=options.correct_bias
+                    accumulator, q, geometry, contact, with_configurations=True
                 )
             except SolverError as exc:
                 raise _contact_error(used.source.path, contact, exc) from None
@@ -360,13 +407,20 @@ def _contact_error(path: str, contact: ContactSpec, exc: SolverError) -> SolverE
 
 
 def quality_failures(
-    results: Sequence[LogEstimate], require_std: float | None = None
+    results: Sequence[LogEstimate],
+    require_std: float | None = None,
+    *,
+    allow_misfit: bool = False,
 ) -> list[str]:
-    """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, std."""
+    """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, the
+    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std."""
     reasons = []
     for result in results:
         for contact in result.contacts:
             where = f"{result.log}: {contact.name}"
+            misfit = contact.fit is not None and not contact.fit.consistent
+            if misfit and not allow_misfit and contact.identifiable and contact.fit is not None:
+                reasons.append(f"{where}: {contact.fit.verdict()}")
             if not contact.identifiable:
                 reasons.append(f"{where}: {contact.identifiability}")
             elif not contact.converged:
@@ -400,6 +454,14 @@ def _worker_estimate(job: tuple[str, str, EstimateOptions]) -> LogEstimate:
         return failed_estimate(path, exc)
 
 
+def _cluster_estimate(path: str, geometry: Geometry, options: EstimateOptions) -> LogEstimate:
+    """Dask task: `_worker_estimate` with the geometry the client loaded (sent once per worker)."""
+    try:
+        return estimate_log(path, geometry, options)
+    except LcestError as exc:
+        return failed_estimate(path, exc)
+
+
 def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
     """The error record that stands for a log that could not be estimated."""
     return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
@@ -411,13 +473,22 @@ def estimate_many(
     options: EstimateOptions | None = None,
     *,
     jobs: int = 1,
+    dask: str | None = None,
 ) -> Iterator[LogEstimate]:
     """Estimate each log, yielding results in input order as soon as each is ready.
 
     A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
-    others.  ``jobs > 1`` uses a process pool; results are identical to ``jobs == 1``.
+    others.  ``jobs > 1`` uses a process pool, ``dask`` (a scheduler address) the workers of a
+    ``dask.distributed`` cluster (`lcest.cluster`); results are identical to ``jobs == 1``.
     """
     options = options or EstimateOptions()
+    if dask is not None:
+        from lcest.cluster import dask_map
+
+        # the geometry travels once per worker (its robot reloads there from the same file)
+        yield from dask_map(_cluster_estimate, [os.fspath(p) for p in paths], dask,
+                            geometry=geometry, options=options)
+        return
     if jobs <= 1 or len(paths) <= 1:
         for path in paths:
             try:

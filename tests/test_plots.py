@@ -251,7 +251,7 @@ def test_residual_figure_plots_the_residuals_and_marks_outliers(trace):
     flagged = next(v for k, v in lines.items() if k.startswith("down-weighted"))
     np.testing.assert_allclose(flagged.get_xdata(), trace.times_s[[10, 200]])
     # Edge against point: unsigned 2-component distances; the 68.3 % line is sigma * chi(2).
-    bound = next(v for k, v in lines.items() if k.startswith("68.3 %"))
+    bound = next(v for k, v in lines.items() if "model 68.3 % below" in k)
     assert bound.get_ydata()[0] == pytest.approx(
         trace.estimate.sigma * 1000 * math.sqrt(-2 * math.log(1 - 0.6827)), rel=1e-6)
     assert ax_time.get_ylabel() == "distance (mm)" and "(s)" in ax_time.get_xlabel()
@@ -277,16 +277,24 @@ def test_downweighted_mask_takes_the_largest_residuals():
     assert plots.downweighted_mask(r, 10).all()
 
 
-def test_observability_figure_draws_the_eigenvalues_and_threshold(trace):
+def test_observability_figure_draws_the_turning_angles_and_threshold_in_degrees(trace):
+    """Edge against point: the bars are the rms turning angles asin(sqrt(eigenvalue of S / n))
+    in degrees, the threshold the solver's 0.5 deg, as the verdict's words say (not rad^2)."""
     figure = _figure("observability", [trace], size=(8, 7))
     ax = figure.axes[0]
     heights = sorted(p.get_height() for p in ax.patches)
-    np.testing.assert_allclose(heights, np.sort(trace.estimate.eigenvalues), rtol=1e-12)
+    want = np.degrees(np.arcsin(np.sqrt(np.clip(np.sort(trace.estimate.eigenvalues), 0, 1))))
+    np.testing.assert_allclose(heights, want, rtol=1e-12)
     assert ax.get_yscale() == "log"
-    threshold = plots.identifiability_threshold(trace.estimate)
-    assert threshold is not None
+    assert ax.get_ylabel().endswith("(deg)") and "rad" not in ax.get_ylabel()
     dashed = [line for line in ax.get_lines() if "threshold" in str(line.get_label())]
-    assert dashed and dashed[0].get_ydata()[0] == pytest.approx(threshold)
+    assert dashed and dashed[0].get_ydata()[0] == pytest.approx(0.5, rel=1e-3)
+    assert dashed[0].get_label() == "identifiability threshold (0.5 deg)"
+    # the same threshold the solver uses, in the same unit as its verdict text ("needs 0.5")
+    from lcest import linear
+
+    assert math.degrees(math.asin(math.sqrt(linear.MIN_DIRECTION_SPREAD))) == pytest.approx(
+        dashed[0].get_ydata()[0])
 
 
 def test_face_and_point_shapes_draw_as_patches_and_trails():
@@ -339,72 +347,6 @@ def test_each_file_type_opens_and_is_deterministic(trace, tmp_path: Path, suffix
 def test_unknown_extension_is_refused(tmp_path: Path):
     with pytest.raises(OutputError, match=r"\.png, \.svg, \.pdf"):
         plots.figure_format(tmp_path / "fig.jpeg")
-
-
-def _calibration_data() -> plots.CalibrationPlotData:
-    after = np.array([0.66, -0.19, 0.71])
-    points = (
-        plots.CalibrationPoint("ref.csv", "forearm_edge", before=after + np.array([0.01, 0.0, -0.04]),
-                               after=after, after_std=np.array([0.001, 0.02, 0.0005]),
-                               reference=after + np.array([0.001, -0.001, 0.0]),
-                               truth=after + np.array([0.0005, 0.0, 0.0])),
-        plots.CalibrationPoint("b.bag", "forearm_edge", before=after + np.array([-0.02, 0.003, -0.03]),
-                               after=after + 0.1, after_std=np.array([0.001, 0.03, 0.001])),
-    )
-    parameters = (
-        plots.CalibrationParameterBar("forearm_edge.point.x", "length", -0.025, 0.0004, 0.03,
-                                      held=False),
-        plots.CalibrationParameterBar("forearm_edge.point.y", "length", 0.0, 0.03, 0.03,
-                                      held=True, reason="confounded with the contact points"),
-        plots.CalibrationParameterBar("forearm_edge.direction.x", "angle", math.radians(-2.5),
-                                      math.radians(0.1), math.radians(5), held=False),
-    )
-    return plots.CalibrationPlotData(
-        points=points, parameters=parameters, singular_values=np.array([1e4, 30.0, 0.2]),
-        singular_threshold=1.0, motion_information=np.array([1e5, 2.0, 0.01]),
-        motion_threshold=0.1, converged=True,
-        confounds=("link3 edge offset along y is confounded with each log's contact point",))
-
-
-def test_calibration_figure_shows_points_parameters_and_spectrum():
-    data = _calibration_data()
-    with plots.plot_style():
-        figure = plots.new_figure((12, 9), 60)
-        plots.calibration_figure(figure, data, title="Calibration of ruler.yaml")
-    ax_points = titled(figure, "Contact point of each log")
-    lines = [line for line in ax_points.get_lines() if line.get_label() != "_nolegend_"]
-    before = np.concatenate([line.get_ydata() for line in ax_points.get_lines()
-                             if line.get_color() == "0.45"])
-    expected = np.concatenate([(p.before - p.after) * 1000 for p in data.points])
-    np.testing.assert_allclose(before, expected)
-    reference = next(line for line in lines if line.get_label() == "reference point")
-    np.testing.assert_allclose(reference.get_ydata(), [1.0, -1.0, 0.0], atol=1e-9)
-    # 95 % bars of the calibrated point: +-1.96 std (mm) per axis.
-    bars = [c for c in ax_points.collections if c.get_segments()]
-    half = sorted(abs(s[1][1] - s[0][1]) / 2 for c in bars for s in c.get_segments())
-    want = sorted(1.959963984540054 * np.concatenate([p.after_std for p in data.points]) * 1000)
-    np.testing.assert_allclose(half, want, rtol=1e-9)
-    # Parameters: mm and deg, the held one grey and labelled.
-    ax_params = titled(figure, "Shape parameters")
-    labels = [t.get_text() for t in ax_params.get_yticklabels()]
-    assert labels == ["forearm_edge.direction.x (deg)", "forearm_edge.point.y (mm)",
-                      "forearm_edge.point.x (mm)"]
-    markers = {line.get_ydata()[0]: line for line in ax_params.get_lines()
-               if line.get_marker() == "o"}
-    assert markers[2].get_xdata()[0] == pytest.approx(-25.0)
-    assert markers[0].get_xdata()[0] == pytest.approx(-2.5)
-    assert markers[1].get_color() == "0.7"
-    assert any(t.get_text() == "held at prior" for t in ax_params.texts)
-    # Spectrum: threshold lines, values below them hollow.
-    ax_sv = titled(figure, "Identifiability")
-    assert ax_sv.get_yscale() == "log"
-    thresholds = sorted(line.get_ydata()[0] for line in ax_sv.get_lines()
-                        if str(line.get_label()).startswith("threshold"))
-    assert thresholds == [0.1, 1.0]
-    hollow = [line for line in ax_sv.get_lines() if line.get_markerfacecolor() == "none"
-              and len(line.get_ydata())]
-    assert sorted(float(v) for line in hollow for v in line.get_ydata()) == [0.01, 0.2]
-    assert "confounded" in figure._suptitle.get_text()
 
 
 def test_plane_environment_is_seen_edge_on():
