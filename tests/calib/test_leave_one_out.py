@@ -43,7 +43,10 @@ def odd_result(puma_experiment: PumaExperiment, puma_sessions: list[object]) -> 
     ruler = load_geometry(puma_experiment.ruler_yaml)
     refs = [ReferencePoint("session3", "forearm_edge", puma_experiment.truth_points[3], 0.002)]
     sessions = [*puma_sessions, _odd_session(true, ruler)]
-    return calibrate(ruler.contacts, sessions, refs, CalibrationOptions())  # type: ignore[arg-type]
+    # the misfit test (lcest.fit) off: the check under test is the leave-one-out one (with it
+    # on, the odd log's residuals fail that test and it is left out of the fit before)
+    return calibrate(ruler.contacts, sessions, refs,  # type: ignore[arg-type]
+                     CalibrationOptions(check_fit=False))
 
 
 def test_the_odd_log_is_named_and_the_others_are_not(odd_result: object) -> None:
@@ -62,6 +65,19 @@ def test_the_odd_log_is_named_and_the_others_are_not(odd_result: object) -> None
                      "odd.csv": True}
     entry = next(item for item in document["logs"] if item["log"] == "odd.csv")["leave_one_out"]
     assert entry["from_calibrated_geometry"] > 3 * entry["combined_std"] > 0
+
+
+def test_with_the_misfit_test_the_odd_log_is_left_out_or_named(
+    puma_experiment: PumaExperiment, puma_sessions: list[object]
+) -> None:
+    true = load_geometry(puma_experiment.true_yaml)
+    ruler = load_geometry(puma_experiment.ruler_yaml)
+    refs = [ReferencePoint("session3", "forearm_edge", puma_experiment.truth_points[3], 0.002)]
+    result = calibrate(ruler.contacts, [*puma_sessions, _odd_session(true, ruler)], refs,  # type: ignore[arg-type]
+                       CalibrationOptions())
+    named = {item.log for item in result.excluded} | {
+        item.log for item in loo_disagreeing(result.logs)}
+    assert named == {"odd.csv"}
 
 
 def test_consistent_logs_are_not_named(puma_experiment: PumaExperiment,
