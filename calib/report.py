@@ -489,11 +489,10 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
     lines = []
     gate = quality_gate(result)
     state = "converged" if result.converged else f"did NOT converge ({result.message})"
-    if result.converged and gate:
-        state = "converged but FAILED its quality gate (see below)"
     lines.append(f"calibration {state} in {result.nfev} evaluations")
-    for name, words in result.motionless.items():
-        lines.append(f"  {Path(name).name}: {words}; left out")
+    if gate:  # the report says why it exits 3
+        lines.append("quality gate FAILED:")
+        lines.extend(f"  - {reason}" for reason in gate)
     for name, sigma in result.sigmas.items():
         noise = result.joint_noise.get(name)
         linear = result.joint_noise_prismatic.get(name)
