@@ -10,6 +10,7 @@ from lcest.cli.estimate import estimate
 from lcest.cli.impact import impact
 from lcest.cli.info import info
 from lcest.cli.plot import plot
+from lcest.cli.segment import segment
 from lcest.cli.simulate import simulate
 
 ALL: tuple[click.Command, ...] = (
@@ -21,4 +22,5 @@ ALL: tuple[click.Command, ...] = (
     demo,
     calibrate,
     impact,
+    segment,
 )
