@@ -594,7 +594,7 @@ def _nearest_sample(
         raise LcestError(path, f"--at {at_s:g} s is outside the window used "
                          f"({first_time:.3f} to {last_time:.3f} s from the log start)")
     robot = geometry.require_robot()
-    q = robot.configurations(best[3], geometry.joint_names)
+    q = geometry.configurations(best[3], options.contact)  # only the needed joints required
     return robot.joint_values_from_q(q)[0], best[1], best[2]
 
 
