@@ -50,13 +50,20 @@ def real_logs() -> Path:
 
 @pytest.fixture(scope="session")
 def example_robot_data() -> Path:
-    """The ``robots`` folder of the example-robot-data package (real URDFs with meshes and
-    transmissions; a test dependency, so its absence is a failure, not a skip)."""
-    from importlib.metadata import distribution
+    """The ``robots`` folder of example-robot-data (the test extra: real URDFs with meshes and
+    transmissions; a data-only wheel, its files and no Python module).  Missing: the tests that
+    need it skip, on CI (``CI=true``) they fail."""
+    from importlib import metadata
 
-    folder = Path(str(distribution("example-robot-data").locate_file(
-        "cmeel.prefix/share/example-robot-data/robots")))
-    assert folder.is_dir(), f"example-robot-data has no robots folder at {folder}"
+    try:
+        folder = Path(str(metadata.distribution("example-robot-data").locate_file(
+            "cmeel.prefix/share/example-robot-data/robots")))
+    except metadata.PackageNotFoundError:
+        folder = Path("/nonexistent")
+    if not folder.is_dir():
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("example-robot-data (test extra) is missing on CI")
+        pytest.skip("example-robot-data is not installed (pip install -e .[test])")
     return folder
 
 

@@ -4,8 +4,6 @@ partway through a log.  Real URDFs come from example-robot-data, loaded through 
 
 from __future__ import annotations
 
-import importlib.metadata
-import os
 from pathlib import Path
 from typing import Any
 
@@ -24,35 +22,21 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 PUMA_JOINTS = tuple(f"joint{i}" for i in range(1, 7))
 
 
-def example_robot_data() -> Path:
-    """The ``robots`` folder of example-robot-data (the test extra), or skip (fail on CI)."""
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-        folder = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
-    except importlib.metadata.PackageNotFoundError:
-        folder = Path("/nonexistent")
-    if not folder.is_dir():
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("example-robot-data (test extra) is missing on CI")
-        pytest.skip("example-robot-data is not installed (pip install -e .[test])")
-    return folder
-
-
 @pytest.fixture(scope="module")
-def panda() -> RobotModel:
-    urdf = example_robot_data() / "panda_description" / "urdf" / "panda.urdf"
+def panda(example_robot_data: Path) -> RobotModel:
+    urdf = example_robot_data / "panda_description" / "urdf" / "panda.urdf"
     return load_robot(str(urdf), urdf.parent)
 
 
 @pytest.fixture(scope="module")
-def ur5() -> RobotModel:
-    urdf = example_robot_data() / "ur_description" / "urdf" / "ur5_robot.urdf"
+def ur5(example_robot_data: Path) -> RobotModel:
+    urdf = example_robot_data / "ur_description" / "urdf" / "ur5_robot.urdf"
     return load_robot(str(urdf), urdf.parent)
 
 
 @pytest.fixture(scope="module")
-def baxter() -> RobotModel:
-    urdf = example_robot_data() / "baxter_description" / "urdf" / "baxter.urdf"
+def baxter(example_robot_data: Path) -> RobotModel:
+    urdf = example_robot_data / "baxter_description" / "urdf" / "baxter.urdf"
     return load_robot(str(urdf), urdf.parent)
 
 
@@ -465,13 +449,14 @@ def test_pinocchio_agrees_that_fingers_do_not_move_link7(panda: RobotModel) -> N
         assert (np.abs(jacobian[:, column]).max() > 1e-9) == (name in moving), name
 
 
-def test_panda_estimate_from_a_log_without_fingers_and_wrist(tmp_path: Path, run_cli: Any) -> None:
+def test_panda_estimate_from_a_log_without_fingers_and_wrist(tmp_path: Path, run_cli: Any,
+                                                             example_robot_data: Path) -> None:
     """End to end on the real Panda URDF: a log carrying joints 1-5 only estimates a contact on
     link 5 (fingers and joints 6-7 held at 0), near the simulated truth."""
     import csv
     import json
 
-    urdf = example_robot_data() / "panda_description" / "urdf" / "panda.urdf"
+    urdf = example_robot_data / "panda_description" / "urdf" / "panda.urdf"
     geometry = tmp_path / "panda.yaml"
     geometry.write_text(f"""lcest: 1
 robot: {urdf}

@@ -8,8 +8,6 @@ with a hole, where the winding number decides near the hole; and on a mesh store
 
 from __future__ import annotations
 
-import os
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -21,23 +19,9 @@ from lcest.shapes import ContactSpec, Mesh
 from lcest.solve import solve_contact
 
 
-def robots_folder() -> Path:
-    """example-robot-data's robots folder (a data-only wheel: its files, no Python module)."""
-    try:
-        folder = Path(str(metadata.distribution("example-robot-data").locate_file(
-            "cmeel.prefix/share/example-robot-data/robots")))
-    except metadata.PackageNotFoundError:
-        folder = Path("/nonexistent")
-    if not folder.is_dir():
-        if os.environ.get("CI") == "true":
-            pytest.fail("example-robot-data is not installed (it is in the test extra)")
-        pytest.skip("example-robot-data is not installed")
-    return folder
-
-
 @pytest.fixture(scope="module")
-def forearm() -> Mesh:
-    return Mesh(robots_folder() / "ur_description/meshes/ur5/collision/forearm.stl", np.ones(3))
+def forearm(example_robot_data: Path) -> Mesh:
+    return Mesh(example_robot_data / "ur_description/meshes/ur5/collision/forearm.stl", np.ones(3))
 
 
 def write_stl(path: Path, vertices: np.ndarray, triangles: list[tuple[int, int, int]]) -> Path:

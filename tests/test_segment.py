@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import copy
-import os
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -230,20 +228,6 @@ def test_window_sums_equal_the_accumulators(tmp_path, puma):
             assert against == pytest.approx(costs.sse(start, stop), rel=1e-6)
 
 
-def ur5_urdf() -> Path:
-    try:
-        files = metadata.distribution("example-robot-data").files or []
-    except metadata.PackageNotFoundError:
-        files = []
-    found = [Path(str(f.locate())) for f in files
-             if str(f).endswith("ur_description/urdf/ur5_robot.urdf")]
-    if not found:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("example-robot-data (test extra) is missing on CI")
-        pytest.skip("example-robot-data is not installed (pip install -e .[test])")
-    return found[0]
-
-
 UR5_DOWN = {"shoulder_lift_joint": -1.7, "elbow_joint": 1.7, "wrist_1_joint": -1.57,
             "wrist_2_joint": -1.57}
 
@@ -259,11 +243,11 @@ def ur5_episode(start: float, end: float, pan: float, environment: dict[str, Any
 
 
 @pytest.fixture(scope="module")
-def ur5(tmp_path_factory):
+def ur5(tmp_path_factory, example_robot_data):
     folder = tmp_path_factory.mktemp("ur5")
     (folder / "geo.yaml").write_text(f"""\
 lcest: 1
-robot: {ur5_urdf()}
+robot: {example_robot_data / "ur_description" / "urdf" / "ur5_robot.urdf"}
 contacts:
   - name: plate
     link: tool0
