@@ -60,11 +60,11 @@ from scipy.optimize import least_squares
 from lcest.cluster import ordered_map
 from lcest.errors import SolverError
 from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
+from lcest.losses import Loss, curvature_weights, loss_weights
 from lcest.nonlinear import F_SCALE_SIGMAS
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
-Loss = Literal["linear", "huber", "cauchy"]
 log = logging.getLogger(__name__)
 
 #: Bounds are the prior mean +- this many prior stds: "how far the ruler can be off", with room.
@@ -287,30 +287,6 @@ def _sigma_of(
     return out
 
 
-def _loss_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """Robust-loss weight rho'(z) of each sample, z = (distance / (f_scale sigma))^2."""
-    z = (distance / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
-    if loss == "cauchy":
-        return 1.0 / (1.0 + z)
-    return np.ones_like(z)
-
-
-def _curvature_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """rho'(z) + 2 z rho''(z), clipped at 0: how much a sample adds to the information.
-
-    Zero for a Huber sample beyond the scale (its residual enters linearly: no curvature), and
-    for a Cauchy sample beyond it; one for every sample with the plain loss.
-    """
-    z = (distance / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 0.0)
-    if loss == "cauchy":
-        return np.clip((1.0 - z) / (1.0 + z) ** 2, 0.0, None)
-    return np.ones_like(z)
-
-
 def _robust_scale(problem: CalibrationProblem, f_scale: float | None, contact: int) -> float:
     """The robust loss scale of one contact's samples in units of its sigma (the residuals are
     whitened by it); ``f_scale`` is in metres (None: F_SCALE_SIGMAS sigmas)."""
@@ -359,7 +335,7 @@ def _sample_weights(
     out = []
     for b, r in zip(problem.blocks, problem.block_residuals(theta)):
         distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-        out.append(_curvature_weights(distance, options.loss,
+        out.append(curvature_weights(distance, options.loss,
                                       _robust_scale(problem, options.f_scale, b.contact)))
     return out
 
@@ -442,8 +418,8 @@ def _information(
         distance = np.linalg.norm(r, axis=1)
         # M-estimator sandwich: bread from the loss curvature, meat from its gradient rho'.
         scale = _robust_scale(problem, f_scale, b.contact)
-        curvature = _curvature_weights(distance, loss, scale)
-        weight = _loss_weights(distance, loss, scale)
+        curvature = curvature_weights(distance, loss, scale)
+        weight = loss_weights(distance, loss, scale)
         flat = rows.reshape(-1, p) * np.repeat(np.sqrt(curvature), b.components)[:, None]
         bread += flat.T @ flat
         gradients = np.einsum("nk,nkp->np", r * weight[:, None], rows)
@@ -500,7 +476,7 @@ def _correct_bias(
         rho = []
         for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
             scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-            rho.append(_loss_weights(scaled, options.loss,
+            rho.append(loss_weights(scaled, options.loss,
                                      _robust_scale(problem, options.f_scale, b.contact)))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
@@ -875,7 +851,7 @@ def _log_results(
         session = problem.sessions[b.session]
         env = problem.environments[(b.contact, b.session)]
         distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
-        weights = _loss_weights(distance, options.loss,
+        weights = loss_weights(distance, options.loss,
                                 _robust_scale(problem, options.f_scale, b.contact))
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
         out.append(

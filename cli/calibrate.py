@@ -5,6 +5,8 @@ from __future__ import annotations
 import click
 from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
 
+from lcest.losses import LOSSES
+
 
 @click.command(
     epilog="Example: lcest calibrate s1.csv s2.bag s3.mcap ref.csv --geometry ruler.yaml "
@@ -24,7 +26,7 @@ from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
               "radius, origin, rotation, pose, size, contact.point, all; default: the geometry "
               "file's free: or each shape's default set).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
-@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
+@click.option("--loss", type=click.Choice(LOSSES), default="linear",
               show_default=True, help="Robust loss against outlier samples.")
 @click.option("--f-scale", type=POSITIVE_METRES, default=None, metavar="M",
               help="Robust loss scale in metres, as for estimate (default: 3 sigma).")

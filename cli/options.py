@@ -9,6 +9,8 @@ from typing import Any, TypeVar
 
 import click
 
+from lcest.losses import LOSSES
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -78,7 +80,7 @@ def solve_options(loss_help: str = "Robust loss against outliers.") -> Callable[
         )(func)
         func = click.option(
             "--loss",
-            type=click.Choice(["linear", "huber", "cauchy"]),
+            type=click.Choice(LOSSES),
             default="linear",
             show_default=True,
             help=loss_help,

@@ -10,7 +10,7 @@ import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from lcest.errors import LcestError, SolverError
 from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
+from lcest.losses import Loss
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
@@ -29,7 +30,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-Loss = Literal["linear", "huber", "cauchy"]
 
 #: Samples per chunk when link poses are streamed into the running sums: large enough for numpy
 #: to amortise its per-call cost, small enough to stay in cache-sized working sets.

@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Literal
 
 import numpy as np
 
@@ -51,6 +50,8 @@ from lcest.linear import (
     transform_points,
     white_scatter,
 )
+from lcest.losses import Loss
+from lcest.losses import loss_weights as robust_weights
 from lcest.mesh import load_mesh, mesh_distance, mesh_pose
 from lcest.results import ContactEstimate
 from lcest.shapes import (
@@ -68,8 +69,6 @@ from lcest.shapes import (
 )
 
 log = logging.getLogger(__name__)
-
-Loss = Literal["linear", "huber", "cauchy"]
 
 #: (shape, environment) pairs solved by nonlinear least squares here.
 NONLINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
@@ -199,16 +198,6 @@ def shape_centre(shape: Shape) -> FloatArray:
 
 # ----------------------------------------------------------------------------------------------
 # Robust loss
-
-
-def robust_weights(residuals: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """IRLS weights rho'(z), z = (r / f_scale)^2, matching scipy's huber and cauchy losses."""
-    if loss == "linear":
-        return np.ones_like(residuals)
-    z = (residuals / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
-    return 1.0 / (1.0 + z)
 
 
 def robust_scale(residuals: FloatArray) -> float:

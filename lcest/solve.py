@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from dataclasses import replace
-from typing import Any, Union, get_args
+from typing import Any, Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,24 +27,22 @@ from lcest.linear import (
     is_linear,
     validate_poses,
 )
+from lcest.losses import Loss, check_loss
+from lcest.losses import loss_weights as robust_weights
 from lcest.nonlinear import (
     DOWNWEIGHT_LIMIT,
     F_SCALE_SIGMAS,
     NONLINEAR_PAIRS,
-    Loss,
     is_nonlinear,
     line_distances,
     plane_distances,
     point_distances,
-    robust_weights,
     solve_nonlinear,
 )
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec
 
 log = logging.getLogger(__name__)
-
-LOSSES: tuple[str, ...] = get_args(Loss)
 
 #: Environment parameters: a point (3,), a plane (unit normal, offset), a line (point, direction),
 #: or a `ContactEstimate` carrying one of them.
@@ -118,8 +116,7 @@ def solve_contact(
             f"{spec.shape.type} against {spec.environment} is not supported: {why}; supported: "
             + ", ".join(supported_pairs()),
         )
-    if loss not in LOSSES:
-        raise SolverError(None, f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
+    check_loss(loss)
     if f_scale is not None and not (np.isfinite(f_scale) and f_scale > 0):
         raise SolverError(None, f"f_scale must be a positive number of metres, got {f_scale!r}")
     _check_sigma(sigma)
