@@ -113,8 +113,8 @@ contacts:
     shape: {{type: point, point: [0.0, 0.0, 0.12]}}
     environment: plane
     prior: {{point: 0.01}}
-    sigma: 0.0003  # given: plane identifiability still compares the spread with 10 sigma, and a
-                   # misplaced tip's residuals (mm) would make some runs "not identifiable"
+    sigma: 0.0003  # given: when the figures were measured, plane identifiability compared the
+                   # spread with 10 sigma, and a misplaced tip's residuals (mm) failed some runs
 """
 UR5_PLANE_SESSION = {
     "name": "plane", "contact": "probe", "environment": {"touch": {"normal": [0.0, 0.0, 1.0]}},

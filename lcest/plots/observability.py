@@ -57,8 +57,8 @@ def observability_measure(trace: ContactTrace) -> Observability:
       each world direction, asin(sqrt(eigenvalue of S / n)) in degrees, against 0.5 deg
       (`lcest.linear.MIN_DIRECTION_SPREAD`), as the verdict's words say.
     * Points and spheres against a plane: the rms spread of the swept points along the two
-      in-plane directions (mm); against a line: along the line (mm); against
-      ``max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma)``.
+      in-plane directions (mm); against a line: along the line (mm); against the spread the
+      verdict required (`swept_spread_needed`).
     * Anything else: the eigenvalues of the normal matrix / n, relative to the largest
       (unitless), with no threshold (a robot point pins a point directly; nonlinear pairs are
       judged by their solver).
@@ -84,7 +84,7 @@ def observability_measure(trace: ContactTrace) -> Observability:
             assert estimate.line is not None
             along = centred @ np.asarray(estimate.line[1], dtype=np.float64)
             spreads = np.array([math.sqrt(float(np.mean(along**2)))])
-        needed = max(float(linear.MIN_SPATIAL_SPREAD), float(linear.SPREAD_PER_SIGMA) * estimate.sigma)
+        needed = swept_spread_needed(estimate)
         return Observability("spread", np.sort(spreads) * 1000.0, needed * 1000.0, "mm",
                              "rms spread of the swept points (mm)")
     values = np.clip(np.sort(np.asarray(estimate.eigenvalues, dtype=np.float64)), 0.0, None)
@@ -228,7 +228,7 @@ def identifiability_threshold(estimate: ContactEstimate) -> float | None:
 
     Edges and faces against a point: the angular spread `lcest.linear.MIN_DIRECTION_SPREAD`
     (rad^2).  Points against a plane or line: the squared rms spread of the swept points the
-    solver requires, ``max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma)^2`` (m^2).  A robot
+    solver requires, ``spread_needed^2`` (m^2, from the residuals' white jitter).  A robot
     point against a point has no motion requirement.  The figure shows these in the verdict's
     units instead (`observability_measure`).
     """
@@ -238,8 +238,17 @@ def identifiability_threshold(estimate: ContactEstimate) -> float | None:
         if estimate.shape_type in _TURNED:
             return float(linear.MIN_DIRECTION_SPREAD)
         return None
-    needed = max(float(linear.MIN_SPATIAL_SPREAD), float(linear.SPREAD_PER_SIGMA) * estimate.sigma)
-    return needed**2
+    return swept_spread_needed(estimate) ** 2
+
+
+def swept_spread_needed(estimate: ContactEstimate) -> float:
+    """The rms spread (m) of the swept points the solver's plane/line verdict required (the
+    estimate's ``spread_needed``; older results: ten sigma, floored)."""
+    if estimate.spread_needed is not None:
+        return float(estimate.spread_needed)
+    from lcest import linear
+
+    return max(float(linear.MIN_SPATIAL_SPREAD), float(linear.SPREAD_PER_SIGMA) * estimate.sigma)
 
 
 def figure_size(rows: int) -> tuple[float, float]:

@@ -6,7 +6,9 @@ Truth comes from seeded simulations (tests/calib/conftest.py); tolerances are th
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,7 +128,7 @@ def test_leave_one_out_shows_what_the_reference_log_contributes(
     assert 0.005 < distances[3] < 0.015, distances
 
 
-def test_a_log_at_rest_is_reported_not_identifiable(
+def test_a_log_at_rest_is_left_out_and_named(
     puma_experiment: PumaExperiment, puma_sessions: list[object]
 ) -> None:
     from lcest.calib.sessions import session_from_joint_log
@@ -143,7 +145,34 @@ def test_a_log_at_rest_is_reported_not_identifiable(
     )
     rest = session_from_joint_log(joint_log, load_geometry(puma_experiment.ruler_yaml), name="rest")
     result = run(puma_experiment, [*puma_sessions[:3], rest], reference=False)
-    gaps = [g for g in result.environment_gaps if g.log == "rest"]
-    assert gaps, result.environment_gaps
-    assert "not determined" in gaps[0].words
-    assert not [g for g in result.environment_gaps if g.log != "rest"]
+    # left out and named, so it cannot drag the shape or its own point (by kilometres, it did)
+    assert list(result.motionless) == ["rest"]
+    assert result.motionless["rest"].startswith("the robot did not move (link3 turned")
+    assert [item.log for item in result.logs] == ["session0", "session1", "session2"]
+    assert not result.environment_gaps
+    without = run(puma_experiment, list(puma_sessions[:3]), reference=False)
+    for p, q in zip(result.parameters, without.parameters):
+        assert p.offset == q.offset and p.held == q.held
+
+
+def test_with_one_log_held_parameters_stay_at_the_prior(run_cli: object, tmp_path: Path) -> None:
+    """One sample log determines little: what it cannot determine is held, and held means the
+    nominal value (change 0, said so), not millimetres fitted within the determined combinations
+    (point.x moved -11.5 mm while "held at prior"); the log's fit stays as good."""
+    samples = Path(__file__).resolve().parents[2] / "sample_logs"
+    out = tmp_path / "one.yaml"
+    result = run_cli(  # type: ignore[operator]
+        "calibrate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
+        "-o", out, "--json")
+    assert result.exit_code == 0, result
+    document = json.loads(result.stdout)
+    held = [p for p in document["calibration"]["parameters"] if p["held_at_prior"]]
+    assert {p["name"] for p in held} == {"point.x", "point.y"}
+    assert all(p["offset"] == 0.0 for p in held)
+    (log,) = document["logs"]
+    assert log["rms_after"] < 0.35e-3  # 0.33 mm, as when the held parameters could move
+    text = run_cli(  # type: ignore[operator]
+        "calibrate", samples / "puma_ref.csv", "--geometry", samples / "puma_ruler.yaml",
+        "-o", out)
+    lines = [line for line in text.stdout.splitlines() if "held at prior" in line]
+    assert len(lines) == 2 and all("+0.00 mm" in line for line in lines)
