@@ -32,7 +32,7 @@ from lcest.calib.params import ShapeModel
 from lcest.calib.problem import CalibrationProblem, Slot
 from numpy.typing import NDArray
 
-from lcest.linear import MIN_DIRECTION_SPREAD, MIN_SPATIAL_SPREAD
+from lcest.common import MIN_DIRECTION_SPREAD, MIN_SPATIAL_SPREAD
 
 FloatArray = NDArray[np.float64]
 

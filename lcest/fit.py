@@ -306,7 +306,7 @@ def residual_vectors(
     else: the signed distance (`lcest.solve.signed_distances`), less its mean where the model's
     distance is unsigned (an edge or a point has no inside).
     """
-    from lcest.linear import transform_points
+    from lcest.common import transform_points
     from lcest.shapes import Point
     from lcest.solve import signed_distances
 

@@ -70,6 +70,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.common import directional_std
 from lcest.eiv import LinkMotion
 from lcest.errors import LcestError, LogReadError, SolverError, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
@@ -77,7 +78,6 @@ from lcest.linear import (
     LINEAR_PAIRS,
     LinearAccumulator,
     column_sums,
-    directional_std,
     is_linear,
 )
 from lcest.results import ContactEstimate, LogEstimate

@@ -27,14 +27,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lcest.errors import SolverError
-from lcest.linear import (
+from lcest.common import (
+    EPS,
     LINE_PARAMETERS,
     MIN_DIRECTION_SPREAD,
     PLANE_PARAMETERS,
     FloatArray,
     Spread,
-    accumulate,
     check_samples,
     contact_estimate,
     fmt_vec,
@@ -44,12 +43,17 @@ from lcest.linear import (
     plane_tilt_weak,
     pseudo_inverse,
     resolve_sigma,
+    rotate_batch,
     rotate_vectors,
+    safe_unit,
     sandwich,
     spread_needed,
     transform_points,
+    transform_points_batch,
     white_scatter,
 )
+from lcest.errors import SolverError
+from lcest.linear import accumulate
 from lcest.losses import Loss
 from lcest.losses import loss_weights as robust_weights
 from lcest.mesh import load_mesh, mesh_distance, mesh_pose
@@ -93,22 +97,13 @@ F_SCALE_SIGMAS = 3.0
 #: 1 / Phi^-1(3/4): median absolute deviation to standard deviation for Gaussian residuals.
 MAD_TO_SIGMA = 1.4826
 
-_EPS = 1e-12
-
-
 # ----------------------------------------------------------------------------------------------
 # Shape geometry in the link frame (vectorised over query points)
 
 
-def _safe_unit(vectors: FloatArray) -> tuple[FloatArray, FloatArray]:
-    norms = np.linalg.norm(vectors, axis=-1)
-    safe = np.where(norms > _EPS, norms, 1.0)
-    return vectors / safe[..., None], norms
-
-
 def sphere_distance(shape: Sphere, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Signed distance (m), unit outward gradient and nearest surface point of link points ``q``."""
-    unit_v, norm = _safe_unit(q - shape.center)
+    unit_v, norm = safe_unit(q - shape.center)
     return norm - shape.radius, unit_v, shape.center + shape.radius * unit_v
 
 
@@ -116,7 +111,7 @@ def capsule_distance(shape: Capsule, q: FloatArray) -> tuple[FloatArray, FloatAr
     """Signed distance, gradient and nearest point for a capsule (link frame, metres)."""
     along = np.clip((q - shape.point) @ shape.direction, 0.0, shape.length)
     foot = shape.point + along[:, None] * shape.direction
-    unit_v, norm = _safe_unit(q - foot)
+    unit_v, norm = safe_unit(q - foot)
     return norm - shape.radius, unit_v, foot + shape.radius * unit_v
 
 
@@ -357,11 +352,6 @@ def _point_problem(shape: Shape, rot: FloatArray, shifted: FloatArray, reference
     return _Problem(evaluate, 3)
 
 
-def rotate_batch(rot: FloatArray, vectors: FloatArray) -> FloatArray:
-    """``R_i v_i`` for rows ``v_i``."""
-    return np.einsum("nij,nj->ni", rot, vectors)
-
-
 def _point_starts(spec: ContactSpec, rot: FloatArray, shifted: FloatArray) -> list[FloatArray]:
     """Initial environment points (shifted world frame) from the nearest linear problems."""
     shape = spec.shape
@@ -563,11 +553,6 @@ def _plane_problem(
     return _Problem(evaluate, 3)
 
 
-def transform_points_batch(rot: FloatArray, shifted: FloatArray, points: FloatArray) -> FloatArray:
-    """World positions ``R_i x_i + t_i`` of per-sample link-frame points ``x_i``."""
-    return np.einsum("nij,nj->ni", rot, points) + shifted
-
-
 def _fit_plane(points: FloatArray, inside: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Unit normal (pointing to ``inside`` points) and centroid of a plane fitted to ``points``."""
     centroid = points.mean(axis=0)
@@ -698,11 +683,11 @@ def _line_problem(
         current = raw / length
         point = pivot + theta[2] * axes[0] + theta[3] * axes[1]
         common = np.cross(edge_dir, current)  # common normal of the two lines
-        unit_c, norm_c = _safe_unit(common)
+        unit_c, norm_c = safe_unit(common)
         rel = edge_point - point
         distance = np.einsum("ni,ni->n", rel, unit_c)
         jac = np.empty((len(rel), 4))
-        safe_norm = np.where(norm_c > _EPS, norm_c, 1.0)
+        safe_norm = np.where(norm_c > EPS, norm_c, 1.0)
         for k in range(2):
             tangent = (axes[k] - current * (current @ axes[k])) / length
             d_common = np.cross(edge_dir, tangent)
@@ -764,7 +749,7 @@ def _solve_edge_line(
     common = np.cross(edge_dir, direction)
     denom = np.einsum("ni,ni->n", common, common)
     rel = edge_point - point
-    along = np.einsum("ni,ni->n", np.cross(rel, edge_dir), common) / np.where(denom > _EPS, denom, 1.0)
+    along = np.einsum("ni,ni->n", np.cross(rel, edge_dir), common) / np.where(denom > EPS, denom, 1.0)
     pivot = point + direction * float(along.mean())
     along = along - along.mean()
     reach = float(np.sqrt(np.mean(along**2)))
@@ -775,7 +760,7 @@ def _solve_edge_line(
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     # tilts scaled by the reach of the contact along the line: every column is then a unit-like
     # normal component, so the spread threshold of point contacts applies
-    scale = np.array([max(reach, _EPS), max(reach, _EPS), 1.0, 1.0])
+    scale = np.array([max(reach, EPS), max(reach, EPS), 1.0, 1.0])
     spread = Spread.of(bread / np.outer(scale, scale), weight)
     needed_mm = spread_needed(white_scatter(residuals.reshape(len(rot), -1)))
     weak: list[FloatArray] = []
@@ -894,9 +879,9 @@ def line_distances(
     if isinstance(shape, Edge):
         edge_point = transform_points(rot, trans, shape.point)
         edge_dir = rotate_vectors(rot, shape.direction)
-        unit_c, norm_c = _safe_unit(np.cross(edge_dir, direction))
+        unit_c, norm_c = safe_unit(np.cross(edge_dir, direction))
         rel = edge_point - point
-        parallel = norm_c <= _EPS
+        parallel = norm_c <= EPS
         out = np.abs(np.einsum("ni,ni->n", rel, unit_c))
         if parallel.any():
             off = rel[parallel] - np.outer(rel[parallel] @ direction, direction)

@@ -87,16 +87,15 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LcestError, SolverError
-from lcest.linear import (
+from lcest.common import (
     MIN_DIRECTION_SPREAD,
     MIN_SPATIAL_SPREAD,
     SPREAD_PER_SIGMA,
-    is_linear,
     rotate_vectors,
     transform_points,
-    validate_poses,
 )
+from lcest.errors import LcestError, SolverError
+from lcest.linear import is_linear, validate_poses
 from lcest.results import EpisodeSpan, LogEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
 

@@ -16,9 +16,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
+from lcest.common import MIN_DIRECTION_SPREAD
 from lcest.errors import SolverError
 from lcest.linear import (
-    MIN_DIRECTION_SPREAD,
     LinearAccumulator,
     accumulate,
     canonical_sign,
@@ -291,7 +291,7 @@ def test_given_sigma_is_used_and_a_misfit_warns(caplog):
     est = acc.estimate(sigma=fitted.sigma)
     assert est.sigma_source == "given" and est.sigma == fitted.sigma
     np.testing.assert_allclose(est.covariance_isotropic, fitted.covariance_isotropic)
-    with caplog.at_level(logging.WARNING, logger="lcest.linear"):
+    with caplog.at_level(logging.WARNING, logger="lcest.common"):
         acc.estimate(sigma=fitted.sigma / 20)
     assert "far below the rms residual" in caplog.text and "forearm" in caplog.text
 

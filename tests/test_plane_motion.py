@@ -85,7 +85,7 @@ def test_a_motionless_log_is_not_identifiable(run_cli: Any, tmp_path: Path) -> N
 def test_white_scatter_ignores_a_smooth_misfit(shape: tuple[int, int]) -> None:
     """Von Neumann: the white part's std comes back within 3 % with a smooth wave ten times the
     noise on top; the plain rms is ten times off."""
-    from lcest.linear import white_scatter
+    from lcest.common import white_scatter
 
     rng = np.random.default_rng(1)
     noise = rng.normal(0.0, 1e-4, size=shape)

@@ -291,9 +291,9 @@ def test_observability_figure_draws_the_turning_angles_and_threshold_in_degrees(
     assert dashed and dashed[0].get_ydata()[0] == pytest.approx(0.5, rel=1e-3)
     assert dashed[0].get_label() == "identifiability threshold (0.5 deg)"
     # the same threshold the solver uses, in the same unit as its verdict text ("needs 0.5")
-    from lcest import linear
+    from lcest import common
 
-    assert math.degrees(math.asin(math.sqrt(linear.MIN_DIRECTION_SPREAD))) == pytest.approx(
+    assert math.degrees(math.asin(math.sqrt(common.MIN_DIRECTION_SPREAD))) == pytest.approx(
         dashed[0].get_ydata()[0])
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from lcest import linear, plots
+from lcest import common, plots
 from lcest.shapes import ContactSpec, Face, Sphere
 
 from .test_plots import EDGE, edge_point_estimate, sensing_poses
@@ -158,7 +158,7 @@ def test_observability_of_a_plane_is_the_spread_in_mm_against_the_solvers_floor(
     flat = centres[:, :2] - centres[:, :2].mean(axis=0)
     want = np.sort(np.linalg.svd(flat, compute_uv=False) / math.sqrt(len(flat))) * 1000
     np.testing.assert_allclose(sorted(p.get_height() for p in ax.patches), want, rtol=1e-9)
-    needed = max(linear.MIN_SPATIAL_SPREAD, linear.SPREAD_PER_SIGMA * ball.estimate.sigma) * 1000
+    needed = max(common.MIN_SPATIAL_SPREAD, common.SPREAD_PER_SIGMA * ball.estimate.sigma) * 1000
     (dashed,) = [line for line in ax.get_lines() if "threshold" in str(line.get_label())]
     assert dashed.get_ydata()[0] == pytest.approx(needed)
     assert dashed.get_label() == f"identifiability threshold ({needed:.2g} mm)"
