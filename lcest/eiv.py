@@ -49,7 +49,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.shapes import Edge, Face, Point, Shape
+from lcest.residuals import components, point_residuals
+from lcest.shapes import Shape
 
 if TYPE_CHECKING:
     from lcest.robot import RobotModel
@@ -93,8 +94,6 @@ CHI2_1_MEDIAN = 0.45493642311957283
 #: A shifted joint whose shift turns the link by less than this fraction of the step is prismatic
 #: (a revolute joint turns it by the step itself, a prismatic one not at all).
 _TURN_FRACTION = 0.1
-
-_COMPONENTS = {"edge": 2, "face": 1, "point": 3}
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX_1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -346,34 +345,6 @@ class PointBias:
         return self.white_fraction >= MIN_WHITE_FRACTION or self.misfit_rms < MISFIT_FLOOR
 
 
-def _gradients_and_residuals(
-    shape: Shape, rotations: FloatArray, translations: FloatArray, point: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Per sample ``g_i = J_i^T r_i`` (n, 3) and the residual ``r_i`` (n, components)."""
-    if isinstance(shape, Edge):
-        edge_point = np.einsum("nab,b->na", rotations, shape.point) + translations
-        direction = np.einsum("nab,b->na", rotations, shape.direction)
-        offset = point - edge_point
-        residual = offset - direction * np.einsum("na,na->n", direction, offset)[:, None]
-        return residual, residual  # Q (p - A), Q idempotent: J^T r = r
-    if isinstance(shape, Face):
-        face_point = np.einsum("nab,b->na", rotations, shape.point) + translations
-        normal = np.einsum("nab,b->na", rotations, shape.normal)
-        height = np.einsum("na,na->n", normal, point - face_point)
-        return normal * height[:, None], height[:, None]
-    assert isinstance(shape, Point)
-    residual = point - (np.einsum("nab,b->na", rotations, shape.point) + translations)
-    return residual, residual
-
-
-def residual_vectors_at_point(
-    shape: Shape, rotations: FloatArray, translations: FloatArray, point: FloatArray
-) -> FloatArray:
-    """Per-sample residual vectors ``r_i`` (n, components) of an edge, face or robot point against
-    the environment point ``point`` (world, metres): what `lcest.fit` tests for whiteness."""
-    return _gradients_and_residuals(shape, rotations, translations, point)[1]
-
-
 def white_noise_fit(
     residuals: FloatArray, previous_residuals: FloatArray, sensitivity: FloatArray, components: int
 ) -> tuple[JointNoise, float, float]:
@@ -415,9 +386,9 @@ def joint_offset_jacobian(
         if joint not in motion.moving:
             columns.append(np.zeros(3))
             continue
-        g_plus, _ = _gradients_and_residuals(
+        g_plus, _ = point_residuals(
             shape, *motion.shifted_poses(configurations, joint, step), point)
-        g_minus, _ = _gradients_and_residuals(
+        g_minus, _ = point_residuals(
             shape, *motion.shifted_poses(configurations, joint, -step), point)
         slope = (g_plus - g_minus) / (2.0 * step)
         columns.append(-scaled_inverse @ slope.mean(axis=0))
@@ -442,20 +413,21 @@ def point_bias(
     previous, configurations = reservoir.pairs()
     kept = len(configurations)
     rot, trans = motion.poses(configurations)
-    g0, r0 = _gradients_and_residuals(shape, rot, trans, point)
-    _, r_before = _gradients_and_residuals(shape, *motion.poses(previous), point)
+    g0, r0 = point_residuals(shape, rot, trans, point)
+    _, r_before = point_residuals(shape, *motion.poses(previous), point)
     curvature = np.zeros((2, kept, 3))  # per kind and sample sum_k d^2 g / d q_k^2
     sensitivity = np.zeros((kept, 2))  # per sample and kind sum_k |d r / d q_k|^2
     for joint in motion.moving:
         plus = motion.shifted_poses(configurations, joint, step)
         minus = motion.shifted_poses(configurations, joint, -step)
         kind = 0 if turns_link(plus[0], minus[0], step) else 1
-        g_plus, r_plus = _gradients_and_residuals(shape, *plus, point)
-        g_minus, r_minus = _gradients_and_residuals(shape, *minus, point)
+        g_plus, r_plus = point_residuals(shape, *plus, point)
+        g_minus, r_minus = point_residuals(shape, *minus, point)
         curvature[kind] += (g_plus + g_minus - 2.0 * g0) / step**2
         slope = (r_plus - r_minus) / (2.0 * step)
         sensitivity[:, kind] += np.einsum("nc,nc->n", slope, slope)
-    noise, white_fraction, misfit = white_noise_fit(r0, r_before, sensitivity, _COMPONENTS[shape.type])
+    noise, white_fraction, misfit = white_noise_fit(
+        r0, r_before, sensitivity, components(shape.type, "point"))
     # sum_i E[g_i] ~ samples / 2 * mean over the reservoir of sum_kind sigma_kind^2 curvature_kind
     weighted = np.einsum("k,knc->nc", noise.variances, curvature)
     scale = 0.5 * samples

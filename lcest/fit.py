@@ -62,9 +62,9 @@ from lcest.eiv import (
     RESERVOIR_SIZE,
     LinkMotion,
     SampleReservoir,
-    residual_vectors_at_point,
     turns_link,
 )
+from lcest.residuals import normal_offset, residual_vectors_at_point
 
 if TYPE_CHECKING:
     from lcest.results import ContactEstimate
@@ -318,7 +318,7 @@ def residual_vectors(
     if estimate.line is not None and isinstance(spec.shape, Point):
         point, direction = estimate.line
         offset = transform_points(rotations, translations, spec.shape.point) - point
-        return np.asarray(offset - np.outer(offset @ direction, direction), dtype=np.float64)
+        return np.asarray(normal_offset(offset, direction), dtype=np.float64)
     distance = signed_distances(spec, rotations, translations, estimate)
     if spec.environment != "plane" and spec.shape.type in ("edge", "point"):
         distance = distance - distance.mean()

@@ -58,6 +58,7 @@ from lcest.geometry_std import (
     geometry_uncertainty,
     with_joint_offsets,
 )
+from lcest.residuals import components
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
@@ -165,8 +166,6 @@ def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: Flo
 
 # ----------------------------------------------------------------------------------------------
 # The accumulator
-
-_COMPONENTS = {"edge": 2, "face": 1, "point": 3}  # residual components per sample, point env
 
 
 class LinearAccumulator:
@@ -566,7 +565,7 @@ class LinearAccumulator:
         p = S_inv @ self._b
         sse0 = max(float(self._c0 - 2.0 * p @ self._b0 + p @ self._S0 @ p), 0.0)
         sse_w = max(float(self._c - 2.0 * p @ self._b + p @ self._S @ p), 0.0)
-        k = _COMPONENTS[spec.shape.type]
+        k = components(spec.shape.type, "point")
         sigma_used, source = resolve_sigma(sigma, sse_w, k * self._weight - 3, k * self._weight, spec.name)
         QQ, Qg = self._meat_terms()
         cross = np.einsum("ajb,j->ab", Qg, p)

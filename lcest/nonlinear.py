@@ -57,6 +57,8 @@ from lcest.linear import accumulate
 from lcest.losses import Loss
 from lcest.losses import loss_weights as robust_weights
 from lcest.mesh import load_mesh, mesh_distance, mesh_pose
+from lcest.residuals import line_distances as residual_line_distances
+from lcest.residuals import normal_offset, primitive_point_distances
 from lcest.results import ContactEstimate
 from lcest.shapes import (
     Box,
@@ -611,7 +613,7 @@ def _solve_plane(
     mean_support = support.mean(axis=0)
     pivot_plane = mean_support - normal * float(normal @ (mean_support - on_plane))
     in_plane = support - mean_support
-    in_plane -= np.outer(in_plane @ normal, normal)
+    in_plane = normal_offset(in_plane, normal)
     values, vectors = np.linalg.eigh(in_plane.T @ in_plane / n)
     axis_1 = canonical_sign(vectors[:, 2])
     axes = (axis_1, np.cross(normal, axis_1))
@@ -849,13 +851,8 @@ def solve_nonlinear(
 def point_distances(shape: Shape, rot: FloatArray, trans: FloatArray, point: FloatArray) -> FloatArray:
     """Signed distance (m) of a world point to the shape, per link pose."""
     q = np.einsum("nji,nj->ni", rot, point - trans)
-    if isinstance(shape, Edge):
-        rel = q - shape.point
-        return np.linalg.norm(rel - np.outer(rel @ shape.direction, shape.direction), axis=1)
-    if isinstance(shape, Face):
-        return (q - shape.point) @ shape.normal
-    if isinstance(shape, Point):
-        return np.linalg.norm(q - shape.point, axis=1)
+    if isinstance(shape, Edge | Face | Point):
+        return primitive_point_distances(shape, q)
     return shape_distance(shape, q)[0]
 
 
@@ -872,19 +869,8 @@ def plane_distances(
 def line_distances(
     shape: Shape, rot: FloatArray, trans: FloatArray, point: FloatArray, direction: FloatArray
 ) -> FloatArray:
-    """Distance (m) of the shape to the line through ``point`` along ``direction``, per pose."""
-    if isinstance(shape, Point):
-        rel = transform_points(rot, trans, shape.point) - point
-        return np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1)
-    if isinstance(shape, Edge):
-        edge_point = transform_points(rot, trans, shape.point)
-        edge_dir = rotate_vectors(rot, shape.direction)
-        unit_c, norm_c = safe_unit(np.cross(edge_dir, direction))
-        rel = edge_point - point
-        parallel = norm_c <= EPS
-        out = np.abs(np.einsum("ni,ni->n", rel, unit_c))
-        if parallel.any():
-            off = rel[parallel] - np.outer(rel[parallel] @ direction, direction)
-            out[parallel] = np.linalg.norm(off, axis=1)
-        return out
+    """Distance (m) of the shape to the line through ``point`` along ``direction``, per pose
+    (`lcest.residuals.line_distances`; a robot point or an edge only)."""
+    if isinstance(shape, Point | Edge):
+        return residual_line_distances(shape, rot, trans, point, direction)
     raise SolverError(None, f"{shape.type} against line is not supported")

@@ -39,6 +39,7 @@ from lcest.nonlinear import (
     point_distances,
     solve_nonlinear,
 )
+from lcest.residuals import residual_components
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec
 
@@ -176,15 +177,6 @@ def _check_sigma(sigma: float | None) -> None:
         raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
 
 
-def _components(spec: ContactSpec) -> int:
-    """Residual components per sample of a linear pair."""
-    return (
-        {"edge": 2, "face": 1, "point": 3}[spec.shape.type]
-        if spec.environment == "point"
-        else (2 if spec.environment == "line" else 1)
-    )
-
-
 def _robust_linear(
     spec: ContactSpec,
     rot: FloatArray,
@@ -195,7 +187,7 @@ def _robust_linear(
 ) -> ContactEstimate:
     """Iteratively reweighted closed forms: weights rho'((d/f)^2), re-accumulated each round."""
     estimate = accumulate(spec, rot, trans).estimate(sigma=sigma)
-    k = _components(spec)
+    k = residual_components(spec)
     weights = np.ones(len(rot))
     converged = False
     iterations = 0

@@ -63,7 +63,6 @@ if TYPE_CHECKING:
         plane_patch,
         plot_style,
         projected_ellipse,
-        residual_components,
         save_figure,
         sweep_geometry,
         thin_indices,
@@ -108,6 +107,7 @@ if TYPE_CHECKING:
         traces_for_results,
         truth_points,
     )
+    from lcest.residuals import residual_components
 
 __all__ = [
     "CONFIDENCE",
@@ -207,7 +207,7 @@ _LAZY: dict[str, str] = {
     "view_plane": "lcest.plots.common",
     "projected_ellipse": "lcest.plots.common",
     "downweighted_mask": "lcest.plots.common",
-    "residual_components": "lcest.plots.common",
+    "residual_components": "lcest.residuals",
     "thin_indices": "lcest.plots.common",
     "draw_sweep_3d": "lcest.plots.common",
     "plane_patch": "lcest.plots.common",

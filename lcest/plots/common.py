@@ -370,21 +370,6 @@ def downweighted_mask(residuals: FloatArray, count: int) -> BoolArray:
     return mask
 
 
-def residual_components(spec: ContactSpec) -> int:
-    """Residual components per sample (k): the distance of a k-D Gaussian error vector.
-
-    An edge against a point misses it in the 2-D normal plane of the edge, a robot point misses
-    an environment point in 3-D and a line in 2-D; those distances are unsigned and follow a chi
-    distribution with k degrees of freedom scaled by sigma (sigma is per component).  Every other
-    pair has one signed component.
-    """
-    if spec.environment == "point":
-        return {"edge": 2, "point": 3}.get(spec.shape.type, 1)
-    if spec.environment == "line" and spec.shape.type == "point":
-        return 2
-    return 1
-
-
 def thin_indices(n: int, limit: int = MAX_DRAWN_POSES) -> NDArray[np.intp]:
     """At most ``limit`` sample indices evenly spread over ``range(n)`` (first and last kept)."""
     if n <= limit:

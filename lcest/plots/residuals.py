@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from lcest.plots.common import _EST_COLOR, BoolArray, ContactTrace, FloatArray, residual_components
+from lcest.plots.common import _EST_COLOR, BoolArray, ContactTrace, FloatArray
+from lcest.residuals import residual_components
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
