@@ -75,11 +75,11 @@ from lcest.eiv import LinkMotion
 from lcest.errors import LcestError, LogReadError, SolverError, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
 from lcest.linear import (
-    LINEAR_PAIRS,
     LinearAccumulator,
     column_sums,
     is_linear,
 )
+from lcest.pairs import pair_names
 from lcest.results import ContactEstimate, LogEstimate
 from lcest.shapes import Edge, Face
 
@@ -274,7 +274,7 @@ class OnlineEstimator:
     ) -> None:
         unsupported = [c for c in contacts if not is_linear(c)]
         if unsupported:
-            pairs = ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS))
+            pairs = ", ".join(pair_names("closed form"))
             listed = ", ".join(
                 f"{c.name} ({c.shape.type} against {c.environment})" for c in unsupported
             )

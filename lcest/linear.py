@@ -58,24 +58,12 @@ from lcest.geometry_std import (
     geometry_uncertainty,
     with_joint_offsets,
 )
+from lcest.pairs import LINEAR_PAIRS, pair_names
 from lcest.residuals import components
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
 log = logging.getLogger(__name__)
-
-
-#: (shape, environment) pairs solved in closed form here.
-LINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
-    {
-        ("edge", "point"),
-        ("face", "point"),
-        ("point", "point"),
-        ("point", "plane"),
-        ("point", "line"),
-        ("sphere", "plane"),
-    }
-)
 
 #: Samples per chunk when a whole array is fed to an accumulator (bounds temporary memory).
 CHUNK = 65536
@@ -181,7 +169,7 @@ class LinearAccumulator:
             raise SolverError(
                 None,
                 f"contact {spec.name}: {spec.shape.type} against {spec.environment} has no closed "
-                f"form; closed forms exist for " + ", ".join(f"{s}-{e}" for s, e in sorted(LINEAR_PAIRS)),
+                f"form; closed forms exist for " + ", ".join(pair_names("closed form")),
             )
         self.spec = spec
         self._swept = spec.environment != "point"

@@ -57,6 +57,7 @@ from lcest.linear import accumulate
 from lcest.losses import Loss
 from lcest.losses import loss_weights as robust_weights
 from lcest.mesh import load_mesh, mesh_distance, mesh_pose
+from lcest.pairs import NONLINEAR_PAIRS
 from lcest.residuals import line_distances as residual_line_distances
 from lcest.residuals import normal_offset, primitive_point_distances
 from lcest.results import ContactEstimate
@@ -76,19 +77,6 @@ from lcest.shapes import (
 
 log = logging.getLogger(__name__)
 
-#: (shape, environment) pairs solved by nonlinear least squares here.
-NONLINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
-    {
-        ("sphere", "point"),
-        ("capsule", "point"),
-        ("box", "point"),
-        ("mesh", "point"),
-        ("capsule", "plane"),
-        ("box", "plane"),
-        ("mesh", "plane"),
-        ("edge", "line"),
-    }
-)
 
 #: Weight below which a robust loss counts a sample as down-weighted.
 DOWNWEIGHT_LIMIT = 0.5

@@ -20,7 +20,6 @@ from numpy.typing import NDArray
 from lcest.eiv import LinkMotion
 from lcest.errors import SolverError
 from lcest.linear import (
-    LINEAR_PAIRS,
     FloatArray,
     LinearAccumulator,
     accumulate,
@@ -32,13 +31,13 @@ from lcest.losses import loss_weights as robust_weights
 from lcest.nonlinear import (
     DOWNWEIGHT_LIMIT,
     F_SCALE_SIGMAS,
-    NONLINEAR_PAIRS,
     is_nonlinear,
     line_distances,
     plane_distances,
     point_distances,
     solve_nonlinear,
 )
+from lcest.pairs import pair_names, why_unsupported
 from lcest.residuals import residual_components
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec
@@ -72,23 +71,9 @@ NO_BIAS_NONLINEAR = (
 #: turns the median residual norm into sigma for the robust scale.
 _CHI_MEDIAN = {1: 0.6744897501960817, 2: 1.1774100225154747, 3: 1.5381722544550522}
 
-_WHY_UNSUPPORTED = {
-    ("face", "plane"): "a face pressed on a plane only says they are parallel; the contact has no location",
-    ("face", "line"): "a line touching an infinite face lies in it; the contact has no location "
-    "along the face",
-    ("edge", "plane"): "an infinite edge touching a plane lies in it; model the touching end as a "
-    "point or a capsule",
-    ("sphere", "line"): "the sphere-line (cylinder) fit is not implemented; use a point "
-    "environment if the contact stays at one point of the line",
-    ("capsule", "line"): "solid-to-line distances are not implemented",
-    ("box", "line"): "solid-to-line distances are not implemented",
-    ("mesh", "line"): "solid-to-line distances are not implemented",
-}
-
-
 def supported_pairs() -> tuple[str, ...]:
-    """``shape-environment`` names of every supported pair, sorted."""
-    return tuple(sorted(f"{s}-{e}" for s, e in LINEAR_PAIRS | NONLINEAR_PAIRS))
+    """``shape-environment`` names of every supported pair, sorted (`lcest.pairs`)."""
+    return pair_names()
 
 
 def solve_contact(
@@ -111,7 +96,7 @@ def solve_contact(
     """
     pair = (spec.shape.type, spec.environment)
     if not (is_linear(spec) or is_nonlinear(spec)):
-        why = _WHY_UNSUPPORTED.get(pair, "no model for this pair")
+        why = why_unsupported(*pair)
         raise SolverError(
             None,
             f"{spec.shape.type} against {spec.environment} is not supported: {why}; supported: "
