@@ -72,7 +72,7 @@ class ContactEstimate:
     fit: FitCheck | None = None
     impact: ContactImpact | None = None  # estimate --force: torques and force error (lcest.impact)
     # m: the rms spread of the swept points a plane or line verdict required (from the white
-    # jitter of the residuals, lcest.linear.spread_needed); None for other environments
+    # jitter of the residuals, lcest.common.spread_needed); None for other environments
     spread_needed: float | None = None
     # the geometry's own uncertainty (lcest.geometry_std): ``covariance`` and ``std`` include
     # ``covariance_geometry = J_g Sigma_g J_g^T`` (None: nothing added); ``geometry_uncertainty``

@@ -254,7 +254,7 @@ class WindowCosts:
             normal = n[:, None, None] * eye
         b, c = sums[:, 6:9], sums[:, 9]
         values, vectors = np.linalg.eigh(normal)
-        # the closed form's pseudo-inverse (`lcest.linear.pseudo_inverse`): every direction is
+        # the closed form's pseudo-inverse (`lcest.common.pseudo_inverse`): every direction is
         # fitted, so a window at rest fits below the noise (the point slides along the edge to
         # where the noise turns it least); `_Problem.halves_identifiable` keeps rest out of
         # episodes

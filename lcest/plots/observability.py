@@ -55,7 +55,7 @@ def observability_measure(trace: ContactTrace) -> Observability:
 
     * Edges, faces and capsules against a point: the rms angle the motion turned the shape in
       each world direction, asin(sqrt(eigenvalue of S / n)) in degrees, against 0.5 deg
-      (`lcest.linear.MIN_DIRECTION_SPREAD`), as the verdict's words say.
+      (`lcest.common.MIN_DIRECTION_SPREAD`), as the verdict's words say.
     * Points and spheres against a plane: the rms spread of the swept points along the two
       in-plane directions (mm); against a line: along the line (mm); against the spread the
       verdict required (`swept_spread_needed`).
@@ -64,13 +64,13 @@ def observability_measure(trace: ContactTrace) -> Observability:
       judged by their solver).
     """
     estimate = trace.estimate
-    from lcest import linear
+    from lcest import common
 
     if estimate.environment == "point" and estimate.shape_type in _TURNED:
         # S / n is a mean of sin^2 of the turning angles: asin(sqrt) reads it as an rms angle
         # (90 deg: a direction fully across the shape), the floor likewise.
         values = np.degrees(np.arcsin(np.sqrt(np.clip(np.sort(estimate.eigenvalues), 0.0, 1.0))))
-        floor = math.degrees(math.asin(math.sqrt(linear.MIN_DIRECTION_SPREAD)))
+        floor = math.degrees(math.asin(math.sqrt(common.MIN_DIRECTION_SPREAD)))
         return Observability("turning angle", values, floor, "deg",
                              "rms turning angle, asin √(eigenvalue of S / n) (deg)")
     if estimate.environment in ("plane", "line") and estimate.shape_type in ("point", "sphere"):
@@ -226,17 +226,17 @@ def observability_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None
 def identifiability_threshold(estimate: ContactEstimate) -> float | None:
     """The solvers' floor on the eigenvalues of S / n for this kind of contact (None if none).
 
-    Edges and faces against a point: the angular spread `lcest.linear.MIN_DIRECTION_SPREAD`
+    Edges and faces against a point: the angular spread `lcest.common.MIN_DIRECTION_SPREAD`
     (rad^2).  Points against a plane or line: the squared rms spread of the swept points the
     solver requires, ``spread_needed^2`` (m^2, from the residuals' white jitter).  A robot
     point against a point has no motion requirement.  The figure shows these in the verdict's
     units instead (`observability_measure`).
     """
-    from lcest import linear
+    from lcest import common
 
     if estimate.environment == "point":
         if estimate.shape_type in _TURNED:
-            return float(linear.MIN_DIRECTION_SPREAD)
+            return float(common.MIN_DIRECTION_SPREAD)
         return None
     return swept_spread_needed(estimate) ** 2
 
@@ -246,9 +246,9 @@ def swept_spread_needed(estimate: ContactEstimate) -> float:
     estimate's ``spread_needed``; older results: ten sigma, floored)."""
     if estimate.spread_needed is not None:
         return float(estimate.spread_needed)
-    from lcest import linear
+    from lcest import common
 
-    return max(float(linear.MIN_SPATIAL_SPREAD), float(linear.SPREAD_PER_SIGMA) * estimate.sigma)
+    return common.spread_needed(estimate.sigma)
 
 
 def figure_size(rows: int) -> tuple[float, float]:
