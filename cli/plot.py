@@ -62,11 +62,6 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     The figure is written headless (no display needed) and deterministically: the same inputs
     give the same bytes for SVG and PDF.
     """
-    if kind == "calibration" and f_scale is not None:
-        raise click.UsageError(
-            "--f-scale (metres) applies to the estimate kinds; --kind calibration runs lcest "
-            "calibrate with its own robust-loss scale (see lcest calibrate --f-scale)"
-        )
     import matplotlib
 
     matplotlib.use("Agg")

@@ -114,13 +114,20 @@ def test_plot_draws_the_numbers_lcest_calibrate_prints(sample_folder, run_cli, m
     )
 
 
-def test_plot_refuses_the_estimate_f_scale_for_calibration(sample_folder, run_cli, monkeypatch):
+def test_plot_takes_calibrates_f_scale_in_metres(sample_folder, run_cli, monkeypatch):
+    """--f-scale means metres for estimate, plot and calibrate alike: the calibration figure
+    passes it to the calibration it draws."""
+    from lcest.estimate import EstimateOptions
+    from lcest.plots.calibration import calibration_options
+
+    assert calibration_options(EstimateOptions(loss="huber", f_scale=0.001)).f_scale == 0.001
+    assert calibration_options(EstimateOptions()).f_scale is None
     monkeypatch.chdir(sample_folder)
-    result = run_cli("plot", LOGS[0], "--geometry", "puma_ruler.yaml", "--kind", "calibration",
+    result = run_cli("plot", *LOGS, "--geometry", "puma_ruler.yaml", "--reference",
+                     "puma_reference.yaml", "--kind", "calibration", "--loss", "huber",
                      "--f-scale", "0.001", "-o", "x.png")
-    assert result.exit_code == 2
-    assert "--f-scale" in result.stderr and "lcest calibrate" in result.stderr
-    assert not (sample_folder / "x.png").exists()
+    assert result.exit_code == 0, result.stderr
+    assert (sample_folder / "x.png").stat().st_size > 0
 
 
 def _calibration_data(*, truth: bool, reference: bool) -> plots.CalibrationPlotData:

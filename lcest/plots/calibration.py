@@ -399,13 +399,14 @@ def render_calibration_data(
 
 def calibration_options(options: Any) -> Any:
     """The `CalibrationOptions` of ``lcest calibrate`` for a plot's estimate ``options``: the
-    calibrate defaults, with the plot's loss and sigma.  Leave-one-out is skipped (not drawn;
-    it does not change the calibrated values)."""
+    calibrate defaults, with the plot's loss, robust scale (metres in both) and sigma.
+    Leave-one-out is skipped (not drawn; it does not change the calibrated values)."""
     from dataclasses import replace
 
     from lcest.calib.calibrate import CalibrationOptions
 
-    return replace(CalibrationOptions(), loss=options.loss, sigma=options.sigma, leave_one_out=False)
+    return replace(CalibrationOptions(), loss=options.loss, f_scale=options.f_scale,
+                   sigma=options.sigma, leave_one_out=False)
 
 
 def plot_data(
