@@ -95,7 +95,7 @@ for _kind in (
         "segments",
         "the contact episodes of a long log on the time axis, as lcest segment finds them, with "
         "their residuals and each short window's own fit",
-        "lcest.plot_segments",
+        "lcest.plots.segments",
         from_traces=False,
     ),
 ):
