@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
+from lcest.progress import advance
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -278,7 +279,11 @@ def _run(
         theta[columns] = z
         return theta
 
+    evaluations = [0]
+
     def fun(z: FloatArray) -> FloatArray:
+        evaluations[0] += 1
+        advance("solver evaluations", evaluations[0])
         return problem.residuals(theta_of(z))
 
     def jac(z: FloatArray) -> FloatArray:

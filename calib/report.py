@@ -25,19 +25,16 @@ import numpy as np
 from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
 from numpy.typing import NDArray
 
-from lcest import __version__
+from lcest import __version__, units
 from lcest.errors import ModelError, OutputError
 from lcest.geometry import Geometry, matrix_rpy, rpy_matrix
+from lcest.report import SCHEMA_VERSION
 
 FloatArray = NDArray[np.float64]
 
 
-def _deg(tangent_std: float) -> float:
-    return math.degrees(math.atan(tangent_std)) if math.isfinite(tangent_std) else math.inf
-
-
-def _finite(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
+_deg = units.tilt_deg
+_finite = units.finite_or_none
 
 
 def std_document(parameters: Sequence[ParameterResult]) -> dict[str, Any]:
@@ -120,10 +117,7 @@ def calibrated_geometry(
     return replace(geometry, path=output, robot_spec=robot, contacts=tuple(contacts))
 
 
-def _vector(v: FloatArray | None) -> list[float | None] | None:
-    if v is None:
-        return None
-    return [_finite(float(x)) for x in np.asarray(v, dtype=np.float64)]
+_vector = units.json_numbers
 
 
 # ------------------------------------------------------------------ environment features
@@ -197,13 +191,11 @@ def feature_std(kind: str, std: FloatArray) -> dict[str, Any]:
 
 
 def _mm_text(value: float, signed: bool = False) -> str:
-    if not math.isfinite(value):
-        return "n/a"
-    return f"{value * 1000:+.2f} mm" if signed else f"{value * 1000:.2f} mm"
+    return units.mm(value, digits=2, signed=signed)
 
 
 def _deg_text(value: float) -> str:
-    return f"{value:.3f} deg" if math.isfinite(value) else "n/a"
+    return units.deg(value)
 
 
 def change_text(change: FeatureChange) -> str:
@@ -222,7 +214,7 @@ def feature_text(kind: str, vector: FloatArray) -> str:
     v = np.asarray(vector, dtype=np.float64)
 
     def triple(x: FloatArray) -> str:
-        return "(" + ", ".join(f"{float(c):+.4f}" for c in np.round(x, 4) + 0.0) + ")"
+        return units.vector(x)
 
     if kind == "plane":
         return f"normal {triple(v[:3])}, offset {float(v[3]):+.4f} m"
@@ -236,10 +228,10 @@ def std_text(kind: str, std: FloatArray) -> str:
     values = [float(x) for x in np.asarray(std, dtype=np.float64)]
 
     def mm(xs: Sequence[float]) -> str:
-        return ", ".join("n/a" if not math.isfinite(x) else f"{x * 1000:.3g}" for x in xs) + " mm"
+        return units.mm_list(xs)
 
     def deg(xs: Sequence[float]) -> str:
-        return ", ".join("n/a" if not math.isfinite(x) else f"{_deg(x):.3g}" for x in xs) + " deg"
+        return units.deg_list([_deg(x) for x in xs])
 
     if kind == "plane":
         return f"offset {mm(values[:1])}; normal tilt {deg(values[1:3])}"
@@ -278,16 +270,19 @@ def log_document(item: LogResult) -> dict[str, Any]:
         "log": item.log,
         "contact": item.contact,
         "environment": kind,
-        "samples": item.samples,
+        "samples": int(item.samples),
         "before": _vector(item.before),
         "after": _vector(item.after),
         "after_std": _vector(item.after_std),
         "std": feature_std(kind, item.after_std),
         "change": change_document(moved),
         "shift": _finite(abs(moved.distance)),
-        "rms_before": item.rms_before,
-        "rms_after": item.rms_after,
-        "downweighted": item.downweighted,
+        "rms_before": _finite(item.rms_before),
+        "rms_after": _finite(item.rms_after),
+        "downweighted": int(item.downweighted),
+        "reference": None,
+        "reference_error": None,
+        "leave_one_out": None,
     }
     if item.reference is not None:
         out["reference"] = _vector(item.reference)
@@ -298,13 +293,56 @@ def log_document(item: LogResult) -> dict[str, Any]:
             "environment": _vector(item.loo),
             "distance_to_calibrated": _finite(abs(loo.distance)),
             "change_from_calibrated": change_document(loo),
-            "rms": item.loo_rms,
+            "rms": _finite(item.loo_rms),
         }
     return out
 
 
+def calibration_gate(result: CalibrationResult) -> list[str]:
+    """Reasons calibrate's quality gate fails (empty when it passes): the fit did not converge,
+    a parameter named in ``--free`` was not determined, or a log's contact point is undetermined
+    (a robot at rest: not a calibration anyone should use)."""
+    reasons = []
+    if not result.converged:
+        reasons.append(f"the fit did not converge ({result.message})")
+    if result.undetermined_explicit:
+        reasons.append(
+            "parameters named in free are not determined by the data and were held at their "
+            f"prior: {', '.join(result.undetermined_explicit)}"
+        )
+    reasons.extend(
+        f"{Path(gap.log).name}: contact {gap.contact}: {gap.words}"
+        for gap in result.environment_gaps
+    )
+    return reasons
+
+
+def held_combination(p: ParameterResult, result: CalibrationResult) -> str | None:
+    """The held combination (``+0.71 a +0.71 b``) a refined parameter belongs to, or None."""
+    for confound in result.confounds:
+        if p.label in confound.parameters:
+            return " ".join(f"{w:+.2f} {name}" for name, w in
+                            zip(confound.parameters, confound.weights, strict=True))
+    return None
+
+
+def parameter_status(p: ParameterResult, result: CalibrationResult) -> str:
+    """One word for a parameter's outcome, the same in every output: ``held at prior``,
+    ``refined`` (with the held combination it still moved in, if any) or ``fixed``."""
+    if p.held:
+        return "held at prior"
+    if not p.free:
+        return "fixed"
+    combination = held_combination(p, result)
+    return "refined" if combination is None else f"refined (combination held: {combination})"
+
+
 def result_document(result: CalibrationResult, output: str | None = None) -> dict[str, Any]:
-    """The JSON document of a calibration (``lcest calibrate --json`` and report.json)."""
+    """The calibration document: ``lcest calibrate --json`` and a report folder's report.json.
+
+    Schema: ``lcest schema calibrate`` (`lcest/schemas/calibrate.json`).  Undetermined values
+    (an infinite std) are null.
+    """
     ident = result.identifiability
     parameters = []
     for p in result.parameters:
@@ -312,32 +350,35 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "parameter": p.label,
             "contact": p.contact,
             "name": p.name,
+            "kind": p.kind,
             "unit": "m" if p.kind == "length" else "rad (tangent of the tilt)",
-            "offset": p.offset,
+            "offset": _finite(p.offset),
             "std": _finite(p.std),
-            "prior_std": p.prior_std,
-            "free": p.free,
-            "held_at_prior": p.held,
+            "prior_std": _finite(p.prior_std),
+            "free": bool(p.free),
+            "held_at_prior": bool(p.held),
+            "status": parameter_status(p, result),
+            "bias": _finite(p.bias),
+            "reason": p.reason or None,
+            "note": p.note or None,
         }
-        entry["bias"] = p.bias
-        if p.reason:
-            entry["reason"] = p.reason
-        if p.note:
-            entry["note"] = p.note
         parameters.append(entry)
+    reasons = calibration_gate(result)
     return {
-        "lcest": 1,
+        "lcest": SCHEMA_VERSION,
         "calibration": {
             "output": output,
-            "converged": result.converged,
-            "status": result.status,
+            "converged": bool(result.converged),
+            "status": int(result.status),
             "message": result.message,
-            "evaluations": result.nfev,
-            "cost": result.cost,
-            "sigma": dict(result.sigmas),
+            "evaluations": int(result.nfev),
+            "cost": _finite(result.cost),
+            "sigma": {c: _finite(v) for c, v in result.sigmas.items()},
             "sigma_source": result.sigma_source,
-            "joint_noise_deg": {c: math.degrees(v) for c, v in result.joint_noise.items()},
-            "joint_noise_mm": {c: 1000 * v for c, v in result.joint_noise_prismatic.items()},
+            "joint_noise_deg": {c: _finite(math.degrees(v)) for c, v in result.joint_noise.items()},
+            "joint_noise_mm": {
+                c: _finite(1000 * v) for c, v in result.joint_noise_prismatic.items()
+            },
             "contacts": [
                 {"name": s.name, "link": s.link, "shape": _shape_json(s.shape)}
                 for s in result.contacts
@@ -347,26 +388,30 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "undetermined": [
                 {
                     "parameters": list(c.parameters),
-                    "weights": list(c.weights),
+                    "weights": [_finite(w) for w in c.weights],
                     "data_std_in_prior_stds": _finite(c.data_std),
                     "words": c.words,
                     "recommendation": c.recommendation,
                 }
                 for c in result.confounds
             ],
-            "environment_gaps": [g.words for g in result.environment_gaps],
+            "environment_gaps": [
+                {"log": g.log, "contact": g.contact, "words": g.words}
+                for g in result.environment_gaps
+            ],
             "gauges": gauges(result),
             "singular_values": _vector(ident.singular_values),
             "motion_information": _vector(ident.motion_information),
             "correlations": [
-                {"a": a, "b": b, "rho": rho} for a, b, rho in result.correlations
+                {"a": a, "b": b, "rho": _finite(rho)} for a, b, rho in result.correlations
             ],
             "joint_offsets": {
-                name: {"offset": value, "std": _finite(std)}
+                name: {"offset": _finite(value), "std": _finite(std)}
                 for name, (value, std) in result.joint_offsets.items()
             },
         },
         "logs": [log_document(item) for item in result.logs],
+        "quality_gate": {"passed": not reasons, "reasons": reasons},
     }
 
 
@@ -385,13 +430,14 @@ def _shape_json(shape: Any) -> dict[str, Any]:
 
 
 def _mm(value: float) -> str:
-    return f"{value * 1000:.2f}" if math.isfinite(value) else "-"
+    return units.mm(value, digits=2, unit=False)
 
 
 def _value(p: ParameterResult) -> str:
     if p.kind == "length":
-        return f"{p.offset * 1000:+.2f} mm +- {_mm(p.std)}"
-    return f"{math.degrees(math.atan(p.offset)):+.3f} deg +- {_deg(p.std):.3f}"
+        return f"{units.mm(p.offset, digits=2, signed=True)} +- {units.mm(p.std, digits=2)}"
+    return (f"{units.deg(_deg(p.offset), signed=True)} +- "
+            f"{units.deg(_deg(p.std))}")
 
 
 GAUGES = {
@@ -423,8 +469,7 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
     for p in result.parameters:
         if not p.free:
             continue
-        status = "held at prior" if p.held else "refined"
-        lines.append(f"{p.label:<34} {_value(p):>28}  {status}")
+        lines.append(f"{p.label:<34} {_value(p):>28}  {parameter_status(p, result)}")
     lines.append("")
     # Point contacts only: millimetres in the headers.  Planes and lines: a distance and a tilt
     # in each cell, with their units.
@@ -465,9 +510,6 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         lines.append("strong correlations (|rho| > 0.9):")
         for a, b, rho in result.correlations[:10]:
             lines.append(f"  {a} ~ {b}: {rho:+.3f}")
-    if output:
-        lines.append("")
-        lines.append(f"wrote {output}")
     return "\n".join(lines) + "\n"
 
 

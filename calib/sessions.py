@@ -122,6 +122,7 @@ def load_sessions(
     Sessions are named by the path as given on the command line.
     """
     from lcest.estimate import EstimateOptions, load_window
+    from lcest.progress import tracked
 
     opts = options if isinstance(options, EstimateOptions) else EstimateOptions()
     return [
@@ -129,7 +130,7 @@ def load_sessions(
             load_window(path, opts), geometry, name=os.fspath(path),
             offset_joints=offset_joints, contacts=contacts,
         )
-        for path in paths
+        for path in tracked(paths, len(paths), "reading logs")
     ]
 
 

@@ -44,6 +44,7 @@ from lcest.calib.residuals import BlockPoses, block_residual, edge_frame
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, lsq_linear
 
+from lcest.progress import advance
 from lcest.shapes import Edge
 
 FloatArray = NDArray[np.float64]
@@ -608,6 +609,7 @@ def solve_separable(
     def fun(z: FloatArray) -> FloatArray:
         out = reduced.evaluate(z)
         count[0] += 1
+        advance("solver evaluations", count[0])
         if out is None:  # the inner problem became singular on the way: give up cleanly
             raise _Singular
         cache["z"], cache["r"], cache["jac"] = z.copy(), out[1], out[2]

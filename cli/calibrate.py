@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 from lcest.cli.options import make_read_options, read_options
+from lcest.cli.progress import on_terminal, wrote
 
 
 @click.command(
@@ -57,7 +58,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     a parameter named in --free could not be determined.
     """
     from lcest.calib.calibrate import CalibrationOptions
-    from lcest.calib.report import render_text, result_document
+    from lcest.calib.report import calibration_gate, render_text, result_document
     from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
@@ -93,34 +94,24 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         leave_one_out=not no_leave_one_out,
         explicit_free=free_names or (),
     )
-    result = calibrate_logs(
-        logs, geo, reference=reference, output=output, options=options, read=read,
-        contact=contact, urdf_out=urdf_out,
-    )
-    if report_dir is not None:
-        from pathlib import Path
+    with on_terminal():
+        result = calibrate_logs(
+            logs, geo, reference=reference, output=output, options=options, read=read,
+            contact=contact, urdf_out=urdf_out,
+        )
+        if report_dir is not None:
+            from pathlib import Path
 
-        from lcest.reportdir import write_calibration_report
+            from lcest.reportdir import write_calibration_report
 
-        calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
-        write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text)
+            calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
+            write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text,
+                                     output=output)
     if as_json:
         click.echo(dumps(result_document(result, output)))
     elif output != "-":
         click.echo(render_text(result, output), nl=False)
-    reasons = []
-    if not result.converged:
-        reasons.append(f"the fit did not converge ({result.message})")
-    if result.undetermined_explicit:
-        reasons.append(
-            "parameters named in --free are not determined by the data and were held at their "
-            f"prior: {', '.join(result.undetermined_explicit)}"
-        )
-    # A log whose contact point the motion does not determine (a robot at rest) is not a
-    # calibration anyone should use: the output is written, the gate fails.
-    reasons.extend(
-        f"{gap.log}: contact {gap.contact}: {gap.words}"
-        for gap in result.identifiability.environment_gaps
-    )
+    wrote([output, urdf_out, report_dir])
+    reasons = calibration_gate(result)
     if reasons:
         raise QualityGateFailed("; ".join(reasons))

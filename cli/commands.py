@@ -9,6 +9,7 @@ from lcest.cli.demo import demo
 from lcest.cli.estimate import estimate
 from lcest.cli.info import info
 from lcest.cli.plot import plot
+from lcest.cli.schema import schema
 from lcest.cli.simulate import simulate
 
 ALL: tuple[click.Command, ...] = (
@@ -19,4 +20,5 @@ ALL: tuple[click.Command, ...] = (
     plot,
     demo,
     calibrate,
+    schema,
 )

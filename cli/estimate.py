@@ -83,7 +83,13 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         quality_failures,
     )
     from lcest.geometry import load_geometry
-    from lcest.report import dumps, estimate_document, format_estimates
+    from lcest.report import (
+        dumps,
+        estimate_document,
+        estimate_record,
+        estimate_warnings,
+        format_estimates,
+    )
     from lcest.results import LogEstimate
 
     if as_json and as_jsonl:
@@ -120,20 +126,21 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate] + notes
                 results.append(replace(result, warnings=(*result.warnings, *extra)))
             if as_jsonl:
-                click.echo(dumps(results[-1].to_json(), indent=None))
-    document = estimate_document(results)
-    document["quality_gate"] = {"passed": not reasons, "reasons": reasons}
+                click.echo(dumps(estimate_record(results[-1]), indent=None))
+    document = estimate_document(results, reasons=reasons)
     if as_json:
         click.echo(dumps(document))
     elif not as_jsonl and output != "-":
         click.echo(format_estimates(results))
+        for line in estimate_warnings(results):
+            click.echo(f"lcest: warning: {line}", err=True)
     if output is not None:
         with atomic_open(output, "w") as handle:
             handle.write(dumps(document) + "\n")
     if report_dir is not None:
         from lcest.reportdir import write_estimate_report
 
-        write_estimate_report(report_dir, results, geo, options)
+        write_estimate_report(report_dir, results, geo, options, reasons=reasons)
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")

@@ -44,7 +44,7 @@ def run_follow(
     from lcest.follow import DEFAULT_POLL_S, FollowOptions, FollowUpdate
     from lcest.follow import follow as follow_source
     from lcest.geometry import load_geometry
-    from lcest.report import dumps
+    from lcest.report import dumps, follow_record
 
     if not follow:
         raise click.UsageError(f"{', '.join(FOLLOW_ONLY)} only apply with --follow")
@@ -75,7 +75,7 @@ def run_follow(
     )
 
     def emit(update: FollowUpdate) -> None:
-        click.echo(dumps(update.to_json(), indent=None))
+        click.echo(dumps(follow_record(update), indent=None))
 
     result = follow_source(logs[0], geo, options, emit)
     if result.reached_target:

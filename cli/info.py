@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import click
 from lcest.cli.options import make_read_options, read_options
 
@@ -15,11 +13,12 @@ from lcest.cli.options import make_read_options, read_options
 def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str,
          as_json: bool) -> None:
     """Format, storage, topics, joint names, samples, time span, rate and warnings of each LOG."""
-    from lcest.loginfo import format_summary, summarise
+    from lcest.loginfo import format_summary, info_document, summarise
+    from lcest.report import dumps
 
     options = make_read_options(topic, time_source, angle_unit)
     summaries = [summarise(log, options) for log in logs]
     if as_json:
-        click.echo(json.dumps({"lcest": 1, "logs": summaries}, indent=2))
+        click.echo(dumps(info_document(summaries)))
     else:
         click.echo("\n\n".join(format_summary(s) for s in summaries))

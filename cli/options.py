@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import click
+from lcest.cli.progress import progress
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+__all__ = ["POSITIVE_METRES", "make_read_options", "progress", "read_options", "solve_options"]
 
 
 class PositiveMetres(click.FloatRange):
@@ -100,15 +102,3 @@ def make_read_options(topic: str | None, time_source: str, angle_unit: str) -> A
     from lcest.formats import ReadOptions
 
     return ReadOptions(topic=topic, time_source=time_source, angle_unit=angle_unit)  # type: ignore[arg-type]
-
-
-def progress(items: Any, length: int, label: str) -> Any:
-    """``items`` wrapped in a progress bar on stderr, only when stderr is a terminal and the run
-    is not ``-q``; otherwise ``items`` unchanged (pipes and CI logs stay clean)."""
-    import logging
-    import sys
-
-    quiet = logging.getLogger("lcest").getEffectiveLevel() > logging.WARNING
-    if quiet or length < 2 or not sys.stderr.isatty():
-        return contextlib.nullcontext(items)
-    return click.progressbar(items, length=length, label=label, file=sys.stderr)

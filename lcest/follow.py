@@ -201,7 +201,7 @@ class ContactUpdate:
         out["bias"] = full["bias"]
         out["bias_corrected"] = full["bias_corrected"]
         out["bias_samples"] = self.bias_samples
-        out["bias_note"] = self.estimate.bias_note
+        out["bias_note"] = self.estimate.bias_note or None
         return out
 
 

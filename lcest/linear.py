@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
 from lcest.errors import SolverError
 from lcest.results import ContactEstimate
@@ -160,8 +161,8 @@ def rotate_vectors(rotations: FloatArray, vector: FloatArray) -> FloatArray:
 
 
 def fmt_vec(vector: FloatArray) -> str:
-    """``(0.00, 1.00, 0.00)``: a direction for messages."""
-    return "(" + ", ".join(f"{v:.2f}" for v in vector) + ")"
+    """``(+0.00, +1.00, +0.00)``: a direction for messages (`lcest.units.vector`)."""
+    return units.vector(vector, digits=2)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -635,7 +636,7 @@ class LinearAccumulator:
             identified = (
                 f"the motion turned the {_turned(spec.shape.type)} by "
                 f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
-                f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g})"
+                f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g} deg)"
             )
         return contact_estimate(
             spec,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -11,6 +11,14 @@ from typing import Any
 from lcest.formats import ReadOptions, WholeReadRequired, detect_reader, iter_log_chunks
 from lcest.formats.base import LogInfo
 from lcest.jointlog import JointLog
+
+
+def info_document(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The ``lcest info --json`` document ``{"lcest": 1, "logs": [summary, ...]}`` (schema:
+    ``lcest schema info``)."""
+    from lcest.report import SCHEMA_VERSION
+
+    return {"lcest": SCHEMA_VERSION, "logs": list(summaries)}
 
 
 def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) -> dict[str, Any]:

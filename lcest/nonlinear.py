@@ -574,7 +574,7 @@ def _solve_point(
         notes=notes,
         identified=(
             f"the contact normal turned by {np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in "
-            f"its least explored direction (needs {needed:.2g})"
+            f"its least explored direction (needs {needed:.2g} deg)"
         ),
         rms_residual=float(np.sqrt(np.mean(fit.residuals**2))),
         sigma=sigma_used,

@@ -1102,7 +1102,9 @@ def traces_for_results(
     from lcest.estimate import link_poses, load_window
 
     traces: list[ContactTrace] = []
-    for result in results:
+    from lcest.progress import tracked
+
+    for result in tracked(results, len(results), "re-reading logs for figures"):
         if result.error is not None or not result.contacts:
             continue
         joint_log = load_window(result.log, options)
@@ -1126,12 +1128,13 @@ def traces_for_logs(
     from dataclasses import replace
 
     from lcest.estimate import estimate_joint_log, link_poses, load_window
+    from lcest.progress import tracked
     from lcest.results import LogEstimate
 
     options = replace(options, keep_residuals=True)
     results: list[Any] = []
     traces: list[ContactTrace] = []
-    for path in logs:
+    for path in tracked(logs, len(logs), "reading logs"):
         joint_log = load_window(path, options)
         result = estimate_joint_log(joint_log, geometry, options)
         result = LogEstimate(log=path, topic=result.topic, samples_used=result.samples_used,

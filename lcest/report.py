@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lcest import units
 from lcest.results import ContactEstimate, LogEstimate
+
+if TYPE_CHECKING:
+    from lcest.follow import FollowUpdate
+
+#: Version of every JSON document lcest writes (the ``lcest`` key); a breaking change bumps it.
+SCHEMA_VERSION = 1
 
 #: From this many samples on, an estimate without errors-in-variables correction says so in the
 #: table: on the PUMA forearm edge at 0.02 deg joint noise the bias reached ~0.5 std at 10k
@@ -17,9 +23,38 @@ from lcest.results import ContactEstimate, LogEstimate
 UNCORRECTED_NOTE_SAMPLES = 10_000
 
 
-def estimate_document(results: Sequence[LogEstimate]) -> dict[str, Any]:
-    """The ``--json`` document: ``{"lcest": 1, "results": [...]}``."""
-    return {"lcest": 1, "results": [r.to_json() for r in results]}
+def estimate_document(
+    results: Sequence[LogEstimate],
+    *,
+    require_std: float | None = None,
+    reasons: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """The estimate document (``--json``, ``-o REPORT.json``, a report folder's report.json):
+    ``{"lcest": 1, "results": [...], "quality_gate": {"passed", "reasons"}}``.
+
+    ``reasons`` are the quality gate's failures when the caller already has them; otherwise they
+    are computed from ``results`` and ``require_std`` (`lcest.estimate.quality_failures`).
+    Schema: ``lcest schema estimate`` (`lcest/schemas/estimate.json`).
+    """
+    if reasons is None:
+        from lcest.estimate import quality_failures
+
+        reasons = quality_failures(results, require_std)
+    return {
+        "lcest": SCHEMA_VERSION,
+        "results": [r.to_json() for r in results],
+        "quality_gate": {"passed": not reasons, "reasons": list(reasons)},
+    }
+
+
+def estimate_record(result: LogEstimate) -> dict[str, Any]:
+    """One ``--jsonl`` line: a result of `estimate_document` with the ``lcest`` version key."""
+    return {"lcest": SCHEMA_VERSION, **result.to_json()}
+
+
+def follow_record(update: FollowUpdate) -> dict[str, Any]:
+    """One ``--follow`` line: an update with the ``lcest`` version key."""
+    return {"lcest": SCHEMA_VERSION, **update.to_json()}
 
 
 def dumps(document: Any, *, indent: int | None = 2) -> str:
@@ -27,55 +62,77 @@ def dumps(document: Any, *, indent: int | None = 2) -> str:
     return json.dumps(document, indent=indent, allow_nan=False)
 
 
-def _mm(value: float) -> str:
-    return "undetermined" if not math.isfinite(value) else f"{value * 1000:.3f} mm"
+def _is_length(name: str) -> bool:
+    """Tangent-space parameters of planes and lines: ``offset``/``shift_k`` (m), ``tilt_k`` (rad)."""
+    return not name.startswith("tilt")
 
 
-def _vec(values: Any, fmt: str = "{:+.5f}") -> str:
-    arr = np.asarray(values, dtype=float)
-    return "(" + ", ".join("n/a" if not math.isfinite(v) else fmt.format(v) for v in arr) + ")"
+def parameter_std_text(names: Sequence[str], std: Any) -> str:
+    """A plane's or line's std by parameter, each in its unit: ``offset 0.012 mm, tilt_1 0.05
+    deg, tilt_2 0.03 deg`` (lengths first)."""
+    values = dict(zip(names, np.asarray(std, dtype=float), strict=True))
+    order = [n for n in names if _is_length(n)] + [n for n in names if not _is_length(n)]
+    return ", ".join(
+        f"{n} {units.mm(values[n], significant=True)}" if _is_length(n)
+        else f"{n} {units.rad_as_deg(values[n], significant=True)}"
+        for n in order
+    )
 
 
-def _direction_words(direction: Any) -> str:
-    arr = np.asarray(direction, dtype=float)
-    axis = int(np.argmax(np.abs(arr)))
-    sign = "+" if arr[axis] >= 0 else "-"
-    return f"{_vec(arr, '{:+.2f}')} (mostly {sign}{'xyz'[axis]})"
+def weak_parts(contact: ContactEstimate) -> tuple[str, str]:
+    """The least constrained direction and its std, as text.  A point: a world direction, std
+    in mm.  A plane or line: a combination of its parameters (not a world direction), std in the
+    unit of the parameter that dominates it."""
+    if contact.position is not None:
+        return (f"world direction {units.vector(contact.weak_direction, digits=2)}",
+                units.mm(contact.weak_std))
+    names = contact.parameter_names
+    weights = np.abs(np.asarray(contact.weak_direction, dtype=float))
+    text = f"combination {units.combination(contact.weak_direction, names)}"
+    if not units.is_number(contact.weak_std) or not weights.size:
+        return text, units.UNDETERMINED
+    lead = int(np.argmax(weights))
+    if weights[lead] < 0.95:  # no single unit: mixed metres and radians
+        return text, f"{contact.weak_std:.3g} (m and rad mixed)"
+    if _is_length(names[lead]):
+        return text, units.mm(contact.weak_std, significant=True)
+    return text, units.rad_as_deg(contact.weak_std, significant=True)
+
+
+def weak_text(contact: ContactEstimate) -> str:
+    """``weakest world direction (..), std 0.040 mm`` (see `weak_parts`)."""
+    direction, std = weak_parts(contact)
+    return f"weakest {direction}, std {std}"
 
 
 def format_contact(contact: ContactEstimate) -> list[str]:
-    """Lines describing one contact estimate."""
+    """Lines describing one contact estimate (lengths in mm, angles in deg)."""
     lines = [f"  {contact.name}: {contact.shape_type} on {contact.link} against an environment "
              f"{contact.environment}"]
     if contact.position is not None:
-        lines.append(f"    position      {_vec(contact.position)} m (world)")
-        stds = ", ".join(f"{'xyz'[i]} {_mm(s)}" for i, s in enumerate(contact.std))
+        lines.append(f"    position      {units.vector(contact.position, digits=5)} m (world)")
+        stds = ", ".join(f"{'xyz'[i]} {units.mm(s)}" for i, s in enumerate(contact.std))
         lines.append(f"    std           {stds}")
     if contact.plane is not None:
         normal, offset = contact.plane
-        lines.append(f"    plane         normal {_vec(normal)}, offset {offset:+.5f} m")
+        lines.append(f"    plane         normal {units.vector(normal)}, offset {offset:+.4f} m")
     if contact.line is not None:
         point, direction = contact.line
-        lines.append(f"    line          through {_vec(point)} m along {_vec(direction)}")
+        lines.append(f"    line          through {units.vector(point)} m along "
+                     f"{units.vector(direction)}")
     if contact.plane is not None or contact.line is not None:
-        stds = ", ".join(
-            f"{name} {'undetermined' if not math.isfinite(s) else f'{s:.3g}'}"
-            for name, s in zip(contact.parameter_names, contact.std)
-        )
-        lines.append(f"    std           {stds}")
+        lines.append(f"    std           "
+                     f"{parameter_std_text(contact.parameter_names, contact.std)}")
     lines.append(
-        f"    residual      rms distance {_mm(contact.rms_residual)}, sigma {_mm(contact.sigma)} "
-        f"per direction ({'given' if contact.sigma_source == 'given' else 'from residuals'}), "
+        f"    residual      rms distance {units.mm(contact.rms_residual)}, sigma "
+        f"{units.mm(contact.sigma)} per direction "
+        f"({'given' if contact.sigma_source == 'given' else 'from residuals'}), "
         f"{contact.samples_used} samples"
         + (f", {contact.downweighted} down-weighted" if contact.downweighted else "")
     )
-    condition = "inf" if not math.isfinite(contact.condition) else f"{contact.condition:.3g}"
-    lines.append(
-        f"    condition     {condition}; weakest direction {_direction_words(contact.weak_direction)}"
-        f", std {_mm(contact.weak_std)}"
-    )
+    lines.append(f"    condition     {units.number(contact.condition)}; {weak_text(contact)}")
     if contact.link_point is not None:
-        lines.append(f"    link point    {_vec(contact.link_point)} m in {contact.link}")
+        lines.append(f"    link point    {units.vector(contact.link_point, digits=5)} m in {contact.link}")
     lines.append(f"    verdict       {contact.identifiability}")
     if contact.bias_note and (
         contact.bias_corrected or contact.samples_used >= UNCORRECTED_NOTE_SAMPLES
@@ -87,7 +144,7 @@ def format_contact(contact: ContactEstimate) -> list[str]:
 
 
 def format_estimates(results: Sequence[LogEstimate]) -> str:
-    """The human table for ``lcest estimate``."""
+    """The human table for ``lcest estimate`` (warnings: `estimate_warnings`)."""
     blocks = []
     for result in results:
         if result.error is not None:
@@ -98,6 +155,11 @@ def format_estimates(results: Sequence[LogEstimate]) -> str:
         lines = [head]
         for contact in result.contacts:
             lines.extend(format_contact(contact))
-        lines.extend(f"  warning: {w}" for w in result.warnings)
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
+
+
+def estimate_warnings(results: Sequence[LogEstimate]) -> list[str]:
+    """The warnings of ``results``, one line each, prefixed by the log (text mode prints them on
+    stderr; JSON carries them in each result's ``warnings``)."""
+    return [f"{result.log}: {w}" for result in results for w in result.warnings]

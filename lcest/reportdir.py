@@ -12,7 +12,6 @@ from __future__ import annotations
 import base64
 import html
 import logging
-import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -20,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
+from lcest import units
+from lcest.report import parameter_std_text, weak_parts
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
@@ -112,7 +111,7 @@ figcaption { font-size: 0.85em; color: #555; }
 pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto; }
 """
 
-_NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s))?$|^∞$|^n/a$")
+_NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s|deg))?$|^undetermined$|^n/a$")
 
 
 def render_html(document: Document, images: Mapping[str, bytes]) -> str:
@@ -160,16 +159,11 @@ def render_html(document: Document, images: Mapping[str, bytes]) -> str:
 
 
 def _mm(value: float) -> str:
-    return "∞" if not math.isfinite(value) else f"{value * 1000:.3g} mm"
-
-
-def _m(value: float) -> str:
-    return "n/a" if not math.isfinite(value) else f"{value:+.4f}"
+    return units.mm(value, significant=True)
 
 
 def _vec(values: Any, digits: int = 4) -> str:
-    arr = np.round(np.asarray(values, dtype=np.float64), digits) + 0.0
-    return "(" + ", ".join("n/a" if not math.isfinite(v) else f"{v:+.{digits}f}" for v in arr) + ")"
+    return units.vector(values, digits=digits)
 
 
 def _slug(text: str) -> str:
@@ -185,12 +179,10 @@ def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...
         std = ", ".join(_mm(s) for s in contact.std)
     elif contact.plane is not None:
         where = f"plane n={_vec(contact.plane[0], 3)}, offset {contact.plane[1]:+.4f} m"
-        std = ", ".join(f"{n} {s:.3g}" for n, s in zip(contact.parameter_names, contact.std,
-                                                       strict=True))
+        std = parameter_std_text(contact.parameter_names, contact.std)
     elif contact.line is not None:
         where = f"line through {_vec(contact.line[0], 3)} m along {_vec(contact.line[1], 2)}"
-        std = ", ".join(f"{n} {s:.3g}" for n, s in zip(contact.parameter_names, contact.std,
-                                                       strict=True))
+        std = parameter_std_text(contact.parameter_names, contact.std)
     else:
         where, std = "n/a", "n/a"
     verdict = ("yes" if contact.identifiable else "NO") + (
@@ -209,7 +201,7 @@ def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...
 
 
 ESTIMATE_HEADERS = ("log", "contact", "shape / environment", "estimate (world)",
-                    "std (per world axis or parameter)", "rms residual", "samples",
+                    "std (point: per world axis; plane, line: offsets and tilts)", "rms residual", "samples",
                     "identifiable")
 
 
@@ -224,12 +216,11 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
             continue
         for contact in result.contacts:
             rows.append(contact_row(result, contact))
-            condition = "∞" if not math.isfinite(contact.condition) else f"{contact.condition:.3g}"
+            weak_direction, weak_std = weak_parts(contact)
             details.append((
-                Path(result.log).name, contact.name, condition,
+                Path(result.log).name, contact.name, units.number(contact.condition),
                 _vec(contact.eigenvalues, 6) if contact.eigenvalues.size <= 4 else "...",
-                _vec(contact.weak_direction, 2), _mm(contact.weak_std),
-                contact.identifiability,
+                weak_direction, weak_std, contact.identifiability,
             ))
         problems.extend(f"{Path(result.log).name}: {w}" for w in result.warnings)
     overview = Section("Contacts", tables=[Table(ESTIMATE_HEADERS, tuple(rows))])
@@ -265,7 +256,11 @@ def _write_figures(
         by_log.setdefault(trace.log, []).append(trace)
     options = plots.FigureOptions(dpi=dpi)
     used: set[str] = set()
-    for index, (log_path, group) in enumerate(by_log.items(), start=1):
+    from lcest.progress import tracked
+
+    for index, (log_path, group) in enumerate(
+        tracked(by_log.items(), len(by_log), "drawing figures"), start=1
+    ):
         slug = _slug(log_path)
         if slug in used:
             slug = f"{index:02d}_{slug}"
@@ -332,13 +327,15 @@ def write_estimate_report(
     *,
     truths: Mapping[tuple[str, str], Any] | None = None,
     dpi: int = REPORT_DPI,
+    reasons: Sequence[str] | None = None,
 ) -> Path:
     """The report folder of an ``lcest estimate`` run.
 
     ``results`` are the run's `LogEstimate` objects (failed logs included, they are listed);
     ``geometry`` and ``options`` are those the estimate used: the logs are read again to rebuild
     the poses and residuals the figures need.  ``truths`` optionally maps (log, contact) to a
-    true environment point.
+    true environment point.  ``reasons``: the quality gate's failures, when the caller has them
+    (see `lcest.report.estimate_document`).
     """
     from lcest import plots
     from lcest.report import estimate_document
@@ -353,104 +350,29 @@ def write_estimate_report(
     ]
     document = Document("lcest estimate report", summary, estimate_sections(results))
     return write_report_folder(
-        directory, document, estimate_document(results),
+        directory, document, estimate_document(results, reasons=reasons),
         writer=lambda folder: _write_figures(folder, traces, dpi),
     )
 
 
-def _finite(value: Any) -> Any:
-    """JSON-safe copy: arrays to lists, non-finite numbers to None."""
-    if value is None:
-        return None
-    if isinstance(value, (float, int, np.floating, np.integer)):
-        number = float(value)
-        return number if math.isfinite(number) else None
-    arr = np.asarray(value, dtype=np.float64)
-    return [_finite(v) for v in arr.tolist()] if arr.ndim else _finite(float(arr))
-
-
-def _feature_fields(entry: Any) -> dict[str, Any]:
-    """Std per shown quantity and the change, in units (see `lcest.calib.report.log_document`)."""
-    from lcest.calib.report import change_document, feature_change, feature_std
-
-    kind = entry.environment
-    return {
-        "std": feature_std(kind, entry.after_std),
-        "change": change_document(feature_change(kind, entry.before, entry.after)),
-    }
-
-
-def calibration_document(result: Any) -> dict[str, Any]:
-    """The ``report.json`` of a calibration: parameters, per-log points, identifiability."""
-    return {
-        "lcest": 1,
-        "converged": bool(result.converged),
-        "message": result.message,
-        "nfev": int(result.nfev),
-        "cost": _finite(result.cost),
-        "sigma_source": result.sigma_source,
-        "sigmas": {k: _finite(v) for k, v in result.sigmas.items()},
-        "parameters": [
-            {
-                "label": p.label,
-                "contact": p.contact,
-                "name": p.name,
-                "kind": p.kind,
-                "offset": _finite(p.offset),
-                "std": _finite(p.std),
-                "prior_std": _finite(p.prior_std),
-                "free": bool(p.free),
-                "held": bool(p.held),
-                "reason": p.reason,
-            }
-            for p in result.parameters
-        ],
-        "logs": [
-            {
-                "log": e.log,
-                "contact": e.contact,
-                "environment": e.environment,
-                "samples": int(e.samples),
-                "before": _finite(e.before),
-                "after": _finite(e.after),
-                "after_std": _finite(e.after_std),
-                **_feature_fields(e),
-                "rms_before": _finite(e.rms_before),
-                "rms_after": _finite(e.rms_after),
-                "downweighted": int(e.downweighted),
-                "reference": _finite(e.reference),
-                "leave_one_out": _finite(e.loo),
-                "leave_one_out_rms": _finite(e.loo_rms),
-            }
-            for e in result.logs
-        ],
-        "confounds": [
-            {"parameters": list(c.parameters), "words": c.words, "recommendation": c.recommendation}
-            for c in result.confounds
-        ],
-        "environment_gaps": [
-            {"log": g.log, "contact": g.contact, "words": g.words} for g in result.environment_gaps
-        ],
-        "singular_values": _finite(result.identifiability.singular_values),
-        "correlations": [{"a": a, "b": b, "correlation": _finite(r)} for a, b, r in result.correlations],
-    }
-
-
 def calibration_sections(result: Any) -> list[Section]:
     """Parameter and per-log tables, and the identifiability findings in words."""
+    from lcest.calib.report import log_cells, parameter_status
+
     params = []
     for p in result.parameters:
-        scale, unit = (1000.0, "mm") if p.kind == "length" else (180.0 / math.pi, "deg")
+        length = p.kind == "length"
 
-        def fmt(value: float | None, scale: float = scale, unit: str = unit) -> str:
-            if value is None or not math.isfinite(value):
-                return "∞" if value is not None else "n/a"
-            return f"{value * scale:+.3g} {unit}".lstrip("+")
+        def fmt(value: float | None, length: bool = length) -> str:
+            if value is None:
+                return "n/a"  # no prior
+            if length:
+                return units.mm(value, significant=True)
+            return units.deg(units.tilt_deg(value), significant=True)  # a tangent-space tilt
 
-        status = "held at prior" if p.held else ("free" if p.free else "fixed")
-        params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std), status, p.reason))
+        params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std),
+                       parameter_status(p, result), p.reason))
     # A plane's or line's change is a distance and a tilt, each with its unit (calib.report).
-    from lcest.calib.report import log_cells
 
     logs = []
     for e in result.logs:
@@ -523,8 +445,12 @@ def write_calibration_report(
     calibrated_yaml: str | None = None,
     truths: Mapping[tuple[str, str], Any] | None = None,
     dpi: int = REPORT_DPI,
+    output: str | None = None,
 ) -> Path:
     """The report folder of an ``lcest calibrate`` run from its `CalibrationResult`.
+
+    report.json is the calibration document (`lcest.calib.report.result_document`, the same as
+    ``lcest calibrate --json``); ``output`` is the calibrated geometry file it names.
 
     ``calibrated_yaml`` (the text of the written geometry file) is included verbatim;
     ``truths`` maps (log, contact) to true environment points for the figure.
@@ -568,4 +494,7 @@ def write_calibration_report(
             {name: (folder / name).read_bytes()},
         )
 
-    return write_report_folder(directory, document, calibration_document(result), writer=figures)
+    from lcest.calib.report import result_document
+
+    return write_report_folder(directory, document, result_document(result, output),
+                               writer=figures)

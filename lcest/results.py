@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
+
 FloatArray = NDArray[np.float64]
 
 
@@ -104,8 +106,7 @@ class ContactEstimate:
             out["joint_noise_deg"] = float(np.rad2deg(self.joint_noise))
         if self.joint_noise_prismatic is not None:
             out["joint_noise_mm"] = float(self.joint_noise_prismatic * 1e3)
-        if self.bias_note:
-            out["bias_note"] = self.bias_note
+        out["bias_note"] = self.bias_note or None
         if self.message:
             out["message"] = self.message
         return out
@@ -139,12 +140,5 @@ class LogEstimate:
         return out
 
 
-def _list(array: Any) -> Any:
-    arr = np.asarray(array, dtype=np.float64)
-    return [None if not np.isfinite(v) else float(v) for v in arr] if arr.ndim == 1 else [
-        _list(row) for row in arr
-    ]
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
+_list = units.json_numbers
+_finite_or_none = units.finite_or_none
