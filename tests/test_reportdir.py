@@ -152,7 +152,8 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["calibration.png", "report.html",
                                                       "report.json", "report.md"]
     document = json.loads((out / "report.json").read_text())
-    assert [p["label"] for p in document["parameters"]] == [p.label for p in result.parameters]
+    assert [p["parameter"] for p in document["calibration"]["parameters"]] == [
+        p.label for p in result.parameters]
     assert len(document["logs"]) == 2 and document["logs"][0]["reference"] is not None
     md = (out / "report.md").read_text()
     assert "## Shape parameters" in md and "```yaml\nlcest: 1\nrobot: puma560\n```" in md

@@ -135,7 +135,7 @@ def test_the_bias_is_reported_per_parameter(
     x = result.parameter("forearm_edge.point.x")
     assert by_name["point.x"]["bias"] == x.bias and abs(x.bias) > 0.5 * x.std
     assert by_name["point.x"]["note"] == x.note and "(1 sigma); corrected" in x.note
-    assert "note" not in by_name["point.y"]  # set by the reference, not biased
+    assert by_name["point.y"]["note"] is None  # set by the reference, not biased
     assert document["joint_noise_deg"]["forearm_edge"] == pytest.approx(0.02, rel=0.05)
     assert x.note in render_text(result)
     geometry = calibrated_geometry(ruler, result, output=puma_experiment.folder / "out.yaml",

@@ -25,7 +25,7 @@ from lcest.calib.report import (
 )
 from scipy.spatial.transform import Rotation
 
-from lcest.reportdir import calibration_document, calibration_sections
+from lcest.reportdir import calibration_sections
 from lcest.shapes import ContactSpec, Point, Prior
 
 TIP = np.array([0.02, -0.01, 0.15])  # true probe tip, link frame (m)
@@ -102,9 +102,6 @@ def test_text_and_report_tables_name_each_unit(plane_result: CalibrationResult) 
                        f"{tilt_std[0]:.3g}, {tilt_std[1]:.3g} deg")
         assert moved.startswith("offset ") and moved.endswith(" deg") and "∞" not in moved
         assert row[6] == "n/a"  # a plane has no reference point
-    folder_json = calibration_document(plane_result)["logs"]
-    assert [e["change"] for e in folder_json] == [e["change"] for e in documents]
-    assert [e["std"] for e in folder_json] == [e["std"] for e in documents]
     assert result_document(plane_result)["logs"] == documents
 
 
