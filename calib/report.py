@@ -310,10 +310,7 @@ def calibration_gate(result: CalibrationResult) -> list[str]:
             "parameters named in free are not determined by the data and were held at their "
             f"prior: {', '.join(result.undetermined_explicit)}"
         )
-    reasons.extend(
-        f"{Path(gap.log).name}: contact {gap.contact}: {gap.words}"
-        for gap in result.environment_gaps
-    )
+    reasons.extend(gap.words for gap in result.environment_gaps)  # the words name the log
     return reasons
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import click
-from lcest.cli.options import make_read_options, read_options
+from lcest.cli.options import check_window, make_read_options, read_options
 from lcest.cli.progress import on_terminal, wrote
 
 
@@ -67,6 +67,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     from lcest.geometry import load_geometry
     from lcest.report import dumps
 
+    check_window(start, end)
     if urdf_out is not None and not joint_offsets:
         raise click.UsageError("--urdf-out needs --joint-offsets")
     if output == "-" and as_json:
@@ -114,4 +115,4 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     wrote([output, urdf_out, report_dir])
     reasons = calibration_gate(result)
     if reasons:
-        raise QualityGateFailed("; ".join(reasons))
+        raise QualityGateFailed(reasons, where="--json or the report")

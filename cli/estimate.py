@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 from lcest.cli.options import (
     POSITIVE_METRES,
+    check_window,
     make_read_options,
     progress,
     read_options,
@@ -92,6 +93,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     )
     from lcest.results import LogEstimate
 
+    check_window(start, end)
     if as_json and as_jsonl:
         raise click.UsageError("--json and --jsonl are exclusive")
     if output == "-" and (as_json or as_jsonl):
@@ -145,4 +147,4 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")
     if reasons:
-        raise QualityGateFailed("; ".join(reasons))
+        raise QualityGateFailed(reasons, where="the warnings above or the JSON quality_gate")

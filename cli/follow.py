@@ -78,6 +78,9 @@ def run_follow(
         click.echo(dumps(follow_record(update), indent=None))
 
     result = follow_source(logs[0], geo, options, emit)
+    if result.stopped == "interrupted":
+        # Ctrl-C: the final line is out; the exit code says the follow did not end by itself
+        raise KeyboardInterrupt
     if result.reached_target:
         return
     reasons = quality_failures([result.estimate], until_std)
@@ -87,4 +90,5 @@ def run_follow(
                  "target": ""}[result.stopped]
         # quality_failures words the std test after batch --require-std; here it is --until-std
         reasons = [r.replace("--require-std", "--until-std") for r in reasons]
-        raise QualityGateFailed(f"{ended} first; " + "; ".join(reasons))
+        raise QualityGateFailed([f"{ended} first; {reasons[0]}", *reasons[1:]],
+                                where="the final JSON line")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 import click
@@ -22,12 +23,33 @@ EXIT_USAGE = 2
 EXIT_QUALITY = 3
 
 
-class QualityGateFailed(Exception):
-    """Raised by a command whose output is written but whose quality gate failed (exit 3)."""
+#: Longest message line on stderr; longer details belong in the report (and come with -v).
+MAX_MESSAGE = 300
 
-    def __init__(self, reason: str) -> None:
-        self.reason = reason
-        super().__init__(reason)
+
+class QualityGateFailed(Exception):
+    """Raised by a command whose output is written but whose quality gate failed (exit 3).
+
+    ``reason`` is one reason or a sequence of them; the message names the first and counts the
+    rest (the report and the JSON ``quality_gate`` list every one).
+    """
+
+    def __init__(self, reason: str | Sequence[str], *, where: str = "the report") -> None:
+        reasons = [reason] if isinstance(reason, str) else list(reason)
+        self.reasons = reasons
+        self.reason = reasons[0] if len(reasons) == 1 else (
+            f"{reasons[0]} (and {len(reasons) - 1} more: see {where})")
+        super().__init__(self.reason)
+
+
+def short_message(message: str, limit: int = MAX_MESSAGE) -> str:
+    """``message`` on one line of at most ``limit`` characters; the full text goes to the log
+    at info level (``-v``) when it had to be cut."""
+    line = " ".join(message.split())
+    if len(line) <= limit:
+        return line
+    logging.getLogger("lcest.cli").info("full message: %s", line)
+    return line[: limit - 25].rstrip(" ,;") + " ... (-v: the full text)"
 
 
 class _Formatter(logging.Formatter):
@@ -72,7 +94,7 @@ def _register() -> None:
 
 
 def _error_line(message: str) -> None:
-    click.echo(f"lcest: error: {message}", err=True)
+    click.echo(short_message(f"lcest: error: {message}"), err=True)
 
 
 #: Options of the group that users also type after the subcommand (`lcest estimate ... -q`).
@@ -111,7 +133,7 @@ def main(argv: list[str] | None = None) -> Any:
         _error_line("aborted")
         return _exit(EXIT_ERROR)
     except QualityGateFailed as exc:
-        click.echo(f"lcest: quality gate failed: {exc.reason}", err=True)
+        click.echo(short_message(f"lcest: quality gate failed: {exc.reason}"), err=True)
         return _exit(EXIT_QUALITY)
     except LcestError as exc:
         if debug:

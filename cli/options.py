@@ -102,3 +102,21 @@ def make_read_options(topic: str | None, time_source: str, angle_unit: str) -> A
     from lcest.formats import ReadOptions
 
     return ReadOptions(topic=topic, time_source=time_source, angle_unit=angle_unit)  # type: ignore[arg-type]
+
+
+def check_window(start: float | None, end: float | None) -> None:
+    """``--start`` after ``--end`` is a usage error (exit 2), not an empty window."""
+    if start is not None and end is not None and not start < end:
+        raise click.UsageError(f"--start {start:g} s is not before --end {end:g} s")
+
+
+def warn_unused(reason: str, options: dict[str, Any]) -> None:
+    """Warn (stderr) about the options of ``options`` (flag -> value) that were given although
+    they do not apply (``reason`` says why: "only --kind calibration reads it")."""
+    import logging
+
+    given = [name for name, value in options.items() if value not in (None, False)]
+    if given:
+        logging.getLogger("lcest.cli").warning(
+            "%s ignored: %s", ", ".join(given), reason
+        )

@@ -5,7 +5,13 @@ from __future__ import annotations
 import re
 
 import click
-from lcest.cli.options import make_read_options, read_options, solve_options
+from lcest.cli.options import (
+    check_window,
+    make_read_options,
+    read_options,
+    solve_options,
+    warn_unused,
+)
 
 KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
 
@@ -72,6 +78,13 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     from lcest.estimate import EstimateOptions
     from lcest.geometry import load_geometry
 
+    check_window(start, end)
+    if kind != "calibration":
+        warn_unused(f"only --kind calibration reads it (this is --kind {kind})",
+                    {"--calibrated": calibrated, "--reference": reference})
+    if kind not in ("sensing", "calibration"):
+        warn_unused(f"--kind {kind} draws no true points (sensing and calibration do)",
+                    {"--truth": truth})
     if output != "-":
         check_output_path(output, inputs=logs)
         plots.figure_format(output)

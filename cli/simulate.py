@@ -52,6 +52,14 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     from lcest.simulate import simulate as run_simulation
 
     fmt = format_for_path(output, log_format)
+    if log_format is not None and output != "-":
+        implied = {".csv": "csv", ".bag": "bag", ".mcap": "mcap", "": "ros2"}.get(
+            Path(output).suffix.lower())
+        if implied is not None and implied != log_format:
+            raise click.UsageError(
+                f"-o {output} says {implied} but --format says {log_format}; make them agree "
+                "(or drop --format)"
+            )
     if output == "-":
         pass  # CSV on stdout; the summary then goes to stderr
     elif fmt == "ros2":

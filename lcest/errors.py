@@ -20,7 +20,12 @@ class LcestError(Exception):
         super().__init__(str(self))
 
     def __str__(self) -> str:
-        return f"{self.path}: {self.message}" if self.path else self.message
+        if not self.path:
+            return self.message
+        # the path once: a third-party text quoting it again reads its file name there
+        name = os.path.basename(self.path.rstrip(os.sep)) or self.path
+        message = self.message.replace(self.path, name) if name != self.path else self.message
+        return f"{self.path}: {message}"
 
 
 class LogReadError(LcestError):

@@ -391,7 +391,7 @@ def calibration_sections(result: Any) -> list[Section]:
             )
         )
     findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
-    findings += [f"{Path(g.log).name}: {g.words}" for g in result.environment_gaps]
+    findings += [g.words for g in result.environment_gaps]  # the words name the log
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]
     if not findings:

@@ -58,7 +58,8 @@ def mm(metres: Any, *, digits: int = 3, signed: bool = False, unit: bool = True,
     significant digits with ``significant``); ``undetermined`` when not finite or None."""
     if not is_number(metres):
         return UNDETERMINED
-    value = float(metres) * 1000.0 + 0.0
+    value = float(metres) * 1000.0
+    value = (value if significant else round(value, digits)) + 0.0  # no "-0.00"
     sign = "+" if signed else ""
     text = f"{value:{sign}.{digits}g}" if significant else f"{value:{sign}.{digits}f}"
     return f"{text} mm" if unit else text
@@ -70,7 +71,7 @@ def deg(degrees: Any, *, digits: int = 3, signed: bool = False, unit: bool = Tru
     if not is_number(degrees):
         return UNDETERMINED
     sign = "+" if signed else ""
-    value = float(degrees) + 0.0
+    value = (float(degrees) if significant else round(float(degrees), digits)) + 0.0
     text = f"{value:{sign}.{digits}g}" if significant else f"{value:{sign}.{digits}f}"
     return f"{text} deg" if unit else text
 

@@ -71,9 +71,31 @@ def run_cli():
         finally:
             sys.stdout, sys.stderr, sys.stdin = saved
         out.flush()
-        return CliResult(code, out.buffer.getvalue().decode("utf-8"), err.getvalue())
+        result = CliResult(code, out.buffer.getvalue().decode("utf-8"), err.getvalue())
+        if code != 0:
+            check_short_messages(result.stderr)
+        return result
 
     return run
+
+
+#: Longest ``lcest: error:`` / ``quality gate failed`` line (the CLI contract: one short line,
+#: details in the report).
+MAX_MESSAGE = 300
+
+
+def check_short_messages(stderr: str) -> None:
+    """Every failure line on ``stderr`` is at most `MAX_MESSAGE` characters and names each file
+    once: applied to every failing run of the ``run_cli`` fixture (the CLI failure-mode tests)."""
+    import re
+
+    for line in stderr.splitlines():
+        if not line.startswith(("lcest: error:", "lcest: quality gate failed:")):
+            continue
+        assert len(line) <= MAX_MESSAGE, f"{len(line)}-character message: {line[:400]}"
+        paths = re.findall(r"(?<![\w:])/[^\s:;,()'\"]+", line)
+        repeated = {p for p in paths if paths.count(p) > 1}
+        assert not repeated, f"message names {sorted(repeated)} more than once: {line}"
 
 
 # ----------------------------------------------------------------------------------------------
