@@ -94,7 +94,8 @@ def check_short_messages(stderr: str) -> None:
             continue
         assert len(line) <= MAX_MESSAGE, f"{len(line)}-character message: {line[:400]}"
         paths = re.findall(r"(?<![\w:])/[^\s:;,()'\"]+", line)
-        repeated = {p for p in paths if paths.count(p) > 1}
+        # files only (topic names such as /joint_states look like paths too)
+        repeated = {p for p in paths if paths.count(p) > 1 and os.path.exists(p)}
         assert not repeated, f"message names {sorted(repeated)} more than once: {line}"
 
 
