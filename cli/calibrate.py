@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import check_window, make_read_options, read_options
 from lcest.cli.progress import on_terminal, wrote
 
 
 @click.command(
-    epilog="Example: lcest calibrate s1.csv s2.bag s3.mcap ref.csv --geometry ruler.yaml "
-    "--reference ref.yaml -o calibrated.yaml --report calib_report"
+    epilog=examples(
+        "lcest calibrate puma_ref.csv puma_b.bag puma_d.csv --geometry puma_ruler.yaml "
+        "--reference puma_reference.yaml -o calibrated.yaml",
+        "lcest calibrate puma_ref.csv puma_d.csv --geometry puma_ruler.yaml -o cal.yaml --json",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="NOMINAL.yaml",

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import make_read_options, read_options
 
 
-@click.command(epilog="Example: lcest convert session.bag -o session.csv --joints joint1,joint2")
+@click.command(epilog=examples(
+    "lcest convert puma_b.bag -o b.csv", "lcest convert puma_e.mcap -o - --joints joint2,joint3",
+))
 @click.argument("log", metavar="LOG")
 @click.option("-o", "--output", required=True, metavar="OUT.csv", help="Output CSV (- for stdout).")
 @click.option("--joints", default=None, metavar="a,b,..", help="Only these joints, in this order.")

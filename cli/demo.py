@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 
 
-@click.command(epilog="Example: lcest demo -o demo-out")
+@click.command(epilog=examples("lcest demo -o demo-out"))
 @click.option("-o", "--output", "output_dir", default=None, metavar="DIR",
               help="Also write the reports and the calibrated geometry into DIR.")
 def demo(output_dir: str | None) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import (
     POSITIVE_METRES,
     check_window,
@@ -14,7 +15,12 @@ from lcest.cli.options import (
 
 
 @click.command(
-    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json -o report.json"
+    epilog=examples(
+        "lcest estimate puma_e.mcap --geometry puma_true.yaml",
+        "lcest estimate puma_ref.csv puma_b.bag puma_c_ros2 --geometry puma_ruler.yaml --json "
+        "-o report.json",
+        "lcest estimate --follow - --geometry puma_true.yaml --every 400 < puma_d.csv",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")

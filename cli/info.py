@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import make_read_options, read_options
 
 
-@click.command(epilog="Example: lcest info session.bag --json")
+@click.command(epilog=examples(
+    "lcest info puma_b.bag puma_c_ros2 puma_e.mcap", "lcest info puma_ref.csv --json",
+))
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @read_options
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")

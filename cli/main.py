@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import click
+from lcest.cli.examples import examples
 
 from lcest import __version__
 from lcest.errors import LcestError
@@ -72,7 +73,8 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 @click.group(
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
-    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json",
+    epilog=examples("lcest estimate puma_e.mcap --geometry puma_true.yaml --json",
+                    "lcest estimate --help"),
 )
 @click.version_option(__version__, prog_name="lcest")
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-vv for debug).")

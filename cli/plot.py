@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import (
     check_window,
     make_read_options,
@@ -32,7 +33,10 @@ def _parse_size(
 
 
 @click.command(
-    epilog="Example: lcest plot session.mcap --geometry robot.yaml --kind sensing -o sensing.png"
+    epilog=examples(
+        "lcest plot puma_e.mcap --geometry puma_true.yaml --kind sensing -o sensing.png",
+        "lcest plot puma_ref.csv --geometry puma_ruler.yaml --kind residuals -o residuals.svg",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 
 from lcest.schemas import SCHEMAS
 
 
-@click.command(epilog="Example: lcest schema estimate > estimate.schema.json")
+@click.command(epilog=examples("lcest schema estimate > estimate.schema.json"))
 @click.argument("command", type=click.Choice(SCHEMAS), metavar="|".join(SCHEMAS))
 def schema(command: str) -> None:
     """Print the JSON Schema (draft 2020-12) of COMMAND's JSON output on stdout.

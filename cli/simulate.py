@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 
 
 @click.command(
-    epilog="Example: lcest simulate --geometry robot.yaml --truth truth.yaml -o session.mcap "
-    "--samples 2000 --noise-deg 0.02 --seed 1"
+    epilog=examples(
+        "lcest simulate --geometry puma_true.yaml --truth puma_truth.yaml --session ref "
+        "-o session.mcap --samples 2000 --noise-deg 0.02 --seed 1",
+    )
 )
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--truth", "-t", required=True, metavar="TRUTH.yaml",
