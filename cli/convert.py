@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 from lcest.cli.examples import examples
 from lcest.cli.options import make_read_options, read_options
+from lcest.cli.progress import wrote
 
 
 @click.command(epilog=examples(
@@ -27,3 +28,4 @@ def convert(log: str, output: str, joints: str | None, topic: str | None, time_s
     joint_log = read_log(log, make_read_options(topic, time_source, angle_unit))
     selected = None if joints is None else tuple(j.strip() for j in joints.split(",") if j.strip())
     write_wide_csv(joint_log, output, selected)
+    wrote([output])

@@ -11,6 +11,11 @@ from lcest.cli.examples import examples
               help="Also write the reports and the calibrated geometry into DIR.")
 def demo(output_dir: str | None) -> None:
     """Estimate and calibrate on the bundled sample logs and compare with the truth."""
+    from lcest.cli.progress import on_terminal, wrote
+
     from lcest.demo import format_demo, run_demo
 
-    click.echo(format_demo(run_demo(output_dir)))
+    with on_terminal():
+        demo_result = run_demo(output_dir)
+    click.echo(format_demo(demo_result))
+    wrote([output_dir])

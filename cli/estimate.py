@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import click
 from lcest.cli.examples import examples
 from lcest.cli.options import (
@@ -12,6 +14,7 @@ from lcest.cli.options import (
     read_options,
     solve_options,
 )
+from lcest.cli.progress import on_terminal, wrote
 
 
 @click.command(
@@ -119,7 +122,10 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
-    with progress(estimate_many(logs, geo, options, jobs=jobs), len(logs), "estimating") as bar:
+    # one log: its samples as they are read; several: the logs done
+    samples_bar = on_terminal() if len(logs) == 1 else contextlib.nullcontext()
+    with samples_bar, progress(estimate_many(logs, geo, options, jobs=jobs), len(logs),
+                               "logs estimated") as bar:
         for result in bar:
             if result.error is not None:
                 if len(logs) == 1:
@@ -148,7 +154,9 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     if report_dir is not None:
         from lcest.reportdir import write_estimate_report
 
-        write_estimate_report(report_dir, results, geo, options, reasons=reasons)
+        with on_terminal():
+            write_estimate_report(report_dir, results, geo, options, reasons=reasons)
+    wrote([output, report_dir])
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")

@@ -13,6 +13,7 @@ from lcest.cli.options import (
     solve_options,
     warn_unused,
 )
+from lcest.cli.progress import on_terminal, wrote
 
 KIND_CHOICES = ("sensing", "residuals", "calibration", "observability")
 
@@ -104,10 +105,12 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     )
     figure_options = plots.FigureOptions(size=size, dpi=dpi, format=stdout_format)
     truths = plots.truth_points(truth, logs, geo) if truth is not None else None
-    if kind == "calibration":
-        plots.render_calibration(logs, geo, output, options=options,
-                                 figure_options=figure_options, reference=reference,
-                                 calibrated=calibrated, truths=truths)
-        return
-    _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
-    plots.render(kind, traces, output, options=figure_options)
+    with on_terminal():
+        if kind == "calibration":
+            plots.render_calibration(logs, geo, output, options=options,
+                                     figure_options=figure_options, reference=reference,
+                                     calibrated=calibrated, truths=truths)
+        else:
+            _, traces = plots.traces_for_logs(logs, geo, options, truths=truths)
+            plots.render(kind, traces, output, options=figure_options)
+    wrote([output])

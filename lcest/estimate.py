@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from lcest.errors import LcestError, SolverError
 from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
+from lcest.progress import advance
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
@@ -303,8 +304,11 @@ def _estimate_streaming(
     low: NDArray[np.float64] | None = None
     high: NDArray[np.float64] | None = None
     samples = 0
+    read = 0
     for chunk in iter_log_chunks(path, options.read, chunk_messages=chunk_messages):
         last = chunk
+        read += len(chunk)
+        advance("samples read", read)
         if first_ns is None:
             first_ns = int(chunk.stamps_ns[0])
         used = chunk.window(options.start_s, options.end_s, origin_ns=first_ns)

@@ -141,7 +141,7 @@ def test_calibration_reference_is_checked_as_for_calibrate(run_cli, session, tmp
 def test_help_has_an_example(run_cli):
     result = run_cli("plot", "--help")
     assert result.exit_code == 0
-    assert "Example: lcest plot" in result.stdout
+    assert "  lcest plot puma_e.mcap" in result.stdout
 
 
 SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"

@@ -119,7 +119,7 @@ def test_unreachable_motion_is_one_line(run_cli, files):
 def test_help_has_an_example(run_cli):
     result = run_cli("simulate", "--help")
     assert result.exit_code == 0
-    assert "Example: lcest simulate --geometry" in result.stdout
+    assert "  lcest simulate --geometry puma_true.yaml" in result.stdout
 
 
 def test_csv_to_stdout(run_cli, files):
