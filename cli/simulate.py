@@ -76,7 +76,7 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts there are
-    truth_file = load_truth(truth)
+    truth_file = load_truth(truth, package_dirs=geo.package_dirs)
     options = SimulationOptions(samples=samples, noise_deg=noise_deg, seed=seed,
                                 approach_s=approach, outliers=outliers)
     simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)

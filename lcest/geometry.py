@@ -563,16 +563,7 @@ def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> G
     base_dir = file.parent
     robot_spec = check.text(data["robot"], "robot")
 
-    dirs_value = data.get("package_dirs") or []
-    if not isinstance(dirs_value, list):
-        raise check.fail("package_dirs", f"expected a list of folders, got "
-                         f"{_type_name(dirs_value)}")
-    package_dirs = []
-    for i, entry in enumerate(dirs_value):
-        folder = _resolve(base_dir, check.text(entry, f"package_dirs[{i}]"))
-        if not folder.is_dir():
-            raise check.fail(f"package_dirs[{i}]", f"folder {folder} not found")
-        package_dirs.append(folder.resolve())
+    package_dirs = _package_dirs(check, data.get("package_dirs"), base_dir)
 
     names_value = data.get("joint_names") or {}
     if not isinstance(names_value, dict):
@@ -788,3 +779,30 @@ def write_geometry(
     with atomic_open(target) as stream:
         stream.write(text)
     return target
+
+
+def _package_dirs(check: _Checker, value: Any, base_dir: Path) -> list[Path]:
+    """``package_dirs:`` (folders relative to the YAML file) as absolute paths."""
+    dirs_value = value or []
+    if not isinstance(dirs_value, list):
+        raise check.fail("package_dirs", f"expected a list of folders, got "
+                         f"{_type_name(dirs_value)}")
+    package_dirs = []
+    for i, entry in enumerate(dirs_value):
+        folder = _resolve(base_dir, check.text(entry, f"package_dirs[{i}]"))
+        if not folder.is_dir():
+            raise check.fail(f"package_dirs[{i}]", f"folder {folder} not found")
+        package_dirs.append(folder.resolve())
+    return package_dirs
+
+
+def parse_package_dirs(path: Path | None, value: Any, base_dir: Path) -> list[Path]:
+    """A ``package_dirs:`` list of another YAML file (a truth file), validated like here."""
+    return _package_dirs(_Checker(path or Path("<truth>")), value, base_dir)
+
+
+def parse_shape(path: Path | None, value: Any, key: str, base_dir: Path,
+                package_dirs: Sequence[Path] = ()) -> Shape:
+    """A ``shape:`` mapping of another YAML file (a truth file), validated exactly as in a
+    geometry file: did-you-mean for keys and types, meshes by path or ``package://``."""
+    return _shape(_Checker(path or Path("<truth>")), value, key, base_dir, package_dirs)

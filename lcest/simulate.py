@@ -68,6 +68,7 @@ The same seed gives the same log.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import logging
 import math
 import os
@@ -80,7 +81,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, SolverError
-from lcest.geometry import SHAPE_KEYS, rpy_matrix
 from lcest.shapes import (
     Box,
     Capsule,
@@ -275,7 +275,7 @@ def _plain(vector: FloatArray) -> list[float]:
 
 
 # ------------------------------------------------------------------------- truth file parsing
-_TOP_KEYS = ("lcest", "rate_hz", "start_time", "sessions")
+_TOP_KEYS = ("lcest", "rate_hz", "start_time", "package_dirs", "sessions")
 _SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs")
 _MOTION_KEYS = ("start", "sweep", "solve", "cycles")
 _ENV_KEYS = ("point", "plane", "line", "touch")
@@ -299,7 +299,9 @@ class _Parser:
         for name in value:
             if name not in allowed:
                 where = f"{key}.{name}" if key else str(name)
-                raise self.fail(where, f"unknown key; expected one of {', '.join(allowed)}")
+                close = difflib.get_close_matches(str(name), list(allowed), n=1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                raise self.fail(where, f"unknown key{hint}; expected one of {', '.join(allowed)}")
         for name in required:
             if name not in value:
                 raise self.fail(key or "top level", f"missing required key {name!r}")
@@ -329,58 +331,12 @@ class _Parser:
             vector = vector / norm
         return vector
 
-    def shape(self, value: object, key: str, base_dir: Path) -> Shape:
-        if not isinstance(value, dict) or "type" not in value:
-            raise self.fail(key, "expected a mapping with a 'type'")
-        kind = value["type"]
-        if kind not in SHAPE_KEYS:
-            raise self.fail(f"{key}.type", f"unknown shape {kind!r}; expected one of "
-                            f"{', '.join(SHAPE_KEYS)}")
-        keys = SHAPE_KEYS[kind]
-        required = tuple(k for k in keys if k not in ("origin", "scale"))
-        body = self.mapping(value, key, ("type", *keys), ("type", *required))
-        if kind == "edge":
-            return Edge(self.vector(body["point"], f"{key}.point"),
-                        self.vector(body["direction"], f"{key}.direction", direction=True))
-        if kind == "face":
-            return Face(self.vector(body["point"], f"{key}.point"),
-                        self.vector(body["normal"], f"{key}.normal", direction=True))
-        if kind == "point":
-            return Point(self.vector(body["point"], f"{key}.point"))
-        if kind == "capsule":
-            return Capsule(
-                self.vector(body["point"], f"{key}.point"),
-                self.vector(body["direction"], f"{key}.direction", direction=True),
-                self.number(body["length"], f"{key}.length", positive=True),
-                self.number(body["radius"], f"{key}.radius", positive=True),
-            )
-        if kind == "sphere":
-            return Sphere(self.vector(body["center"], f"{key}.center"),
-                          self.number(body["radius"], f"{key}.radius", positive=True))
-        if kind == "box":
-            size = self.vector(body["size"], f"{key}.size")
-            if np.any(size <= 0):
-                raise self.fail(f"{key}.size", "side lengths must be positive")
-            origin = self.mapping(body.get("origin", {}), f"{key}.origin", ("xyz", "rpy"))
-            xyz = self.vector(origin.get("xyz", [0, 0, 0]), f"{key}.origin.xyz")
-            rpy = self.vector(origin.get("rpy", [0, 0, 0]), f"{key}.origin.rpy")
-            return Box(size, rpy_matrix(rpy), xyz)
-        file_value = body["file"]
-        if not isinstance(file_value, str):
-            raise self.fail(f"{key}.file", f"expected a file name, got {_kind(file_value)}")
-        mesh_file = Path(file_value) if Path(file_value).is_absolute() else base_dir / file_value
-        if not mesh_file.is_file():
-            raise self.fail(f"{key}.file", f"mesh file {mesh_file} not found")
-        scale_value = body.get("scale", 1.0)
-        scale = (
-            np.full(3, self.number(scale_value, f"{key}.scale", positive=True))
-            if not isinstance(scale_value, list)
-            else self.vector(scale_value, f"{key}.scale")
-        )
-        origin = self.mapping(body.get("origin", {}), f"{key}.origin", ("xyz", "rpy"))
-        xyz = self.vector(origin.get("xyz", [0, 0, 0]), f"{key}.origin.xyz")
-        rpy = self.vector(origin.get("rpy", [0, 0, 0]), f"{key}.origin.rpy")
-        return Mesh(mesh_file, scale, rpy_matrix(rpy), xyz)
+    def shape(self, value: object, key: str, base_dir: Path,
+              package_dirs: Sequence[Path] = ()) -> Shape:
+        """A shape, validated as in a geometry file (`lcest.geometry.parse_shape`)."""
+        from lcest.geometry import parse_shape
+
+        return parse_shape(self.path, value, key, base_dir, package_dirs)
 
 
 def _kind(value: object) -> str:
@@ -393,19 +349,27 @@ def _kind(value: object) -> str:
     return f"{type(value).__name__} {value!r}"
 
 
-def load_truth(path: str | os.PathLike[str]) -> Truth:
-    """Read and validate a truth file (`GeometryError` naming the file and key on any problem)."""
+def load_truth(path: str | os.PathLike[str], package_dirs: Sequence[Path] = ()) -> Truth:
+    """Read and validate a truth file (`GeometryError` naming the file and key on any problem).
+
+    ``package_dirs`` (the geometry file's) resolve ``package://`` mesh files after the truth
+    file's own ``package_dirs:``.
+    """
     from lcest.geometry import load_yaml_file
 
     data = load_yaml_file(Path(path), "truth")
-    return truth_from_dict(data, Path(path))
+    return truth_from_dict(data, Path(path), package_dirs=package_dirs)
 
 
-def truth_from_dict(data: Mapping[str, Any], path: Path | None = None) -> Truth:
+def truth_from_dict(data: Mapping[str, Any], path: Path | None = None, *,
+                    package_dirs: Sequence[Path] = ()) -> Truth:
     """Validate the parsed YAML of a truth file (also used by scripts that build truths in code).
 
     Joint names are checked against the robot later, in `simulate`, where the model is known.
+    Shapes are validated as in a geometry file (`lcest.geometry.parse_shape`).
     """
+    from lcest.geometry import parse_package_dirs
+
     parser = _Parser(path)
     top = parser.mapping(dict(data), "", _TOP_KEYS, ("lcest", "sessions"))
     if top["lcest"] != 1:
@@ -417,8 +381,9 @@ def truth_from_dict(data: Mapping[str, Any], path: Path | None = None) -> Truth:
     if not isinstance(sessions_value, list) or not sessions_value:
         raise parser.fail("sessions", f"expected a non-empty list, got {_kind(sessions_value)}")
     base_dir = path.parent if path is not None else Path()
+    dirs = [*parse_package_dirs(path, top.get("package_dirs"), base_dir), *package_dirs]
     sessions = tuple(
-        _parse_session(parser, value, f"sessions[{i}]", i, base_dir)
+        _parse_session(parser, value, f"sessions[{i}]", i, base_dir, dirs)
         for i, value in enumerate(sessions_value)
     )
     names = [s.name for s in sessions]
@@ -429,7 +394,7 @@ def truth_from_dict(data: Mapping[str, Any], path: Path | None = None) -> Truth:
 
 
 def _parse_session(parser: _Parser, value: object, key: str, index: int,
-                   base_dir: Path) -> SessionTruth:
+                   base_dir: Path, package_dirs: Sequence[Path] = ()) -> SessionTruth:
     body = parser.mapping(value, key, _SESSION_KEYS, ("environment", "motion"))
     name = body.get("name", f"session{index + 1}")
     if not isinstance(name, str) or not name:
@@ -437,7 +402,8 @@ def _parse_session(parser: _Parser, value: object, key: str, index: int,
     contact = body.get("contact")
     if contact is not None and not isinstance(contact, str):
         raise parser.fail(f"{key}.contact", f"expected a contact name, got {_kind(contact)}")
-    shape = parser.shape(body["shape"], f"{key}.shape", base_dir) if "shape" in body else None
+    shape = (parser.shape(body["shape"], f"{key}.shape", base_dir, package_dirs)
+             if "shape" in body else None)
     environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
     motion = _parse_motion(parser, body["motion"], f"{key}.motion")
     extra = _joint_values(parser, body.get("extra_joints", {}), f"{key}.extra_joints")

@@ -285,7 +285,8 @@ def _valid() -> dict:
 @pytest.mark.parametrize(
     "edit,message",
     [
-        (lambda d: d.update(rate=100), r"rate: unknown key; expected one of lcest, rate_hz"),
+        (lambda d: d.update(rate=100),
+         r"rate: unknown key \(did you mean rate_hz\?\); expected one of lcest, rate_hz"),
         (lambda d: d["sessions"][0].update(enviroment={}), r"sessions\[0\]\.enviroment: unknown"),
         (lambda d: d["sessions"][0]["motion"].update(sweeps={}),
          r"sessions\[0\]\.motion\.sweeps: unknown key"),
@@ -297,9 +298,9 @@ def _valid() -> dict:
          r"sessions\[0\]\.environment: give exactly one"),
         (lambda d: d["sessions"][0].update(shape={"type": "edge", "point": [0, 0, 0],
                                                   "direction": [0, 0, 0]}),
-         r"sessions\[0\]\.shape\.direction: direction has zero length"),
+         r"sessions\[0\]\.shape\.direction: zero-length direction"),
         (lambda d: d["sessions"][0].update(shape={"type": "blob"}),
-         r"sessions\[0\]\.shape\.type: unknown shape 'blob'"),
+         r"sessions\[0\]\.shape\.type: unknown shape type 'blob'"),
         (lambda d: d.update(sessions=[]), r"sessions: expected a non-empty list"),
         (lambda d: d.pop("sessions"), r"missing required key 'sessions'"),
         (lambda d: d.update(lcest=2), r"lcest: unsupported"),
