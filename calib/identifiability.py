@@ -30,6 +30,8 @@ from lcest.calib.params import ShapeModel
 from lcest.calib.problem import CalibrationProblem, Slot
 from numpy.typing import NDArray
 
+from lcest import units
+
 FloatArray = NDArray[np.float64]
 
 #: Per-sample information (in prior-whitened units, averaged within each log) a direction needs
@@ -452,4 +454,4 @@ def correlated_pairs(
 
 
 def _vec(v: FloatArray) -> str:
-    return "(" + ", ".join(f"{x:.2f}" for x in np.asarray(v) + 0.0) + ")"
+    return units.vector(v, digits=2, signed=False)

@@ -89,14 +89,17 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
         f"{where}: {len(simulated.stamps_ns)} samples ({int(simulated.in_contact.sum())} in "
         f"contact, {int(simulated.outlier.sum())} outliers) of session {simulated.session}; "
         f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
-        f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m",
+        f"against {kind} {_fmt(value, kind)}; largest contact error "
+        f"{simulated.max_contact_error:.1e} m",
         err=output == "-",
     )
 
 
-def _fmt(value: object) -> str:
+def _fmt(value: object, key: str) -> str:
+    """A truth feature with its units: lengths in m, unit vectors (normal, direction) bare."""
     if isinstance(value, dict):
-        return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items()) + "}"
+        return "{" + ", ".join(f"{k}: {_fmt(v, k)}" for k, v in value.items()) + "}"
+    unit = "" if key in ("normal", "direction") else " m"
     if isinstance(value, list):
-        return "[" + ", ".join(f"{float(v):.6f}" for v in value) + "]"
-    return f"{float(value):.6f}"  # type: ignore[arg-type]
+        return "[" + ", ".join(f"{float(v):.6f}" for v in value) + "]" + unit
+    return f"{float(value):.6f}{unit}"  # type: ignore[arg-type]

@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.shapes import Edge, Face, Point, Shape
 
 if TYPE_CHECKING:
@@ -463,7 +464,7 @@ def describe_bias(found: PointBias, std: FloatArray) -> str:
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(std > 0.0, np.abs(found.bias) / std, 0.0)
     size = float(np.linalg.norm(found.bias))
-    amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
+    amount = units.mm(size, significant=True)  # mm like every length in the table
     worst = int(np.argmax(ratio))
     if not found.trusted:
         return (

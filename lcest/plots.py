@@ -187,9 +187,10 @@ class FigureOptions:
 
 
 def fmt_vector(vector: Any, digits: int = 2) -> str:
-    """``(+0.71, +0.00, -0.71)``: rounded first, so no ``-0.00`` appears."""
-    rounded = np.round(np.asarray(vector, dtype=np.float64), digits) + 0.0
-    return "(" + ", ".join(f"{v:+.{digits}f}" for v in rounded) + ")"
+    """``(+0.71, +0.00, -0.71)``: rounded first, so no ``-0.00`` appears (`lcest.units`)."""
+    from lcest import units
+
+    return units.vector(vector, digits=digits)
 
 
 def chi2_quantile(confidence: float, dof: int) -> float:

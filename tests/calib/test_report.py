@@ -80,17 +80,22 @@ def test_plane_change_is_an_offset_in_metres_and_a_tilt_in_degrees(
         assert entry["leave_one_out"]["distance_to_calibrated"] == pytest.approx(abs(loo["offset"]))
 
 
+def _mm2(metres: float) -> str:
+    """Millimetres to 2 decimals, signed, rounded first (never "-0.00")."""
+    return f"{round(metres * 1000, 2) + 0.0:+.2f}"
+
+
 def test_text_and_report_tables_name_each_unit(plane_result: CalibrationResult) -> None:
     text = render_text(plane_result)
     documents = [log_document(item) for item in plane_result.logs]
     assert re.search(r"\bmoved\b.*rms before mm +rms after mm +LOO", text)
     for entry in documents:
         change = entry["change"]
-        cell = f"offset {change['offset'] * 1000:+.2f} mm, tilt {change['tilt_deg']:.3f} deg"
+        cell = f"offset {_mm2(change['offset'])} mm, tilt {change['tilt_deg']:.3f} deg"
         line = next(row for row in text.splitlines() if row.startswith(entry["log"]))
         assert cell in line
         loo = entry["leave_one_out"]["change_from_calibrated"]
-        assert line.endswith(f"offset {loo['offset'] * 1000:+.2f} mm, tilt {loo['tilt_deg']:.3f} deg")
+        assert line.endswith(f"offset {_mm2(loo['offset'])} mm, tilt {loo['tilt_deg']:.3f} deg")
     section = next(s for s in calibration_sections(plane_result) if s.title == "Contact points per log")
     rows = section.tables[0].rows
     for row, item, entry in zip(rows, plane_result.logs, documents):
