@@ -16,31 +16,17 @@ import jsonschema
 import pytest
 
 from lcest.schemas import SCHEMAS, load_schema
+from tests.conftest import FOREARM_CAPSULE, FOREARM_EDGE_GEOMETRY, FOREARM_FACE_AND_PROBE
 
 SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
 
-#: Point, plane and line environments, a linear and a nonlinear (capsule) pair, on PUMA link 3/6.
-GEOMETRY = """\
-lcest: 1
-robot: puma560
-contacts:
-  - name: forearm_edge
-    link: link3
-    shape: {type: edge, point: [0.06, -0.045, 0.0], direction: [0, 0, 1]}
-    environment: point
-  - name: probe
-    link: link6
-    shape: {type: point, point: [0.0, 0.0, 0.1]}
-    environment: plane
+#: Point, plane and line environments, linear pairs and a nonlinear one (the capsule).
+GEOMETRY = FOREARM_EDGE_GEOMETRY + FOREARM_FACE_AND_PROBE + """\
   - name: probe_line
     link: link6
     shape: {type: point, point: [0.0, 0.0, 0.1]}
     environment: line
-  - name: forearm_capsule
-    link: link3
-    shape: {type: capsule, point: [0, 0, 0], direction: [0, 0, 1], length: 0.43, radius: 0.05}
-    environment: point
-"""
+""" + FOREARM_CAPSULE
 
 
 def _validator(name: str) -> jsonschema.Draft202012Validator:
@@ -64,7 +50,6 @@ def geometry(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def estimate_outputs(tmp_path_factory: pytest.TempPathFactory, geometry: Path) -> dict:
     """estimate --json, -o, --report and --jsonl of one sample log (one run each)."""
-    from tests.conftest import CliResult  # noqa: F401  (the run_cli fixture is function-scoped)
     from lcest.cli.main import main
 
     folder = tmp_path_factory.mktemp("estimate_outputs")
@@ -117,9 +102,11 @@ def test_estimate_document_kinds_validate_and_agree(estimate_outputs: dict) -> N
     assert estimate_outputs["output"] == estimate_outputs["json"]
     assert estimate_outputs["report"] == estimate_outputs["json"]
     gate = estimate_outputs["json"]["quality_gate"]
-    assert gate["passed"] is False and len(gate["reasons"]) == 2
+    assert gate["passed"] is False
+    assert {r.split(": ")[1] for r in gate["reasons"]} >= {"probe_line", "forearm_capsule"}
     contacts = {c["name"]: c for c in estimate_outputs["json"]["results"][0]["contacts"]}
-    assert set(contacts) == {"forearm_edge", "probe", "probe_line", "forearm_capsule"}
+    assert set(contacts) == {"forearm_edge", "forearm_face", "probe", "probe_line",
+                             "forearm_capsule"}
     assert "plane" in contacts["probe"] and "line" in contacts["probe_line"]
     # undetermined is null (not a string, not a huge number)
     assert None in contacts["forearm_capsule"]["std"]
