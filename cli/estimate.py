@@ -82,7 +82,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         return
     from dataclasses import replace
 
-    from lcest.cli.main import QualityGateFailed
+    from lcest.cli.main import QualityGateFailed, short_message
 
     from lcest.atomic import atomic_open, check_output_folder, check_output_path
     from lcest.errors import LcestError
@@ -130,7 +130,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             if result.error is not None:
                 if len(logs) == 1:
                     raise LcestError(None, result.error)
-                click.echo(f"lcest: error: {result.error}", err=True)
+                click.echo(short_message(f"lcest: error: {result.error}"), err=True)
                 results.append(result)
             else:
                 gate = quality_failures([result], require_std)

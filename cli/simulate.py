@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 from lcest.cli.examples import examples
+from lcest.cli.progress import on_terminal
 
 
 @click.command(
@@ -79,9 +80,10 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     truth_file = load_truth(truth, package_dirs=geo.package_dirs)
     options = SimulationOptions(samples=samples, noise_deg=noise_deg, seed=seed,
                                 approach_s=approach, outliers=outliers)
-    simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)
-    written = write_simulated(simulated, output, format=fmt, topic=topic,
-                              ros2_storage=ros2_storage)
+    with on_terminal():
+        simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)
+        written = write_simulated(simulated, output, format=fmt, topic=topic,
+                                  ros2_storage=ros2_storage)
     feature = simulated.environment.to_yaml()
     (kind, value), = feature.items()
     where = "stdout" if output == "-" else written

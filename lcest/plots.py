@@ -805,8 +805,10 @@ def _summary(estimate: ContactEstimate, width: int = 130) -> str:
     """One or two lines: the estimate with its std, and the identifiability verdict if negative."""
     import textwrap
 
+    from lcest import units
+
     if estimate.position is not None:
-        std = ", ".join("∞" if not np.isfinite(s) else f"{s * 1000:.2g}" for s in estimate.std)
+        std = ", ".join(units.mm(s, digits=2, unit=False, significant=True) for s in estimate.std)
         text = f"estimate {fmt_vector(estimate.position, 4)} m, std ({std}) mm per world axis"
     elif estimate.plane is not None:
         n, h = estimate.plane

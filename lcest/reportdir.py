@@ -346,7 +346,8 @@ def write_estimate_report(
     summary = [
         f"{len(results)} log(s), {ok} estimated; {len(contacts)} contact estimate(s), "
         f"{sum(1 for c in contacts if c.identifiable)} identifiable. Geometry: "
-        f"{geometry.path}. Positions are world-frame metres; std per world axis.",
+        f"{geometry.path}. Positions are world-frame metres; std per world axis for points, "
+        "as offsets (mm) and tilts (deg) for planes and lines.",
     ]
     document = Document("lcest estimate report", summary, estimate_sections(results))
     return write_report_folder(

@@ -81,6 +81,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import GeometryError, SolverError
+from lcest.progress import tracked
 from lcest.shapes import (
     Box,
     Capsule,
@@ -918,7 +919,7 @@ def _contact_phase(plan: _Plan, samples: int, path: Path | None,
     knots_tau = np.linspace(0.0, 1.0, min(max(samples, MIN_KNOTS), MAX_KNOTS))
     knots = configurations(knots_tau)
     previous = [plan.start[solve], plan.start[solve]]
-    for i in range(knots_tau.size):
+    for i in tracked(range(knots_tau.size), knots_tau.size, "solving the contact"):
         # Linear extrapolation from the last two solutions keeps Newton on the same branch.
         knots[i, solve] = 2.0 * previous[-1] - previous[-2]
         solved, remaining = constraint.project(knots[i:i + 1])
@@ -945,7 +946,8 @@ def _contact_phase(plan: _Plan, samples: int, path: Path | None,
     values[:, solve] = CubicSpline(knots_tau, knots[:, solve], axis=0)(tau)
     if samples <= POLISH_LIMIT:
         worst = 0.0
-        for start in range(0, samples, _POLISH_BLOCK):
+        blocks = range(0, samples, _POLISH_BLOCK)
+        for start in tracked(blocks, len(blocks), "polishing samples"):
             block = slice(start, start + _POLISH_BLOCK)
             values[block], remaining = constraint.project(values[block])
             worst = max(worst, float(remaining.max()))
