@@ -18,4 +18,4 @@ def demo(output_dir: str | None) -> None:
     with on_terminal():
         demo_result = run_demo(output_dir)
     click.echo(format_demo(demo_result))
-    wrote([output_dir])
+    wrote(list(demo_result.outputs))

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from lcest import units
+
 SAMPLES_PACKAGE = "lcest.sample_logs"
 
 
@@ -174,17 +176,17 @@ def format_demo(result: DemoResult) -> str:
         f"  {'session':8} {'log':16} {'ruler geometry':>15} {'true geometry':>15} {'calibrated':>12}",
     ]
     for c in result.sessions:
-        calibrated = "n/a" if c.calibrated_error is None else f"{c.calibrated_error * 1000:.1f} mm"
+        calibrated = "n/a" if c.calibrated_error is None else units.mm(c.calibrated_error, digits=1)
         lines.append(
-            f"  {c.session:8} {c.log:16} {c.ruler_error * 100:12.1f} cm "
-            f"{c.true_error * 1000:12.3f} mm {calibrated:>12}"
+            f"  {c.session:8} {c.log:16} {units.mm(c.ruler_error, digits=1):>15} "
+            f"{units.mm(c.true_error):>15} {calibrated:>12}"
         )
     ruler_errors = [c.ruler_error for c in result.sessions]
     true_errors = [c.true_error for c in result.sessions]
     lines += [
         "",
-        f"  ruler geometry: off by {min(ruler_errors) * 100:.1f}-{max(ruler_errors) * 100:.1f} cm "
-        "(the paper measured 3.4 cm)",
+        f"  ruler geometry: off by {min(ruler_errors) * 1000:.0f}-{max(ruler_errors) * 1000:.0f} mm "
+        "(the paper measured 34 mm)",
         f"  true geometry:  within {max(true_errors) * 1000:.2f} mm; the reported std is "
         f"{max(c.true_std for c in result.sessions) * 1000:.3f} mm at most",
     ]
@@ -192,5 +194,4 @@ def format_demo(result: DemoResult) -> str:
     if after:
         lines.append(f"  calibrated:     within {max(after) * 1000:.1f} mm (the paper reached 4 mm)")
     lines.extend(f"  note: {n}" for n in result.calibration_notes)
-    lines.extend(f"  wrote {o}" for o in result.outputs)
     return "\n".join(lines)
