@@ -295,13 +295,15 @@ def log_document(item: LogResult) -> dict[str, Any]:
             "change_from_calibrated": change_document(loo),
             "rms": _finite(item.loo_rms),
         }
+    out["fit"] = None if item.fit is None else item.fit.to_json()
     return out
 
 
-def calibration_gate(result: CalibrationResult) -> list[str]:
+def calibration_gate(result: CalibrationResult, *, allow_misfit: bool = False) -> list[str]:
     """Reasons calibrate's quality gate fails (empty when it passes): the fit did not converge,
-    a parameter named in ``--free`` was not determined, or a log's contact point is undetermined
-    (a robot at rest: not a calibration anyone should use)."""
+    a parameter named in ``--free`` was not determined, a log's contact point is undetermined
+    (a robot at rest: not a calibration anyone should use), or (unless ``allow_misfit``) a log's
+    residuals do not fit the noise model."""
     reasons = []
     if not result.converged:
         reasons.append(f"the fit did not converge ({result.message})")
@@ -311,6 +313,11 @@ def calibration_gate(result: CalibrationResult) -> list[str]:
             f"prior: {', '.join(result.undetermined_explicit)}"
         )
     reasons.extend(gap.words for gap in result.environment_gaps)  # the words name the log
+    if not allow_misfit:
+        reasons.extend(
+            f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+            for item in result.logs if item.fit is not None and not item.fit.consistent
+        )
     return reasons
 
 
@@ -334,11 +341,13 @@ def parameter_status(p: ParameterResult, result: CalibrationResult) -> str:
     return "refined" if combination is None else f"refined (combination held: {combination})"
 
 
-def result_document(result: CalibrationResult, output: str | None = None) -> dict[str, Any]:
+def result_document(result: CalibrationResult, output: str | None = None, *,
+                    reasons: Sequence[str] | None = None) -> dict[str, Any]:
     """The calibration document: ``lcest calibrate --json`` and a report folder's report.json.
 
-    Schema: ``lcest schema calibrate`` (`lcest/schemas/calibrate.json`).  Undetermined values
-    (an infinite std) are null.
+    ``reasons``: the quality gate's failures when the caller has them (else
+    `calibration_gate`).  Schema: ``lcest schema calibrate`` (`lcest/schemas/calibrate.json`).
+    Undetermined values (an infinite std) are null.
     """
     ident = result.identifiability
     parameters = []
@@ -360,7 +369,8 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             "note": p.note or None,
         }
         parameters.append(entry)
-    reasons = calibration_gate(result)
+    if reasons is None:
+        reasons = calibration_gate(result)
     return {
         "lcest": SCHEMA_VERSION,
         "calibration": {
@@ -408,7 +418,8 @@ def result_document(result: CalibrationResult, output: str | None = None) -> dic
             },
         },
         "logs": [log_document(item) for item in result.logs],
-        "quality_gate": {"passed": not reasons, "reasons": reasons},
+        "excluded": [log_document(item) for item in result.excluded],
+        "quality_gate": {"passed": not reasons, "reasons": list(reasons)},
     }
 
 
@@ -490,6 +501,7 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{Path(item.log).name:<28} {item.contact:<14} {shift:>{width}} "
             f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
+    lines.extend(fit_lines(result))
     notes = [p.note for p in result.parameters if p.free and p.note]
     if notes:
         lines.append("")
@@ -508,6 +520,15 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
         for a, b, rho in result.correlations[:10]:
             lines.append(f"  {a} ~ {b}: {rho:+.3f}")
     return "\n".join(lines) + "\n"
+
+
+def fit_lines(result: CalibrationResult) -> list[str]:
+    """The misfit test's findings (`lcest.fit`): logs left out of the fit, logs that fail."""
+    lines = [f"{Path(item.log).name}: {item.fit.verdict()}; left out of the fit"
+             for item in result.excluded if item.fit is not None]
+    lines += [f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+              for item in result.logs if item.fit is not None and not item.fit.consistent]
+    return ["", *lines] if lines else []
 
 
 def write_report(directory: Path, result: CalibrationResult, output: str | None) -> None:

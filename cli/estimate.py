@@ -8,6 +8,8 @@ import click
 from lcest.cli.examples import examples
 from lcest.cli.options import (
     POSITIVE_METRES,
+    POSITIVE_NEWTONS,
+    Vector3,
     check_window,
     make_read_options,
     progress,
@@ -31,6 +33,12 @@ from lcest.cli.progress import on_terminal, wrote
 @solve_options()
 @click.option("--require-std", type=POSITIVE_METRES, default=None,
               metavar="M", help="Exit 3 when any std exceeds M metres.")
+@click.option("--allow-misfit", is_flag=True,
+              help="Do not fail the quality gate (exit 3) when the residuals do not fit the "
+              "joint-noise model; the verdict is still printed.")
+@click.option("--joint-noise", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="DEG", help="Joint noise std you know (deg; mm for prismatic joints): the "
+              "misfit test also checks the residuals' size against it.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON document on stdout.")
 @click.option("--jsonl", "as_jsonl", is_flag=True, help="One JSON object per log per line.")
 @click.option("-o", "--output", default=None, metavar="REPORT.json",
@@ -52,17 +60,36 @@ from lcest.cli.progress import on_terminal, wrote
               help="With --follow: stop after S seconds without new data.")
 @click.option("--poll", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
               help="With --follow: seconds between checks of a file for new data (default 0.1).")
+@click.option("--force", type=POSITIVE_NEWTONS, default=None, metavar="N",
+              help="Per contact: joint torques commanding N newtons at the estimated point, and "
+              "the force error its 95 % position uncertainty implies (JSON 'impact').")
+@click.option("--force-direction", type=Vector3(nonzero=True), default=None, metavar="X,Y,Z",
+              help="With --force: the force's world direction (default: the contact normal, "
+              "where the shape defines one).")
+@click.option("--at", "at_s", type=float, default=None, metavar="T",
+              help="With --force: the configuration at T s from log start (default: the "
+              "window's last sample).")
+@click.option("--urdf-out", default=None, metavar="ROBOT.urdf",
+              help="Write the robot's URDF plus a fixed frame contact_NAME per contact at its "
+              "estimated link point (one LOG).")
+@click.option("--dask", "dask_address", default=None, metavar="ADDRESS",
+              help="Estimate the logs on this dask.distributed scheduler (tcp://host:8786) "
+              "instead of local processes; needs pip install 'lcest[dask]'.")
 @read_options
 def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: float | None,
              end: float | None, sigma: float | None, loss: str, f_scale: float | None,
-             require_std: float | None, as_json: bool, as_jsonl: bool, output: str | None,
+             require_std: float | None, allow_misfit: bool, joint_noise: float | None,
+             as_json: bool, as_jsonl: bool, output: str | None,
              report_dir: str | None, jobs: int, follow: bool, every: int | None, every_s: float | None,
              until_std: float | None, timeout: float | None, poll: float | None,
+             force: float | None, force_direction: tuple[float, float, float] | None,
+             at_s: float | None, urdf_out: str | None, dask_address: str | None,
              topic: str | None, time_source: str, angle_unit: str) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
-    solver did not converge, or a std exceeds --require-std.
+    solver did not converge, the residuals do not fit the joint-noise model (the geometry does
+    not fit the log; --allow-misfit keeps exit 0), or a std exceeds --require-std.
 
     With --follow, LOG is one growing CSV or mcap file (or - for CSV on stdin); the linear
     estimates are updated from running sums and printed as one JSON line per update.
@@ -77,7 +104,9 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             unsupported={"--start": start, "--end": end, "--f-scale": f_scale,
                          "--loss": None if loss == "linear" else loss,
                          "--require-std": require_std, "--json": as_json, "-o": output,
-                         "--jobs": None if jobs == 1 else jobs, "--report": report_dir},
+                         "--allow-misfit": allow_misfit, "--joint-noise": joint_noise,
+                         "--jobs": None if jobs == 1 else jobs, "--report": report_dir,
+                         "--force": force, "--urdf-out": urdf_out, "--dask": dask_address},
         )
         return
     from dataclasses import replace
@@ -111,21 +140,42 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         check_output_path(output, inputs=logs)
     if report_dir is not None:
         check_output_folder(report_dir)
+    if force is None and (force_direction is not None or at_s is not None):
+        raise click.UsageError("--force-direction and --at need --force N")
+    if urdf_out is not None:
+        if len(logs) != 1:
+            raise click.UsageError("--urdf-out writes the frames of one log; give one LOG")
+        check_output_path(urdf_out, inputs=logs)
+    if dask_address is not None and jobs > 1:
+        raise click.UsageError("--dask and --jobs are exclusive: the scheduler's workers run "
+                               "the logs")
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts
+    impact = None
+    if force is not None:
+        from lcest.estimate import selected_contacts
+        from lcest.impact import ImpactRequest, direction_required
+
+        needs = [c.name for c in selected_contacts(geo, contact) if direction_required(c)]
+        if needs and force_direction is None:
+            raise click.UsageError(
+                f"--force: contact(s) {', '.join(needs)} define no contact normal; give "
+                "--force-direction x,y,z"
+            )
+        impact = ImpactRequest(force, force_direction, at_s)
     options = EstimateOptions(
         read=make_read_options(topic, time_source, angle_unit),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
-        f_scale=f_scale,
+        f_scale=f_scale, joint_noise=joint_noise, impact=impact,
     )
     notes = geometry_uncertainty_notes(geo, contact)
     results: list[LogEstimate] = []
     reasons: list[str] = []
+    runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
     # one log: its samples as they are read; several: the logs done
     samples_bar = on_terminal() if len(logs) == 1 else contextlib.nullcontext()
-    with samples_bar, progress(estimate_many(logs, geo, options, jobs=jobs), len(logs),
-                               "logs estimated") as bar:
+    with samples_bar, progress(runs, len(logs), "logs estimated") as bar:
         for result in bar:
             if result.error is not None:
                 if len(logs) == 1:
@@ -133,7 +183,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 click.echo(short_message(f"lcest: error: {result.error}"), err=True)
                 results.append(result)
             else:
-                gate = quality_failures([result], require_std)
+                gate = quality_failures([result], require_std, allow_misfit=allow_misfit)
                 reasons.extend(gate)
                 # The report says why the gate failed, not only stderr (exit 3 keeps the report).
                 prefix = f"{result.log}: "
@@ -156,7 +206,12 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
 
         with on_terminal():
             write_estimate_report(report_dir, results, geo, options, reasons=reasons)
-    wrote([output, report_dir])
+    if urdf_out is not None and results and results[0].error is None:
+        from lcest.impact import write_contact_urdf
+
+        for warning in write_contact_urdf(urdf_out, geo, results[0]):
+            click.echo(f"lcest: warning: {warning}", err=True)
+    wrote([output, report_dir, urdf_out])
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")

@@ -63,7 +63,8 @@ class Section:
     paragraphs: list[str] = field(default_factory=list)
     tables: list[Table] = field(default_factory=list)
     figures: list[FigureRef] = field(default_factory=list)
-    code: list[str] = field(default_factory=list)  # preformatted blocks (YAML), after tables
+    code: list[str] = field(default_factory=list)  # preformatted blocks, after tables
+    code_language: str = "yaml"  # of the blocks, for Markdown fences
 
 
 @dataclass
@@ -92,7 +93,7 @@ def render_markdown(document: Document) -> str:
             lines.extend("| " + " | ".join(_md_cell(c) for c in row) + " |" for row in table.rows)
             lines.append("")
         for block in section.code:
-            lines.extend(["```yaml", block.rstrip("\n"), "```", ""])
+            lines.extend([f"```{section.code_language}", block.rstrip("\n"), "```", ""])
         for figure in section.figures:
             lines.extend([f"![{figure.caption}]({figure.file})", "", f"*{figure.caption}*", ""])
     return "\n".join(lines).rstrip() + "\n"
@@ -108,7 +109,8 @@ th { background: #eee; } td.num { text-align: right; font-variant-numeric: tabul
 tr.bad td { background: #fde8e8; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.85em; color: #555; }
-pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto; }
+pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.6em; overflow-x: auto;
+      white-space: pre-wrap; }
 """
 
 _NUMERIC = re.compile(r"^[\s+\-−]?[\d.]+(e[+-]?\d+)?( ?(mm|m|s|deg))?$|^undetermined$|^n/a$")
@@ -172,6 +174,55 @@ def _slug(text: str) -> str:
     return stem or "log"
 
 
+#: Result fields that carry words for the reader (a verdict, a warning, a note, a reason):
+#: every such field of a result and of the objects inside it is rendered, whatever its name
+#: before the suffix, so a field added later (``misfit_note``, ``warnings``, ...) shows up in
+#: the report without an edit here.
+_WORDS_FIELD = re.compile(r"(^|_)(warning|warnings|note|notes|verdict|verdicts|message|reason"
+                          r"|words|recommendation|identifiability)$")
+#: Fields whose words are already in a table cell or carry no news on their own.
+_WORDS_SKIP = frozenset({"message"})
+
+
+def result_notes(obj: Any, *, skip: frozenset[str] = _WORDS_SKIP, depth: int = 0) -> list[str]:
+    """Every verdict, warning and note in ``obj`` (a result dataclass) and the dataclasses it
+    holds (contacts, parameters, logs, confounds, ...), in field order, each once.
+
+    A field counts when its name ends in one of `_WORDS_FIELD`'s words and it holds a non-empty
+    string or a sequence of strings; so does a ``verdict()`` method's words.  Entries of nested
+    objects are prefixed with the object's ``name``/``label``/``log`` when it has one, so the
+    reader knows what they are about.
+    """
+    from dataclasses import fields, is_dataclass
+
+    if depth > 3 or not is_dataclass(obj) or isinstance(obj, type):
+        return []
+    found: list[str] = []
+    # a verdict computed from the fields (`lcest.fit.FitCheck.verdict`) counts as a field
+    if callable(getattr(type(obj), "verdict", None)):
+        words = obj.verdict()  # type: ignore[attr-defined]
+        if isinstance(words, str) and words.strip():
+            found.append(words.strip())
+    for f in fields(obj):
+        value = getattr(obj, f.name, None)
+        if _WORDS_FIELD.search(f.name) and f.name not in skip:
+            if isinstance(value, str) and value.strip():
+                found.append(value.strip())
+            elif isinstance(value, (tuple, list)) and all(isinstance(v, str) for v in value):
+                found.extend(v.strip() for v in value if v.strip())
+            continue
+        children = value if isinstance(value, (tuple, list)) else (value,)
+        for child in children:
+            if not is_dataclass(child) or isinstance(child, type):
+                continue
+            owner = next((str(getattr(child, k)) for k in ("label", "name", "log")
+                          if isinstance(getattr(child, k, None), str)), "")
+            owner = Path(owner).name if owner == getattr(child, "log", None) else owner
+            for note in result_notes(child, skip=skip, depth=depth + 1):
+                found.append(f"{owner}: {note}" if owner and not note.startswith(owner) else note)
+    return list(dict.fromkeys(found))
+
+
 def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...]:
     """One table row: log, contact, estimate, std, residual, identifiability."""
     if contact.position is not None:
@@ -222,7 +273,7 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
                 _vec(contact.eigenvalues, 6) if contact.eigenvalues.size <= 4 else "...",
                 weak_direction, weak_std, contact.identifiability,
             ))
-        problems.extend(f"{Path(result.log).name}: {w}" for w in result.warnings)
+        problems.extend(f"{Path(result.log).name}: {n}" for n in result_notes(result))
     overview = Section("Contacts", tables=[Table(ESTIMATE_HEADERS, tuple(rows))])
     observability = Section(
         "Observability",
@@ -232,10 +283,41 @@ def estimate_sections(results: Sequence[LogEstimate]) -> list[Section]:
         tables=[Table(("log", "contact", "condition of S", "eigenvalues of S / n",
                        "weakest direction", "std along it", "verdict"), tuple(details))],
     )
-    sections = [overview, observability]
+    sections = [overview, observability, *fit_sections(results)]
     if problems:
-        sections.append(Section("Warnings", paragraphs=problems))
+        sections.append(Section("Verdicts, warnings and notes", paragraphs=problems))
+    from lcest.report import format_estimates
+
+    sections.append(text_output_section("lcest estimate", format_estimates(results)))
     return sections
+
+
+def text_output_section(command: str, text: str) -> Section:
+    """The command's own text output, verbatim: whatever the text says, the report says."""
+    return Section(f"Text output of {command}", paragraphs=[
+        f"What {command} printed for this run, every verdict and warning included."],
+        code=[text], code_language="text")
+
+
+def fit_sections(results: Sequence[LogEstimate]) -> list[Section]:
+    """The misfit test's verdict per contact (`lcest.fit`), when it ran on any."""
+    rows = [
+        (Path(result.log).name, contact.name, "yes" if contact.fit.consistent else "NO",
+         _mm(contact.fit.smooth_rms), f"{contact.fit.statistic:.3g}",
+         f"{contact.fit.p_value:.2g}", contact.fit.verdict())
+        for result in results for contact in result.contacts if contact.fit is not None
+    ]
+    if not rows:
+        return []
+    return [Section(
+        "Does the geometry fit?",
+        paragraphs=["The residuals are tested against the joint-noise model: joint noise is "
+                    "independent from sample to sample, a wrong geometry or contact model leaves "
+                    "a part that is smooth in time (the lag-1 whiteness test of lcest.fit). A "
+                    "log that fails fails the quality gate (exit 3) unless --allow-misfit."],
+        tables=[Table(("log", "contact", "fits", "smooth part", "z", "p", "verdict"),
+                      tuple(rows))],
+    )]
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,8 +364,9 @@ def _write_figures(
         plots.render("observability", traces, folder / name, options=options)
         images[name] = (folder / name).read_bytes()
         sections.append(Section("Figures: observability", figures=[FigureRef(
-            name, "Eigenvalues of each log's normal matrix against the identifiability "
-                  "threshold, and the least constrained world direction.")]))
+            name, "What each log's motion explored (how far it turned the shape, or moved the "
+                  "contact over the environment) against the identifiability threshold in the "
+                  "same unit, and the least constrained direction.")]))
     return sections, images
 
 
@@ -358,7 +441,7 @@ def write_estimate_report(
 
 def calibration_sections(result: Any) -> list[Section]:
     """Parameter and per-log tables, and the identifiability findings in words."""
-    from lcest.calib.report import log_cells, parameter_status
+    from lcest.calib.report import log_cells, parameter_status, render_text
 
     params = []
     for p in result.parameters:
@@ -395,6 +478,9 @@ def calibration_sections(result: Any) -> list[Section]:
     findings += [g.words for g in result.environment_gaps]  # the words name the log
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]
+    from lcest.calib.report import fit_lines
+
+    findings += [line for line in fit_lines(result) if line]
     if not findings:
         findings = ["Every shape parameter combination is determined by the logs."]
     verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
@@ -435,7 +521,23 @@ def calibration_sections(result: Any) -> list[Section]:
             ],
         ),
         Section("Identifiability", paragraphs=findings),
+        Section("Verdicts, warnings and notes", paragraphs=calibration_notes(result)),
+        text_output_section("lcest calibrate", render_text(result)),
     ]
+
+
+def calibration_notes(result: Any) -> list[str]:
+    """The fit's verdict, then every warning, reason and note the result carries
+    (`result_notes`: parameters held at their prior and why, bias notes, confounds, logs the
+    motion does not determine, leave-one-out and misfit warnings, ...), and the gauges."""
+    from lcest.calib.report import gauges
+
+    verdict = ("The joint refinement converged." if result.converged
+               else f"The joint refinement did NOT converge: {result.message}")
+    held = [p.label for p in result.parameters if p.held]
+    if held:
+        verdict += f" Held at their prior (not determined by the data): {', '.join(held)}."
+    return [verdict, *result_notes(result), *(f"gauge: {g}" for g in gauges(result))]
 
 
 def write_calibration_report(
@@ -447,6 +549,7 @@ def write_calibration_report(
     truths: Mapping[tuple[str, str], Any] | None = None,
     dpi: int = REPORT_DPI,
     output: str | None = None,
+    reasons: Sequence[str] | None = None,
 ) -> Path:
     """The report folder of an ``lcest calibrate`` run from its `CalibrationResult`.
 
@@ -497,5 +600,5 @@ def write_calibration_report(
 
     from lcest.calib.report import result_document
 
-    return write_report_folder(directory, document, result_document(result, output),
+    return write_report_folder(directory, document, result_document(result, output, reasons=reasons),
                                writer=figures)

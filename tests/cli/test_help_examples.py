@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from lcest.cli.examples import HEADING
 
 SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
@@ -70,7 +69,8 @@ def test_every_help_example_runs_in_a_copy_of_the_samples(run_cli, tmp_path) -> 
     failures = []
     for _, example in _all_examples(run_cli):
         command = runner + example[len("lcest"):]
-        done = subprocess.run(command, shell=True, cwd=folder, capture_output=True, text=True,
+        done = subprocess.run(command, shell=True, check=False, cwd=folder, capture_output=True,
+                              text=True,
                               env={**os.environ, "PYTHONWARNINGS": "ignore"}, timeout=300)
         if done.returncode != 0:
             failures.append(f"{example}: exit {done.returncode}: {done.stderr.strip()[:300]}")

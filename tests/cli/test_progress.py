@@ -18,7 +18,8 @@ def _run(args: list[str], cwd: Path, *, tty: bool) -> tuple[int, str, str]:
     """Run lcest with stderr on a pseudo-terminal (``tty``) or a pipe: (exit, stdout, stderr)."""
     command = [sys.executable, "-m", "lcest.cli.main", *args]
     if not tty:
-        done = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=300)
+        done = subprocess.run(command, check=False, cwd=cwd, capture_output=True, text=True,
+                              timeout=300)
         return done.returncode, done.stdout, done.stderr
     master, slave = pty.openpty()
     process = subprocess.Popen(command, cwd=cwd, stdout=subprocess.PIPE, stderr=slave,
