@@ -22,7 +22,7 @@ from lcest.cli.progress import on_terminal, wrote
 @click.command(
     epilog=examples(
         "lcest estimate puma_e.mcap --geometry puma_true.yaml",
-        "lcest estimate puma_ref.csv puma_b.bag puma_c_ros2 --geometry puma_ruler.yaml --json "
+        "lcest estimate puma_ref.csv puma_b.bag puma_c_ros2 --geometry puma_true.yaml --json "
         "-o report.json",
         "lcest estimate --follow - --geometry puma_true.yaml --every 400 < puma_d.csv",
     )

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import POSITIVE_NEWTONS, Vector3
 
 
 @click.command(
-    epilog="Example: lcest estimate s.csv -g robot.yaml --force 10 -o est.json && "
-    "lcest impact -g robot.yaml --estimate est.json --assumed 0.66,-0.19,0.91"
+    epilog=examples(
+        "lcest estimate puma_ref.csv -g puma_true.yaml --force 10 -o est.json && "
+        "lcest impact -g puma_true.yaml --estimate est.json --assumed 0.66,-0.19,0.91",
+    )
 )
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--estimate", "estimate_path", required=True, metavar="EST.json",

@@ -162,4 +162,8 @@ def _exit(code: int | None) -> Any:
 
 
 if __name__ == "__main__":
-    main()
+    # ``python -m lcest.cli.main``: run the package's module, not this ``__main__`` copy, so that
+    # the commands' ``QualityGateFailed`` (imported from lcest.cli.main) is the class caught here
+    from lcest.cli.main import main as package_main
+
+    package_main()

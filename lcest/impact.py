@@ -37,8 +37,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.errors import LcestError, ModelError
-from lcest.report import _vec
 from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Sphere
 
 if TYPE_CHECKING:
@@ -138,7 +138,7 @@ class ContactImpact:
         magnitude = float(np.linalg.norm(self.force))
         torques = ", ".join(f"{n} {t:+.3g}" for n, t in zip(self.joint_names, self.torques))
         lines = [
-            f"    impact        {magnitude:g} N along {_vec(self.force / magnitude, '{:+.3f}')} "
+            f"    impact        {magnitude:g} N along {units.vector(self.force / magnitude, digits=3)} "
             f"({self.direction_source}) at t = {self.time_s:.3f} s",
             f"    torques       {torques} (N m; N for prismatic joints)",
         ]
@@ -188,10 +188,10 @@ class AssumedComparison:
         magnitude = float(np.linalg.norm(self.force))
         lines = [
             f"{self.log}: {self.contact}",
-            f"  assumed point   {_vec(self.assumed_point)} m (world), "
+            f"  assumed point   {units.vector(self.assumed_point, digits=5)} m (world), "
             f"{self.offset * 1000:.1f} mm from the estimated contact",
-            f"  commanded       {magnitude:g} N along {_vec(self.force / magnitude, '{:+.3f}')}",
-            f"  received        {_vec(self.actual_force, '{:+.3f}')} N at the estimated point",
+            f"  commanded       {magnitude:g} N along {units.vector(self.force / magnitude, digits=3)}",
+            f"  received        {units.vector(self.actual_force, digits=3)} N at the estimated point",
             f"  force error     {100 * self.force_error:.3g} % with the assumed point",
         ]
         if own is not None:

@@ -87,22 +87,37 @@ def _parameter(label: str, *, held: bool = False, free: bool = True) -> SimpleNa
 def test_one_status_word_and_the_held_combination_named() -> None:
     from lcest.calib.report import parameter_status
 
-    from lcest.reportdir import calibration_sections
-
     confound = SimpleNamespace(parameters=("e.point.y", "e.direction.x"), weights=(0.8, -0.6),
                                words="w", recommendation="r", data_std=math.inf)
     held, moved, other = (_parameter("e.point.y", held=True), _parameter("e.direction.x"),
                           _parameter("e.direction.y"))
     fixed = _parameter("e.radius", free=False)
     result = SimpleNamespace(parameters=(held, moved, other, fixed), confounds=(confound,),
-                             logs=(), environment_gaps=(), converged=True, nfev=3, message="")
+                             logs=(), excluded=(), environment_gaps=(), converged=True, nfev=3,
+                             message="")
     assert parameter_status(held, result) == "held at prior"
     assert parameter_status(other, result) == "refined"
     assert parameter_status(fixed, result) == "fixed"
     assert parameter_status(moved, result) == (
         "refined (combination held: +0.80 e.point.y -0.60 e.direction.x)")
-    table = calibration_sections(result)[0].tables[0]
-    rows = {row[0]: row for row in table.rows}
-    assert rows["e.direction.y"][4] == "refined"  # the same word as on stdout, never "free"
-    assert rows["e.direction.y"][3] == "5 deg"  # the prior as given, not 5.01 deg
-    assert rows["e.direction.y"][1] == "1 deg" and rows["e.direction.y"][2] == "undetermined"
+
+
+def test_report_tables_use_the_same_words_and_the_priors_as_given() -> None:
+    from pathlib import Path
+
+    from lcest.calib.run import calibrate_logs
+
+    from lcest.reportdir import calibration_sections
+
+    samples = Path(__file__).resolve().parents[1] / "sample_logs"
+    result = calibrate_logs([samples / "puma_ref.csv", samples / "puma_d.csv"],
+                            samples / "puma_ruler.yaml")
+    table = next(t for s in calibration_sections(result) if s.title == "Shape parameters"
+                 for t in s.tables)
+    statuses = {row[4] for row in table.rows}
+    assert "free" not in statuses and statuses <= {"refined", "held at prior", "fixed"} | {
+        s for s in statuses if s.startswith("refined (combination held: ")}
+    priors = {row[0]: row[3] for row in table.rows}
+    # puma_ruler.yaml: prior {point: 0.03, direction_deg: 5}: printed as given, not 5.01 deg
+    assert priors["forearm_edge.direction.x"] == "5 deg"
+    assert priors["forearm_edge.point.x"] == "30 mm"

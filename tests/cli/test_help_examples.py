@@ -7,6 +7,7 @@ The examples are parsed out of the help text itself, so an example edited into a
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -68,7 +69,8 @@ def test_every_help_example_runs_in_a_copy_of_the_samples(run_cli, tmp_path) -> 
     runner = f"{shlex.quote(sys.executable)} -m lcest.cli.main"
     failures = []
     for _, example in _all_examples(run_cli):
-        command = runner + example[len("lcest"):]
+        # every lcest of the line (a && b) runs this checkout's lcest
+        command = re.sub(r"(^|&&\s*|\|\s*|;\s*)lcest\b", lambda m: m.group(1) + runner, example)
         done = subprocess.run(command, shell=True, check=False, cwd=folder, capture_output=True,
                               text=True,
                               env={**os.environ, "PYTHONWARNINGS": "ignore"}, timeout=300)
@@ -77,7 +79,7 @@ def test_every_help_example_runs_in_a_copy_of_the_samples(run_cli, tmp_path) -> 
     assert not failures, "\n".join(failures)
     # what the examples promise to write is there
     for written in ("report.json", "calibrated.yaml", "sensing.png", "session.mcap",
-                    "b.csv", "estimate.schema.json"):
+                    "b.csv", "estimate.schema.json", "est.json"):
         assert (folder / written).exists(), written
     assert (folder / "demo-out").is_dir()
 
