@@ -62,35 +62,38 @@ class CliResult:
         return f"CliResult(exit={self.exit_code}, stdout={self.stdout[:300]!r}, stderr={self.stderr[:300]!r})"
 
 
-@pytest.fixture
-def run_cli():
-    """Run ``lcest ARGS`` in-process through the real entry point (exit-code mapping included)."""
+def invoke_cli(*args: object, stdin: str | None = None) -> CliResult:
+    """Run ``lcest ARGS`` in-process through the real entry point (exit-code mapping included);
+    a failing run's stderr must pass `check_short_messages`."""
     import io
     import sys
 
     from lcest.cli.main import main
 
-    def run(*args: object, stdin: str | None = None) -> CliResult:
-        out = io.TextIOWrapper(io.BytesIO(), encoding="utf-8", newline="")
-        err = io.StringIO()
-        saved = sys.stdout, sys.stderr, sys.stdin
-        sys.stdout, sys.stderr = out, err
-        if stdin is not None:
-            sys.stdin = io.TextIOWrapper(io.BytesIO(stdin.encode()), encoding="utf-8")
-        try:
-            main([str(a) for a in args])
-            code = 0
-        except SystemExit as exc:
-            code = int(exc.code or 0)
-        finally:
-            sys.stdout, sys.stderr, sys.stdin = saved
-        out.flush()
-        result = CliResult(code, out.buffer.getvalue().decode("utf-8"), err.getvalue())
-        if code != 0:
-            check_short_messages(result.stderr)
-        return result
+    out = io.TextIOWrapper(io.BytesIO(), encoding="utf-8", newline="")
+    err = io.StringIO()
+    saved = sys.stdout, sys.stderr, sys.stdin
+    sys.stdout, sys.stderr = out, err
+    if stdin is not None:
+        sys.stdin = io.TextIOWrapper(io.BytesIO(stdin.encode()), encoding="utf-8")
+    try:
+        main([str(a) for a in args])
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    finally:
+        sys.stdout, sys.stderr, sys.stdin = saved
+    out.flush()
+    result = CliResult(code, out.buffer.getvalue().decode("utf-8"), err.getvalue())
+    if code != 0:
+        check_short_messages(result.stderr)
+    return result
 
-    return run
+
+@pytest.fixture
+def run_cli():
+    """`invoke_cli` as a fixture."""
+    return invoke_cli
 
 
 #: Longest ``lcest: error:`` / ``quality gate failed`` line (the CLI contract: one short line,

@@ -16,7 +16,12 @@ import jsonschema
 import pytest
 
 from lcest.schemas import SCHEMAS, load_schema
-from tests.conftest import FOREARM_CAPSULE, FOREARM_EDGE_GEOMETRY, FOREARM_FACE_AND_PROBE
+from tests.conftest import (
+    FOREARM_CAPSULE,
+    FOREARM_EDGE_GEOMETRY,
+    FOREARM_FACE_AND_PROBE,
+    invoke_cli,
+)
 
 SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
 
@@ -50,26 +55,12 @@ def geometry(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def estimate_outputs(tmp_path_factory: pytest.TempPathFactory, geometry: Path) -> dict:
     """estimate --json, -o, --report and --jsonl of one sample log (one run each)."""
-    from lcest.cli.main import main
-
     folder = tmp_path_factory.mktemp("estimate_outputs")
     log = str(SAMPLES / "puma_ref.csv")
 
     def run(*args: object) -> tuple[int, str]:
-        import io
-        import sys
-
-        out, err = io.StringIO(), io.StringIO()
-        saved = sys.stdout, sys.stderr
-        sys.stdout, sys.stderr = out, err
-        try:
-            main([str(a) for a in args])
-            code = 0
-        except SystemExit as exc:
-            code = int(exc.code or 0)
-        finally:
-            sys.stdout, sys.stderr = saved
-        return code, out.getvalue()
+        result = invoke_cli(*args)
+        return result.exit_code, result.stdout
 
     report = folder / "report.json"
     code, stdout = run("estimate", log, "-g", geometry, "--json", "-o", report, "--report",
