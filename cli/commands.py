@@ -11,6 +11,7 @@ from lcest.cli.impact import impact
 from lcest.cli.info import info
 from lcest.cli.plot import plot
 from lcest.cli.schema import schema
+from lcest.cli.segment import segment
 from lcest.cli.simulate import simulate
 
 ALL: tuple[click.Command, ...] = (
@@ -22,5 +23,6 @@ ALL: tuple[click.Command, ...] = (
     demo,
     calibrate,
     impact,
+    segment,
     schema,
 )

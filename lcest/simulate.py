@@ -43,6 +43,22 @@ without either the shape's own point (edge, face, point) is used.  For a ``plane
 is given explicitly instead, the start configuration only needs to be near the contact: it is first
 moved onto it along the ``solve`` joints.
 
+Long logs
+---------
+A session may give ``episodes:`` instead of ``environment:`` and ``motion:``: a long log with
+several contact episodes (``lcest segment``'s test data).  Each episode has ``start`` and ``end``
+(seconds from the log start: its first sample in contact and the first after it), an
+``environment`` and a ``motion`` as a session has (the sweep runs over the episode), and
+optionally ``slip: {at: S, shift: [dx, dy, dz]}``: at S seconds the environment point jumps by
+the shift (world, metres) and the contact goes on there (the solve joints move onto it; point
+environments only).  The session may add ``approach`` (seconds of approach before and of release
+after each episode, default 0.5) and ``duration`` (seconds of log, default 1 s after the last
+release).  So the truth file records every boundary; `SimulatedLog.episodes` gives them in
+samples.  Before the first approach the robot rests where it starts, after the last release
+where it ends; between episodes it moves freely, smoothly through a detour (`_free_leg`).
+Approaches and releases move every joint of the contact link along the minimum-norm direction
+off the contact (`_away_path`).  ``--samples`` and ``--approach`` do not apply to such sessions.
+
 How the motion is made
 ----------------------
 The swept joints follow ``offset = high * sin(phi)`` while ``sin(phi) >= 0`` and ``-low * sin(phi)``
@@ -97,6 +113,7 @@ from lcest.shapes import (
 
 if TYPE_CHECKING:
     from lcest.geometry import Geometry
+    from lcest.jointlog import JointLog
     from lcest.robot import RobotModel
 
 log = logging.getLogger(__name__)
@@ -107,6 +124,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_RATE_HZ = 100.0
 #: UNIX time of the first sample when the truth file does not say (2023-11-14).
 DEFAULT_START_TIME_S = 1_700_000_000.0
+DEFAULT_START_TIME_NS = round(DEFAULT_START_TIME_S * 1e9)
 #: Without noise every polished sample touches to within this distance (m).
 CONTACT_TOLERANCE = 1e-10
 #: Most samples solved one after another by continuation; denser logs are interpolated.
@@ -117,6 +135,9 @@ MIN_KNOTS = 100
 POLISH_LIMIT = 250_000
 #: Distance (m) from the contact at which the approach phase starts.
 APPROACH_DISTANCE = 0.03
+#: How far (rad, or m for prismatic joints) free motion between episodes detours off the straight
+#: line in joint space (`_free_leg`).
+FREE_DETOUR = 0.2
 #: Standard deviation of an outlier jump: degrees for revolute joints, millimetres for prismatic.
 OUTLIER_JUMP_DEG = 5.0
 
@@ -185,8 +206,36 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class Slip:
+    """The contact point jumps: at ``at_s`` (s from the log start) the environment point moves
+    by ``shift`` (world frame, metres) and the contact continues there."""
+
+    at_s: float
+    shift: FloatArray
+
+
+@dataclass(frozen=True)
+class EpisodeTruth:
+    """One contact episode of a long log: in contact from ``start_s`` to ``end_s`` (s from the
+    log start; the first sample in contact and the first one after it), at ``environment`` (or
+    ``touch``), with ``motion``, and an optional ``slip``."""
+
+    start_s: float
+    end_s: float
+    environment: EnvironmentTruth | None
+    touch: Touch | None
+    motion: Motion
+    slip: Slip | None = None
+
+
+@dataclass(frozen=True)
 class SessionTruth:
-    """One simulated log: which contact, its true shape and environment, and the motion."""
+    """One simulated log: which contact, its true shape and environment, and the motion.
+
+    A session with ``episodes`` instead describes a long log of several contact episodes with
+    approach (``approach_s`` seconds before each), release (as long, after each) and free motion
+    between them; its ``environment``, ``touch`` and ``motion`` are then the first episode's.
+    """
 
     name: str
     contact: str | None
@@ -196,6 +245,9 @@ class SessionTruth:
     motion: Motion
     extra_joints: Mapping[str, float] = field(default_factory=dict)
     logs: tuple[str, ...] = ()  # file names of the logs made from this session (informative)
+    episodes: tuple[EpisodeTruth, ...] | None = None
+    approach_s: float = 0.5  # episodes: seconds of approach before and of release after each
+    duration_s: float | None = None  # episodes: seconds of the log (default: 1 s after the last)
 
 
 @dataclass(frozen=True)
@@ -241,6 +293,25 @@ class SimulationOptions:
 
 
 @dataclass(frozen=True)
+class SimulatedEpisode:
+    """Where an episode of a simulated long log lies, in samples of the log.
+
+    ``approach_index``: first sample of its approach; ``start_index``/``stop_index``: its contact
+    samples ``[start, stop)``; ``release_index``: first sample after its release.  A slip splits
+    the contact at ``slip_index``; ``environments`` are the true features before and after it
+    (one without a slip).
+    """
+
+    index: int
+    approach_index: int
+    start_index: int
+    stop_index: int
+    release_index: int
+    slip_index: int | None
+    environments: tuple[EnvironmentTruth, ...]
+
+
+@dataclass(frozen=True)
 class SimulatedLog:
     """A simulated joint log and its ground truth.
 
@@ -261,6 +332,7 @@ class SimulatedLog:
     environment: EnvironmentTruth
     session: str
     max_contact_error: float
+    episodes: tuple[SimulatedEpisode, ...] = ()
 
     def model_values(self, robot: RobotModel, joint_map: Mapping[str, str], *,
                      clean: bool = False) -> FloatArray:
@@ -277,7 +349,10 @@ def _plain(vector: FloatArray) -> list[float]:
 
 # ------------------------------------------------------------------------- truth file parsing
 _TOP_KEYS = ("lcest", "rate_hz", "start_time", "package_dirs", "sessions")
-_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs")
+_SESSION_KEYS = ("name", "contact", "shape", "environment", "motion", "extra_joints", "logs",
+                 "episodes", "approach", "duration")
+_EPISODE_KEYS = ("start", "end", "environment", "motion", "slip")
+_SLIP_KEYS = ("at", "shift")
 _MOTION_KEYS = ("start", "sweep", "solve", "cycles")
 _ENV_KEYS = ("point", "plane", "line", "touch")
 _TOUCH_KEYS = ("along", "link_point", "normal", "direction")
@@ -396,7 +471,60 @@ def truth_from_dict(data: Mapping[str, Any], path: Path | None = None, *,
 
 def _parse_session(parser: _Parser, value: object, key: str, index: int,
                    base_dir: Path, package_dirs: Sequence[Path] = ()) -> SessionTruth:
+    if isinstance(value, dict) and "episodes" in value:
+        return _parse_episode_session(parser, value, key, index, base_dir, package_dirs)
+    for episode_key in ("approach", "duration"):
+        if isinstance(value, dict) and episode_key in value:
+            raise parser.fail(f"{key}.{episode_key}", "only for a session with episodes:")
     body = parser.mapping(value, key, _SESSION_KEYS, ("environment", "motion"))
+    session = _parse_session_common(parser, body, key, index, base_dir, package_dirs)
+    environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
+    motion = _parse_motion(parser, body["motion"], f"{key}.motion")
+    return dataclasses.replace(session, environment=environment, touch=touch, motion=motion)
+
+
+def _parse_episode_session(parser: _Parser, value: dict[str, Any], key: str, index: int,
+                           base_dir: Path, package_dirs: Sequence[Path] = ()) -> SessionTruth:
+    """A session of several episodes (see the module docstring, "Long logs")."""
+    for single in ("environment", "motion"):
+        if single in value:
+            raise parser.fail(f"{key}.{single}", "a session with episodes: gives environment and "
+                              "motion per episode")
+    allowed = tuple(k for k in _SESSION_KEYS if k not in ("environment", "motion"))
+    body = parser.mapping(value, key, allowed)
+    episodes_value = body["episodes"]
+    if not isinstance(episodes_value, list) or not episodes_value:
+        raise parser.fail(f"{key}.episodes", f"expected a non-empty list, got "
+                          f"{_kind(episodes_value)}")
+    approach = parser.number(body.get("approach", 0.5), f"{key}.approach", non_negative=True)
+    duration = (parser.number(body["duration"], f"{key}.duration", positive=True)
+                if "duration" in body else None)
+    episodes = tuple(_parse_episode(parser, item, f"{key}.episodes[{j}]")
+                     for j, item in enumerate(episodes_value))
+    previous_end = 0.0
+    for j, episode in enumerate(episodes):
+        where = f"{key}.episodes[{j}]"
+        earliest = previous_end + (approach if j else 0.0) + approach
+        if episode.start_s < earliest - 1e-9:
+            raise parser.fail(f"{where}.start", f"{episode.start_s:g} s leaves no room for the "
+                              f"{approach:g} s approach" + (" after the previous release"
+                                                            if j else " after the log start")
+                              + f"; start at {earliest:g} s or later")
+        previous_end = episode.end_s
+    if duration is not None and duration < previous_end + approach - 1e-9:
+        raise parser.fail(f"{key}.duration", f"{duration:g} s ends before the last release "
+                          f"({previous_end + approach:g} s)")
+    first = episodes[0]
+    session = _parse_session_common(parser, body, key, index, base_dir, package_dirs)
+    return dataclasses.replace(session, environment=first.environment, touch=first.touch,
+                               motion=first.motion, episodes=episodes, approach_s=approach,
+                               duration_s=duration)
+
+
+def _parse_session_common(parser: _Parser, body: dict[str, Any], key: str, index: int,
+                          base_dir: Path, package_dirs: Sequence[Path] = ()) -> SessionTruth:
+    """A session's name, contact, shape, extra joints and logs (its environment, touch and
+    motion are filled in by the caller)."""
     name = body.get("name", f"session{index + 1}")
     if not isinstance(name, str) or not name:
         raise parser.fail(f"{key}.name", f"expected a non-empty string, got {_kind(name)}")
@@ -405,13 +533,30 @@ def _parse_session(parser: _Parser, value: object, key: str, index: int,
         raise parser.fail(f"{key}.contact", f"expected a contact name, got {_kind(contact)}")
     shape = (parser.shape(body["shape"], f"{key}.shape", base_dir, package_dirs)
              if "shape" in body else None)
-    environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
-    motion = _parse_motion(parser, body["motion"], f"{key}.motion")
     extra = _joint_values(parser, body.get("extra_joints", {}), f"{key}.extra_joints")
     logs = body.get("logs", [])
-    if not isinstance(logs, list) or not all(isinstance(name, str) for name in logs):
+    if not isinstance(logs, list) or not all(isinstance(n, str) for n in logs):
         raise parser.fail(f"{key}.logs", f"expected a list of file names, got {_kind(logs)}")
-    return SessionTruth(name, contact, shape, environment, touch, motion, extra, tuple(logs))
+    return SessionTruth(name, contact, shape, None, None, Motion({}, {}), extra, tuple(logs))
+
+
+def _parse_episode(parser: _Parser, value: object, key: str) -> EpisodeTruth:
+    body = parser.mapping(value, key, _EPISODE_KEYS, ("start", "end", "environment", "motion"))
+    start = parser.number(body["start"], f"{key}.start", non_negative=True)
+    end = parser.number(body["end"], f"{key}.end", positive=True)
+    if end <= start:
+        raise parser.fail(f"{key}.end", f"must be after start ({start:g} s), got {end:g} s")
+    environment, touch = _parse_environment(parser, body["environment"], f"{key}.environment")
+    motion = _parse_motion(parser, body["motion"], f"{key}.motion")
+    slip = None
+    if "slip" in body:
+        slip_body = parser.mapping(body["slip"], f"{key}.slip", _SLIP_KEYS, _SLIP_KEYS)
+        at = parser.number(slip_body["at"], f"{key}.slip.at")
+        if not start < at < end:
+            raise parser.fail(f"{key}.slip.at", f"must lie inside the episode ({start:g} to "
+                              f"{end:g} s), got {at:g} s")
+        slip = Slip(at, parser.vector(slip_body["shift"], f"{key}.slip.shift"))
+    return EpisodeTruth(start, end, environment, touch, motion, slip)
 
 
 def _parse_environment(parser: _Parser, value: object,
@@ -683,6 +828,8 @@ def simulate(
     chosen = truth.session(session, contact)
     if chosen.contact is None and contact is not None:
         chosen = dataclasses.replace(chosen, contact=contact)
+    if chosen.episodes is not None:
+        return _simulate_episodes(geometry, truth, chosen, options)
     plan = _plan(geometry, truth, chosen)
     clean_contact, max_error = _contact_phase(plan, options.samples, truth.path, chosen.name)
     approach = _approach_phase(plan, round(options.approach_s * truth.rate_hz), truth.path)
@@ -692,26 +839,19 @@ def simulate(
     in_contact = np.zeros(clean.shape[0], dtype=bool)
     in_contact[n_approach:] = True
 
-    rng = np.random.default_rng(options.seed)
-    scale = np.array([
-        1e-3 if _is_prismatic(plan.robot, name) else math.pi / 180.0
-        for name in plan.robot.joint_names
-    ])
-    noisy = clean + rng.normal(size=clean.shape) * (options.noise_deg * scale)
-    outlier = np.zeros(clean.shape[0], dtype=bool)
-    n_outliers = round(options.outliers * options.samples)
-    if n_outliers:
-        picked = n_approach + rng.choice(options.samples, size=n_outliers, replace=False)
-        outlier[picked] = True
-        moving = [plan.robot.joint_names.index(j) for j in plan.robot.joints_moving(plan.spec.link)]
-        jumps = rng.normal(size=(n_outliers, len(moving))) * (OUTLIER_JUMP_DEG * scale[moving])
-        noisy[picked[:, None], np.asarray(moving)[None, :]] += jumps
-
-    names, columns_noisy, columns_clean = _log_columns(geometry, chosen, noisy, clean)
-    period_ns = round(1e9 / truth.rate_hz)
-    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
     log.info("simulated %s: %d samples (%d approach), contact error %.2g m", chosen.name,
              clean.shape[0], n_approach, max_error)
+    return _noisy_log(geometry, truth, chosen, plan, clean, in_contact, options, max_error)
+
+
+def _noisy_log(geometry: Geometry, truth: Truth, session: SessionTruth, plan: _Plan,
+               clean: FloatArray, in_contact: NDArray[np.bool_], options: SimulationOptions,
+               max_error: float, episodes: tuple[SimulatedEpisode, ...] = ()) -> SimulatedLog:
+    """The `SimulatedLog` of clean joint values: noise and outliers added, log columns, stamps."""
+    noisy, outlier = _add_noise(plan, clean, in_contact, options)
+    names, columns_noisy, columns_clean = _log_columns(geometry, session, noisy, clean)
+    period_ns = round(1e9 / truth.rate_hz)
+    stamps = truth.start_time_ns + period_ns * np.arange(clean.shape[0], dtype=np.int64)
     return SimulatedLog(
         stamps_ns=stamps,
         joint_names=names,
@@ -721,9 +861,73 @@ def simulate(
         outlier=outlier,
         spec=plan.spec,
         environment=plan.environment,
-        session=chosen.name,
+        session=session.name,
         max_contact_error=max_error,
+        episodes=episodes,
     )
+
+
+def _add_noise(plan: _Plan, clean: FloatArray, in_contact: NDArray[np.bool_],
+               options: SimulationOptions) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Joint noise on every sample and outlier jumps on a fraction of the contact samples."""
+    rng = np.random.default_rng(options.seed)
+    scale = _noise_scale(plan.robot)
+    noisy = clean + rng.normal(size=clean.shape) * (options.noise_deg * scale)
+    outlier = np.zeros(clean.shape[0], dtype=bool)
+    contact_samples = np.flatnonzero(in_contact)
+    n_outliers = round(options.outliers * len(contact_samples))
+    if n_outliers:
+        picked = contact_samples[rng.choice(len(contact_samples), size=n_outliers,
+                                            replace=False)]
+        outlier[picked] = True
+        moving = [plan.robot.joint_names.index(j) for j in plan.robot.joints_moving(plan.spec.link)]
+        jumps = rng.normal(size=(n_outliers, len(moving))) * (OUTLIER_JUMP_DEG * scale[moving])
+        noisy[picked[:, None], np.asarray(moving)[None, :]] += jumps
+    return noisy, outlier
+
+
+def _noise_scale(robot: RobotModel) -> FloatArray:
+    """Per model joint: radians per degree (revolute) or metres per millimetre (prismatic)."""
+    return np.array([1e-3 if _is_prismatic(robot, name) else math.pi / 180.0
+                     for name in robot.joint_names])
+
+
+def free_motion(
+    geometry: Geometry,
+    waypoints: Sequence[Mapping[str, float]],
+    samples_per_leg: int,
+    *,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    noise_deg: float = 0.02,
+    seed: int = 0,
+) -> JointLog:
+    """A log of free motion only (no contact): smoothstep legs between consecutive
+    ``waypoints`` (joint name -> value, rad or m; joints not listed are 0), ``samples_per_leg``
+    samples each, with the joint noise of `simulate`.  For checks that nothing is found in it."""
+    from lcest.jointlog import JointLog, LogSource
+
+    robot = geometry.require_robot()
+    joint_map = dict(geometry.joint_names)
+    columns = {name: i for i, name in enumerate(robot.joint_names)}
+    stops = []
+    for k, waypoint in enumerate(waypoints):
+        values = np.zeros(len(robot.joint_names))
+        for name, value in waypoint.items():
+            values[columns[_model_joint(robot, joint_map, name, f"waypoints[{k}].{name}",
+                                        None)]] = value
+        stops.append(values)
+    if len(stops) < 2 or samples_per_leg < 1:
+        raise GeometryError(None, "free motion needs at least 2 waypoints and 1 sample per leg")
+    legs = [np.concatenate([stops[k][None], smooth_path(stops[k], stops[k + 1],
+                                                        samples_per_leg - 1)])
+            for k in range(len(stops) - 1)]
+    clean = np.concatenate([*legs, stops[-1][None]])
+    rng = np.random.default_rng(seed)
+    noisy = clean + rng.normal(size=clean.shape) * (noise_deg * _noise_scale(robot))
+    reverse = {model: logged for logged, model in joint_map.items()}
+    stamps = DEFAULT_START_TIME_NS + round(1e9 / rate_hz) * np.arange(len(clean), dtype=np.int64)
+    return JointLog(stamps, tuple(reverse.get(j, j) for j in robot.joint_names), noisy, None,
+                    None, LogSource(path="free-motion", format="simulated"))
 
 
 def _check_options(path: Path | None, options: SimulationOptions) -> None:
@@ -1027,3 +1231,153 @@ def write_simulated(
     fmt = format_for_path(path, format)
     return write_log(path, simulated.stamps_ns, simulated.joint_names, simulated.position,
                      format=fmt, topic=topic, ros2_storage=ros2_storage)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------ long logs
+def smooth_path(start: FloatArray, end: FloatArray, samples: int) -> FloatArray:
+    """(samples, nj) joint values moving from ``start`` to ``end`` with a smoothstep in time,
+    both ends excluded (free motion between two configurations, rad or m)."""
+    s = (np.arange(samples) + 1.0) / (samples + 1.0)
+    ease = s * s * (3.0 - 2.0 * s)
+    return start[None] + ease[:, None] * (end - start)[None]
+
+
+def _free_leg(plan: _Plan, start: FloatArray, end: FloatArray, samples: int) -> FloatArray:
+    """Free motion from ``start`` to ``end`` through a detour: every joint that moves the contact
+    link goes `FREE_DETOUR` rad (or m) off the straight line half way, alternating in sign, so
+    the move is no rotation about one axis (which a face touching a point on that axis, or an
+    edge crossing it, could not tell from a contact)."""
+    robot = plan.robot
+    moving = [robot.joint_names.index(j) for j in robot.joints_moving(plan.spec.link)]
+    via = 0.5 * (start + end)
+    via[moving] += FREE_DETOUR * np.where(np.arange(len(moving)) % 2 == 0, 1.0, -1.0)
+    first = samples // 2
+    return np.concatenate([smooth_path(start, via, first), via[None],
+                           smooth_path(via, end, samples - first - 1)]) if samples > 0 else (
+        np.empty((0, start.size)))
+
+
+def _away_path(plan: _Plan, environment: EnvironmentTruth, config: FloatArray, samples: int,
+               path: Path | None, *, release: bool) -> FloatArray:
+    """(samples, nj) approach onto (or, ``release``, away from) ``config`` in contact.
+
+    Every joint that moves the contact link takes part: the path runs along the minimum-norm
+    joint direction that moves the contact residual by `APPROACH_DISTANCE` equally along each
+    direction the joints can move it (for an edge on a point both directions normal to the
+    edge), eased by a smoothstep.  So the shape leaves the feature diagonally instead of sliding
+    within the plane of the sensing motion, where a short approach would itself look like a
+    stationary contact.
+    """
+    if samples <= 0:
+        return np.empty((0, config.size))
+    robot = plan.robot
+    moving = [robot.joint_names.index(j) for j in robot.joints_moving(plan.spec.link)]
+    constraint = ContactConstraint(robot, plan.spec.link, plan.spec.shape, environment, moving)
+    _, jac = constraint.jacobian(config[None])
+    _, singular, vt = np.linalg.svd(jac[0])
+    if singular[0] < 1e-9:
+        raise GeometryError(path, "the joints do not move the contact point; no approach")
+    rank = int(np.sum(singular > singular[0] * 1e-6))
+    direction = (vt[:rank].T / singular[:rank]).sum(axis=1)
+    if jac.shape[1] == 1 and (jac[0] @ direction)[0] < 0:
+        direction = -direction  # scalar signed distances: stay outside (d > 0)
+    delta = np.zeros(config.size)
+    delta[np.asarray(moving)] = APPROACH_DISTANCE * direction / math.sqrt(rank)
+    s = (np.arange(samples) + 1.0) / samples if release else np.arange(samples) / samples
+    ease = s * s * (3.0 - 2.0 * s)
+    values = config[None] + (ease if release else 1.0 - ease)[:, None] * delta[None]
+    distance = constraint.distance(values)
+    if np.any(distance <= 0.0) or (jac.shape[1] == 1 and np.any(constraint.residual(values) < 0)):
+        raise GeometryError(path, "an approach or release path would cross the contact; "
+                            "shorten approach: or check the start configuration")
+    return values
+
+
+def _episode_plan(geometry: Geometry, truth: Truth, session: SessionTruth, index: int,
+                  environment: EnvironmentTruth | None, touch: Touch | None,
+                  motion: Motion) -> _Plan:
+    """`_plan` of one episode, its errors naming the episode."""
+    sub = dataclasses.replace(session, environment=environment, touch=touch, motion=motion,
+                              episodes=None)
+    position = next(i for i, s in enumerate(truth.sessions) if s.name == session.name)
+    try:
+        return _plan(geometry, truth, sub)
+    except GeometryError as exc:
+        prefix = f"sessions[{position}]"
+        message = exc.message.replace(prefix, f"{prefix}.episodes[{index}]", 1)
+        raise GeometryError(truth.path, message) from None
+
+
+def _simulate_episodes(geometry: Geometry, truth: Truth, session: SessionTruth,
+                       options: SimulationOptions) -> SimulatedLog:
+    """A long log: for each episode approach, contact (with its slip), release; free motion
+    between them; at rest before the first approach and after the last release."""
+    assert session.episodes is not None
+    rate, path = truth.rate_hz, truth.path
+    approach_n = round(session.approach_s * rate)
+    pieces: list[FloatArray] = []
+    contact_mask: list[NDArray[np.bool_]] = []
+    episodes: list[SimulatedEpisode] = []
+    cursor = 0
+    worst = 0.0
+    first_plan: _Plan | None = None
+    for index, episode in enumerate(session.episodes):
+        where = f"episode {index}"
+        plan = _episode_plan(geometry, truth, session, index, episode.environment, episode.touch,
+                             episode.motion)
+        first_plan = first_plan or plan
+        start_i, stop_i = round(episode.start_s * rate), round(episode.end_s * rate)
+        samples = stop_i - start_i
+        if samples < 2:
+            raise GeometryError(path, f"{where}: {samples} samples in contact at {rate:g} Hz; "
+                                "make it longer")
+        contact, error = _contact_phase(plan, samples, path, f"{session.name} {where}")
+        environments = [plan.environment]
+        slip_i = None
+        if episode.slip is not None:
+            if plan.environment.kind != "point":
+                raise GeometryError(path, f"{where}.slip: a slip moves an environment point; "
+                                    f"contact {plan.spec.name} is against a "
+                                    f"{plan.environment.kind}")
+            assert plan.environment.point is not None
+            slip_i = round(episode.slip.at_s * rate)
+            if not start_i + 2 <= slip_i <= stop_i - 2:
+                raise GeometryError(path, f"{where}.slip.at: leaves fewer than 2 samples on a "
+                                    "side of the slip")
+            moved = EnvironmentTruth("point", point=plan.environment.point + episode.slip.shift)
+            after_plan = _episode_plan(geometry, truth, session, index, moved, None,
+                                       episode.motion)
+            after, after_error = _contact_phase(after_plan, samples, path,
+                                                f"{session.name} {where} after its slip")
+            contact = np.concatenate([contact[:slip_i - start_i], after[slip_i - start_i:]])
+            error = max(error, after_error)
+            environments.append(moved)
+        worst = max(worst, error)
+        approach = _away_path(plan, environments[0], contact[0], approach_n, path, release=False)
+        release = _away_path(plan, environments[-1], contact[-1], approach_n, path, release=True)
+        approach_i = start_i - approach_n
+        if pieces:
+            pieces.append(_free_leg(plan, pieces[-1][-1], approach[0] if approach_n else
+                                    contact[0], approach_i - cursor))
+        else:
+            rest = approach[0] if approach_n else contact[0]
+            pieces.append(np.repeat(rest[None], approach_i, axis=0))
+        contact_mask.append(np.zeros(approach_i - cursor, dtype=bool))
+        pieces += [approach, contact, release]
+        contact_mask += [np.zeros(approach_n, dtype=bool), np.ones(samples, dtype=bool),
+                         np.zeros(approach_n, dtype=bool)]
+        cursor = stop_i + approach_n
+        episodes.append(SimulatedEpisode(index, approach_i, start_i, stop_i, cursor, slip_i,
+                                         tuple(environments)))
+    assert first_plan is not None
+    total = (round(session.duration_s * rate) if session.duration_s is not None
+             else cursor + round(rate))
+    pieces.append(np.repeat(pieces[-1][-1:], total - cursor, axis=0))
+    contact_mask.append(np.zeros(total - cursor, dtype=bool))
+    clean = np.concatenate(pieces)
+    in_contact = np.concatenate(contact_mask)
+    _warn_limits(first_plan.robot, clean, session.name)
+    log.info("simulated %s: %d samples, %d episodes, contact error %.2g m", session.name,
+             clean.shape[0], len(episodes), worst)
+    return _noisy_log(geometry, truth, session, first_plan, clean, in_contact, options, worst,
+                      tuple(episodes))

@@ -91,6 +91,13 @@ for _kind in (
         "eigenvalues of the normal matrix against the threshold and the weakest direction",
         "lcest.plots.observability",
     ),
+    FigureKind(
+        "segments",
+        "the contact episodes of a long log on the time axis, as lcest segment finds them, with "
+        "their residuals and each short window's own fit",
+        "lcest.plot_segments",
+        from_traces=False,
+    ),
 ):
     register(_kind)
 
