@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
 
 
 @click.command(
-    epilog="Example: lcest segment session.mcap --geometry robot.yaml --min-duration 2 --json"
+    epilog=examples("lcest segment puma_ref.csv --geometry puma_true.yaml --min-duration 2",
+                    "lcest segment puma_e.mcap --geometry puma_true.yaml --json")
 )
 @click.argument("log_path", metavar="LOG")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")

@@ -182,3 +182,12 @@ def test_info_json_validates_for_each_format(run_cli) -> None:
     document = json.loads(result.stdout)
     _valid("info", document)
     assert len(document["logs"]) == 4
+
+
+def test_segmented_estimate_validates(run_cli) -> None:
+    result = run_cli("estimate", SAMPLES / "puma_ref.csv", "-g", SAMPLES / "puma_true.yaml",
+                     "--segments", "auto", "--json")
+    assert result.exit_code == 0, result
+    document = json.loads(result.stdout)
+    _valid("estimate", document)
+    assert document["results"][0]["episode"]["samples"] == 1200
