@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -45,6 +45,7 @@ from lcest.calib.identifiability import (
     EnvironmentGap,
     Identifiability,
     analyse,
+    at_rest,
     correlated_pairs,
     describe_slot,
 )
@@ -59,11 +60,12 @@ from scipy.optimize import least_squares
 from lcest.cluster import ordered_map
 from lcest.errors import SolverError
 from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
+from lcest.losses import Loss, curvature_weights, loss_weights
+from lcest.nonlinear import F_SCALE_SIGMAS
 from lcest.progress import advance
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
-Loss = Literal["linear", "huber", "cauchy"]
 log = logging.getLogger(__name__)
 
 #: Bounds are the prior mean +- this many prior stds: "how far the ruler can be off", with room.
@@ -71,17 +73,23 @@ PRIOR_BOUND = 5.0
 #: Sigma re-estimation stops when it changes by less than this fraction.
 SIGMA_TOLERANCE = 0.1
 SIGMA_PASSES = 4
+#: A log whose leave-one-out prediction is further than this many combined std from its
+#: calibrated feature is named in a warning.
+LOO_DISAGREES = 3.0
+#: ... and whose excess is at least this share of the largest one (`loo_disagreeing`).
+LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
 
 
 @dataclass(frozen=True)
 class CalibrationOptions:
-    """How to calibrate.  ``f_scale`` is in units of sigma."""
+    """How to calibrate.  ``f_scale`` is the robust loss scale in metres, as for estimate (None:
+    :data:`lcest.nonlinear.F_SCALE_SIGMAS` times each contact's sigma)."""
 
     free: tuple[str, ...] | None = None  # parameter names/groups; qualified "contact.name" too
     loss: Loss = "linear"
-    f_scale: float = 3.0
+    f_scale: float | None = None
     sigma: float | None = None  # metres; overrides every contact's sigma
     joint_offsets: bool = False
     joint_offset_prior_deg: float = JOINT_OFFSET_PRIOR_DEG
@@ -97,6 +105,8 @@ class CalibrationOptions:
     # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
     # while they are a minority (`_calibrate_checked`)
     check_fit: bool = True
+    # the misfit test's failures do not fail the quality gate (calib.report.quality_gate)
+    allow_misfit: bool = False
     # a dask.distributed scheduler address: the per-log linear starts and the leave-one-out
     # solves run on its workers (lcest.cluster); None runs them here
     dask: str | None = None
@@ -138,6 +148,33 @@ class LogResult:
     loo: FloatArray | None = None  # environment from geometry calibrated on the other logs
     loo_rms: float | None = None
     fit: FitCheck | None = None  # misfit test of the residuals after the fit (lcest.fit)
+    # distance (m) of ``loo`` from the log's feature solved the same way with the geometry
+    # calibrated on every log, and its std (m) from both calibrations (`_loo_std`)
+    loo_shift: float | None = None
+    loo_std: float | None = None
+
+    @property
+    def loo_z(self) -> float | None:
+        """``loo_shift`` in units of its std (None without a leave-one-out check)."""
+        if self.loo_shift is None or self.loo_std is None:
+            return None
+        return self.loo_shift / self.loo_std if self.loo_std > 0 else math.inf
+
+
+def loo_disagreeing(logs: Sequence[LogResult]) -> list[LogResult]:
+    """The logs whose leave-one-out prediction disagrees with the others: beyond LOO_DISAGREES
+    combined std, and among the worst (at least LOO_WORST of the largest excess of the same
+    contact).  One inconsistent log also moves the geometry the others are predicted with, so
+    they show a smaller excess; naming them too would blame the consistent logs."""
+    out = []
+    for item in logs:
+        z = item.loo_z
+        if z is None or not z > LOO_DISAGREES:
+            continue
+        worst = max((o.loo_z or 0.0) for o in logs if o.contact == item.contact)
+        if z >= LOO_WORST * worst:
+            out.append(item)
+    return out
 
 
 @dataclass(frozen=True)
@@ -167,6 +204,14 @@ class CalibrationResult:
     excluded: tuple[LogResult, ...] = ()
     # contact -> noise std of the prismatic joints moving it, m (absent when none moves it)
     joint_noise_prismatic: Mapping[str, float] = field(default_factory=dict)
+    # the full posterior covariance of the free parameters (shape, joint offsets and environment,
+    # in the units of ``parameters``), labelled like `ParameterResult.label`: what the calibrated
+    # geometry file's ``covariance:`` blocks are cut from (lcest.geometry_std)
+    covariance_labels: tuple[str, ...] = ()
+    covariance: FloatArray | None = None
+    # logs left out because the robot did not move in them: log -> words (calib.identifiability)
+    motionless: Mapping[str, str] = field(default_factory=dict)
+    allow_misfit: bool = False  # CalibrationOptions.allow_misfit, for the quality gate
 
     def parameter(self, label: str) -> ParameterResult:
         return next(p for p in self.parameters if p.label == label)
@@ -243,28 +288,43 @@ def _sigma_of(
     return out
 
 
-def _loss_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """Robust-loss weight rho'(z) of each sample, z = (distance / (f_scale sigma))^2."""
-    z = (distance / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-300)))
-    if loss == "cauchy":
-        return 1.0 / (1.0 + z)
-    return np.ones_like(z)
+def _robust_scale(problem: CalibrationProblem, f_scale: float | None, contact: int) -> float:
+    """The robust loss scale of one contact's samples in units of its sigma (the residuals are
+    whitened by it); ``f_scale`` is in metres (None: F_SCALE_SIGMAS sigmas)."""
+    if f_scale is None:
+        return F_SCALE_SIGMAS
+    return float(f_scale / problem.sigmas[contact])
 
 
-def _curvature_weights(distance: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """rho'(z) + 2 z rho''(z), clipped at 0: how much a sample adds to the information.
+def _scipy_loss(problem: CalibrationProblem, loss: Loss, f_scale: float | None) -> Callable[
+        [FloatArray], FloatArray]:
+    """``loss`` for least_squares with a scale per residual row: each contact's samples get
+    :func:`_robust_scale`, references and priors (in their own std) F_SCALE_SIGMAS.
 
-    Zero for a Huber sample beyond the scale (its residual enters linearly: no curvature), and
-    for a Cauchy sample beyond it; one for every sample with the plain loss.
-    """
-    z = (distance / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 0.0)
-    if loss == "cauchy":
-        return np.clip((1.0 - z) / (1.0 + z) ** 2, 0.0, None)
-    return np.ones_like(z)
+    ``rho_c(z) = c^2 rho(z / c^2)`` with ``z = f^2`` (least_squares then runs with f_scale 1)."""
+    scale = np.full(problem.rows, F_SCALE_SIGMAS)
+    for b in problem.blocks:
+        scale[b.rows] = _robust_scale(problem, f_scale, b.contact)
+    c2 = scale**2
+
+    def rho(z: FloatArray) -> FloatArray:
+        u = z / c2
+        out = np.empty((3, z.size))
+        if loss == "huber":
+            inside = u <= 1.0
+            root = np.sqrt(np.where(inside, 1.0, u))  # only used beyond the scale (u > 1)
+            out[0] = np.where(inside, u, 2.0 * root - 1.0)
+            out[1] = np.where(inside, 1.0, 1.0 / root)
+            out[2] = np.where(inside, 0.0, -0.5 / root**3)
+        else:
+            out[0] = np.log1p(u)
+            out[1] = 1.0 / (1.0 + u)
+            out[2] = -1.0 / (1.0 + u) ** 2
+        out[0] *= c2
+        out[2] /= c2
+        return out
+
+    return rho
 
 
 def _sample_weights(
@@ -276,7 +336,8 @@ def _sample_weights(
     out = []
     for b, r in zip(problem.blocks, problem.block_residuals(theta)):
         distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-        out.append(_curvature_weights(distance, options.loss, options.f_scale))
+        out.append(curvature_weights(distance, options.loss,
+                                      _robust_scale(problem, options.f_scale, b.contact)))
     return out
 
 
@@ -329,8 +390,8 @@ def _run(
         bounds=(lower, upper),
         method="trf",
         x_scale=scale,
-        loss=options.loss,
-        f_scale=options.f_scale,
+        loss=options.loss if options.loss == "linear" else _scipy_loss(problem, options.loss,
+                                                                       options.f_scale),
         max_nfev=options.max_nfev,
         xtol=XTOL,
         ftol=FTOL,
@@ -344,7 +405,7 @@ def _run(
 
 def _information(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
-    f_scale: float,
+    f_scale: float | None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, int]:
     """Bread (weighted normal matrix incl. priors and references, from the loss curvature), the
     samples' meat (per-sample outer products of residual gradients), the prior/reference
@@ -361,8 +422,9 @@ def _information(
         r = residuals[b.rows].reshape(b.poses.count, b.components)
         distance = np.linalg.norm(r, axis=1)
         # M-estimator sandwich: bread from the loss curvature, meat from its gradient rho'.
-        curvature = _curvature_weights(distance, loss, f_scale)
-        weight = _loss_weights(distance, loss, f_scale)
+        scale = _robust_scale(problem, f_scale, b.contact)
+        curvature = curvature_weights(distance, loss, scale)
+        weight = loss_weights(distance, loss, scale)
         flat = rows.reshape(-1, p) * np.repeat(np.sqrt(curvature), b.components)[:, None]
         bread += flat.T @ flat
         gradients = np.einsum("nk,nkp->np", r * weight[:, None], rows)
@@ -376,7 +438,7 @@ def _information(
 
 def _sandwich(
     problem: CalibrationProblem, theta: FloatArray, columns: NDArray[np.int64], loss: Loss,
-    f_scale: float, bias_covariance: FloatArray | None = None,
+    f_scale: float | None, bias_covariance: FloatArray | None = None,
 ) -> FloatArray:
     """Sandwich covariance of ``theta[columns]`` (units of the parameters).
 
@@ -419,7 +481,8 @@ def _correct_bias(
         rho = []
         for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
             scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
-            rho.append(_loss_weights(scaled, options.loss, options.f_scale))
+            rho.append(loss_weights(scaled, options.loss,
+                                     _robust_scale(problem, options.f_scale, b.contact)))
     estimate = eiv_bias(problem, fit.theta, columns, bread, loss_weights=rho)
     if estimate is None:
         return fit, np.zeros(columns.size), np.zeros((columns.size, columns.size)), {}, {}
@@ -469,8 +532,14 @@ def calibrate(
     options = options or CalibrationOptions()
     if not sessions:
         raise SolverError(source, "calibrate needs at least one log")
+    # A log at rest locates nothing and, left in, lets its contact point and the shape drift
+    # (kilometres): it is left out and named, unless a reference point makes it informative.
+    sessions, motionless = _without_motionless(specs, sessions, references, source)
     if options.check_fit:
-        return _calibrate_checked(specs, sessions, references, options, source, joint_names)
+        return replace(
+            _calibrate_checked(specs, sessions, references, options, source, joint_names),
+            motionless=motionless,
+        )
     shapes = build_shapes(specs, options.free, source)
     for spec in specs:
         check_pair(spec.shape.type, spec.environment, spec.name, source)
@@ -546,6 +615,14 @@ def calibrate(
             fit = _run(problem, fit.theta, columns, options)
     held = list(ident.hold) if options.hold_undetermined else []
     final_ident = ident
+    # Held means held: the blinding keeps each undetermined combination at the prior, yet the
+    # parameter named for it could still move within the determined ones (by millimetres with one
+    # log).  Moving along the undetermined combinations (shape change and the environment change
+    # absorbing it) sets each held parameter to its prior (nominal) value; the data barely see it.
+    fitted = columns
+    if held:
+        fit = replace(fit, theta=_at_prior(fit.theta, ident, held))
+        fitted = np.array([c for c in columns if c not in held], dtype=np.int64)
     # the least-squares optimum, where the misfit test reads the residuals (the bias correction
     # below moves off it on purpose, which a log's residuals would show as a smooth part)
     optimum = fit.theta.copy()
@@ -555,9 +632,12 @@ def calibrate(
     joint_noise: dict[str, float] = {}
     prismatic_noise: dict[str, float] = {}
     if options.correct_bias:
-        fit, bias, bias_covariance, joint_noise, prismatic_noise = _correct_bias(
-            problem, fit, columns, options
+        fit, fitted_bias, fitted_covariance, joint_noise, prismatic_noise = _correct_bias(
+            problem, fit, fitted, options
         )
+        at = np.searchsorted(columns, fitted)
+        bias[at] = fitted_bias
+        bias_covariance[np.ix_(at, at)] = fitted_covariance
     covariance = _sandwich(problem, fit.theta, columns, options.loss, options.f_scale, bias_covariance)
     raw_std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     std_of = dict(zip(columns.tolist(), raw_std))
@@ -591,8 +671,6 @@ def calibrate(
     correlations = tuple(correlated_pairs(covariance, labels))
     logs = _log_results(problem, fit.theta, before, std_of, references, options)
     logs = _with_fit(problem, optimum, logs)
-    if options.leave_one_out and len(sessions) >= 2:
-        logs = _leave_one_out(specs, sessions, references, options, logs, source, joint_names)
     refined = tuple(
         replace(spec, shape=shape.shape_at(fit.theta[problem.shape_slices[c]]))
         for c, (spec, shape) in enumerate(zip(specs, shapes))
@@ -602,7 +680,7 @@ def calibrate(
         problem.slots[i].parameter.name: (float(fit.theta[i]), float(std_of.get(i, math.inf)))
         for i in range(problem.offset_slice.start, problem.offset_slice.stop)
     }
-    return CalibrationResult(
+    result = CalibrationResult(
         contacts=refined,
         shapes=tuple(shapes),
         parameters=tuple(params),
@@ -622,7 +700,50 @@ def calibrate(
         undetermined_explicit=explicit,
         joint_noise=joint_noise,
         joint_noise_prismatic=prismatic_noise,
+        covariance_labels=tuple(labels),
+        covariance=covariance,
+        motionless=motionless,
+        allow_misfit=options.allow_misfit,
     )
+    if options.leave_one_out and len(sessions) >= 2:
+        result = replace(result, logs=tuple(_leave_one_out(
+            specs, sessions, references, options, logs, source, joint_names, result)))
+    return result
+
+
+def _without_motionless(
+    specs: Sequence[ContactSpec], sessions: Sequence[Session],
+    references: Sequence[ReferencePoint], source: str | None,
+) -> tuple[list[Session], dict[str, str]]:
+    """The sessions in which the robot moved, and log -> words for those at rest (kept when a
+    reference point makes them informative).  SolverError when no log moved."""
+    with_reference = {r.log for r in references}
+    links = {spec.name: spec.link for spec in specs}
+    motionless: dict[str, str] = {}
+    for session in sessions:
+        if session.log not in with_reference:
+            words = at_rest({c: p for c, p in session.poses.items() if c in links}, links)
+            if words:
+                motionless[session.log] = words
+    if motionless and len(motionless) == len(sessions):
+        raise SolverError(source, "no log moved the robot: " + "; ".join(
+            f"{name}: {words}" for name, words in motionless.items())
+            + "; log a sensing sweep while the contact holds")
+    for name, words in motionless.items():
+        log.info("%s: %s; left out of the calibration", name, words)  # the gate says it
+    return [s for s in sessions if s.log not in motionless], motionless
+
+
+def _at_prior(theta: FloatArray, ident: Identifiability, held: Sequence[int]) -> FloatArray:
+    """``theta`` moved along the undetermined combinations until every held parameter is 0."""
+    directions = np.column_stack([c.direction for c in ident.confounds if c.direction is not None])
+    rows = [int(np.flatnonzero(ident.columns == i)[0]) for i in held]
+    out = theta.copy()
+    if directions.shape[1] == len(held):
+        amounts = np.linalg.lstsq(directions[rows], theta[list(held)], rcond=None)[0]
+        out[ident.columns] -= directions @ amounts
+    out[list(held)] = 0.0
+    return out
 
 
 def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session],
@@ -657,7 +778,7 @@ def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session]
     if options.leave_one_out and len(kept) >= 2:
         names = {s.log for s in kept}
         logs = _leave_one_out(specs, kept, [r for r in references if r.log in names], options,
-                              list(result.logs), source, joint_names)
+                              list(result.logs), source, joint_names, result)
         result = replace(result, logs=tuple(logs))
     return replace(result, excluded=tuple(excluded))
 @dataclass(frozen=True)
@@ -735,7 +856,8 @@ def _log_results(
         session = problem.sessions[b.session]
         env = problem.environments[(b.contact, b.session)]
         distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
-        weights = _loss_weights(distance, options.loss, options.f_scale)
+        weights = loss_weights(distance, options.loss,
+                                _robust_scale(problem, options.f_scale, b.contact))
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
         out.append(
             LogResult(
@@ -755,6 +877,79 @@ def _log_results(
     return out
 
 
+def _loo_std(
+    item: LogResult,
+    predicted: FloatArray,
+    baseline: FloatArray,
+    spec: ContactSpec,
+    sub: CalibrationResult,
+    full: CalibrationResult,
+    poses: BlockPoses,
+    source: str | None,
+) -> float:
+    """Std (m) of ``loo_shift``: the distance between a log's leave-one-out prediction and its
+    feature ``baseline`` solved the same way with the geometry calibrated on every log.
+
+    Both come from the same samples of the log through two geometries, the one calibrated
+    without the log (``sub``) and the one with it (``full``), so only the geometries' difference
+    moves it.  For efficient estimates ``Cov(theta_sub - theta_full) = Cov(theta_sub) -
+    Cov(theta_full)`` (Hausman); carried to the distance by the feature's sensitivity to each
+    shape parameter (the log's feature re-solved with that parameter moved by its std).  The
+    log's own noise, ``sigma^2 (J^T J)^-1`` of its feature, is added as a floor (it is common to
+    both and mostly cancels).  Infinite when a parameter's std is."""
+    kind = item.environment
+    nominal = shape_model(spec, source=source)
+    labels = [p.label for p in sub.parameters if p.contact == spec.name and p.free]
+    if not labels or sub.covariance is None or full.covariance is None:
+        return math.inf
+    sub_at = [sub.covariance_labels.index(label) for label in labels]
+    full_at = [full.covariance_labels.index(label) for label in labels]
+    difference = (sub.covariance[np.ix_(sub_at, sub_at)]
+                  - full.covariance[np.ix_(full_at, full_at)])
+    if not np.all(np.isfinite(difference)):
+        return math.inf
+    # direction of the distance: a point's move, a plane's normal (its offset), a line's move
+    # across it
+    step = np.asarray(predicted[:3] - baseline[:3], dtype=np.float64)
+    if kind == "line":
+        along = baseline[3:] / np.linalg.norm(baseline[3:])
+        step = step - (step @ along) * along
+    u = step / max(float(np.linalg.norm(step)), 1e-300)
+    env = nominal_environment(nominal, spec.environment, poses, log=item.log)
+    here = _env_vector(env, np.zeros(env.size))
+
+    def along_distance(vector: FloatArray) -> float:
+        if kind == "plane":  # signed offset change with the normals turned the same way
+            sign = 1.0 if float(vector[:3] @ here[:3]) >= 0 else -1.0
+            return float(sign * vector[3] - here[3])
+        return float(u @ (vector[:3] - here[:3]))
+
+    sensitivity = np.zeros(len(labels))
+    for k, label in enumerate(labels):
+        scale = math.sqrt(max(float(sub.covariance[sub_at[k], sub_at[k]]), 0.0))
+        if scale == 0.0:
+            continue
+        x = np.zeros(nominal.size)
+        x[nominal.names.index(sub.parameter(label).name)] = scale
+        moved = shape_model(replace(spec, shape=nominal.shape_at(x)), source=source)
+        shifted = nominal_environment(moved, spec.environment, poses, log=item.log)
+        sensitivity[k] = along_distance(_env_vector(shifted, np.zeros(shifted.size))) / scale
+    geometry = max(float(sensitivity @ difference @ sensitivity), 0.0)
+    res = block_residual(nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses,
+                         jacobian=True)
+    assert res.d_env is not None
+    jac = res.d_env.reshape(-1, env.size)
+    sigma2 = float(np.sum(res.residuals**2)) / max(jac.shape[0] - env.size, 1)
+    noise = sigma2 * np.linalg.pinv(jac.T @ jac)
+    if kind == "point":
+        own = float(u @ noise @ u)
+    elif kind == "plane":
+        own = float(noise[0, 0])
+    else:
+        own = 0.5 * float(noise[0, 0] + noise[1, 1])
+    return math.sqrt(geometry + own)
+
+
 def _with_fit(problem: CalibrationProblem, theta: FloatArray, logs: list[LogResult]) -> list[LogResult]:
     """``logs`` (in block order) with the misfit test (`lcest.fit`, at `CALIBRATE_ALPHA`) of
     each block's residuals at ``theta`` (time order; the session's times say where a jump is)."""
@@ -765,6 +960,8 @@ def _with_fit(problem: CalibrationProblem, theta: FloatArray, logs: list[LogResu
         check = series_check(residuals, times if usable else None, alpha=CALIBRATE_ALPHA)
         out.append(replace(item, fit=check))
     return out
+
+
 def _calibrate_without(
     j: int,
     specs: Sequence[ContactSpec],
@@ -791,8 +988,13 @@ def _leave_one_out(
     logs: list[LogResult],
     source: str | None,
     joint_names: Sequence[str],
+    full: CalibrationResult | None = None,
 ) -> list[LogResult]:
-    """Each log's environment re-estimated with geometry calibrated on the other logs."""
+    """Each log's environment re-estimated with geometry calibrated on the other logs.
+
+    With the calibration on every log (``full``) each prediction is also compared with the log's
+    feature solved the same way with that geometry (``loo_shift``, ``loo_std``: `_loo_std`), so
+    that a log the others disagree with is named."""
 
     sub_options = replace(options, leave_one_out=False, explicit_free=(), dask=None)
     out = list(logs)
@@ -819,7 +1021,21 @@ def _leave_one_out(
             index = next(
                 k for k, item in enumerate(out) if item.log == session.log and item.contact == specs[c].name
             )
-            out[index] = replace(
-                out[index], loo=_env_vector(env, np.zeros(env.size)), loo_rms=_rms(r)
-            )
+            predicted = _env_vector(env, np.zeros(env.size))
+            out[index] = replace(out[index], loo=predicted, loo_rms=_rms(r))
+            mine = [s for s in (full.contacts if full else ()) if s.name == spec.name]
+            if full is not None and mine:
+                from lcest.calib.report import feature_change
+
+                # the same solve with the calibrated geometry: both without the joint-noise
+                # bias correction, so only the geometries differ
+                with_all = nominal_environment(shape_model(mine[0], source=source),
+                                               spec.environment, poses, log=session.log)
+                baseline = _env_vector(with_all, np.zeros(with_all.size))
+                shift = feature_change(spec.environment, baseline, predicted)
+                out[index] = replace(
+                    out[index], loo_shift=abs(shift.distance),
+                    loo_std=_loo_std(out[index], predicted, baseline, spec, sub, full, poses,
+                                     source),
+                )
     return out

@@ -13,16 +13,16 @@ It is a valid ``--geometry`` input for ``lcest estimate``.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import math
-import xml.etree.ElementTree as ET
+import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+from xml.parsers import expat
 
 import numpy as np
-from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult
+from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult, loo_disagreeing
 from numpy.typing import NDArray
 
 from lcest import __version__, units
@@ -61,6 +61,40 @@ def _grouped(parameters: Sequence[ParameterResult], attribute: str) -> dict[str,
     return out
 
 
+def quality_gate(result: CalibrationResult) -> list[str]:
+    """Why the calibration fails its quality gate (``lcest calibrate`` exits 3); empty: passed.
+
+    The fit did not converge; parameters named in ``--free`` were not determined; a log was at
+    rest (left out); a log's contact feature is not determined by its motion; a log that stays in
+    the fit fails the misfit test (unless ``allow_misfit``).  Each reason names its log once.
+    """
+    reasons = []
+    if not result.converged:
+        reasons.append(f"the fit did not converge ({result.message})")
+    if result.undetermined_explicit:
+        reasons.append(
+            "parameters named in --free are not determined by the data and were held at their "
+            f"prior: {', '.join(result.undetermined_explicit)}"
+        )
+    reasons.extend(f"{Path(log).name}: {words}; left out of the calibration"
+                   for log, words in result.motionless.items())
+    # A log whose contact point the motion does not determine is not a calibration anyone should
+    # use: the output is written, the gate fails.  (The words name the log.)
+    reasons.extend(gap.words for gap in result.identifiability.environment_gaps)
+    if not result.allow_misfit:  # logs that stay in the fit and fail the misfit test (lcest.fit)
+        reasons.extend(
+            f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
+            for item in result.logs if item.fit is not None and not item.fit.consistent
+        )
+    return reasons
+
+
+def gate_document(result: CalibrationResult) -> dict[str, Any]:
+    """JSON ``quality_gate``: ``{passed: bool, reasons: [str]}`` (:func:`quality_gate`)."""
+    reasons = quality_gate(result)
+    return {"passed": not reasons, "reasons": reasons}
+
+
 def calibrated_geometry(
     geometry: Geometry,
     result: CalibrationResult,
@@ -72,6 +106,7 @@ def calibrated_geometry(
 ) -> Geometry:
     """The geometry to write: refined contacts with std, held_at_prior and provenance."""
     refined = {spec.name: spec for spec in result.contacts}
+    gate = gate_document(result)
     date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
     contacts = []
     for spec in geometry.contacts:
@@ -90,7 +125,10 @@ def calibrated_geometry(
             "lcest_version": __version__,
             "sigma": float(result.sigmas[spec.name]),
             "sigma_source": result.sigma_source,
-            "converged": bool(result.converged),
+            # converged and passed the quality gate: a calibration that exits 3 is never
+            # "converged: true"
+            "converged": bool(result.converged) and gate["passed"],
+            "quality_gate": gate,
         }
         # the geometry format keeps only std / held_at_prior / provenance, so the correction
         # is recorded with how the file was made
@@ -256,7 +294,33 @@ def log_cells(item: LogResult) -> dict[str, str]:
     }
 
 
-def log_document(item: LogResult) -> dict[str, Any]:
+#: Why a log's leave-one-out prediction can disagree with the others' calibration.
+LOO_CAUSES = (
+    "a slip during the log, a contact at another place (or on another part of the link) than "
+    "the shape describes, or a wrong topic or joint mapping"
+)
+
+
+def loo_warnings(result: CalibrationResult) -> list[str]:
+    """One warning per log whose leave-one-out prediction disagrees with its calibrated feature
+    by more than LOO_DISAGREES combined std, with the other logs' disagreement beside it."""
+    out = []
+    for item in loo_disagreeing(result.logs):
+        if item.loo_shift is None or item.loo_std is None:
+            continue
+        others = [o.loo_shift for o in result.logs
+                  if o.loo_shift is not None and o.log != item.log and o.contact == item.contact]
+        beside = f"; the other logs: at most {_mm_text(max(others))}" if others else ""
+        out.append(
+            f"{Path(item.log).name}: calibrated without it, the other logs put its "
+            f"{item.contact} contact {_mm_text(item.loo_shift)} away from where the calibration "
+            f"with it does ({item.loo_shift / item.loo_std:.0f} combined std{beside}): this log "
+            f"disagrees with the others; likely {LOO_CAUSES}. Check it, or calibrate without it"
+        )
+    return out
+
+
+def log_document(item: LogResult, disagrees: bool = False) -> dict[str, Any]:
     """One log's entry of the JSON document.
 
     ``before`` / ``after`` are the feature vectors, ``after_std`` the raw per-parameter std (the
@@ -294,31 +358,15 @@ def log_document(item: LogResult) -> dict[str, Any]:
             "distance_to_calibrated": _finite(abs(loo.distance)),
             "change_from_calibrated": change_document(loo),
             "rms": _finite(item.loo_rms),
+            # from_calibrated_geometry (m): the prediction's distance from the log's feature
+            # solved the same way with the geometry calibrated on every log; combined_std (m):
+            # its std from both calibrations; disagrees: above LOO_DISAGREES of it (a warning)
+            "from_calibrated_geometry": None if item.loo_shift is None else _finite(item.loo_shift),
+            "combined_std": None if item.loo_std is None else _finite(item.loo_std),
+            "disagrees": disagrees,
         }
     out["fit"] = None if item.fit is None else item.fit.to_json()
     return out
-
-
-def calibration_gate(result: CalibrationResult, *, allow_misfit: bool = False) -> list[str]:
-    """Reasons calibrate's quality gate fails (empty when it passes): the fit did not converge,
-    a parameter named in ``--free`` was not determined, a log's contact point is undetermined
-    (a robot at rest: not a calibration anyone should use), or (unless ``allow_misfit``) a log's
-    residuals do not fit the noise model."""
-    reasons = []
-    if not result.converged:
-        reasons.append(f"the fit did not converge ({result.message})")
-    if result.undetermined_explicit:
-        reasons.append(
-            "parameters named in free are not determined by the data and were held at their "
-            f"prior: {', '.join(result.undetermined_explicit)}"
-        )
-    reasons.extend(gap.words for gap in result.environment_gaps)  # the words name the log
-    if not allow_misfit:
-        reasons.extend(
-            f"{Path(item.log).name}: {item.contact}: {item.fit.verdict()}"
-            for item in result.logs if item.fit is not None and not item.fit.consistent
-        )
-    return reasons
 
 
 def held_combination(p: ParameterResult, result: CalibrationResult) -> str | None:
@@ -346,7 +394,7 @@ def result_document(result: CalibrationResult, output: str | None = None, *,
     """The calibration document: ``lcest calibrate --json`` and a report folder's report.json.
 
     ``reasons``: the quality gate's failures when the caller has them (else
-    `calibration_gate`).  Schema: ``lcest schema calibrate`` (`lcest/schemas/calibrate.json`).
+    `quality_gate`).  Schema: ``lcest schema calibrate`` (`lcest/schemas/calibrate.json`).
     Undetermined values (an infinite std) are null.
     """
     ident = result.identifiability
@@ -370,12 +418,14 @@ def result_document(result: CalibrationResult, output: str | None = None, *,
         }
         parameters.append(entry)
     if reasons is None:
-        reasons = calibration_gate(result)
+        reasons = quality_gate(result)
     return {
         "lcest": SCHEMA_VERSION,
         "calibration": {
             "output": output,
-            "converged": bool(result.converged),
+            # the fit converged and the quality gate passed (exit 0); the optimiser's own
+            # verdict is in status / message; the gate itself is the document's quality_gate
+            "converged": bool(result.converged) and not reasons,
             "status": int(result.status),
             "message": result.message,
             "evaluations": int(result.nfev),
@@ -406,6 +456,8 @@ def result_document(result: CalibrationResult, output: str | None = None, *,
                 {"log": g.log, "contact": g.contact, "words": g.words}
                 for g in result.environment_gaps
             ],
+            "motionless": [{"log": log, "words": words} for log, words in result.motionless.items()],
+            "warnings": loo_warnings(result),
             "gauges": gauges(result),
             "singular_values": _vector(ident.singular_values),
             "motion_information": _vector(ident.motion_information),
@@ -417,7 +469,8 @@ def result_document(result: CalibrationResult, output: str | None = None, *,
                 for name, (value, std) in result.joint_offsets.items()
             },
         },
-        "logs": [log_document(item) for item in result.logs],
+        "logs": [log_document(item, any(item is d for d in loo_disagreeing(result.logs)))
+                 for item in result.logs],
         "excluded": [log_document(item) for item in result.excluded],
         "quality_gate": {"passed": not reasons, "reasons": list(reasons)},
     }
@@ -462,8 +515,12 @@ def gauges(result: CalibrationResult) -> list[str]:
 def render_text(result: CalibrationResult, output: str | None = None) -> str:
     """The human summary printed on stdout."""
     lines = []
+    gate = quality_gate(result)
     state = "converged" if result.converged else f"did NOT converge ({result.message})"
     lines.append(f"calibration {state} in {result.nfev} evaluations")
+    if gate:  # the report says why it exits 3
+        lines.append("quality gate FAILED:")
+        lines.extend(f"  - {reason}" for reason in gate)
     for name, sigma in result.sigmas.items():
         noise = result.joint_noise.get(name)
         linear = result.joint_noise_prismatic.get(name)
@@ -502,6 +559,10 @@ def render_text(result: CalibrationResult, output: str | None = None) -> str:
             f"{_mm(item.rms_before):>13} {_mm(item.rms_after):>12} {loo:>{loo_width}}"
         )
     lines.extend(fit_lines(result))
+    warnings = loo_warnings(result)
+    if warnings:
+        lines.append("")
+        lines.extend(f"warning: {w}" for w in warnings)
     notes = [p.note for p in result.parameters if p.free and p.note]
     if notes:
         lines.append("")
@@ -531,14 +592,6 @@ def fit_lines(result: CalibrationResult) -> list[str]:
     return ["", *lines] if lines else []
 
 
-def write_report(directory: Path, result: CalibrationResult, output: str | None) -> None:
-    """Fill an (already temporary, see atomic_directory) report folder."""
-    (directory / "report.json").write_text(
-        json.dumps(result_document(result, output), indent=2, allow_nan=False) + "\n"
-    )
-    (directory / "report.txt").write_text(render_text(result, output))
-
-
 # ----------------------------------------------------------------------------------- URDF
 
 
@@ -554,31 +607,118 @@ def corrected_urdf(source: Path, offsets: Mapping[str, float]) -> str:
     The true angle is the logged one plus the offset, so ``origin * Rot(axis, q + o)`` becomes
     ``(origin * Rot(axis, o)) * Rot(axis, q)``: the origin's rotation gains ``Rot(axis, o)``.
     Prismatic offsets move the origin along the axis instead.
+
+    Only the kinematic joints (``/robot/joint``) are edited, never a ``<transmission>``'s or a
+    ``<gazebo>`` block's ``<joint>`` of the same name.  The file is edited as text: only the
+    ``xyz`` / ``rpy`` attributes of those joints' ``<origin>`` change (an origin is added to a
+    joint without one), so comments, namespaces, formatting and everything else stay as they were.
     """
     try:
-        tree = ET.parse(source)
-    except (ET.ParseError, OSError) as exc:
+        data = source.read_bytes()
+        joints = _kinematic_joints(data)
+    except (OSError, expat.ExpatError) as exc:
         raise ModelError(source, f"cannot read the robot's URDF to correct it: {exc}") from None
-    joints = {j.get("name"): j for j in tree.getroot().iter("joint")}
+    edits: list[tuple[int, int, bytes]] = []
     for name, offset in offsets.items():
         joint = joints.get(name)
         if joint is None:
-            raise ModelError(source, f"joint {name} is not in the URDF")
-        origin = joint.find("origin")
-        if origin is None:
-            origin = ET.SubElement(joint, "origin")
-        xyz = np.array([float(v) for v in (origin.get("xyz") or "0 0 0").split()])
-        rotation = rpy_matrix(np.array([float(v) for v in (origin.get("rpy") or "0 0 0").split()]))
-        axis_el = joint.find("axis")
-        axis = np.array([float(v) for v in ((axis_el.get("xyz") if axis_el is not None else None)
-                                            or "1 0 0").split()])
-        if joint.get("type") == "prismatic":
+            raise ModelError(source, f"joint {name} is not a joint of the URDF's <robot>")
+        if joint.start_tag.endswith(b"/>"):
+            raise ModelError(source, f"joint {name} is an empty element; it has no axis or origin")
+        xyz = np.array([float(v) for v in joint.origin.get("xyz", "0 0 0").split()])
+        rotation = rpy_matrix(np.array([float(v) for v in joint.origin.get("rpy", "0 0 0").split()]))
+        axis = np.array([float(v) for v in (joint.axis or "1 0 0").split()])
+        if joint.kind == "prismatic":
             xyz = xyz + rotation @ (axis / np.linalg.norm(axis)) * offset
         else:
             rotation = rotation @ _axis_rotation(axis, offset)
-        origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
-        origin.set("rpy", " ".join(repr(float(v)) for v in matrix_rpy(rotation)))
-    return ET.tostring(tree.getroot(), encoding="unicode", xml_declaration=True) + "\n"
+        values = {"xyz": " ".join(repr(float(v) + 0.0) for v in xyz),  # + 0.0: no "-0.0"
+                  "rpy": " ".join(repr(float(v) + 0.0) for v in matrix_rpy(rotation))}
+        if joint.origin_span is None:
+            attributes = " ".join(f'{key}="{value}"' for key, value in values.items())
+            at = joint.start + len(joint.start_tag)
+            edits.append((at, at, f"<origin {attributes}/>".encode()))
+        else:
+            begin, end = joint.origin_span
+            edits.append((begin, end, _set_attributes(data[begin:end], values)))
+    for begin, end, text in sorted(edits, reverse=True):
+        data = data[:begin] + text + data[end:]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ModelError(source, f"the URDF is not UTF-8 text ({exc}); save it as UTF-8") from None
+
+
+@dataclass
+class _JointTags:
+    """Where a kinematic joint's tags are in the URDF bytes, and what they say."""
+
+    start: int  # byte offset of ``<joint``
+    start_tag: bytes
+    kind: str
+    origin: dict[str, str] = field(default_factory=dict)
+    origin_span: tuple[int, int] | None = None  # the ``<origin ...>`` start tag
+    axis: str | None = None
+
+
+def _tag_end(data: bytes, begin: int) -> int:
+    """Index just past the ``>`` closing the tag that starts at ``begin`` (quotes respected)."""
+    quote = 0
+    for i in range(begin, len(data)):
+        c = data[i]
+        if quote:
+            if c == quote:
+                quote = 0
+        elif c in b"\"'":
+            quote = c
+        elif c == ord(">"):
+            return i + 1
+    raise expat.ExpatError("unterminated tag")
+
+
+def _kinematic_joints(data: bytes) -> dict[str, _JointTags]:
+    """The ``/robot/joint`` elements of a URDF by name, with their ``origin`` and ``axis``."""
+    parser = expat.ParserCreate()
+    stack: list[str] = []
+    joints: dict[str, _JointTags] = {}
+    current: list[_JointTags] = []
+
+    def start(tag: str, attributes: dict[str, str]) -> None:
+        begin = parser.CurrentByteIndex
+        if stack == ["robot"] and tag == "joint":
+            joint = _JointTags(begin, data[begin:_tag_end(data, begin)], attributes.get("type", ""))
+            joints[attributes.get("name", "")] = joint
+            current[:] = [joint]
+        elif len(stack) == 2 and current and stack[1] == "joint":
+            if tag == "origin" and current[0].origin_span is None:
+                current[0].origin = dict(attributes)
+                current[0].origin_span = (begin, _tag_end(data, begin))
+            elif tag == "axis":
+                current[0].axis = attributes.get("xyz")
+        stack.append(tag)
+
+    def end(tag: str) -> None:
+        stack.pop()
+        if len(stack) == 1:
+            current.clear()
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.Parse(data, True)
+    return joints
+
+
+def _set_attributes(tag: bytes, values: Mapping[str, str]) -> bytes:
+    """A start tag with the given attributes' values replaced, or added before its end."""
+    text = tag.decode("latin-1")  # byte for byte: whatever the file's encoding
+    for key, value in values.items():
+        found = re.search(rf"\s{key}\s*=\s*([\"'])(.*?)\1", text, re.DOTALL)
+        if found is not None:
+            text = text[: found.start(2)] + value + text[found.end(2):]
+        else:
+            close = len(text) - (2 if text.endswith("/>") else 1)
+            text = f"{text[:close].rstrip()} {key}=\"{value}\"{text[close:]}"
+    return text.encode("latin-1")
 
 
 def robot_urdf_path(geometry: Geometry) -> Path:

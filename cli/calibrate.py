@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import click
 from lcest.cli.examples import examples
-from lcest.cli.options import check_window, make_read_options, read_options
+from lcest.cli.options import POSITIVE_METRES, check_window, make_read_options, read_options
 from lcest.cli.progress import on_terminal, wrote
+
+from lcest.losses import LOSSES
 
 
 @click.command(
@@ -29,10 +31,10 @@ from lcest.cli.progress import on_terminal, wrote
               "radius, origin, rotation, pose, size, contact.point, all; default: the geometry "
               "file's free: or each shape's default set).")
 @click.option("--contact", default=None, metavar="NAME", help="Only this contact.")
-@click.option("--loss", type=click.Choice(["linear", "huber", "cauchy"]), default="linear",
+@click.option("--loss", type=click.Choice(LOSSES), default="linear",
               show_default=True, help="Robust loss against outlier samples.")
-@click.option("--f-scale", type=click.FloatRange(min=0, min_open=True), default=3.0,
-              show_default=True, metavar="K", help="Robust loss scale in sigmas.")
+@click.option("--f-scale", type=POSITIVE_METRES, default=None, metavar="M",
+              help="Robust loss scale in metres, as for estimate (default: 3 sigma).")
 @click.option("--sigma", type=click.FloatRange(min=0, min_open=True), default=None, metavar="M",
               help="Distance noise std in metres (default: the file's, else from residuals).")
 @click.option("--start", type=float, default=None, metavar="S", help="Window start (s).")
@@ -55,10 +57,10 @@ from lcest.cli.progress import on_terminal, wrote
 @read_options
 def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str | None,
               report_dir: str | None, free: str | None, contact: str | None, loss: str,
-              f_scale: float, sigma: float | None, start: float | None, end: float | None,
+              f_scale: float | None, sigma: float | None, start: float | None, end: float | None,
               joint_offsets: bool, joint_offset_prior: float, urdf_out: str | None,
               no_leave_one_out: bool, allow_misfit: bool, as_json: bool, dask_address: str | None,
-              topic: str | None, time_source: str, angle_unit: str) -> None:
+              topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Refine the link geometry of NOMINAL.yaml and every LOG's contact point jointly.
 
     Starts from each log solved with the nominal geometry, then optimises shape parameters and
@@ -71,7 +73,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     (unless --allow-misfit).
     """
     from lcest.calib.calibrate import CalibrationOptions
-    from lcest.calib.report import calibration_gate, render_text, result_document
+    from lcest.calib.report import quality_gate, render_text, result_document
     from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
@@ -96,7 +98,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         raise click.UsageError("--free needs at least one parameter name")
     geo = load_geometry(geometry)
     read = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit), start_s=start, end_s=end
+        read=make_read_options(topic, time_source, angle_unit, geo), start_s=start, end_s=end
     )
     options = CalibrationOptions(
         free=free_names,
@@ -108,13 +110,14 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         leave_one_out=not no_leave_one_out,
         explicit_free=free_names or (),
         dask=dask_address,
+        allow_misfit=allow_misfit,
     )
     with on_terminal():
         result = calibrate_logs(
             logs, geo, reference=reference, output=output, options=options, read=read,
             contact=contact, urdf_out=urdf_out,
         )
-        reasons = calibration_gate(result, allow_misfit=allow_misfit)
+        reasons = quality_gate(result)
         if report_dir is not None:
             from pathlib import Path
 

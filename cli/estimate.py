@@ -90,7 +90,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
              force: float | None, force_direction: tuple[float, float, float] | None,
              at_s: float | None, urdf_out: str | None, dask_address: str | None,
              segments: str | None, min_duration: float | None,
-             topic: str | None, time_source: str, angle_unit: str) -> None:
+             topic: str | None, time_source: str, angle_unit: str | None) -> None:
     """Estimate where each contact of G.yaml touches the world, for each LOG.
 
     Exits 3 (after writing the report) when a contact is not identifiable from the motion, the
@@ -177,7 +177,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             )
         impact = ImpactRequest(force, force_direction, at_s)
     options = EstimateOptions(
-        read=make_read_options(topic, time_source, angle_unit),
+        read=make_read_options(topic, time_source, angle_unit, geo, contact),
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale, joint_noise=joint_noise, impact=impact,
     )

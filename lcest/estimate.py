@@ -10,7 +10,7 @@ import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from lcest.errors import LcestError, SolverError
 from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
+from lcest.losses import Loss
 from lcest.progress import advance
 from lcest.results import ContactEstimate, LogEstimate
 
@@ -30,7 +31,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-Loss = Literal["linear", "huber", "cauchy"]
 
 #: Samples per chunk when link poses are streamed into the running sums: large enough for numpy
 #: to amortise its per-call cost, small enough to stay in cache-sized working sets.
@@ -87,7 +87,7 @@ def link_poses(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World-frame rotation (n, 3, 3) and translation (n, 3) of the contact's link per sample."""
     robot = geometry.require_robot()
-    q = robot.configurations(joint_log, geometry.joint_names)
+    q = geometry.configurations(joint_log, contact.name)
     return robot.frame_poses(contact.link, q)
 
 
@@ -220,7 +220,7 @@ def estimate_joint_log(
     results: list[ContactEstimate] = []
     warnings = list(joint_log.warnings)
     robot = geometry.require_robot()
-    q = robot.configurations(joint_log, geometry.joint_names)
+    q = geometry.configurations(joint_log, options.contact)
     for contact in selected_contacts(geometry, options.contact):
         sigma = options.sigma if options.sigma is not None else contact.sigma
         try:
@@ -292,6 +292,7 @@ def estimate_log(
 
     geo = geometry if isinstance(geometry, Geometry) else load_geometry(geometry)
     options = options or EstimateOptions()
+    options = replace(options, read=geo.read_options(options.read, options.contact))
     if options.impact is not None:
         from lcest.impact import estimate_with_impact
 
@@ -344,7 +345,7 @@ def _estimate_streaming(
     from lcest.formats import iter_log_chunks
     from lcest.linear import LinearAccumulator
 
-    robot = geometry.require_robot()
+    geometry.require_robot()  # load the model before the first chunk
     accumulators = [LinearAccumulator(contact) for contact in contacts]
     first_ns: int | None = None
     last: JointLog | None = None
@@ -361,7 +362,7 @@ def _estimate_streaming(
         used = chunk.window(options.start_s, options.end_s, origin_ns=first_ns)
         if len(used) == 0:
             continue
-        q = robot.configurations(used, geometry.joint_names)
+        q = geometry.configurations(used, options.contact)
         for contact, accumulator in zip(contacts, accumulators):
             try:
                 feed_accumulator(

@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Literal
 
 import numpy as np
 
@@ -32,9 +31,7 @@ from lcest.errors import SolverError
 from lcest.linear import (
     LINE_PARAMETERS,
     MIN_DIRECTION_SPREAD,
-    MIN_SPATIAL_SPREAD,
     PLANE_PARAMETERS,
-    SPREAD_PER_SIGMA,
     FloatArray,
     Spread,
     accumulate,
@@ -49,8 +46,12 @@ from lcest.linear import (
     resolve_sigma,
     rotate_vectors,
     sandwich,
+    spread_needed,
     transform_points,
+    white_scatter,
 )
+from lcest.losses import Loss
+from lcest.losses import loss_weights as robust_weights
 from lcest.mesh import load_mesh, mesh_distance, mesh_pose
 from lcest.results import ContactEstimate
 from lcest.shapes import (
@@ -68,8 +69,6 @@ from lcest.shapes import (
 )
 
 log = logging.getLogger(__name__)
-
-Loss = Literal["linear", "huber", "cauchy"]
 
 #: (shape, environment) pairs solved by nonlinear least squares here.
 NONLINEAR_PAIRS: frozenset[tuple[str, str]] = frozenset(
@@ -199,16 +198,6 @@ def shape_centre(shape: Shape) -> FloatArray:
 
 # ----------------------------------------------------------------------------------------------
 # Robust loss
-
-
-def robust_weights(residuals: FloatArray, loss: Loss, f_scale: float) -> FloatArray:
-    """IRLS weights rho'(z), z = (r / f_scale)^2, matching scipy's huber and cauchy losses."""
-    if loss == "linear":
-        return np.ones_like(residuals)
-    z = (residuals / f_scale) ** 2
-    if loss == "huber":
-        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
-    return 1.0 / (1.0 + z)
 
 
 def robust_scale(residuals: FloatArray) -> float:
@@ -413,11 +402,6 @@ def _box_starts(spec: ContactSpec, box: Box, rot: FloatArray, shifted: FloatArra
                 point = box.translation + box.rotation @ corner
                 starts.append(_linear_point(spec, Edge(point, direction), rot, shifted))
     return starts
-
-
-def _best_start(problem: _Problem, starts: list[FloatArray]) -> FloatArray:
-    costs = [float(np.sum(problem.residuals(s) ** 2)) for s in starts]
-    return starts[int(np.argmin(costs))]
 
 
 #: Samples (evenly spaced in time, so they span the sweep) on which the candidate starts are
@@ -626,7 +610,7 @@ def _solve_plane(
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(final, sigma, spec.name)
     spread = Spread.of(bread, weight)
     extents = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]
-    needed = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    needed = spread_needed(white_scatter(residuals.reshape(n, -1)))
     weak, notes = plane_tilt_weak(
         extents,
         axes,
@@ -659,6 +643,7 @@ def _solve_plane(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
+        spread_needed=needed,
     )
 
 
@@ -760,7 +745,7 @@ def _solve_edge_line(
     # normal component, so the spread threshold of point contacts applies
     scale = np.array([max(reach, _EPS), max(reach, _EPS), 1.0, 1.0])
     spread = Spread.of(bread / np.outer(scale, scale), weight)
-    needed_mm = max(MIN_SPATIAL_SPREAD, SPREAD_PER_SIGMA * sigma_used)
+    needed_mm = spread_needed(white_scatter(residuals.reshape(len(rot), -1)))
     weak: list[FloatArray] = []
     notes: list[str] = []
     if reach < needed_mm:
@@ -803,6 +788,7 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
+        spread_needed=needed_mm,
     )
 
 

@@ -474,7 +474,12 @@ def calibration_sections(result: Any) -> list[Section]:
                 _mm(e.rms_after),
             )
         )
-    findings = [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
+    from lcest.calib.report import loo_warnings
+
+    findings = [f"Warning: {w}" for w in loo_warnings(result)]
+    findings += [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
+    findings += [f"{Path(name).name}: {words}; left out of the calibration"
+                 for name, words in result.motionless.items()]
     findings += [g.words for g in result.environment_gaps]  # the words name the log
     # Errors-in-variables bias corrections large against the std (weakly determined parameters).
     findings += [p.note for p in result.parameters if getattr(p, "note", "")]

@@ -71,6 +71,9 @@ class ContactEstimate:
     # was not run (too few samples, or no configurations kept)
     fit: FitCheck | None = None
     impact: ContactImpact | None = None  # estimate --force: torques and force error (lcest.impact)
+    # m: the rms spread of the swept points a plane or line verdict required (from the white
+    # jitter of the residuals, lcest.linear.spread_needed); None for other environments
+    spread_needed: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
