@@ -101,7 +101,7 @@ def test_estimate_document_kinds_validate_and_agree(estimate_outputs: dict) -> N
     assert "plane" in contacts["probe"] and "line" in contacts["probe_line"]
     # undetermined is null (not a string, not a huge number)
     assert None in contacts["forearm_capsule"]["std"]
-    assert None in contacts["probe_line"]["std"]
+    assert None in contacts["forearm_face"]["std"]  # the face's normal hardly tilted
     # a note that is absent is null, never ""
     assert all(c["bias_note"] is None or c["bias_note"] for c in contacts.values())
 
