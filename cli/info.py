@@ -31,12 +31,13 @@ def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit:
         try:
             summaries.append(summarise(log, options))
         except NoJointStateError as exc:
-            if as_json:  # stdout stays one JSON document: name them in the error instead
-                raise exc.complete() from None
             heading = ("no sensor_msgs/JointState" if topic is None else f"no topic {topic}")
+            # with --json stdout stays one JSON document: the listing goes to stderr, above the
+            # error, which stays one short line
             click.echo("\n".join([f"{log}", f"  topics ({heading})",
                                    *topic_lines(exc.info.topics),
-                                   *(f"  warning      {w}" for w in exc.info.warnings)]))
+                                   *(f"  warning      {w}" for w in exc.info.warnings)]),
+                       err=as_json)
             raise exc.listed() from None
     if as_json:
         click.echo(dumps(info_document(summaries)))

@@ -44,13 +44,16 @@ class QualityGateFailed(Exception):
 
 
 def short_message(message: str, limit: int = MAX_MESSAGE) -> str:
-    """``message`` on one line of at most ``limit`` characters; the full text goes to the log
-    at info level (``-v``) when it had to be cut."""
+    """``message`` on one line of at most ``limit`` characters: when longer, its middle is cut
+    (the start names the file and the problem, the end says what to do) and the full text goes
+    to the log at info level (``-v``)."""
     line = " ".join(message.split())
     if len(line) <= limit:
         return line
     logging.getLogger("lcest.cli").info("full message: %s", line)
-    return line[: limit - 25].rstrip(" ,;") + " ... (-v: the full text)"
+    # keep the start (the file and the problem) and the end (what to do), cut the middle
+    tail = line[-90:].lstrip()
+    return line[: limit - len(tail) - 5].rstrip(" ,;") + " ... " + tail
 
 
 class _Formatter(logging.Formatter):

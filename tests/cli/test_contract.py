@@ -133,7 +133,8 @@ def test_long_failures_are_cut_to_one_line_and_name_the_file_once(run_cli, tmp_p
 
     error = LogReadError(tmp_path / "a.db3", f"cannot open {tmp_path / 'a.db3'}: not a database")
     assert str(error).count(str(tmp_path)) == 1 and str(error).endswith("a.db3: not a database")
-    long = short_message("lcest: error: " + "x" * 1000)
-    assert len(long) <= MAX_MESSAGE and long.endswith("(-v: the full text)")
+    long = short_message("lcest: error: f.csv: " + "x" * 1000 + " end; do this")
+    assert len(long) <= MAX_MESSAGE and " ... " in long
+    assert long.startswith("lcest: error: f.csv: x") and long.endswith("x end; do this")
     gate = QualityGateFailed(["first reason", "second", "third"], where="the report")
     assert gate.reason == "first reason (and 2 more: see the report)"

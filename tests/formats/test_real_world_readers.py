@@ -147,11 +147,13 @@ def test_info_lists_every_topic_of_a_log_without_joint_state(tmp_path: Path, run
     assert message.endswith("and 3 more (all listed above)"), message
     for name in topics:
         assert f"     {name}  std_msgs/msg/String  1 messages" in result.stdout
+    # --json: stdout stays empty (one JSON document or nothing), the listing goes to stderr
+    # above the one short error line
     as_json = run_cli("info", bag, "--json")
-    message = one_line_error(as_json, bag)
-    assert as_json.stdout == "" and "more" not in message
+    assert as_json.stdout == "" and as_json.exit_code == 1
+    assert as_json.stderr.splitlines()[-1].endswith("and 3 more (all listed above)")
     for name in topics:
-        assert f"{name} (std_msgs/msg/String, 1 messages)" in message
+        assert f"     {name}  std_msgs/msg/String  1 messages" in as_json.stderr
     # a --topic that does not exist: the same full listing
     missing = run_cli("info", bag, "--topic", "/joint_states")
     message = one_line_error(missing, bag)
