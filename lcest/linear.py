@@ -29,10 +29,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest import units
-from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, point_bias
+from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
 from lcest.errors import SolverError
+from lcest.geometry_std import (
+    first_order_jacobian,
+    geometry_covariance,
+    geometry_uncertainty,
+    with_joint_offsets,
+)
 from lcest.results import ContactEstimate
-from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere, canonical_sign
+from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
 log = logging.getLogger(__name__)
 
@@ -306,6 +312,8 @@ def contact_estimate(
     joint_noise: float | None = None,
     joint_noise_prismatic: float | None = None,
     bias_note: str = "",
+    geometry_covariance: FloatArray | None = None,
+    joint_offsets_propagated: bool = False,
     spread_needed: float | None = None,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
@@ -318,8 +326,19 @@ def contact_estimate(
     ``covariance`` is the sandwich covariance, ``isotropic`` sigma^2 (J^T J)^-1 (both of the
     parameters in ``parameter_names``); ``rms_residual`` and ``sigma`` are in metres.  The
     ``bias*`` and ``joint_noise`` fields describe the errors-in-variables correction (`lcest.eiv`).
+    ``geometry_covariance`` is the geometry term (`lcest.geometry_std.geometry_covariance`, about
+    ``J_g Sigma_g J_g^T`` with ``spec``'s `lcest.geometry_std.geometry_uncertainty`); it joins
+    ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does not
+    depend on it.  ``joint_offsets_propagated``: whether it includes the calibrated joint offsets
+    the geometry lists (if any); if not, the result says so.
     """
+    geometry = geometry_part(spec, geometry_covariance, joint_offsets_propagated)
+    if geometry.covariance is not None:
+        covariance = covariance + geometry.covariance
     covariance, std = mark_undetermined(covariance, weak)
+    covariance_geometry = geometry.covariance
+    if covariance_geometry is not None:
+        covariance_geometry, _ = mark_undetermined(covariance_geometry, weak)
     isotropic, _ = mark_undetermined(isotropic, weak)
     if weak_direction is None:
         weak_direction = canonical_sign(spread.vectors[:, 0])
@@ -356,8 +375,53 @@ def contact_estimate(
         joint_noise=joint_noise,
         joint_noise_prismatic=joint_noise_prismatic,
         bias_note=bias_note,
+        covariance_geometry=covariance_geometry,
+        geometry_uncertainty=geometry.source,
+        geometry_parameters=geometry.parameters,
+        geometry_note=geometry.note,
         spread_needed=spread_needed,
     )
+
+
+@dataclass(frozen=True)
+class GeometryPart:
+    """The geometry term of a covariance: ``J_g Sigma_g J_g^T`` (None: nothing added), where
+    ``Sigma_g`` came from, the shape parameters it covers and what was not propagated."""
+
+    covariance: FloatArray | None
+    source: str
+    parameters: tuple[str, ...] = ()
+    note: str = ""
+
+
+def geometry_part(
+    spec: ContactSpec, covariance: FloatArray | None, joint_offsets_propagated: bool = False
+) -> GeometryPart:
+    """`GeometryPart` of ``spec`` given the solver's geometry term (None: the solver has none)
+    and whether it includes the calibrated joint offsets."""
+    from lcest.geometry_std import GEOMETRY_EXACT, JOINT_OFFSET_PREFIX, OFFSETS_NOT_PROPAGATED
+
+    uncertainty = geometry_uncertainty(spec)
+    if uncertainty is None:
+        return GeometryPart(None, GEOMETRY_EXACT)
+    names = uncertainty.uncertain
+    note = uncertainty.note
+    if uncertainty.offsets and not joint_offsets_propagated:
+        names = tuple(n for n in names if not n.startswith(JOINT_OFFSET_PREFIX))
+        note = OFFSETS_NOT_PROPAGATED.format(
+            joints=", ".join(uncertainty.offsets),
+            why="only the closed forms against an environment point, with joint values and the "
+            "errors-in-variables correction on, carry them",
+        )
+    if covariance is None:
+        return GeometryPart(
+            None,
+            uncertainty.source,
+            names,
+            f"the geometry's uncertainty is not propagated for {spec.shape.type} against "
+            f"{spec.environment}: the std covers the joint noise only",
+        )
+    return GeometryPart(covariance, uncertainty.source, names, note)
 
 
 def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: FloatArray) -> FloatArray:
@@ -427,6 +491,16 @@ class LinearAccumulator:
         self._p1w = np.zeros(10)  # sum w x_j x_k
         self._p1 = np.zeros(10)  # sum x_j x_k
         self._p2 = np.zeros((10, 10))  # sum w^2 (x_j x_k)(x_l x_m)
+        # the geometry's uncertainty (lcest.geometry_std): sums over weighted poses from which the
+        # closed-form solution can be re-solved exactly for any shape, kept only when the
+        # geometry states an uncertainty
+        self._geometry = geometry_uncertainty(spec)
+        self._gw = 0.0  # sum w
+        self._gR = np.zeros((3, 3))  # sum w R
+        self._gt = np.zeros(3)  # sum w t
+        self._gRR = np.zeros((9, 9))  # sum w vec(R) vec(R)^T  (vec row-major: [a*3 + j])
+        self._gRx = np.zeros((9, 3))  # sum w vec(R) (R^T t)^T (point), vec(R) t^T (plane, line)
+        self._gtt = np.zeros((3, 3))  # sum w t t^T (plane, line)
         # successive differences of the swept points (time order, across chunks): the white
         # jitter the plane/line verdict compares the spread with (`white_scatter`)
         self._last_point: FloatArray | None = None
@@ -484,13 +558,136 @@ class LinearAccumulator:
         shifted = trans - self._origin
         self._count += n
         self._weight += float(w.sum())
-        self._link_origin += column_sums(shifted)
-        self._rot_sum += column_sums(rot.reshape(n, 9)).reshape(3, 3).T
+        origin_sum = column_sums(shifted)
+        rotation_sum = column_sums(rot.reshape(n, 9))
+        self._link_origin += origin_sum
+        self._rot_sum += rotation_sum.reshape(3, 3).T
         self._rot_trans += shifted.reshape(-1) @ rot.reshape(-1, 3)  # sum R_i^T t_i
         if self._swept:
             self._update_moments(self._swept_points(rot, shifted), w)
         else:
             self._update_normal(rot, shifted, w)
+        if self._geometry is not None:
+            self._update_geometry(rot, shifted, w, rotation_sum, origin_sum)
+
+    def _update_geometry(
+        self, rot: FloatArray, shifted: FloatArray, w: FloatArray, rotation_sum: FloatArray,
+        origin_sum: FloatArray,
+    ) -> None:
+        """Add a chunk to the pose sums the shape derivative is solved from (``rotation_sum``
+        and ``origin_sum``: the chunk's unweighted sums of R and t, already computed)."""
+        flat = rot.reshape(len(rot), 9)
+        unit = bool(np.all(w == 1.0))
+        weighted = flat if unit else flat * w[:, None]
+        self._gw += float(len(rot)) if unit else float(w.sum())
+        self._gR += (rotation_sum if unit else column_sums(weighted)).reshape(3, 3)
+        self._gt += origin_sum if unit else w @ shifted
+        self._gRR += weighted.T @ flat
+        if self._swept:
+            self._gRx += weighted.T @ shifted
+            self._gtt += (shifted if unit else shifted * w[:, None]).T @ shifted
+        else:
+            local = np.einsum("nji,nj->ni", rot, shifted)  # R^T t
+            self._gRx += weighted.T @ local
+
+    def _point_from_sums(self, shape: Shape) -> FloatArray:
+        """The closed-form environment point (shifted world frame) with ``shape`` instead of the
+        contact's own, from the pose sums: exact, whatever the shape."""
+        if isinstance(shape, Point):
+            return np.asarray((self._gR @ shape.point + self._gt) / self._gw, dtype=np.float64)
+        if isinstance(shape, Edge):
+            u, a = np.asarray(shape.direction, dtype=np.float64), shape.point
+        else:
+            assert isinstance(shape, Face)
+            u, a = np.asarray(shape.normal, dtype=np.float64), shape.point
+        # [a, j, b, k] = sum w R_aj R_bk, contracted with u over k then j: sum w (R u)(R u)^T
+        turned = (self._gRR.reshape(3, 3, 3, 3) @ u).transpose(0, 2, 1) @ u
+        seen = (self._gRx @ u).reshape(3, 3) @ u  # sum w (R u)(u . R^T t)
+        if isinstance(shape, Edge):
+            normal = self._gw * np.eye(3) - turned
+            rhs = self._gR @ a + self._gt - (self._gR @ u) * float(u @ a) - seen
+        else:
+            normal = turned
+            rhs = (self._gR @ u) * float(u @ a) + seen
+        try:
+            return np.asarray(np.linalg.solve(normal, rhs), dtype=np.float64)
+        except np.linalg.LinAlgError:  # a motion that leaves a direction entirely free
+            return np.asarray(pseudo_inverse(normal) @ rhs, dtype=np.float64)
+
+    def _moments_from_sums(self, shape: Shape) -> tuple[FloatArray, FloatArray, float]:
+        """Centroid, scatter (shifted world frame) and radius of the swept points of ``shape``
+        (a robot point or sphere centre), from the pose sums."""
+        if isinstance(shape, Sphere):
+            a, radius = np.asarray(shape.center, dtype=np.float64), float(shape.radius)
+        else:
+            assert isinstance(shape, Point)
+            a, radius = np.asarray(shape.point, dtype=np.float64), 0.0
+        rr = self._gRR.reshape(3, 3, 3, 3)
+        cross = np.einsum("ajb,j->ab", self._gRx.reshape(3, 3, 3), a)  # sum w (R a) t^T
+        second = np.einsum("ajbk,j,k->ab", rr, a, a) + cross + cross.T + self._gtt
+        centroid = (self._gR @ a + self._gt) / self._gw
+        scatter = second / self._gw - np.outer(centroid, centroid)
+        return centroid, 0.5 * (scatter + scatter.T), radius
+
+    def _plane_from_sums(
+        self, shape: Shape, normal: FloatArray, axes: tuple[FloatArray, FloatArray],
+        centroid: FloatArray, radius: float,
+    ) -> FloatArray:
+        """(tilt_1, tilt_2, offset) of the plane fitted with ``shape``, in the chart of the
+        estimate (``normal``, ``axes`` about ``centroid``, offset of a sphere's ``radius``)."""
+        moved, scatter, moved_radius = self._moments_from_sums(shape)
+        fitted = np.linalg.eigh(scatter)[1][:, 0]
+        scaled = fitted / float(fitted @ normal)  # normal + tilt_1 axis_1 + tilt_2 axis_2
+        return np.array([
+            scaled @ axes[0],
+            scaled @ axes[1],
+            float(scaled @ (moved - centroid)) - (moved_radius - radius),
+        ])
+
+    def _line_from_sums(
+        self, shape: Shape, direction: FloatArray, axes: tuple[FloatArray, FloatArray],
+        centroid: FloatArray,
+    ) -> FloatArray:
+        """(tilt_1, tilt_2, shift_1, shift_2) of the line fitted with ``shape``, in the chart of
+        the estimate (``direction``, ``axes`` about ``centroid``)."""
+        moved, scatter, _ = self._moments_from_sums(shape)
+        fitted = np.linalg.eigh(scatter)[1][:, 2]
+        scaled = fitted / float(fitted @ direction)
+        tilts = np.array([scaled @ axes[0], scaled @ axes[1]])
+        along = float(direction @ (moved - centroid))
+        shifts = np.array([axes[0] @ (moved - centroid), axes[1] @ (moved - centroid)]) - along * tilts
+        return np.concatenate([tilts, shifts])
+
+    def _point_geometry(
+        self, p_raw: FloatArray, normal_inverse: FloatArray, samples: int, motion: LinkMotion | None
+    ) -> tuple[FloatArray | None, bool]:
+        """The geometry term of an environment point (shifted world frame ``p_raw``, before any
+        bias correction) and whether it includes the calibrated joint offsets: those need the
+        reservoir of joint values and the link's kinematics (``motion``)."""
+        term = self._geometry_covariance(self._point_from_sums)
+        uncertainty = self._geometry
+        if (
+            term is None or uncertainty is None or not uncertainty.offsets or motion is None
+            or self._reservoir is None or not len(self._reservoir)
+        ):
+            return term, False
+        assert self._origin is not None
+        names = motion.robot.joint_names
+        joints = tuple(names.index(j) if j in names else -1 for j in uncertainty.offsets)
+        offset_jacobian = joint_offset_jacobian(
+            motion, joints, self.spec.shape, p_raw + self._origin, self._reservoir,
+            samples * normal_inverse,
+        )
+        shape_jacobian = first_order_jacobian(uncertainty, self._point_from_sums)
+        return with_joint_offsets(uncertainty, term, shape_jacobian, offset_jacobian), True
+
+    def _geometry_covariance(self, solution: Callable[[Shape], FloatArray]) -> FloatArray | None:
+        """The geometry term of the closed form ``solution`` (None: geometry taken as exact);
+        to second order for an environment point, to first for a plane's or line's tilts
+        (`lcest.geometry_std.geometry_covariance`)."""
+        if self._geometry is None:
+            return None
+        return geometry_covariance(self._geometry, solution, second_order=not self._swept)
 
     def _keep_configurations(
         self, n: int, weights: FloatArray | None, configurations: FloatArray | None
@@ -660,6 +857,7 @@ class LinearAccumulator:
                 if value < MIN_DIRECTION_SPREAD:
                     weak.append(canonical_sign(vector))
                     notes.append(_direction_note(spec.shape.type, value, weak[-1]))
+        geometry_term, offsets_propagated = self._point_geometry(p, S_inv, n, motion)
         found = None
         note = NO_BIAS_UNDETERMINED if weak else NO_JOINT_VALUES
         if not weak and motion is not None and self._reservoir is not None and len(self._reservoir):
@@ -698,6 +896,8 @@ class LinearAccumulator:
             joint_noise=None if found is None else found.joint_std,
             joint_noise_prismatic=None if found is None else found.prismatic_std,
             bias_note=note,
+            geometry_covariance=geometry_term,
+            joint_offsets_propagated=offsets_propagated,
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
@@ -794,6 +994,9 @@ class LinearAccumulator:
             plane=(normal, offset),
             link_point=_robot_point(spec),
             message=plane_parameter_note(axis_1, axis_2, world_centroid),
+            geometry_covariance=self._geometry_covariance(
+                lambda shape: self._plane_from_sums(shape, normal, (axis_1, axis_2), centroid, radius)
+            ),
             spread_needed=needed,
         )
 
@@ -863,6 +1066,9 @@ class LinearAccumulator:
             line=(world_centroid, direction),
             link_point=_robot_point(spec),
             message=line_parameter_note(axis_1, axis_2, world_centroid),
+            geometry_covariance=self._geometry_covariance(
+                lambda shape: self._line_from_sums(shape, direction, (axis_1, axis_2), centroid)
+            ),
             spread_needed=needed,
         )
 

@@ -323,6 +323,27 @@ def _uncertainty(
     return covariance, sigma_used**2 * bread_inv, sigma_used, source, bread, weight
 
 
+def _geometry_covariance(
+    spec: ContactSpec, fit: _Fit, bread: FloatArray, residuals_with: Callable[[Shape], FloatArray]
+) -> FloatArray | None:
+    """The geometry term of a converged fit (`lcest.geometry_std.geometry_covariance`) with the
+    solution of a perturbed shape taken as the Gauss-Newton step ``-B^-1 J^T W r(shape)`` of the
+    re-centred problem (to first order the implicit-function derivative of the optimum); None
+    when the geometry is taken as exact.  ``residuals_with(shape)`` evaluates the re-centred
+    problem's residuals with ``shape``.
+    """
+    from lcest.geometry_std import geometry_covariance, geometry_uncertainty
+
+    uncertainty = geometry_uncertainty(spec)
+    if uncertainty is None:
+        return None
+    step = pseudo_inverse(bread) @ (fit.jacobian * fit.weights[:, None]).T
+    return geometry_covariance(
+        uncertainty, lambda shape: -(step @ residuals_with(shape)),
+        second_order=spec.environment == "point",  # tilts of planes and lines: first order
+    )
+
+
 # ----------------------------------------------------------------------------------------------
 # Solid shape against an environment point
 
@@ -477,6 +498,10 @@ def _solve_point(
                 f"{fmt_vec(direction)}; the contact position along it is undetermined (roll or "
                 f"tilt the link further, at least {needed:.2g} deg rms)"
             )
+    geometry_covariance = _geometry_covariance(
+        spec, fit, bread,
+        lambda shape: _point_problem(shape, rot, shifted, np.zeros(3)).evaluate(fit.theta)[0],
+    )
     q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
     # a rolling contact wanders over the surface: report the surface point nearest its mean
     _, _, nearest = shape_distance(spec.shape, q)
@@ -502,6 +527,7 @@ def _solve_point(
         converged=fit.converged,
         iterations=fit.iterations,
         message="" if fit.converged else fit.message,
+        geometry_covariance=geometry_covariance,
     )
 
 
@@ -643,6 +669,12 @@ def _solve_plane(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(plane_parameter_note(axes[0], axes[1], world_pivot), fit),
+        geometry_covariance=_geometry_covariance(
+            spec, final, bread,
+            lambda moved: _plane_problem(moved, rot, shifted, normal, axes, pivot_plane).evaluate(
+                np.zeros(3)
+            )[0],
+        ),
         spread_needed=needed,
     )
 
@@ -762,6 +794,14 @@ def _solve_edge_line(
                 f"{MIN_DIRECTION_SPREAD:.2g}); every line in that plane fits (turn the edge about "
                 f"the line as well as along it)"
             )
+    def line_residuals(moved: Shape) -> FloatArray:
+        """The re-centred problem's residuals with the edge ``moved`` (geometry term)."""
+        assert isinstance(moved, Edge)
+        return _line_problem(
+            transform_points(rot, trans - origin, moved.point), rotate_vectors(rot, moved.direction),
+            direction, axes, pivot,
+        ).evaluate(np.zeros(4))[0]
+
     # the least constrained direction in the unscaled parameters (tilts in rad, shifts in m)
     weak_direction = canonical_sign(spread.vectors[:, 0] / scale)
     weak_direction /= np.linalg.norm(weak_direction)
@@ -788,6 +828,7 @@ def _solve_edge_line(
         converged=fit.converged,
         iterations=fit.iterations,
         message=_with_fit_message(line_parameter_note(axes[0], axes[1], world_pivot), fit),
+        geometry_covariance=_geometry_covariance(spec, final, bread, line_residuals),
         spread_needed=needed_mm,
     )
 

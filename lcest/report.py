@@ -123,6 +123,7 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if contact.plane is not None or contact.line is not None:
         lines.append(f"    std           "
                      f"{parameter_std_text(contact.parameter_names, contact.std)}")
+    lines.extend(_geometry_lines(contact))
     lines.append(
         f"    residual      rms distance {units.mm(contact.rms_residual)}, sigma "
         f"{units.mm(contact.sigma)} per direction "
@@ -143,6 +144,31 @@ def format_contact(contact: ContactEstimate) -> list[str]:
         lines.append(f"    converged     NO: {contact.message}")
     if contact.impact is not None:
         lines.extend(contact.impact.lines())
+    return lines
+
+
+def _std_words(contact: ContactEstimate, stds: Any) -> str:
+    """Per axis (point, mm) or per parameter (plane, line: offsets mm, tilts deg)."""
+    if contact.position is not None:
+        return ", ".join(f"{'xyz'[i]} {units.mm(s)}" for i, s in enumerate(stds))
+    return parameter_std_text(contact.parameter_names, stds)
+
+
+def _geometry_lines(contact: ContactEstimate) -> list[str]:
+    """How the std splits into joint noise and the geometry's own uncertainty."""
+    from lcest.geometry_std import GEOMETRY_EXACT, words
+
+    if contact.geometry_uncertainty == GEOMETRY_EXACT:
+        return ["    geometry      taken as exact (the geometry file states no prior and no "
+                "covariance): the std covers the joint noise only"]
+    lines = [f"    std noise     {_std_words(contact, contact.std_noise)}"]
+    if contact.covariance_geometry is not None:
+        lines.append(
+            f"    std geometry  {_std_words(contact, contact.std_geometry)} "
+            f"({words(contact.geometry_uncertainty)}: {', '.join(contact.geometry_parameters)})"
+        )
+    if contact.geometry_note:
+        lines.append(f"    geometry      {contact.geometry_note}")
     return lines
 
 

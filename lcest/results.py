@@ -27,6 +27,8 @@ class ContactEstimate:
     ``covariance`` is the covariance of the reported parameters: for a point the 3x3 position
     covariance; for a plane and a line the covariance of ``parameter_names`` (local tangent-space
     parameters, see there).  ``std`` is per world axis for a point and per parameter otherwise.
+    Both are the total: the log's joint noise (``std_noise``) and the geometry's own uncertainty
+    (``covariance_geometry``, ``std_geometry``; `lcest.geometry_std`).
     ``identifiable`` is decided from the spread of the motion (eigenvalues of the normal matrix
     against the number of samples), not from the std; ``identifiability`` says why in words.
     """
@@ -74,6 +76,35 @@ class ContactEstimate:
     # m: the rms spread of the swept points a plane or line verdict required (from the white
     # jitter of the residuals, lcest.linear.spread_needed); None for other environments
     spread_needed: float | None = None
+    # the geometry's own uncertainty (lcest.geometry_std): ``covariance`` and ``std`` include
+    # ``covariance_geometry = J_g Sigma_g J_g^T`` (None: nothing added); ``geometry_uncertainty``
+    # says where Sigma_g came from ("prior" | "calibrated" | "exact"), ``geometry_parameters``
+    # names the shape parameters it covers, ``geometry_note`` what was not propagated
+    covariance_geometry: FloatArray | None = None
+    geometry_uncertainty: str = "exact"
+    geometry_parameters: tuple[str, ...] = ()
+    geometry_note: str = ""
+
+    @property
+    def std_geometry(self) -> FloatArray:
+        """The geometry's share of the std (units of ``std``): zeros when taken as exact,
+        infinite wherever ``std`` is."""
+        if self.covariance_geometry is None:
+            part = np.zeros_like(self.std)
+        else:
+            part = np.sqrt(np.clip(np.diag(self.covariance_geometry), 0.0, None))
+        return np.where(np.isfinite(self.std), part, np.inf)
+
+    @property
+    def std_noise(self) -> FloatArray:
+        """The std without the geometry term: joint noise and the bias correction's own
+        uncertainty (units of ``std``), infinite wherever ``std`` is."""
+        noise = self.covariance
+        if self.covariance_geometry is not None:
+            noise = self.covariance - self.covariance_geometry
+        with np.errstate(invalid="ignore"):
+            part = np.sqrt(np.clip(np.diag(noise), 0.0, None))
+        return np.where(np.isfinite(self.std), part, np.inf)
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict in the contract's layout."""
@@ -93,6 +124,13 @@ class ContactEstimate:
             {
                 "covariance": _list(self.covariance),
                 "std": _list(self.std),
+                "std_noise": _list(self.std_noise),
+                "std_geometry": _list(self.std_geometry),
+                "geometry_uncertainty": self.geometry_uncertainty,
+                "geometry_parameters": list(self.geometry_parameters),
+                "covariance_geometry": None
+                if self.covariance_geometry is None
+                else _list(self.covariance_geometry),
                 "parameters": list(self.parameter_names),
                 "rms_residual": float(self.rms_residual),
                 "sigma": float(self.sigma),
@@ -118,6 +156,7 @@ class ContactEstimate:
         if self.joint_noise_prismatic is not None:
             out["joint_noise_mm"] = float(self.joint_noise_prismatic * 1e3)
         out["bias_note"] = self.bias_note or None
+        out["geometry_note"] = self.geometry_note or None
         if self.message:
             out["message"] = self.message
         out["fit"] = None if self.fit is None else self.fit.to_json()
