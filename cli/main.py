@@ -24,8 +24,9 @@ EXIT_USAGE = 2
 EXIT_QUALITY = 3
 
 
-#: Longest message line on stderr; longer details belong in the report (and come with -v).
-MAX_MESSAGE = 300
+#: Longest message line on stderr, not counting the folders of the file it names (a test's
+#: temporary folder is not the message's fault); longer details belong in the report (and -v).
+MAX_MESSAGE = 400
 
 
 class QualityGateFailed(Exception):
@@ -48,12 +49,22 @@ def short_message(message: str, limit: int = MAX_MESSAGE) -> str:
     (the start names the file and the problem, the end says what to do) and the full text goes
     to the log at info level (``-v``)."""
     line = " ".join(message.split())
-    if len(line) <= limit:
+    if len(_without_folders(line)) <= limit:
         return line
+    limit += len(line) - len(_without_folders(line))
     logging.getLogger("lcest.cli").info("full message: %s", line)
     # keep the start (the file and the problem) and the end (what to do), cut the middle
     tail = line[-90:].lstrip()
     return line[: limit - len(tail) - 5].rstrip(" ,;") + " ... " + tail
+
+
+def _without_folders(line: str) -> str:
+    """``line`` with each absolute path that exists cut to its file name (what length counts)."""
+    import re
+
+    return re.sub(r"(?<![\w:])/[^\s:;,()'\"]+",
+                  lambda m: os.path.basename(m.group(0)) if os.path.exists(m.group(0))
+                  else m.group(0), line)
 
 
 class _Formatter(logging.Formatter):

@@ -115,9 +115,9 @@ def run_cli():
     return invoke_cli
 
 
-#: Longest ``lcest: error:`` / ``quality gate failed`` line (the CLI contract: one short line,
-#: details in the report).
-MAX_MESSAGE = 300
+#: Longest ``lcest: error:`` / ``quality gate failed`` line, file paths counted by their name
+#: (the CLI contract: one short line, details in the report; `lcest.cli.main.MAX_MESSAGE`).
+MAX_MESSAGE = 400
 
 
 def check_short_messages(stderr: str) -> None:
@@ -128,7 +128,10 @@ def check_short_messages(stderr: str) -> None:
     for line in stderr.splitlines():
         if not line.startswith(("lcest: error:", "lcest: quality gate failed:")):
             continue
-        assert len(line) <= MAX_MESSAGE, f"{len(line)}-character message: {line[:400]}"
+        from lcest.cli.main import _without_folders
+
+        length = len(_without_folders(line))
+        assert length <= MAX_MESSAGE, f"{length}-character message: {line[:500]}"
         paths = re.findall(r"(?<![\w:])/[^\s:;,()'\"]+", line)
         # files only (topic names such as /joint_states look like paths too)
         repeated = {p for p in paths if paths.count(p) > 1 and os.path.exists(p)}

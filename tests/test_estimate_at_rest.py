@@ -68,5 +68,6 @@ def test_at_rest_fails_the_quality_gate_with_the_report_written(tmp_path: Path, 
     result = run_cli("estimate", _at_rest_log(tmp_path), "--geometry", geometry_file, "-o", report)
     assert result.exit_code == 3, result
     assert "the robot was at rest" in result.stdout
-    assert result.stderr.startswith("lcest: quality gate failed: ")
+    # the warnings (text mode: on stderr) come first, the gate's line last
+    assert result.stderr.splitlines()[-1].startswith("lcest: quality gate failed: ")
     assert report.is_file() and '"identifiable": false' in report.read_text()
