@@ -62,6 +62,7 @@ from lcest.errors import SolverError
 from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
 from lcest.losses import Loss, curvature_weights, loss_weights
 from lcest.nonlinear import F_SCALE_SIGMAS
+from lcest.progress import advance
 from lcest.shapes import ContactSpec
 
 FloatArray = NDArray[np.float64]
@@ -354,7 +355,11 @@ def _run(
         theta[columns] = z
         return theta
 
+    evaluations = [0]
+
     def fun(z: FloatArray) -> FloatArray:
+        evaluations[0] += 1
+        advance("solver evaluations", evaluations[0])
         return problem.residuals(theta_of(z))
 
     def jac(z: FloatArray) -> FloatArray:

@@ -207,8 +207,8 @@ def test_a_passing_calibration_says_converged_everywhere(
         str(logs / "ref.yaml"), "-o", str(out), "--no-leave-one-out", "--json",
     )
     assert result.exit_code == 0, result.stderr
-    assert json.loads(result.stdout)["calibration"]["quality_gate"] == {"passed": True,
-                                                                       "reasons": []}
+    # the gate is the document's (as estimate's): top level, beside calibration and logs
+    assert json.loads(result.stdout)["quality_gate"] == {"passed": True, "reasons": []}
     assert json.loads(result.stdout)["calibration"]["converged"] is True
     assert yaml.safe_load(out.read_text())["contacts"][0]["provenance"]["converged"] is True
 
