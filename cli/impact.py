@@ -10,7 +10,7 @@ from lcest.cli.options import POSITIVE_NEWTONS, Vector3
 @click.command(
     epilog=examples(
         "lcest estimate puma_ref.csv -g puma_true.yaml --force 10 -o est.json && "
-        "lcest impact -g puma_true.yaml --estimate est.json --assumed 0.66,-0.19,0.91",
+        "lcest impact -g puma_true.yaml --estimate est.json --assumed 0.86,-0.1955,0.7061",
     )
 )
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")

@@ -56,6 +56,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.eiv import (
     JOINT_STEP,
     MISFIT_FLOOR,
@@ -199,7 +200,9 @@ class FitCheck:
             )
         return (
             f"the geometry does not fit this log: the residuals have a "
-            f"{self.smooth_rms * 1e3:.2g} mm smooth part ({self.evidence()}); run lcest calibrate"
+            f"{units.mm(self.smooth_rms, digits=2, significant=True)} smooth part "
+            f"({self.evidence()}); run lcest calibrate, or, if the window holds no single "
+            f"stationary contact (free motion, a slip), find the episodes with lcest segment"
         )
 
 

@@ -100,9 +100,12 @@ def weak_parts(contact: ContactEstimate) -> tuple[str, str]:
 
 
 def weak_text(contact: ContactEstimate) -> str:
-    """``weakest world direction (..), std 0.040 mm`` (see `weak_parts`)."""
+    """``weakest world direction (..), std 0.040 mm`` (see `weak_parts`): the direction the
+    motion explored least, and the total std along it.  With an uncertain geometry the largest
+    std can lie elsewhere (the geometry term has its own directions): the line says so."""
     direction, std = weak_parts(contact)
-    return f"weakest {direction}, std {std}"
+    text = f"weakest {direction} (least explored by the motion), std {std}"
+    return text if contact.geometry_uncertainty == "exact" else text + " (noise and geometry)"
 
 
 def format_contact(contact: ContactEstimate) -> list[str]:

@@ -52,6 +52,16 @@ def tilt_deg(tangent: float) -> float:
     return math.degrees(math.atan(tangent)) if math.isfinite(tangent) else math.inf
 
 
+def _significant(value: float, digits: int, sign: str) -> str:
+    """``value`` to ``digits`` significant digits as ``%g`` prints it, but never in exponent
+    form: 301 mm, not 3.01e+02 mm; 0.000123, not 1.23e-04."""
+    if value == 0.0 or not math.isfinite(value):
+        return f"{value:{sign}g}"
+    decimals = max(digits - 1 - math.floor(math.log10(abs(value))), 0)
+    text = f"{round(value, decimals):{sign}.{decimals}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+
+
 def mm(metres: Any, *, digits: int = 3, signed: bool = False, unit: bool = True,
        significant: bool = False) -> str:
     """A length given in metres as millimetres: ``0.040 mm`` (``digits`` decimals, or
@@ -61,7 +71,7 @@ def mm(metres: Any, *, digits: int = 3, signed: bool = False, unit: bool = True,
     value = float(metres) * 1000.0
     value = (value if significant else round(value, digits)) + 0.0  # no "-0.00"
     sign = "+" if signed else ""
-    text = f"{value:{sign}.{digits}g}" if significant else f"{value:{sign}.{digits}f}"
+    text = _significant(value, digits, sign) if significant else f"{value:{sign}.{digits}f}"
     return f"{text} mm" if unit else text
 
 
@@ -72,7 +82,7 @@ def deg(degrees: Any, *, digits: int = 3, signed: bool = False, unit: bool = Tru
         return UNDETERMINED
     sign = "+" if signed else ""
     value = (float(degrees) if significant else round(float(degrees), digits)) + 0.0
-    text = f"{value:{sign}.{digits}g}" if significant else f"{value:{sign}.{digits}f}"
+    text = _significant(value, digits, sign) if significant else f"{value:{sign}.{digits}f}"
     return f"{text} deg" if unit else text
 
 

@@ -15,6 +15,7 @@ from lcest.calib.calibrate import CalibrationOptions
 from lcest.calib.run import calibrate_logs
 from lcest.formats.writers import write_log
 
+from lcest import units
 from lcest.demo import samples_dir
 from lcest.eiv import RESERVOIR_SIZE
 from lcest.estimate import EstimateOptions, estimate_joint_log, estimate_log, quality_failures
@@ -72,7 +73,7 @@ def test_a_smooth_part_fails_and_its_size_is_measured() -> None:
         # the smooth part's rms per sample (per component pair), within the noise's scatter
         assert check.smooth_rms == pytest.approx(rms, rel=0.15)
         assert "the geometry does not fit this log" in check.verdict()
-        assert f"{check.smooth_rms * 1e3:.2g} mm smooth part" in check.verdict()
+        assert f"{units.mm(check.smooth_rms, digits=2, significant=True)} smooth part" in check.verdict()
     # a tiny smooth part, below the noise's resolution at this length, passes
     series = noise + _smooth(1200, 1e-5)
     check = whiteness_check(series[1:], series[:-1])

@@ -68,7 +68,7 @@ def test_a_planes_std_is_an_offset_and_two_tilts() -> None:
     contact = _plane([0.0, 1.0, 0.0], [2e-4, math.radians(0.066), 9.45e-6])
     text = "\n".join(format_contact(contact))
     assert "std           offset 0.00945 mm, tilt_1 0.0115 deg, tilt_2 0.066 deg" in text
-    assert "weakest combination +1.00 tilt_2, std 0.066 deg" in text
+    assert "weakest combination +1.00 tilt_2 (least explored by the motion), std 0.066 deg" in text
     assert "mostly" not in text and "world direction" not in text
     # a combination of a tilt and the offset has no single unit: it says so
     direction, std = weak_parts(_plane([0.6, 0.0, 0.8], [1e-3, 1e-3, 1e-3]))

@@ -105,7 +105,7 @@ def draw_segment_residuals(ax: Axes, data: SegmentPlotData) -> None:
                 markersize=2, color=_group_color(episode.span.group))
     band = 2.0 * segmentation.sigma * 1e3
     ax.axhline(band, color="0.3", linestyle="--", linewidth=0.8,
-               label=f"2 sigma ({band / 2:.3g} mm)")
+               label=f"2 sigma ({band:.3g} mm)")
     if data.residuals.size and np.nanmin(data.residuals, initial=0.0) < 0:
         ax.axhline(-band, color="0.3", linestyle="--", linewidth=0.8)
     ax.set_ylabel("distance to episode estimate (mm)")
