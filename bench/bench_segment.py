@@ -9,10 +9,13 @@
     into two) the largest boundary error in samples and the largest |error| / std of the point.
     Targets: boundaries within 10 samples, points within 3 std.
 (c) false episodes: ``--free`` seeded logs of pure free motion (random waypoints of joints 1-5,
-    smoothstep legs of 2 s); the share of logs in which any episode is found.  Target: < 1 %.
+    smoothstep legs of 2 s); the share of logs in which any episode is found, and in which a
+    *confirmed* one is (its residuals pass the misfit test, `lcest.segment.Episode.confirmed`),
+    with 95 % Wilson intervals.  Target: < 1 %.
 
     python bench/bench_segment.py                       # all three, 1M samples, 20 + 100 logs
     python bench/bench_segment.py --samples 200000 --logs 5 --free 20
+    python bench/bench_segment.py --samples 0 --logs 0 --free 2000   # the rate's uncertainty
 """
 
 from __future__ import annotations
@@ -112,7 +115,7 @@ def speed(samples: int, repeats: int = 2) -> dict[str, float]:
 def accuracy(logs: int) -> None:
     from lcest.segment import segment_joint_log
 
-    boundary, z_worst, missed = [], [], 0
+    boundary, z_worst, missed, unconfirmed = [], [], 0, 0
     for seed in range(logs):
         geometry, sim, joint_log = simulate_long(long_truth(100.0, 6.0, 2.0), 1000 + seed)
         found = segment_joint_log(joint_log, geometry)[0].episodes
@@ -123,12 +126,15 @@ def accuracy(logs: int) -> None:
         for (a, b, point), episode in zip(truth, found, strict=True):
             contact = episode.estimate.contacts[0]
             boundary.append(max(abs(a - episode.start_index), abs(b - episode.stop_index)))
+            unconfirmed += episode.confirmed is False
             z_worst.append(float(np.max(np.abs(contact.position - point) / contact.std)))
     z = np.array(z_worst)
     print(f"accuracy: {logs} logs, {len(boundary)} episodes; {missed} logs with a wrong count")
     print(f"  boundary error (samples): median {np.median(boundary):.0f}, max {max(boundary)}")
     print(f"  point |error|/std, worst axis: median {np.median(z):.2f}, max {z.max():.2f}, "
           f"over 3: {np.mean(z > 3):.1%} of episodes (3 axes each: ~0.8 % expected)")
+    print(f"  not confirmed (residuals fail the misfit test): {unconfirmed} of {len(boundary)} "
+          f"(the test's false-alarm rate: 0.1 %)")
 
 
 def free_motion_rate(logs: int) -> None:
@@ -137,13 +143,26 @@ def free_motion_rate(logs: int) -> None:
     from lcest.simulate import free_motion
 
     geometry = load_geometry(GEOMETRY)
-    false = []
+    found, confirmed = [], []
     for seed in range(logs):
         joint_log = free_motion(geometry, random_waypoints(seed), 200, seed=seed)
-        if segment_joint_log(joint_log, geometry)[0].episodes:
-            false.append(seed)
-    print(f"free motion: episodes found in {len(false)} of {logs} logs "
-          f"({len(false) / logs:.1%}); seeds {false}")
+        episodes = segment_joint_log(joint_log, geometry)[0].episodes
+        if episodes:
+            found.append(seed)
+        if any(e.confirmed is not False for e in episodes):
+            confirmed.append(seed)
+    for what, seeds in (("any episode", found), ("a confirmed episode", confirmed)):
+        low, high = wilson(len(seeds), logs)
+        print(f"free motion: {what} in {len(seeds)} of {logs} logs ({len(seeds) / logs:.2%}, "
+              f"95 % interval {low:.2%} - {high:.2%}); seeds {seeds[:40]}")
+
+
+def wilson(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion."""
+    share = successes / trials
+    centre = (share + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * np.sqrt(share * (1 - share) / trials + z * z / (4 * trials**2)) / (1 + z * z / trials)
+    return float(max(centre - half, 0.0)), float(min(centre + half, 1.0))
 
 
 def random_waypoints(seed: int, count: int = 5) -> list[dict[str, float]]:

@@ -684,12 +684,52 @@ class Episode:
     estimate: LogEstimate
     rms_ratio: float  # rms residual per component over sigma of the segmentation
 
+    @property
+    def confirmed(self) -> bool | None:
+        """Whether the episode's own residuals pass the misfit test of its estimate
+        (`lcest.fit`, the lag-1 whiteness test): True for a stationary contact with the right
+        geometry (false alarms at the test's ``ALPHA``); False for *contact-like motion, not
+        confirmed*: free motion that kept the contact shape near one point leaves smooth
+        residuals, and so does every real episode with a geometry that does not fit (see
+        `unconfirmed_warning`); None when the test did not run."""
+        fit = self.estimate.contacts[0].fit
+        return None if fit is None else fit.consistent
+
     def to_json(self) -> dict[str, Any]:
         out = self.span.to_json()
         out.update({"contact": self.contact, "start_index": self.start_index,
                     "stop_index": self.stop_index, "rms_ratio": self.rms_ratio,
+                    "confirmed": self.confirmed,
                     "estimate": self.estimate.contacts[0].to_json()})
         return out
+
+
+def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
+    """The warning for episodes whose residuals fail the misfit test (`Episode.confirmed`), or
+    None when there are none.
+
+    Such an episode is kept, not dropped: with the wrong (say ruler-measured) geometry every real
+    episode fails the test, and its boundaries are what ``lcest calibrate`` needs.  With the right
+    geometry a real episode fails at the test's false-alarm rate (0.1 %), while free motion that
+    only looks stationary (the PUMA forearm turned in one plane about the joint-3 axis, its edge
+    within the noise of one point) fails it by far (z around 10): so when only some episodes
+    fail, they are most likely not contacts; when all do, the geometry is the likely cause.
+    """
+    failed = [e.span.index for e in episodes if e.confirmed is False]
+    if not failed:
+        return None
+    names = ", ".join(str(i) for i in failed)
+    plural = len(failed) != 1
+    if len(failed) == len(episodes) and len(episodes) > 1:
+        cause = ("every episode fails it, so the geometry most likely does not fit: run "
+                 "lcest calibrate on the episodes")
+    else:
+        cause = ("either free motion that kept the contact shape near one point (not a contact) "
+                 "or a geometry that does not fit (then every real episode fails: run lcest "
+                 "calibrate)")
+    return (f"episode{'s' * plural} {names}: contact-like motion, not confirmed: "
+            f"{'their' if plural else 'its'} residuals fail the misfit test "
+            f"(smooth in time); {cause}")
 
 
 @dataclass(frozen=True)
@@ -926,6 +966,9 @@ def segment_contact(
                            samples=stop - start, group=group)
         episodes.append(Episode(span, contact.name, start, stop,
                                 replace(result, episode=span), ratio))
+    unconfirmed = unconfirmed_warning(episodes)
+    if unconfirmed is not None:
+        warnings.append(unconfirmed)
     segments: list[Segment] = []
     episode_index = 0
     for start, stop, kind in pieces:
@@ -1061,7 +1104,9 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
         for segment in result.segments:
             what = "free motion" if segment.episode is None else (
                 f"episode {segment.episode} (group "
-                f"{result.episodes[segment.episode].span.group})")
+                f"{result.episodes[segment.episode].span.group})"
+                + (", contact-like motion, not confirmed"
+                   if result.episodes[segment.episode].confirmed is False else ""))
             lines.append(f"  {segment.start_s:10.3f} - {segment.end_s:10.3f} s  "
                          f"{segment.stop_index - segment.start_index:8d} samples  {what}")
         for episode in result.episodes:

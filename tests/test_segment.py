@@ -13,7 +13,13 @@ from lcest.errors import GeometryError
 from lcest.geometry import load_geometry
 from lcest.jointlog import JointLog, LogSource
 from lcest.linear import accumulate
-from lcest.segment import SegmentOptions, WindowCosts, robust_sigma, segment_joint_log
+from lcest.segment import (
+    SegmentOptions,
+    WindowCosts,
+    format_segmentations,
+    robust_sigma,
+    segment_joint_log,
+)
 from lcest.simulate import SimulationOptions, free_motion, load_truth, simulate, truth_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,6 +73,7 @@ def check_against_truth(segmentation: Any, sim: Any, geometry: Any = None) -> No
     for (_, _, environment), episode in zip(truth, found, strict=True):
         contact = episode.estimate.contacts[0]
         assert contact.identifiable
+        assert episode.confirmed, contact.fit
         if environment.kind == "point":
             assert np.all(np.abs(contact.position - environment.point) <= 3 * contact.std)
         else:
@@ -158,6 +165,40 @@ def test_no_episode_in_pure_free_motion(puma, seed):
     segmentation = segment_joint_log(free_motion(puma, waypoints, 200, seed=seed), puma)[0]
     assert segmentation.episodes == ()
     assert [s.kind for s in segmentation.segments] == ["free"]
+
+
+def free_waypoints(seed: int) -> list[dict[str, float]]:
+    """Random PUMA waypoints of joints 1-5 (as bench/bench_segment.py draws them)."""
+    rng = np.random.default_rng(seed)
+    return [{"joint1": rng.uniform(-1, 1), "joint2": rng.uniform(-0.5, 0.7),
+             "joint3": rng.uniform(-2.5, -1.2), "joint4": rng.uniform(-1, 1),
+             "joint5": rng.uniform(-1, 1)} for _ in range(5)]
+
+
+@pytest.mark.parametrize("seed", [28, 38])
+def test_free_motion_that_keeps_the_edge_still_is_not_confirmed(puma, seed):
+    # these legs turn the forearm in one plane about the joint-3 axis: the edge stays within
+    # the noise of one point, so the search finds an episode; its residuals are smooth in time
+    segmentation = segment_joint_log(free_motion(puma, free_waypoints(seed), 200, seed=seed),
+                                     puma)[0]
+    assert len(segmentation.episodes) == 1
+    episode = segmentation.episodes[0]
+    assert episode.confirmed is False
+    assert episode.to_json()["confirmed"] is False
+    assert episode.estimate.contacts[0].fit.statistic > 5
+    assert any("episode 0: contact-like motion, not confirmed" in w and "free motion" in w
+               for w in segmentation.warnings)
+    assert "not confirmed" in format_segmentations([segmentation])
+
+
+def test_a_ruler_geometry_keeps_every_episode_unconfirmed(slip_log):
+    # with a wrong geometry every real episode fails the misfit test: they are kept (calibrate
+    # needs them), and the warning names the geometry as the likely cause
+    ruler = load_geometry(REPO / "sample_logs" / "puma_ruler.yaml")
+    segmentation = segment_joint_log(as_log(slip_log), ruler)[0]
+    assert segmentation.episodes
+    assert all(e.confirmed is False for e in segmentation.episodes)
+    assert any("every episode fails it" in w for w in segmentation.warnings)
 
 
 def test_min_duration_drops_shorter_episodes(puma, slip_log):
