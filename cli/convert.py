@@ -32,5 +32,5 @@ def convert(log: str, output: str, joints: str | None, topic: str | None, time_s
     if selected:  # a joint appearing partway through the log cuts only when it is selected
         read = replace(read, required_joints=frozenset(selected))
     joint_log = read_log(log, read)
-    write_wide_csv(joint_log, output, selected)
+    write_wide_csv(joint_log, output, selected, angle_unit=angle_unit)
     wrote([output])

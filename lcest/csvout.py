@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Iterator
 from typing import IO
@@ -10,20 +11,30 @@ import numpy as np
 
 from lcest.atomic import atomic_open
 from lcest.errors import LcestError
-from lcest.jointlog import JointLog
+from lcest.jointlog import JointLog, degrees_warning
+
+log = logging.getLogger(__name__)
 
 
 def write_wide_csv(
     joint_log: JointLog,
     path: str | os.PathLike[str],
     joints: tuple[str, ...] | None = None,
+    angle_unit: str | None = None,
 ) -> None:
     """Write ``joint_log`` as wide CSV atomically (``-`` for stdout).
 
     Times are absolute seconds with nanosecond digits, so the CSV reader gets the stamps back
     exactly; positions are written as the shortest decimal that reads back to the same float.
+    Joint values no radian angle reaches (`lcest.jointlog.degrees_warning`) are warned about
+    unless the log was read with ``angle_unit="deg"``.
     """
     names, columns = _selection(joint_log, joints)
+    if angle_unit != "deg" and len(joint_log):
+        chosen = joint_log.position[:, columns]
+        warning = degrees_warning(names, np.max(np.abs(chosen), axis=0))
+        if warning:
+            log.warning("%s: %s", joint_log.source.path, warning)
     with atomic_open(path, "w", newline="") as handle:
         write_rows(handle, joint_log, names, columns)
 

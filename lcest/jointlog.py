@@ -515,3 +515,25 @@ def drop_notes(counts: NormalisationCounts) -> list[str]:
 
 def _where(source: LogSource) -> str:
     return f"topic {source.topic}: " if source.topic else ""
+
+
+#: Beyond this many turns a joint value read as radians is almost surely degrees (see
+#: `lcest.robot.PLAUSIBLE_TURNS`, which refuses such logs once a robot model says which joints
+#: are revolute; without a model, `lcest info` and `lcest convert` can only warn).
+UNIT_WARNING_TURNS = 3.0
+
+
+def degrees_warning(joint_names: tuple[str, ...], largest: NDArray[np.float64]) -> str | None:
+    """A warning when joints reach values no radian angle reaches, None otherwise.
+
+    ``largest`` is each joint's largest absolute value.  Without a robot model a prismatic joint
+    in metres cannot be told apart, so this warns instead of refusing.
+    """
+    limit = UNIT_WARNING_TURNS * 2.0 * np.pi
+    far = [(name, float(value)) for name, value in zip(joint_names, largest) if value > limit]
+    if not far:
+        return None
+    listed = ", ".join(f"{name} {value:.4g}" for name, value in far[:4])
+    more = f" and {len(far) - 4} more" if len(far) > 4 else ""
+    return (f"joints reach values beyond {UNIT_WARNING_TURNS:g} turns if they are radians "
+            f"({listed}{more}): the log is probably in degrees; read it with --angle-unit deg")

@@ -8,10 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lcest.errors import LogReadError
 from lcest.formats import ReadOptions, WholeReadRequired, detect_reader, iter_log_chunks
 from lcest.formats.base import LISTED_TOPICS, MORE_TOPICS, LogInfo, TopicInfo, describe_topics
-from lcest.jointlog import JointLog
+from lcest.jointlog import JointLog, degrees_warning
 
 
 def info_document(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -80,6 +82,9 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
             raise NoJointStateError(exc, info) from None
         raise
     last = span.last
+    unit_warning = None
+    if options.angle_unit != "deg" and span.largest is not None:
+        unit_warning = degrees_warning(last.joint_names, span.largest)
     duration = float(span.end_ns - span.start_ns) * 1e-9 if span.samples > 1 else 0.0
     return {
         "log": os.fspath(path),
@@ -102,7 +107,9 @@ def summarise(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         "has_velocity": span.has_velocity,
         "has_effort": span.has_effort,
         # A reader may report the same note from inspect and from read: list it once.
-        "warnings": list(dict.fromkeys([*info.warnings, *last.warnings])),
+        "warnings": list(dict.fromkeys(
+            [*info.warnings, *last.warnings, *([unit_warning] if unit_warning else [])]
+        )),
     }
 
 
@@ -116,6 +123,7 @@ class _Span:
     end_ns: int
     has_velocity: bool
     has_effort: bool
+    largest: Any = None  # each joint's largest absolute value, for `degrees_warning`
 
     @classmethod
     def of(cls, chunks: Iterable[JointLog]) -> _Span:
@@ -128,6 +136,9 @@ class _Span:
             span.end_ns = int(chunk.stamps_ns[-1])
             span.has_velocity |= chunk.velocity is not None
             span.has_effort |= chunk.effort is not None
+            if chunk.position.size:
+                reach = np.max(np.abs(chunk.position), axis=0)
+                span.largest = reach if span.largest is None else np.maximum(span.largest, reach)
         assert span is not None  # iter_log_chunks yields at least one chunk or raises
         return span
 

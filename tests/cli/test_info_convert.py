@@ -382,3 +382,32 @@ def test_global_flags_after_the_subcommand(run_cli, tmp_path):
     assert loud.exit_code == quiet.exit_code == 0
     assert "duplicate" in loud.stderr
     assert quiet.stderr == ""
+
+
+def _degrees_csv(path: Path, largest_deg: float) -> Path:
+    """A wide CSV whose joints sweep up to ``largest_deg`` (degrees, written as the values)."""
+    rows = ["time,joint1,joint2"]
+    for k, angle in enumerate(np.linspace(-largest_deg, largest_deg, 50)):
+        rows.append(f"{k * 0.01:.2f},{float(angle)!r},{0.5 * float(angle)!r}")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_info_and_convert_warn_about_a_log_in_degrees(run_cli: Any, tmp_path: Path) -> None:
+    """Without a robot model neither can refuse (a prismatic joint in metres is not an angle),
+    but values beyond 3 turns as radians are said, with the fix; not in degrees, not below."""
+    degrees = _degrees_csv(tmp_path / "deg.csv", 120.0)
+    info = run_cli("info", degrees, "--json")
+    assert info.exit_code == 0
+    warnings = json.loads(info.stdout)["logs"][0]["warnings"]
+    assert any("probably in degrees" in w and "--angle-unit deg" in w and "joint1 120" in w
+               for w in warnings), warnings
+    converted = run_cli("convert", degrees, "-o", tmp_path / "out.csv")
+    assert converted.exit_code == 0 and "probably in degrees" in converted.stderr
+    # read as degrees: no warning; a radian log of the same shape: none either
+    as_degrees = run_cli("info", degrees, "--json", "--angle-unit", "deg")
+    assert not any("degrees" in w for w in json.loads(as_degrees.stdout)["logs"][0]["warnings"])
+    radians = _degrees_csv(tmp_path / "rad.csv", 3.0)
+    assert "probably in degrees" not in run_cli("convert", radians, "-o", tmp_path / "r.csv").stderr
+    assert not any("degrees" in w for w in json.loads(run_cli("info", radians, "--json").stdout)
+                   ["logs"][0]["warnings"])
