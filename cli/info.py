@@ -16,6 +16,9 @@ from lcest.cli.options import make_read_options, read_options
 def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit: str | None,
          as_json: bool) -> None:
     """Format, storage, topics, joint names, samples, time span, rate and warnings of each LOG."""
+    from lcest.cli.main import short_message
+
+    from lcest.errors import LcestError
     from lcest.loginfo import (
         NoJointStateError,
         format_summary,
@@ -27,6 +30,7 @@ def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit:
 
     options = make_read_options(topic, time_source, angle_unit)
     summaries = []
+    failures = 0
     for log in logs:
         try:
             summaries.append(summarise(log, options))
@@ -38,8 +42,19 @@ def info(logs: tuple[str, ...], topic: str | None, time_source: str, angle_unit:
                                    *topic_lines(exc.info.topics),
                                    *(f"  warning      {w}" for w in exc.info.warnings)]),
                        err=as_json)
-            raise exc.listed() from None
+            if len(logs) == 1:
+                raise exc.listed() from None
+            failures += 1
+            click.echo(short_message(f"lcest: error: {exc.listed()}"), err=True)
+        except LcestError as exc:
+            if len(logs) == 1:
+                raise
+            # like estimate: the other logs are still described, the failure said on its own line
+            failures += 1
+            click.echo(short_message(f"lcest: error: {exc}"), err=True)
     if as_json:
         click.echo(dumps(info_document(summaries)))
-    else:
+    elif summaries:
         click.echo("\n\n".join(format_summary(s) for s in summaries))
+    if failures:
+        raise LcestError(None, f"{failures} of {len(logs)} logs failed (see above)")

@@ -411,3 +411,20 @@ def test_info_and_convert_warn_about_a_log_in_degrees(run_cli: Any, tmp_path: Pa
     assert "probably in degrees" not in run_cli("convert", radians, "-o", tmp_path / "r.csv").stderr
     assert not any("degrees" in w for w in json.loads(run_cli("info", radians, "--json").stdout)
                    ["logs"][0]["warnings"])
+
+
+def test_info_on_several_logs_describes_the_good_ones_and_names_the_bad(
+    run_cli: Any, tmp_path: Path
+) -> None:
+    """Like estimate: one bad log does not hide the others; it is named, and the run exits 1."""
+    good = _degrees_csv(tmp_path / "good.csv", 3.0)
+    empty = tmp_path / "empty.csv"
+    empty.write_bytes(b"")
+    result = run_cli("info", good, empty, good, "--json")
+    assert result.exit_code == 1
+    assert len(json.loads(result.stdout)["logs"]) == 2
+    assert "empty.csv: file is empty" in result.stderr and "1 of 3 logs failed" in result.stderr
+    text = run_cli("info", good, empty)
+    assert text.exit_code == 1 and "samples" in text.stdout and "empty.csv" in text.stderr
+    alone = run_cli("info", empty)  # one log: its error is the one line
+    assert alone.exit_code == 1 and "logs failed" not in alone.stderr
