@@ -317,8 +317,8 @@ def overhead(samples: int, repeats: int) -> dict[str, float]:
     """Best-of-``repeats`` CPU seconds of the whole estimate of one log (kinematics, running sums,
     errors-in-variables correction) with the geometry taken as exact and with the prior, and of
     the closed form alone from the same link poses."""
+    from lcest.jointlog import CHUNK_SAMPLES
     from lcest.linear import LinearAccumulator
-    from lcest.solve import finish_streaming
 
     folder = Path(tempfile.mkdtemp())
     geometry = load_geometry(_write(folder, "puma.yaml", PUMA_TRUE))
@@ -342,9 +342,10 @@ def overhead(samples: int, repeats: int) -> dict[str, float]:
 
     def closed_form(contact: Any) -> None:
         accumulator = LinearAccumulator(contact)
-        for first in range(0, samples, 65536):
-            accumulator.update(rotations[first:first + 65536], translations[first:first + 65536])
-        finish_streaming(accumulator)
+        for first in range(0, samples, CHUNK_SAMPLES):
+            accumulator.update(rotations[first:first + CHUNK_SAMPLES],
+                               translations[first:first + CHUNK_SAMPLES])
+        accumulator.estimate()
 
     timings: dict[str, float] = {}
     for _ in range(2):  # interleaved, so drifting machine load hits both alike

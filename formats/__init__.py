@@ -24,10 +24,17 @@ from lcest.formats.base import (
 )
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointBatch, JointLog, NormalisationCounts, drop_notes, normalise
+from lcest.jointlog import (
+    CHUNK_SAMPLES,
+    JointBatch,
+    JointLog,
+    NormalisationCounts,
+    drop_notes,
+    normalise,
+)
 
 __all__ = [
-    "DEFAULT_CHUNK_MESSAGES",
+    "CHUNK_SAMPLES",
     "LogInfo",
     "ReadOptions",
     "TopicInfo",
@@ -39,16 +46,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: Messages per chunk of `iter_log_chunks`.  Measured (bench/bench_big_log.py, BENCHMARKS.md "Big
-#: logs"): a chunk's working set while it is read, decoded, normalised and turned into link poses
-#: is about 1.2 kB per 6-joint message, so 65536 messages cost ~100 MB above the interpreter's
-#: ~90 MB whatever the log's length (262144 cost ~300-450 MB), with no measurable loss of speed:
-#: the per-chunk costs (one normalise, one kinematics call) are milliseconds against the ~0.3 s a
-#: chunk takes.  Small enough for ``--jobs N`` processes side by side on a laptop.  It also equals
-#: ``lcest.estimate.POSE_CHUNK``, so a streamed estimate sums the same pose blocks in the same
-#: order as the whole-log estimate: on a clean log the two agree bit for bit.
-DEFAULT_CHUNK_MESSAGES = 65_536
 
 # Module name -> reader class name, in detection order.  Adding a format is adding a file here.
 _READERS: tuple[tuple[str, str], ...] = (
@@ -222,7 +219,7 @@ def iter_log_chunks(
     path: str | os.PathLike[str],
     options: ReadOptions | None = None,
     *,
-    chunk_messages: int = DEFAULT_CHUNK_MESSAGES,
+    chunk_messages: int = CHUNK_SAMPLES,
 ) -> Iterator[JointLog]:
     """The normalised joint log of ``path`` as consecutive chunks of about ``chunk_messages``.
 

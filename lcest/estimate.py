@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, SolverError
-from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
+from lcest.formats import CHUNK_SAMPLES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
 from lcest.losses import Loss
 from lcest.results import ContactEstimate, LogEstimate
@@ -30,10 +30,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-
-#: Samples per chunk when link poses are streamed into the running sums: large enough for numpy
-#: to amortise its per-call cost, small enough to stay in cache-sized working sets.
-POSE_CHUNK = 65536
 
 #: A joint counts as having moved when its range in the log exceeds this (rad or m): 1 deg.
 #: Joint noise of 0.02 deg spans about 0.2 deg over a million samples; sensing motions sweep
@@ -97,12 +93,16 @@ def feed_accumulator(
     contact: ContactSpec,
     *,
     with_configurations: bool,
+    chunk: int = CHUNK_SAMPLES,
 ) -> None:
     """Add the contact link's poses at configurations ``q`` (n, nq) to ``accumulator`` in
-    `POSE_CHUNK` blocks, with the configurations when the bias correction wants them."""
+    blocks of ``chunk`` samples, with the configurations when the bias correction wants them.
+
+    The one way poses reach the running sums, for the whole-log and the streamed estimate
+    alike: with the default ``chunk`` (= the reading chunk) both sum the same blocks."""
     robot = geometry.require_robot()
-    for start in range(0, len(q), POSE_CHUNK):
-        block = q[start:start + POSE_CHUNK]
+    for start in range(0, len(q), chunk):
+        block = q[start:start + chunk]
         rotations, translations = robot.frame_poses(contact.link, block)
         accumulator.update(
             rotations, translations, configurations=block if with_configurations else None
@@ -116,15 +116,19 @@ def finish_accumulator(
     sigma: float | None,
     options: EstimateOptions,
 ) -> ContactEstimate:
-    """The estimate of a fed accumulator, bias-corrected unless ``options`` switch it off."""
+    """The estimate of an accumulator fed by `feed_accumulator`: ``sigma`` (m, None to estimate
+    it) checked, bias-corrected unless ``options`` switch it off, NaN refused as `SolverError`,
+    with its misfit test over the accumulator's reservoir."""
     from lcest.eiv import LinkMotion
-    from lcest.solve import finish_streaming
+    from lcest.solve import check_finite, check_sigma
 
+    check_sigma(sigma)
     if not options.correct_bias:
-        estimate = replace(finish_streaming(accumulator, sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+        estimate = replace(accumulator.estimate(sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
     else:
         motion = LinkMotion(geometry.require_robot(), contact.link)
-        estimate = finish_streaming(accumulator, sigma=sigma, motion=motion)
+        estimate = accumulator.estimate(sigma=sigma, motion=motion)
+    check_finite(estimate)
     return with_fit_from_reservoir(estimate, accumulator, geometry, contact,
                                    options.stated_joint_noise)
 
@@ -148,15 +152,6 @@ def with_fit_from_reservoir(
     motion = LinkMotion(geometry.require_robot(), contact.link)
     check = check_reservoir(contact, estimate, reservoir, motion, joint_noise=joint_noise)
     return replace(estimate, fit=check)
-
-
-def link_pose_chunks(
-    q: NDArray[np.float64], geometry: Geometry, contact: ContactSpec, chunk: int = POSE_CHUNK
-) -> Iterator[tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """`link_poses` of consecutive blocks of configurations ``q`` (n, nq), for streaming."""
-    robot = geometry.require_robot()
-    for start in range(0, len(q), chunk):
-        yield robot.frame_poses(contact.link, q[start:start + chunk])
 
 
 def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> JointLog:
@@ -276,7 +271,7 @@ def estimate_log(
     geometry: Geometry | str | os.PathLike[str],
     options: EstimateOptions | None = None,
     *,
-    chunk_messages: int = DEFAULT_CHUNK_MESSAGES,
+    chunk_messages: int = CHUNK_SAMPLES,
 ) -> LogEstimate:
     """Read ``path`` and estimate its contacts with ``geometry`` (a `Geometry` or a YAML path).
 

@@ -544,12 +544,12 @@ def configuration_at(
     The log is streamed chunk by chunk (`lcest.formats.iter_log_chunks`) keeping one candidate
     sample, so memory stays bounded like the streamed estimate's.
     """
-    from lcest.formats import DEFAULT_CHUNK_MESSAGES, WholeReadRequired, iter_log_chunks, read_log
+    from lcest.formats import CHUNK_SAMPLES, WholeReadRequired, iter_log_chunks, read_log
 
     def chunks() -> Iterator[JointLog]:
         try:
             yield from iter_log_chunks(path, options.read,
-                                       chunk_messages=chunk_messages or DEFAULT_CHUNK_MESSAGES)
+                                       chunk_messages=chunk_messages or CHUNK_SAMPLES)
         except WholeReadRequired:
             raise _Restart from None
 

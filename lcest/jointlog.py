@@ -24,6 +24,18 @@ TimeSource = Literal["auto", "header", "log"]
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+#: Samples per block everywhere a log is processed piece by piece: messages per chunk of
+#: `lcest.formats.iter_log_chunks`, link poses per block fed to a `lcest.linear.LinearAccumulator`
+#: (`lcest.estimate.feed_accumulator`, `lcest.linear.accumulate`).  One constant, so a streamed
+#: estimate sums the same pose blocks in the same order as the whole-log estimate: on a clean log
+#: the two agree bit for bit.  Measured (bench/bench_big_log.py, BENCHMARKS.md "Big logs"): a
+#: chunk's working set while it is read, decoded, normalised and turned into link poses is about
+#: 1.2 kB per 6-joint message, so 65536 messages cost ~100 MB above the interpreter's ~90 MB
+#: whatever the log's length (262144 cost ~300-450 MB), with no measurable loss of speed: the
+#: per-chunk costs (one normalise, one kinematics call) are milliseconds against the ~0.3 s a
+#: chunk takes.  Small enough for ``--jobs N`` processes side by side on a laptop.
+CHUNK_SAMPLES = 65_536
+
 
 @dataclass(frozen=True)
 class LogSource:

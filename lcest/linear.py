@@ -58,15 +58,13 @@ from lcest.geometry_std import (
     geometry_uncertainty,
     with_joint_offsets,
 )
+from lcest.jointlog import CHUNK_SAMPLES
 from lcest.pairs import LINEAR_PAIRS, pair_names
 from lcest.residuals import components
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
 
 log = logging.getLogger(__name__)
-
-#: Samples per chunk when a whole array is fed to an accumulator (bounds temporary memory).
-CHUNK = 65536
 
 #: Why an estimate carries no errors-in-variables correction (``ContactEstimate.bias_note``).
 NO_JOINT_VALUES = (
@@ -817,10 +815,11 @@ def accumulate(
     translations: FloatArray,
     weights: FloatArray | None = None,
 ) -> LinearAccumulator:
-    """A `LinearAccumulator` fed with all poses in chunks of `CHUNK` samples (validated once)."""
+    """A `LinearAccumulator` fed with all poses in blocks of `lcest.jointlog.CHUNK_SAMPLES`
+    samples (validated once)."""
     rot, trans = validate_poses(rotations, translations)
     acc = LinearAccumulator(spec)
-    for start in range(0, len(rot), CHUNK):
-        stop = start + CHUNK
+    for start in range(0, len(rot), CHUNK_SAMPLES):
+        stop = start + CHUNK_SAMPLES
         acc._add(rot[start:stop], trans[start:stop], None if weights is None else weights[start:stop])
     return acc

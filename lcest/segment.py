@@ -855,7 +855,7 @@ def segment_contact(
     ``lcest estimate --start/--end``.  Raises `SolverError` for contacts without a closed form
     and logs too short to segment.
     """
-    from lcest.estimate import EstimateOptions, estimate_joint_log, link_pose_chunks
+    from lcest.estimate import EstimateOptions, estimate_joint_log
 
     options = options or SegmentOptions()
     estimate_options = replace(options.estimate or EstimateOptions(), contact=contact.name,
@@ -864,11 +864,9 @@ def segment_contact(
         raise LcestError(None, f"--min-duration must be >= 0 seconds, got {options.min_duration_s}")
     robot = geometry.require_robot()
     q = robot.configurations(joint_log, geometry.joint_names)
-    chunks = list(link_pose_chunks(q, geometry, contact))
-    rotations = np.concatenate([c[0] for c in chunks]) if chunks else np.empty((0, 3, 3))
-    translations = np.concatenate([c[1] for c in chunks]) if chunks else np.empty((0, 3))
+    rotations, translations = robot.frame_poses(contact.link, q)
     costs = WindowCosts(contact, rotations, translations)
-    del rotations, translations, chunks
+    del rotations, translations
     rate = _rate_hz(joint_log.stamps_ns)
     min_samples = max(MIN_WINDOW, math.ceil(options.min_duration_s * rate))
     window = window_samples(min_samples)

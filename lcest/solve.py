@@ -10,18 +10,15 @@ environment, for plots, calibration and simulation.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
 from dataclasses import replace
 from typing import Any, Union
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import LinkMotion
 from lcest.errors import SolverError
 from lcest.linear import (
     FloatArray,
-    LinearAccumulator,
     accumulate,
     is_linear,
     validate_poses,
@@ -105,7 +102,7 @@ def solve_contact(
     check_loss(loss)
     if f_scale is not None and not (np.isfinite(f_scale) and f_scale > 0):
         raise SolverError(None, f"f_scale must be a positive number of metres, got {f_scale!r}")
-    _check_sigma(sigma)
+    check_sigma(sigma)
     rot, trans = validate_poses(rotations, translations)
     if is_linear(spec):
         if loss == "linear":
@@ -115,49 +112,14 @@ def solve_contact(
     else:
         estimate = solve_nonlinear(spec, rot, trans, sigma=sigma, loss=loss, f_scale=f_scale)
         estimate = replace(estimate, bias_note=NO_BIAS_NONLINEAR.format(shape=spec.shape.type))
-    _check_finite(estimate)
+    check_finite(estimate)
     if keep_residuals:
         estimate = replace(estimate, residuals=signed_distances(spec, rot, trans, estimate))
     return estimate
 
 
-def solve_contact_streaming(
-    spec: ContactSpec,
-    pose_chunks: Iterable[tuple[FloatArray, FloatArray]],
-    *,
-    sigma: float | None = None,
-) -> ContactEstimate:
-    """`solve_contact` for a linear pair fed chunk by chunk (constant memory, plain loss).
-
-    ``pose_chunks`` yields (rotations, translations) of consecutive samples; the result equals
-    `solve_contact` on all of them up to rounding.
-    """
-    _check_sigma(sigma)
-    accumulator = LinearAccumulator(spec)
-    for rotations, translations in pose_chunks:
-        accumulator.update(rotations, translations)
-    return finish_streaming(accumulator, sigma=sigma)
-
-
-def finish_streaming(
-    accumulator: LinearAccumulator,
-    *,
-    sigma: float | None = None,
-    motion: LinkMotion | None = None,
-) -> ContactEstimate:
-    """The estimate from a `LinearAccumulator` the caller fed (what `solve_contact_streaming`
-    returns for the same poses): ``sigma`` checked, NaN refused as `SolverError`.
-
-    ``motion``: the contact link's kinematics, for the errors-in-variables correction of an
-    accumulator fed with configurations (`LinearAccumulator.estimate`).
-    """
-    _check_sigma(sigma)
-    estimate = accumulator.estimate(sigma=sigma, motion=motion)
-    _check_finite(estimate)
-    return estimate
-
-
-def _check_sigma(sigma: float | None) -> None:
+def check_sigma(sigma: float | None) -> None:
+    """`SolverError` unless ``sigma`` is None or a positive finite number of metres."""
     if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
         raise SolverError(None, f"sigma must be a positive number of metres, got {sigma!r}")
 
@@ -222,7 +184,7 @@ def _parameter_change(old: ContactEstimate, new: ContactEstimate) -> float:
     return float(max(np.max(np.abs(new.line[0] - old.line[0])), np.max(np.abs(new.line[1] - old.line[1]))))
 
 
-def _check_finite(estimate: ContactEstimate) -> None:
+def check_finite(estimate: ContactEstimate) -> None:
     """Never hand out NaN: a NaN anywhere means the data were numerically degenerate."""
     parts: list[object] = [estimate.covariance, estimate.std, estimate.eigenvalues]
     parts += [estimate.position, estimate.link_point, estimate.weak_direction]

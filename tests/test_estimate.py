@@ -151,8 +151,9 @@ def test_many_logs_in_parallel_equal_serial_and_keep_order(puma, tmp_path):
 
 def test_streamed_closed_form_equals_batch_solve(puma):
     """The streaming path (poses in chunks into running sums) equals one batch solve."""
-    from lcest.estimate import link_pose_chunks, link_poses
-    from lcest.solve import solve_contact, solve_contact_streaming
+    from lcest.estimate import EstimateOptions, feed_accumulator, finish_accumulator, link_poses
+    from lcest.linear import LinearAccumulator
+    from lcest.solve import solve_contact
 
     true_geometry, _, _ = puma
     from lcest.formats import read_log
@@ -161,7 +162,10 @@ def test_streamed_closed_form_equals_batch_solve(puma):
     contact = true_geometry.contacts[0]
     batch = solve_contact(contact, *link_poses(joint_log, true_geometry, contact))
     q = true_geometry.require_robot().configurations(joint_log, true_geometry.joint_names)
-    streamed = solve_contact_streaming(contact, link_pose_chunks(q, true_geometry, contact, chunk=97))
+    accumulator = LinearAccumulator(contact)
+    feed_accumulator(accumulator, q, true_geometry, contact, with_configurations=False, chunk=97)
+    streamed = finish_accumulator(accumulator, true_geometry, contact, None,
+                                  EstimateOptions(correct_bias=False))
     np.testing.assert_allclose(streamed.position, batch.position, rtol=0, atol=1e-12)
     # the meat is rebuilt from moment sums: a little cancellation, far below any std that matters
     np.testing.assert_allclose(streamed.covariance, batch.covariance, rtol=1e-6, atol=1e-20)

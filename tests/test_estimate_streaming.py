@@ -227,18 +227,15 @@ def test_errors_are_those_of_the_whole_log_path(tmp_path: Path, geometry: Geomet
 
 def test_chunks_of_the_pose_block_size_give_the_identical_report(tmp_path: Path,
                                                                  geometry: Geometry) -> None:
-    """With the default chunk size (= POSE_CHUNK) a long clean log is summed in the same pose
-    blocks as the whole-log estimate: identical, not just close."""
-    from lcest.formats import DEFAULT_CHUNK_MESSAGES
+    """With the default chunk size (`CHUNK_SAMPLES`, also the pose block size) a long clean log
+    is summed in the same pose blocks as the whole-log estimate: identical, not just close."""
+    from lcest.formats import CHUNK_SAMPLES
 
-    from lcest.estimate import POSE_CHUNK
-
-    assert DEFAULT_CHUNK_MESSAGES == POSE_CHUNK
     sample = read_log(SAMPLES / "puma_ref.csv")
-    repeats = -(-(2 * POSE_CHUNK + 1000) // len(sample))
+    repeats = -(-(2 * CHUNK_SAMPLES + 1000) // len(sample))
     position = np.tile(sample.position, (repeats, 1))
     stamps = sample.stamps_ns[0] + np.arange(len(position), dtype=np.int64) * 10_000_000
     path = write_log(tmp_path / "long.mcap", stamps, sample.joint_names, position, format="mcap")
     streamed = estimate_log(path, geometry)
-    assert streamed.samples_used == len(position) > 2 * DEFAULT_CHUNK_MESSAGES
+    assert streamed.samples_used == len(position) > 2 * CHUNK_SAMPLES
     assert streamed.to_json() == whole_log_estimate(path, geometry).to_json()

@@ -371,11 +371,11 @@ def test_chunk_size_must_be_positive(tmp_path: Path) -> None:
 
 def test_info_summary_of_a_multi_chunk_log_matches_the_whole_read(tmp_path: Path) -> None:
     """`lcest info` reads in chunks; its summary is the one the whole read gives."""
-    from lcest.formats import DEFAULT_CHUNK_MESSAGES
+    from lcest.formats import CHUNK_SAMPLES
 
     from lcest.loginfo import summarise
 
-    n = 2 * DEFAULT_CHUNK_MESSAGES + 123
+    n = 2 * CHUNK_SAMPLES + 123
     stamps, position, velocity = _data(n, seed=5)
     path = write_log(tmp_path / "long.mcap", stamps, NAMES, position, velocity, format="mcap")
     summary = summarise(path)
