@@ -130,6 +130,40 @@ class ChunkedReader(Reader, Protocol):
         ...
 
 
+class IncrementalReader(Protocol):
+    """A log still being written, parsed as its bytes arrive (`lcest.formats.incremental`).
+
+    ``feed`` takes the next bytes and returns the joint batches of the complete lines or records
+    among them (a partial last one waits, ``pending_bytes`` long); ``finish`` completes the input
+    at EOF.  ``file_time`` is the `normalise` flag of that name; ``topic`` the chosen JointState
+    topic (None until one is chosen, and for formats without topics), ``topics`` the topics seen
+    so far (None for formats without topics).
+    """
+
+    name: str
+
+    @property
+    def finished(self) -> bool:
+        """True once the format says the data ended (the mcap DataEnd record)."""
+        ...
+
+    @property
+    def pending_bytes(self) -> int: ...
+
+    @property
+    def file_time(self) -> bool: ...
+
+    @property
+    def topic(self) -> str | None: ...
+
+    @property
+    def topics(self) -> tuple[TopicInfo, ...] | None: ...
+
+    def feed(self, data: bytes) -> list[JointBatch]: ...
+
+    def finish(self) -> list[JointBatch]: ...
+
+
 def describe_damage(exc: BaseException) -> str:
     """What a third-party exception raised on a damaged file says about the file, in words.
 

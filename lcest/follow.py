@@ -62,7 +62,7 @@ import os
 import select
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Literal
@@ -72,8 +72,10 @@ from numpy.typing import NDArray
 
 from lcest.common import directional_std
 from lcest.eiv import LinkMotion
-from lcest.errors import LcestError, LogReadError, SolverError, TopicError
-from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
+from lcest.errors import LogReadError, SolverError
+from lcest.formats.base import IncrementalReader, ReadOptions, describe_topics
+from lcest.formats.incremental import CsvIncremental, StreamNormaliser, open_incremental
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
 from lcest.linear import (
     LinearAccumulator,
     column_sums,
@@ -84,8 +86,6 @@ from lcest.results import ContactEstimate, LogEstimate
 from lcest.shapes import Edge, Face
 
 if TYPE_CHECKING:
-    from lcest.formats.csv import CsvHeader
-    from lcest.formats.mcap import McapChannel, RawMessages
     from lcest.geometry import Geometry
     from lcest.robot import RobotModel
     from lcest.shapes import ContactSpec
@@ -98,8 +98,6 @@ IntArray = NDArray[np.int64]
 #: Bytes read per poll.  About 12k CSV rows of six joints: large enough for numpy to amortise its
 #: per-call cost, small enough that an update is never far behind the writer.
 READ_BYTES = 1 << 20
-#: A CSV line longer than this is not a joint sample; refusing it bounds the buffered tail.
-MAX_LINE_BYTES = 1 << 20
 #: Samples gathered before they are added to the sums (an update adds them at once): bounds the
 #: buffer (pinocchio configurations, ~0.8 MB for a 6-joint arm) while amortising per-call costs.
 PENDING_SAMPLES = 16384
@@ -161,18 +159,6 @@ class FollowOptions:
 
 
 @dataclass(frozen=True)
-class DropCounts:
-    """Samples the follow dropped, by reason (see the module docstring)."""
-
-    stale: int = 0  # stamp not newer than the newest accepted sample: out of order or duplicate
-    non_finite: int = 0  # NaN/inf positions
-    zero_stamps: int = 0  # header stamp zero while header time is in use
-
-    def to_json(self) -> dict[str, int]:
-        return {"stale": self.stale, "non_finite": self.non_finite, "zero_stamps": self.zero_stamps}
-
-
-@dataclass(frozen=True)
 class ContactUpdate:
     """One contact at one update: its estimate, or why there is none yet (too few samples).
 
@@ -215,7 +201,9 @@ class FollowUpdate:
     contacts: tuple[ContactUpdate, ...]
     final: bool = False
     stopped: StopReason | None = None
-    dropped: DropCounts = field(default_factory=DropCounts)
+    # what the stream dropped (`lcest.formats.incremental.StreamNormaliser`): ``stale_across_chunks``
+    # (not newer than the newest sample accepted), ``non_finite``, ``zero_stamps``
+    dropped: NormalisationCounts = field(default_factory=NormalisationCounts)
 
     @property
     def bias_carried(self) -> bool:
@@ -234,7 +222,9 @@ class FollowUpdate:
         }
         if self.final:
             out["stopped"] = self.stopped
-            out["dropped"] = self.dropped.to_json()
+            out["dropped"] = {"stale": self.dropped.stale_across_chunks,
+                              "non_finite": self.dropped.non_finite,
+                              "zero_stamps": self.dropped.zero_stamps}
         return out
 
 
@@ -633,314 +623,7 @@ class _StreamFeed:
 
 
 # ----------------------------------------------------------------------------------------------
-# Parsers: complete lines / records -> JointBatch
-
-
-class _CsvParser:
-    """Incremental CSV: wide (time + joints) and ``rostopic echo -p`` layouts.
-
-    Complete lines are cut from the input here; `lcest.formats.csv` parses the header
-    (`parse_header`) and decodes each block of rows (`decode_block`), naming bad lines and cells.
-    """
-
-    def __init__(self, name: str) -> None:
-        self.name = name
-        self.finished = False
-        self.file_time = True  # a wide CSV's time column is the file's clock
-        self._tail = b""
-        self._header: CsvHeader | None = None
-        self._line = 0  # file lines consumed so far (the next block starts at line + 1)
-
-    @property
-    def pending_bytes(self) -> int:
-        return len(self._tail)
-
-    def feed(self, data: bytes) -> list[JointBatch]:
-        """Batches from the complete lines in ``data`` (plus what was left over before)."""
-        buffer = self._tail + data if self._tail else data
-        cut = buffer.rfind(b"\n")
-        if cut < 0:
-            self._tail = buffer
-            if len(buffer) > MAX_LINE_BYTES:
-                raise LogReadError(
-                    self.name,
-                    f"line {self._line + 1} is longer than {MAX_LINE_BYTES} bytes without a "
-                    "newline: not a CSV joint log",
-                )
-            return []
-        self._tail = buffer[cut + 1 :]
-        return self._parse(buffer[: cut + 1])
-
-    def finish(self) -> list[JointBatch]:
-        """At EOF: the last line is complete even without its newline."""
-        tail, self._tail = self._tail, b""
-        if not tail.strip():
-            return []
-        return self._parse(tail + b"\n")
-
-    def _parse(self, block: bytes) -> list[JointBatch]:
-        from lcest.formats import csv as csv_format
-
-        if b"\x00" in block:
-            raise LogReadError(self.name, "contains NUL bytes: this is a binary file, not a CSV")
-        if b"\r" in block:
-            block = block.replace(b"\r\n", b"\n")
-        if self._header is None:
-            if self._line == 0 and block.startswith(b"\xef\xbb\xbf"):
-                block = block[3:]
-            header = csv_format.parse_header(self.name, block)
-            if header is None:
-                self._line += block.count(b"\n")  # only blank or comment lines so far
-                return []
-            self._header = header
-            # Without header stamps the file's own time column is the only clock (as batch
-            # reading).
-            self.file_time = not header.header_stamps
-            self._line += header.line
-            block = block[header.body_offset :]
-        first_line = self._line
-        self._line += block.count(b"\n")
-        return csv_format.decode_block(self.name, self._header, block, first_line)
-
-
-class _McapParser:
-    """Complete records of an mcap file being written; the file's own reader decodes them.
-
-    `lcest.formats.mcap.McapStream` walks the records and keeps the schemas and channels; this
-    picks the JointState topic and decodes its messages per poll with the reader's decoder (cdr,
-    ros1, json).  The data section ends with the DataEnd record: then the follow ends.
-    """
-
-    def __init__(self, name: str, topic: str | None) -> None:
-        from lcest.formats import mcap as mcap_format
-
-        self.name = name
-        self.file_time = False
-        self._topic = topic
-        self._stream = mcap_format.McapStream(name, self._wanted)
-        self._chosen: str | None = None
-
-    @property
-    def finished(self) -> bool:
-        return self._stream.finished
-
-    @property
-    def pending_bytes(self) -> int:
-        return self._stream.pending_bytes
-
-    @property
-    def topics(self) -> str:
-        from lcest.formats.base import describe_topics
-
-        return describe_topics(self._topic_infos())
-
-    def _topic_infos(self) -> list[Any]:
-        from lcest.formats.base import TopicInfo
-
-        seen: dict[str, Any] = {}
-        for channel in self._stream.channels.values():
-            seen.setdefault(channel.topic, TopicInfo(channel.topic, channel.msgtype, channel.count))
-        return list(seen.values())
-
-    def feed(self, data: bytes) -> list[JointBatch]:
-        if self.finished:
-            return []
-        return self._decode(self._stream.feed(data))
-
-    def finish(self) -> list[JointBatch]:
-        return []
-
-    def _wanted(self, channel: McapChannel) -> bool:
-        """Whether a message on ``channel`` is joint data to follow (picks the topic)."""
-        from lcest.formats.base import is_joint_state
-
-        if self._topic is not None:
-            if channel.topic != self._topic:
-                return False
-            if not is_joint_state(channel.msgtype):
-                raise TopicError(
-                    self.name,
-                    f"topic {self._topic} is {channel.msgtype or 'untyped'}, not "
-                    "sensor_msgs/JointState",
-                )
-        elif not is_joint_state(channel.msgtype):
-            return False
-        elif self._chosen is not None and channel.topic != self._chosen:
-            raise TopicError(
-                self.name,
-                f"several JointState topics ({self._chosen}, {channel.topic}); pick one with "
-                "--topic",
-            )
-        if channel.problem is not None:
-            raise LogReadError(
-                self.name, f"topic {channel.topic} cannot be decoded: {channel.problem}"
-            )
-        self._chosen = channel.topic
-        return True
-
-    def _decode(self, messages: RawMessages) -> list[JointBatch]:
-        from lcest.formats import mcap as mcap_format
-
-        if not messages.data or self._chosen is None:
-            return []
-        channels = [self._stream.channels[i] for i in dict.fromkeys(messages.channel)]
-        batches, _slow = mcap_format.decode_joint_messages(
-            self.name, self._chosen, channels, messages
-        )
-        return batches
-
-
-class _SourceParser:
-    """Picks the CSV or mcap parser from the first bytes of a file (it may start out empty)."""
-
-    def __init__(self, path: Path, options: FollowOptions) -> None:
-        self.name = str(path)
-        self._path = path
-        self._options = options
-        self._inner: _CsvParser | _McapParser | None = None
-        self._head = b""
-
-    @property
-    def finished(self) -> bool:
-        return self._inner is not None and self._inner.finished
-
-    @property
-    def pending_bytes(self) -> int:
-        return len(self._head) if self._inner is None else self._inner.pending_bytes
-
-    @property
-    def file_time(self) -> bool:
-        return self._inner is not None and self._inner.file_time
-
-    @property
-    def inner(self) -> _CsvParser | _McapParser | None:
-        return self._inner
-
-    def feed(self, data: bytes) -> list[JointBatch]:
-        if self._inner is None:
-            self._head += data
-            if not self._decide():
-                return []
-            data, self._head = self._head, b""
-        assert self._inner is not None
-        return self._inner.feed(data)
-
-    def finish(self) -> list[JointBatch]:
-        return [] if self._inner is None else self._inner.finish()
-
-    def _decide(self) -> bool:
-        from lcest.formats import csv as csv_format
-        from lcest.formats import mcap as mcap_format
-
-        head = self._head
-        magic = mcap_format.MAGIC
-        if head.startswith(magic):
-            self._inner = _McapParser(self.name, self._options.topic)
-            return True
-        if len(head) < len(magic) and magic.startswith(head):
-            return False  # could still become an mcap file
-        if csv_format.CsvReader.sniff(self._path, head[:4096]):
-            self._inner = _CsvParser(self.name)
-            return True
-        what = "a binary file"
-        try:
-            from lcest.formats import detect_reader
-
-            what = f"a {detect_reader(self._path).format} log"
-        except LcestError:
-            pass
-        raise LogReadError(
-            self.name,
-            f"is {what}; --follow reads a growing CSV file, CSV on standard input (-) or a "
-            "growing mcap file; estimate a finished log without --follow",
-        )
-
-
-# ----------------------------------------------------------------------------------------------
 # From batches to accepted samples
-
-
-class _Intake:
-    """Time-source choice, angle units and the in-order / finite filter, with counts."""
-
-    def __init__(self, options: FollowOptions, name: str) -> None:
-        self._options = options
-        self._name = name
-        self._use_header: bool | None = None
-        self._newest: int | None = None
-        self._names: tuple[str, ...] | None = None
-        self.stale = 0
-        self.non_finite = 0
-        self.zero_stamps = 0
-
-    @property
-    def counts(self) -> DropCounts:
-        return DropCounts(self.stale, self.non_finite, self.zero_stamps)
-
-    def accept(self, batches: list[JointBatch], file_time: bool) -> Iterator[
-        tuple[tuple[str, ...], IntArray, FloatArray]
-    ]:
-        """(names, stamps ns, positions rad/m) of the accepted samples of each batch."""
-        for batch in batches:
-            if len(batch.log_ns) == 0:
-                continue
-            names, position = batch.names, batch.position
-            if self._names is None:
-                self._names = names
-            elif names != self._names and sorted(names) == sorted(self._names):
-                order = [names.index(n) for n in self._names]
-                names, position = self._names, position[:, order]
-            stamps = self._stamps(batch, file_time)
-            position = np.asarray(position, dtype=np.float64)
-            if self._options.angle_unit == "deg":
-                angular = np.array([n not in self._options.linear_joints for n in names])
-                position = position.copy()
-                position[:, angular] = np.deg2rad(position[:, angular])
-            keep = np.ones(stamps.size, dtype=bool)
-            if self._use_header and not file_time:
-                zero = batch.header_ns == 0
-                self.zero_stamps += int(np.count_nonzero(zero))
-                keep &= ~zero
-            finite = np.isfinite(position).all(axis=1)
-            self.non_finite += int(np.count_nonzero(keep & ~finite))
-            keep &= finite
-            stamps, position = stamps[keep], position[keep]
-            if stamps.size == 0:
-                continue
-            # Newest stamp before each sample (including earlier polls): in order iff newer.
-            before = np.maximum.accumulate(stamps)
-            previous = np.empty_like(before)
-            previous[0] = np.iinfo(np.int64).min if self._newest is None else self._newest
-            previous[1:] = np.maximum(before[:-1], previous[0])
-            newer = stamps > previous
-            stale = int(stamps.size - np.count_nonzero(newer))
-            if stale:
-                if self.stale == 0:
-                    log.warning(
-                        "%s: dropping samples whose stamp is not newer than the newest one so "
-                        "far (out of order or duplicate); --follow cannot sort a stream",
-                        self._name,
-                    )
-                self.stale += stale
-                stamps, position = stamps[newer], position[newer]
-            self._newest = int(stamps[-1]) if self._newest is None else max(
-                self._newest, int(stamps[-1])
-            )
-            yield names, stamps, np.ascontiguousarray(position)
-
-    def _stamps(self, batch: JointBatch, file_time: bool) -> IntArray:
-        if file_time:
-            return np.asarray(batch.log_ns, dtype=np.int64)
-        if self._use_header is None:
-            source = self._options.time_source
-            if source == "auto":
-                self._use_header = bool(batch.header_ns[0] != 0)
-            else:
-                self._use_header = source == "header"
-            if not self._use_header and source == "auto":
-                log.warning("%s: the first header stamp is zero: using log time", self._name)
-        chosen = batch.header_ns if self._use_header else batch.log_ns
-        return np.asarray(chosen, dtype=np.int64)
 
 
 class _Cadence:
@@ -983,11 +666,11 @@ class _Cadence:
 
 def _open(
     source: str | os.PathLike[str], options: FollowOptions, stdin: BinaryIO | None
-) -> tuple[_FileFeed | _StreamFeed, _SourceParser | _CsvParser]:
+) -> tuple[_FileFeed | _StreamFeed, IncrementalReader]:
     text = os.fspath(source)
     if text == "-":
         stream = stdin if stdin is not None else sys.stdin.buffer
-        return _StreamFeed(stream), _CsvParser(STDIN_NAME)
+        return _StreamFeed(stream), CsvIncremental(STDIN_NAME)
     path = Path(text)
     if not path.exists():
         raise LogReadError(path, "no such file (start the writer first, or follow - for a pipe)")
@@ -996,7 +679,7 @@ def _open(
             path,
             "is a folder; --follow reads a growing CSV or mcap file, or CSV on standard input (-)",
         )
-    return _FileFeed(path), _SourceParser(path, options)
+    return _FileFeed(path), open_incremental(path, options.topic)
 
 
 def follow(
@@ -1015,35 +698,39 @@ def follow(
     bad input, truncation or replacement of the file, and for too few samples at the end.
     """
     from lcest.estimate import selected_contacts
-    from lcest.formats import ReadOptions
-
     options = options or FollowOptions()
-    read = geometry.read_options(ReadOptions(angle_unit=options.angle_unit), options.contact)
+    read = geometry.read_options(
+        ReadOptions(topic=options.topic, time_source=options.time_source,
+                    angle_unit=options.angle_unit),
+        options.contact,
+    )
     options = replace(options, angle_unit=read.angle_unit, linear_joints=read.linear_joints)
     contacts = selected_contacts(geometry, options.contact)
     feed, parser = _open(source, options, stdin)
     name = feed.path if isinstance(feed.path, str) else str(feed.path)
-    if options.topic is not None and isinstance(parser, _CsvParser):
+    if options.topic is not None and isinstance(parser, CsvIncremental):
         log.warning("%s: CSV has no topics: --topic %s was ignored", name, options.topic)
     try:
-        return _run(feed, parser, name, geometry, contacts, options, emit or (lambda _u: None))
+        return _run(feed, parser, name, geometry, contacts, options, read,
+                    emit or (lambda _u: None))
     finally:
         feed.close()
 
 
 def _run(
     feed: _FileFeed | _StreamFeed,
-    parser: _SourceParser | _CsvParser,
+    parser: IncrementalReader,
     name: str,
     geometry: Geometry,
     contacts: tuple[ContactSpec, ...],
     options: FollowOptions,
+    read: ReadOptions,
     emit: Callable[[FollowUpdate], None],
 ) -> FollowResult:
     estimator = OnlineEstimator(
         geometry, contacts, sigma=options.sigma, source=LogSource(path=name, format="csv")
     )
-    intake = _Intake(options, name)
+    intake = StreamNormaliser(read, name)
     cadence = _Cadence(options.every_n, options.every_s)
     stopped: StopReason | None = None
     last_update: FollowUpdate | None = None
@@ -1122,7 +809,7 @@ def _run(
         )
     counts = intake.counts
     for what, count in (
-        ("out-of-order or duplicate samples", counts.stale),
+        ("out-of-order or duplicate samples", counts.stale_across_chunks),
         ("samples with NaN/inf positions", counts.non_finite),
         ("samples with a zero header stamp", counts.zero_stamps),
     ):
@@ -1159,12 +846,8 @@ def _as_log_estimate(update: FollowUpdate, name: str, topic: str | None) -> LogE
     )
 
 
-def _log_estimate(
-    update: FollowUpdate, name: str, parser: _SourceParser | _CsvParser
-) -> LogEstimate:
-    inner = parser.inner if isinstance(parser, _SourceParser) else parser
-    topic = inner._chosen if isinstance(inner, _McapParser) else None
-    return _as_log_estimate(update, name, topic)
+def _log_estimate(update: FollowUpdate, name: str, parser: IncrementalReader) -> LogEstimate:
+    return _as_log_estimate(update, name, parser.topic)
 
 
 def _ended_words(stopped: StopReason, options: FollowOptions) -> str:
@@ -1177,8 +860,8 @@ def _ended_words(stopped: StopReason, options: FollowOptions) -> str:
     return "the end of the input"
 
 
-def _topics_note(parser: _SourceParser | _CsvParser) -> str:
-    inner = parser.inner if isinstance(parser, _SourceParser) else parser
-    if isinstance(inner, _McapParser) and inner._chosen is None:
-        return f" (no sensor_msgs/JointState messages; topics: {inner.topics})"
+def _topics_note(parser: IncrementalReader) -> str:
+    topics = parser.topics
+    if topics is not None and parser.topic is None:
+        return f" (no sensor_msgs/JointState messages; topics: {describe_topics(topics)})"
     return ""

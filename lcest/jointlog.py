@@ -419,14 +419,11 @@ def normalise(
         order_known = True
 
     if angle_unit == "deg":
-        angular = np.array([n not in linear_joints for n in names], dtype=bool)
-        pos = pos.copy()
-        pos[:, angular] = np.deg2rad(pos[:, angular])
+        pos = degrees_to_radians(names, pos, linear_joints)
         if vel is not None:
-            vel = vel.copy()
-            vel[:, angular] = np.deg2rad(vel[:, angular])
+            vel = degrees_to_radians(names, vel, linear_joints)
 
-    finite = np.isfinite(pos).all(axis=1)
+    finite = finite_rows(pos)
     non_finite = int(finite.size - np.count_nonzero(finite))
     if non_finite:
         t, pos = t[finite], pos[finite]
@@ -482,6 +479,22 @@ def normalise(
         counts=final_counts,
         warnings=tuple(notes),
     )
+
+
+def degrees_to_radians(
+    names: tuple[str, ...], values: FloatArray, linear_joints: frozenset[str]
+) -> FloatArray:
+    """A copy of ``values`` (n, len(names)) with every column but the prismatic joints'
+    (``linear_joints``, metres whatever the angle unit) converted from degrees to radians."""
+    angular = np.array([n not in linear_joints for n in names], dtype=bool)
+    out = np.array(values, dtype=np.float64)
+    out[:, angular] = np.deg2rad(out[:, angular])
+    return out
+
+
+def finite_rows(position: FloatArray) -> NDArray[np.bool_]:
+    """Which samples have every position finite (the others are dropped as NaN/inf rows)."""
+    return np.asarray(np.isfinite(position).all(axis=1), dtype=np.bool_)
 
 
 def _merge_notes(merged: _Merged, origin_ns: int) -> list[str]:

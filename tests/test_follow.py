@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from lcest.formats.incremental import CsvIncremental, McapIncremental
 from lcest.formats.writers import write_log
 
 from lcest.errors import LogReadError, ModelError, SolverError
@@ -19,9 +20,7 @@ from lcest.follow import (
     FollowOptions,
     FollowUpdate,
     OnlineEstimator,
-    _CsvParser,
     _FileFeed,
-    _McapParser,
     follow,
 )
 from lcest.geometry import load_geometry
@@ -244,10 +243,10 @@ def test_read_sizes_do_not_change_any_update(geometry, logs):
 
 def test_mcap_records_split_anywhere_wait_for_the_rest(geometry, logs):
     data = logs["mcap"].read_bytes()
-    whole = _McapParser("x.mcap", None)
+    whole = McapIncremental("x.mcap", None)
     batches_whole = whole.feed(data)
     assert whole.finished
-    parser = _McapParser("x.mcap", None)
+    parser = McapIncremental("x.mcap", None)
     got = []
     for start in range(0, len(data), 777):
         got.extend(parser.feed(data[start : start + 777]))
@@ -264,7 +263,7 @@ def test_mcap_records_split_anywhere_wait_for_the_rest(geometry, logs):
 
 
 def test_partial_last_line_waits_for_its_newline():
-    parser = _CsvParser("log.csv")
+    parser = CsvIncremental("log.csv")
     first = parser.feed(b"time,joint1\n1.000000001,0.25\n2.0,0.")
     assert len(first) == 1 and first[0].log_ns.tolist() == [1_000_000_001]
     assert parser.pending_bytes == len(b"2.0,0.")
@@ -277,7 +276,7 @@ def test_partial_last_line_waits_for_its_newline():
 
 
 def test_header_split_across_reads_and_crlf():
-    parser = _CsvParser("log.csv")
+    parser = CsvIncremental("log.csv")
     assert parser.feed(b"ti") == []
     assert parser.feed(b"me,jo") == []
     got = parser.feed(b"int1\r\n0.5,1\r\n0.6,2\r")
@@ -287,11 +286,11 @@ def test_header_split_across_reads_and_crlf():
 
 
 def test_bad_row_names_its_line():
-    parser = _CsvParser("log.csv")
+    parser = CsvIncremental("log.csv")
     parser.feed(b"time,joint1,joint2\n1.0,0.1,0.2\n")
     with pytest.raises(LogReadError, match=r"log\.csv: line 3: 2 cells but the header has 3"):
         parser.feed(b"2.0,0.1\n")
-    parser = _CsvParser("log.csv")
+    parser = CsvIncremental("log.csv")
     parser.feed(b"time,joint1\n1.0,0.1\n")
     with pytest.raises(LogReadError, match=r"line 3, column 'joint1': 'abc' is not a number"):
         parser.feed(b"2.0,abc\n")
@@ -405,7 +404,7 @@ def test_out_of_order_duplicate_and_nan_rows_are_dropped_and_counted(geometry, s
     result = follow("-", geometry, FollowOptions(contact="forearm_edge"),
                     stdin=io.BytesIO(("\n".join(text) + "\n").encode()))
     dropped = result.final.dropped
-    assert (dropped.stale, dropped.non_finite, dropped.zero_stamps) == (3, 1, 0)
+    assert (dropped.stale_across_chunks, dropped.non_finite, dropped.zero_stamps) == (3, 1, 0)
     kept = np.ones(n, dtype=bool)
     kept[[500, 1000 - 2]] = False  # the late row of the swap; the NaN row (two rows were added)
     expected = estimate_joint_log(_joint_log_rows(simulated, kept), geometry,
@@ -593,7 +592,7 @@ def test_rostopic_echo_export_follows_like_the_batch_reader(real_logs, tmp_path)
     joint_log = read_log(path)
     assert joint_log.counts.out_of_order == 0 and joint_log.counts.duplicates == 0
     assert result.final.samples == len(joint_log) == 2725
-    assert result.final.dropped.stale == 0
+    assert result.final.dropped.stale_across_chunks == 0
     assert result.final.time_s == pytest.approx(joint_log.end_s, abs=1e-6)
     _assert_same(result.estimate.contacts[0], batch.contacts[0])
 
@@ -654,7 +653,7 @@ def test_mcap_file_written_while_followed_ends_at_data_end(geometry, logs, tmp_p
 
 
 def test_blank_and_comment_lines_are_skipped_with_true_line_numbers(geometry):
-    parser = _CsvParser("log.csv")
+    parser = CsvIncremental("log.csv")
     assert parser.feed(b"# written by a logger\n\n") == []
     got = parser.feed(b"time,joint1\n" + b"\n" * 100 + b"1.0,0.5\n   \n2.0,0.75\n")
     assert np.concatenate([b.position for b in got]).tolist() == [[0.5], [0.75]]
@@ -736,3 +735,53 @@ def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
     assert result.estimate.topic == "/joint_states"
     batch = estimate_log(path, geometry, _batch_options("forearm_edge"))
     _assert_same(result.estimate.contacts[0], batch.contacts[0])
+
+
+def test_mcap_topic_choice_is_the_batch_readers(geometry, simulated, tmp_path):
+    """Two JointState topics and a String topic: --follow chooses (or refuses) as `read_log`
+    does, with the same words (`lcest.formats.base.choose_topic`)."""
+    import json
+
+    from lcest.formats import ReadOptions, read_log
+    from mcap.writer import Writer
+
+    from lcest.errors import TopicError
+
+    path = tmp_path / "topics.mcap"
+    n = 60
+    with path.open("wb") as handle:
+        writer = Writer(handle, chunk_size=4096)
+        writer.start()
+        schema = writer.register_schema("sensor_msgs/msg/JointState", "jsonschema", b"{}")
+        left = writer.register_channel("/left", "json", schema)
+        right = writer.register_channel("/right", "json", schema)
+        other_schema = writer.register_schema("std_msgs/msg/String", "jsonschema", b"{}")
+        other = writer.register_channel("/chatter", "json", other_schema)
+        for i in range(n):
+            stamp = int(simulated.stamps_ns[i])
+            message = {
+                "header": {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}},
+                "name": list(simulated.joint_names),
+                "position": simulated.position[i].tolist(),
+            }
+            writer.add_message(left, stamp, json.dumps(message).encode(), stamp)
+            if i >= 10:
+                writer.add_message(right, stamp, json.dumps(message).encode(), stamp)
+            writer.add_message(other, stamp, b'{"data": "hi"}', stamp)
+        writer.finish()
+    with pytest.raises(TopicError) as batch_error:
+        read_log(path)
+    with pytest.raises(TopicError) as follow_error:
+        follow(path, geometry, _options(contact="forearm_edge"))
+    assert "several JointState topics (/left, /right); pick one" in str(follow_error.value)
+    assert str(follow_error.value) == str(batch_error.value)
+    with pytest.raises(TopicError) as batch_error:
+        read_log(path, ReadOptions(topic="/chatter"))
+    with pytest.raises(TopicError) as follow_error:
+        follow(path, geometry, _options(contact="forearm_edge", topic="/chatter"))
+    words = "topic /chatter is std_msgs/msg/String, not sensor_msgs/JointState; JointState topics: "
+    # a stream names the JointState topics seen so far: /right has not sent a message yet
+    assert str(follow_error.value).endswith(words + "/left")
+    assert str(batch_error.value).endswith(words + "/left, /right")
+    result = follow(path, geometry, _options(contact="forearm_edge", topic="/right"))
+    assert result.final.samples == n - 10 and result.estimate.topic == "/right"
