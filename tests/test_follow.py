@@ -705,19 +705,18 @@ def test_rostopic_echo_time_source(geometry):
     assert by_header.final.samples == by_log.final.samples == 50
 
 
-def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
-    """JSON JointState (the mcap reader's decoder), plus a second, non-joint topic to skip."""
+def _json_mcap(path, simulated, n, joint_topics):
+    """A JSON-encoded mcap: per sample i, a JointState message on each topic of
+    ``joint_topics`` (topic -> first sample it sends), then a String message on /chatter."""
     import json
 
     from mcap.writer import Writer
 
-    path = tmp_path / "json.mcap"
-    n = 300
     with path.open("wb") as handle:
         writer = Writer(handle, chunk_size=4096)
         writer.start()
         schema = writer.register_schema("sensor_msgs/msg/JointState", "jsonschema", b"{}")
-        joints = writer.register_channel("/joint_states", "json", schema)
+        joints = {topic: writer.register_channel(topic, "json", schema) for topic in joint_topics}
         other_schema = writer.register_schema("std_msgs/msg/String", "jsonschema", b"{}")
         other = writer.register_channel("/chatter", "json", other_schema)
         for i in range(n):
@@ -727,9 +726,18 @@ def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
                 "name": list(simulated.joint_names),
                 "position": simulated.position[i].tolist(),
             }
-            writer.add_message(joints, stamp, json.dumps(message).encode(), stamp)
+            for topic, channel in joints.items():
+                if i >= joint_topics[topic]:
+                    writer.add_message(channel, stamp, json.dumps(message).encode(), stamp)
             writer.add_message(other, stamp, b'{"data": "hi"}', stamp)
         writer.finish()
+    return path
+
+
+def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
+    """JSON JointState (the mcap reader's decoder), plus a second, non-joint topic to skip."""
+    n = 300
+    path = _json_mcap(tmp_path / "json.mcap", simulated, n, {"/joint_states": 0})
     result = follow(path, geometry, _options(contact="forearm_edge"))
     assert result.stopped == "end" and result.final.samples == n
     assert result.estimate.topic == "/joint_states"
@@ -740,35 +748,12 @@ def test_json_encoded_mcap_with_two_topics(geometry, simulated, tmp_path):
 def test_mcap_topic_choice_is_the_batch_readers(geometry, simulated, tmp_path):
     """Two JointState topics and a String topic: --follow chooses (or refuses) as `read_log`
     does, with the same words (`lcest.formats.base.choose_topic`)."""
-    import json
-
     from lcest.formats import ReadOptions, read_log
-    from mcap.writer import Writer
 
     from lcest.errors import TopicError
 
-    path = tmp_path / "topics.mcap"
     n = 60
-    with path.open("wb") as handle:
-        writer = Writer(handle, chunk_size=4096)
-        writer.start()
-        schema = writer.register_schema("sensor_msgs/msg/JointState", "jsonschema", b"{}")
-        left = writer.register_channel("/left", "json", schema)
-        right = writer.register_channel("/right", "json", schema)
-        other_schema = writer.register_schema("std_msgs/msg/String", "jsonschema", b"{}")
-        other = writer.register_channel("/chatter", "json", other_schema)
-        for i in range(n):
-            stamp = int(simulated.stamps_ns[i])
-            message = {
-                "header": {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}},
-                "name": list(simulated.joint_names),
-                "position": simulated.position[i].tolist(),
-            }
-            writer.add_message(left, stamp, json.dumps(message).encode(), stamp)
-            if i >= 10:
-                writer.add_message(right, stamp, json.dumps(message).encode(), stamp)
-            writer.add_message(other, stamp, b'{"data": "hi"}', stamp)
-        writer.finish()
+    path = _json_mcap(tmp_path / "topics.mcap", simulated, n, {"/left": 0, "/right": 10})
     with pytest.raises(TopicError) as batch_error:
         read_log(path)
     with pytest.raises(TopicError) as follow_error:
