@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import click
-from lcest.cli.options import POSITIVE_METRES, make_read_options, read_options
+from lcest.cli.examples import examples
+from lcest.cli.options import POSITIVE_METRES, check_window, make_read_options, read_options
+from lcest.cli.progress import on_terminal, wrote
 
 from lcest.losses import LOSSES
 
 
 @click.command(
-    epilog="Example: lcest calibrate s1.csv s2.bag s3.mcap ref.csv --geometry ruler.yaml "
-    "--reference ref.yaml -o calibrated.yaml --report calib_report"
+    epilog=examples(
+        "lcest calibrate puma_ref.csv puma_b.bag puma_d.csv --geometry puma_ruler.yaml "
+        "--reference puma_reference.yaml -o calibrated.yaml",
+        "lcest calibrate puma_ref.csv puma_d.csv --geometry puma_ruler.yaml -o cal.yaml --json",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="NOMINAL.yaml",
@@ -77,6 +82,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     from lcest.geometry import load_geometry
     from lcest.report import dumps
 
+    check_window(start, end)
     if urdf_out is not None and not joint_offsets:
         raise click.UsageError("--urdf-out needs --joint-offsets")
     if output == "-" and as_json:
@@ -106,21 +112,24 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         dask=dask_address,
         allow_misfit=allow_misfit,
     )
-    result = calibrate_logs(
-        logs, geo, reference=reference, output=output, options=options, read=read,
-        contact=contact, urdf_out=urdf_out,
-    )
-    if report_dir is not None:
-        from pathlib import Path
+    with on_terminal():
+        result = calibrate_logs(
+            logs, geo, reference=reference, output=output, options=options, read=read,
+            contact=contact, urdf_out=urdf_out,
+        )
+        reasons = quality_gate(result)
+        if report_dir is not None:
+            from pathlib import Path
 
-        from lcest.reportdir import write_calibration_report
+            from lcest.reportdir import write_calibration_report
 
-        calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
-        write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text)
+            calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
+            write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text,
+                                     output=output, reasons=reasons)
     if as_json:
-        click.echo(dumps(result_document(result, output)))
+        click.echo(dumps(result_document(result, output, reasons=reasons)))
     elif output != "-":
         click.echo(render_text(result, output), nl=False)
-    reasons = quality_gate(result)
+    wrote([output, urdf_out, report_dir])
     if reasons:
-        raise QualityGateFailed("; ".join(reasons))
+        raise QualityGateFailed(reasons, where="--json or the report")

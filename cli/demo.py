@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
 
 
-@click.command(epilog="Example: lcest demo -o demo-out")
+@click.command(epilog=examples("lcest demo -o demo-out"))
 @click.option("-o", "--output", "output_dir", default=None, metavar="DIR",
               help="Also write the reports and the calibrated geometry into DIR.")
 def demo(output_dir: str | None) -> None:
     """Estimate and calibrate on the bundled sample logs and compare with the truth."""
+    from lcest.cli.progress import on_terminal, wrote
+
     from lcest.demo import format_demo, run_demo
 
-    click.echo(format_demo(run_demo(output_dir)))
+    with on_terminal():
+        demo_result = run_demo(output_dir)
+    click.echo(format_demo(demo_result))
+    wrote(list(demo_result.outputs))

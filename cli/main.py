@@ -9,9 +9,11 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 import click
+from lcest.cli.examples import examples
 
 from lcest import __version__
 from lcest.errors import LcestError
@@ -22,12 +24,47 @@ EXIT_USAGE = 2
 EXIT_QUALITY = 3
 
 
-class QualityGateFailed(Exception):
-    """Raised by a command whose output is written but whose quality gate failed (exit 3)."""
+#: Longest message line on stderr, not counting the folders of the file it names (a test's
+#: temporary folder is not the message's fault); longer details belong in the report (and -v).
+MAX_MESSAGE = 400
 
-    def __init__(self, reason: str) -> None:
-        self.reason = reason
-        super().__init__(reason)
+
+class QualityGateFailed(Exception):
+    """Raised by a command whose output is written but whose quality gate failed (exit 3).
+
+    ``reason`` is one reason or a sequence of them; the message names the first and counts the
+    rest (the report and the JSON ``quality_gate`` list every one).
+    """
+
+    def __init__(self, reason: str | Sequence[str], *, where: str = "the report") -> None:
+        reasons = [reason] if isinstance(reason, str) else list(reason)
+        self.reasons = reasons
+        self.reason = reasons[0] if len(reasons) == 1 else (
+            f"{reasons[0]} (and {len(reasons) - 1} more: see {where})")
+        super().__init__(self.reason)
+
+
+def short_message(message: str, limit: int = MAX_MESSAGE) -> str:
+    """``message`` on one line of at most ``limit`` characters: when longer, its middle is cut
+    (the start names the file and the problem, the end says what to do) and the full text goes
+    to the log at info level (``-v``)."""
+    line = " ".join(message.split())
+    if len(_without_folders(line)) <= limit:
+        return line
+    limit += len(line) - len(_without_folders(line))
+    logging.getLogger("lcest.cli").info("full message: %s", line)
+    # keep the start (the file and the problem) and the end (what to do), cut the middle
+    tail = line[-90:].lstrip()
+    return line[: limit - len(tail) - 5].rstrip(" ,;") + " ... " + tail
+
+
+def _without_folders(line: str) -> str:
+    """``line`` with each absolute path that exists cut to its file name (what length counts)."""
+    import re
+
+    return re.sub(r"(?<![\w:])/[^\s:;,()'\"]+",
+                  lambda m: os.path.basename(m.group(0)) if os.path.exists(m.group(0))
+                  else m.group(0), line)
 
 
 class _Formatter(logging.Formatter):
@@ -50,7 +87,8 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 @click.group(
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
-    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json",
+    epilog=examples("lcest estimate puma_e.mcap --geometry puma_true.yaml --json",
+                    "lcest estimate --help"),
 )
 @click.version_option(__version__, prog_name="lcest")
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-vv for debug).")
@@ -72,7 +110,7 @@ def _register() -> None:
 
 
 def _error_line(message: str) -> None:
-    click.echo(f"lcest: error: {message}", err=True)
+    click.echo(short_message(f"lcest: error: {message}"), err=True)
 
 
 #: Options of the group that users also type after the subcommand (`lcest estimate ... -q`).
@@ -111,7 +149,7 @@ def main(argv: list[str] | None = None) -> Any:
         _error_line("aborted")
         return _exit(EXIT_ERROR)
     except QualityGateFailed as exc:
-        click.echo(f"lcest: quality gate failed: {exc.reason}", err=True)
+        click.echo(short_message(f"lcest: quality gate failed: {exc.reason}"), err=True)
         return _exit(EXIT_QUALITY)
     except LcestError as exc:
         if debug:
@@ -138,4 +176,8 @@ def _exit(code: int | None) -> Any:
 
 
 if __name__ == "__main__":
-    main()
+    # ``python -m lcest.cli.main``: run the package's module, not this ``__main__`` copy, so that
+    # the commands' ``QualityGateFailed`` (imported from lcest.cli.main) is the class caught here
+    from lcest.cli.main import main as package_main
+
+    package_main()

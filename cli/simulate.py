@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import click
+from lcest.cli.examples import examples
+from lcest.cli.progress import on_terminal
 
 
 @click.command(
-    epilog="Example: lcest simulate --geometry robot.yaml --truth truth.yaml -o session.mcap "
-    "--samples 2000 --noise-deg 0.02 --seed 1"
+    epilog=examples(
+        "lcest simulate --geometry puma_true.yaml --truth puma_truth.yaml --session ref "
+        "-o session.mcap --samples 2000 --noise-deg 0.02 --seed 1",
+    )
 )
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
 @click.option("--truth", "-t", required=True, metavar="TRUTH.yaml",
@@ -52,6 +56,14 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     from lcest.simulate import simulate as run_simulation
 
     fmt = format_for_path(output, log_format)
+    if log_format is not None and output != "-":
+        implied = {".csv": "csv", ".bag": "bag", ".mcap": "mcap", "": "ros2"}.get(
+            Path(output).suffix.lower())
+        if implied is not None and implied != log_format:
+            raise click.UsageError(
+                f"-o {output} says {implied} but --format says {log_format}; make them agree "
+                "(or drop --format)"
+            )
     if output == "-":
         pass  # CSV on stdout; the summary then goes to stderr
     elif fmt == "ros2":
@@ -65,12 +77,13 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
     geo = load_geometry(geometry)
     if contact is not None:
         geo.contact(contact)  # fail early, listing the contacts there are
-    truth_file = load_truth(truth)
+    truth_file = load_truth(truth, package_dirs=geo.package_dirs)
     options = SimulationOptions(samples=samples, noise_deg=noise_deg, seed=seed,
                                 approach_s=approach, outliers=outliers)
-    simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)
-    written = write_simulated(simulated, output, format=fmt, topic=topic,
-                              ros2_storage=ros2_storage)
+    with on_terminal():
+        simulated = run_simulation(geo, truth_file, options, session=session, contact=contact)
+        written = write_simulated(simulated, output, format=fmt, topic=topic,
+                                  ros2_storage=ros2_storage)
     feature = simulated.environment.to_yaml()
     (kind, value), = feature.items()
     where = "stdout" if output == "-" else written
@@ -80,7 +93,8 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
         f"contact{episodes}, {int(simulated.outlier.sum())} outliers) of session "
         f"{simulated.session}; "
         f"contact {simulated.spec.name} ({simulated.spec.shape.type} on {simulated.spec.link}) "
-        f"against {kind} {_fmt(value)}; largest contact error {simulated.max_contact_error:.1e} m",
+        f"against {kind} {_fmt(value, kind)}; largest contact error "
+        f"{simulated.max_contact_error:.1e} m",
         err=output == "-",
     )
     rate = truth_file.rate_hz
@@ -91,9 +105,11 @@ def simulate(geometry: str, truth: str, output: str, log_format: str | None, sam
                    f"{episode.stop_index / rate:.3f} s{slip}", err=output == "-")
 
 
-def _fmt(value: object) -> str:
+def _fmt(value: object, key: str) -> str:
+    """A truth feature with its units: lengths in m, unit vectors (normal, direction) bare."""
     if isinstance(value, dict):
-        return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items()) + "}"
+        return "{" + ", ".join(f"{k}: {_fmt(v, k)}" for k, v in value.items()) + "}"
+    unit = "" if key in ("normal", "direction") else " m"
     if isinstance(value, list):
-        return "[" + ", ".join(f"{float(v):.6f}" for v in value) + "]"
-    return f"{float(value):.6f}"  # type: ignore[arg-type]
+        return "[" + ", ".join(f"{float(v):.6f}" for v in value) + "]" + unit
+    return f"{float(value):.6f}{unit}"  # type: ignore[arg-type]

@@ -583,7 +583,7 @@ class LinearAccumulator:
             identified = (
                 f"the motion turned the {_turned(spec.shape.type)} by "
                 f"{np.rad2deg(np.sqrt(spread.values[0])):.2g} deg rms in its least explored "
-                f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g})"
+                f"direction (needs {np.rad2deg(np.sqrt(MIN_DIRECTION_SPREAD)):.2g} deg)"
             )
         return contact_estimate(
             spec,
