@@ -443,7 +443,7 @@ def _fast_wide_batch(
     if bool((per_line != ncols - 1).any()):
         return None
     try:
-        values = np.fromstring(block.replace(b"\n", b","), dtype=np.float64, sep=",")  # type: ignore[call-overload]
+        values = np.fromstring(block.replace(b"\n", b","), dtype=np.float64, sep=",")
     except (ValueError, DeprecationWarning):
         return None
     n = newlines.size

@@ -244,10 +244,11 @@ def _check_shapes(
 
 def _field(rows: NDArray[np.uint8], offset: int, dtype: str, count: int) -> NDArray[Any]:
     """A strided (rows x count) view of the values at ``offset`` of every row (no copy)."""
-    return np.ndarray(
+    view: NDArray[Any] = np.ndarray(
         (rows.shape[0], count), dtype=np.dtype(dtype), buffer=rows, offset=offset,
         strides=(rows.shape[1], np.dtype(dtype).itemsize),
     )
+    return view
 
 
 class _Sink:

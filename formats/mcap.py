@@ -35,7 +35,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, ClassVar, Literal
+from typing import IO, Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 from lcest.formats.base import (
@@ -50,7 +50,7 @@ from lcest.formats.base import (
 )
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Schema, Statistics
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, McapRecord, Schema, Statistics
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
@@ -304,10 +304,14 @@ class _StrictStream(ReadDataStream):
         return data
 
 
-def _parse(record_class: Any, body: bytes, what: str) -> Any:
+_Record = TypeVar("_Record", bound=McapRecord)
+
+
+def _parse(record_class: type[_Record], body: bytes, what: str) -> _Record:
     """A record body parsed by the mcap library's record class; any failure is `_Corrupt`."""
     try:
-        return record_class.read(_StrictStream(body))
+        record: _Record = record_class.read(_StrictStream(body))  # type: ignore[attr-defined]
+        return record
     except (McapError, struct.error, UnicodeDecodeError, ValueError, OverflowError) as exc:
         why = ("it ends early" if isinstance(exc, EndOfFile) else describe_damage(exc))
         raise _Corrupt(f"malformed {what} record ({why})") from None
@@ -326,8 +330,8 @@ class _McapFile:
             raise LogReadError(path, "not an mcap file (wrong magic bytes)")
         handle.seek(self.size - len(MAGIC))
         self.ends_with_magic = self.size >= 2 * len(MAGIC) and handle.read(len(MAGIC)) == MAGIC
-        self.schemas: dict[int, Any] = {}
-        self.raw_channels: dict[int, Any] = {}
+        self.schemas: dict[int, Schema] = {}
+        self.raw_channels: dict[int, Channel] = {}
         # (offset, channel ids per its message index) of every chunk; None: stream the file.
         self.chunks: list[tuple[int, frozenset[int]]] | None = None
         self.first: dict[int, bytes] = {}  # first message per channel, seen while streaming
@@ -384,8 +388,8 @@ class _McapFile:
         section = self.handle.read(footer_at - start)
         if crc and zlib.crc32(footer[:-4], zlib.crc32(section)) != crc:
             return None, "the summary section is corrupt (CRC mismatch)"
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
         chunks: list[tuple[int, frozenset[int]]] = []
         counts: dict[int, int] | None = None
         try:
@@ -585,9 +589,9 @@ class _McapFile:
         elif opcode == _CHANNEL:
             channel = _parse(Channel, body, "channel")
             self.raw_channels.setdefault(channel.id, channel)
-            schema = self.schemas.get(channel.schema_id) if channel.schema_id else None
-            if (schema is not None and is_joint_state(schema.name)) or (
-                schema is None and channel.message_encoding == "json"
+            known = self.schemas.get(channel.schema_id) if channel.schema_id else None
+            if (known is not None and is_joint_state(known.name)) or (
+                known is None and channel.message_encoding == "json"
             ):
                 self.joint_ids.add(channel.id)
 
@@ -676,7 +680,7 @@ class McapStream:
         self.channels: dict[int, McapChannel] = {}
         self.finished = False
         self._select = select
-        self._schemas: dict[int, Any] = {}
+        self._schemas: dict[int, Schema] = {}
         self._buffer = bytearray()
         self._offset = 0  # file offset of _buffer[0]
         self._started = False
@@ -766,7 +770,7 @@ def _records(data: bytes, base: int, *, partial: bool = False) -> Iterator[tuple
         pos = end
 
 
-def _decompress(chunk: Any, offset: int) -> bytes:
+def _decompress(chunk: Chunk, offset: int) -> bytes:
     """The chunk's records, decompressed and checked against its CRC."""
     compression = chunk.compression
     try:
@@ -801,7 +805,7 @@ def _decompress(chunk: Any, offset: int) -> bytes:
 # Channels and schemas
 
 
-def _describe_channel(raw: Any, schemas: dict[int, Any], count: int = 0) -> McapChannel:
+def _describe_channel(raw: Channel, schemas: dict[int, Schema], count: int = 0) -> McapChannel:
     """A channel record classified against the schemas met so far (schema id 0: none)."""
     schema = schemas.get(raw.schema_id) if raw.schema_id else None
     msgtype, problem = _classify(raw, schema, raw.schema_id)
@@ -811,7 +815,7 @@ def _describe_channel(raw: Any, schemas: dict[int, Any], count: int = 0) -> Mcap
     )
 
 
-def _classify(channel: Any, schema: Any, schema_id: int) -> tuple[str, str | None]:
+def _classify(channel: Channel, schema: Schema | None, schema_id: int) -> tuple[str, str | None]:
     """(message type name, problem or None) for one channel."""
     encoding = channel.message_encoding
     if schema_id and schema is None:
@@ -842,7 +846,7 @@ def _classify(channel: Any, schema: Any, schema_id: int) -> tuple[str, str | Non
     return msgtype, _check_msg_schema(schema, encoding)
 
 
-def _check_msg_schema(schema: Any, encoding: str) -> str | None:
+def _check_msg_schema(schema: Schema, encoding: str) -> str | None:
     """None if a ros1msg/ros2msg schema parses and all its types resolve, else the problem."""
     from rosbags.typesys import get_types_from_msg
     from rosbags.typesys.base import TypesysError

@@ -81,7 +81,7 @@ def _damage_errors() -> tuple[type[BaseException], ...]:
     except ImportError:  # pragma: no cover
         pass
     try:
-        from backports import zstd  # type: ignore[attr-defined]
+        from backports import zstd  # type: ignore[attr-defined, unused-ignore]  # present or not
 
         extra.append(zstd.ZstdError)
     except (ImportError, AttributeError):  # pragma: no cover - python >= 3.14

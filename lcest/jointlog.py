@@ -93,7 +93,8 @@ class JointLog:
         """Seconds since the first sample."""
         if len(self) == 0:
             return np.zeros(0)
-        return (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
+        seconds: FloatArray = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
+        return seconds
 
     @property
     def start_s(self) -> float:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
     from lcest.fit import FitCheck
@@ -213,7 +213,8 @@ class LogEstimate:
         return out
 
 
-def _list(array: Any) -> Any:
+def _list(array: ArrayLike) -> list[Any]:
+    """``array`` as (nested) JSON lists of floats, non-finite values as None."""
     arr = np.asarray(array, dtype=np.float64)
     return [None if not np.isfinite(v) else float(v) for v in arr] if arr.ndim == 1 else [
         _list(row) for row in arr
