@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import click
 from lcest.cli.options import (
     POSITIVE_METRES,
     POSITIVE_NEWTONS,
     Vector3,
+    cli_setting,
     make_read_options,
     progress,
     read_options,
@@ -109,7 +112,6 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                          "--force": force, "--urdf-out": urdf_out, "--dask": dask_address},
         )
         return
-    from dataclasses import replace
 
     from lcest.cli.main import QualityGateFailed
 
@@ -174,14 +176,17 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     else:
         runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
     with progress(runs, len(logs), "estimating") as bar:
-        for result in bar:
+        for run in bar:
+            result = run if run.failure is None else (  # the library's message, the CLI's flags
+                replace(run, error=run.failure.render(cli_setting)))
             if result.error is not None:
                 if len(logs) == 1:
                     raise LcestError(None, result.error)
                 click.echo(f"lcest: error: {result.error}", err=True)
                 results.append(result)
             else:
-                gate = quality_failures([result], require_std, allow_misfit=allow_misfit)
+                gate = quality_failures([result], require_std, allow_misfit=allow_misfit,
+                                        show=cli_setting)
                 if segments is not None and result.episode is None:
                     gate.append(f"{result.log}: no contact episode found")
                 reasons.extend(gate)

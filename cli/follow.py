@@ -39,6 +39,7 @@ def run_follow(
     ``--json``, ...) to their values; any that is set is a usage error.
     """
     from lcest.cli.main import QualityGateFailed
+    from lcest.cli.options import cli_setting
 
     from lcest.estimate import quality_failures
     from lcest.follow import DEFAULT_POLL_S, FollowOptions, FollowUpdate
@@ -80,11 +81,11 @@ def run_follow(
     result = follow_source(logs[0], geo, options, emit)
     if result.reached_target:
         return
-    reasons = quality_failures([result.estimate], until_std)
+    # the std test is the library's require_std, which this command calls --until-std
+    reasons = quality_failures([result.estimate], until_std, show=lambda s: (
+        "--until-std" if s.name == "require_std" else cli_setting(s)))
     if reasons:
         ended = {"eof": "the input ended", "timeout": "the timeout passed",
                  "end": "the mcap data section ended", "interrupted": "it was interrupted",
                  "target": ""}[result.stopped]
-        # quality_failures words the std test after batch --require-std; here it is --until-std
-        reasons = [r.replace("--require-std", "--until-std") for r in reasons]
         raise QualityGateFailed(f"{ended} first; " + "; ".join(reasons))

@@ -12,6 +12,7 @@ import sys
 from typing import Any
 
 import click
+from lcest.cli.options import cli_setting
 
 from lcest import __version__
 from lcest.errors import LcestError
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> Any:
     except LcestError as exc:
         if debug:
             raise
-        _error_line(str(exc))
+        _error_line(exc.render(cli_setting))
         return _exit(EXIT_ERROR)
     except KeyboardInterrupt:
         _error_line("interrupted; no partial output was left behind")

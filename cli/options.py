@@ -9,6 +9,7 @@ from typing import Any, TypeVar
 
 import click
 
+from lcest.errors import Setting
 from lcest.losses import LOSSES
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -160,3 +161,23 @@ class Vector3(click.ParamType):
 
 #: ``--force N``: newtons, finite and > 0.
 POSITIVE_NEWTONS = PositiveNewtons()
+
+
+#: The library parameters whose CLI option is not simply ``--`` + the name with dashes.
+_FLAG_OF: dict[str, str] = {
+    "approach_s": "--approach", "min_duration_s": "--min-duration",  # lcest simulate, segment
+    "start_s": "--start", "end_s": "--end", "at_s": "--at",  # seconds from the log start
+    "direction": "--force-direction",  # ImpactRequest.direction
+}
+
+
+def cli_setting(setting: Setting) -> str:
+    """How the CLI spells a library parameter that a message names: ``--time-source log``.
+
+    The one place where library terms (``time_source="log"``) become flags.
+    """
+    flag = _FLAG_OF.get(setting.name, "--" + setting.name.replace("_", "-"))
+    if setting.value is None:
+        return flag
+    value = setting.value if isinstance(setting.value, str) else f"{setting.value:g}"
+    return f"{flag} {value}"

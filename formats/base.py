@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal, Protocol
 
-from lcest.errors import LogReadError, TopicError
+from lcest.errors import LogReadError, Setting, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
 
 #: The only message types that are joint data (ROS 1 and ROS 2 spellings).
@@ -217,7 +217,7 @@ def choose_topic(path: Path | str, topics: tuple[TopicInfo, ...], requested: str
     if len(joint) > 1:
         raise TopicError(
             path,
-            f"several JointState topics ({_joint_names(topics)}); pick one with --topic",
+            [f"several JointState topics ({_joint_names(topics)}); pick one with ", Setting("topic")],
         )
     return joint[0]
 

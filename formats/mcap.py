@@ -219,7 +219,7 @@ def _choose(path: Path, scan: _McapFile, options: ReadOptions) -> tuple[
         extra += [n for n in contents.notes if "truncated" in n]
         if not extra:
             raise
-        raise type(exc)(path, f"{exc.message} ({'; '.join(extra)})") from None
+        raise type(exc)(path, (*exc.parts, f" ({'; '.join(extra)})")) from None
     channels = [c for c in contents.channels.values() if c.topic == chosen.name]
     usable = [c for c in channels if c.problem is None]
     if not usable:

@@ -623,8 +623,8 @@ def _naming_folder(path: Path, file: Path) -> Iterator[None]:
     try:
         yield
     except LcestError as exc:
-        raise type(exc)(path, f"{file.name} (not closed: an interrupted recording): "
-                        f"{exc.message}") from None
+        raise type(exc)(path, (f"{file.name} (not closed: an interrupted recording): ",
+                               *exc.parts)) from None
 
 
 def _folder_source(path: Path, source: LogSource) -> LogSource:
@@ -640,8 +640,8 @@ def _choose(path: Path, bag: _Bag, options: ReadOptions) -> tuple[TopicInfo, Log
     except LogReadError as exc:
         if bag.disagreements:
             raise type(exc)(
-                path, f"{exc.message} (counted in the data itself; metadata.yaml "
-                "disagrees with it)"
+                path, (*exc.parts, " (counted in the data itself; metadata.yaml "
+                       "disagrees with it)")
             ) from None
         raise
     if chosen.encoding != "cdr":

@@ -9,18 +9,90 @@ one of these, so the CLI can turn any of them into a single ``lcest: error: <fil
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A library parameter that a message tells the user to set, e.g. ``time_source="log"``.
+
+    The library names its own parameter; a front end that spells it differently (the CLI's
+    ``--time-source log``) renders it with `LcestError.render`.  ``value`` None: the parameter
+    itself (``topic``), no particular value.
+    """
+
+    name: str
+    value: str | float | None = None
+
+    def __str__(self) -> str:
+        if self.value is None:
+            return self.name
+        value = f'"{self.value}"' if isinstance(self.value, str) else f"{self.value:g}"
+        return f"{self.name}={value}"
+
+
+#: The parts of a message: text, and the settings it names in between.
+MessagePart = str | Setting
+
+
+def _one_line(parts: Sequence[MessagePart], show: Callable[[Setting], str]) -> str:
+    text = "".join(show(p) if isinstance(p, Setting) else p for p in parts)
+    return " ".join(text.split())
 
 
 class LcestError(Exception):
-    """Base class: a problem with a named input or output, reported to the user in one line."""
+    """Base class: a problem with a named input or output, reported to the user in one line.
 
-    def __init__(self, path: str | os.PathLike[str] | None, message: str) -> None:
+    Args:
+        path: The file the problem is about, or None when it concerns no one file.
+        message: What is wrong and what to do: a string, or a sequence of strings and
+            `Setting` s (the parameters the user may change), rendered in order.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str] | None, message: str | Sequence[MessagePart]
+    ) -> None:
         self.path = None if path is None else os.fspath(path)
-        self.message = " ".join(str(message).split())  # always one line
+        self.parts: tuple[MessagePart, ...] = (
+            (str(message),) if isinstance(message, str) else tuple(message)
+        )
+        self.message = _one_line(self.parts, str)  # always one line, in the library's terms
         super().__init__(str(self))
+
+    @property
+    def settings(self) -> tuple[Setting, ...]:
+        """The parameters the message names, in order."""
+        return tuple(p for p in self.parts if isinstance(p, Setting))
+
+    def render(self, show: Callable[[Setting], str]) -> str:
+        """The one-line message with every `Setting` spelled by ``show`` (e.g. as a CLI flag).
+
+        Args:
+            show: Text for one setting, e.g. ``Setting("topic")`` -> ``"--topic"``.
+
+        Returns:
+            ``<path>: <message>``, or the message alone when there is no path.
+        """
+        message = _one_line(self.parts, show)
+        return f"{self.path}: {message}" if self.path else message
 
     def __str__(self) -> str:
         return f"{self.path}: {self.message}" if self.path else self.message
+
+    def __reduce__(self) -> tuple[object, ...]:
+        # Exception pickles by its args (the one rendered line); keep the path and the parts, so
+        # an error that crossed a process boundary still renders its settings.
+        return _rebuild, (type(self), self.path, self.parts, self.__dict__)
+
+
+def _rebuild(
+    cls: type[LcestError], path: str | None, parts: tuple[MessagePart, ...], state: dict[str, object]
+) -> LcestError:
+    error = cls.__new__(cls)
+    LcestError.__init__(error, path, parts)
+    error.__dict__.update(state)
+    return error
 
 
 class LogReadError(LcestError):

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LcestError, SolverError
+from lcest.errors import LcestError, MessagePart, Setting, SolverError
 from lcest.formats import DEFAULT_CHUNK_MESSAGES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
 from lcest.losses import Loss
@@ -166,8 +166,8 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
     if len(windowed) == 0:
         raise LcestError(
             path,
-            f"no samples between {_window_words(options)} "
-            f"(the log spans 0 to {joint_log.duration_s:.3f} s)",
+            ["no samples between ", *_window_words(options),
+             f" (the log spans 0 to {joint_log.duration_s:.3f} s)"],
         )
     return windowed
 
@@ -376,8 +376,7 @@ def _estimate_streaming(
         span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
         raise LcestError(
             path,
-            f"no samples between {_window_words(options)} "
-            f"(the log spans 0 to {span:.3f} s)",
+            ["no samples between ", *_window_words(options), f" (the log spans 0 to {span:.3f} s)"],
         )
     ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
     results = []
@@ -412,9 +411,12 @@ def quality_failures(
     require_std: float | None = None,
     *,
     allow_misfit: bool = False,
+    show: Callable[[Setting], str] = str,
 ) -> list[str]:
     """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, the
-    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std."""
+    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std.
+
+    ``show`` spells the parameters the reasons name (``require_std``), e.g. as a CLI's flags."""
     reasons = []
     for result in results:
         for contact in result.contacts:
@@ -430,8 +432,8 @@ def quality_failures(
                 worst = float(np.max(contact.std)) if contact.std.size else float("inf")
                 if not worst <= require_std:
                     reasons.append(
-                        f"{where}: largest std {worst * 1000:.3g} mm exceeds --require-std "
-                        f"{require_std * 1000:.3g} mm"
+                        f"{where}: largest std {worst * 1000:.3g} mm exceeds "
+                        f"{show(Setting('require_std'))} {require_std * 1000:.3g} mm"
                     )
     return reasons
 
@@ -465,7 +467,8 @@ def _cluster_estimate(path: str, geometry: Geometry, options: EstimateOptions) -
 
 def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
     """The error record that stands for a log that could not be estimated."""
-    return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
+    return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc),
+                       failure=exc)
 
 
 def estimate_many(
@@ -506,8 +509,10 @@ def estimate_many(
         yield from pool.map(_worker_estimate, tasks)
 
 
-def _window_words(options: EstimateOptions) -> str:
-    """``--start 50 s and the end of the log`` for messages about an empty window."""
-    start = "the start of the log" if options.start_s is None else f"--start {options.start_s:g} s"
-    end = "the end of the log" if options.end_s is None else f"--end {options.end_s:g} s"
-    return f"{start} and {end}"
+def _window_words(options: EstimateOptions) -> list[MessagePart]:
+    """``start_s=50 s and the end of the log`` for messages about an empty window."""
+    start: list[MessagePart] = (["the start of the log"] if options.start_s is None
+                                else [Setting("start_s", options.start_s), " s"])
+    end: list[MessagePart] = (["the end of the log"] if options.end_s is None
+                              else [Setting("end_s", options.end_s), " s"])
+    return [*start, " and ", *end]

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LcestError, ModelError
+from lcest.errors import LcestError, ModelError, Setting
 from lcest.report import _vec
 from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Sphere
 
@@ -472,9 +472,9 @@ def contact_impact(
     else:
         found = contact_normal(spec, estimate, link_point, rotation, translation)
         if found is None:
-            raise LcestError(None, f"contact {spec.name}: a {spec.shape.type} against a "
-                             f"{spec.environment} defines no contact normal; give "
-                             "--force-direction x,y,z")
+            raise LcestError(None, [f"contact {spec.name}: a {spec.shape.type} against a "
+                             f"{spec.environment} defines no contact normal; give ",
+                             Setting("direction", "x,y,z")])
         direction, source = found
     force = request.force * direction
     linear, angular = point_jacobian(robot, q[0], spec.link, link_point)
@@ -589,10 +589,10 @@ def _nearest_sample(
             best = (distance, float(times[k]), seen + k, window.take(np.array([k])))
         seen += len(window)
     if best is None:
-        raise LcestError(path, "no samples in the window for --force")
+        raise LcestError(path, ["no samples in the window for ", Setting("force")])
     if at_s is not None and not first_time - 1e-9 <= at_s <= last_time + 1e-9:
-        raise LcestError(path, f"--at {at_s:g} s is outside the window used "
-                         f"({first_time:.3f} to {last_time:.3f} s from the log start)")
+        raise LcestError(path, [Setting("at_s", at_s), " s is outside the window used "
+                                f"({first_time:.3f} to {last_time:.3f} s from the log start)"])
     robot = geometry.require_robot()
     q = geometry.configurations(best[3], options.contact)  # only the needed joints required
     return robot.joint_values_from_q(q)[0], best[1], best[2]
@@ -617,7 +617,7 @@ def with_impacts(
             impact = contact_impact(spec, estimate, robot, values, request,
                                     time_s=time_s, sample=sample)
         except LcestError as exc:
-            raise LcestError(path, exc.message) from None
+            raise LcestError(path, exc.parts) from None
         if impact is None:
             warnings.append(f"contact {spec.name}: no impact: a {spec.shape.type} against a "
                             f"{spec.environment} gives no contact point on the link")

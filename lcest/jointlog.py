@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LogReadError
+from lcest.errors import LogReadError, Setting
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +186,7 @@ def _stamps_for(batches: list[JointBatch], time_source: TimeSource) -> tuple[
     if time_source == "header":
         total = sum(len(b.header_ns) for b in batches)
         if zero == total:
-            raise LogReadError(None, "every header stamp is zero; use --time-source log")
+            raise LogReadError(None, ["every header stamp is zero; use ", Setting("time_source", "log")])
     # Some or all header stamps are zero: header time is unusable, take log time for every sample.
     return [b.log_ns.astype(np.int64) for b in batches], "log", zero
 
@@ -369,7 +369,7 @@ def normalise(
         else:
             stamps, chosen, zero = _stamps_for(batches, time_source)
     except LogReadError as exc:
-        raise LogReadError(source.path, _where(source) + exc.message) from None
+        raise LogReadError(source.path, (_where(source), *exc.parts)) from None
     if zero:
         notes.append(f"{zero} header stamps were zero: using log time for all samples")
 
@@ -397,7 +397,7 @@ def normalise(
         try:
             combined = _merge_partial(batches, stamps, required_joints)
         except LogReadError as exc:
-            raise LogReadError(source.path, _where(source) + exc.message) from None
+            raise LogReadError(source.path, (_where(source), *exc.parts)) from None
         names, t, pos = combined.names, combined.stamps, combined.position
         vel, eff, merged = combined.velocity, combined.effort, combined.messages
         notes.append(

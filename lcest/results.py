@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
+    from lcest.errors import LcestError
     from lcest.fit import FitCheck
     from lcest.impact import ContactImpact
 
@@ -192,6 +193,8 @@ class LogEstimate:
     contacts: tuple[ContactEstimate, ...]
     warnings: tuple[str, ...] = ()
     error: str | None = None  # set instead of contacts when the log failed (batch runs)
+    #: The error itself, for a front end that names its settings its own way (not in JSON).
+    failure: LcestError | None = field(default=None, compare=False, repr=False)
     episode: EpisodeSpan | None = None  # the episode estimated (estimate --segments auto)
 
     @property

@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import ModelError
+from lcest.errors import ModelError, Setting
 from lcest.formats.base import ReadOptions
 from lcest.jointlog import JointLog
 
@@ -433,9 +433,9 @@ class RobotModel:
                      f"turns in {share[worst]:.0%} of the samples)")
         raise ModelError(
             joint_log.source.path,
-            f"joint {self.joint_names[index]} reaches {reach:.4g} rad{where}: not an angle in "
-            "radians; if the log is in degrees, read it with --angle-unit deg (or angle_unit: "
-            "deg in the geometry file)",
+            [f"joint {self.joint_names[index]} reaches {reach:.4g} rad{where}: not an angle in "
+             "radians; if the log is in degrees, read it with ", Setting("angle_unit", "deg"),
+             " (or angle_unit: deg in the geometry file)"],
         )
 
     def q_from_joint_values(self, values: FloatArray) -> FloatArray:

@@ -94,7 +94,7 @@ from lcest.common import (
     rotate_vectors,
     transform_points,
 )
-from lcest.errors import LcestError, SolverError
+from lcest.errors import LcestError, Setting, SolverError
 from lcest.linear import is_linear, validate_poses
 from lcest.results import EpisodeSpan, LogEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
@@ -861,7 +861,8 @@ def segment_contact(
     estimate_options = replace(options.estimate or EstimateOptions(), contact=contact.name,
                                start_s=None, end_s=None)
     if not (math.isfinite(options.min_duration_s) and options.min_duration_s >= 0):
-        raise LcestError(None, f"--min-duration must be >= 0 seconds, got {options.min_duration_s}")
+        raise LcestError(None, [Setting("min_duration_s"),
+                                f" must be >= 0 seconds, got {options.min_duration_s}"])
     robot = geometry.require_robot()
     q = robot.configurations(joint_log, geometry.joint_names)
     chunks = list(link_pose_chunks(q, geometry, contact))
@@ -1023,7 +1024,8 @@ def episode_estimates(
         try:
             segmentations = segment_log(path, geometry, options)
         except LcestError as exc:
-            yield LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
+            yield LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc),
+                              failure=exc)
             continue
         found = False
         for segmentation in segmentations:

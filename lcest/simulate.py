@@ -95,7 +95,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import GeometryError, SolverError
+from lcest.errors import GeometryError, Setting, SolverError
 from lcest.geometry import SHAPE_KEYS, rpy_matrix
 from lcest.shapes import (
     Box,
@@ -965,14 +965,15 @@ def free_motion(
 
 def _check_options(path: Path | None, options: SimulationOptions) -> None:
     if options.samples < 2:
-        raise GeometryError(path, f"--samples must be at least 2, got {options.samples}")
+        raise GeometryError(path, [Setting("samples"), f" must be at least 2, got {options.samples}"])
     if not (math.isfinite(options.noise_deg) and options.noise_deg >= 0):
-        raise GeometryError(path, f"--noise-deg must be >= 0, got {options.noise_deg}")
+        raise GeometryError(path, [Setting("noise_deg"), f" must be >= 0, got {options.noise_deg}"])
     if not (math.isfinite(options.approach_s) and options.approach_s >= 0):
-        raise GeometryError(path, f"--approach must be >= 0 seconds, got {options.approach_s}")
+        raise GeometryError(path, [Setting("approach_s"),
+                                   f" must be >= 0 seconds, got {options.approach_s}"])
     if not 0 <= options.outliers < 1:
-        raise GeometryError(path, f"--outliers must be a fraction in [0, 1), got "
-                            f"{options.outliers}")
+        raise GeometryError(path, [Setting("outliers"), " must be a fraction in [0, 1), got "
+                                   f"{options.outliers}"])
 
 
 def _is_prismatic(robot: RobotModel, name: str) -> bool:
@@ -1221,8 +1222,8 @@ def _approach_phase(plan: _Plan, samples: int, path: Path | None) -> FloatArray:
     distance = constraint.distance(values)
     if np.any(distance <= 0.0) or (residual.shape[1] == 1 and np.any(
             constraint.residual(values)[:, 0] < 0)):
-        raise GeometryError(path, "the approach path would cross the contact; shorten --approach "
-                            "or check the start configuration")
+        raise GeometryError(path, ["the approach path would cross the contact; shorten ",
+                                   Setting("approach_s"), " or check the start configuration"])
     return values
 
 
@@ -1336,8 +1337,9 @@ def _episode_plan(geometry: Geometry, truth: Truth, session: SessionTruth, index
         return _plan(geometry, truth, sub)
     except GeometryError as exc:
         prefix = f"sessions[{position}]"
-        message = exc.message.replace(prefix, f"{prefix}.episodes[{index}]", 1)
-        raise GeometryError(truth.path, message) from None
+        parts = [p.replace(prefix, f"{prefix}.episodes[{index}]", 1) if isinstance(p, str) else p
+                 for p in exc.parts]
+        raise GeometryError(truth.path, parts) from None
 
 
 def _simulate_episodes(geometry: Geometry, truth: Truth, session: SessionTruth,

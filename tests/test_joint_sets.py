@@ -224,7 +224,7 @@ def test_plausible_range_rules(ur5: RobotModel, tmp_path: Path) -> None:
     bad[:, 2] = np.linspace(20.0, 57.0, 100)
     with pytest.raises(ModelError, match=r"^arm.csv: joint elbow_joint reaches 57 rad, far outside "
                        r"its limits \[-3.14, 3.14\] rad in 100% of the samples: not an angle in "
-                       r"radians; if the log is in degrees, read it with --angle-unit deg \(or "
+                       r"radians; if the log is in degrees, read it with angle_unit=\"deg\" \(or "
                        r"angle_unit: deg in the geometry file\)$"):
         ur5.configurations(joint_log(names, bad))
     # a few spikes (the real PlotJuggler export has one of 10 rad) are outliers, not a unit

@@ -78,7 +78,7 @@ def test_zero_header_stamps_fall_back_to_log_time():
 
 
 def test_header_time_source_refuses_all_zero_stamps():
-    with pytest.raises(LogReadError, match="time-source log"):
+    with pytest.raises(LogReadError, match='use time_source="log"'):
         normalise([batch("a", [-T0, -T0], [[1.0], [2.0]], log_ns=[1, 2])], SOURCE,
                   time_source="header")
 

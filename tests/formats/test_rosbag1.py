@@ -153,7 +153,7 @@ def test_topic_choice(tmp_path: Path, reader: Rosbag1Reader) -> None:
     path = write_bag(tmp_path / "two.bag", {"/left/joint_states": left,
                                             "/right/joint_states": right})
     with pytest.raises(TopicError, match=r"several JointState topics .*/left/joint_states, "
-                                         r"/right/joint_states.*--topic"):
+                                         r"/right/joint_states.*pick one with topic$"):
         reader.read(path, ReadOptions())
     chosen = reader.read(path, ReadOptions(topic="/right/joint_states"))
     np.testing.assert_array_equal(chosen.position, -pos)
