@@ -110,7 +110,24 @@ def detect_reader(path: str | os.PathLike[str]) -> Reader:
 def read_log(
     path: str | os.PathLike[str], options: ReadOptions | None = None
 ) -> JointLog:
-    """Read one joint log into a normalised `JointLog`."""
+    """Read one joint log into a normalised `JointLog`.
+
+    The reader is chosen from the file's magic bytes and suffix (`detect_reader`).
+
+    Args:
+        path: A CSV file, a ROS 1 ``.bag``, a ROS 2 bag (folder, ``.db3`` or ``.mcap``) or an
+            ``.mcap`` file.
+        options: Topic, time source, joint names and units to read with; None: the defaults.
+
+    Returns:
+        The log's samples sorted by time, in one consistent joint order.
+
+    Raises:
+        LogReadError: The file cannot be read, is of no known format or holds no usable joint
+            data.
+        TopicError: The requested topic does not exist, or several JointState topics leave the
+            choice open.
+    """
     reader = detect_reader(path)
     return reader.read(Path(os.fspath(path)), options or ReadOptions())
 

@@ -278,7 +278,7 @@ def estimate_log(
     *,
     chunk_messages: int = DEFAULT_CHUNK_MESSAGES,
 ) -> LogEstimate:
-    """Read ``path`` and estimate its contacts with ``geometry`` (a `Geometry` or a YAML path).
+    """Read ``path`` and estimate its contacts with ``geometry``.
 
     The whole per-log job; picklable arguments, so it can be mapped over logs in other processes.
     When every selected contact has a closed form and the plain loss is asked for without
@@ -286,6 +286,23 @@ def estimate_log(
     (`lcest.formats.iter_log_chunks`), each chunk's link poses added to running sums, so memory
     stays bounded however long the log.  The result equals the whole-log estimate (identical
     for a log of one chunk, to rounding otherwise).  Other estimates read the whole log.
+
+    Args:
+        path: The joint log (CSV, ROS 1 bag, ROS 2 bag, mcap).
+        geometry: A loaded `Geometry`, or the path of a geometry YAML file to load.
+        options: Window, contact, solver and reading options; None: the defaults.
+        chunk_messages: Messages read at a time when the log is streamed.
+
+    Returns:
+        The log's estimate: one `ContactEstimate` per selected contact, with its warnings.
+        Non-convergence is a result (``ContactEstimate.converged``), not an exception.
+
+    Raises:
+        LogReadError: The log cannot be read or holds no usable joint data.
+        GeometryError: The geometry file is malformed.
+        ModelError: The robot model cannot be loaded or does not match the log.
+        SolverError: The problem is malformed (too few samples, degenerate data).
+        LcestError: Any other problem with a named input, e.g. an empty time window.
     """
     from lcest.geometry import Geometry, load_geometry
 
@@ -481,9 +498,22 @@ def estimate_many(
 ) -> Iterator[LogEstimate]:
     """Estimate each log, yielding results in input order as soon as each is ready.
 
-    A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
-    others.  ``jobs > 1`` uses a process pool, ``dask`` (a scheduler address) the workers of a
-    ``dask.distributed`` cluster (`lcest.cluster`); results are identical to ``jobs == 1``.
+    A log that fails yields an error record (``LogEstimate.error``, ``LogEstimate.failure``)
+    instead of stopping the others.  Results are identical whichever way they are computed.
+
+    Args:
+        paths: The joint logs, in the order their results are yielded.
+        geometry: The loaded geometry every log is estimated with.
+        options: As for `estimate_log`; None: the defaults.
+        jobs: Worker processes; 1 estimates in this process.
+        dask: The address of a ``dask.distributed`` scheduler whose workers estimate the logs
+            (`lcest.cluster`); None: no cluster.
+
+    Yields:
+        One `LogEstimate` per path, in input order.
+
+    Raises:
+        LcestError: The dask scheduler cannot be reached, or dask is not installed.
     """
     options = options or EstimateOptions()
     if dask is not None:

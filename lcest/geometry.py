@@ -616,10 +616,18 @@ def _contact(check: _Checker, value: Any, key: str, base_dir: Path,
 
 
 def load_geometry(path: str | os.PathLike[str], *, load_model: bool = True) -> Geometry:
-    """Load and validate a geometry file; with ``load_model`` also load the robot and check links.
+    """Load and validate a geometry file.
 
-    Raises `GeometryError` (file, key path, problem) for anything malformed, and `ModelError`
-    naming the URDF when the robot model itself cannot be loaded.
+    Args:
+        path: The geometry YAML file (robot, contacts and their shapes).
+        load_model: Also load the robot model and check that every named link exists.
+
+    Returns:
+        The validated `Geometry`.
+
+    Raises:
+        GeometryError: The file is malformed (the message names the key path and the problem).
+        ModelError: The robot model itself cannot be loaded (the message names the URDF).
     """
     file = Path(path)
     data = load_yaml_file(file, "geometry")
@@ -718,7 +726,7 @@ _Dumper.add_representer(
 
 
 def _plain(value: Any) -> Any:
-    """numpy scalars/arrays, paths and tuples -> plain YAML data (lists of numbers on one line)."""
+    """Numpy scalars/arrays, paths and tuples -> plain YAML data (lists of numbers on one line)."""
     if isinstance(value, np.ndarray):
         return _plain(value.tolist())
     if isinstance(value, np.generic):

@@ -65,6 +65,21 @@ class JointLog:
     ``position`` is in radians for revolute joints and metres for prismatic ones, one column per
     name in ``joint_names``; ``velocity`` and ``effort`` follow the same layout or are ``None`` when
     the log does not carry them.
+
+    Attributes:
+        stamps_ns: (n,) int64 sample times, nanoseconds, increasing.
+        joint_names: The k joint names, in column order.
+        position: (n, k) float64 joint values (rad or m).
+        velocity: (n, k) float64 joint velocities, or None when the log has none.
+        effort: (n, k) float64 joint efforts, or None when the log has none.
+        source: The file, format, storage and topic the samples came from.
+        time_source: Which clock ``stamps_ns`` is: message headers, the recorder's log time, or
+            the file's own time column.
+        counts: What normalisation dropped or repaired (duplicates, out of order, ...).
+        warnings: Notes for the user about how the log was read.
+
+    Raises:
+        ValueError: The arrays' shapes do not match the stamps and the joint names.
     """
 
     stamps_ns: IntArray
@@ -98,14 +113,17 @@ class JointLog:
 
     @property
     def start_s(self) -> float:
+        """The first sample's stamp in seconds (on the log's clock); NaN for an empty log."""
         return float(self.stamps_ns[0]) * 1e-9 if len(self) else math.nan
 
     @property
     def end_s(self) -> float:
+        """The last sample's stamp in seconds (on the log's clock); NaN for an empty log."""
         return float(self.stamps_ns[-1]) * 1e-9 if len(self) else math.nan
 
     @property
     def duration_s(self) -> float:
+        """Seconds from the first sample to the last; 0 for fewer than two samples."""
         return (float(self.stamps_ns[-1] - self.stamps_ns[0]) * 1e-9) if len(self) > 1 else 0.0
 
     @property
