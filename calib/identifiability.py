@@ -32,6 +32,7 @@ from lcest.calib.params import ShapeModel
 from lcest.calib.problem import CalibrationProblem, Slot
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.common import MIN_DIRECTION_SPREAD, MIN_SPATIAL_SPREAD
 
 FloatArray = NDArray[np.float64]
@@ -500,4 +501,4 @@ def correlated_pairs(
 
 
 def _vec(v: FloatArray) -> str:
-    return "(" + ", ".join(f"{x:.2f}" for x in np.asarray(v) + 0.0) + ")"
+    return units.vector(v, digits=2, signed=False)

@@ -10,6 +10,7 @@ from lcest.cli.estimate import estimate
 from lcest.cli.impact import impact
 from lcest.cli.info import info
 from lcest.cli.plot import plot
+from lcest.cli.schema import schema
 from lcest.cli.segment import segment
 from lcest.cli.simulate import simulate
 
@@ -23,4 +24,5 @@ ALL: tuple[click.Command, ...] = (
     calibrate,
     impact,
     segment,
+    schema,
 )

@@ -2,23 +2,32 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 
 import click
+from lcest.cli.examples import examples
 from lcest.cli.options import (
     POSITIVE_METRES,
     POSITIVE_NEWTONS,
     Vector3,
+    check_window,
     cli_setting,
     make_read_options,
     progress,
     read_options,
     solve_options,
 )
+from lcest.cli.progress import on_terminal, wrote
 
 
 @click.command(
-    epilog="Example: lcest estimate session.mcap --geometry robot.yaml --json -o report.json"
+    epilog=examples(
+        "lcest estimate puma_e.mcap --geometry puma_true.yaml",
+        "lcest estimate puma_ref.csv puma_b.bag puma_c_ros2 --geometry puma_true.yaml --json "
+        "-o report.json",
+        "lcest estimate --follow - --geometry puma_true.yaml --every 400 < puma_d.csv",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
@@ -113,7 +122,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         )
         return
 
-    from lcest.cli.main import QualityGateFailed
+    from lcest.cli.main import QualityGateFailed, short_message
 
     from lcest.atomic import atomic_open, check_output_folder, check_output_path
     from lcest.errors import LcestError
@@ -123,9 +132,16 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         quality_failures,
     )
     from lcest.geometry import load_geometry
-    from lcest.report import dumps, estimate_document, format_estimates
+    from lcest.report import (
+        dumps,
+        estimate_document,
+        estimate_record,
+        estimate_warnings,
+        format_estimates,
+    )
     from lcest.results import LogEstimate
 
+    check_window(start, end)
     if as_json and as_jsonl:
         raise click.UsageError("--json and --jsonl are exclusive")
     if output == "-" and (as_json or as_jsonl):
@@ -175,14 +191,16 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
             min_duration_s=DEFAULT_MIN_DURATION_S if min_duration is None else min_duration))
     else:
         runs = estimate_many(logs, geo, options, jobs=jobs, dask=dask_address)
-    with progress(runs, len(logs), "estimating") as bar:
+    # one log: its samples as they are read; several: the logs done
+    samples_bar = on_terminal() if len(logs) == 1 else contextlib.nullcontext()
+    with samples_bar, progress(runs, len(logs), "logs estimated") as bar:
         for run in bar:
             result = run if run.failure is None else (  # the library's message, the CLI's flags
                 replace(run, error=run.failure.render(cli_setting)))
             if result.error is not None:
                 if len(logs) == 1:
                     raise LcestError(None, result.error)
-                click.echo(f"lcest: error: {result.error}", err=True)
+                click.echo(short_message(f"lcest: error: {result.error}"), err=True)
                 results.append(result)
             else:
                 gate = quality_failures([result], require_std, allow_misfit=allow_misfit,
@@ -195,27 +213,30 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                 extra = [f"quality gate: {r.removeprefix(prefix)}" for r in gate]
                 results.append(replace(result, warnings=(*result.warnings, *extra)))
             if as_jsonl:
-                click.echo(dumps(results[-1].to_json(), indent=None))
-    document = estimate_document(results)
-    document["quality_gate"] = {"passed": not reasons, "reasons": reasons}
+                click.echo(dumps(estimate_record(results[-1]), indent=None))
+    document = estimate_document(results, reasons=reasons)
     if as_json:
         click.echo(dumps(document))
     elif not as_jsonl and output != "-":
         click.echo(format_estimates(results))
+        for line in estimate_warnings(results):
+            click.echo(f"lcest: warning: {line}", err=True)
     if output is not None:
         with atomic_open(output, "w") as handle:
             handle.write(dumps(document) + "\n")
     if report_dir is not None:
         from lcest.reportdir import write_estimate_report
 
-        write_estimate_report(report_dir, results, geo, options)
+        with on_terminal():
+            write_estimate_report(report_dir, results, geo, options, reasons=reasons)
     if urdf_out is not None and results and results[0].error is None:
         from lcest.impact import write_contact_urdf
 
         for warning in write_contact_urdf(urdf_out, geo, results[0]):
             click.echo(f"lcest: warning: {warning}", err=True)
+    wrote([output, report_dir, urdf_out])
     failed = sum(1 for r in results if r.error is not None)
     if failed:
         raise LcestError(None, f"{failed} of {len(logs)} logs failed (see above)")
     if reasons:
-        raise QualityGateFailed("; ".join(reasons))
+        raise QualityGateFailed(reasons, where="the warnings above or the JSON quality_gate")

@@ -45,7 +45,7 @@ def run_follow(
     from lcest.follow import DEFAULT_POLL_S, FollowOptions, FollowUpdate
     from lcest.follow import follow as follow_source
     from lcest.geometry import load_geometry
-    from lcest.report import dumps
+    from lcest.report import dumps, follow_record
 
     if not follow:
         raise click.UsageError(f"{', '.join(FOLLOW_ONLY)} only apply with --follow")
@@ -76,9 +76,12 @@ def run_follow(
     )
 
     def emit(update: FollowUpdate) -> None:
-        click.echo(dumps(update.to_json(), indent=None))
+        click.echo(dumps(follow_record(update), indent=None))
 
     result = follow_source(logs[0], geo, options, emit)
+    if result.stopped == "interrupted":
+        # Ctrl-C: the final line is out; the exit code says the follow did not end by itself
+        raise KeyboardInterrupt
     if result.reached_target:
         return
     # the std test is the library's require_std, which this command calls --until-std
@@ -88,4 +91,5 @@ def run_follow(
         ended = {"eof": "the input ended", "timeout": "the timeout passed",
                  "end": "the mcap data section ended", "interrupted": "it was interrupted",
                  "target": ""}[result.stopped]
-        raise QualityGateFailed(f"{ended} first; " + "; ".join(reasons))
+        raise QualityGateFailed([f"{ended} first; {reasons[0]}", *reasons[1:]],
+                                where="the final JSON line")

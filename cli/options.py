@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import click
+from lcest.cli.progress import progress
 
 from lcest.errors import Setting
 from lcest.losses import LOSSES
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+__all__ = ["POSITIVE_METRES", "make_read_options", "progress", "read_options", "solve_options"]
 
 
 class PositiveMetres(click.FloatRange):
@@ -115,16 +117,22 @@ def make_read_options(
     return read if geometry is None else geometry.read_options(read, contact)
 
 
-def progress(items: Any, length: int, label: str) -> Any:
-    """``items`` wrapped in a progress bar on stderr, only when stderr is a terminal and the run
-    is not ``-q``; otherwise ``items`` unchanged (pipes and CI logs stay clean)."""
-    import logging
-    import sys
+def check_window(start: float | None, end: float | None) -> None:
+    """``--start`` after ``--end`` is a usage error (exit 2), not an empty window."""
+    if start is not None and end is not None and not start < end:
+        raise click.UsageError(f"--start {start:g} s is not before --end {end:g} s")
 
-    quiet = logging.getLogger("lcest").getEffectiveLevel() > logging.WARNING
-    if quiet or length < 2 or not sys.stderr.isatty():
-        return contextlib.nullcontext(items)
-    return click.progressbar(items, length=length, label=label, file=sys.stderr)
+
+def warn_unused(reason: str, options: dict[str, Any]) -> None:
+    """Warn (stderr) about the options of ``options`` (flag -> value) that were given although
+    they do not apply (``reason`` says why: "only --kind calibration reads it")."""
+    import logging
+
+    given = [name for name, value in options.items() if value not in (None, False)]
+    if given:
+        logging.getLogger("lcest.cli").warning(
+            "%s ignored: %s", ", ".join(given), reason
+        )
 
 
 class PositiveNewtons(PositiveMetres):

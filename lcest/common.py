@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.errors import SolverError
 from lcest.geometry_std import geometry_uncertainty
 from lcest.results import ContactEstimate
@@ -99,8 +100,8 @@ def rotate_vectors(rotations: FloatArray, vector: FloatArray) -> FloatArray:
 
 
 def fmt_vec(vector: FloatArray) -> str:
-    """``(0.00, 1.00, 0.00)``: a direction for messages."""
-    return "(" + ", ".join(f"{v:.2f}" for v in vector) + ")"
+    """``(+0.00, +1.00, +0.00)``: a direction for messages (`lcest.units.vector`)."""
+    return units.vector(vector, digits=2)
 
 
 

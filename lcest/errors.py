@@ -78,7 +78,12 @@ class LcestError(Exception):
         return f"{self.path}: {message}" if self.path else message
 
     def __str__(self) -> str:
-        return f"{self.path}: {self.message}" if self.path else self.message
+        if not self.path:
+            return self.message
+        # the path once: a third-party text quoting it again reads its file name there
+        name = os.path.basename(self.path.rstrip(os.sep)) or self.path
+        message = self.message.replace(self.path, name) if name != self.path else self.message
+        return f"{self.path}: {message}"
 
     def __reduce__(self) -> tuple[object, ...]:
         # Exception pickles by its args (the one rendered line); keep the path and the parts, so

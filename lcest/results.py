@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
+
+from lcest import units
 
 if TYPE_CHECKING:
     from lcest.errors import LcestError
@@ -154,10 +156,8 @@ class ContactEstimate:
             out["joint_noise_deg"] = float(np.rad2deg(self.joint_noise))
         if self.joint_noise_prismatic is not None:
             out["joint_noise_mm"] = float(self.joint_noise_prismatic * 1e3)
-        if self.bias_note:
-            out["bias_note"] = self.bias_note
-        if self.geometry_note:
-            out["geometry_note"] = self.geometry_note
+        out["bias_note"] = self.bias_note or None
+        out["geometry_note"] = self.geometry_note or None
         if self.message:
             out["message"] = self.message
         out["fit"] = None if self.fit is None else self.fit.to_json()
@@ -216,13 +216,5 @@ class LogEstimate:
         return out
 
 
-def _list(array: ArrayLike) -> list[Any]:
-    """``array`` as (nested) JSON lists of floats, non-finite values as None."""
-    arr = np.asarray(array, dtype=np.float64)
-    return [None if not np.isfinite(v) else float(v) for v in arr] if arr.ndim == 1 else [
-        _list(row) for row in arr
-    ]
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
+_list = units.json_numbers
+_finite_or_none = units.finite_or_none
