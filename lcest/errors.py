@@ -75,15 +75,15 @@ class LcestError(Exception):
             ``<path>: <message>``, or the message alone when there is no path.
         """
         message = _one_line(self.parts, show)
-        return f"{self.path}: {message}" if self.path else message
-
-    def __str__(self) -> str:
         if not self.path:
-            return self.message
+            return message
         # the path once: a third-party text quoting it again reads its file name there
         name = os.path.basename(self.path.rstrip(os.sep)) or self.path
-        message = self.message.replace(self.path, name) if name != self.path else self.message
+        message = message.replace(self.path, name) if name != self.path else message
         return f"{self.path}: {message}"
+
+    def __str__(self) -> str:
+        return self.render(str)
 
     def __reduce__(self) -> tuple[object, ...]:
         # Exception pickles by its args (the one rendered line); keep the path and the parts, so
