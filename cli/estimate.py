@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from dataclasses import replace
 
 import click
 from lcest.cli.examples import examples
@@ -11,6 +12,7 @@ from lcest.cli.options import (
     POSITIVE_NEWTONS,
     Vector3,
     check_window,
+    cli_setting,
     make_read_options,
     progress,
     read_options,
@@ -119,7 +121,6 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
                          "--force": force, "--urdf-out": urdf_out, "--dask": dask_address},
         )
         return
-    from dataclasses import replace
 
     from lcest.cli.main import QualityGateFailed, short_message
 
@@ -193,14 +194,17 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
     # one log: its samples as they are read; several: the logs done
     samples_bar = on_terminal() if len(logs) == 1 else contextlib.nullcontext()
     with samples_bar, progress(runs, len(logs), "logs estimated") as bar:
-        for result in bar:
+        for run in bar:
+            result = run if run.failure is None else (  # the library's message, the CLI's flags
+                replace(run, error=run.failure.render(cli_setting)))
             if result.error is not None:
                 if len(logs) == 1:
                     raise LcestError(None, result.error)
                 click.echo(short_message(f"lcest: error: {result.error}"), err=True)
                 results.append(result)
             else:
-                gate = quality_failures([result], require_std, allow_misfit=allow_misfit)
+                gate = quality_failures([result], require_std, allow_misfit=allow_misfit,
+                                        show=cli_setting)
                 if segments is not None and result.episode is None:
                     gate.append(f"{result.log}: no contact episode found")
                 reasons.extend(gate)

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LcestError, SolverError
+from lcest.errors import LcestError, MessagePart, Setting, SolverError
 from lcest.formats import CHUNK_SAMPLES, ReadOptions, WholeReadRequired, read_log
 from lcest.jointlog import JointLog
 from lcest.losses import Loss
@@ -162,8 +162,8 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
     if len(windowed) == 0:
         raise LcestError(
             path,
-            f"no samples between {_window_words(options)} "
-            f"(the log spans 0 to {joint_log.duration_s:.3f} s)",
+            ["no samples between ", *_window_words(options),
+             f" (the log spans 0 to {joint_log.duration_s:.3f} s)"],
         )
     return windowed
 
@@ -274,7 +274,7 @@ def estimate_log(
     *,
     chunk_messages: int = CHUNK_SAMPLES,
 ) -> LogEstimate:
-    """Read ``path`` and estimate its contacts with ``geometry`` (a `Geometry` or a YAML path).
+    """Read ``path`` and estimate its contacts with ``geometry``.
 
     The whole per-log job; picklable arguments, so it can be mapped over logs in other processes.
     When every selected contact has a closed form and the plain loss is asked for without
@@ -282,6 +282,23 @@ def estimate_log(
     (`lcest.formats.iter_log_chunks`), each chunk's link poses added to running sums, so memory
     stays bounded however long the log.  The result equals the whole-log estimate (identical
     for a log of one chunk, to rounding otherwise).  Other estimates read the whole log.
+
+    Args:
+        path: The joint log (CSV, ROS 1 bag, ROS 2 bag, mcap).
+        geometry: A loaded `Geometry`, or the path of a geometry YAML file to load.
+        options: Window, contact, solver and reading options; None: the defaults.
+        chunk_messages: Messages read at a time when the log is streamed.
+
+    Returns:
+        The log's estimate: one `ContactEstimate` per selected contact, with its warnings.
+        Non-convergence is a result (``ContactEstimate.converged``), not an exception.
+
+    Raises:
+        LogReadError: The log cannot be read or holds no usable joint data.
+        GeometryError: The geometry file is malformed.
+        ModelError: The robot model cannot be loaded or does not match the log.
+        SolverError: The problem is malformed (too few samples, degenerate data).
+        LcestError: Any other problem with a named input, e.g. an empty time window.
     """
     from lcest.geometry import Geometry, load_geometry
 
@@ -375,8 +392,7 @@ def _estimate_streaming(
         span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
         raise LcestError(
             path,
-            f"no samples between {_window_words(options)} "
-            f"(the log spans 0 to {span:.3f} s)",
+            ["no samples between ", *_window_words(options), f" (the log spans 0 to {span:.3f} s)"],
         )
     ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
     results = []
@@ -411,9 +427,12 @@ def quality_failures(
     require_std: float | None = None,
     *,
     allow_misfit: bool = False,
+    show: Callable[[Setting], str] = str,
 ) -> list[str]:
     """Reasons the quality gate fails (empty when it passes): unidentifiable, unconverged, the
-    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std."""
+    residuals do not fit the noise model (`lcest.fit`; not with ``allow_misfit``), std.
+
+    ``show`` spells the parameters the reasons name (``require_std``), e.g. as a CLI's flags."""
     reasons = []
     for result in results:
         for contact in result.contacts:
@@ -429,8 +448,8 @@ def quality_failures(
                 worst = float(np.max(contact.std)) if contact.std.size else float("inf")
                 if not worst <= require_std:
                     reasons.append(
-                        f"{where}: largest std {worst * 1000:.3g} mm exceeds --require-std "
-                        f"{require_std * 1000:.3g} mm"
+                        f"{where}: largest std {worst * 1000:.3g} mm exceeds "
+                        f"{show(Setting('require_std'))} {require_std * 1000:.3g} mm"
                     )
     return reasons
 
@@ -464,7 +483,8 @@ def _cluster_estimate(path: str, geometry: Geometry, options: EstimateOptions) -
 
 def failed_estimate(path: str, exc: LcestError) -> LogEstimate:
     """The error record that stands for a log that could not be estimated."""
-    return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc))
+    return LogEstimate(log=path, topic=None, samples_used=0, contacts=(), error=str(exc),
+                       failure=exc)
 
 
 def estimate_many(
@@ -477,9 +497,22 @@ def estimate_many(
 ) -> Iterator[LogEstimate]:
     """Estimate each log, yielding results in input order as soon as each is ready.
 
-    A log that fails yields an error record (``LogEstimate.error``) instead of stopping the
-    others.  ``jobs > 1`` uses a process pool, ``dask`` (a scheduler address) the workers of a
-    ``dask.distributed`` cluster (`lcest.cluster`); results are identical to ``jobs == 1``.
+    A log that fails yields an error record (``LogEstimate.error``, ``LogEstimate.failure``)
+    instead of stopping the others.  Results are identical whichever way they are computed.
+
+    Args:
+        paths: The joint logs, in the order their results are yielded.
+        geometry: The loaded geometry every log is estimated with.
+        options: As for `estimate_log`; None: the defaults.
+        jobs: Worker processes; 1 estimates in this process.
+        dask: The address of a ``dask.distributed`` scheduler whose workers estimate the logs
+            (`lcest.cluster`); None: no cluster.
+
+    Yields:
+        One `LogEstimate` per path, in input order.
+
+    Raises:
+        LcestError: The dask scheduler cannot be reached, or dask is not installed.
     """
     options = options or EstimateOptions()
     if dask is not None:
@@ -505,8 +538,10 @@ def estimate_many(
         yield from pool.map(_worker_estimate, tasks)
 
 
-def _window_words(options: EstimateOptions) -> str:
-    """``--start 50 s and the end of the log`` for messages about an empty window."""
-    start = "the start of the log" if options.start_s is None else f"--start {options.start_s:g} s"
-    end = "the end of the log" if options.end_s is None else f"--end {options.end_s:g} s"
-    return f"{start} and {end}"
+def _window_words(options: EstimateOptions) -> list[MessagePart]:
+    """``start_s=50 s and the end of the log`` for messages about an empty window."""
+    start: list[MessagePart] = (["the start of the log"] if options.start_s is None
+                                else [Setting("start_s", options.start_s), " s"])
+    end: list[MessagePart] = (["the end of the log"] if options.end_s is None
+                              else [Setting("end_s", options.end_s), " s"])
+    return [*start, " and ", *end]

@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LogReadError
+from lcest.errors import LogReadError, Setting
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,21 @@ class JointLog:
     ``position`` is in radians for revolute joints and metres for prismatic ones, one column per
     name in ``joint_names``; ``velocity`` and ``effort`` follow the same layout or are ``None`` when
     the log does not carry them.
+
+    Attributes:
+        stamps_ns: (n,) int64 sample times, nanoseconds, increasing.
+        joint_names: The k joint names, in column order.
+        position: (n, k) float64 joint values (rad or m).
+        velocity: (n, k) float64 joint velocities, or None when the log has none.
+        effort: (n, k) float64 joint efforts, or None when the log has none.
+        source: The file, format, storage and topic the samples came from.
+        time_source: Which clock ``stamps_ns`` is: message headers, the recorder's log time, or
+            the file's own time column.
+        counts: What normalisation dropped or repaired (duplicates, out of order, ...).
+        warnings: Notes for the user about how the log was read.
+
+    Raises:
+        ValueError: The arrays' shapes do not match the stamps and the joint names.
     """
 
     stamps_ns: IntArray
@@ -105,18 +120,22 @@ class JointLog:
         """Seconds since the first sample."""
         if len(self) == 0:
             return np.zeros(0)
-        return (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
+        seconds: FloatArray = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
+        return seconds
 
     @property
     def start_s(self) -> float:
+        """The first sample's stamp in seconds (on the log's clock); NaN for an empty log."""
         return float(self.stamps_ns[0]) * 1e-9 if len(self) else math.nan
 
     @property
     def end_s(self) -> float:
+        """The last sample's stamp in seconds (on the log's clock); NaN for an empty log."""
         return float(self.stamps_ns[-1]) * 1e-9 if len(self) else math.nan
 
     @property
     def duration_s(self) -> float:
+        """Seconds from the first sample to the last; 0 for fewer than two samples."""
         return (float(self.stamps_ns[-1] - self.stamps_ns[0]) * 1e-9) if len(self) > 1 else 0.0
 
     @property
@@ -197,7 +216,7 @@ def _stamps_for(batches: list[JointBatch], time_source: TimeSource) -> tuple[
     if time_source == "header":
         total = sum(len(b.header_ns) for b in batches)
         if zero == total:
-            raise LogReadError(None, "every header stamp is zero; use --time-source log")
+            raise LogReadError(None, ["every header stamp is zero; use ", Setting("time_source", "log")])
     # Some or all header stamps are zero: header time is unusable, take log time for every sample.
     return [b.log_ns.astype(np.int64) for b in batches], "log", zero
 
@@ -380,7 +399,7 @@ def normalise(
         else:
             stamps, chosen, zero = _stamps_for(batches, time_source)
     except LogReadError as exc:
-        raise LogReadError(source.path, _where(source) + exc.message) from None
+        raise LogReadError(source.path, (_where(source), *exc.parts)) from None
     if zero:
         notes.append(f"{zero} header stamps were zero: using log time for all samples")
 
@@ -408,7 +427,7 @@ def normalise(
         try:
             combined = _merge_partial(batches, stamps, required_joints)
         except LogReadError as exc:
-            raise LogReadError(source.path, _where(source) + exc.message) from None
+            raise LogReadError(source.path, (_where(source), *exc.parts)) from None
         names, t, pos = combined.names, combined.stamps, combined.position
         vel, eff, merged = combined.velocity, combined.effort, combined.messages
         notes.append(
