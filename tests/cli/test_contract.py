@@ -71,6 +71,8 @@ def test_ctrl_c_during_follow_exits_130_after_the_final_line(tmp_path) -> None:
          TRUE, "--every", "100"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # Not the checkout: its lcest/ folder would shadow the installed package (CI installs it).
+        cwd=tmp_path,
     )
     try:
         assert process.stdout is not None
