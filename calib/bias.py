@@ -47,11 +47,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from lcest.calib.problem import CalibrationProblem, JointMotion, Session
+from lcest.calib.problem import CalibrationProblem, Session
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
 
 from lcest.eiv import joint_noise_fit, turns_link
+from lcest.motion import JointMotion
 
 log = logging.getLogger(__name__)
 

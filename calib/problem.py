@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel
@@ -26,6 +26,9 @@ from lcest.calib.residuals import PAIRS, BlockPoses, block_residual
 from numpy.typing import NDArray
 
 from lcest.errors import SolverError
+
+if TYPE_CHECKING:
+    from lcest.motion import JointMotion
 
 FloatArray = NDArray[np.float64]
 
@@ -47,29 +50,13 @@ class JointKinematics(Protocol):
         ...
 
 
-class JointMotion(Protocol):
-    """Link poses of one log re-evaluated with every sample's joint values shifted (calib.sessions).
-
-    The errors-in-variables bias correction (:mod:`lcest.calib.bias`) differentiates the residuals
-    with respect to the logged joint values through this.
-    """
-
-    def moving(self, link: str) -> tuple[str, ...]:
-        """The logged joints whose motion moves ``link``."""
-        ...
-
-    def poses(self, link: str, shifts: Mapping[str, float]) -> tuple[FloatArray, FloatArray]:
-        """World rotation (n, 3, 3) and translation (n, 3) of ``link``, every sample's joint
-        ``name`` shifted by ``shifts[name]`` (rad, or m for a prismatic joint)."""
-        ...
-
-
 @dataclass(frozen=True)
 class Session:
     """One log: the contact link's world poses per contact name, and optionally its kinematics.
 
     ``kinematics`` re-evaluates the poses with the calibrated joint offsets; ``motion`` (separate,
-    over every joint moving a contact link) with shifted joint values, for the bias correction.
+    over every joint moving a contact link) with shifted joint values, for the bias correction
+    (`lcest.motion.JointMotion`, which `lcest.calib.bias` differentiates the residuals through).
     """
 
     log: str

@@ -7,7 +7,7 @@ a log calibrates exactly the samples it would be estimated from.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from lcest.geometry import Geometry
 from lcest.jointlog import JointLog
+from lcest.motion import JointMotion
 from lcest.robot import RobotModel
 
 FloatArray = NDArray[np.float64]
@@ -40,34 +41,8 @@ class RobotKinematics:
 
     def poses(self, link: str, offsets: FloatArray) -> tuple[FloatArray, FloatArray]:
         """World rotation (n, 3, 3) and translation (n, 3) of ``link`` with ``offsets`` added."""
-        values = self.values.copy()
-        for name, offset in zip(self.joint_names, np.asarray(offsets, dtype=np.float64)):
-            values[:, self.robot.joint_names.index(name)] += offset
-        return self.robot.frame_poses(link, self.robot.q_from_joint_values(values))
-
-
-@dataclass(frozen=True)
-class RobotMotion:
-    """Link poses of one log with every sample's joint values shifted (the errors-in-variables
-    correction's view of joint noise; see :class:`lcest.calib.problem.JointMotion`).
-
-    ``values`` are the logged model-joint values (n, len(robot.joint_names)), rad or m.
-    """
-
-    robot: RobotModel
-    values: FloatArray
-
-    def moving(self, link: str) -> tuple[str, ...]:
-        """The logged joints whose motion moves ``link`` (robot joint order)."""
-        return self.robot.joints_moving(link)
-
-    def poses(self, link: str, shifts: Mapping[str, float]) -> tuple[FloatArray, FloatArray]:
-        """World rotation (n, 3, 3) and translation (n, 3) of ``link`` with joint ``name`` shifted
-        by ``shifts[name]`` in every sample."""
-        values = self.values.copy()
-        for name, shift in shifts.items():
-            values[:, self.robot.joint_names.index(name)] += shift
-        return self.robot.frame_poses(link, self.robot.q_from_joint_values(values))
+        shifts = dict(zip(self.joint_names, np.asarray(offsets, dtype=np.float64)))
+        return JointMotion(self.robot, self.values).poses(link, shifts)
 
 
 def joint_axes(robot: RobotModel, values: FloatArray, link: str) -> dict[str, FloatArray]:
@@ -111,7 +86,7 @@ def session_from_joint_log(
     axes = {c.name: joint_axes(robot, values, c.link) for c in chosen}
     kinematics = RobotKinematics(robot, values, tuple(offset_joints)) if offset_joints else None
     times = (joint_log.stamps_ns - joint_log.stamps_ns[0]) * 1e-9 if len(joint_log) else None
-    return Session(name, poses, kinematics, axes, RobotMotion(robot, values), times_s=times)
+    return Session(name, poses, kinematics, axes, JointMotion(robot, values, q), times_s=times)
 
 
 def load_sessions(

@@ -44,16 +44,13 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.motion import LinkMotion
 from lcest.residuals import components, point_residuals
 from lcest.shapes import Shape
-
-if TYPE_CHECKING:
-    from lcest.robot import RobotModel
 
 log = logging.getLogger(__name__)
 
@@ -178,28 +175,6 @@ class SampleReservoir:
             return np.empty((0, 0)), np.empty((0, 0))
         order = np.argsort(self._index, kind="stable")
         return self._previous[order], self._rows[order]
-
-
-class LinkMotion:
-    """Poses of one link at pinocchio configurations, and the configurations with one moving
-    joint's value shifted (what the second differences need)."""
-
-    def __init__(self, robot: RobotModel, link: str) -> None:
-        self.robot = robot
-        self.link = link
-        self.moving: tuple[int, ...] = tuple(
-            robot.joint_names.index(name) for name in robot.joints_moving(link)
-        )
-
-    def poses(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """World rotations (n, 3, 3) and translations (n, 3) of the link."""
-        return self.robot.frame_poses(self.link, q)
-
-    def shifted_poses(self, q: FloatArray, joint: int, step: float) -> tuple[FloatArray, FloatArray]:
-        """`poses` with joint ``joint`` (column of ``robot.joint_names``) ``step`` higher."""
-        values = self.robot.joint_values_from_q(q)
-        values[:, joint] += step
-        return self.poses(self.robot.q_from_joint_values(values))
 
 
 def turns_link(plus: FloatArray, minus: FloatArray, step: float) -> bool:

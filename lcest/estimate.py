@@ -117,7 +117,7 @@ def finish_accumulator(
     options: EstimateOptions,
 ) -> ContactEstimate:
     """The estimate of a fed accumulator, bias-corrected unless ``options`` switch it off."""
-    from lcest.eiv import LinkMotion
+    from lcest.motion import LinkMotion
     from lcest.solve import finish_streaming
 
     if not options.correct_bias:
@@ -139,8 +139,8 @@ def with_fit_from_reservoir(
     """``estimate`` with its misfit test (`lcest.fit`) over the accumulator's reservoir of
     consecutive sample pairs (none when it kept no configurations), against ``joint_noise``
     too when given."""
-    from lcest.eiv import LinkMotion
     from lcest.fit import check_reservoir
+    from lcest.motion import LinkMotion
 
     reservoir = accumulator.reservoir
     if reservoir is None:
@@ -210,9 +210,9 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
-    from lcest.eiv import LinkMotion
     from lcest.fit import check_estimate
     from lcest.linear import LinearAccumulator, is_linear
+    from lcest.motion import LinkMotion
     from lcest.solve import solve_contact
 
     options = options or EstimateOptions()

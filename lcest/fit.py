@@ -60,10 +60,10 @@ from lcest.eiv import (
     JOINT_STEP,
     MISFIT_FLOOR,
     RESERVOIR_SIZE,
-    LinkMotion,
     SampleReservoir,
     turns_link,
 )
+from lcest.motion import LinkMotion
 from lcest.residuals import normal_offset, residual_vectors_at_point
 
 if TYPE_CHECKING:
@@ -351,7 +351,7 @@ def check_reservoir(
     """`whiteness_check` of ``estimate``'s residuals at a reservoir of consecutive
     configuration pairs (what a streamed estimate keeps), and with ``joint_noise`` (the stds
     the user states) `rms_check` too, each at half of `ALPHA` (so that together they keep it).
-    ``motion`` is the contact link's kinematics (`lcest.eiv.LinkMotion`)."""
+    ``motion`` is the contact link's kinematics (`lcest.motion.LinkMotion`)."""
     previous, current = reservoir.pairs()
     if len(current) < MIN_PAIRS:
         return None

@@ -71,7 +71,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.common import directional_std
-from lcest.eiv import LinkMotion
 from lcest.errors import LcestError, LogReadError, SolverError, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, TimeSource
 from lcest.linear import (
@@ -79,6 +78,7 @@ from lcest.linear import (
     column_sums,
     is_linear,
 )
+from lcest.motion import LinkMotion
 from lcest.pairs import pair_names
 from lcest.results import ContactEstimate, LogEstimate
 from lcest.shapes import Edge, Face

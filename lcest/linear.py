@@ -50,7 +50,7 @@ from lcest.common import (
     spread_needed,
     transform_points,
 )
-from lcest.eiv import LinkMotion, SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
+from lcest.eiv import SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
 from lcest.errors import SolverError
 from lcest.geometry_std import (
     first_order_jacobian,
@@ -58,6 +58,7 @@ from lcest.geometry_std import (
     geometry_uncertainty,
     with_joint_offsets,
 )
+from lcest.motion import LinkMotion
 from lcest.pairs import LINEAR_PAIRS, pair_names
 from lcest.residuals import components
 from lcest.results import ContactEstimate

@@ -17,7 +17,6 @@ from typing import Any, Union
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import LinkMotion
 from lcest.errors import SolverError
 from lcest.linear import (
     FloatArray,
@@ -28,6 +27,7 @@ from lcest.linear import (
 )
 from lcest.losses import Loss, check_loss
 from lcest.losses import loss_weights as robust_weights
+from lcest.motion import LinkMotion
 from lcest.nonlinear import (
     DOWNWEIGHT_LIMIT,
     F_SCALE_SIGMAS,
