@@ -17,7 +17,7 @@ sample at once; the two variances come from the residuals themselves,
 
     E|r_i|^2 = sigma_rev^2 * sum_revolute |d r_i / d q_k|^2 + sigma_pri^2 * sum_prismatic ...,
 
-fitted by non-negative least squares (:func:`lcest.eiv.joint_noise_fit`, one kind when only one
+fitted by non-negative least squares (:func:`lcest.jointnoise.joint_noise_fit`, one kind when only one
 moves the link) and corrected for the fitted parameters.  (One variance for both kinds read
 0.0016 deg on a stage with 0.02 deg and 0.02 mm, and the revolute part of the bias came out ~150
 times too small.)  A joint's kind is read from the shifted poses: a revolute joint turns the
@@ -51,17 +51,13 @@ from lcest.calib.problem import CalibrationProblem, Session
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
 
-from lcest.eiv import joint_noise_fit, turns_link
+from lcest.jointnoise import JOINT_STEP, joint_noise_fit, second_difference, turns_link
 from lcest.motion import JointMotion
 
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: Joint step (rad) of the second differences: the gradient's curvature in the joint values is
-#: smooth on the scale of the link geometry, so 1e-3 rad keeps the truncation error (~h^2
-#: relative) negligible while the difference of gradients stays far above float64 rounding.
-JOINT_STEP = 1e-3
 @dataclass(frozen=True)
 class BiasEstimate:
     """The estimated bias over the solved columns and the joint noise it was computed with.
@@ -172,9 +168,9 @@ def eiv_bias(
             problem.with_sessions(shifted_down), theta, columns, loss_weights
         )
         for j in range(n_blocks):
-            curvature[j][kind] += (g_plus[j] + g_minus[j] - 2.0 * g0[j]) / step**2
-            slope = (r_plus[j] - r_minus[j]) / (2.0 * step)
-            sensitivity[j][:, kind] += np.sum(slope * slope, axis=1)
+            curve, sense = second_difference(g0[j], g_plus[j], g_minus[j], r_plus[j], r_minus[j], step)
+            curvature[j][kind] += curve
+            sensitivity[j][:, kind] += sense
     # the noise per contact, dof-corrected by the columns that belong to it (shape, environments)
     joint_std: dict[str, float] = {}
     prismatic_std: dict[str, float] = {}

@@ -11,7 +11,7 @@ and the closed-form solution ``p = S^-1 b`` moves by ``bias = -S^-1 sum_i E[g_i]
 a mean effect that grows like ``N sigma_q^2 / N`` (constant) while the std shrinks like
 ``sigma_q / sqrt(N)``: at 0.02 deg joint noise on the PUMA forearm edge it is about 0.5 std at
 10k samples and several std at 1M.  (The same second-order formula `lcest.calib.bias` uses for
-calibration.)
+calibration; the arithmetic both share is `lcest.jointnoise`, the joint shifts `lcest.motion`.)
 
 The mean is estimated from a bounded reservoir, not from every sample: the `RESERVOIR_SIZE`
 samples whose index hashes lowest (`SampleReservoir`), each kept with the sample before it, which
@@ -32,8 +32,8 @@ noise; when it is mostly not (`MIN_WHITE_FRACTION`), the geometry or the contact
 fit, the note says so and the correction is kept in the covariance at its full size.
 
 Revolute (rad) and prismatic (m) joints get one variance each, fitted by non-negative least
-squares to the scatter on the two kinds' sensitivities (`joint_noise_fit`, which
-`lcest.calib.bias` uses too); a joint's kind is read from the shifted poses (a revolute joint
+squares to the scatter on the two kinds' sensitivities (`lcest.jointnoise.joint_noise_fit`,
+which `lcest.calib.bias` uses too); a joint's kind is read from the shifted poses (a revolute joint
 turns the link, a prismatic one only moves it).  The uncertainty of the correction is kept in the
 covariance: the reservoir's sampling error of the mean, plus `BIAS_UNCERTAINTY` of the bias itself.
 
@@ -48,6 +48,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest.jointnoise import JOINT_STEP, JointNoise, joint_noise_fit, second_difference, turns_link
 from lcest.motion import LinkMotion
 from lcest.residuals import components, point_residuals
 from lcest.shapes import Shape
@@ -61,10 +62,6 @@ FloatArray = NDArray[np.float64]
 #: cent of itself on a sensing sweep, and cost 8 x 4096 link poses (three moving joints, two
 #: shifts each, the samples and their predecessors) at the end, about 10 ms.
 RESERVOIR_SIZE = 4096
-#: Joint step (rad or m) of the second differences: the gradient is smooth on the scale of the
-#: link geometry, so the truncation error (~h^2 relative) is negligible while the difference of
-#: gradients stays far above float64 rounding.  The value `lcest.calib.bias` uses.
-JOINT_STEP = 1e-3
 #: Fraction of the bias kept as uncertainty after the correction (the second-order formula and the
 #: equal-noise-per-joint-kind model are approximations): the covariance gains
 #: ``(BIAS_UNCERTAINTY * bias)(BIAS_UNCERTAINTY * bias)^T``.  Monte Carlo on the PUMA sample
@@ -82,16 +79,6 @@ MIN_WHITE_FRACTION = 0.5
 #: (a simulator's contact tolerance, rounding) is below the table's resolution and any contact
 #: model's accuracy, and not worth a warning.
 MISFIT_FLOOR = 1e-6
-#: Samples beyond this many predicted stds are left out of the joint-noise estimate (a Gaussian
-#: sample is beyond it 6e-5 of the time), so a few joint jumps do not inflate it.
-NOISE_INLIER = 4.0
-NOISE_PASSES = 8
-#: Median of a chi-square with one degree of freedom (the start of the inlier iteration).
-CHI2_1_MEDIAN = 0.45493642311957283
-#: A shifted joint whose shift turns the link by less than this fraction of the step is prismatic
-#: (a revolute joint turns it by the step itself, a prismatic one not at all).
-_TURN_FRACTION = 0.1
-
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX_1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX_2 = np.uint64(0x94D049BB133111EB)
@@ -175,127 +162,6 @@ class SampleReservoir:
             return np.empty((0, 0)), np.empty((0, 0))
         order = np.argsort(self._index, kind="stable")
         return self._previous[order], self._rows[order]
-
-
-def turns_link(plus: FloatArray, minus: FloatArray, step: float) -> bool:
-    """Whether a joint is angular, from the link rotations (n, 3, 3) with it shifted by +-``step``.
-
-    A revolute (or continuous) joint turns the link by ``2 step`` between the two, which changes
-    some rotation entry by about ``step`` or more; a prismatic joint turns nothing.
-    """
-    if len(plus) == 0:
-        return False
-    return bool(np.max(np.abs(plus - minus)) > _TURN_FRACTION * abs(step))
-
-
-@dataclass(frozen=True)
-class JointNoise:
-    """Joint-noise variances per kind, fitted to residual scatter (`joint_noise_fit`).
-
-    ``revolute`` rad^2 and ``prismatic`` m^2, None for a kind that does not move the contact link;
-    ``covariance`` (2, 2) their estimate's sampling covariance (rad^4, rad^2 m^2, m^4; rows and
-    columns of a kind without joints are zero).  ``inside``: the samples within `NOISE_INLIER`
-    predicted stds that the fit used.
-    """
-
-    revolute: float | None
-    prismatic: float | None
-    covariance: FloatArray
-    inside: NDArray[np.bool_]
-
-    @property
-    def variances(self) -> FloatArray:
-        """(revolute, prismatic) variances, zero for a kind without joints."""
-        return np.array([self.revolute or 0.0, self.prismatic or 0.0])
-
-    def predicted(self, sensitivity: FloatArray) -> FloatArray:
-        """Expected per-sample scatter from (n, 2) per-kind sensitivities."""
-        return np.asarray(sensitivity @ self.variances, dtype=np.float64)
-
-    def words(self) -> str:
-        """``0.020 deg`` / ``0.020 mm`` / ``0.020 deg, 0.020 mm``: the stds per kind."""
-        parts = []
-        if self.revolute is not None:
-            parts.append(f"{np.rad2deg(np.sqrt(self.revolute)):.3g} deg")
-        if self.prismatic is not None:
-            parts.append(f"{np.sqrt(self.prismatic) * 1e3:.3g} mm")
-        return ", ".join(parts) or "none"
-
-
-def joint_noise_fit(
-    scatter: FloatArray, sensitivity: FloatArray, *, components: int = 1, fitted: int = 0
-) -> JointNoise:
-    """Joint-noise variances per kind from per-sample scatter ``|r_i|^2`` (m^2) and per-kind
-    sensitivities ``sensitivity[i] = (sum_revolute |d r_i / d q_k|^2, sum_prismatic ...)`` (n, 2),
-    so that ``E|r_i|^2 = sigma_revolute^2 s_i,rev + sigma_prismatic^2 s_i,pri``.
-
-    Non-negative weighted least squares (scipy.optimize.nnls) of the scatter on the sensitivities,
-    weighted by the inverse predicted scatter (with one kind this is the ratio of sums), over the
-    samples within `NOISE_INLIER` predicted stds, iterated from a common-variance median start
-    (an over-estimate for more than one component, so the first cut is loose).  A kind whose
-    sensitivity is zero in every sample is not fitted (None).  ``components`` independent residual
-    components per sample and ``fitted`` parameters correct the degrees of freedom; the
-    covariance is the heteroscedasticity-robust one of the weighted fit.
-    """
-    scatter = np.asarray(scatter, dtype=np.float64)
-    sensitivity = np.asarray(sensitivity, dtype=np.float64).reshape(len(scatter), 2)
-    kinds = [k for k in range(2) if np.any(sensitivity[:, k] > 0.0)]
-
-    def result(variances: FloatArray, covariance: FloatArray, inside: NDArray[np.bool_]) -> JointNoise:
-        full = np.zeros(2)
-        full[kinds] = variances
-        cov = np.zeros((2, 2))
-        cov[np.ix_(kinds, kinds)] = covariance
-        return JointNoise(
-            revolute=float(full[0]) if 0 in kinds else None,
-            prismatic=float(full[1]) if 1 in kinds else None,
-            covariance=cov,
-            inside=inside,
-        )
-
-    nothing = np.zeros(len(scatter), dtype=bool)
-    if not kinds:
-        return result(np.zeros(0), np.zeros((0, 0)), nothing)
-    X = sensitivity[:, kinds]
-    total = X.sum(axis=1)
-    usable = total > 0.0
-    variance = np.full(len(kinds), float(np.median(scatter[usable] / total[usable])) / CHI2_1_MEDIAN)
-    inside = usable
-    weighted = np.zeros((0, len(kinds)))
-    error = np.zeros(0)
-    for _ in range(NOISE_PASSES):
-        predicted = X @ variance
-        inside = usable & (predicted > 0.0) & (scatter <= NOISE_INLIER**2 * predicted)
-        count = int(np.count_nonzero(inside)) * components
-        if count <= fitted:
-            return result(np.zeros(len(kinds)), np.zeros((len(kinds), len(kinds))), nothing)
-        root = 1.0 / np.sqrt(predicted[inside])
-        weighted = X[inside] * root[:, None]
-        target = scatter[inside] * root
-        if len(kinds) == 1:  # closed form, non-negative already (and no scipy import: ~0.35 s)
-            fresh = np.array([float(weighted[:, 0] @ target) / float(weighted[:, 0] @ weighted[:, 0])])
-        else:
-            from scipy.optimize import nnls
-
-            scale = np.linalg.norm(weighted, axis=0)
-            scale[scale == 0.0] = 1.0
-            solution, _ = nnls(weighted / scale, target)
-            fresh = solution / scale
-        error = target - weighted @ fresh
-        fresh = fresh * count / (count - fitted)
-        converged = bool(np.all(np.abs(fresh - variance) <= 1e-9 * np.max(np.abs(variance))))
-        variance = fresh
-        if converged:
-            break
-    # sandwich covariance of the weighted fit, over the kinds left positive (a zero is a bound)
-    free = variance > 0.0
-    covariance = np.zeros((len(kinds), len(kinds)))
-    if np.any(free):
-        A = weighted[:, free]
-        bread = np.linalg.pinv(A.T @ A)
-        meat = (A * (error * error)[:, None]).T @ A
-        covariance[np.ix_(free, free)] = bread @ meat @ bread
-    return result(variance, covariance, inside)
 
 
 @dataclass(frozen=True)
@@ -398,9 +264,9 @@ def point_bias(
         kind = 0 if turns_link(plus[0], minus[0], step) else 1
         g_plus, r_plus = point_residuals(shape, *plus, point)
         g_minus, r_minus = point_residuals(shape, *minus, point)
-        curvature[kind] += (g_plus + g_minus - 2.0 * g0) / step**2
-        slope = (r_plus - r_minus) / (2.0 * step)
-        sensitivity[:, kind] += np.einsum("nc,nc->n", slope, slope)
+        curve, sense = second_difference(g0, g_plus, g_minus, r_plus, r_minus, step)
+        curvature[kind] += curve
+        sensitivity[:, kind] += sense
     noise, white_fraction, misfit = white_noise_fit(
         r0, r_before, sensitivity, components(shape.type, "point"))
     # sum_i E[g_i] ~ samples / 2 * mean over the reservoir of sum_kind sigma_kind^2 curvature_kind

@@ -56,13 +56,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.eiv import (
-    JOINT_STEP,
-    MISFIT_FLOOR,
-    RESERVOIR_SIZE,
-    SampleReservoir,
-    turns_link,
-)
+from lcest.eiv import MISFIT_FLOOR, RESERVOIR_SIZE, SampleReservoir
+from lcest.jointnoise import JOINT_STEP, turns_link
 from lcest.motion import LinkMotion
 from lcest.residuals import normal_offset, residual_vectors_at_point
 
