@@ -5,7 +5,15 @@ from __future__ import annotations
 import re
 
 import click
-from lcest.cli.options import make_read_options, read_options, solve_options
+from lcest.cli.examples import examples
+from lcest.cli.options import (
+    check_window,
+    make_read_options,
+    read_options,
+    solve_options,
+    warn_unused,
+)
+from lcest.cli.progress import on_terminal, wrote
 
 from lcest.plots.kinds import KINDS
 
@@ -28,7 +36,10 @@ def _parse_size(
 
 
 @click.command(
-    epilog="Example: lcest plot session.mcap --geometry robot.yaml --kind sensing -o sensing.png"
+    epilog=examples(
+        "lcest plot puma_e.mcap --geometry puma_true.yaml --kind sensing -o sensing.png",
+        "lcest plot puma_ref.csv --geometry puma_ruler.yaml --kind residuals -o residuals.svg",
+    )
 )
 @click.argument("logs", nargs=-1, required=True, metavar="LOG...")
 @click.option("--geometry", "-g", required=True, metavar="G.yaml", help="Geometry file.")
@@ -72,6 +83,13 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
     from lcest.plots import FigureOptions, PlotRequest, figure_format
     from lcest.plots import plot as draw
 
+    check_window(start, end)
+    if kind != "calibration":
+        warn_unused(f"only --kind calibration reads it (this is --kind {kind})",
+                    {"--calibrated": calibrated, "--reference": reference})
+    if kind not in ("sensing", "calibration"):
+        warn_unused(f"--kind {kind} draws no true points (sensing and calibration do)",
+                    {"--truth": truth})
     if output != "-":
         check_output_path(output, inputs=logs)
         figure_format(output)
@@ -85,8 +103,10 @@ def plot(logs: tuple[str, ...], geometry: str, kind: str, output: str, contact: 
         contact=contact, start_s=start, end_s=end, sigma=sigma, loss=loss,  # type: ignore[arg-type]
         f_scale=f_scale, keep_residuals=True,
     )
-    draw(kind, PlotRequest(
-        logs=logs, geometry=geo, options=options, output=output,
-        figure=FigureOptions(size=size, dpi=dpi, format=stdout_format),
-        truth=truth, reference=reference, calibrated=calibrated,
-    ))
+    with on_terminal():
+        draw(kind, PlotRequest(
+            logs=logs, geometry=geo, options=options, output=output,
+            figure=FigureOptions(size=size, dpi=dpi, format=stdout_format),
+            truth=truth, reference=reference, calibrated=calibrated,
+        ))
+    wrote([output])

@@ -48,6 +48,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from lcest import units
 from lcest.jointnoise import JOINT_STEP, JointNoise, joint_noise_fit, second_difference, turns_link
 from lcest.motion import LinkMotion
 from lcest.residuals import components, point_residuals
@@ -311,7 +312,7 @@ def describe_bias(found: PointBias, std: FloatArray) -> str:
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(std > 0.0, np.abs(found.bias) / std, 0.0)
     size = float(np.linalg.norm(found.bias))
-    amount = f"{size * 1e6:.3g} um" if size < 1e-4 else f"{size * 1e3:.3g} mm"
+    amount = units.mm(size, significant=True)  # mm like every length in the table
     worst = int(np.argmax(ratio))
     if not found.trusted:
         # the misfit verdict itself is `ContactEstimate.fit` (lcest.fit); this says what it

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lcest import units
 from lcest.plots.common import (
     _EST_COLOR,
     _TRUTH_COLOR,
@@ -227,7 +228,7 @@ def zoom_half_width(trace: ContactTrace, view: ViewPlane) -> float:
 def _summary(estimate: ContactEstimate, width: int = 130) -> str:
     """One or two lines: the estimate with its std, and the identifiability verdict if negative."""
     if estimate.position is not None:
-        std = ", ".join("∞" if not np.isfinite(s) else f"{s * 1000:.2g}" for s in estimate.std)
+        std = ", ".join(units.mm(s, digits=2, unit=False, significant=True) for s in estimate.std)
         text = f"estimate {fmt_vector(estimate.position, 4)} m, std ({std}) mm per world axis"
     elif estimate.plane is not None:
         n, h = estimate.plane

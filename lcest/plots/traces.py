@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from lcest.plots.common import ContactTrace, FloatArray, downweighted_mask
+from lcest.progress import tracked
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec
 
@@ -70,7 +71,7 @@ def traces_for_results(
     from lcest.estimate import link_poses, load_window
 
     traces: list[ContactTrace] = []
-    for result in results:
+    for result in tracked(results, len(results), "re-reading logs for figures"):
         if result.error is not None or not result.contacts:
             continue
         joint_log = load_window(result.log, options)
@@ -99,7 +100,7 @@ def traces_for_logs(
     options = replace(options, keep_residuals=True)
     results: list[Any] = []
     traces: list[ContactTrace] = []
-    for path in logs:
+    for path in tracked(logs, len(logs), "reading logs"):
         joint_log = load_window(path, options)
         result = estimate_joint_log(joint_log, geometry, options)
         result = LogEstimate(log=path, topic=result.topic, samples_used=result.samples_used,
