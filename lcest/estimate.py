@@ -120,7 +120,7 @@ def finish_accumulator(
     """The estimate of an accumulator fed by `feed_accumulator`: ``sigma`` (m, None to estimate
     it) checked, bias-corrected unless ``options`` switch it off, NaN refused as `SolverError`,
     with its misfit test over the accumulator's reservoir."""
-    from lcest.eiv import LinkMotion
+    from lcest.motion import LinkMotion
     from lcest.solve import check_finite, check_sigma
 
     check_sigma(sigma)
@@ -144,8 +144,8 @@ def with_fit_from_reservoir(
     """``estimate`` with its misfit test (`lcest.fit`) over the accumulator's reservoir of
     consecutive sample pairs (none when it kept no configurations), against ``joint_noise``
     too when given."""
-    from lcest.eiv import LinkMotion
     from lcest.fit import check_reservoir
+    from lcest.motion import LinkMotion
 
     reservoir = accumulator.reservoir
     if reservoir is None:
@@ -206,9 +206,9 @@ def estimate_joint_log(
     options: EstimateOptions | None = None,
 ) -> LogEstimate:
     """Estimate every selected contact from an already read (and windowed) joint log."""
-    from lcest.eiv import LinkMotion
     from lcest.fit import check_estimate
     from lcest.linear import LinearAccumulator, is_linear
+    from lcest.motion import LinkMotion
     from lcest.solve import solve_contact
 
     options = options or EstimateOptions()

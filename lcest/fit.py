@@ -57,14 +57,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest import units
-from lcest.eiv import (
-    JOINT_STEP,
-    MISFIT_FLOOR,
-    RESERVOIR_SIZE,
-    LinkMotion,
-    SampleReservoir,
-    turns_link,
-)
+from lcest.eiv import MISFIT_FLOOR, RESERVOIR_SIZE, SampleReservoir
+from lcest.jointnoise import JOINT_STEP, turns_link
+from lcest.motion import LinkMotion
 from lcest.residuals import normal_offset, residual_vectors_at_point
 
 if TYPE_CHECKING:
@@ -354,7 +349,7 @@ def check_reservoir(
     """`whiteness_check` of ``estimate``'s residuals at a reservoir of consecutive
     configuration pairs (what a streamed estimate keeps), and with ``joint_noise`` (the stds
     the user states) `rms_check` too, each at half of `ALPHA` (so that together they keep it).
-    ``motion`` is the contact link's kinematics (`lcest.eiv.LinkMotion`)."""
+    ``motion`` is the contact link's kinematics (`lcest.motion.LinkMotion`)."""
     previous, current = reservoir.pairs()
     if len(current) < MIN_PAIRS:
         return None
