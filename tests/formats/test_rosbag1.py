@@ -310,11 +310,61 @@ def test_raw_message_walk_matches_rosbags(tmp_path: Path, compression: str | Non
             messages["/js"].append((log_time, raw, "left" if i % 2 else "right"))
     path = write_bag(tmp_path / "walk.bag", messages, compression=compression,
                      chunk_threshold=2048)
-    with _opened(path) as reader:
-        assert len(reader.chunk_infos) > 10
+    with _opened(path) as bag, Reader(path) as truth:
+        assert len(truth.chunk_infos) > 10
         for topic in ("/js", "/other"):
-            connections = [c for c in reader.connections if c.topic == topic]
-            log_ns, blobs = raw_messages(reader, connections)
-            expected = [(t, bytes(raw)) for _, t, raw
-                        in reader.messages(connections=connections)]
+            connections = [c for c in bag.connections if c.topic == topic]
+            log_ns, blobs = raw_messages(bag, connections)
+            expected = [(t, bytes(raw)) for _, t, raw in truth.messages(
+                connections=[c for c in truth.connections if c.topic == topic])]
             assert list(zip(log_ns.tolist(), blobs, strict=True)) == expected
+
+
+@pytest.mark.parametrize("compression", [None, "lz4"])
+def test_walk_keeps_rosbags_order_for_equal_times_and_overlapping_chunks(
+        tmp_path: Path, compression: str | None) -> None:
+    # Log times repeat (10 messages per ms) across two publishers of one topic, and every 50th
+    # message is stamped 0.2 s late, so chunks overlap in time and ties fall across chunk
+    # boundaries: rosbags breaks ties by connection, then by index record order.
+    from lcest.formats.rosbag1 import _opened, raw_message_groups, raw_messages
+
+    stamps, pos, _, _ = sweep(900)
+    log_times = stamps[0] + (np.arange(900) // 10) * 1_000_000
+    log_times[::50] += 200_000_000
+    messages: dict[str, list[tuple[Any, ...]]] = {"/js": [], "/other": []}
+    for i in range(900):
+        raw = joint_state(int(stamps[i]), NAMES, pos[i], seq=i)
+        if i % 7 == 0:
+            messages["/other"].append((int(log_times[i]), raw))
+        messages["/js"].append((int(log_times[i]), raw, "left" if i % 3 else "right"))
+    path = write_bag(tmp_path / "ties.bag", messages, compression=compression,
+                     chunk_threshold=3000)
+    with _opened(path) as bag, Reader(path) as truth:
+        assert len(truth.chunk_infos) > 20
+        for topics in (["/js"], ["/js", "/other"], ["/other"]):
+            connections = [c for c in bag.connections if c.topic in topics]
+            expected = [(t, bytes(raw)) for _, t, raw in truth.messages(
+                connections=[c for c in truth.connections if c.topic in topics])]
+            log_ns, blobs = raw_messages(bag, connections)
+            assert list(zip(log_ns.tolist(), blobs, strict=True)) == expected
+            groups = list(raw_message_groups(bag, connections, 64))
+            assert [len(b) for _, b in groups[:-1]] == [64] * (len(groups) - 1)
+            joined = [(t, b) for times, group in groups
+                      for t, b in zip(times.tolist(), group, strict=True)]
+            assert joined == expected
+
+
+def test_index_is_kept_per_index_record_not_per_message(tmp_path: Path) -> None:
+    # rosbags keeps one tuple per message; the compact index one row per (chunk, connection).
+    from lcest.formats.rosbag1 import _opened
+
+    stamps, pos, _, _ = sweep(3000)
+    messages = [(int(t), joint_state(int(t), NAMES, pos[i])) for i, t in enumerate(stamps)]
+    path = write_bag(tmp_path / "many.bag", {"/js": messages}, chunk_threshold=20_000)
+    with _opened(path) as bag, Reader(path) as truth:
+        chunks = len(truth.chunk_infos)
+        assert 10 < chunks < 300
+        assert len(bag.summary.conn) == chunks
+        assert sum(truth.indexes[c.id].__len__() for c in truth.connections) == 3000
+        assert [c.msgcount for c in bag.connections] == [c.msgcount for c in truth.connections]
+        assert not any(bag.reader.indexes.values())
