@@ -17,6 +17,7 @@ correction, which the baseline does not make).  Targets (issue 4): (a)/(b) >= 5 
 
     python bench/bench_estimate.py                  # 1M samples
     python bench/bench_estimate.py --samples 100000
+    python bench/bench_estimate.py --ratio-only --repeat 5   # estimate / read only, alternating
 """
 
 from __future__ import annotations
@@ -81,6 +82,27 @@ print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samp
                   contact.bias.tolist()}))
 """
 
+# The same estimate with the chunks read in the consuming thread (no `lcest.prefetch`): what
+# `estimate_log` did before reading overlapped with computing.  Same result, bit for bit.
+SERIAL = r"""
+import json, sys, time
+start = time.perf_counter()
+import lcest
+from dataclasses import replace
+from lcest.estimate import EstimateOptions, _estimate_chunks, _streamable_contacts
+from lcest.formats import iter_log_chunks
+geometry = lcest.load_geometry(sys.argv[2])
+options = EstimateOptions()
+options = replace(options, read=geometry.read_options(options.read, options.contact))
+contacts = _streamable_contacts(geometry, options)
+result = _estimate_chunks(sys.argv[1], geometry, contacts, options,
+                          iter_log_chunks(sys.argv[1], options.read))
+contact = result.contacts[0]
+raw = contact.position + (contact.bias if contact.bias_corrected else 0.0)
+print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samples_used,
+                  "position": raw.tolist()}))
+"""
+
 READ = r"""
 import json, sys, time
 start = time.perf_counter()
@@ -131,13 +153,54 @@ def _run(script: str, *args: str) -> dict[str, float]:
     return result
 
 
+def _median(values: list[float]) -> float:
+    ordered = sorted(values)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
+
+
+def _ratios(path: Path, geometry_path: Path, repeat: int) -> None:
+    """Alternate read / serial estimate / estimate_log ``repeat`` times; print the ratios.
+
+    On a shared machine consecutive runs differ by more than the effect measured, so each
+    estimate is divided by the read measured right before it, and the medians are printed.  The
+    serial and the prefetching estimate must give the same point, bit for bit.
+    """
+    rows = []
+    for run in range(repeat):
+        read = _run(READ, str(path))
+        serial = _run(SERIAL, str(path), str(geometry_path))
+        ours = _run(LCEST, str(path), str(geometry_path))
+        if serial["position"] != ours["position"]:
+            raise SystemExit(f"serial and prefetching estimates differ: {serial['position']} "
+                             f"!= {ours['position']}")
+        rows.append((read, serial, ours))
+        print(f"run {run + 1}: read {read['seconds']:.2f} s wall / {read['cpu']:.2f} s CPU; "
+              f"serial estimate {serial['seconds']:.2f} / {serial['cpu']:.2f} "
+              f"({serial['seconds'] / read['seconds']:.2f}x wall); estimate_log "
+              f"{ours['seconds']:.2f} / {ours['cpu']:.2f} "
+              f"({ours['seconds'] / read['seconds']:.2f}x wall, "
+              f"{ours['cpu'] / read['cpu']:.2f}x CPU)", flush=True)
+    serial_wall = _median([s["seconds"] / r["seconds"] for r, s, _ in rows])
+    ours_wall = _median([o["seconds"] / r["seconds"] for r, _, o in rows])
+    ours_cpu = _median([o["cpu"] / r["cpu"] for r, _, o in rows])
+    print(f"median estimate / read over {repeat} runs: serial {serial_wall:.2f}x wall; "
+          f"estimate_log {ours_wall:.2f}x wall, {ours_cpu:.2f}x CPU (target <= 1.2 wall)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--repeat", type=int, default=2, help="best of N runs for lcest and read")
     parser.add_argument("--out", type=Path, default=HERE / "out")
+    parser.add_argument("--ratio-only", action="store_true",
+                        help="skip the baseline; alternate read, serial estimate and estimate_log "
+                        "--repeat times and print each run's estimate / read ratio")
     args = parser.parse_args()
     path, geometry_path = _generate(args.out, args.samples)
+    if args.ratio_only:
+        _ratios(path, geometry_path, args.repeat)
+        return
     baseline = _run(BASELINE, str(path), str(geometry_path))
     ours = min((_run(LCEST, str(path), str(geometry_path)) for _ in range(args.repeat)),
                key=lambda r: r["seconds"])

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from lcest.errors import LcestError, MessagePart, Setting, SolverError
 from lcest.formats import CHUNK_SAMPLES, ReadOptions, WholeReadRequired, read_log
-from lcest.jointlog import JointLog
+from lcest.jointlog import JointLog, column_extremes
 from lcest.losses import Loss
 from lcest.progress import advance
 from lcest.results import ContactEstimate, LogEstimate
@@ -352,9 +352,26 @@ def _estimate_streaming(
 
     The window (``start_s``/``end_s``) is measured from the first sample of the first chunk,
     which is the first sample of the log.  Per joint only the running minimum and maximum are
-    kept, for `motion_note_from_ranges`.
+    kept, for `motion_note_from_ranges`.  The chunks are read and normalised one ahead in a
+    background thread (`lcest.prefetch`) while the model loads and each chunk's poses and sums
+    are computed: numpy and the decompressors release the GIL, and the same chunks reach the same
+    sums in the same order as in a plain loop.
     """
     from lcest.formats import iter_log_chunks
+    from lcest.prefetch import Prefetched
+
+    with Prefetched(iter_log_chunks(path, options.read, chunk_messages=chunk_messages)) as chunks:
+        return _estimate_chunks(path, geometry, contacts, options, chunks)
+
+
+def _estimate_chunks(
+    path: str | os.PathLike[str],
+    geometry: Geometry,
+    contacts: tuple[ContactSpec, ...],
+    options: EstimateOptions,
+    chunks: Iterator[JointLog],
+) -> LogEstimate:
+    """`_estimate_streaming` over the log's normalised ``chunks``."""
     from lcest.linear import LinearAccumulator
 
     geometry.require_robot()  # load the model before the first chunk
@@ -365,7 +382,7 @@ def _estimate_streaming(
     high: NDArray[np.float64] | None = None
     samples = 0
     read = 0
-    for chunk in iter_log_chunks(path, options.read, chunk_messages=chunk_messages):
+    for chunk in chunks:
         last = chunk
         read += len(chunk)
         advance("samples read", read)
@@ -382,7 +399,7 @@ def _estimate_streaming(
                 )
             except SolverError as exc:
                 raise _contact_error(used.source.path, contact, exc) from None
-        chunk_low, chunk_high = used.position.min(axis=0), used.position.max(axis=0)
+        chunk_low, chunk_high = column_extremes(used.position)
         low = chunk_low if low is None else np.minimum(low, chunk_low)
         high = chunk_high if high is None else np.maximum(high, chunk_high)
         samples += len(used)

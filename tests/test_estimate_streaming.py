@@ -239,3 +239,53 @@ def test_chunks_of_the_pose_block_size_give_the_identical_report(tmp_path: Path,
     streamed = estimate_log(path, geometry)
     assert streamed.samples_used == len(position) > 2 * CHUNK_SAMPLES
     assert streamed.to_json() == whole_log_estimate(path, geometry).to_json()
+
+
+@pytest.mark.parametrize("name", ["puma_ref.bag", "puma_e.mcap"])
+def test_reading_ahead_in_a_thread_gives_the_serial_result_bit_for_bit(
+        name: str, geometry: Geometry) -> None:
+    """`estimate_log` reads the next chunk in a background thread (`lcest.prefetch`); the same
+    chunks reach the same sums in the same order as a plain loop over `iter_log_chunks`."""
+    import threading
+    from dataclasses import replace
+
+    from lcest.formats import iter_log_chunks
+
+    from lcest.estimate import _estimate_chunks, _streamable_contacts
+
+    path = SAMPLES / name
+    options = EstimateOptions()
+    options = replace(options, read=geometry.read_options(options.read, options.contact))
+    serial = _estimate_chunks(path, geometry, _streamable_contacts(geometry, options), options,
+                              iter_log_chunks(path, options.read, chunk_messages=97))
+    before = threading.active_count()
+    streamed = estimate_log(path, geometry, chunk_messages=97)
+    assert streamed.to_json() == serial.to_json()
+    assert threading.active_count() == before  # the reading thread has ended
+
+
+def test_a_failure_while_reading_ahead_is_the_serial_error_and_ends_the_thread(
+        tmp_path: Path, geometry: Geometry) -> None:
+    import threading
+
+    from lcest.formats import iter_log_chunks
+
+    from lcest.errors import LogReadError
+
+    lines = (SAMPLES / "puma_ref.csv").read_text().splitlines(keepends=True)
+    cells = lines[1100].split(",")
+    cells[2] = "abc"
+    lines[1100] = ",".join(cells)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("".join(lines))
+    read = 0
+    with pytest.raises(LogReadError) as serial:
+        for _ in iter_log_chunks(bad, chunk_messages=97):
+            read += 1
+    assert read == 10  # the damage is found mid-stream, after chunks were computed on
+    before = threading.active_count()
+    with pytest.raises(LogReadError) as streamed:
+        estimate_log(bad, geometry, chunk_messages=97)
+    assert str(streamed.value) == str(serial.value)
+    assert "line 1101" in str(streamed.value)
+    assert threading.active_count() == before
