@@ -201,6 +201,15 @@ class FitCheck:
         )
 
 
+def normal_sf(z: float) -> float:
+    """P(Z > z) for a standard normal Z (scipy's ``ndtr(-z)`` to ~1e-13 relative, down to 1e-300).
+
+    From the standard library: importing ``scipy.special`` for it cost about 0.3 s per
+    process, a fifth of reading a million-message log.
+    """
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
 def _p_words(p_value: float) -> str:
     return "p < 1e-300" if p_value < 1e-300 else f"p = {p_value:.2g}"
 
@@ -213,8 +222,6 @@ def whiteness_check(
 
     None with fewer than `MIN_PAIRS` pairs (no test).
     """
-    from scipy.special import ndtr
-
     current = np.asarray(residuals, dtype=np.float64)
     before = np.asarray(previous_residuals, dtype=np.float64)
     if current.ndim == 1:
@@ -226,7 +233,7 @@ def whiteness_check(
     total = float(lag.sum())
     spread = math.sqrt(float(lag @ lag))
     statistic = total / spread if spread > 0.0 else 0.0
-    p_value = float(ndtr(-statistic))
+    p_value = normal_sf(statistic)
     smooth = math.sqrt(max(total / pairs, 0.0))
     consistent = not (p_value < alpha and smooth >= MISFIT_FLOOR)
     return FitCheck(consistent, TEST_NAME, float(statistic), p_value, smooth, pairs, alpha=alpha)
@@ -411,15 +418,13 @@ def rms_check(
     the whiteness test's ``statistic`` and ``p_value``, adds this one as ``rms`` and names both
     in ``test``; it is inconsistent when either fails.
     """
-    from scipy.special import ndtr
-
     squared = np.einsum("nc,nc->n", residuals, residuals)
     variances = np.array([joint_noise.revolute**2, joint_noise.prismatic**2])
     expected = sensitivity @ variances
     excess = squared - expected
     spread = math.sqrt(float(excess @ excess))
     statistic = float(excess.sum()) / spread if spread > 0.0 else 0.0
-    p_value = float(ndtr(-statistic))
+    p_value = normal_sf(statistic)
     rms, expected_rms = math.sqrt(float(squared.mean())), math.sqrt(float(expected.mean()))
     size = RmsCheck(statistic, p_value, rms, expected_rms,
                     not (p_value < alpha and rms - expected_rms >= MISFIT_FLOOR))

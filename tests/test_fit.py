@@ -361,3 +361,15 @@ def test_stated_joint_noise_tests_the_residuals_size_both_ways(true_geometry, cl
                                EstimateOptions(joint_noise=0.02, loss="huber")).contacts[0].fit
     assert wrong is not None and not wrong.consistent and wrong.rms is not None
     assert "smooth part" in wrong.verdict() and "rms against the stated joint noise" in wrong.test
+
+
+def test_normal_tail_equals_scipys_ndtr() -> None:
+    """`normal_sf` (stdlib erfc, to spare importing scipy.special) is scipy's ``ndtr(-z)``."""
+    from scipy.special import ndtr
+
+    from lcest.fit import normal_sf
+
+    for z in np.concatenate([np.linspace(-37.0, 37.0, 2001), [0.0, 1.959963984540054]]):
+        expected = float(ndtr(-z))
+        assert normal_sf(float(z)) == pytest.approx(expected, rel=1e-12, abs=0.0), z
+    assert normal_sf(1.959963984540054) == pytest.approx(0.025, rel=1e-15)
