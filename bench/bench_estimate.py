@@ -18,6 +18,7 @@ correction, which the baseline does not make).  Targets (issue 4): (a)/(b) >= 5 
     python bench/bench_estimate.py                  # 1M samples
     python bench/bench_estimate.py --samples 100000
     python bench/bench_estimate.py --ratio-only --repeat 5   # estimate / read only, alternating
+    python bench/bench_estimate.py --ratio-only --other-tree TREE  # also another version's lcest
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -79,7 +81,7 @@ contact = result.contacts[0]
 raw = contact.position + (contact.bias if contact.bias_corrected else 0.0)
 print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samples_used,
                   "position": raw.tolist(), "bias": None if contact.bias is None else
-                  contact.bias.tolist()}))
+                  contact.bias.tolist(), "module": lcest.__file__}))
 """
 
 # The same estimate with the chunks read in the consuming thread (no `lcest.prefetch`): what
@@ -133,7 +135,7 @@ def _generate(out: Path, samples: int) -> tuple[Path, Path]:
     return path, geometry_path
 
 
-def _run(script: str, *args: str) -> dict[str, float]:
+def _run(script: str, *args: str, tree: Path | None = None) -> dict[str, float]:
     """Run one measurement in a fresh interpreter; add its CPU seconds (user + system).
 
     CPU time is reported beside wall time because the benchmark machines are shared: it does
@@ -143,8 +145,11 @@ def _run(script: str, *args: str) -> dict[str, float]:
     # One BLAS thread, as the lcest CLI sets it: the matrices are small and extra threads only
     # contend for the cores of a shared machine.  Same setting for the baseline.
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    if tree is not None:  # another checkout's lcest, imported before the installed one
+        env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    # Outside the checkout, so ``-c``'s current-folder entry of sys.path imports nothing.
     done = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True,
-                          check=False, env=env)
+                          check=False, env=env, cwd=tempfile.gettempdir())
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"benchmark child failed:\n{done.stderr}")
@@ -159,33 +164,49 @@ def _median(values: list[float]) -> float:
     return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
 
 
-def _ratios(path: Path, geometry_path: Path, repeat: int) -> None:
-    """Alternate read / serial estimate / estimate_log ``repeat`` times; print the ratios.
+def _ratios(path: Path, geometry_path: Path, repeat: int, other: Path | None) -> None:
+    """Alternate read / serial estimate / estimate_log (/ ``other``'s estimate_log) ``repeat``
+    times; print the ratios.
 
     On a shared machine consecutive runs differ by more than the effect measured, so each
     estimate is divided by the read measured right before it, and the medians are printed.  The
-    serial and the prefetching estimate must give the same point, bit for bit.
+    serial and the prefetching estimate must give the same point, bit for bit.  ``other``: a
+    folder holding another version's importable ``lcest`` package (say, main's), measured in
+    the same alternation.
     """
     rows = []
     for run in range(repeat):
         read = _run(READ, str(path))
         serial = _run(SERIAL, str(path), str(geometry_path))
         ours = _run(LCEST, str(path), str(geometry_path))
+        theirs = _run(LCEST, str(path), str(geometry_path), tree=other) if other else None
+        if theirs is not None and not str(theirs["module"]).startswith(str(other)):
+            raise SystemExit(f"--other-tree: lcest came from {theirs['module']}, not {other}")
         if serial["position"] != ours["position"]:
             raise SystemExit(f"serial and prefetching estimates differ: {serial['position']} "
                              f"!= {ours['position']}")
-        rows.append((read, serial, ours))
-        print(f"run {run + 1}: read {read['seconds']:.2f} s wall / {read['cpu']:.2f} s CPU; "
-              f"serial estimate {serial['seconds']:.2f} / {serial['cpu']:.2f} "
-              f"({serial['seconds'] / read['seconds']:.2f}x wall); estimate_log "
-              f"{ours['seconds']:.2f} / {ours['cpu']:.2f} "
-              f"({ours['seconds'] / read['seconds']:.2f}x wall, "
-              f"{ours['cpu'] / read['cpu']:.2f}x CPU)", flush=True)
-    serial_wall = _median([s["seconds"] / r["seconds"] for r, s, _ in rows])
-    ours_wall = _median([o["seconds"] / r["seconds"] for r, _, o in rows])
-    ours_cpu = _median([o["cpu"] / r["cpu"] for r, _, o in rows])
-    print(f"median estimate / read over {repeat} runs: serial {serial_wall:.2f}x wall; "
-          f"estimate_log {ours_wall:.2f}x wall, {ours_cpu:.2f}x CPU (target <= 1.2 wall)")
+        rows.append((read, serial, ours, theirs))
+        line = (f"run {run + 1}: read {read['seconds']:.2f} s wall / {read['cpu']:.2f} s CPU; "
+                f"serial estimate {serial['seconds']:.2f} / {serial['cpu']:.2f} "
+                f"({serial['seconds'] / read['seconds']:.2f}x wall); estimate_log "
+                f"{ours['seconds']:.2f} / {ours['cpu']:.2f} "
+                f"({ours['seconds'] / read['seconds']:.2f}x wall, "
+                f"{ours['cpu'] / read['cpu']:.2f}x CPU)")
+        if theirs is not None:
+            line += (f"; {other}: {theirs['seconds']:.2f} / {theirs['cpu']:.2f} "
+                     f"({theirs['seconds'] / read['seconds']:.2f}x wall, "
+                     f"{theirs['cpu'] / read['cpu']:.2f}x CPU)")
+        print(line, flush=True)
+    serial_wall = _median([s["seconds"] / r["seconds"] for r, s, _, _ in rows])
+    ours_wall = _median([o["seconds"] / r["seconds"] for r, _, o, _ in rows])
+    ours_cpu = _median([o["cpu"] / r["cpu"] for r, _, o, _ in rows])
+    summary = (f"median estimate / read over {repeat} runs: serial {serial_wall:.2f}x wall; "
+               f"estimate_log {ours_wall:.2f}x wall, {ours_cpu:.2f}x CPU")
+    if other is not None:
+        theirs_wall = _median([t["seconds"] / r["seconds"] for r, _, _, t in rows if t])
+        theirs_cpu = _median([t["cpu"] / r["cpu"] for r, _, _, t in rows if t])
+        summary += f"; {other}: {theirs_wall:.2f}x wall, {theirs_cpu:.2f}x CPU"
+    print(summary + " (target <= 1.2 wall)")
 
 
 def main() -> None:
@@ -196,10 +217,13 @@ def main() -> None:
     parser.add_argument("--ratio-only", action="store_true",
                         help="skip the baseline; alternate read, serial estimate and estimate_log "
                         "--repeat times and print each run's estimate / read ratio")
+    parser.add_argument("--other-tree", type=Path, default=None,
+                        help="with --ratio-only: also time estimate_log from the lcest package in "
+                        "this folder (another version, e.g. main's), in the same alternation")
     args = parser.parse_args()
     path, geometry_path = _generate(args.out, args.samples)
     if args.ratio_only:
-        _ratios(path, geometry_path, args.repeat)
+        _ratios(path, geometry_path, args.repeat, args.other_tree)
         return
     baseline = _run(BASELINE, str(path), str(geometry_path))
     ours = min((_run(LCEST, str(path), str(geometry_path)) for _ in range(args.repeat)),
