@@ -84,27 +84,6 @@ print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samp
                   contact.bias.tolist(), "module": lcest.__file__}))
 """
 
-# The same estimate with the chunks read in the consuming thread (no `lcest.prefetch`): what
-# `estimate_log` did before reading overlapped with computing.  Same result, bit for bit.
-SERIAL = r"""
-import json, sys, time
-start = time.perf_counter()
-import lcest
-from dataclasses import replace
-from lcest.estimate import EstimateOptions, _estimate_chunks, _streamable_contacts
-from lcest.formats import iter_log_chunks
-geometry = lcest.load_geometry(sys.argv[2])
-options = EstimateOptions()
-options = replace(options, read=geometry.read_options(options.read, options.contact))
-contacts = _streamable_contacts(geometry, options)
-result = _estimate_chunks(sys.argv[1], geometry, contacts, options,
-                          iter_log_chunks(sys.argv[1], options.read))
-contact = result.contacts[0]
-raw = contact.position + (contact.bias if contact.bias_corrected else 0.0)
-print(json.dumps({"seconds": time.perf_counter() - start, "samples": result.samples_used,
-                  "position": raw.tolist()}))
-"""
-
 READ = r"""
 import json, sys, time
 start = time.perf_counter()
@@ -165,46 +144,41 @@ def _median(values: list[float]) -> float:
 
 
 def _ratios(path: Path, geometry_path: Path, repeat: int, other: Path | None) -> None:
-    """Alternate read / serial estimate / estimate_log (/ ``other``'s estimate_log) ``repeat``
-    times; print the ratios.
+    """Alternate read / estimate_log (/ ``other``'s estimate_log) ``repeat`` times; print the
+    ratios.
 
     On a shared machine consecutive runs differ by more than the effect measured, so each
-    estimate is divided by the read measured right before it, and the medians are printed.  The
-    serial and the prefetching estimate must give the same point, bit for bit.  ``other``: a
-    folder holding another version's importable ``lcest`` package (say, main's), measured in
-    the same alternation.
+    estimate is divided by the read measured right before it, and the medians are printed.
+    ``other``: a folder holding another version's importable ``lcest`` package (say, main's),
+    measured in the same alternation; both must find the same point, bit for bit.
     """
     rows = []
     for run in range(repeat):
         read = _run(READ, str(path))
-        serial = _run(SERIAL, str(path), str(geometry_path))
         ours = _run(LCEST, str(path), str(geometry_path))
         theirs = _run(LCEST, str(path), str(geometry_path), tree=other) if other else None
-        if theirs is not None and not str(theirs["module"]).startswith(str(other)):
-            raise SystemExit(f"--other-tree: lcest came from {theirs['module']}, not {other}")
-        if serial["position"] != ours["position"]:
-            raise SystemExit(f"serial and prefetching estimates differ: {serial['position']} "
-                             f"!= {ours['position']}")
-        rows.append((read, serial, ours, theirs))
         line = (f"run {run + 1}: read {read['seconds']:.2f} s wall / {read['cpu']:.2f} s CPU; "
-                f"serial estimate {serial['seconds']:.2f} / {serial['cpu']:.2f} "
-                f"({serial['seconds'] / read['seconds']:.2f}x wall); estimate_log "
-                f"{ours['seconds']:.2f} / {ours['cpu']:.2f} "
+                f"estimate_log {ours['seconds']:.2f} / {ours['cpu']:.2f} "
                 f"({ours['seconds'] / read['seconds']:.2f}x wall, "
                 f"{ours['cpu'] / read['cpu']:.2f}x CPU)")
         if theirs is not None:
+            if not str(theirs["module"]).startswith(str(other)):
+                raise SystemExit(f"--other-tree: lcest came from {theirs['module']}, not {other}")
+            if theirs["position"] != ours["position"]:
+                raise SystemExit(f"the two versions differ: {ours['position']} != "
+                                 f"{theirs['position']}")
             line += (f"; {other}: {theirs['seconds']:.2f} / {theirs['cpu']:.2f} "
                      f"({theirs['seconds'] / read['seconds']:.2f}x wall, "
                      f"{theirs['cpu'] / read['cpu']:.2f}x CPU)")
+        rows.append((read, ours, theirs))
         print(line, flush=True)
-    serial_wall = _median([s["seconds"] / r["seconds"] for r, s, _, _ in rows])
-    ours_wall = _median([o["seconds"] / r["seconds"] for r, _, o, _ in rows])
-    ours_cpu = _median([o["cpu"] / r["cpu"] for r, _, o, _ in rows])
-    summary = (f"median estimate / read over {repeat} runs: serial {serial_wall:.2f}x wall; "
-               f"estimate_log {ours_wall:.2f}x wall, {ours_cpu:.2f}x CPU")
+    ours_wall = _median([o["seconds"] / r["seconds"] for r, o, _ in rows])
+    ours_cpu = _median([o["cpu"] / r["cpu"] for r, o, _ in rows])
+    summary = (f"median estimate / read over {repeat} runs: estimate_log {ours_wall:.2f}x wall, "
+               f"{ours_cpu:.2f}x CPU")
     if other is not None:
-        theirs_wall = _median([t["seconds"] / r["seconds"] for r, _, _, t in rows if t])
-        theirs_cpu = _median([t["cpu"] / r["cpu"] for r, _, _, t in rows if t])
+        theirs_wall = _median([t["seconds"] / r["seconds"] for r, _, t in rows if t])
+        theirs_cpu = _median([t["cpu"] / r["cpu"] for r, _, t in rows if t])
         summary += f"; {other}: {theirs_wall:.2f}x wall, {theirs_cpu:.2f}x CPU"
     print(summary + " (target <= 1.2 wall)")
 
@@ -215,8 +189,8 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=2, help="best of N runs for lcest and read")
     parser.add_argument("--out", type=Path, default=HERE / "out")
     parser.add_argument("--ratio-only", action="store_true",
-                        help="skip the baseline; alternate read, serial estimate and estimate_log "
-                        "--repeat times and print each run's estimate / read ratio")
+                        help="skip the baseline; alternate read and estimate_log --repeat times "
+                        "and print each run's estimate / read ratio")
     parser.add_argument("--other-tree", type=Path, default=None,
                         help="with --ratio-only: also time estimate_log from the lcest package in "
                         "this folder (another version, e.g. main's), in the same alternation")

@@ -352,26 +352,9 @@ def _estimate_streaming(
 
     The window (``start_s``/``end_s``) is measured from the first sample of the first chunk,
     which is the first sample of the log.  Per joint only the running minimum and maximum are
-    kept, for `motion_note_from_ranges`.  The chunks are read and normalised one ahead in a
-    background thread (`lcest.prefetch`) while the model loads and each chunk's poses and sums
-    are computed: numpy and the decompressors release the GIL, and the same chunks reach the same
-    sums in the same order as in a plain loop.
+    kept, for `motion_note_from_ranges`.
     """
     from lcest.formats import iter_log_chunks
-    from lcest.prefetch import Prefetched
-
-    with Prefetched(iter_log_chunks(path, options.read, chunk_messages=chunk_messages)) as chunks:
-        return _estimate_chunks(path, geometry, contacts, options, chunks)
-
-
-def _estimate_chunks(
-    path: str | os.PathLike[str],
-    geometry: Geometry,
-    contacts: tuple[ContactSpec, ...],
-    options: EstimateOptions,
-    chunks: Iterator[JointLog],
-) -> LogEstimate:
-    """`_estimate_streaming` over the log's normalised ``chunks``."""
     from lcest.linear import LinearAccumulator
 
     geometry.require_robot()  # load the model before the first chunk
@@ -382,7 +365,7 @@ def _estimate_chunks(
     high: NDArray[np.float64] | None = None
     samples = 0
     read = 0
-    for chunk in chunks:
+    for chunk in iter_log_chunks(path, options.read, chunk_messages=chunk_messages):
         last = chunk
         read += len(chunk)
         advance("samples read", read)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointBatch, LogSource, normalise
+from lcest.jointlog import JointBatch, LogSource, column_extremes, normalise
 
 T0 = 1_700_000_000_000_000_000  # header stamps of zero mean "unset"
 SOURCE = LogSource(path="test.bag", format="rosbag1", topic="/joint_states")
@@ -139,3 +139,16 @@ def test_partial_merge_interpolates_across_the_pi_seam_and_ignores_nan():
     assert abs(abs(w[rel.index(15)]) - np.pi) < 1e-9
     # the NaN at 15 is skipped: joint o interpolates between its finite neighbours
     np.testing.assert_allclose(out.column("o"), [1.0, 1.5, 2.0, 2.5, 3.0])
+
+
+@pytest.mark.parametrize("rows", [0, 1, 63, 64, 65, 1000, 65536 + 17])
+def test_column_extremes_equal_numpy_min_max(rows: int) -> None:
+    values = np.random.default_rng(rows).normal(size=(rows, 6)) * 10.0
+    if rows == 0:
+        values = np.zeros((1, 6))
+    if rows > 100:
+        values[rows // 3, 2] = np.nan  # NaN propagates, as in numpy's min and max
+        values[-1, 4] = 1e9  # an extreme in the tail past the last full block
+    low, high = column_extremes(values)
+    np.testing.assert_array_equal(low, values.min(axis=0))
+    np.testing.assert_array_equal(high, values.max(axis=0))
