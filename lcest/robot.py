@@ -487,6 +487,68 @@ class RobotModel:
             rotations[start:stop], translations[start:stop] = _compose(plan, q[start:stop])
         return rotations, translations
 
+    def frame_jacobians(
+        self, frame: str, q: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """`frame_poses` and the frame Jacobian at every configuration of ``q`` ``(n, nq)``.
+
+        Returns rotations ``(n, 3, 3)``, translations ``(n, 3)`` (metres) and the Jacobian
+        ``(n, 6, nv)``: rows (linear velocity of the frame origin, angular velocity), both in
+        world axes (pinocchio's ``LOCAL_WORLD_ALIGNED``), columns the velocity coordinates, one
+        per entry of ``joint_names`` in that order (metres or radians per radian or metre of the
+        joint value; a mimic joint adds ``multiplier`` times its own motion to its master's
+        column).  Composed with vectorised numpy from the same chain as `frame_poses`; a chain
+        the batch path does not know falls back to one pinocchio call per sample.  The linear
+        velocity of any other point of the frame is `point_jacobian`.
+        """
+        fid = self.frame_id(frame)
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != self.nq:
+            raise ValueError(f"configurations of shape {q.shape}, expected (n, {self.nq})")
+        plan = self._plan(fid)
+        if plan is None:
+            return self.frame_jacobians_reference(frame, q)
+        n, nv = q.shape[0], int(self._model.nv)
+        column = {idx_q: col for col, (idx_q, _) in enumerate(self._q_slots)}
+        rotations = np.empty((n, 3, 3), dtype=np.float64)
+        translations = np.empty((n, 3), dtype=np.float64)
+        jacobians = np.zeros((n, 6, nv), dtype=np.float64)
+        for start in range(0, n, _BLOCK):
+            stop = min(start + _BLOCK, n)
+            screws: list[tuple[FloatArray, FloatArray]] = []
+            rot, trans = _compose(plan, q[start:stop], screws)
+            rotations[start:stop], translations[start:stop] = rot, trans
+            block = jacobians[start:stop]
+            for k, (axis, origin) in enumerate(screws):
+                col, scale = column[plan.q_index[k]], plan.scaling[k]
+                axis_n = axis.T  # (m, 3) world axis of the joint
+                if plan.kinds[k] == "prismatic":
+                    block[:, :3, col] += scale * axis_n
+                else:
+                    block[:, :3, col] += scale * np.cross(axis_n, trans - origin.T)
+                    block[:, 3:, col] += scale * axis_n
+        return rotations, translations, jacobians
+
+    def frame_jacobians_reference(
+        self, frame: str, q: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """`frame_jacobians` by one pinocchio call per sample: the fallback and the test
+        reference."""
+        pin = self._pin
+        fid = self.frame_id(frame)
+        q = np.asarray(q, dtype=np.float64)
+        n = q.shape[0]
+        rotations = np.empty((n, 3, 3), dtype=np.float64)
+        translations = np.empty((n, 3), dtype=np.float64)
+        jacobians = np.empty((n, 6, int(self._model.nv)), dtype=np.float64)
+        for i in range(n):
+            jacobians[i] = pin.computeFrameJacobian(
+                self._model, self._data, q[i], fid, pin.LOCAL_WORLD_ALIGNED)
+            pose = self._data.oMf[fid]
+            rotations[i] = pose.rotation
+            translations[i] = pose.translation
+        return rotations, translations, jacobians
+
     def frame_poses_reference(self, frame: str, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         """`frame_poses` by one pinocchio call per sample: the fallback and the test reference."""
         pin = self._pin
@@ -584,8 +646,29 @@ def _apply(W: FloatArray | None, vector: FloatArray, n: int) -> FloatArray:
     return out
 
 
-def _compose(plan: _ChainPlan, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+def point_jacobian(
+    jacobians: FloatArray, translations: FloatArray, points: FloatArray
+) -> FloatArray:
+    """Linear velocity Jacobian ``(n, 3, nv)`` of world ``points`` (n, 3) fixed to a frame, from
+    the frame's `RobotModel.frame_jacobians` ``(n, 6, nv)`` and origins ``translations`` (n, 3):
+    ``v_point = v_origin + omega x (point - origin)`` per column (world axes, metres)."""
+    lever = np.asarray(points, dtype=np.float64) - translations
+    angular = jacobians[:, 3:, :]
+    cross = np.empty_like(angular)
+    cross[:, 0] = angular[:, 1] * lever[:, 2, None] - angular[:, 2] * lever[:, 1, None]
+    cross[:, 1] = angular[:, 2] * lever[:, 0, None] - angular[:, 0] * lever[:, 2, None]
+    cross[:, 2] = angular[:, 0] * lever[:, 1, None] - angular[:, 1] * lever[:, 0, None]
+    return np.asarray(jacobians[:, :3, :] + cross, dtype=np.float64)
+
+
+def _compose(
+    plan: _ChainPlan, q: FloatArray, screws: list[tuple[FloatArray, FloatArray]] | None = None
+) -> tuple[FloatArray, FloatArray]:
     """World pose of a frame for a block of samples ``q`` (n, nq): rotations (n,3,3), t (n,3).
+
+    ``screws``, when given, receives per joint of the chain its world axis (3, n) and the world
+    position of its frame origin (3, n), after the joint's motion: what `RobotModel.frame_jacobians`
+    builds the Jacobian from.
 
     Arrays are laid out (3, 3, n): every element of the rotation is a contiguous row over samples,
     so the constant products are BLAS calls ((3, 3) @ (3, n) for each row block) and the joint
@@ -605,9 +688,14 @@ def _compose(plan: _ChainPlan, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         else:
             value = plan.scaling[k] * q[:, plan.q_index[k]] + plan.offset[k]  # mimic: from master
             if kind == "prismatic":
-                t += _apply(W, plan.slide_directions[k], n) * value
+                slide = _apply(W, plan.slide_directions[k], n)
+                t += slide * value
+                if screws is not None:
+                    screws.append((slide, t.copy()))
                 continue
             c, s = np.cos(value), np.sin(value)
+        if screws is not None:  # the joint axis is W's third column, unchanged by Rz(theta)
+            screws.append((W[:, 2, :].copy(), t.copy()))
         # right-multiply by Rz(theta): column 0 <- c b0 + s b1, column 1 <- c b1 - s b0
         b0 = W[:, 0, :].copy()
         b1 = W[:, 1, :]

@@ -448,3 +448,69 @@ def test_continuous_mimic_falls_back_to_pinocchio_per_sample(tmp_path: Path) -> 
         R_ref, t_ref = pinocchio_poses(robot, frame, q)
         np.testing.assert_allclose(R, R_ref, atol=1e-12)
         np.testing.assert_allclose(t, t_ref, atol=1e-12)
+
+
+# ------------------------------------------------------------------------- batch frame Jacobians
+def pinocchio_jacobians(robot: RobotModel, frame: str, q: np.ndarray) -> np.ndarray:
+    """pin.computeFrameJacobian (LOCAL_WORLD_ALIGNED) per sample: the independent reference."""
+    data = robot.model.createData()
+    fid = robot.frame_id(frame)
+    return np.array([pin.computeFrameJacobian(robot.model, data, qi, fid, pin.LOCAL_WORLD_ALIGNED)
+                     for qi in q])
+
+
+def check_jacobians(robot: RobotModel, q: np.ndarray, frames: tuple[str, ...] | None = None) -> None:
+    for frame in frames or robot.frame_names():
+        R, t, J = robot.frame_jacobians(frame, q)
+        R_ref, t_ref = pinocchio_poses(robot, frame, q)
+        np.testing.assert_allclose(R, R_ref, atol=1e-12, err_msg=frame)
+        np.testing.assert_allclose(t, t_ref, atol=1e-12, err_msg=frame)
+        np.testing.assert_allclose(J, pinocchio_jacobians(robot, frame, q), atol=1e-11,
+                                   err_msg=frame)
+
+
+def test_batch_jacobians_equal_pinocchio_for_every_puma_frame(puma: RobotModel) -> None:
+    rng = np.random.default_rng(11)
+    check_jacobians(puma, puma.q_from_joint_values(rng.uniform(-4.0, 4.0, size=(60, 6))))
+
+
+def test_batch_jacobians_equal_pinocchio_with_continuous_prismatic_and_mimic_joints(
+    kinds: RobotModel, tmp_path: Path
+) -> None:
+    q = np.array([pin.randomConfiguration(kinds.model) for _ in range(60)])
+    check_jacobians(kinds, q)
+    (tmp_path / "branches.urdf").write_text(BRANCH_URDF)
+    branches = load_robot("branches.urdf", tmp_path)  # a prismatic mimic, scaled and offset
+    check_jacobians(branches, np.array([pin.randomConfiguration(branches.model) for _ in range(60)]))
+
+
+@pytest.mark.parametrize(("urdf", "frames"), [
+    ("ur_description/urdf/ur5_robot.urdf", ("forearm_link", "wrist_3_link", "tool0")),
+    ("panda_description/urdf/panda.urdf", ("panda_link4", "panda_link7", "panda_leftfinger",
+                                           "panda_rightfinger")),
+])
+def test_batch_jacobians_equal_pinocchio_on_example_robot_data(
+    example_robot_data: Path, urdf: str, frames: tuple[str, ...]
+) -> None:
+    robot = load_robot(str(example_robot_data / urdf), example_robot_data)
+    q = np.array([pin.randomConfiguration(robot.model) for _ in range(40)])
+    check_jacobians(robot, q, frames)
+
+
+def test_point_jacobian_is_the_derivative_of_the_point(puma: RobotModel) -> None:
+    from lcest.robot import point_jacobian
+
+    rng = np.random.default_rng(12)
+    values = rng.uniform(-2.0, 2.0, size=(30, 6))
+    offset = np.array([0.06, -0.045, 0.3])  # a link-3 point off the frame origin
+    R, t, J = puma.frame_jacobians("link3", puma.q_from_joint_values(values))
+    moving = point_jacobian(J, t, np.einsum("nab,b->na", R, offset) + t)
+    step = 1e-6
+    for joint in range(6):
+        shifted = values.copy()
+        shifted[:, joint] += step
+        R_plus, t_plus = puma.frame_poses("link3", puma.q_from_joint_values(shifted))
+        shifted[:, joint] -= 2 * step
+        R_minus, t_minus = puma.frame_poses("link3", puma.q_from_joint_values(shifted))
+        slope = (np.einsum("nab,b->na", R_plus - R_minus, offset) + t_plus - t_minus) / (2 * step)
+        np.testing.assert_allclose(moving[:, :, joint], slope, atol=1e-8)
