@@ -224,6 +224,7 @@ def contact_estimate(
     geometry_covariance: FloatArray | None = None,
     joint_offsets_propagated: bool = False,
     spread_needed: float | None = None,
+    bound: FloatArray | None = None,
 ) -> ContactEstimate:
     """The `ContactEstimate` of ``spec`` from a solver's covariances and identifiability checks.
 
@@ -239,7 +240,9 @@ def contact_estimate(
     ``J_g Sigma_g J_g^T`` with ``spec``'s `lcest.geometry_std.geometry_uncertainty`); it joins
     ``covariance`` (not ``isotropic``, the paper's noise-only formula).  The verdict does not
     depend on it.  ``joint_offsets_propagated``: whether it includes the calibrated joint offsets
-    the geometry lists (if any); if not, the result says so.
+    the geometry lists (if any); if not, the result says so.  ``bound``: the Cramer-Rao bound of
+    the parameters for joint noise alone (the inverse Fisher information of the weighted closed
+    form, `lcest.weights`), None when not computed.
     """
     geometry = geometry_part(spec, geometry_covariance, joint_offsets_propagated)
     if geometry.covariance is not None:
@@ -249,6 +252,8 @@ def contact_estimate(
     if covariance_geometry is not None:
         covariance_geometry, _ = mark_undetermined(covariance_geometry, weak)
     isotropic, _ = mark_undetermined(isotropic, weak)
+    if bound is not None:
+        bound, _ = mark_undetermined(bound, weak)
     if weak_direction is None:
         weak_direction = canonical_sign(spread.vectors[:, 0])
     return ContactEstimate(
@@ -277,6 +282,7 @@ def contact_estimate(
         converged=converged,
         iterations=iterations,
         covariance_isotropic=isotropic,
+        covariance_bound=bound,
         message=message,
         bias=bias,
         bias_corrected=bias_corrected,

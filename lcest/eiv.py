@@ -43,6 +43,7 @@ Units: ``sigma_q`` in rad (revolute) and m (prismatic); positions world frame, m
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -246,16 +247,37 @@ def point_bias(
     motion: LinkMotion,
     *,
     step: float = JOINT_STEP,
+    gradient: Callable[[FloatArray], FloatArray] | None = None,
 ) -> PointBias:
     """The errors-in-variables bias of the environment point ``point`` (world, metres).
 
     ``normal_inverse`` is the (pseudo-)inverse of the normal matrix ``S`` over all ``samples``;
     ``reservoir`` a thinned subset of their pinocchio configurations, each with its predecessor.
+
+    ``gradient`` maps configurations (m, nq) to the per-sample gradient of the estimating
+    equation (m, 3); None: the unweighted ``g_i = J_i^T r_i``.  The weighted closed form
+    (`lcest.linear`, weights ``W_i(q)`` from the joint noise, `lcest.weights`) solves
+    ``sum_i W_i(q_i) (p - A_i(q_i)) = 0``; with ``g_i(q) = W_i(q) (p - A_i(q))`` the same
+    second-order expansion holds,
+
+        E[g_i(p_0)] = 1/2 sum_k sigma_k^2 d^2 g_i / d q_k^2
+                    = 1/2 sum_k sigma_k^2 (W'' r + 2 W' r' + W r'')_k,
+
+    with ``H = sum W_i`` (``normal_inverse`` its inverse): ``bias = -H^-1 sum_i E[g_i]``.  Beside
+    the curvature of the residual (``W r''``, the unweighted term reweighted) it has the
+    correlation of a sample's weight with its own residual (``2 W' r'``: a weight evaluated at the
+    noisy configuration); ``W'' r`` vanishes at the true point to this order.  The weights also
+    depend on the environment point through the link point, but they are evaluated at the
+    estimate from the samples before their epoch (`lcest.linear.WEIGHT_EPOCH`), independent of
+    the samples they weigh, so that adds no term.  The second differences of ``g_i`` in each joint
+    are taken numerically, as for the unweighted form (docs/efficiency.md derives it in full).
     """
     previous, configurations = reservoir.pairs()
     kept = len(configurations)
     rot, trans = motion.poses(configurations)
     g0, r0 = point_residuals(shape, rot, trans, point)
+    if gradient is not None:
+        g0 = gradient(configurations)
     _, r_before = point_residuals(shape, *motion.poses(previous), point)
     curvature = np.zeros((2, kept, 3))  # per kind and sample sum_k d^2 g / d q_k^2
     sensitivity = np.zeros((kept, 2))  # per sample and kind sum_k |d r / d q_k|^2
@@ -265,6 +287,9 @@ def point_bias(
         kind = 0 if turns_link(plus[0], minus[0], step) else 1
         g_plus, r_plus = point_residuals(shape, *plus, point)
         g_minus, r_minus = point_residuals(shape, *minus, point)
+        if gradient is not None:
+            g_plus = gradient(motion.shifted_configurations(configurations, joint, step))
+            g_minus = gradient(motion.shifted_configurations(configurations, joint, -step))
         curve, sense = second_difference(g0, g_plus, g_minus, r_plus, r_minus, step)
         curvature[kind] += curve
         sensitivity[:, kind] += sense

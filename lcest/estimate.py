@@ -65,6 +65,10 @@ class EstimateOptions:
         return None if self.joint_noise is None else JointNoiseStd.from_deg_mm(self.joint_noise)
     # estimate --force: the joint torques and force error per contact (lcest.impact)
     impact: ImpactRequest | None = None
+    # the efficient closed form (lcest.weights): environment points and planes weighted by each
+    # sample's residual covariance from joint noise, with the Cramer-Rao bound (crlb_std);
+    # False: the paper's unweighted closed form (as before; the benchmark's baseline)
+    weighted: bool = True
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -102,8 +106,16 @@ def feed_accumulator(
     The one way poses reach the running sums, for the whole-log and the streamed estimate
     alike: with the default ``chunk`` (= the reading chunk) both sum the same blocks."""
     robot = geometry.require_robot()
+    weighted = accumulator.weighted
     for start in range(0, len(q), chunk):
         block = q[start:start + chunk]
+        if weighted:  # the efficient closed form weighs each sample by its residual covariance
+            rotations, translations, jacobians = robot.frame_jacobians(contact.link, block)
+            accumulator.update(
+                rotations, translations, configurations=block if with_configurations else None,
+                jacobians=jacobians, joint_kinds=robot.joint_kinds,
+            )
+            continue
         rotations, translations = robot.frame_poses(contact.link, block)
         accumulator.update(
             rotations, translations, configurations=block if with_configurations else None
@@ -221,7 +233,8 @@ def estimate_joint_log(
         try:
             if is_linear(contact) and options.loss == "linear" and not options.keep_residuals:
                 # The closed forms need only running sums: stream the poses through them.
-                accumulator = LinearAccumulator(contact)
+                accumulator = LinearAccumulator(contact, joint_noise=options.stated_joint_noise,
+                                                weighted=options.weighted)
                 feed_accumulator(
                     accumulator, q, geometry, contact, with_configurations=True
                 )
@@ -358,7 +371,8 @@ def _estimate_streaming(
     from lcest.linear import LinearAccumulator
 
     geometry.require_robot()  # load the model before the first chunk
-    accumulators = [LinearAccumulator(contact) for contact in contacts]
+    accumulators = [LinearAccumulator(contact, joint_noise=options.stated_joint_noise,
+                                      weighted=options.weighted) for contact in contacts]
     first_ns: int | None = None
     last: JointLog | None = None
     low: NDArray[np.float64] | None = None

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +52,7 @@ from lcest.common import (
     transform_points,
 )
 from lcest.eiv import SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
+from lcest.jointnoise import JointNoise
 from lcest.errors import SolverError
 from lcest.geometry_std import (
     first_order_jacobian,
@@ -61,9 +63,23 @@ from lcest.geometry_std import (
 from lcest.jointlog import CHUNK_SAMPLES
 from lcest.motion import LinkMotion
 from lcest.pairs import LINEAR_PAIRS, pair_names
-from lcest.residuals import components
+from lcest.residuals import components, point_residuals
 from lcest.results import ContactEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Shape, Sphere, canonical_sign
+from lcest.weights import (
+    ResidualSubspace,
+    fit_joint_noise,
+    information_weights,
+    joint_variances,
+    plane_subspace,
+    point_subspace,
+    residual_covariances,
+    residual_jacobians,
+    world_weights,
+)
+
+if TYPE_CHECKING:
+    from lcest.fit import JointNoiseStd
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +93,14 @@ NO_BIAS_FOR_ENVIRONMENT = (
     "the std understates the error"
 )
 NO_BIAS_UNDETERMINED = "errors-in-variables bias not estimated: the contact is not identifiable"
+
+#: Samples per weighting epoch of the efficient (weighted) closed form: the samples of epoch e
+#: (indices ``[e E, (e + 1) E)``) are weighted at the estimate from the samples before it, the
+#: first epoch at its own unweighted estimate (kept in memory until it is complete).  Fixed by
+#: sample index, never by how the samples arrive, so chunked and whole-log sums are the same.
+WEIGHT_EPOCH = CHUNK_SAMPLES
+#: Environments whose closed form is weighted by the residual covariance (`lcest.weights`).
+WEIGHTED_ENVIRONMENTS = ("point", "plane")
 
 
 def _pair_index(dim: int) -> tuple[list[tuple[int, int]], NDArray[np.intp]]:
@@ -152,6 +176,97 @@ def plane_normal_side(normal: FloatArray, centroid: FloatArray, link_origin: Flo
 
 
 # ----------------------------------------------------------------------------------------------
+# The efficient (weighted) closed forms
+
+
+@dataclass
+class WeightedPointSums:
+    """Running sums of the weighted environment-point closed form (shifted world frame).
+
+    Each sample contributes its world weight ``W_i`` (3 x 3, 1/m^2, zero outside the residual's
+    subspace: `lcest.weights.world_weights`) and its shape's reference point ``A_i``: the
+    estimating equation is ``sum_i W_i (p - A_i) = 0``, so ``S = sum W_i`` (also the Fisher
+    information: the Cramer-Rao bound is ``S^-1``), ``b = sum W_i A_i``; the sandwich meat
+    ``sum (W_i p - g_i)(W_i p - g_i)^T`` with ``g_i = W_i A_i`` comes from the sums of the unique
+    entries of ``W_i`` and their products, as the unweighted face's from its normals.
+    """
+
+    S: FloatArray
+    b: FloatArray
+    c: float
+    v4: FloatArray  # sum w6 w6^T, w6 the unique entries of W
+    vg: FloatArray  # sum w6 g^T
+    gg: FloatArray  # sum g g^T
+
+    @classmethod
+    def empty(cls) -> WeightedPointSums:
+        return cls(np.zeros((3, 3)), np.zeros(3), 0.0, np.zeros((6, 6)), np.zeros((6, 3)),
+                   np.zeros((3, 3)))
+
+    def add(self, weights: FloatArray, anchors: FloatArray) -> None:
+        """Add samples: world weights (n, 3, 3) and reference points (n, 3)."""
+        g = np.einsum("nab,nb->na", weights, anchors)
+        w6 = np.column_stack([weights[:, j, k] for j, k in _PAIRS3])
+        self.S += column_sums(weights.reshape(len(weights), 9)).reshape(3, 3)
+        self.b += column_sums(g)
+        self.c += float(np.einsum("na,na->", anchors, g))
+        self.v4 += w6.T @ w6
+        self.vg += w6.T @ g
+        self.gg += g.T @ g
+
+    def plus(self, other: WeightedPointSums) -> WeightedPointSums:
+        return WeightedPointSums(self.S + other.S, self.b + other.b, self.c + other.c,
+                                 self.v4 + other.v4, self.vg + other.vg, self.gg + other.gg)
+
+    def meat(self, p: FloatArray) -> FloatArray:
+        """``sum (W_i p - g_i)(W_i p - g_i)^T`` at ``p`` (shifted world frame)."""
+        QQ = self.v4[_INDEX3[:, :, None, None], _INDEX3[None, None, :, :]]
+        Qg = self.vg[_INDEX3]
+        cross = np.einsum("ajb,j->ab", Qg, p)
+        return np.asarray(np.einsum("ajbk,j,k->ab", QQ, p, p) - cross - cross.T + self.gg,
+                          dtype=np.float64)
+
+
+@dataclass
+class WeightedMoments:
+    """Running moments of the weighted plane fit: ``sum w x x^T`` and ``sum w^2 x(x)x(x)x(x)x``
+    of homogeneous swept points ``x = (X, 1)`` with ``w_i = 1 / sigma_i^2`` (1/m^2)."""
+
+    m2: FloatArray  # 10 unique products
+    m4: FloatArray  # (10, 10)
+
+    @classmethod
+    def empty(cls) -> WeightedMoments:
+        return cls(np.zeros(10), np.zeros((10, 10)))
+
+    def add(self, points: FloatArray, w: FloatArray) -> None:
+        products = _products(np.hstack([points, np.ones((len(points), 1))]), _PAIRS4)
+        self.m2 += w @ products
+        self.m4 += (products * (w * w)[:, None]).T @ products
+
+    def plus(self, other: WeightedMoments) -> WeightedMoments:
+        return WeightedMoments(self.m2 + other.m2, self.m4 + other.m4)
+
+    @property
+    def moment2(self) -> FloatArray:
+        return self.m2[_INDEX4]
+
+    @property
+    def moment4(self) -> FloatArray:
+        return self.m4[_INDEX4[:, :, None, None], _INDEX4[None, None, :, :]]
+
+
+@dataclass(frozen=True)
+class ChunkKinematics:
+    """One chunk's link poses (shifted world frame) and frame Jacobians (n, 6, nv), kept while
+    the first weighting epoch fills."""
+
+    rotations: FloatArray
+    shifted: FloatArray
+    jacobians: FloatArray
+
+
+# ----------------------------------------------------------------------------------------------
 # The accumulator
 
 
@@ -159,11 +274,17 @@ class LinearAccumulator:
     """Running sums for one linear shape/environment pair; constant memory, any chunk size.
 
     ``update`` takes link poses (world frame, metres) and optional per-sample weights (the robust
-    loss uses them: bread sums are weighted by ``w``, meat sums by ``w^2``).  ``estimate`` solves
+    loss uses them: bread sums are weighted by ``w``, meat sums by ``w^2``).  With the link's
+    frame Jacobians as well, an environment point or plane is solved by the efficient weighted
+    closed form (`WeightedPointSums`, `WeightedMoments`; ``weighted=False``: the paper's
+    unweighted one); ``joint_noise`` (stated stds) then replaces the noise fitted to the first
+    `WEIGHT_EPOCH` samples.  ``estimate`` solves
     from the sums alone, so chunked accumulation equals one batch solve up to rounding.
     """
 
-    def __init__(self, spec: ContactSpec) -> None:
+    def __init__(
+        self, spec: ContactSpec, *, joint_noise: JointNoiseStd | None = None, weighted: bool = True
+    ) -> None:
         if not is_linear(spec):
             raise SolverError(
                 None,
@@ -217,11 +338,30 @@ class LinearAccumulator:
         self._last_point: FloatArray | None = None
         self._steps = np.zeros((3, 3))  # sum of d d^T, d = x_i - x_(i-1)
         self._step_count = 0
+        # the efficient closed form (lcest.weights): sums weighted by each sample's residual
+        # covariance, kept while every chunk comes with its frame Jacobians; the first
+        # WEIGHT_EPOCH samples wait in memory for their own unweighted estimate and noise fit
+        self._stated_noise = joint_noise
+        self._weighting = weighted and spec.environment in WEIGHTED_ENVIRONMENTS
+        self._joint_kinds: tuple[str, ...] = ()
+        self._pending: list[ChunkKinematics] = []
+        self._variances: FloatArray | None = None  # Sigma_q diagonal, fixed by the first epoch
+        self._bound_known = False
+        self._point_sums = WeightedPointSums.empty()
+        self._plane_sums = WeightedMoments.empty()
+        self._reference: FloatArray | None = None  # the current epoch's point or plane normal
+        self._reference_epoch = -1
 
     @property
     def count(self) -> int:
         """Samples accumulated so far."""
         return self._count
+
+    @property
+    def weighted(self) -> bool:
+        """Whether the closed form is still weighted by the residual covariance (an environment
+        point or plane, every chunk so far with its frame Jacobians and without sample weights)."""
+        return self._weighting
 
     @property
     def reservoir(self) -> SampleReservoir | None:
@@ -236,15 +376,155 @@ class LinearAccumulator:
         weights: FloatArray | None = None,
         *,
         configurations: FloatArray | None = None,
+        jacobians: FloatArray | None = None,
+        joint_kinds: tuple[str, ...] = (),
     ) -> None:
         """Add a chunk of link poses (rotations (n, 3, 3), translations (n, 3), world, metres).
 
         ``configurations`` (n, nq): the pinocchio configurations the poses came from.  Given with
         every chunk (and no weights), a bounded reservoir of them lets `estimate` correct the
         errors-in-variables bias of an environment point.
+
+        ``jacobians`` (n, 6, nv): the link's frame Jacobians at those configurations
+        (`lcest.robot.RobotModel.frame_jacobians`), ``joint_kinds`` the kind of each velocity
+        column (`RobotModel.joint_kinds`).  Given with every chunk (and no weights), an
+        environment point or plane is solved by the efficient closed form: each sample weighted
+        by the inverse of its residual covariance from joint noise (`lcest.weights`), the samples
+        of each `WEIGHT_EPOCH` at the estimate from the samples before it (the first epoch at its
+        own unweighted estimate), and the Cramer-Rao bound is reported beside the std.
         """
         rot, trans = validate_poses(rotations, translations)
-        self._add(rot, trans, weights, configurations)
+        if jacobians is None or weights is not None or not self._weighting:
+            self._weighting = False
+            self._pending = []
+            self._add(rot, trans, weights, configurations)
+            return
+        jac = np.asarray(jacobians, dtype=np.float64)
+        if jac.ndim != 3 or jac.shape[:2] != (len(rot), 6) or jac.shape[2] != len(joint_kinds):
+            raise SolverError(None, f"frame Jacobians must be ({len(rot)}, 6, {len(joint_kinds)}) "
+                                    f"(one column per joint kind given); got {jac.shape}")
+        self._joint_kinds = tuple(joint_kinds)
+        start = 0
+        while start < len(rot):  # pieces that never straddle a weighting epoch
+            stop = min(len(rot), start + WEIGHT_EPOCH - self._count % WEIGHT_EPOCH)
+            piece = slice(start, stop)
+            self._add(rot[piece], trans[piece], None,
+                      None if configurations is None else configurations[piece])
+            self._weigh(rot[piece], trans[piece], jac[piece])
+            start = stop
+
+    # -------------------------------------------------------------- the efficient closed form
+    def _weigh(self, rot: FloatArray, trans: FloatArray, jac: FloatArray) -> None:
+        """Add a piece of one epoch (already in the unweighted sums) to the weighted sums."""
+        assert self._origin is not None
+        chunk = ChunkKinematics(rot, trans - self._origin, jac)
+        if self._variances is None:  # the first epoch waits until it is complete
+            self._pending.append(chunk)
+            if self._count >= WEIGHT_EPOCH:
+                self._point_sums, self._plane_sums, self._variances, self._bound_known = (
+                    self._first_epoch())
+                self._pending = []
+            return
+        epoch = (self._count - 1) // WEIGHT_EPOCH
+        if epoch != self._reference_epoch:
+            self._reference = self._weighted_reference(self._point_sums, self._plane_sums)
+            self._reference_epoch = epoch
+        assert self._reference is not None
+        self._add_weighted(chunk, self._reference, self._variances, self._point_sums,
+                           self._plane_sums)
+
+    def _first_epoch(self) -> tuple[WeightedPointSums, WeightedMoments, FloatArray, bool]:
+        """The weighted sums of the pending first epoch, weighted at its unweighted estimate,
+        the joint variances (stated, or fitted to its successive residual differences) and
+        whether they describe real noise (False: none found, the weights are relative only)."""
+        chunk = ChunkKinematics(
+            np.concatenate([c.rotations for c in self._pending]),
+            np.concatenate([c.shifted for c in self._pending]),
+            np.concatenate([c.jacobians for c in self._pending]),
+        )
+        if self._swept:
+            _, scatter = self._centroid_scatter()
+            reference = np.linalg.eigh(scatter)[1][:, 0]
+        else:
+            reference = pseudo_inverse(self._S) @ self._b
+        variances, known = self._joint_variances(chunk, reference)
+        point_sums, plane_sums = WeightedPointSums.empty(), WeightedMoments.empty()
+        self._add_weighted(chunk, reference, variances, point_sums, plane_sums)
+        return point_sums, plane_sums, variances, known
+
+    def _joint_variances(self, chunk: ChunkKinematics, reference: FloatArray) -> tuple[FloatArray, bool]:
+        kinds = self._joint_kinds
+        if self._stated_noise is not None:
+            stated = self._stated_noise
+            return joint_variances(kinds, stated.revolute**2, stated.prismatic**2), True
+        subspace = self._subspace(chunk, reference)
+        g = residual_jacobians(subspace, chunk.jacobians, chunk.shifted)
+        if self._swept:
+            heights = subspace.link_points @ reference
+            residuals = (heights - heights.mean())[:, None]
+        else:
+            residuals = point_residuals(self.spec.shape, chunk.rotations, chunk.shifted, reference)[1]
+        noise: JointNoise = fit_joint_noise(residuals, g, kinds)
+        variances = joint_variances(kinds, noise.revolute, noise.prismatic)
+        if not np.any(variances > 0.0):  # no noise seen: equal weights per kind, no bound
+            return joint_variances(kinds, 1.0, 1.0), False
+        return variances, True
+
+    def _subspace(self, chunk: ChunkKinematics, reference: FloatArray) -> ResidualSubspace:
+        if self._swept:
+            return plane_subspace(self.spec.shape, chunk.rotations, chunk.shifted, reference)
+        return point_subspace(self.spec.shape, chunk.rotations, chunk.shifted, reference)
+
+    def _add_weighted(
+        self, chunk: ChunkKinematics, reference: FloatArray, variances: FloatArray,
+        point_sums: WeightedPointSums, plane_sums: WeightedMoments,
+    ) -> None:
+        subspace = self._subspace(chunk, reference)
+        g = residual_jacobians(subspace, chunk.jacobians, chunk.shifted)
+        weights = information_weights(residual_covariances(g, variances))
+        if self._swept:
+            plane_sums.add(subspace.link_points, weights[:, 0, 0])
+        else:
+            # W_i (p - X_i) = W_i (p - A_i): the link point differs from the shape's reference
+            # point only outside the residual's subspace
+            point_sums.add(world_weights(subspace, weights), subspace.link_points)
+
+    def _weighted_reference(self, point_sums: WeightedPointSums, plane_sums: WeightedMoments) -> FloatArray:
+        """The estimate (shifted point, or plane normal) from weighted sums."""
+        if not self._swept:
+            return np.asarray(pseudo_inverse(point_sums.S) @ point_sums.b, dtype=np.float64)
+        moment = plane_sums.moment2
+        centroid = moment[:3, 3] / moment[3, 3]
+        scatter = moment[:3, :3] / moment[3, 3] - np.outer(centroid, centroid)
+        return np.asarray(np.linalg.eigh(0.5 * (scatter + scatter.T))[1][:, 0], dtype=np.float64)
+
+    def _weighted_totals(self) -> tuple[WeightedPointSums, WeightedMoments, FloatArray, bool] | None:
+        """The weighted sums over every sample so far (the pending first epoch weighted at its
+        own estimate, without committing it), the joint variances and whether the bound holds;
+        None when the closed form is not weighted."""
+        if not self._weighting or self._count == 0 or (self._variances is None and not self._pending):
+            return None
+        if self._variances is None:
+            return self._first_epoch()
+        return self._point_sums, self._plane_sums, self._variances, self._bound_known
+
+    def weighted_gradient(
+        self, motion: LinkMotion, point: FloatArray, variances: FloatArray
+    ) -> Callable[[FloatArray], FloatArray]:
+        """Per sample the weighted closed form's gradient ``W_i(q) (p - A_i(q))`` (m, 3) at
+        configurations q (m, nq), ``point`` world metres: what `lcest.eiv.point_bias`
+        differentiates for the weighted estimating equation."""
+        shape = self.spec.shape
+
+        def gradient(q: FloatArray) -> FloatArray:
+            rot, trans, jac = motion.robot.frame_jacobians(motion.link, q)
+            subspace = point_subspace(shape, rot, trans, point)
+            g = residual_jacobians(subspace, jac, trans)
+            world = world_weights(subspace, information_weights(residual_covariances(g, variances)))
+            return np.asarray(np.einsum("nab,nb->na", world, point - subspace.link_points),
+                              dtype=np.float64)
+
+        return gradient
 
     def _add(
         self,
@@ -549,15 +829,31 @@ class LinearAccumulator:
         assert origin is not None
         check_samples(n, 3, spec.name)
         S_inv = pseudo_inverse(self._S)
-        p = S_inv @ self._b
+        weighted = self._weighted_totals()
+        bound: FloatArray | None = None
+        gradient: Callable[[FloatArray], FloatArray] | None = None
+        if weighted is None:
+            p = S_inv @ self._b
+            bias_inverse = S_inv
+        else:
+            # the efficient closed form: bread and Fisher information sum W_i
+            sums, _, variances, known = weighted
+            bias_inverse = pseudo_inverse(sums.S)
+            p = bias_inverse @ sums.b
+            bound = bias_inverse if known else None
         sse0 = max(float(self._c0 - 2.0 * p @ self._b0 + p @ self._S0 @ p), 0.0)
         sse_w = max(float(self._c - 2.0 * p @ self._b + p @ self._S @ p), 0.0)
         k = components(spec.shape.type, "point")
         sigma_used, source = resolve_sigma(sigma, sse_w, k * self._weight - 3, k * self._weight, spec.name)
-        QQ, Qg = self._meat_terms()
-        cross = np.einsum("ajb,j->ab", Qg, p)
-        meat = np.einsum("ajbk,j,k->ab", QQ, p, p) - cross - cross.T + self._gg
-        covariance = sandwich(S_inv, meat, n, 3)
+        if weighted is None:
+            QQ, Qg = self._meat_terms()
+            cross = np.einsum("ajb,j->ab", Qg, p)
+            meat = np.einsum("ajbk,j,k->ab", QQ, p, p) - cross - cross.T + self._gg
+            covariance = sandwich(S_inv, meat, n, 3)
+        else:
+            covariance = sandwich(bias_inverse, weighted[0].meat(p), n, 3)
+            if motion is not None:
+                gradient = self.weighted_gradient(motion, p + origin, weighted[2])
         isotropic = sigma_used**2 * S_inv
         spread = Spread.of(self._S, self._weight)
 
@@ -573,7 +869,8 @@ class LinearAccumulator:
         note = NO_BIAS_UNDETERMINED if weak else NO_JOINT_VALUES
         if not weak and motion is not None and self._reservoir is not None and len(self._reservoir):
             # errors-in-variables correction; its own uncertainty joins both covariances
-            found = point_bias(spec.shape, p + origin, S_inv, n, self._reservoir, motion)
+            found = point_bias(spec.shape, p + origin, bias_inverse, n, self._reservoir, motion,
+                               gradient=gradient)
             note = describe_bias(found, np.sqrt(np.clip(np.diag(covariance), 0.0, None)))
             p = p - found.bias
             covariance = covariance + found.covariance
@@ -609,6 +906,7 @@ class LinearAccumulator:
             bias_note=note,
             geometry_covariance=geometry_term,
             joint_offsets_propagated=offsets_propagated,
+            bound=bound,
         )
 
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
@@ -640,7 +938,15 @@ class LinearAccumulator:
         spec, n, origin = self.spec, self._count, self._origin
         assert origin is not None
         check_samples(n, 3, spec.name)
-        centroid, scatter = self._centroid_scatter()
+        weighted = self._weighted_totals()
+        if weighted is None:
+            moment2, moment4 = self._moment2, self._moment4
+            centroid, scatter = self._centroid_scatter()
+        else:  # the efficient fit: every swept point weighted by 1 / its height variance
+            moment2, moment4 = weighted[1].moment2, weighted[1].moment4
+            centroid = moment2[:3, 3] / moment2[3, 3]
+            scatter = moment2[:3, :3] / moment2[3, 3] - np.outer(centroid, centroid)
+            scatter = 0.5 * (scatter + scatter.T)
         values, vectors = np.linalg.eigh(scatter)
         link_origin = self._link_origin / n
         normal = plane_normal_side(vectors[:, 0], centroid, link_origin)
@@ -657,7 +963,7 @@ class LinearAccumulator:
         sigma_used, source = resolve_sigma(sigma, sse_w, self._weight - 3, self._weight, spec.name)
         # parameters (tilt_1, tilt_2, offset): d = x.residual + a x.form_1 + b x.form_2 - offset
         jac_forms = np.array([form_1, form_2, -unit_form])
-        bread = jac_forms @ self._moment2 @ jac_forms.T
+        bread = jac_forms @ moment2 @ jac_forms.T
         score_forms = np.array(
             [
                 np.outer(form_1, residual_form),
@@ -665,12 +971,18 @@ class LinearAccumulator:
                 -np.outer(residual_form, unit_form),
             ]
         )
-        meat = np.einsum("ajk,blm,jklm->ab", score_forms, score_forms, self._moment4)
+        meat = np.einsum("ajk,blm,jklm->ab", score_forms, score_forms, moment4)
         bread_inv = pseudo_inverse(bread)
         covariance = sandwich(bread_inv, meat, n, 3)
-        isotropic = sigma_used**2 * bread_inv
-        spread = Spread.of(bread, self._weight)
+        # the verdict reads the motion: the unweighted moments' spread, weighted or not
+        plain_bread = jac_forms @ self._moment2 @ jac_forms.T
+        isotropic = sigma_used**2 * pseudo_inverse(plain_bread)
+        spread = Spread.of(plain_bread, self._weight)
+        # with weights 1/sigma_i^2 the weighted bread is the Fisher information itself
+        bound = bread_inv if weighted is not None and weighted[3] else None
 
+        if weighted is not None:  # the verdict reads the motion: the unweighted spread
+            values = np.linalg.eigvalsh(self._centroid_scatter()[1])
         in_plane = np.sqrt(np.clip(values[1:], 0.0, None))[::-1]  # rms along axis_1, axis_2
         needed = spread_needed(self._jitter(normal))
         what = "sphere centres" if radius else "swept points"
@@ -709,6 +1021,7 @@ class LinearAccumulator:
                 lambda shape: self._plane_from_sums(shape, normal, (axis_1, axis_2), centroid, radius)
             ),
             spread_needed=needed,
+            bound=bound,
         )
 
     def _estimate_line(self, sigma: float | None) -> ContactEstimate:
@@ -820,6 +1133,7 @@ def accumulate(
     samples (validated once)."""
     rot, trans = validate_poses(rotations, translations)
     acc = LinearAccumulator(spec)
+    acc._weighting = False  # poses alone: no Jacobians to weigh them with
     for start in range(0, len(rot), CHUNK_SAMPLES):
         stop = start + CHUNK_SAMPLES
         acc._add(rot[start:stop], trans[start:stop], None if weights is None else weights[start:stop])

@@ -92,6 +92,13 @@ class LinkMotion:
         """World rotations (n, 3, 3) and translations (n, 3) of the link."""
         return JointMotion(self.robot, q=q).poses(self.link)
 
+    def shifted_configurations(self, q: FloatArray, joint: int, step: float) -> FloatArray:
+        """Configurations ``q`` (n, nq) with joint ``joint`` (column of ``robot.joint_names``)
+        ``step`` higher (rad or m)."""
+        values = JointMotion(self.robot, q=q).values.copy()
+        values[:, joint] += step
+        return self.robot.q_from_joint_values(values)
+
     def shifted_poses(self, q: FloatArray, joint: int, step: float) -> tuple[FloatArray, FloatArray]:
         """`poses` with joint ``joint`` (column of ``robot.joint_names``) ``step`` higher."""
         return JointMotion(self.robot, q=q).poses(self.link, {self.robot.joint_names[joint]: step})

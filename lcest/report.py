@@ -126,6 +126,9 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if contact.plane is not None or contact.line is not None:
         lines.append(f"    std           "
                      f"{parameter_std_text(contact.parameter_names, contact.std)}")
+    bound = bound_words(contact)
+    if bound is not None:
+        lines.append(f"    bound         {bound} (Cramer-Rao, joint noise only)")
     lines.extend(_geometry_lines(contact))
     lines.append(
         f"    residual      rms distance {units.mm(contact.rms_residual)}, sigma "
@@ -148,6 +151,13 @@ def format_contact(contact: ContactEstimate) -> list[str]:
     if contact.impact is not None:
         lines.extend(contact.impact.lines())
     return lines
+
+
+def bound_words(contact: ContactEstimate) -> str | None:
+    """The Cramer-Rao bound on the std (``crlb_std``) in the std's words, e.g. ``x 0.050 mm,
+    y 0.028 mm, z 0.0096 mm``; None when it was not computed."""
+    bound = contact.crlb_std
+    return None if bound is None else _std_words(contact, bound)
 
 
 def _std_words(contact: ContactEstimate, stds: Any) -> str:

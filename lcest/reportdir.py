@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lcest import units
-from lcest.report import parameter_std_text, weak_parts
+from lcest.report import bound_words, parameter_std_text, weak_parts
 from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
@@ -236,6 +236,9 @@ def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...
         std = parameter_std_text(contact.parameter_names, contact.std)
     else:
         where, std = "n/a", "n/a"
+    bound = bound_words(contact)
+    if bound is not None and std != "n/a":
+        std += f" (bound {bound})"
     verdict = ("yes" if contact.identifiable else "NO") + (
         "" if contact.converged else " (did not converge)")
     return (
@@ -252,7 +255,7 @@ def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...
 
 
 ESTIMATE_HEADERS = ("log", "contact", "shape / environment", "estimate (world)",
-                    "std (point: per world axis; plane, line: offsets and tilts)", "rms residual", "samples",
+                    "std (point: per world axis; plane, line: offsets and tilts; bound: Cramer-Rao, joint noise only)", "rms residual", "samples",
                     "identifiable")
 
 

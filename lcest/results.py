@@ -59,6 +59,10 @@ class ContactEstimate:
     converged: bool = True
     iterations: int = 0
     covariance_isotropic: FloatArray | None = None  # sigma^2 (J^T J)^-1, for comparison
+    # the Cramer-Rao bound of the parameters (units of ``covariance``) for the joint noise alone
+    # (the inverse Fisher information sum M_i^T Sigma_i^-1 M_i, lcest.weights); None when the
+    # estimate was not weighted by the residual covariance
+    covariance_bound: FloatArray | None = None
     residuals: FloatArray | None = None  # signed per-sample distances (m), when kept
     message: str = ""
     # errors-in-variables bias (joint noise through the kinematics, see lcest.eiv): the estimated
@@ -97,6 +101,17 @@ class ContactEstimate:
         return np.where(np.isfinite(self.std), part, np.inf)
 
     @property
+    def crlb_std(self) -> FloatArray | None:
+        """The Cramer-Rao bound on the std (units of ``std``): joint noise only, without the
+        geometry term or the bias correction's uncertainty; infinite wherever ``std`` is, None
+        when not computed."""
+        if self.covariance_bound is None:
+            return None
+        with np.errstate(invalid="ignore"):
+            part = np.sqrt(np.clip(np.diag(self.covariance_bound), 0.0, None))
+        return np.where(np.isfinite(self.std), part, np.inf)
+
+    @property
     def std_noise(self) -> FloatArray:
         """The std without the geometry term: joint noise and the bias correction's own
         uncertainty (units of ``std``), infinite wherever ``std`` is."""
@@ -125,6 +140,7 @@ class ContactEstimate:
             {
                 "covariance": _list(self.covariance),
                 "std": _list(self.std),
+                "crlb_std": None if self.crlb_std is None else _list(self.crlb_std),
                 "std_noise": _list(self.std_noise),
                 "std_geometry": _list(self.std_geometry),
                 "geometry_uncertainty": self.geometry_uncertainty,

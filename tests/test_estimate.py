@@ -162,7 +162,8 @@ def test_streamed_closed_form_equals_batch_solve(puma):
     contact = true_geometry.contacts[0]
     batch = solve_contact(contact, *link_poses(joint_log, true_geometry, contact))
     q = true_geometry.require_robot().configurations(joint_log, true_geometry.joint_names)
-    accumulator = LinearAccumulator(contact)
+    # the unweighted closed form, as solve_contact solves it (the weighted one is not)
+    accumulator = LinearAccumulator(contact, weighted=False)
     feed_accumulator(accumulator, q, true_geometry, contact, with_configurations=False, chunk=97)
     streamed = finish_accumulator(accumulator, true_geometry, contact, None,
                                   EstimateOptions(correct_bias=False))
