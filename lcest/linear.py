@@ -52,7 +52,6 @@ from lcest.common import (
     transform_points,
 )
 from lcest.eiv import SampleReservoir, describe_bias, joint_offset_jacobian, point_bias
-from lcest.jointnoise import JointNoise
 from lcest.errors import SolverError
 from lcest.geometry_std import (
     first_order_jacobian,
@@ -61,6 +60,7 @@ from lcest.geometry_std import (
     with_joint_offsets,
 )
 from lcest.jointlog import CHUNK_SAMPLES
+from lcest.jointnoise import JointNoise
 from lcest.motion import LinkMotion
 from lcest.pairs import LINEAR_PAIRS, pair_names
 from lcest.residuals import components, point_residuals
@@ -837,7 +837,7 @@ class LinearAccumulator:
             bias_inverse = S_inv
         else:
             # the efficient closed form: bread and Fisher information sum W_i
-            sums, _, variances, known = weighted
+            sums, _, _, known = weighted
             bias_inverse = pseudo_inverse(sums.S)
             p = bias_inverse @ sums.b
             bound = bias_inverse if known else None

@@ -255,7 +255,8 @@ def contact_row(result: LogEstimate, contact: ContactEstimate) -> tuple[str, ...
 
 
 ESTIMATE_HEADERS = ("log", "contact", "shape / environment", "estimate (world)",
-                    "std (point: per world axis; plane, line: offsets and tilts; bound: Cramer-Rao, joint noise only)", "rms residual", "samples",
+                    "std (point: per world axis; plane, line: offsets and tilts; bound: Cramer-Rao, "
+                    "joint noise only)", "rms residual", "samples",
                     "identifiable")
 
 
