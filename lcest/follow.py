@@ -339,14 +339,16 @@ class OnlineEstimator:
             return
         q = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._pending_samples = [], 0
-        poses = {link: self._robot.frame_poses(link, q) for link in self._links}
-        for link, (rotations, _translations) in poses.items():
+        # with the frame Jacobians, so the accumulators weigh the samples as the batch does
+        kinematics = {link: self._robot.frame_jacobians(link, q) for link in self._links}
+        for link, (rotations, _translations, _jacobians) in kinematics.items():
             self._rotation_sums[link] += column_sums(rotations.reshape(-1, 9)).reshape(3, 3)
         for contact in self.contacts:
-            rotations, translations = poses[contact.link]
+            rotations, translations, jacobians = kinematics[contact.link]
             try:
                 self._accumulators[contact.name].update(
-                    rotations, translations, configurations=q
+                    rotations, translations, configurations=q, jacobians=jacobians,
+                    joint_kinds=self._robot.joint_kinds,
                 )
             except SolverError as exc:
                 raise SolverError(
