@@ -15,7 +15,11 @@ correction as a user gets it.  Per parameter it reports
 Sessions: the five PUMA sample sessions (sample_logs/puma_truth.yaml, link-3 edge against a
 point), session d with joint 1 solving too (the edge leaves the plane of motion), a PUMA probe
 against a plane, and on the UR5 and the Panda (example-robot-data) a flange face and an edge
-against a point and a probe against a plane.
+against a point and a probe against a plane, plus a UR5 probe against a wall (the one session
+whose per-sample variance changes much along the sweep: about 6x).
+
+``--cost SAMPLES`` measures instead the CPU time of the weighted and the unweighted estimate of
+one simulated PUMA log in the same run (best of 3) and their ratio.
 
 Run: ``nice python bench/bench_efficiency.py [--runs 200] [--samples 1000] [--session NAME ...]``.
 """
@@ -114,6 +118,14 @@ def sessions() -> dict[str, tuple[str, dict[str, Any]]]:
         contact_file(str(ur5), "tool0", "{type: point, point: [0, 0, 0.12]}", "plane"),
         touch_session(UR5_START, {"shoulder_pan_joint": [-0.3, 0.3], **ur5_wrist},
                       ["shoulder_lift_joint"], plane=True))
+    # a wall: the pan joint moves the probe along the wall at one end of the sweep and into it
+    # at the other, so the height variance changes about 6x along the sweep
+    made["ur5_wall"] = (
+        contact_file(str(ur5), "tool0", "{type: point, point: [0, 0, 0.12]}", "plane"),
+        {"name": "s", "contact": "c", "environment": {"touch": {"normal": [1.0, 0.0, 0.0]}},
+         "motion": {"start": UR5_START,
+                    "sweep": {"shoulder_pan_joint": [-0.6, 0.6], "wrist_1_joint": [-0.3, 0.3]},
+                    "solve": ["shoulder_lift_joint", "elbow_joint"], "cycles": 2}})
     made["panda_face"] = (
         contact_file(str(panda), "panda_link8", "{type: face, point: [0, 0, 0], normal: [0, 0, 1]}",
                      "point"),
@@ -196,6 +208,28 @@ def monte_carlo(name: str, geometry: Geometry, session: dict[str, Any], runs: in
     }
 
 
+def cost(samples: int, repeats: int) -> dict[str, float]:
+    """Best-of-``repeats`` CPU seconds of the whole estimate of one ``samples``-sample PUMA log
+    (kinematics, sums, bias correction, misfit test), weighted and unweighted, and their ratio."""
+    import time
+
+    folder = Path(tempfile.mkdtemp())
+    path = folder / "puma.yaml"
+    path.write_text((SAMPLE_LOGS / "puma_true.yaml").read_text())
+    geometry = load_geometry(path)
+    truth = truth_from_dict({"lcest": 1, "sessions": [puma_session("b")]})
+    sim = simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=0.02, seed=1))
+    joint_log = _joint_log(sim, sim.position)
+    best = {True: math.inf, False: math.inf}
+    for _ in range(repeats):
+        for weighted in (False, True):
+            start = time.process_time()
+            estimate_joint_log(joint_log, geometry, EstimateOptions(weighted=weighted))
+            best[weighted] = min(best[weighted], time.process_time() - start)
+    return {"samples": samples, "unweighted_s": best[False], "weighted_s": best[True],
+            "ratio": best[True] / best[False]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=200)
@@ -204,8 +238,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--session", action="append", help="run only these sessions")
     parser.add_argument("--json", type=Path, help="also write the rows here")
+    parser.add_argument("--cost", type=int, metavar="SAMPLES",
+                        help="instead: CPU time of the weighted and unweighted estimate of one log")
     args = parser.parse_args()
     logging.disable(logging.WARNING)
+    if args.cost:
+        print(json.dumps(cost(args.cost, 3)))
+        return
     folder = Path(tempfile.mkdtemp())
     rows = []
     print(f"{'session':22} {'pair':12} {'new/crlb':>20} {'old/crlb':>20} {'std/spread':>20} cover")

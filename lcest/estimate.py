@@ -107,13 +107,15 @@ def feed_accumulator(
     alike: with the default ``chunk`` (= the reading chunk) both sum the same blocks."""
     robot = geometry.require_robot()
     weighted = accumulator.weighted
+    columns = robot.moving_columns(contact.link)  # the other joints' Jacobian columns are zero
+    kinds = tuple(robot.joint_kinds[c] for c in columns)
     for start in range(0, len(q), chunk):
         block = q[start:start + chunk]
         if weighted:  # the efficient closed form weighs each sample by its residual covariance
-            rotations, translations, jacobians = robot.frame_jacobians(contact.link, block)
+            rotations, translations, jacobians = robot.frame_jacobians(contact.link, block, columns)
             accumulator.update(
                 rotations, translations, configurations=block if with_configurations else None,
-                jacobians=jacobians, joint_kinds=robot.joint_kinds,
+                jacobians=jacobians, joint_kinds=kinds,
             )
             continue
         rotations, translations = robot.frame_poses(contact.link, block)

@@ -340,7 +340,8 @@ class OnlineEstimator:
         q = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._pending_samples = [], 0
         # with the frame Jacobians, so the accumulators weigh the samples as the batch does
-        kinematics = {link: self._robot.frame_jacobians(link, q) for link in self._links}
+        kinematics = {link: self._robot.frame_jacobians(link, q, self._robot.moving_columns(link))
+                      for link in self._links}
         for link, (rotations, _translations, _jacobians) in kinematics.items():
             self._rotation_sums[link] += column_sums(rotations.reshape(-1, 9)).reshape(3, 3)
         for contact in self.contacts:
@@ -348,7 +349,8 @@ class OnlineEstimator:
             try:
                 self._accumulators[contact.name].update(
                     rotations, translations, configurations=q, jacobians=jacobians,
-                    joint_kinds=self._robot.joint_kinds,
+                    joint_kinds=tuple(self._robot.joint_kinds[c]
+                                      for c in self._robot.moving_columns(contact.link)),
                 )
             except SolverError as exc:
                 raise SolverError(

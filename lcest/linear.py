@@ -205,11 +205,11 @@ class WeightedPointSums:
 
     def add(self, weights: FloatArray, anchors: FloatArray) -> None:
         """Add samples: world weights (n, 3, 3) and reference points (n, 3)."""
-        g = np.einsum("nab,nb->na", weights, anchors)
+        g = (weights * anchors[:, None, :]).sum(axis=2)
         w6 = np.column_stack([weights[:, j, k] for j, k in _PAIRS3])
         self.S += column_sums(weights.reshape(len(weights), 9)).reshape(3, 3)
         self.b += column_sums(g)
-        self.c += float(np.einsum("na,na->", anchors, g))
+        self.c += float(np.vdot(anchors, g))
         self.v4 += w6.T @ w6
         self.vg += w6.T @ g
         self.gg += g.T @ g
@@ -515,9 +515,11 @@ class LinearAccumulator:
         configurations q (m, nq), ``point`` world metres: what `lcest.eiv.point_bias`
         differentiates for the weighted estimating equation."""
         shape = self.spec.shape
+        # the columns the accumulator was fed: every joint, or those moving the link
+        columns = None if len(variances) == len(motion.robot.joint_names) else motion.moving
 
         def gradient(q: FloatArray) -> FloatArray:
-            rot, trans, jac = motion.robot.frame_jacobians(motion.link, q)
+            rot, trans, jac = motion.robot.frame_jacobians(motion.link, q, columns)
             subspace = point_subspace(shape, rot, trans, point)
             g = residual_jacobians(subspace, jac, trans)
             world = world_weights(subspace, information_weights(residual_covariances(g, variances)))

@@ -488,7 +488,7 @@ class RobotModel:
         return rotations, translations
 
     def frame_jacobians(
-        self, frame: str, q: FloatArray
+        self, frame: str, q: FloatArray, columns: Sequence[int] | None = None
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """`frame_poses` and the frame Jacobian at every configuration of ``q`` ``(n, nq)``.
 
@@ -497,37 +497,50 @@ class RobotModel:
         world axes (pinocchio's ``LOCAL_WORLD_ALIGNED``), columns the velocity coordinates, one
         per entry of ``joint_names`` in that order (metres or radians per radian or metre of the
         joint value; a mimic joint adds ``multiplier`` times its own motion to its master's
-        column).  Composed with vectorised numpy from the same chain as `frame_poses`; a chain
-        the batch path does not know falls back to one pinocchio call per sample.  The linear
-        velocity of any other point of the frame is `point_jacobian`.
+        column).  ``columns`` (indices into ``joint_names``, e.g. `moving_columns`) keeps only
+        those, in that order.  Composed with vectorised numpy from the same chain as
+        `frame_poses`; a chain the batch path does not know falls back to one pinocchio call per
+        sample.  The linear velocity of any other point of the frame is `point_jacobian`.
         """
         fid = self.frame_id(frame)
         q = np.asarray(q, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != self.nq:
             raise ValueError(f"configurations of shape {q.shape}, expected (n, {self.nq})")
+        wanted = list(range(int(self._model.nv))) if columns is None else [int(c) for c in columns]
         plan = self._plan(fid)
         if plan is None:
-            return self.frame_jacobians_reference(frame, q)
-        n, nv = q.shape[0], int(self._model.nv)
-        column = {idx_q: col for col, (idx_q, _) in enumerate(self._q_slots)}
+            rot, trans, jac = self.frame_jacobians_reference(frame, q)
+            return rot, trans, np.ascontiguousarray(jac[:, :, wanted])
+        n = q.shape[0]
+        place = {col: i for i, col in enumerate(wanted)}
+        column = {idx_q: place.get(col, -1) for col, (idx_q, _) in enumerate(self._q_slots)}
         rotations = np.empty((n, 3, 3), dtype=np.float64)
         translations = np.empty((n, 3), dtype=np.float64)
-        jacobians = np.zeros((n, 6, nv), dtype=np.float64)
+        jacobians = np.zeros((6, len(wanted), n), dtype=np.float64)  # rows over samples
         for start in range(0, n, _BLOCK):
             stop = min(start + _BLOCK, n)
             screws: list[tuple[FloatArray, FloatArray]] = []
             rot, trans = _compose(plan, q[start:stop], screws)
             rotations[start:stop], translations[start:stop] = rot, trans
-            block = jacobians[start:stop]
             for k, (axis, origin) in enumerate(screws):
                 col, scale = column[plan.q_index[k]], plan.scaling[k]
-                axis_n = axis.T  # (m, 3) world axis of the joint
+                if col < 0:
+                    continue
+                block = jacobians[:, col, start:stop]
                 if plan.kinds[k] == "prismatic":
-                    block[:, :3, col] += scale * axis_n
-                else:
-                    block[:, :3, col] += scale * np.cross(axis_n, trans - origin.T)
-                    block[:, 3:, col] += scale * axis_n
-        return rotations, translations, jacobians
+                    block[:3] += scale * axis
+                    continue
+                lever = trans.T - origin
+                block[0] += scale * (axis[1] * lever[2] - axis[2] * lever[1])
+                block[1] += scale * (axis[2] * lever[0] - axis[0] * lever[2])
+                block[2] += scale * (axis[0] * lever[1] - axis[1] * lever[0])
+                block[3:] += scale * axis
+        return rotations, translations, np.ascontiguousarray(jacobians.transpose(2, 0, 1))
+
+    def moving_columns(self, frame: str) -> tuple[int, ...]:
+        """The columns of ``joint_names`` (and of the Jacobian's velocity coordinates) whose
+        joints move ``frame`` (`joints_moving`)."""
+        return tuple(self.joint_names.index(name) for name in self.joints_moving(frame))
 
     def frame_jacobians_reference(
         self, frame: str, q: FloatArray

@@ -54,7 +54,6 @@ import numpy as np
 from lcest.common import FloatArray
 from lcest.eiv import white_noise_fit
 from lcest.jointnoise import JointNoise
-from lcest.robot import point_jacobian
 from lcest.shapes import Edge, Face, Point, Shape, Sphere
 
 #: Diagonal floor of every ``Sigma_i``, relative to its mean eigenvalue ``trace / k``: caps a
@@ -94,14 +93,23 @@ def _unit(vectors: FloatArray) -> FloatArray:
     return np.asarray(vectors / np.linalg.norm(vectors, axis=1, keepdims=True), dtype=np.float64)
 
 
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Row-wise cross products of (n, 3) arrays (numpy's np.cross is several times slower)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def normal_plane_basis(directions: FloatArray) -> FloatArray:
     """Two orthonormal world vectors normal to each unit direction (n, 3) -> (n, 3, 2)."""
     helper = np.zeros_like(directions)
     use_x = np.abs(directions[:, 0]) < 0.9
     helper[use_x, 0] = 1.0
     helper[~use_x, 1] = 1.0
-    first = _unit(np.cross(directions, helper))
-    second = np.cross(directions, first)
+    first = _unit(_cross(directions, helper))
+    second = _cross(directions, first)
     return np.stack([first, second], axis=2)
 
 
@@ -117,19 +125,19 @@ def point_subspace(
     point = np.asarray(point, dtype=np.float64)
     n = len(rotations)
     if isinstance(shape, Edge):
-        anchor = np.einsum("nab,b->na", rotations, shape.point) + translations
-        direction = np.einsum("nab,b->na", rotations, shape.direction)
+        anchor = rotations @ shape.point + translations
+        direction = rotations @ shape.direction
         along = np.einsum("na,na->n", direction, point - anchor)
         return ResidualSubspace(normal_plane_basis(direction),
                                 anchor + direction * along[:, None], -1.0)
     if isinstance(shape, Face):
-        anchor = np.einsum("nab,b->na", rotations, shape.point) + translations
-        normal = np.einsum("nab,b->na", rotations, shape.normal)
+        anchor = rotations @ shape.point + translations
+        normal = rotations @ shape.normal
         height = np.einsum("na,na->n", normal, point - anchor)
         return ResidualSubspace(normal[:, :, None], point - normal * height[:, None], -1.0)
     if not isinstance(shape, Point):
         raise TypeError(f"no closed-form residual subspace for a {shape.type} against a point")
-    anchor = np.einsum("nab,b->na", rotations, shape.point) + translations
+    anchor = rotations @ shape.point + translations
     return ResidualSubspace(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), anchor, -1.0)
 
 
@@ -147,7 +155,7 @@ def plane_subspace(
 ) -> ResidualSubspace:
     """The residual subspace (the plane's unit ``normal``, world) of a robot point or sphere
     centre swept over an environment plane: ``r_i = normal . X_i - offset``."""
-    points = np.einsum("nab,b->na", rotations, swept_point(shape)) + translations
+    points = rotations @ swept_point(shape) + translations
     basis = np.broadcast_to(np.asarray(normal, dtype=np.float64)[None, :, None], (len(points), 3, 1))
     return ResidualSubspace(basis.copy(), points, 1.0)
 
@@ -157,7 +165,7 @@ def line_subspace(
 ) -> ResidualSubspace:
     """The residual subspace (the plane normal to the line's unit ``direction``, world) of a
     robot point swept along an environment line."""
-    points = np.einsum("nab,b->na", rotations, swept_point(shape)) + translations
+    points = rotations @ swept_point(shape) + translations
     line = np.broadcast_to(np.asarray(direction, dtype=np.float64), points.shape)
     return ResidualSubspace(normal_plane_basis(np.ascontiguousarray(line)), points, 1.0)
 
@@ -175,9 +183,19 @@ def residual_jacobians(
 ) -> FloatArray:
     """``G_i = d r_i / d q`` (n, k, nv) in the subspace's basis, from the link's frame Jacobians
     ``(n, 6, nv)`` (`lcest.robot.RobotModel.frame_jacobians`, world axes) and origins (n, 3)."""
-    moving = point_jacobian(jacobians, translations, subspace.link_points)
-    return np.asarray(subspace.sign * np.einsum("nak,naj->nkj", subspace.basis, moving),
-                      dtype=np.float64)
+    # b . (v + omega x d) = b . v + (d x b) . omega, d the lever from the frame origin: no
+    # (n, 3, nv) point Jacobian is formed, one batched product of [B; d x B]^T with the Jacobian
+    basis = subspace.basis
+    lever = subspace.link_points - translations
+    stacked = np.empty((len(basis), 6, basis.shape[2]))
+    stacked[:, :3] = basis
+    stacked[:, 3] = lever[:, 1, None] * basis[:, 2] - lever[:, 2, None] * basis[:, 1]
+    stacked[:, 4] = lever[:, 2, None] * basis[:, 0] - lever[:, 0, None] * basis[:, 2]
+    stacked[:, 5] = lever[:, 0, None] * basis[:, 1] - lever[:, 1, None] * basis[:, 0]
+    out = np.matmul(stacked.transpose(0, 2, 1), jacobians)
+    if subspace.sign != 1.0:
+        out *= subspace.sign
+    return np.asarray(out, dtype=np.float64)
 
 
 def joint_variances(
@@ -214,8 +232,8 @@ def fit_joint_noise(
 
 def residual_covariances(residual_jacobian: FloatArray, variances: FloatArray) -> FloatArray:
     """``Sigma_i = G_i diag(variances) G_i^T`` (n, k, k), m^2."""
-    return np.asarray(np.einsum("nkj,j,nlj->nkl", residual_jacobian, variances, residual_jacobian),
-                      dtype=np.float64)
+    scaled = residual_jacobian * np.asarray(variances, dtype=np.float64)
+    return np.asarray(np.matmul(scaled, residual_jacobian.transpose(0, 2, 1)), dtype=np.float64)
 
 
 def floored(covariances: FloatArray) -> FloatArray:
@@ -258,7 +276,8 @@ def world_weights(subspace: ResidualSubspace, weights: FloatArray) -> FloatArray
     """``B_i W_i B_i^T`` (n, 3, 3), 1/m^2: the world-frame weight of a point residual, zero
     outside the residual's subspace (along the edge, in the face's plane)."""
     basis = subspace.basis
-    return np.asarray(np.einsum("nak,nkl,nbl->nab", basis, weights, basis), dtype=np.float64)
+    return np.asarray(np.matmul(np.matmul(basis, weights), basis.transpose(0, 2, 1)),
+                      dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -467,6 +467,10 @@ def check_jacobians(robot: RobotModel, q: np.ndarray, frames: tuple[str, ...] | 
         np.testing.assert_allclose(t, t_ref, atol=1e-12, err_msg=frame)
         np.testing.assert_allclose(J, pinocchio_jacobians(robot, frame, q), atol=1e-11,
                                    err_msg=frame)
+        moving = robot.moving_columns(frame)  # only the joints that move the frame, in order
+        np.testing.assert_array_equal(robot.frame_jacobians(frame, q, moving)[2], J[:, :, moving])
+        others = [c for c in range(J.shape[2]) if c not in moving]
+        np.testing.assert_array_equal(J[:, :, others], 0.0)
 
 
 def test_batch_jacobians_equal_pinocchio_for_every_puma_frame(puma: RobotModel) -> None:
