@@ -113,6 +113,7 @@ def _pair_index(dim: int) -> tuple[list[tuple[int, int]], NDArray[np.intp]]:
 
 
 _PAIRS3, _INDEX3 = _pair_index(3)
+_UNIQUE3 = np.array([3 * j + k for j, k in _PAIRS3])  # flat indices of the unique entries
 _PAIRS4, _INDEX4 = _pair_index(4)
 
 
@@ -203,16 +204,33 @@ class WeightedPointSums:
         return cls(np.zeros((3, 3)), np.zeros(3), 0.0, np.zeros((6, 6)), np.zeros((6, 3)),
                    np.zeros((3, 3)))
 
-    def add(self, weights: FloatArray, anchors: FloatArray) -> None:
-        """Add samples: world weights (n, 3, 3) and reference points (n, 3)."""
-        g = (weights * anchors[:, None, :]).sum(axis=2)
-        w6 = np.column_stack([weights[:, j, k] for j, k in _PAIRS3])
-        self.S += column_sums(weights.reshape(len(weights), 9)).reshape(3, 3)
-        self.b += column_sums(g)
-        self.c += float(np.vdot(anchors, g))
-        self.v4 += w6.T @ w6
-        self.vg += w6.T @ g
-        self.gg += g.T @ g
+    def add(self, basis: FloatArray, weights: FloatArray, anchors: FloatArray) -> None:
+        """Add samples: residual bases (n, 3, k), their weights (n, k, k) and reference points
+        (n, 3); the world weight ``B W B^T`` (`lcest.weights.world_weights`) is only formed as
+        its 6 unique entries."""
+        k = basis.shape[2]
+        rows = np.ascontiguousarray(basis.transpose(1, 2, 0))  # (3, k, n): rows over samples
+        entries = {(c, d): np.ascontiguousarray(weights[:, c, d]) for c in range(k)
+                   for d in range(c, k)}
+        w6 = np.zeros((6, len(basis)))  # the unique entries of B W B^T, rows over samples
+        for m, (row, col) in enumerate(_PAIRS3):
+            for (c, d), w in entries.items():
+                if c == d:
+                    w6[m] += w * rows[row, c] * rows[col, c]
+                else:
+                    w6[m] += w * (rows[row, c] * rows[col, d] + rows[row, d] * rows[col, c])
+        anchor_rows = np.ascontiguousarray(anchors.T)
+        g_rows = np.zeros((3, len(basis)))  # g = W_world A
+        for a in range(3):
+            for b in range(3):
+                g_rows[a] += w6[_INDEX3[a, b]] * anchor_rows[b]
+        g = g_rows.T
+        self.S += w6.sum(axis=1)[_INDEX3]
+        self.v4 += w6 @ w6.T
+        self.vg += w6 @ g
+        self.gg += g_rows @ g
+        self.b += g_rows.sum(axis=1)
+        self.c += float(np.vdot(anchor_rows, g_rows))
 
     def plus(self, other: WeightedPointSums) -> WeightedPointSums:
         return WeightedPointSums(self.S + other.S, self.b + other.b, self.c + other.c,
@@ -487,7 +505,7 @@ class LinearAccumulator:
         else:
             # W_i (p - X_i) = W_i (p - A_i): the link point differs from the shape's reference
             # point only outside the residual's subspace
-            point_sums.add(world_weights(subspace, weights), subspace.link_points)
+            point_sums.add(subspace.basis, weights, subspace.link_points)
 
     def _weighted_reference(self, point_sums: WeightedPointSums, plane_sums: WeightedMoments) -> FloatArray:
         """The estimate (shifted point, or plane normal) from weighted sums."""

@@ -93,6 +93,13 @@ def _unit(vectors: FloatArray) -> FloatArray:
     return np.asarray(vectors / np.linalg.norm(vectors, axis=1, keepdims=True), dtype=np.float64)
 
 
+def _rotate(rotations: FloatArray, vector: object) -> FloatArray:
+    """``R_i v`` (n, 3) for one link-frame vector, by columns (faster than a batched matmul)."""
+    v = np.asarray(vector, dtype=np.float64)
+    return np.asarray(rotations[:, :, 0] * v[0] + rotations[:, :, 1] * v[1]
+                      + rotations[:, :, 2] * v[2], dtype=np.float64)
+
+
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
     """Row-wise cross products of (n, 3) arrays (numpy's np.cross is several times slower)."""
     out = np.empty_like(a)
@@ -125,19 +132,22 @@ def point_subspace(
     point = np.asarray(point, dtype=np.float64)
     n = len(rotations)
     if isinstance(shape, Edge):
-        anchor = rotations @ shape.point + translations
-        direction = rotations @ shape.direction
+        anchor = _rotate(rotations, shape.point) + translations
+        direction = _rotate(rotations, shape.direction)
         along = np.einsum("na,na->n", direction, point - anchor)
-        return ResidualSubspace(normal_plane_basis(direction),
-                                anchor + direction * along[:, None], -1.0)
+        # the plane normal to the edge turns with the link: a fixed link-frame basis, rotated
+        link_basis = normal_plane_basis(np.asarray(shape.direction, dtype=np.float64)[None])[0]
+        basis = np.stack([_rotate(rotations, link_basis[:, 0]), _rotate(rotations, link_basis[:, 1])],
+                         axis=2)
+        return ResidualSubspace(basis, anchor + direction * along[:, None], -1.0)
     if isinstance(shape, Face):
-        anchor = rotations @ shape.point + translations
-        normal = rotations @ shape.normal
+        anchor = _rotate(rotations, shape.point) + translations
+        normal = _rotate(rotations, shape.normal)
         height = np.einsum("na,na->n", normal, point - anchor)
         return ResidualSubspace(normal[:, :, None], point - normal * height[:, None], -1.0)
     if not isinstance(shape, Point):
         raise TypeError(f"no closed-form residual subspace for a {shape.type} against a point")
-    anchor = rotations @ shape.point + translations
+    anchor = _rotate(rotations, shape.point) + translations
     return ResidualSubspace(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), anchor, -1.0)
 
 
@@ -155,7 +165,7 @@ def plane_subspace(
 ) -> ResidualSubspace:
     """The residual subspace (the plane's unit ``normal``, world) of a robot point or sphere
     centre swept over an environment plane: ``r_i = normal . X_i - offset``."""
-    points = rotations @ swept_point(shape) + translations
+    points = _rotate(rotations, swept_point(shape)) + translations
     basis = np.broadcast_to(np.asarray(normal, dtype=np.float64)[None, :, None], (len(points), 3, 1))
     return ResidualSubspace(basis.copy(), points, 1.0)
 
@@ -165,7 +175,7 @@ def line_subspace(
 ) -> ResidualSubspace:
     """The residual subspace (the plane normal to the line's unit ``direction``, world) of a
     robot point swept along an environment line."""
-    points = rotations @ swept_point(shape) + translations
+    points = _rotate(rotations, swept_point(shape)) + translations
     line = np.broadcast_to(np.asarray(direction, dtype=np.float64), points.shape)
     return ResidualSubspace(normal_plane_basis(np.ascontiguousarray(line)), points, 1.0)
 
