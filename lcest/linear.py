@@ -117,6 +117,11 @@ _UNIQUE3 = np.array([3 * j + k for j, k in _PAIRS3])  # flat indices of the uniq
 _PAIRS4, _INDEX4 = _pair_index(4)
 
 
+def _tensor4(sums: FloatArray) -> FloatArray:
+    """The (4, 4, 4, 4) fourth moment from the (10, 10) sums of products of unique pairs."""
+    return np.asarray(sums[_INDEX4[:, :, None, None], _INDEX4[None, None, :, :]], dtype=np.float64)
+
+
 def column_sums(rows: FloatArray) -> FloatArray:
     """``rows.sum(axis=0)`` of an (n, k) array as one BLAS product: numpy's strided axis-0
     reduction is several times slower on the tall, narrow chunks the accumulator sees."""
@@ -232,10 +237,6 @@ class WeightedPointSums:
         self.b += g_rows.sum(axis=1)
         self.c += float(np.vdot(anchor_rows, g_rows))
 
-    def plus(self, other: WeightedPointSums) -> WeightedPointSums:
-        return WeightedPointSums(self.S + other.S, self.b + other.b, self.c + other.c,
-                                 self.v4 + other.v4, self.vg + other.vg, self.gg + other.gg)
-
     def meat(self, p: FloatArray) -> FloatArray:
         """``sum (W_i p - g_i)(W_i p - g_i)^T`` at ``p`` (shifted world frame)."""
         QQ = self.v4[_INDEX3[:, :, None, None], _INDEX3[None, None, :, :]]
@@ -262,16 +263,13 @@ class WeightedMoments:
         self.m2 += w @ products
         self.m4 += (products * (w * w)[:, None]).T @ products
 
-    def plus(self, other: WeightedMoments) -> WeightedMoments:
-        return WeightedMoments(self.m2 + other.m2, self.m4 + other.m4)
-
     @property
     def moment2(self) -> FloatArray:
         return self.m2[_INDEX4]
 
     @property
     def moment4(self) -> FloatArray:
-        return self.m4[_INDEX4[:, :, None, None], _INDEX4[None, None, :, :]]
+        return _tensor4(self.m4)
 
 
 @dataclass(frozen=True)
@@ -817,7 +815,7 @@ class LinearAccumulator:
     @property
     def _moment4(self) -> FloatArray:
         """sum w^2 x (x) x (x) x (x) x (4, 4, 4, 4)."""
-        return self._p2[_INDEX4[:, :, None, None], _INDEX4[None, None, :, :]]
+        return _tensor4(self._p2)
 
     # ------------------------------------------------------------------------------------------
 

@@ -550,16 +550,11 @@ class RobotModel:
         pin = self._pin
         fid = self.frame_id(frame)
         q = np.asarray(q, dtype=np.float64)
-        n = q.shape[0]
-        rotations = np.empty((n, 3, 3), dtype=np.float64)
-        translations = np.empty((n, 3), dtype=np.float64)
-        jacobians = np.empty((n, 6, int(self._model.nv)), dtype=np.float64)
-        for i in range(n):
+        jacobians = np.empty((q.shape[0], 6, int(self._model.nv)), dtype=np.float64)
+        for i in range(q.shape[0]):  # also places every frame (oMf), read below
             jacobians[i] = pin.computeFrameJacobian(
                 self._model, self._data, q[i], fid, pin.LOCAL_WORLD_ALIGNED)
-            pose = self._data.oMf[fid]
-            rotations[i] = pose.rotation
-            translations[i] = pose.translation
+        rotations, translations = self.frame_poses_reference(frame, q)
         return rotations, translations, jacobians
 
     def frame_poses_reference(self, frame: str, q: FloatArray) -> tuple[FloatArray, FloatArray]:
