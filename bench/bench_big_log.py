@@ -47,7 +47,8 @@ TRUE_POINT = (0.660062975124, -0.19505, 0.712039984337)
 BLOCK_SAMPLES = 1_000_000
 
 WHOLE = r"""
-import json, sys
+import json, os, sys
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI (cli/main.py): same rounding
 from lcest.estimate import EstimateOptions, estimate_joint_log, load_window
 from lcest.geometry import load_geometry
 result = estimate_joint_log(load_window(sys.argv[1], EstimateOptions()), load_geometry(sys.argv[2]))
