@@ -535,7 +535,8 @@ class RobotModel:
                 block[1] += scale * (axis[2] * lever[0] - axis[0] * lever[2])
                 block[2] += scale * (axis[0] * lever[1] - axis[1] * lever[0])
                 block[3:] += scale * axis
-        return rotations, translations, np.ascontiguousarray(jacobians.transpose(2, 0, 1))
+        # an (n, 6, nv) view of rows over samples (what lcest.weights computes on)
+        return rotations, translations, jacobians.transpose(2, 0, 1)
 
     def moving_columns(self, frame: str) -> tuple[int, ...]:
         """The columns of ``joint_names`` (and of the Jacobian's velocity coordinates) whose

@@ -194,18 +194,25 @@ def residual_jacobians(
     """``G_i = d r_i / d q`` (n, k, nv) in the subspace's basis, from the link's frame Jacobians
     ``(n, 6, nv)`` (`lcest.robot.RobotModel.frame_jacobians`, world axes) and origins (n, 3)."""
     # b . (v + omega x d) = b . v + (d x b) . omega, d the lever from the frame origin: no
-    # (n, 3, nv) point Jacobian is formed, one batched product of [B; d x B]^T with the Jacobian
-    basis = subspace.basis
-    lever = subspace.link_points - translations
-    stacked = np.empty((len(basis), 6, basis.shape[2]))
-    stacked[:, :3] = basis
-    stacked[:, 3] = lever[:, 1, None] * basis[:, 2] - lever[:, 2, None] * basis[:, 1]
-    stacked[:, 4] = lever[:, 2, None] * basis[:, 0] - lever[:, 0, None] * basis[:, 2]
-    stacked[:, 5] = lever[:, 0, None] * basis[:, 1] - lever[:, 1, None] * basis[:, 0]
-    out = np.matmul(stacked.transpose(0, 2, 1), jacobians)
+    # (n, 3, nv) point Jacobian is formed.  Computed on rows over samples (layout (k, nv, n),
+    # returned as an (n, k, nv) view): elementwise row products beat batched 3x3 matmuls.
+    basis = np.ascontiguousarray(subspace.basis.transpose(1, 2, 0))  # (3, k, n)
+    lever = np.ascontiguousarray((subspace.link_points - translations).T)  # (3, n)
+    rows = jacobians.transpose(1, 2, 0)  # (6, nv, n): contiguous for frame_jacobians' output
+    k, nv = basis.shape[1], jacobians.shape[2]
+    out = np.zeros((k, nv, len(lever[0])))
+    for c in range(k):
+        b = basis[:, c]
+        turned = (lever[1] * b[2] - lever[2] * b[1], lever[2] * b[0] - lever[0] * b[2],
+                  lever[0] * b[1] - lever[1] * b[0])
+        for j in range(nv):
+            row = out[c, j]
+            for a in range(3):
+                row += b[a] * rows[a, j]
+                row += turned[a] * rows[3 + a, j]
     if subspace.sign != 1.0:
         out *= subspace.sign
-    return np.asarray(out, dtype=np.float64)
+    return np.asarray(out.transpose(2, 0, 1), dtype=np.float64)
 
 
 def joint_variances(
@@ -242,8 +249,18 @@ def fit_joint_noise(
 
 def residual_covariances(residual_jacobian: FloatArray, variances: FloatArray) -> FloatArray:
     """``Sigma_i = G_i diag(variances) G_i^T`` (n, k, k), m^2."""
-    scaled = residual_jacobian * np.asarray(variances, dtype=np.float64)
-    return np.asarray(np.matmul(scaled, residual_jacobian.transpose(0, 2, 1)), dtype=np.float64)
+    rows = residual_jacobian.transpose(1, 2, 0)  # (k, nv, n), contiguous for our G
+    variances = np.asarray(variances, dtype=np.float64)
+    k, nv = rows.shape[0], rows.shape[1]
+    out = np.zeros((k, k, rows.shape[2]))
+    for a in range(k):
+        for b in range(a, k):
+            for j in range(nv):
+                if variances[j] != 0.0:
+                    out[a, b] += variances[j] * rows[a, j] * rows[b, j]
+            if b != a:
+                out[b, a] = out[a, b]
+    return np.asarray(out.transpose(2, 0, 1), dtype=np.float64)
 
 
 def floored(covariances: FloatArray) -> FloatArray:
