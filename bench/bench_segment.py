@@ -9,9 +9,11 @@
     into two) the largest boundary error in samples and the largest |error| / std of the point.
     Targets: boundaries within 10 samples, points within 3 std.
 (c) false episodes: ``--free`` seeded logs of pure free motion (random waypoints of joints 1-5,
-    smoothstep legs of 2 s); the share of logs in which any episode is found, and in which a
-    *confirmed* one is (its residuals pass the misfit test, `lcest.segment.Episode.confirmed`),
-    with 95 % Wilson intervals.  Target: < 1 %.
+    smoothstep legs of 2 s) with the true geometry (taken as exact, so the misfit test decides,
+    `lcest.segment.misfit_decides`); the share of logs in which an episode is found, in which a
+    *confirmed* one is (`lcest.segment.Episode.confirmed`), and in which a contact-like stretch
+    was set aside as not an episode (`Segmentation.rejected`), with 95 % Wilson intervals.
+    Target: episodes in < 1 %.
 
     python bench/bench_segment.py                       # all three, 1M samples, 20 + 100 logs
     python bench/bench_segment.py --samples 200000 --logs 5 --free 20
@@ -115,10 +117,12 @@ def speed(samples: int, repeats: int = 2) -> dict[str, float]:
 def accuracy(logs: int) -> None:
     from lcest.segment import segment_joint_log
 
-    boundary, z_worst, missed, unconfirmed = [], [], 0, 0
+    boundary, z_worst, missed, unconfirmed, rejected = [], [], 0, 0, 0
     for seed in range(logs):
         geometry, sim, joint_log = simulate_long(long_truth(100.0, 6.0, 2.0), 1000 + seed)
-        found = segment_joint_log(joint_log, geometry)[0].episodes
+        segmentation = segment_joint_log(joint_log, geometry)[0]
+        found = segmentation.episodes
+        rejected += len(segmentation.rejected)
         truth = true_pieces(sim)
         if len(found) != len(truth):
             missed += 1
@@ -134,7 +138,7 @@ def accuracy(logs: int) -> None:
     print(f"  point |error|/std, worst axis: median {np.median(z):.2f}, max {z.max():.2f}, "
           f"over 3: {np.mean(z > 3):.1%} of episodes (3 axes each: ~0.8 % expected)")
     print(f"  not confirmed (residuals fail the misfit test): {unconfirmed} of {len(boundary)} "
-          f"(the test's false-alarm rate: 0.1 %)")
+          f"kept, {rejected} set aside as not an episode (the test's false-alarm rate: 0.1 %)")
 
 
 def free_motion_rate(logs: int) -> None:
@@ -143,15 +147,24 @@ def free_motion_rate(logs: int) -> None:
     from lcest.simulate import free_motion
 
     geometry = load_geometry(GEOMETRY)
-    found, confirmed = [], []
+    found, confirmed, contact_like, statistics = [], [], [], []
     for seed in range(logs):
         joint_log = free_motion(geometry, random_waypoints(seed), 200, seed=seed)
-        episodes = segment_joint_log(joint_log, geometry)[0].episodes
+        segmentation = segment_joint_log(joint_log, geometry)[0]
+        episodes = segmentation.episodes
         if episodes:
             found.append(seed)
         if any(e.confirmed is not False for e in episodes):
             confirmed.append(seed)
-    for what, seeds in (("any episode", found), ("a confirmed episode", confirmed)):
+        if segmentation.rejected:
+            contact_like.append(seed)
+            statistics += [r.statistic for r in segmentation.rejected]
+    if statistics:
+        print(f"free motion: contact-like stretches set aside (misfit test failed): "
+              f"{len(statistics)}, z {min(statistics):.1f} - {max(statistics):.1f}, "
+              f"median {np.median(statistics):.1f}")
+    for what, seeds in (("an episode", found), ("a confirmed episode", confirmed),
+                        ("a stretch set aside", contact_like)):
         low, high = wilson(len(seeds), logs)
         print(f"free motion: {what} in {len(seeds)} of {logs} logs ({len(seeds) / logs:.2%}, "
               f"95 % interval {low:.2%} - {high:.2%}); seeds {seeds[:40]}")

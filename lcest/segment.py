@@ -645,6 +645,61 @@ def _check_pieces(problem: _Problem, pieces: list[tuple[int, int, Kind]],
 
 
 # ----------------------------------------------------------------------------------------------
+# Which contact-like stretches are episodes
+
+
+def misfit_decides(geometry_source: str) -> bool:
+    """Whether a failed misfit test makes a contact-like stretch free motion.
+
+    ``geometry_source`` is the contact's `lcest.geometry_std` source.  Yes, unless the geometry
+    file states the shape is a measurement not yet fitted (``prior:`` and no calibrated
+    ``covariance:``, `GEOMETRY_PRIOR`): with the shape taken as exact, or calibrated (its fit
+    passed the same test on contact logs), residuals smooth in time mean motion that only kept
+    the shape near one point; with a shape known to centimetres they are what every real episode
+    shows, and its boundaries are what ``lcest calibrate`` needs.
+    """
+    from lcest.geometry_std import GEOMETRY_PRIOR
+
+    return geometry_source != GEOMETRY_PRIOR
+
+
+def _geometry_source(spec: ContactSpec) -> str:
+    """``spec``'s geometry uncertainty source: prior, calibrated or exact."""
+    from lcest.geometry_std import GEOMETRY_EXACT, geometry_uncertainty
+
+    uncertainty = geometry_uncertainty(spec)
+    return GEOMETRY_EXACT if uncertainty is None else uncertainty.source
+
+
+def _reject_unconfirmed(
+    pieces: list[tuple[int, int, Kind]],
+    estimates: list[LogEstimate | None],
+    times: FloatArray,
+    geometry_source: str,
+) -> tuple[list[tuple[int, int, Kind]], list[LogEstimate | None], list[ContactLike]]:
+    """Contact pieces whose residuals fail the misfit test become free motion when the test
+    decides (`misfit_decides`); returns the pieces, their estimates (None for free ones) and
+    the stretches rejected."""
+    if not misfit_decides(geometry_source):
+        return pieces, estimates, []
+    kept: list[tuple[int, int, Kind]] = []
+    kept_estimates: list[LogEstimate | None] = []
+    rejected: list[ContactLike] = []
+    for (start, stop, kind), result in zip(pieces, estimates, strict=True):
+        fit = None if result is None else result.contacts[0].fit
+        if kind == "contact" and fit is not None and not fit.consistent:
+            rejected.append(ContactLike(start, stop, float(times[start]), float(times[stop - 1]),
+                                        fit.statistic, fit.smooth_rms, geometry_source))
+            kind, result = "free", None
+        if kind == "free" and kept and kept[-1][2] == "free":
+            kept[-1] = (kept[-1][0], stop, "free")
+            continue
+        kept.append((start, stop, kind))
+        kept_estimates.append(result)
+    return kept, kept_estimates, rejected
+
+
+# ----------------------------------------------------------------------------------------------
 # Results
 
 
@@ -674,6 +729,47 @@ class Segment:
 
 
 @dataclass(frozen=True)
+class ContactLike:
+    """A stretch the search took for a contact whose residuals failed the misfit test with a
+    geometry the test decides for (`misfit_decides`): free motion, not an episode.  Samples
+    ``[start_index, stop_index)``, times in seconds as `Segment`'s, the test's ``statistic``
+    (standard-normal z) and ``smooth_rms`` (m), and the contact's ``geometry_source`` (exact or
+    calibrated)."""
+
+    start_index: int
+    stop_index: int
+    start_s: float
+    end_s: float
+    statistic: float
+    smooth_rms: float
+    geometry_source: str
+
+    def note(self) -> str:
+        """The warning that says what was set aside and why."""
+        from lcest.geometry_std import GEOMETRY_EXACT
+
+        why = ("the geometry states no uncertainty; if it was measured by hand, give the "
+               "contact a prior: (as for lcest calibrate) to keep such stretches as unconfirmed "
+               "episodes" if self.geometry_source == GEOMETRY_EXACT else "the geometry is "
+               "calibrated")
+        return (f"contact-like motion at {self.start_s:.3f}-{self.end_s:.3f} s "
+                f"({self.stop_index - self.start_index} samples), residuals not white "
+                f"(misfit z {self.statistic:.1f}, smooth part {self.smooth_rms * 1e3:.2g} mm): "
+                f"not an episode ({why})")
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "start": self.start_s,
+            "end": self.end_s,
+            "start_index": self.start_index,
+            "stop_index": self.stop_index,
+            "samples": self.stop_index - self.start_index,
+            "statistic": float(self.statistic),
+            "smooth_rms": float(self.smooth_rms),
+        }
+
+
+@dataclass(frozen=True)
 class Episode:
     """One contact episode and its estimate (`LogEstimate` of its window, with ``episode`` set)."""
 
@@ -689,9 +785,10 @@ class Episode:
         """Whether the episode's own residuals pass the misfit test of its estimate
         (`lcest.fit`, the lag-1 whiteness test): True for a stationary contact with the right
         geometry (false alarms at the test's ``ALPHA``); False for *contact-like motion, not
-        confirmed*: free motion that kept the contact shape near one point leaves smooth
-        residuals, and so does every real episode with a geometry that does not fit (see
-        `unconfirmed_warning`); None when the test did not run."""
+        confirmed*, kept only with a geometry stated as measured (`misfit_decides`; otherwise
+        the stretch is free motion, `ContactLike`): every real episode with a geometry that
+        does not fit leaves smooth residuals, and so does free motion that kept the contact
+        shape near one point (see `unconfirmed_warning`); None when the test did not run."""
         fit = self.estimate.contacts[0].fit
         return None if fit is None else fit.consistent
 
@@ -708,12 +805,12 @@ def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
     """The warning for episodes whose residuals fail the misfit test (`Episode.confirmed`), or
     None when there are none.
 
-    Such an episode is kept, not dropped: with the wrong (say ruler-measured) geometry every real
-    episode fails the test, and its boundaries are what ``lcest calibrate`` needs.  With the right
-    geometry a real episode fails at the test's false-alarm rate (0.1 %), while free motion that
-    only looks stationary (the PUMA forearm turned in one plane about the joint-3 axis, its edge
-    within the noise of one point) fails it by far (z around 10): so when only some episodes
-    fail, they are most likely not contacts; when all do, the geometry is the likely cause.
+    Only a geometry stated as measured, not fitted (`misfit_decides` false) keeps such episodes:
+    with it every real episode fails the test, and its boundaries are what ``lcest calibrate``
+    needs.  Free motion that only looks stationary (the PUMA forearm turned in one plane about
+    the joint-3 axis, its edge within the noise of one point) fails it too, so when only some
+    episodes fail they are most likely not contacts; when all do, the geometry is the likely
+    cause.
     """
     failed = [e.span.index for e in episodes if e.confirmed is False]
     if not failed:
@@ -724,9 +821,10 @@ def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
         cause = ("every episode fails it, so the geometry most likely does not fit: run "
                  "lcest calibrate on the episodes")
     else:
-        cause = ("either free motion that kept the contact shape near one point (not a contact) "
-                 "or a geometry that does not fit (then every real episode fails: run lcest "
-                 "calibrate)")
+        cause = ("the geometry file gives the contact a prior (a measured shape), so they stay "
+                 "episodes: either the geometry does not fit (then every real episode fails: run "
+                 "lcest calibrate) or free motion kept the contact shape near one point (not a "
+                 "contact)")
     return (f"episode{'s' * plural} {names}: contact-like motion, not confirmed: "
             f"{'their' if plural else 'its'} residuals fail the misfit test "
             f"(smooth in time); {cause}")
@@ -749,6 +847,10 @@ class Segmentation:
     window: int
     segments: tuple[Segment, ...]
     episodes: tuple[Episode, ...]
+    # the contact's geometry uncertainty source (`lcest.geometry_std`): decides whether a failed
+    # misfit test rejects a stretch (`misfit_decides`)
+    geometry_source: str = "exact"
+    rejected: tuple[ContactLike, ...] = ()  # contact-like stretches that are free motion
     warnings: tuple[str, ...] = ()
 
     def groups(self) -> list[list[int]]:
@@ -774,6 +876,9 @@ class Segmentation:
             "segments": [s.to_json() for s in self.segments],
             "episodes": [e.to_json() for e in self.episodes],
             "groups": [{"index": i, "episodes": g} for i, g in enumerate(self.groups())],
+            "geometry_uncertainty": self.geometry_source,
+            "misfit_decides": misfit_decides(self.geometry_source),
+            "rejected": [r.to_json() for r in self.rejected],
             "warnings": list(self.warnings),
         }
 
@@ -947,6 +1052,9 @@ def segment_contact(
                                   estimate_options)
 
     pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece, costs.centroid)
+    geometry_source = _geometry_source(contact)
+    pieces, piece_estimates, rejected = _reject_unconfirmed(pieces, piece_estimates, times,
+                                                            geometry_source)
     estimates: list[LogEstimate] = []
     spans: list[tuple[int, int, float]] = []
     for (start, stop, _), result in zip(pieces, piece_estimates, strict=True):
@@ -965,6 +1073,7 @@ def segment_contact(
                            samples=stop - start, group=group)
         episodes.append(Episode(span, contact.name, start, stop,
                                 replace(result, episode=span), ratio))
+    warnings.extend(stretch.note() for stretch in rejected)
     unconfirmed = unconfirmed_warning(episodes)
     if unconfirmed is not None:
         warnings.append(unconfirmed)
@@ -990,6 +1099,8 @@ def segment_contact(
         window=window,
         segments=tuple(segments),
         episodes=tuple(episodes),
+        geometry_source=geometry_source,
+        rejected=tuple(rejected),
         warnings=tuple(warnings),
     )
 
@@ -1102,7 +1213,11 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
             f"group{'s' * (groups != 1)}"
         ]
         for segment in result.segments:
-            what = "free motion" if segment.episode is None else (
+            inside = [r for r in result.rejected
+                      if segment.start_index <= r.start_index and r.stop_index <= segment.stop_index]
+            what = "free motion" + "".join(
+                f", contact-like at {r.start_s:.3f}-{r.end_s:.3f} s (not an episode)"
+                for r in inside) if segment.episode is None else (
                 f"episode {segment.episode} (group "
                 f"{result.episodes[segment.episode].span.group})"
                 + (", contact-like motion, not confirmed"

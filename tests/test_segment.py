@@ -175,30 +175,88 @@ def free_waypoints(seed: int) -> list[dict[str, float]]:
              "joint5": rng.uniform(-1, 1)} for _ in range(5)]
 
 
+def with_prior(geometry: Any, prior: Any) -> Any:
+    """``geometry`` with every contact's ``prior`` replaced (None: no prior)."""
+    from dataclasses import replace
+
+    return replace(geometry, contacts=tuple(replace(c, prior=prior) for c in geometry.contacts))
+
+
 @pytest.mark.parametrize("seed", [28, 38])
-def test_free_motion_that_keeps_the_edge_still_is_not_confirmed(puma, seed):
+def test_free_motion_that_keeps_the_edge_still_is_not_an_episode(puma, seed):
     # these legs turn the forearm in one plane about the joint-3 axis: the edge stays within
-    # the noise of one point, so the search finds an episode; its residuals are smooth in time
+    # the noise of one point, so the search takes a leg for a contact; its residuals are smooth
+    # in time, and with a geometry taken as exact that makes it free motion, with a note
+    joint_log = free_motion(puma, free_waypoints(seed), 200, seed=seed)
+    segmentation = segment_joint_log(joint_log, puma)[0]
+    assert segmentation.episodes == ()
+    assert [s.kind for s in segmentation.segments] == ["free"]
+    (stretch,) = segmentation.rejected
+    assert stretch.statistic > 5
+    assert 150 <= stretch.stop_index - stretch.start_index <= 260  # one 2 s leg at 100 Hz
+    document = segmentation.to_json()
+    assert document["misfit_decides"] is True and document["geometry_uncertainty"] == "exact"
+    assert document["rejected"][0]["samples"] == stretch.stop_index - stretch.start_index
+    assert any(w.startswith(f"contact-like motion at {stretch.start_s:.3f}") and
+               "not an episode" in w and "prior:" in w for w in segmentation.warnings)
+    assert "(not an episode)" in format_segmentations([segmentation])
+
+
+@pytest.mark.parametrize("seed", [28, 38])
+def test_a_measured_geometry_keeps_the_same_stretch_as_an_unconfirmed_episode(puma, seed):
+    # the other direction of the rule: the same log with the geometry stated as measured (a
+    # prior): the misfit may be the geometry's, so the stretch stays, marked not confirmed
+    from lcest.shapes import Prior
+
+    measured = with_prior(puma, Prior(point=0.03, direction_deg=5.0))
     segmentation = segment_joint_log(free_motion(puma, free_waypoints(seed), 200, seed=seed),
-                                     puma)[0]
-    assert len(segmentation.episodes) == 1
-    episode = segmentation.episodes[0]
-    assert episode.confirmed is False
-    assert episode.to_json()["confirmed"] is False
+                                     measured)[0]
+    assert segmentation.rejected == () and segmentation.to_json()["misfit_decides"] is False
+    (episode,) = segmentation.episodes
+    assert episode.confirmed is False and episode.to_json()["confirmed"] is False
     assert episode.estimate.contacts[0].fit.statistic > 5
-    assert any("episode 0: contact-like motion, not confirmed" in w and "free motion" in w
+    assert any("episode 0: contact-like motion, not confirmed" in w and "prior" in w
                for w in segmentation.warnings)
     assert "not confirmed" in format_segmentations([segmentation])
 
 
 def test_a_ruler_geometry_keeps_every_episode_unconfirmed(slip_log):
-    # with a wrong geometry every real episode fails the misfit test: they are kept (calibrate
-    # needs them), and the warning names the geometry as the likely cause
+    # with a wrong geometry every real episode fails the misfit test: its prior keeps them
+    # (calibrate needs them), and the warning names the geometry as the likely cause
     ruler = load_geometry(REPO / "sample_logs" / "puma_ruler.yaml")
     segmentation = segment_joint_log(as_log(slip_log), ruler)[0]
-    assert segmentation.episodes
+    assert segmentation.episodes and segmentation.rejected == ()
     assert all(e.confirmed is False for e in segmentation.episodes)
     assert any("every episode fails it" in w for w in segmentation.warnings)
+    # the same shape without its prior is taken as exact: the test decides, nothing is left
+    exact = segment_joint_log(as_log(slip_log), with_prior(ruler, None))[0]
+    assert exact.episodes == ()
+
+    def covered(spans: Any) -> set[int]:
+        return {i for span in spans for i in range(span.start_index, span.stop_index)}
+
+    # the same samples (without the prior's std the slip's halves are not joined, so the pieces
+    # differ)
+    assert covered(exact.rejected) == covered(segmentation.episodes)
+
+
+def test_a_calibrated_geometry_lets_the_misfit_test_decide(puma):
+    # calibrate's covariance (sub-millimetre) replaces the prior it keeps: the shape was fitted
+    # to contact logs, so smooth residuals are not the geometry's
+    from dataclasses import replace
+
+    from lcest.shapes import Prior
+
+    spec = puma.contacts[0]
+    covariance = {"parameters": ["point.x", "point.y", "direction.x", "direction.y"],
+                  "matrix": (np.eye(4) * 1e-8).tolist()}
+    calibrated = replace(puma, contacts=(replace(spec, prior=Prior(point=0.03, direction_deg=5.0),
+                                                 metadata={"covariance": covariance}),))
+    segmentation = segment_joint_log(free_motion(puma, free_waypoints(28), 200, seed=28),
+                                     calibrated)[0]
+    assert segmentation.to_json()["geometry_uncertainty"] == "calibrated"
+    assert segmentation.episodes == () and len(segmentation.rejected) == 1
+    assert any("the geometry is calibrated" in w for w in segmentation.warnings)
 
 
 def test_min_duration_drops_shorter_episodes(puma, slip_log):
