@@ -77,7 +77,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
     from lcest.calib.run import calibrate_logs
     from lcest.cli.main import QualityGateFailed
 
-    from lcest.atomic import check_output_folder, check_output_path
+    from lcest.atomic import atomic_outputs, check_output_folder, check_output_path
     from lcest.estimate import EstimateOptions
     from lcest.geometry import load_geometry
     from lcest.report import dumps
@@ -112,18 +112,18 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         dask=dask_address,
         allow_misfit=allow_misfit,
     )
-    with on_terminal():
+    # -o, --urdf-out and --report appear together or not at all (Ctrl-C, a failed report)
+    with on_terminal(), atomic_outputs() as outputs:
         result = calibrate_logs(
             logs, geo, reference=reference, output=output, options=options, read=read,
             contact=contact, urdf_out=urdf_out,
         )
         reasons = quality_gate(result)
         if report_dir is not None:
-            from pathlib import Path
-
             from lcest.reportdir import write_calibration_report
 
-            calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
+            calibrated_text = (outputs.staged(output).read_text(encoding="utf-8")
+                               if output != "-" else None)
             write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text,
                                      output=output, reasons=reasons)
     if as_json:

@@ -124,7 +124,7 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
 
     from lcest.cli.main import QualityGateFailed, short_message
 
-    from lcest.atomic import atomic_open, check_output_folder, check_output_path
+    from lcest.atomic import atomic_open, atomic_outputs, check_output_folder, check_output_path
     from lcest.errors import LcestError
     from lcest.estimate import (
         EstimateOptions,
@@ -221,19 +221,22 @@ def estimate(logs: tuple[str, ...], geometry: str, contact: str | None, start: f
         click.echo(format_estimates(results))
         for line in estimate_warnings(results):
             click.echo(f"lcest: warning: {line}", err=True)
-    if output is not None:
-        with atomic_open(output, "w") as handle:
-            handle.write(dumps(document) + "\n")
-    if report_dir is not None:
-        from lcest.reportdir import write_estimate_report
+    urdf_warnings: list[str] = []
+    with atomic_outputs():  # -o, --report and --urdf-out appear together or not at all
+        if output is not None:
+            with atomic_open(output, "w") as handle:
+                handle.write(dumps(document) + "\n")
+        if report_dir is not None:
+            from lcest.reportdir import write_estimate_report
 
-        with on_terminal():
-            write_estimate_report(report_dir, results, geo, options, reasons=reasons)
-    if urdf_out is not None and results and results[0].error is None:
-        from lcest.impact import write_contact_urdf
+            with on_terminal():
+                write_estimate_report(report_dir, results, geo, options, reasons=reasons)
+        if urdf_out is not None and results and results[0].error is None:
+            from lcest.impact import write_contact_urdf
 
-        for warning in write_contact_urdf(urdf_out, geo, results[0]):
-            click.echo(f"lcest: warning: {warning}", err=True)
+            urdf_warnings = write_contact_urdf(urdf_out, geo, results[0])
+    for warning in urdf_warnings:
+        click.echo(f"lcest: warning: {warning}", err=True)
     wrote([output, report_dir, urdf_out])
     failed = sum(1 for r in results if r.error is not None)
     if failed:

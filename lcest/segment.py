@@ -54,6 +54,19 @@ them are in contact.  A log mostly in free motion would inflate it, so it is cap
 `SIGMA_CAP` times the same quartile of `SIGMA_WINDOW`-sample blocks fitted with a linearly
 drifting point, which fit free motion about as well as contact.
 
+Contact-like motion
+-------------------
+Free motion can keep the contact shape within the noise of one point for a whole leg (the PUMA
+forearm turned in one plane about the joint-3 axis, its edge within 0.2 mm of one point), and
+the search above takes it for an episode.  Its residuals are smooth in time, which the misfit
+test of its estimate (`lcest.fit`, lag-1 whiteness) sees: z 5-12 against 3.09.  So every
+episode's estimate is tested, and when the test decides (`misfit_decides`: the geometry is taken
+as exact or is calibrated) a piece that fails is free motion, recorded as `ContactLike` with a
+warning.  When the geometry file states the shape was measured (a ``prior:`` without
+calibrate's covariance) a wrong shape makes every real episode fail the test the same way, so
+the piece stays an episode marked not confirmed (`Episode.confirmed`): ``lcest calibrate``
+needs its boundaries.
+
 The search
 ----------
 `ruptures` offers PELT with custom costs, but its interface calls a Python ``error(start, end)``
@@ -685,7 +698,8 @@ def _reject_unconfirmed(
     kept: list[tuple[int, int, Kind]] = []
     kept_estimates: list[LogEstimate | None] = []
     rejected: list[ContactLike] = []
-    for (start, stop, kind), result in zip(pieces, estimates, strict=True):
+    for (start, stop, piece_kind), piece_estimate in zip(pieces, estimates, strict=True):
+        kind, result = piece_kind, piece_estimate
         fit = None if result is None else result.contacts[0].fit
         if kind == "contact" and fit is not None and not fit.consistent:
             rejected.append(ContactLike(start, stop, float(times[start]), float(times[stop - 1]),

@@ -286,3 +286,14 @@ def forearm_capsule() -> str:
 def forearm_edge_sweep() -> dict[str, Any]:
     """A fresh copy of the forearm-edge sweep truth (`FOREARM_EDGE_SWEEP`), as a dict."""
     return copy.deepcopy(FOREARM_EDGE_SWEEP)
+
+
+def free_waypoints(seed: int) -> list[dict[str, float]]:
+    """Random PUMA waypoints of joints 1-5 for free motion (as bench/bench_segment.py draws
+    them): seeds 28 and 38 hold a leg that keeps the forearm edge within the noise of one point."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return [{"joint1": rng.uniform(-1, 1), "joint2": rng.uniform(-0.5, 0.7),
+             "joint3": rng.uniform(-2.5, -1.2), "joint4": rng.uniform(-1, 1),
+             "joint5": rng.uniform(-1, 1)} for _ in range(5)]

@@ -21,6 +21,7 @@ from lcest.segment import (
     segment_joint_log,
 )
 from lcest.simulate import SimulationOptions, free_motion, load_truth, simulate, truth_from_dict
+from tests.conftest import free_waypoints
 
 REPO = Path(__file__).resolve().parents[1]
 PUMA = REPO / "sample_logs" / "puma_true.yaml"
@@ -158,21 +159,10 @@ def test_the_same_point_again_shares_a_group_and_others_do_not(puma):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_no_episode_in_pure_free_motion(puma, seed):
-    rng = np.random.default_rng(seed)
-    waypoints = [{"joint1": rng.uniform(-1, 1), "joint2": rng.uniform(-0.5, 0.7),
-                  "joint3": rng.uniform(-2.5, -1.2), "joint4": rng.uniform(-1, 1),
-                  "joint5": rng.uniform(-1, 1)} for _ in range(5)]
-    segmentation = segment_joint_log(free_motion(puma, waypoints, 200, seed=seed), puma)[0]
+    segmentation = segment_joint_log(free_motion(puma, free_waypoints(seed), 200, seed=seed),
+                                     puma)[0]
     assert segmentation.episodes == ()
     assert [s.kind for s in segmentation.segments] == ["free"]
-
-
-def free_waypoints(seed: int) -> list[dict[str, float]]:
-    """Random PUMA waypoints of joints 1-5 (as bench/bench_segment.py draws them)."""
-    rng = np.random.default_rng(seed)
-    return [{"joint1": rng.uniform(-1, 1), "joint2": rng.uniform(-0.5, 0.7),
-             "joint3": rng.uniform(-2.5, -1.2), "joint4": rng.uniform(-1, 1),
-             "joint5": rng.uniform(-1, 1)} for _ in range(5)]
 
 
 def with_prior(geometry: Any, prior: Any) -> Any:

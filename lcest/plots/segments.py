@@ -4,7 +4,8 @@ Two panels per log and contact, sharing the time axis: the distance residual of 
 sample to its own episode's estimate (mm, coloured by group, with the +-2 sigma band), and the
 rms residual of each short window's own best single-contact fit in units of sigma, with the
 `lcest.segment.FREE_RATIO` line above which a stretch is free motion.  Episodes are shaded in
-both.  The drawing functions take matplotlib Axes; the CLI picks the file and the backend.
+both; contact-like stretches that are not episodes (`Segmentation.rejected`) are hatched.
+The drawing functions take matplotlib Axes; the CLI picks the file and the backend.
 """
 
 from __future__ import annotations
@@ -92,6 +93,14 @@ def _shade_episodes(ax: Axes, segmentation: Segmentation, *, label: bool) -> Non
         if label:
             ax.text(0.5 * (segment.start_s + segment.end_s), 1.0, f"E{segment.episode} g{group}",
                     transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
+    # contact-like stretches whose residuals failed the misfit test: free motion, hatched
+    for stretch in segmentation.rejected:
+        ax.axvspan(stretch.start_s, stretch.end_s, facecolor="none", edgecolor="0.45",
+                   hatch="//", linewidth=0)
+        if label:
+            ax.text(0.5 * (stretch.start_s + stretch.end_s), 1.0, "not an episode",
+                    transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=7,
+                    color="0.35")
 
 
 def draw_segment_residuals(ax: Axes, data: SegmentPlotData) -> None:

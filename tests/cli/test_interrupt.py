@@ -4,11 +4,14 @@ A real ``lcest`` process (``python -m lcest.cli.main``) converts a 1M-row CSV, o
 1M-sample bag; SIGINT is sent once its temporary output exists in the output folder (or, in one
 case, while it is still reading).  It must exit non-zero with a single error line and no
 traceback, leave no temporary file, and leave an existing output byte for byte as it was.
+A command with several outputs (``-o`` and ``--report DIR``) interrupted between them leaves
+none of them (they appear together or not at all, `lcest.atomic.atomic_outputs`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -157,3 +160,47 @@ def test_sigint_while_simulating_a_bag(tmp_path: Path) -> None:
     _assert_one_error_line(stderr)
     assert out.read_bytes() == OLD_CONTENT
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sim.bag"]
+
+
+#: Commands with an ``-o`` file and a ``--report DIR`` (written in that order).
+REPORTING = {
+    "estimate": lambda out, report: [
+        "estimate", str(SAMPLES / "puma_ref.csv"), "--geometry", str(SAMPLES / "puma_true.yaml"),
+        "-o", str(out), "--report", str(report)],
+    "calibrate": lambda out, report: [
+        "calibrate", str(SAMPLES / "puma_ref.csv"), str(SAMPLES / "puma_b.bag"),
+        str(SAMPLES / "puma_d.csv"), "--geometry", str(SAMPLES / "puma_ruler.yaml"),
+        "--reference", str(SAMPLES / "puma_reference.yaml"), "--no-leave-one-out",
+        "-o", str(out), "--report", str(report)],
+}
+
+
+@pytest.mark.parametrize("command", list(REPORTING))
+def test_sigint_after_the_output_file_before_the_report_leaves_neither(tmp_path: Path,
+                                                                       command: str) -> None:
+    # the outputs of one run appear together or not at all: Ctrl-C while the report folder is
+    # being written (-o is complete by then) must not leave the new -o file behind
+    out = tmp_path / ("estimate.json" if command == "estimate" else "calibrated.yaml")
+    report = tmp_path / "report"
+    for _attempt in range(3):
+        out.write_bytes(OLD_CONTENT)
+        shutil.rmtree(report, ignore_errors=True)
+        report.mkdir()
+        (report / "old.txt").write_bytes(OLD_CONTENT)
+        process = _start(REPORTING[command](out, report), tmp_path)
+        _wait_for_temporary(process, tmp_path, report.name)
+        # in the window: -o is written (staged beside it, or already replaced)
+        assert _temporaries(tmp_path, out.name) or out.read_bytes() != OLD_CONTENT
+        code, stderr = _interrupt(process)
+        if code != 0:
+            break
+        # the run finished before the signal landed (the race was lost, not the property)
+        assert out.read_bytes() != OLD_CONTENT and (report / "report.json").is_file()
+    assert code == 130, stderr
+    _assert_one_error_line(stderr)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, report.name])
+    if out.read_bytes() == OLD_CONTENT:  # the usual case: nothing of the run is left
+        assert [p.name for p in report.iterdir()] == ["old.txt"]
+    else:  # the signal came during the final renames: they finished first, all of them
+        assert (report / "report.json").is_file(), "the run's -o file is left without its report"
+        assert not (report / "old.txt").exists()

@@ -145,6 +145,39 @@ def test_estimate_segments_auto_without_contact_fails_the_gate(run_cli, tmp_path
     assert plain.exit_code == 0 and json.loads(plain.stdout)["results"][0]["episodes"] == []
 
 
+def test_contact_like_free_motion_is_no_episode_in_all_three_commands(run_cli, tmp_path):
+    # seed 28 of the free-motion benchmark: one leg keeps the forearm edge within the noise of
+    # one point; its residuals fail the misfit test, so with the true geometry (taken as exact)
+    # segment, estimate --segments auto and plot --kind segments all see free motion only
+    from lcest.formats.writers import write_log
+
+    from lcest.geometry import load_geometry
+    from lcest.simulate import free_motion
+    from tests.conftest import free_waypoints
+
+    joint_log = free_motion(load_geometry(PUMA), free_waypoints(28), 200, seed=28)
+    log = tmp_path / "free.csv"
+    write_log(log, joint_log.stamps_ns, joint_log.joint_names, joint_log.position, format="csv")
+    segmented = run_cli("segment", log, "-g", PUMA, "--json")
+    assert segmented.exit_code == 0, segmented
+    (found,) = json.loads(segmented.stdout)["results"]
+    assert found["episodes"] == [] and [s["kind"] for s in found["segments"]] == ["free"]
+    (stretch,) = found["rejected"]
+    assert stretch["statistic"] > 5 and found["misfit_decides"] is True
+    assert any("not an episode" in w for w in found["warnings"])
+    table = run_cli("segment", log, "-g", PUMA)
+    assert "contact-like at" in table.stdout and "episode 0" not in table.stdout
+    estimated = run_cli("estimate", log, "-g", PUMA, "--segments", "auto", "--json")
+    assert estimated.exit_code == 3, estimated
+    (result,) = json.loads(estimated.stdout)["results"]
+    assert result["contacts"] == []
+    assert any("not an episode" in w for w in result["warnings"])
+    figure = tmp_path / "segments.png"
+    plotted = run_cli("plot", log, "-g", PUMA, "--kind", "segments", "-o", figure)
+    assert plotted.exit_code == 0, plotted
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_plot_segments_writes_a_figure(run_cli, long_log, tmp_path):
     figure = tmp_path / "segments.png"
     result = run_cli("plot", long_log, "-g", PUMA, "--kind", "segments", "-o", figure)
