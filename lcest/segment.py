@@ -835,9 +835,10 @@ def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
         cause = ("every episode fails it, so the geometry most likely does not fit: run "
                  "lcest calibrate on the episodes")
     else:
-        cause = ("the geometry file gives the contact a prior (a measured shape), so they stay "
-                 "episodes: either the geometry does not fit (then every real episode fails: run "
-                 "lcest calibrate) or free motion kept the contact shape near one point (not a "
+        kept = "they stay episodes" if plural else "it stays an episode"
+        cause = (f"the geometry file gives the contact a prior (a measured shape), so {kept}: "
+                 "either the geometry does not fit (then every real episode fails: run lcest "
+                 "calibrate) or free motion kept the contact shape near one point (not a "
                  "contact)")
     return (f"episode{'s' * plural} {names}: contact-like motion, not confirmed: "
             f"{'their' if plural else 'its'} residuals fail the misfit test "
@@ -1201,10 +1202,14 @@ def episode_estimates(
         if not found:
             first = segmentations[0]
             names = ", ".join(s.contact for s in segmentations)
+            rejected = sum(len(s.rejected) for s in segmentations)
+            aside = "" if not rejected else (
+                f"; {rejected} contact-like stretch{'es' * (rejected != 1)} failed the misfit "
+                "test (see the notes)")
             yield LogEstimate(
                 log=path, topic=first.topic, samples_used=first.samples, contacts=(),
                 warnings=(*first.warnings, f"{NO_EPISODE}: no stretch of the log is consistent "
-                          f"with one stationary contact ({names})"),
+                          f"with one stationary contact ({names}){aside}"),
             )
 
 

@@ -172,6 +172,7 @@ def test_contact_like_free_motion_is_no_episode_in_all_three_commands(run_cli, t
     (result,) = json.loads(estimated.stdout)["results"]
     assert result["contacts"] == []
     assert any("not an episode" in w for w in result["warnings"])
+    assert any("1 contact-like stretch failed the misfit test" in w for w in result["warnings"])
     figure = tmp_path / "segments.png"
     plotted = run_cli("plot", log, "-g", PUMA, "--kind", "segments", "-o", figure)
     assert plotted.exit_code == 0, plotted
