@@ -731,15 +731,13 @@ class Segment:
     episode: int | None
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "start": self.start_s,
-            "end": self.end_s,
-            "start_index": self.start_index,
-            "stop_index": self.stop_index,
-            "samples": self.stop_index - self.start_index,
-            "episode": self.episode,
-        }
+        return {"kind": self.kind, **_span_json(self), "episode": self.episode}
+
+
+def _span_json(span: Segment | ContactLike) -> dict[str, Any]:
+    """The JSON of a stretch's times (s) and samples ``[start_index, stop_index)``."""
+    return {"start": span.start_s, "end": span.end_s, "start_index": span.start_index,
+            "stop_index": span.stop_index, "samples": span.stop_index - span.start_index}
 
 
 @dataclass(frozen=True)
@@ -772,15 +770,8 @@ class ContactLike:
                 f"not an episode ({why})")
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "start": self.start_s,
-            "end": self.end_s,
-            "start_index": self.start_index,
-            "stop_index": self.stop_index,
-            "samples": self.stop_index - self.start_index,
-            "statistic": float(self.statistic),
-            "smooth_rms": float(self.smooth_rms),
-        }
+        return {**_span_json(self), "statistic": float(self.statistic),
+                "smooth_rms": float(self.smooth_rms)}
 
 
 @dataclass(frozen=True)
