@@ -33,9 +33,13 @@ def segment(log_path: str, geometry: str, contact: str | None, min_duration: flo
     """Split LOG into contact episodes and free motion, and estimate each episode.
 
     An episode is a stretch in which every sample fits one stationary contact of the contact's
-    shape (rms distance residual within 2 sigma) and whose motion determines it.  Each is
-    estimated as `lcest estimate --start/--end` would for its window (the times printed are
-    that window); episodes at the same environment point within 3 combined std share a group.
+    shape (rms distance residual within 2 sigma), whose motion determines it and whose
+    residuals pass the misfit test (white in time); a stretch that fails only the last is
+    contact-like free motion, named in a warning.  With a geometry whose contact has a prior:
+    (a measured shape, before lcest calibrate) such stretches stay episodes, marked "not
+    confirmed".  Each is estimated as `lcest estimate --start/--end` would for its window (the
+    times printed are that window); episodes at the same environment point within 3 combined
+    std share a group.
     """
     from lcest.atomic import atomic_open, check_output_path
     from lcest.estimate import EstimateOptions
