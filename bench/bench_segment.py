@@ -8,6 +8,8 @@
 (b) accuracy: ``--logs`` seeded 100 Hz logs of the same layout; per episode (a slip splits one
     into two) the largest boundary error in samples and the largest |error| / std of the point.
     Targets: boundaries within 10 samples, points within 3 std.
+    The same logs with the ruler geometry, with and without its prior: episodes, how many are
+    not confirmed, stretches set aside, and the share of contact samples inside an episode.
 (c) false episodes: ``--free`` seeded logs of pure free motion (random waypoints of joints 1-5,
     smoothstep legs of 2 s) with the true geometry (taken as exact, so the misfit test decides,
     `lcest.segment.misfit_decides`); the share of logs in which an episode is found, in which a
@@ -141,6 +143,43 @@ def accuracy(logs: int) -> None:
           f"kept, {rejected} set aside as not an episode (the test's false-alarm rate: 0.1 %)")
 
 
+def ruler(logs: int) -> None:
+    """The accuracy logs segmented with the ruler geometry (`sample_logs/puma_ruler.yaml`, whose
+    prior keeps contact-like stretches as unconfirmed episodes) and with the same shape without
+    its prior (taken as exact: the misfit test decides)."""
+    from dataclasses import replace
+
+    from lcest.geometry import load_geometry
+    from lcest.segment import segment_joint_log
+
+    measured = load_geometry(HERE.parent / "sample_logs" / "puma_ruler.yaml")
+    exact = replace(measured, contacts=tuple(replace(c, prior=None) for c in measured.contacts))
+    counts = {"measured": [0, 0, 0], "exact": [0, 0, 0]}  # episodes, unconfirmed, set aside
+    covered = {"measured": 0, "exact": 0}
+    in_contact = 0
+    for seed in range(logs):
+        _, sim, joint_log = simulate_long(long_truth(100.0, 6.0, 2.0), 1000 + seed)
+        truth = np.zeros(len(joint_log), dtype=bool)
+        for a, b, _ in true_pieces(sim):
+            truth[a:b] = True
+        in_contact += int(truth.sum())
+        for label, geometry in (("measured", measured), ("exact", exact)):
+            segmentation = segment_joint_log(joint_log, geometry)[0]
+            counts[label][0] += len(segmentation.episodes)
+            counts[label][1] += sum(e.confirmed is False for e in segmentation.episodes)
+            counts[label][2] += len(segmentation.rejected)
+            found = np.zeros(len(joint_log), dtype=bool)
+            for episode in segmentation.episodes:
+                found[episode.start_index:episode.stop_index] = True
+            covered[label] += int((found & truth).sum())
+    print(f"ruler geometry: {logs} logs, {in_contact} samples in contact")
+    for label, words in (("measured", "with its prior"), ("exact", "without its prior")):
+        episodes, unconfirmed, aside = counts[label]
+        print(f"  {words}: {episodes} episodes ({unconfirmed} not confirmed), {aside} "
+              f"stretches set aside; contact samples inside an episode: "
+              f"{covered[label] / in_contact:.1%}")
+
+
 def free_motion_rate(logs: int) -> None:
     from lcest.geometry import load_geometry
     from lcest.segment import segment_joint_log
@@ -199,6 +238,7 @@ def main() -> None:
         speed(args.samples)
     if args.logs:
         accuracy(args.logs)
+        ruler(args.logs)
     if args.free:
         free_motion_rate(args.free)
 
