@@ -35,6 +35,8 @@ from lcest.errors import OutputError
 
 #: Random bytes in a temporary's name (hex): a collision with another writer is out of reach.
 _TOKEN_BYTES = 8
+#: Close the temporary's descriptor in child processes (not defined everywhere).
+_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 
 
 def check_output_path(path: str | os.PathLike[str], inputs: tuple[str, ...] = ()) -> Path:
@@ -194,7 +196,7 @@ def atomic_open(
     with atomic_outputs() as outputs:
         temporary = outputs.temporary(target, suffix=".tmp")
         try:
-            fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+            fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _CLOEXEC, 0o666)
             with os.fdopen(fd, mode, **kwargs) as handle:
                 yield handle
                 handle.flush()
