@@ -51,7 +51,7 @@ from lcest.calib.problem import CalibrationProblem, Session
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
 
-from lcest.jointnoise import JOINT_STEP, joint_noise_fit, second_difference, turns_link
+from lcest.jointnoise import JOINT_STEP, bias_step, joint_noise_fit, second_difference, turns_link
 from lcest.motion import JointMotion
 
 log = logging.getLogger(__name__)
@@ -195,11 +195,11 @@ def eiv_bias(
         if noise.prismatic is not None:
             prismatic_std[shape.contact] = math.sqrt(noise.prismatic)
         log.debug("contact %s: joint noise %s", shape.contact, noise.words())
-        # this contact's share of the bias is linear in its variances, so their sampling
-        # covariance carries over to it (contacts' noise estimates independent)
-        per_kind = -0.5 * inverse @ np.sum([curvature[j] for j in mine], axis=0).T  # (columns, 2)
-        bias += per_kind @ noise.variances
-        covariance += per_kind @ noise.covariance @ per_kind.T
+        # this contact's share of the bias (contacts' noise estimates independent)
+        share, share_covariance = bias_step(
+            inverse, np.sum([curvature[j] for j in mine], axis=0), noise)
+        bias += share
+        covariance += share_covariance
     return BiasEstimate(
         np.asarray(bias, dtype=np.float64), joint_std, tuple(joints),
         np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64),

@@ -48,7 +48,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest import units
+from lcest import jointnoise, units
 from lcest.jointnoise import JOINT_STEP, JointNoise, joint_noise_fit, second_difference, turns_link
 from lcest.motion import LinkMotion
 from lcest.residuals import components, point_residuals
@@ -273,7 +273,7 @@ def point_bias(
     # sum_i E[g_i] ~ samples / 2 * mean over the reservoir of sum_kind sigma_kind^2 curvature_kind
     weighted = np.einsum("k,knc->nc", noise.variances, curvature)
     scale = 0.5 * samples
-    bias = -normal_inverse @ (scale * weighted.mean(axis=0))
+    bias, _ = jointnoise.bias_step(normal_inverse, samples * curvature.mean(axis=1), noise)
     found = PointBias(
         bias=np.asarray(bias, dtype=np.float64),
         covariance=np.zeros((3, 3)),

@@ -11,7 +11,8 @@ shift each joint that moves the contact link by ``+-JOINT_STEP`` in every sample
 (`lcest.motion`), read the joint's kind from the shifted poses (`turns_link`), take central
 second differences of the gradient (the curvature) and first differences of the residuals (the
 sensitivity, `second_difference`), and fit one noise variance per joint kind to residual scatter
-(`joint_noise_fit`).  What the gradient is, where the scatter comes from (estimate: successive
+(`joint_noise_fit`), and take the final step ``-H^-1 E[g]`` with the bias's covariance from the
+variances' (`bias_step`).  What the gradient is, where the scatter comes from (estimate: successive
 differences, as its fixed geometry leaves a misfit; calibrate: the residuals themselves) and how
 ``H`` is formed stay with each caller.
 
@@ -172,3 +173,21 @@ def second_difference(
     ``|d r / d q|^2`` (n,) from the residuals (n, c) at the two shifts."""
     slope = (r_plus - r_minus) / (2.0 * step)
     return (g_plus + g_minus - 2.0 * g0) / step**2, np.einsum("nc,nc->n", slope, slope)
+
+
+def bias_step(
+    inverse: FloatArray, curvature: FloatArray, noise: JointNoise
+) -> tuple[FloatArray, FloatArray]:
+    """The final step of the bias, ``bias = -H^-1 E[g]`` with ``E[g] = 1/2 sum_kind sigma_kind^2
+    curvature_kind``, and the bias's covariance from the variances' sampling covariance.
+
+    ``inverse`` (p, p) the (pseudo-)inverse of the normal matrix ``H``; ``curvature`` (2, p) per
+    joint kind (revolute, prismatic) the curvature of the gradient summed over the samples
+    (`second_difference`, summed over the kind's joints and the samples); ``noise`` the fitted
+    variances.  The bias is linear in the variances, so ``noise.covariance`` carries over to it:
+    returns ``(bias (p,), covariance (p, p))``.
+    """
+    per_kind = -0.5 * inverse @ np.asarray(curvature, dtype=np.float64).T  # (p, 2)
+    bias = np.asarray(per_kind @ noise.variances, dtype=np.float64)
+    covariance = np.asarray(per_kind @ noise.covariance @ per_kind.T, dtype=np.float64)
+    return bias, covariance

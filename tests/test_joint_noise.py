@@ -17,6 +17,7 @@ from lcest.eiv import joint_noise_fit
 from lcest.estimate import estimate_joint_log
 from lcest.geometry import load_geometry
 from lcest.jointlog import JointLog, LogSource
+from lcest.jointnoise import JointNoise, bias_step, second_difference
 from lcest.simulate import SimulationOptions, simulate, truth_from_dict
 
 REVOLUTE = math.radians(0.02)  # rad
@@ -104,3 +105,39 @@ def test_stage_estimate_reports_both_kinds(tmp_path: Path, stage_urdf: str) -> N
     # 4096 one-component pairs: a few per cent per run (measured 2-5 %); 15 % is > 3 std
     np.testing.assert_allclose(revolute, REVOLUTE, rtol=0.15)
     np.testing.assert_allclose(prismatic, PRISMATIC, rtol=0.15)
+
+
+def test_bias_step_predicts_the_monte_carlo_bias_of_a_least_squares_fit() -> None:
+    """bias_step (-H^-1 E[g], shared by estimate and calibrate) on a fit whose rows [cos q, sin q]
+    are evaluated at noisy joint values: its bias is the Monte Carlo mean within 4 standard errors
+    (too large fails as well as too small), and the bias is far beyond that error (not zero)."""
+    rng = np.random.default_rng(5)
+    n, runs, sigma, step = 2000, 400, 0.05, 1e-3
+    truth = np.array([0.3, 0.1])
+    q0 = rng.uniform(0.0, 1.0, n)
+
+    def rows(q: np.ndarray) -> np.ndarray:
+        return np.stack([np.cos(q), np.sin(q)], axis=-1)
+
+    y = rows(q0) @ truth
+
+    def gradient(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = rows(q)
+        r = a @ truth - y
+        return a * r[:, None], r[:, None]
+
+    (g0, _), (g_plus, r_plus), (g_minus, r_minus) = (gradient(q0 + d) for d in (0.0, step, -step))
+    curve, _ = second_difference(g0, g_plus, g_minus, r_plus, r_minus, step)
+    noise = JointNoise(sigma**2, None, np.diag([1e-8, 0.0]), np.ones(n, dtype=bool))
+    curvature = np.stack([curve.sum(axis=0), np.zeros(2)])
+    inverse = np.linalg.inv(rows(q0).T @ rows(q0))
+    predicted, covariance = bias_step(inverse, curvature, noise)
+    a = rows(q0 + rng.normal(0.0, sigma, (runs, n)))
+    fits = np.linalg.solve(np.einsum("rni,rnj->rij", a, a), np.einsum("rni,n->ri", a, y)[..., None])
+    error = fits[..., 0] - truth
+    standard_error = error.std(axis=0, ddof=1) / np.sqrt(runs)
+    assert np.all(np.abs(error.mean(axis=0) - predicted) < 4.0 * standard_error)
+    assert np.all(np.abs(predicted) > 10.0 * standard_error)
+    # the bias is linear in the variance: a variance with variance 1e-8 gives per_kind^2 1e-8
+    per_kind = predicted / sigma**2
+    np.testing.assert_allclose(covariance, 1e-8 * np.outer(per_kind, per_kind), rtol=1e-12)
