@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.cluster import ordered_map
-from lcest.errors import SolverError
+from lcest.errors import Setting, SolverError
 from lcest.fit import CALIBRATE_ALPHA, FitCheck, series_check
 from lcest.losses import Loss, curvature_weights, loss_weights
 from lcest.nonlinear import F_SCALE_SIGMAS
@@ -546,7 +546,8 @@ def calibrate(
     offsets: list[Parameter] = []
     if options.joint_offsets:
         if any(s.kinematics is None for s in sessions):
-            raise SolverError(source, "--joint-offsets needs the robot kinematics of every log")
+            raise SolverError(source, [Setting("joint_offsets"),
+                                       " needs the robot kinematics of every log"])
         prior = math.radians(options.joint_offset_prior_deg)
         offsets = [Parameter(name, "angle", prior) for name in joint_names]
     # 1. the paper's start: each log solved with the nominal geometry (per log, on the dask

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from lcest import units
 from lcest.common import MIN_DIRECTION_SPREAD, MIN_SPATIAL_SPREAD
+from lcest.errors import Setting, spell
 
 FloatArray = NDArray[np.float64]
 
@@ -330,10 +331,10 @@ def _confound(
             f"{' combined with '.join(describe_slot(problem, s) for s in shape)} is confounded "
             f"with {describe_slot(problem, joint)}: hold one (give it a tight prior); a "
             "reference contact point or another log cannot separate them",
-            f"to choose which one carries the {motion}, give the {describe_slot(problem, joint)} "
-            f"a tight prior (--joint-offset-prior) or the shape's {noun} (prior: "
-            f"{{{key}: ...}} in the geometry file), or leave {', '.join(s.label for s in shape)} "
-            "out of --free",
+            spell(f"to choose which one carries the {motion}, give the "
+                  f"{describe_slot(problem, joint)} a tight prior (", Setting("joint_offset_prior_deg"),
+                  f") or the shape's {noun} (prior: {{{key}: ...}} in the geometry file), or leave "
+                  f"{', '.join(s.label for s in shape)} out of ", Setting("free")),
         )
     subject = " combined with ".join(describe_slot(problem, s) for s in main)
     by_log: dict[str, FloatArray] = {}
@@ -358,9 +359,9 @@ def _confound(
             words = f"{subject} is confounded with {whose} contact point along {along}"
         else:
             words = f"{subject} is confounded with {whose} contact {env_kind}"
-        recommendation = (
-            "to determine it, add a reference contact point for one log (--reference), a log in a "
-            "different configuration branch, or a tighter prior"
+        recommendation = spell(
+            "to determine it, add a reference contact point for one log (", Setting("references"),
+            "), a log in a different configuration branch, or a tighter prior"
         )
     else:
         words = f"{subject} is not excited by the motion in any log"

@@ -26,7 +26,7 @@ from lcest.calib.calibrate import CalibrationResult, LogResult, ParameterResult,
 from numpy.typing import NDArray
 
 from lcest import __version__, units
-from lcest.errors import ModelError, OutputError
+from lcest.errors import ModelError, OutputError, Setting, spell
 from lcest.geometry import Geometry, matrix_rpy, rpy_matrix
 from lcest.report import SCHEMA_VERSION
 
@@ -72,10 +72,10 @@ def quality_gate(result: CalibrationResult) -> list[str]:
     if not result.converged:
         reasons.append(f"the fit did not converge ({result.message})")
     if result.undetermined_explicit:
-        reasons.append(
-            "parameters named in --free are not determined by the data and were held at their "
-            f"prior: {', '.join(result.undetermined_explicit)}"
-        )
+        reasons.append(spell(
+            "parameters named in ", Setting("free"), " are not determined by the data and were "
+            f"held at their prior: {', '.join(result.undetermined_explicit)}"
+        ))
     reasons.extend(f"{Path(log).name}: {words}; left out of the calibration"
                    for log, words in result.motionless.items())
     # A log whose contact point the motion does not determine is not a calibration anyone should

@@ -17,7 +17,7 @@ from lcest.cli.examples import examples
 from lcest.cli.options import cli_setting
 
 from lcest import __version__
-from lcest.errors import LcestError
+from lcest.errors import LcestError, spelling
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> Any:
     try:
         # make_context + invoke rather than cli.main: click.main turns KeyboardInterrupt into a
         # bare Abort (after printing a blank line), which would hide Ctrl-C's exit code 130.
-        with cli.make_context("lcest", list(args)) as ctx:
+        # library text (warnings, verdicts, reports) names settings as this CLI's flags
+        with spelling(cli_setting), cli.make_context("lcest", list(args)) as ctx:
             cli.invoke(ctx)
     except click.exceptions.Exit as exc:
         return _exit(exc.exit_code)

@@ -176,6 +176,11 @@ _FLAG_OF: dict[str, str] = {
     "approach_s": "--approach", "min_duration_s": "--min-duration",  # lcest simulate, segment
     "start_s": "--start", "end_s": "--end", "at_s": "--at",  # seconds from the log start
     "direction": "--force-direction",  # ImpactRequest.direction
+    "impact": "--force",  # EstimateOptions.impact (an ImpactRequest)
+    "log_name": "--log", "contact_name": "--contact",  # lcest.impact.compare_assumed
+    "fmt": "--format",  # lcest.formats.writers.format_for_path
+    "references": "--reference",  # calibrate's reference contact points
+    "joint_offset_prior_deg": "--joint-offset-prior",  # CalibrationOptions
 }
 
 
@@ -187,5 +192,4 @@ def cli_setting(setting: Setting) -> str:
     flag = _FLAG_OF.get(setting.name, "--" + setting.name.replace("_", "-"))
     if setting.value is None:
         return flag
-    value = setting.value if isinstance(setting.value, str) else f"{setting.value:g}"
-    return f"{flag} {value}"
+    return f"{flag} {setting.value_text}"

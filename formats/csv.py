@@ -37,7 +37,7 @@ from lcest.formats.base import LogInfo, RawChunk, ReadOptions, WholeReadRequired
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-from lcest.errors import LogReadError
+from lcest.errors import LogReadError, Setting, spell
 from lcest.jointlog import JointBatch, JointLog, LogSource, normalise
 
 log = logging.getLogger(__name__)
@@ -376,7 +376,7 @@ def _time_columns(header: Sequence[str]) -> list[int]:
 def _topic_notes(options: ReadOptions) -> list[str]:
     if options.topic is None:
         return []
-    return [f"CSV files have no topics: --topic {options.topic} was ignored"]
+    return [spell("CSV files have no topics: ", Setting("topic", options.topic), " was ignored")]
 
 
 def _batches(table: _Table) -> tuple[list[JointBatch], bool, LogSource]:

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from lcest.formats.base import ReadOptions, TopicInfo, choose_topic, is_joint_state
 
-from lcest.errors import LcestError, LogReadError
+from lcest.errors import LcestError, LogReadError, Setting, spell
 from lcest.jointlog import (
     FloatArray,
     IntArray,
@@ -254,8 +254,8 @@ class SniffedIncremental:
             pass
         raise LogReadError(
             self.name,
-            f"is {what}; --follow reads a growing CSV file, CSV on standard input (-) or a "
-            "growing mcap file; estimate a finished log without --follow",
+            [f"is {what}; ", Setting("follow"), " reads a growing CSV file, CSV on standard input "
+             "(-) or a growing mcap file; estimate a finished log without ", Setting("follow")],
         )
 
 
@@ -319,8 +319,8 @@ class StreamNormaliser:
                     if self.counts.stale_across_chunks == 0:
                         log.warning(
                             "%s: dropping samples whose stamp is not newer than the newest one "
-                            "so far (out of order or duplicate); --follow cannot sort a stream",
-                            self._name,
+                            "so far (out of order or duplicate); %s cannot sort a stream",
+                            self._name, spell(Setting("follow")),
                         )
                     stamps, position = stamps[newer], position[newer]
             self.counts = self.counts + NormalisationCounts(

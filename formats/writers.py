@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.atomic import atomic_path, check_output_path
-from lcest.errors import LcestError, OutputError
+from lcest.errors import LcestError, OutputError, Setting
 from lcest.jointlog import JointLog, LogSource
 
 log = logging.getLogger(__name__)
@@ -75,8 +75,8 @@ def format_for_path(path: str | os.PathLike[str], fmt: str | None = None) -> Log
     if suffix not in by_suffix:
         raise OutputError(
             path,
-            f"cannot tell the log format from suffix {suffix!r}; use .csv, .bag, .mcap, a folder "
-            "name without suffix (ROS 2 bag) or --format",
+            [f"cannot tell the log format from suffix {suffix!r}; use .csv, .bag, .mcap, a folder "
+             "name without suffix (ROS 2 bag) or ", Setting("fmt")],
         )
     return by_suffix[suffix]
 

@@ -12,7 +12,7 @@ import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
-from lcest.errors import LcestError
+from lcest.errors import LcestError, MessagePart, Setting
 
 log = logging.getLogger(__name__)
 
@@ -22,8 +22,8 @@ R = TypeVar("R")
 #: Seconds to wait for the scheduler before giving up with a clear error.
 CONNECT_TIMEOUT_S = 10.0
 
-MISSING_EXTRA = (
-    "--dask needs dask.distributed, which is not installed; install it with "
+MISSING_EXTRA: tuple[MessagePart, ...] = (
+    Setting("dask"), " needs dask.distributed, which is not installed; install it with "
     "pip install 'lcest[dask]'"
 )
 

@@ -9,7 +9,8 @@ one of these, so the CLI can turn any of them into a single ``lcest: error: <fil
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 
@@ -25,15 +26,68 @@ class Setting:
     name: str
     value: str | float | None = None
 
+    @property
+    def value_text(self) -> str:
+        """The value as a user types it: a string as is, a number in its shortest form up to 15
+        digits (``50``, ``2.5``, ``12.345678``: an episode's start to the microsecond)."""
+        return self.value if isinstance(self.value, str) else f"{self.value:.15g}"
+
     def __str__(self) -> str:
         if self.value is None:
             return self.name
-        value = f'"{self.value}"' if isinstance(self.value, str) else f"{self.value:g}"
+        value = f'"{self.value}"' if isinstance(self.value, str) else self.value_text
         return f"{self.name}={value}"
 
 
 #: The parts of a message: text, and the settings it names in between.
 MessagePart = str | Setting
+
+#: How a `Setting` is spelled, e.g. as a CLI flag (``Setting("topic")`` -> ``"--topic"``).
+Spelling = Callable[[Setting], str]
+
+#: How plain text (warnings, fit verdicts, report text) spells settings: library parameter names
+#: unless a front end installed its own (`spelling`, the CLI's flags for one command).  Errors do
+#: not read it: they keep their parts and the front end renders them (`LcestError.render`).
+_SPELLING: list[Spelling] = [str]  # one entry: the current spelling
+
+
+def spell(*parts: MessagePart) -> str:
+    """Text of ``parts`` with each `Setting` spelled the current front end's way.
+
+    A library that logs a warning or builds a verdict names its parameters with this, e.g.
+    ``spell("read it with ", Setting("angle_unit", "deg"))`` is ``read it with angle_unit="deg"``
+    from Python and ``read it with --angle-unit deg`` under the CLI.
+
+    Args:
+        parts: Text and the settings it names, in order.
+
+    Returns:
+        The joined text (not cut to one line: report text may hold line breaks).
+    """
+    show = _SPELLING[0]
+    return "".join(show(p) if isinstance(p, Setting) else p for p in parts)
+
+
+def current_spelling() -> Spelling:
+    """The spelling `spell` uses now (for handing on to worker processes)."""
+    return _SPELLING[0]
+
+
+def use_spelling(show: Spelling) -> None:
+    """Install ``show`` as the spelling of settings in plain text, for this process (a worker
+    process's initializer; a command wraps itself in `spelling`)."""
+    _SPELLING[0] = show
+
+
+@contextmanager
+def spelling(show: Spelling) -> Iterator[None]:
+    """Settings in plain text spelled by ``show`` within the block (the CLI: one command)."""
+    before = _SPELLING[0]
+    use_spelling(show)
+    try:
+        yield
+    finally:
+        use_spelling(before)
 
 
 def _one_line(parts: Sequence[MessagePart], show: Callable[[Setting], str]) -> str:

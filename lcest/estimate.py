@@ -162,7 +162,7 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
     if len(windowed) == 0:
         raise LcestError(
             path,
-            ["no samples between ", *_window_words(options),
+            ["no samples between ", *window_words(options),
              f" (the log spans 0 to {joint_log.duration_s:.3f} s)"],
         )
     return windowed
@@ -392,7 +392,7 @@ def _estimate_streaming(
         span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
         raise LcestError(
             path,
-            ["no samples between ", *_window_words(options), f" (the log spans 0 to {span:.3f} s)"],
+            ["no samples between ", *window_words(options), f" (the log spans 0 to {span:.3f} s)"],
         )
     ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
     results = []
@@ -534,11 +534,15 @@ def estimate_many(
 
     context = multiprocessing.get_context("spawn" if os.name == "nt" else "forkserver")
     tasks = [(os.fspath(p), os.fspath(geometry.path), options) for p in paths]
-    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context) as pool:
+    from lcest.errors import current_spelling, use_spelling
+
+    # the workers' warnings name settings as this process does (a CLI: its flags)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context,
+                             initializer=use_spelling, initargs=(current_spelling(),)) as pool:
         yield from pool.map(_worker_estimate, tasks)
 
 
-def _window_words(options: EstimateOptions) -> list[MessagePart]:
+def window_words(options: EstimateOptions) -> list[MessagePart]:
     """``start_s=50 s and the end of the log`` for messages about an empty window."""
     start: list[MessagePart] = (["the start of the log"] if options.start_s is None
                                 else [Setting("start_s", options.start_s), " s"])

@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 
 from lcest import units
 from lcest.eiv import MISFIT_FLOOR, RESERVOIR_SIZE, SampleReservoir
+from lcest.errors import Setting, spell
 from lcest.jointnoise import JOINT_STEP, turns_link
 from lcest.motion import LinkMotion
 from lcest.residuals import normal_offset, residual_vectors_at_point
@@ -191,7 +192,8 @@ class FitCheck:
                 f"the residuals are {self.rms.rms / self.rms.expected_rms:.2g} times the rms the "
                 f"stated joint noise makes ({self.rms.rms * 1e3:.2g} mm against "
                 f"{self.rms.expected_rms * 1e3:.2g} mm; {self.evidence()}): the geometry does not "
-                f"fit this log, or the noise is larger than --joint-noise; run lcest calibrate"
+                f"fit this log, or the noise is larger than {spell(Setting('joint_noise'))}; run "
+                "lcest calibrate"
             )
         return (
             f"the geometry does not fit this log: the residuals have a "

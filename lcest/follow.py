@@ -71,7 +71,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.common import directional_std
-from lcest.errors import LogReadError, SolverError
+from lcest.errors import LogReadError, Setting, SolverError, spell
 from lcest.formats.base import IncrementalReader, ReadOptions, describe_topics
 from lcest.formats.incremental import CsvIncremental, StreamNormaliser, open_incremental
 from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
@@ -270,9 +270,9 @@ class OnlineEstimator:
             )
             raise SolverError(
                 geometry.path,
-                f"--follow needs contacts with a closed-form solution ({pairs}); {listed} "
-                "needs the iterative solver: pick a linear contact with --contact, or run "
-                "lcest estimate on the finished log",
+                [Setting("follow"), f" needs contacts with a closed-form solution ({pairs}); "
+                 f"{listed} needs the iterative solver: pick a linear contact with ",
+                 Setting("contact"), ", or run lcest estimate on the finished log"],
             )
         self.geometry = geometry
         self.contacts = tuple(contacts)
@@ -309,8 +309,9 @@ class OnlineEstimator:
         elif joint_names != self._names:
             raise LogReadError(
                 self.source.path,
-                f"the joint names changed from {', '.join(self._names)} to "
-                f"{', '.join(joint_names)}; --follow needs every sample to carry the same joints",
+                [f"the joint names changed from {', '.join(self._names)} to "
+                 f"{', '.join(joint_names)}; ", Setting("follow"),
+                 " needs every sample to carry the same joints"],
             )
         chunk = JointLog(
             stamps_ns=stamps_ns,
@@ -677,7 +678,8 @@ def _open(
     if path.is_dir():
         raise LogReadError(
             path,
-            "is a folder; --follow reads a growing CSV or mcap file, or CSV on standard input (-)",
+            ["is a folder; ", Setting("follow"),
+             " reads a growing CSV or mcap file, or CSV on standard input (-)"],
         )
     return _FileFeed(path), open_incremental(path, options.topic)
 
@@ -709,7 +711,8 @@ def follow(
     feed, parser = _open(source, options, stdin)
     name = feed.path if isinstance(feed.path, str) else str(feed.path)
     if options.topic is not None and isinstance(parser, CsvIncremental):
-        log.warning("%s: CSV has no topics: --topic %s was ignored", name, options.topic)
+        log.warning("%s: CSV has no topics: %s was ignored", name,
+                    spell(Setting("topic", options.topic)))
     try:
         return _run(feed, parser, name, geometry, contacts, options, read,
                     emit or (lambda _u: None))

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest import units
-from lcest.errors import LcestError, ModelError, Setting
+from lcest.errors import LcestError, ModelError, Setting, spell
 from lcest.shapes import Box, Capsule, ContactSpec, Edge, Face, Mesh, Point, Sphere
 
 if TYPE_CHECKING:
@@ -520,7 +520,8 @@ def force_error_at(
     predicted `ForceError` against a known truth (simulations, a measured point)."""
     impact = estimate.impact
     if impact is None:
-        raise ValueError(f"contact {spec.name} has no impact (estimate with --force)")
+        raise ValueError(spell(f"contact {spec.name} has no impact (estimate with ",
+                               Setting("impact"), ")"))
     q = robot.q_from_joint_values(impact.joint_values[None, :])
     rotations, translations = robot.frame_poses(spec.link, q)
     at_truth = replace(estimate, position=np.asarray(environment_point, dtype=np.float64))
@@ -659,8 +660,9 @@ def compare_assumed(
     entry, contact = _pick(document, source, log_name, contact_name)
     impact = contact.get("impact")
     if not isinstance(impact, dict):
-        raise LcestError(source, f"contact {contact.get('name')} of {entry.get('log')} has no "
-                         "impact; make the report with lcest estimate --force N")
+        raise LcestError(source, [f"contact {contact.get('name')} of {entry.get('log')} has no "
+                                  "impact; make the report with lcest estimate ",
+                                  Setting("impact", "N")])
     robot = geometry.require_robot()
     spec = geometry.contact(str(contact.get("name")))
     try:
@@ -727,8 +729,9 @@ def _pick(
                 chosen.append((entry, contact))
     if len(chosen) != 1:
         pairs = ", ".join(f"{e.get('log')}:{c.get('name')}" for e, c in chosen) or "none"
-        raise LcestError(source, f"{len(chosen)} log contacts match (choose one with --log and "
-                         f"--contact): {pairs}")
+        raise LcestError(source, [f"{len(chosen)} log contacts match (choose one with ",
+                                  Setting("log_name"), " and ", Setting("contact_name"),
+                                  f"): {pairs}"])
     return chosen[0]
 
 

@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from lcest.errors import LogReadError, Setting
+from lcest.errors import LogReadError, Setting, spell
 
 log = logging.getLogger(__name__)
 
@@ -579,5 +579,6 @@ def degrees_warning(joint_names: tuple[str, ...], largest: NDArray[np.float64]) 
         return None
     listed = ", ".join(f"{name} {value:.4g}" for name, value in far[:4])
     more = f" and {len(far) - 4} more" if len(far) > 4 else ""
-    return (f"joints reach values beyond {UNIT_WARNING_TURNS:g} turns if they are radians "
-            f"({listed}{more}): the log is probably in degrees; read it with --angle-unit deg")
+    return spell(f"joints reach values beyond {UNIT_WARNING_TURNS:g} turns if they are radians "
+                 f"({listed}{more}): the log is probably in degrees; read it with ",
+                 Setting("angle_unit", "deg"))

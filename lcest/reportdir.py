@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lcest import units
+from lcest.errors import Setting, spell
 from lcest.report import parameter_std_text, weak_parts
 from lcest.results import ContactEstimate, LogEstimate
 
@@ -311,10 +312,11 @@ def fit_sections(results: Sequence[LogEstimate]) -> list[Section]:
         return []
     return [Section(
         "Does the geometry fit?",
-        paragraphs=["The residuals are tested against the joint-noise model: joint noise is "
-                    "independent from sample to sample, a wrong geometry or contact model leaves "
-                    "a part that is smooth in time (the lag-1 whiteness test of lcest.fit). A "
-                    "log that fails fails the quality gate (exit 3) unless --allow-misfit."],
+        paragraphs=[spell(
+            "The residuals are tested against the joint-noise model: joint noise is independent "
+            "from sample to sample, a wrong geometry or contact model leaves a part that is "
+            "smooth in time (the lag-1 whiteness test of lcest.fit). A log that fails fails the "
+            "quality gate (exit 3) unless ", Setting("allow_misfit"), ".")],
         tables=[Table(("log", "contact", "fits", "smooth part", "z", "p", "verdict"),
                       tuple(rows))],
     )]

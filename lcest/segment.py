@@ -94,7 +94,7 @@ from lcest.common import (
     rotate_vectors,
     transform_points,
 )
-from lcest.errors import LcestError, Setting, SolverError
+from lcest.errors import LcestError, Setting, SolverError, spell
 from lcest.linear import is_linear, validate_poses
 from lcest.results import EpisodeSpan, LogEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
@@ -1021,7 +1021,7 @@ def segment_joint_log(
 def read_for_segmenting(path: str, options: SegmentOptions | None = None) -> tuple[JointLog, int]:
     """The log at ``path`` cut to ``options.estimate``'s --start/--end, and the stamp (ns) of
     the whole log's first sample, from which episode times are measured."""
-    from lcest.estimate import EstimateOptions, load_window
+    from lcest.estimate import EstimateOptions, load_window, window_words
     from lcest.formats import read_log
 
     estimate_options = (options or SegmentOptions()).estimate or EstimateOptions()
@@ -1030,9 +1030,8 @@ def read_for_segmenting(path: str, options: SegmentOptions | None = None) -> tup
         return load_window(path, estimate_options), 0  # raises its "no samples" error
     joint_log = whole.window(estimate_options.start_s, estimate_options.end_s)
     if len(joint_log) == 0:
-        raise LcestError(path, f"no samples between --start {estimate_options.start_s} s and "
-                         f"--end {estimate_options.end_s} s (the log spans 0 to "
-                         f"{whole.duration_s:.3f} s)")
+        raise LcestError(path, ["no samples between ", *window_words(estimate_options),
+                                f" (the log spans 0 to {whole.duration_s:.3f} s)"])
     return joint_log, int(whole.stamps_ns[0])
 
 
@@ -1112,8 +1111,10 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
         for episode in result.episodes:
             span = episode.span
             lines.append("")
-            lines.append(f"  episode {span.index}: --start {_floor_us(span.start_s)} --end "
-                         f"{_ceil_us(span.end_s)} "
+            lines.append(f"  episode {span.index}: "
+                         + spell(Setting("start_s", float(_floor_us(span.start_s))), " ",
+                                 Setting("end_s", float(_ceil_us(span.end_s))))
+                         + " "
                          f"({span.samples} samples, group {span.group}, rms residual "
                          f"{episode.rms_ratio:.2f} sigma)")
             lines.extend("  " + line for line in format_contact(episode.estimate.contacts[0]))

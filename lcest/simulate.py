@@ -276,8 +276,8 @@ class Truth:
             raise GeometryError(self.path, f"no session with {what}; sessions: {listing}")
         raise GeometryError(
             self.path,
-            f"{len(chosen)} sessions match; pick one with --session or --contact; sessions: "
-            f"{listing}",
+            [f"{len(chosen)} sessions match; pick one with ", Setting("session"), " or ",
+             Setting("contact"), f"; sessions: {listing}"],
         )
 
 

@@ -481,7 +481,7 @@ def test_finished_log_of_another_format_is_refused(geometry, simulated, tmp_path
     bag = tmp_path / "sweep.bag"
     write_log(bag, simulated.stamps_ns[:10], simulated.joint_names, simulated.position[:10],
               format="bag")
-    with pytest.raises(LogReadError, match=r"is a rosbag1 log; --follow reads a growing CSV"):
+    with pytest.raises(LogReadError, match=r"is a rosbag1 log; follow reads a growing CSV"):
         follow(bag, geometry, _options())
     with pytest.raises(LogReadError, match="is a folder"):
         follow(tmp_path, geometry, _options())

@@ -48,8 +48,10 @@ def test_last_joint_offset_is_worded_as_a_twin_of_the_shape_rotation(
         "tight prior)"
     ), twin.words
     assert "contact point" not in twin.words.split(":")[0]
-    assert "--joint-offset-prior" in twin.recommendation and "direction_deg" in twin.recommendation
-    assert "--reference" not in twin.recommendation
+    # the library names its parameters (the CLI spells them --joint-offset-prior, --reference)
+    assert ("joint_offset_prior_deg" in twin.recommendation
+            and "direction_deg" in twin.recommendation)
+    assert "references" not in twin.recommendation and "--" not in twin.recommendation
     # the algebra: the joint turns by as much as the box turns back (physical units, rad)
     scales = {p.label: p.prior_std for p in offsets_result.parameters}
     weight = dict(zip(twin.parameters, twin.weights))
@@ -68,4 +70,4 @@ def test_offsets_of_joints_far_from_the_tool_stay_confounded_with_the_contact_po
     """The stage's prismatic joints shift every contact point: that wording is kept."""
     others = [c for c in offsets_result.confounds if "joint_offset.rx" not in c.parameters]
     assert others and all("contact point" in c.words for c in others)
-    assert all("--reference" in c.recommendation for c in others)
+    assert all("(references)" in c.recommendation for c in others)
