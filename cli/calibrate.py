@@ -121,7 +121,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         if report_dir is not None:
             from pathlib import Path
 
-            from lcest.reportdir import write_calibration_report
+            from lcest.calib.reportdir import write_calibration_report
 
             calibrated_text = Path(output).read_text(encoding="utf-8") if output != "-" else None
             write_calibration_report(report_dir, result, calibrated_yaml=calibrated_text,

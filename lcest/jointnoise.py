@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -176,7 +176,7 @@ def second_difference(
 
 
 def bias_step(
-    inverse: FloatArray, curvature: FloatArray, noise: JointNoise
+    inverse: ArrayLike, curvature: ArrayLike, noise: JointNoise
 ) -> tuple[FloatArray, FloatArray]:
     """The final step of the bias, ``bias = -H^-1 E[g]`` with ``E[g] = 1/2 sum_kind sigma_kind^2
     curvature_kind``, and the bias's covariance from the variances' sampling covariance.
@@ -187,7 +187,7 @@ def bias_step(
     variances.  The bias is linear in the variances, so ``noise.covariance`` carries over to it:
     returns ``(bias (p,), covariance (p, p))``.
     """
-    per_kind = -0.5 * inverse @ np.asarray(curvature, dtype=np.float64).T  # (p, 2)
+    per_kind = -0.5 * np.asarray(inverse, dtype=np.float64) @ np.asarray(curvature, dtype=np.float64).T
     bias = np.asarray(per_kind @ noise.variances, dtype=np.float64)
     covariance = np.asarray(per_kind @ noise.covariance @ per_kind.T, dtype=np.float64)
     return bias, covariance

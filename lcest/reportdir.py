@@ -17,14 +17,18 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from lcest import units
 from lcest.errors import Setting, spell
 from lcest.report import parameter_std_text, weak_parts
-from lcest.results import ContactEstimate, LogEstimate
+from lcest.results import ContactEstimate, FloatArray, LogEstimate
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from numpy.typing import ArrayLike
+
     from lcest.estimate import EstimateOptions
     from lcest.geometry import Geometry
     from lcest.plots import ContactTrace
@@ -165,7 +169,7 @@ def _mm(value: float) -> str:
     return units.mm(value, significant=True)
 
 
-def _vec(values: Any, digits: int = 4) -> str:
+def _vec(values: ArrayLike, digits: int = 4) -> str:
     return units.vector(values, digits=digits)
 
 
@@ -185,7 +189,7 @@ _WORDS_FIELD = re.compile(r"(^|_)(warning|warnings|note|notes|verdict|verdicts|m
 _WORDS_SKIP = frozenset({"message"})
 
 
-def result_notes(obj: Any, *, skip: frozenset[str] = _WORDS_SKIP, depth: int = 0) -> list[str]:
+def result_notes(obj: object, *, skip: frozenset[str] = _WORDS_SKIP, depth: int = 0) -> list[str]:
     """Every verdict, warning and note in ``obj`` (a result dataclass) and the dataclasses it
     holds (contacts, parameters, logs, confounds, ...), in field order, each once.
 
@@ -200,8 +204,9 @@ def result_notes(obj: Any, *, skip: frozenset[str] = _WORDS_SKIP, depth: int = 0
         return []
     found: list[str] = []
     # a verdict computed from the fields (`lcest.fit.FitCheck.verdict`) counts as a field
-    if callable(getattr(type(obj), "verdict", None)):
-        words = obj.verdict()  # type: ignore[attr-defined]
+    method = getattr(type(obj), "verdict", None)
+    if callable(method):
+        words = method(obj)
         if isinstance(words, str) and words.strip():
             found.append(words.strip())
     for f in fields(obj):
@@ -375,9 +380,9 @@ def _write_figures(
 def write_report_folder(
     directory: str | os.PathLike[str],
     document: Document,
-    data: Any,
+    data: Mapping[str, object],
     *,
-    writer: Any = None,
+    writer: Callable[[Path], tuple[list[Section], dict[str, bytes]]] | None = None,
 ) -> Path:
     """Write ``report.json`` (``data``), ``report.md`` and ``report.html`` into ``directory``.
 
@@ -410,7 +415,7 @@ def write_estimate_report(
     geometry: Geometry,
     options: EstimateOptions,
     *,
-    truths: Mapping[tuple[str, str], Any] | None = None,
+    truths: Mapping[tuple[str, str], FloatArray] | None = None,
     dpi: int = REPORT_DPI,
     reasons: Sequence[str] | None = None,
 ) -> Path:
@@ -439,173 +444,3 @@ def write_estimate_report(
         directory, document, estimate_document(results, reasons=reasons),
         writer=lambda folder: _write_figures(folder, traces, dpi),
     )
-
-
-def calibration_sections(result: Any) -> list[Section]:
-    """Parameter and per-log tables, and the identifiability findings in words."""
-    from lcest.calib.report import log_cells, parameter_status, render_text
-
-    params = []
-    for p in result.parameters:
-        length = p.kind == "length"
-
-        def fmt(value: float | None, length: bool = length) -> str:
-            if value is None:
-                return "n/a"  # no prior
-            if length:
-                return units.mm(value, significant=True)
-            return units.deg(units.tilt_deg(value), significant=True)  # a tangent-space tilt
-
-        params.append((p.label, fmt(p.offset), fmt(p.std), fmt(p.prior_std),
-                       parameter_status(p, result), p.reason))
-    # A plane's or line's change is a distance and a tilt, each with its unit (calib.report).
-
-    logs = []
-    for e in result.logs:
-        cells = log_cells(e)
-        logs.append(
-            (
-                Path(e.log).name,
-                e.contact,
-                cells["nominal"],
-                cells["calibrated"],
-                cells["std"],
-                cells["moved"],
-                cells["reference"],
-                _mm(e.rms_before),
-                _mm(e.rms_after),
-            )
-        )
-    from lcest.calib.report import loo_warnings
-
-    findings = [f"Warning: {w}" for w in loo_warnings(result)]
-    findings += [f"{c.words} Recommendation: {c.recommendation}" for c in result.confounds]
-    findings += [f"{Path(name).name}: {words}; left out of the calibration"
-                 for name, words in result.motionless.items()]
-    findings += [g.words for g in result.environment_gaps]  # the words name the log
-    # Errors-in-variables bias corrections large against the std (weakly determined parameters).
-    findings += [p.note for p in result.parameters if getattr(p, "note", "")]
-    from lcest.calib.report import fit_lines
-
-    findings += [line for line in fit_lines(result) if line]
-    if not findings:
-        findings = ["Every shape parameter combination is determined by the logs."]
-    verdict = "converged" if result.converged else f"did NOT converge: {result.message}"
-    return [
-        Section(
-            "Shape parameters",
-            paragraphs=[
-                f"Joint refinement {verdict} ({result.nfev} evaluations). Offsets are changes from "
-                "the nominal geometry; parameters held at their prior were not determined by the "
-                "data and keep their nominal value."
-            ],
-            tables=[Table(("parameter", "change", "std", "prior std", "status", "why"), tuple(params))],
-        ),
-        Section(
-            "Contact points per log",
-            paragraphs=[
-                "Environment feature (a point; a plane's normal and offset; a line's point and "
-                "direction) with the nominal geometry and after calibration (world frame), its "
-                "std, how far calibration moved it (a plane: offset change and normal tilt; a "
-                "line: move across it and tilt), and a point's distance from an independent "
-                "reference."
-            ],
-            tables=[
-                Table(
-                    (
-                        "log",
-                        "contact",
-                        "nominal geometry",
-                        "calibrated",
-                        "std",
-                        "moved by",
-                        "from reference",
-                        "rms residual before",
-                        "rms residual after",
-                    ),
-                    tuple(logs),
-                )
-            ],
-        ),
-        Section("Identifiability", paragraphs=findings),
-        Section("Verdicts, warnings and notes", paragraphs=calibration_notes(result)),
-        text_output_section("lcest calibrate", render_text(result)),
-    ]
-
-
-def calibration_notes(result: Any) -> list[str]:
-    """The fit's verdict, then every warning, reason and note the result carries
-    (`result_notes`: parameters held at their prior and why, bias notes, confounds, logs the
-    motion does not determine, leave-one-out and misfit warnings, ...), and the gauges."""
-    from lcest.calib.report import gauges
-
-    verdict = ("The joint refinement converged." if result.converged
-               else f"The joint refinement did NOT converge: {result.message}")
-    held = [p.label for p in result.parameters if p.held]
-    if held:
-        verdict += f" Held at their prior (not determined by the data): {', '.join(held)}."
-    return [verdict, *result_notes(result), *(f"gauge: {g}" for g in gauges(result))]
-
-
-def write_calibration_report(
-    directory: str | os.PathLike[str],
-    result: Any,
-    *,
-    title: str = "lcest calibrate report",
-    calibrated_yaml: str | None = None,
-    truths: Mapping[tuple[str, str], Any] | None = None,
-    dpi: int = REPORT_DPI,
-    output: str | None = None,
-    reasons: Sequence[str] | None = None,
-) -> Path:
-    """The report folder of an ``lcest calibrate`` run from its `CalibrationResult`.
-
-    report.json is the calibration document (`lcest.calib.report.result_document`, the same as
-    ``lcest calibrate --json``); ``output`` is the calibrated geometry file it names.
-
-    ``calibrated_yaml`` (the text of the written geometry file) is included verbatim;
-    ``truths`` maps (log, contact) to true environment points for the figure.
-    """
-    from lcest import plots
-
-    document = Document(
-        title,
-        [
-            f"{len({e.log for e in result.logs})} log(s), {len(result.parameters)} shape "
-            f"parameter(s), {sum(1 for p in result.parameters if p.held)} held at their prior. "
-            "Positions are world-frame metres."
-        ],
-        calibration_sections(result),
-    )
-    if calibrated_yaml is not None:
-        document.sections.append(Section("Calibrated geometry file", code=[calibrated_yaml]))
-
-    def figures(folder: Path) -> tuple[list[Section], dict[str, bytes]]:
-        name = "calibration.png"
-        plots.render_calibration_data(
-            plots.calibration_data(result, truths=truths),
-            folder / name,
-            options=plots.FigureOptions(dpi=dpi),
-            title=title,
-        )
-        return (
-            [
-                Section(
-                    "Figures",
-                    figures=[
-                        FigureRef(
-                            name,
-                            "Contact points per log relative to the calibrated estimate, parameter "
-                            "changes with 95 % intervals (grey: held at prior), identifiability "
-                            "spectrum.",
-                        )
-                    ],
-                )
-            ],
-            {name: (folder / name).read_bytes()},
-        )
-
-    from lcest.calib.report import result_document
-
-    return write_report_folder(directory, document, result_document(result, output, reasons=reasons),
-                               writer=figures)

@@ -130,10 +130,10 @@ def test_calibration_report_from_the_sample_sessions(tmp_path):
     from lcest.calib.calibrate import CalibrationOptions, calibrate
     from lcest.calib.problem import Session
     from lcest.calib.reference import load_references
+    from lcest.calib.reportdir import write_calibration_report
 
     from lcest.estimate import EstimateOptions, link_poses, load_window
     from lcest.geometry import load_geometry
-    from lcest.reportdir import write_calibration_report
 
     geometry = load_geometry(SAMPLES / "puma_ruler.yaml")
     spec = geometry.contacts[0]
@@ -212,9 +212,8 @@ def test_calibration_report_carries_held_parameters_and_every_warning(tmp_path, 
 
     from lcest.calib.calibrate import CalibrationOptions
     from lcest.calib.report import render_text
+    from lcest.calib.reportdir import write_calibration_report
     from lcest.calib.run import calibrate_logs
-
-    from lcest.reportdir import write_calibration_report
 
     monkeypatch.chdir(SAMPLES)
     logs = ["puma_ref.csv", "puma_d.csv"]
@@ -398,3 +397,14 @@ def test_calibration_report_html_renders_in_a_browser(tmp_path, monkeypatch):
 
     if os.environ.get("LCEST_SCREENSHOTS"):
         shutil.copy(found["screenshot"], Path(os.environ["LCEST_SCREENSHOTS"]) / "calib_report.png")
+
+
+def test_the_core_report_folder_knows_nothing_of_calibration() -> None:
+    """Calibration's report lives with calibration (lcest.calib.reportdir), typed by its
+    CalibrationResult; the core lcest.reportdir imports no lcest.calib module."""
+    import ast
+
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "lcest" / "reportdir.py").read_text())
+    imported = [node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)]
+    imported += [a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names]
+    assert imported and not [m for m in imported if m.startswith("lcest.calib")], imported

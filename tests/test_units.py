@@ -105,9 +105,8 @@ def test_one_status_word_and_the_held_combination_named() -> None:
 def test_report_tables_use_the_same_words_and_the_priors_as_given() -> None:
     from pathlib import Path
 
+    from lcest.calib.reportdir import calibration_sections
     from lcest.calib.run import calibrate_logs
-
-    from lcest.reportdir import calibration_sections
 
     samples = Path(__file__).resolve().parents[1] / "sample_logs"
     result = calibrate_logs([samples / "puma_ref.csv", samples / "puma_d.csv"],

@@ -91,7 +91,7 @@ def test_consistent_logs_are_not_named(puma_experiment: PumaExperiment,
 
 
 def test_the_report_folder_carries_the_warning(odd_result: object, tmp_path: Path) -> None:
-    from lcest.reportdir import write_calibration_report
+    from lcest.calib.reportdir import write_calibration_report
 
     folder = write_calibration_report(tmp_path / "report", odd_result)
     (warning,) = loo_warnings(odd_result)  # type: ignore[arg-type]

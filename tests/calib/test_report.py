@@ -23,9 +23,9 @@ from lcest.calib.report import (
     render_text,
     result_document,
 )
+from lcest.calib.reportdir import calibration_sections
 from scipy.spatial.transform import Rotation
 
-from lcest.reportdir import calibration_sections
 from lcest.shapes import ContactSpec, Point, Prior
 
 TIP = np.array([0.02, -0.01, 0.15])  # true probe tip, link frame (m)
