@@ -356,25 +356,25 @@ def _check_against_model(
             raise GeometryError(path, f"contacts[{index}].link: {exc.message}") from None
     for log_name, model_name in joint_names.items():
         if model_name not in robot.joint_names:
-            close = difflib.get_close_matches(model_name, robot.joint_names, n=3, cutoff=0.5)
-            hint = f"close matches: {', '.join(close)}" if close else (
-                f"its joints are {', '.join(robot.joint_names)}"
-            )
             raise GeometryError(
                 path,
                 f"joint_names.{log_name}: {model_name!r} is not a joint of robot {robot.name} "
-                f"that takes a log value; {hint}",
+                f"that takes a log value; {_joint_hint(model_name, robot)}",
             )
     for model_name in fixed_joints or {}:
         if model_name not in robot.joint_names:
-            close = difflib.get_close_matches(model_name, robot.joint_names, n=3, cutoff=0.5)
-            hint = f"close matches: {', '.join(close)}" if close else (
-                f"its joints are {', '.join(robot.joint_names)}"
-            )
             raise GeometryError(
                 path, f"fixed_joints.{model_name}: not a joint of robot {robot.name} that takes "
-                f"a log value; {hint}",
+                f"a log value; {_joint_hint(model_name, robot)}",
             )
+
+
+def _joint_hint(name: str, robot: RobotModel) -> str:
+    """``close matches: a, b`` for a name that is not one of ``robot``'s log joints, or the list
+    of its joints when none is close."""
+    close = difflib.get_close_matches(name, robot.joint_names, n=3, cutoff=0.5)
+    return (f"close matches: {', '.join(close)}" if close
+            else f"its joints are {', '.join(robot.joint_names)}")
 
 
 # ------------------------------------------------------------------------------------ loading
