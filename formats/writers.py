@@ -28,7 +28,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,7 +69,7 @@ def format_for_path(path: str | os.PathLike[str], fmt: str | None = None) -> Log
         if fmt not in LOG_FORMATS:
             raise OutputError(path, f"unknown log format {fmt!r}; expected one of "
                               f"{', '.join(LOG_FORMATS)}")
-        return fmt  # type: ignore[return-value]
+        return cast(LogFormat, fmt)
     suffix = Path(path).suffix.lower()
     by_suffix: dict[str, LogFormat] = {".csv": "csv", ".bag": "bag", ".mcap": "mcap", "": "ros2"}
     if suffix not in by_suffix:

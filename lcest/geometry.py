@@ -18,7 +18,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -248,7 +248,7 @@ class Geometry:
     metadata: Mapping[str, Any] = field(default_factory=dict)
     # ``angle_unit:``: the unit of revolute joints in the logs and in ``fixed_joints`` (None:
     # not stated, radians; ``--angle-unit`` overrides it for the logs)
-    angle_unit: str | None = None
+    angle_unit: Literal["rad", "deg"] | None = None  # checked against ANGLE_UNITS on load
     # ``fixed_joints:``: model joint name -> value (angle_unit for revolute joints, m for
     # prismatic) for joints the logs lack
     fixed_joints: Mapping[str, float] = field(default_factory=dict)
@@ -293,7 +293,7 @@ class Geometry:
         ``angle_unit:`` unless ``read`` states one, prismatic and required joints by log name."""
         return self.require_robot().read_options(
             read, self.joint_names, self._frames(contact),
-            self.angle_unit,  # type: ignore[arg-type]  # checked against ANGLE_UNITS on load
+            self.angle_unit,
         )
 
     def fixed_joint_values(self) -> dict[str, float]:

@@ -8,7 +8,7 @@ CLI offers and the check every entry point makes.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, get_args
+from typing import TYPE_CHECKING, Literal, cast, get_args
 
 from lcest.errors import SolverError
 
@@ -28,7 +28,7 @@ def check_loss(loss: str) -> Loss:
     """``loss`` when it is one of `LOSSES`; a `SolverError` naming the choices otherwise."""
     if loss not in LOSSES:
         raise SolverError(None, f"unknown loss {loss!r}; choose one of {', '.join(LOSSES)}")
-    return loss  # type: ignore[return-value]
+    return cast(Loss, loss)
 
 
 def loss_weights(residuals: FloatArray, loss: Loss, f_scale: float) -> FloatArray:

@@ -103,6 +103,7 @@ from lcest.shapes import (
     Capsule,
     ContactSpec,
     Edge,
+    Environment,
     Face,
     Mesh,
     Point,
@@ -164,7 +165,7 @@ class EnvironmentTruth:
     or ``line`` (``point`` and unit ``direction``).
     """
 
-    kind: str
+    kind: Environment
     point: FloatArray | None = None
     normal: FloatArray | None = None
     offset: float | None = None
@@ -723,8 +724,7 @@ def _generic_residual(shape: Shape, env: EnvironmentTruth, rotations: FloatArray
                       translations: FloatArray) -> FloatArray:
     from lcest.solve import signed_distances
 
-    spec = ContactSpec(name="simulated", link="link", shape=shape,
-                       environment=env.kind)  # type: ignore[arg-type]
+    spec = ContactSpec(name="simulated", link="link", shape=shape, environment=env.kind)
     distances = signed_distances(spec, rotations, translations, _environment_params(env))
     return np.asarray(distances, dtype=np.float64).reshape(-1, 1)
 

@@ -8,7 +8,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +27,9 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
+    from lcest.calib.calibrate import CalibrationOptions, CalibrationResult
+    from lcest.estimate import EstimateOptions
+    from lcest.geometry import Geometry
     from lcest.plots.kinds import PlotRequest
 
 
@@ -96,7 +99,7 @@ class CalibrationPlotData:
 
 
 def calibration_data(
-    result: Any,
+    result: CalibrationResult,
     *,
     truths: Mapping[tuple[str, str], FloatArray] | None = None,
     checks: Mapping[tuple[str, str], FloatArray] | None = None,
@@ -397,7 +400,7 @@ def render_calibration_data(
     return save_figure(figure, path, dpi=options.dpi, fmt=options.format)
 
 
-def calibration_options(options: Any) -> Any:
+def calibration_options(options: EstimateOptions) -> CalibrationOptions:
     """The `CalibrationOptions` of ``lcest calibrate`` for a plot's estimate ``options``: the
     calibrate defaults, with the plot's loss, robust scale (metres in both) and sigma.
     Leave-one-out is skipped (not drawn; it does not change the calibrated values)."""
@@ -411,14 +414,14 @@ def calibration_options(options: Any) -> Any:
 
 def plot_data(
     logs: Sequence[str],
-    geometry: Any,
+    geometry: Geometry,
     *,
-    options: Any,
-    calibration: Any = None,
+    options: EstimateOptions,
+    calibration: CalibrationOptions | None = None,
     reference: str | None = None,
     calibrated: str | None = None,
     truths: Mapping[tuple[str, str], FloatArray] | None = None,
-) -> tuple[Any, CalibrationPlotData]:
+) -> tuple[CalibrationResult, CalibrationPlotData]:
     """Run the calibration ``lcest calibrate`` runs and collect what the figure shows.
 
     `lcest.calib.run.calibrate_logs` reads ``logs`` with ``options`` (topic, window), loads the
@@ -448,12 +451,12 @@ def plot_data(
 
 def render_calibration(
     logs: Sequence[str],
-    geometry: Any,
+    geometry: Geometry,
     path: str | os.PathLike[str],
     *,
-    options: Any,
+    options: EstimateOptions,
     figure_options: FigureOptions | None = None,
-    calibration: Any = None,
+    calibration: CalibrationOptions | None = None,
     reference: str | None = None,
     calibrated: str | None = None,
     truths: Mapping[tuple[str, str], FloatArray] | None = None,
@@ -466,7 +469,7 @@ def render_calibration(
                                    title=calibration_title(geometry, logs))
 
 
-def calibration_title(geometry: Any, logs: Sequence[str]) -> str:
+def calibration_title(geometry: Geometry, logs: Sequence[str]) -> str:
     return f"Calibration of {Path(str(geometry.path)).name} from {len(logs)} log(s)"
 
 
