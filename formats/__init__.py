@@ -21,6 +21,7 @@ from lcest.formats.base import (
     ReadOptions,
     TopicInfo,
     WholeReadRequired,
+    normalise_read,
 )
 
 from lcest.errors import LogReadError
@@ -30,7 +31,6 @@ from lcest.jointlog import (
     JointLog,
     NormalisationCounts,
     drop_notes,
-    normalise,
 )
 
 __all__ = [
@@ -187,12 +187,8 @@ class _ChunkJoiner:
             if not batches:
                 self.counts = self.counts + NormalisationCounts(stale_across_chunks=stale)
                 return None
-        part = normalise(
-            batches, raw.source, time_source=self.options.time_source,
-            angle_unit=self.options.angle_unit, linear_joints=self.options.linear_joints,
-            required_joints=self.options.required_joints, file_time=raw.file_time,
-            log_notes=False, allow_empty=True,
-        )
+        part = normalise_read(batches, raw.source, self.options, file_time=raw.file_time,
+                              log_notes=False, allow_empty=True)
         if self.order is None:
             self.names, self.order = name_sets.pop(), part.joint_names
         elif part.joint_names != self.order:

@@ -16,7 +16,14 @@ from pathlib import Path
 from typing import ClassVar, Literal, Protocol
 
 from lcest.errors import LogReadError, Setting, TopicError
-from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
+from lcest.jointlog import (
+    JointBatch,
+    JointLog,
+    LogSource,
+    NormalisationCounts,
+    TimeSource,
+    normalise,
+)
 
 #: The only message types that are joint data (ROS 1 and ROS 2 spellings).
 JOINT_STATE_TYPES = frozenset({"sensor_msgs/JointState", "sensor_msgs/msg/JointState"})
@@ -68,6 +75,28 @@ class ReadOptions:
     angle_unit: Literal["rad", "deg"] | None = None
     linear_joints: frozenset[str] = frozenset()
     required_joints: frozenset[str] | None = None
+
+
+def normalise_read(
+    batches: list[JointBatch],
+    source: LogSource,
+    options: ReadOptions,
+    *,
+    file_time: bool = False,
+    counts: NormalisationCounts | None = None,
+    warnings: list[str] | None = None,
+    log_notes: bool = True,
+    allow_empty: bool = False,
+) -> JointLog:
+    """`lcest.jointlog.normalise` as ``options`` ask (time source, angle unit, prismatic and
+    required joints): the one place a reader's options become normalisation arguments.  The
+    keywords are what the reader itself knows (see `normalise`)."""
+    return normalise(
+        batches, source, time_source=options.time_source, angle_unit=options.angle_unit,
+        linear_joints=options.linear_joints, required_joints=options.required_joints,
+        file_time=file_time, counts=counts, warnings=warnings, log_notes=log_notes,
+        allow_empty=allow_empty,
+    )
 
 
 class Reader(Protocol):
