@@ -148,7 +148,7 @@ def at_rest(poses: Mapping[str, tuple[FloatArray, FloatArray]], links: Mapping[s
         if turn >= REST_TURN or travel >= REST_TRAVEL:
             return ""
         words.append(f"{links.get(contact, contact)} turned {math.degrees(turn):.2g} deg and "
-                     f"moved {travel * 1e3:.2g} mm rms")
+                     f"moved {units.mm(travel, digits=2, significant=True)} rms")
     if not words:
         return ""
     return f"the robot did not move ({'; '.join(dict.fromkeys(words))})"

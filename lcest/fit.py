@@ -114,7 +114,7 @@ class Jump:
     def words(self) -> str:
         """``the residuals jump by 6.1 mm at 1.5 s: a slip?``"""
         where = f"at {self.time_s:.3g} s" if self.time_s is not None else f"at sample {self.sample}"
-        return f"the residuals jump by {self.size * 1e3:.3g} mm {where}: a slip?"
+        return f"the residuals jump by {units.mm(self.size, significant=True)} {where}: a slip?"
 
 
 @dataclass(frozen=True)
@@ -190,8 +190,9 @@ class FitCheck:
         if self.rms is not None and not self.rms.consistent and not white_failed:
             return (
                 f"the residuals are {self.rms.rms / self.rms.expected_rms:.2g} times the rms the "
-                f"stated joint noise makes ({self.rms.rms * 1e3:.2g} mm against "
-                f"{self.rms.expected_rms * 1e3:.2g} mm; {self.evidence()}): the geometry does not "
+                f"stated joint noise makes ({units.mm(self.rms.rms, digits=2, significant=True)} "
+                f"against {units.mm(self.rms.expected_rms, digits=2, significant=True)}; "
+                f"{self.evidence()}): the geometry does not "
                 f"fit this log, or the noise is larger than {spell(Setting('joint_noise'))}; run "
                 "lcest calibrate"
             )

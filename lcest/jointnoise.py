@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from lcest import units
+
 FloatArray = NDArray[np.float64]
 
 #: Joint step (rad or m) of the second differences: the gradient is smooth on the scale of the
@@ -82,9 +84,9 @@ class JointNoise:
         """``0.020 deg`` / ``0.020 mm`` / ``0.020 deg, 0.020 mm``: the stds per kind."""
         parts = []
         if self.revolute is not None:
-            parts.append(f"{np.rad2deg(np.sqrt(self.revolute)):.3g} deg")
+            parts.append(units.deg(float(np.rad2deg(np.sqrt(self.revolute))), significant=True))
         if self.prismatic is not None:
-            parts.append(f"{np.sqrt(self.prismatic) * 1e3:.3g} mm")
+            parts.append(units.mm(float(np.sqrt(self.prismatic)), significant=True))
         return ", ".join(parts) or "none"
 
 

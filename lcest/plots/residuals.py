@@ -9,12 +9,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lcest import units
 from lcest.plots.common import _EST_COLOR, BoolArray, ContactTrace, FloatArray
 from lcest.residuals import residual_components
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+
+
+def _mm(metres: float) -> str:
+    """Three significant digits in mm, never in exponent form (`lcest.units.mm`)."""
+    return units.mm(metres, significant=True)
 
 
 def residual_bounds(sigma: float, components: int) -> list[tuple[str, float, float]]:
@@ -25,15 +31,15 @@ def residual_bounds(sigma: float, components: int) -> list[tuple[str, float, flo
     what the noise model predicts; `observed_share` counts what the log did.
     """
     if components <= 1:
-        return [(f"±1 sigma ({sigma * 1000:.3g} mm): model 68.3 % within", -sigma, sigma),
-                (f"±3 sigma ({3 * sigma * 1000:.3g} mm): model 99.7 % within",
+        return [(f"±1 sigma ({_mm(sigma)}): model 68.3 % within", -sigma, sigma),
+                (f"±3 sigma ({_mm(3 * sigma)}): model 99.7 % within",
                  -3 * sigma, 3 * sigma)]
     from scipy.stats import chi
 
     bounds = []
     for share in (0.6827, 0.9973):
         high = float(chi.ppf(share, components)) * sigma
-        bounds.append((f"{high * 1000:.3g} mm: model {share:.1%} below".replace("%", " %"),
+        bounds.append((f"{_mm(high)}: model {share:.1%} below".replace("%", " %"),
                        0.0, high))
     return bounds
 
@@ -119,8 +125,8 @@ def residuals_figure(figure: Figure, traces: Sequence[ContactTrace]) -> None:
         k = residual_components(trace.contact)
         draw_residuals_time(ax_t, trace.times_s, trace.residuals, est.sigma, components=k,
                             outliers=trace.outliers)
-        ax_t.set_title(f"{trace.title}\nrms {est.rms_residual * 1000:.3g} mm, sigma "
-                       f"{est.sigma * 1000:.3g} mm ({est.sigma_source}), "
+        ax_t.set_title(f"{trace.title}\nrms {_mm(est.rms_residual)}, sigma "
+                       f"{_mm(est.sigma)} ({est.sigma_source}), "
                        f"{est.samples_used} samples", fontsize=9)
         ax_t.legend(loc="upper right", framealpha=0.85)
         ax_h = figure.add_subplot(grid[row, 1], sharey=ax_t)
