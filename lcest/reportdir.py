@@ -20,9 +20,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lcest import units
-from lcest.errors import Setting, spell
 from lcest.report import parameter_std_text, weak_parts
-from lcest.results import ContactEstimate, FloatArray, LogEstimate
+from lcest.results import ContactEstimate, LogEstimate
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -32,6 +31,7 @@ if TYPE_CHECKING:
     from lcest.estimate import EstimateOptions
     from lcest.geometry import Geometry
     from lcest.plots import ContactTrace
+    from lcest.results import FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -307,6 +307,8 @@ def text_output_section(command: str, text: str) -> Section:
 
 def fit_sections(results: Sequence[LogEstimate]) -> list[Section]:
     """The misfit test's verdict per contact (`lcest.fit`), when it ran on any."""
+    from lcest.errors import Setting, spell
+
     rows = [
         (Path(result.log).name, contact.name, "yes" if contact.fit.consistent else "NO",
          _mm(contact.fit.smooth_rms), f"{contact.fit.statistic:.3g}",
