@@ -21,7 +21,6 @@ from lcest.formats.base import (
     ReadOptions,
     TopicInfo,
     WholeReadRequired,
-    normalise_read,
 )
 
 from lcest.errors import LogReadError
@@ -31,6 +30,7 @@ from lcest.jointlog import (
     JointLog,
     NormalisationCounts,
     drop_notes,
+    normalise,
 )
 
 __all__ = [
@@ -187,8 +187,8 @@ class _ChunkJoiner:
             if not batches:
                 self.counts = self.counts + NormalisationCounts(stale_across_chunks=stale)
                 return None
-        part = normalise_read(batches, raw.source, self.options, file_time=raw.file_time,
-                              log_notes=False, allow_empty=True)
+        part = normalise(batches, raw.source, **self.options.normalising(),
+                         file_time=raw.file_time, log_notes=False, allow_empty=True)
         if self.order is None:
             self.names, self.order = name_sets.pop(), part.joint_names
         elif part.joint_names != self.order:

@@ -13,17 +13,10 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, Literal, Protocol
+from typing import ClassVar, Literal, Protocol, TypedDict
 
 from lcest.errors import LogReadError, Setting, TopicError
-from lcest.jointlog import (
-    JointBatch,
-    JointLog,
-    LogSource,
-    NormalisationCounts,
-    TimeSource,
-    normalise,
-)
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
 
 #: The only message types that are joint data (ROS 1 and ROS 2 spellings).
 JOINT_STATE_TYPES = frozenset({"sensor_msgs/JointState", "sensor_msgs/msg/JointState"})
@@ -59,6 +52,15 @@ class LogInfo:
     warnings: tuple[str, ...] = ()
 
 
+class Normalising(TypedDict):
+    """`ReadOptions.normalising`: keyword arguments of `lcest.jointlog.normalise`."""
+
+    time_source: TimeSource
+    angle_unit: Literal["rad", "deg"] | None
+    linear_joints: frozenset[str]
+    required_joints: frozenset[str] | None
+
+
 @dataclass(frozen=True)
 class ReadOptions:
     """Choices the user makes when reading a log, and what the robot model says about its joints.
@@ -76,27 +78,12 @@ class ReadOptions:
     linear_joints: frozenset[str] = frozenset()
     required_joints: frozenset[str] | None = None
 
-
-def normalise_read(
-    batches: list[JointBatch],
-    source: LogSource,
-    options: ReadOptions,
-    *,
-    file_time: bool = False,
-    counts: NormalisationCounts | None = None,
-    warnings: list[str] | None = None,
-    log_notes: bool = True,
-    allow_empty: bool = False,
-) -> JointLog:
-    """`lcest.jointlog.normalise` as ``options`` ask (time source, angle unit, prismatic and
-    required joints): the one place a reader's options become normalisation arguments.  The
-    keywords are what the reader itself knows (see `normalise`)."""
-    return normalise(
-        batches, source, time_source=options.time_source, angle_unit=options.angle_unit,
-        linear_joints=options.linear_joints, required_joints=options.required_joints,
-        file_time=file_time, counts=counts, warnings=warnings, log_notes=log_notes,
-        allow_empty=allow_empty,
-    )
+    def normalising(self) -> Normalising:
+        """The arguments of `lcest.jointlog.normalise` these options decide, for
+        ``normalise(batches, source, **options.normalising(), ...)``: the one place a reader's
+        options become normalisation arguments (the other keywords are what the reader knows)."""
+        return Normalising(time_source=self.time_source, angle_unit=self.angle_unit,
+                           linear_joints=self.linear_joints, required_joints=self.required_joints)
 
 
 class Reader(Protocol):

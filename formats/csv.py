@@ -33,12 +33,12 @@ from pathlib import Path
 from typing import IO, ClassVar, Literal
 
 import numpy as np
-from lcest.formats.base import LogInfo, RawChunk, ReadOptions, WholeReadRequired, normalise_read
+from lcest.formats.base import LogInfo, RawChunk, ReadOptions, WholeReadRequired
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError, Setting, spell
-from lcest.jointlog import JointBatch, JointLog, LogSource
+from lcest.jointlog import JointBatch, JointLog, LogSource, normalise
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,8 @@ class CsvReader:
         notes = _topic_notes(options)
         if cut is not None:
             notes.append(cut.note())
-        return normalise_read(batches, source, options, file_time=not has_stamp, warnings=notes)
+        return normalise(batches, source, **options.normalising(), file_time=not has_stamp,
+                         warnings=notes)
 
     def read_chunks(
         self, path: Path, options: ReadOptions, chunk_messages: int

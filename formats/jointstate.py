@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, normalise
 
 if TYPE_CHECKING:
     from lcest.formats.base import ReadOptions
@@ -77,10 +77,8 @@ class DecodedJointStates:
 def normalise_decoded(decoded: DecodedJointStates, source: LogSource, options: ReadOptions) -> JointLog:
     """The `JointLog` of a whole topic's decoded messages, normalised as ``options`` ask (time
     source, angle unit), counting the messages that needed the full deserializer."""
-    from lcest.formats.base import normalise_read
-
-    return normalise_read(decoded.batches, source, options,
-                          counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path))
+    return normalise(decoded.batches, source, **options.normalising(),
+                     counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path))
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,6 @@ from lcest.formats.base import (
     choose_topic,
     describe_damage,
     is_joint_state,
-    normalise_read,
 )
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
@@ -55,7 +54,7 @@ from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, McapRecord, Schema
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
-from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts
+from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, normalise
 
 log = logging.getLogger(__name__)
 
@@ -149,9 +148,9 @@ class McapReader:
         notes = _read_notes(notes, read_notes)
         _count_note(notes, chosen.name, usable, len(messages.log_ns))
         batches, slow = decode_joint_messages(path, chosen.name, usable, messages)
-        return normalise_read(batches, _source(path, chosen.name, usable), options,
-                              counts=NormalisationCounts(skipped_layout_fallbacks=slow),
-                              warnings=notes)
+        return normalise(batches, _source(path, chosen.name, usable), **options.normalising(),
+                         counts=NormalisationCounts(skipped_layout_fallbacks=slow),
+                         warnings=notes)
 
     def read_chunks(
         self, path: Path, options: ReadOptions, chunk_messages: int
