@@ -12,7 +12,7 @@ import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
-from lcest.errors import LcestError, MessagePart, Setting
+from lcest.errors import LcestError, MessagePart, Setting, Spelling, current_spelling, use_spelling
 
 log = logging.getLogger(__name__)
 
@@ -82,13 +82,22 @@ def dask_map(
             key: client.scatter([value], broadcast=True, hash=False)[0]
             for key, value in shared.items()
         }
-        futures = client.map(func, list(items), pure=False, **scattered)
+        # the workers' warnings name settings as this process does (a CLI: its flags)
+        futures = client.map(_spelled, list(items), pure=False, task=func,
+                             spelling=current_spelling(), **scattered)
         for future in futures:
             result = future.result()
             future.release()
             yield result
     finally:
         client.close()
+
+
+def _spelled(item: T, *, task: Callable[..., R], spelling: Spelling, **shared: Any) -> R:
+    """``task(item, **shared)`` on a worker that spells settings as the submitting process does
+    (set for the worker process: its tasks all come from lcest with the same spelling)."""
+    use_spelling(spelling)
+    return task(item, **shared)
 
 
 def ordered_map(

@@ -106,3 +106,13 @@ def test_unreachable_scheduler_is_a_clear_error(run_cli, monkeypatch):
     assert len(lines) == 1
     assert lines[0].startswith("lcest: error: tcp://127.0.0.1:9: cannot connect to the dask "
                                "scheduler")
+
+
+def test_dask_workers_spell_settings_as_the_cli_does(run_cli, scheduler):
+    """The CSV reader's topic note is made on a worker: under the CLI it names --topic."""
+    out = run_cli("estimate", LOGS[0], LOGS[3], "-g", GEOMETRY, "--json", "--topic", "/joints",
+                  "--dask", scheduler)
+    assert out.exit_code in (0, 3), out
+    notes = [w for r in json.loads(out.stdout)["results"] for w in r["warnings"]
+             if "CSV files have no topics" in w]
+    assert len(notes) == 2 and all("--topic /joints was ignored" in w for w in notes), notes
