@@ -120,7 +120,7 @@ def calibrate(logs: tuple[str, ...], geometry: str, output: str, reference: str 
         )
         reasons = quality_gate(result)
         if report_dir is not None:
-            from lcest.reportdir import write_calibration_report
+            from lcest.calib.reportdir import write_calibration_report
 
             calibrated_text = (outputs.staged(output).read_text(encoding="utf-8")
                                if output != "-" else None)

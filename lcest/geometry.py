@@ -18,7 +18,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -248,7 +248,7 @@ class Geometry:
     metadata: Mapping[str, Any] = field(default_factory=dict)
     # ``angle_unit:``: the unit of revolute joints in the logs and in ``fixed_joints`` (None:
     # not stated, radians; ``--angle-unit`` overrides it for the logs)
-    angle_unit: str | None = None
+    angle_unit: Literal["rad", "deg"] | None = None  # checked against ANGLE_UNITS on load
     # ``fixed_joints:``: model joint name -> value (angle_unit for revolute joints, m for
     # prismatic) for joints the logs lack
     fixed_joints: Mapping[str, float] = field(default_factory=dict)
@@ -293,7 +293,7 @@ class Geometry:
         ``angle_unit:`` unless ``read`` states one, prismatic and required joints by log name."""
         return self.require_robot().read_options(
             read, self.joint_names, self._frames(contact),
-            self.angle_unit,  # type: ignore[arg-type]  # checked against ANGLE_UNITS on load
+            self.angle_unit,
         )
 
     def fixed_joint_values(self) -> dict[str, float]:
@@ -356,25 +356,25 @@ def _check_against_model(
             raise GeometryError(path, f"contacts[{index}].link: {exc.message}") from None
     for log_name, model_name in joint_names.items():
         if model_name not in robot.joint_names:
-            close = difflib.get_close_matches(model_name, robot.joint_names, n=3, cutoff=0.5)
-            hint = f"close matches: {', '.join(close)}" if close else (
-                f"its joints are {', '.join(robot.joint_names)}"
-            )
             raise GeometryError(
                 path,
                 f"joint_names.{log_name}: {model_name!r} is not a joint of robot {robot.name} "
-                f"that takes a log value; {hint}",
+                f"that takes a log value; {_joint_hint(model_name, robot)}",
             )
     for model_name in fixed_joints or {}:
         if model_name not in robot.joint_names:
-            close = difflib.get_close_matches(model_name, robot.joint_names, n=3, cutoff=0.5)
-            hint = f"close matches: {', '.join(close)}" if close else (
-                f"its joints are {', '.join(robot.joint_names)}"
-            )
             raise GeometryError(
                 path, f"fixed_joints.{model_name}: not a joint of robot {robot.name} that takes "
-                f"a log value; {hint}",
+                f"a log value; {_joint_hint(model_name, robot)}",
             )
+
+
+def _joint_hint(name: str, robot: RobotModel) -> str:
+    """``close matches: a, b`` for a name that is not one of ``robot``'s log joints, or the list
+    of its joints when none is close."""
+    close = difflib.get_close_matches(name, robot.joint_names, n=3, cutoff=0.5)
+    return (f"close matches: {', '.join(close)}" if close
+            else f"its joints are {', '.join(robot.joint_names)}")
 
 
 # ------------------------------------------------------------------------------------ loading

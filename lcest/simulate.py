@@ -103,6 +103,7 @@ from lcest.shapes import (
     Capsule,
     ContactSpec,
     Edge,
+    Environment,
     Face,
     Mesh,
     Point,
@@ -164,7 +165,7 @@ class EnvironmentTruth:
     or ``line`` (``point`` and unit ``direction``).
     """
 
-    kind: str
+    kind: Environment
     point: FloatArray | None = None
     normal: FloatArray | None = None
     offset: float | None = None
@@ -276,8 +277,8 @@ class Truth:
             raise GeometryError(self.path, f"no session with {what}; sessions: {listing}")
         raise GeometryError(
             self.path,
-            f"{len(chosen)} sessions match; pick one with --session or --contact; sessions: "
-            f"{listing}",
+            [f"{len(chosen)} sessions match; pick one with ", Setting("session"), " or ",
+             Setting("contact"), f"; sessions: {listing}"],
         )
 
 
@@ -723,8 +724,7 @@ def _generic_residual(shape: Shape, env: EnvironmentTruth, rotations: FloatArray
                       translations: FloatArray) -> FloatArray:
     from lcest.solve import signed_distances
 
-    spec = ContactSpec(name="simulated", link="link", shape=shape,
-                       environment=env.kind)  # type: ignore[arg-type]
+    spec = ContactSpec(name="simulated", link="link", shape=shape, environment=env.kind)
     distances = signed_distances(spec, rotations, translations, _environment_params(env))
     return np.asarray(distances, dtype=np.float64).reshape(-1, 1)
 
