@@ -28,13 +28,13 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from lcest.atomic import atomic_path, check_output_path
-from lcest.errors import LcestError, OutputError
+from lcest.errors import LcestError, OutputError, Setting
 from lcest.jointlog import JointLog, LogSource
 
 log = logging.getLogger(__name__)
@@ -69,14 +69,14 @@ def format_for_path(path: str | os.PathLike[str], fmt: str | None = None) -> Log
         if fmt not in LOG_FORMATS:
             raise OutputError(path, f"unknown log format {fmt!r}; expected one of "
                               f"{', '.join(LOG_FORMATS)}")
-        return fmt  # type: ignore[return-value]
+        return cast(LogFormat, fmt)
     suffix = Path(path).suffix.lower()
     by_suffix: dict[str, LogFormat] = {".csv": "csv", ".bag": "bag", ".mcap": "mcap", "": "ros2"}
     if suffix not in by_suffix:
         raise OutputError(
             path,
-            f"cannot tell the log format from suffix {suffix!r}; use .csv, .bag, .mcap, a folder "
-            "name without suffix (ROS 2 bag) or --format",
+            [f"cannot tell the log format from suffix {suffix!r}; use .csv, .bag, .mcap, a folder "
+             "name without suffix (ROS 2 bag) or ", Setting("fmt")],
         )
     return by_suffix[suffix]
 
