@@ -77,14 +77,8 @@ class DecodedJointStates:
 def normalise_decoded(decoded: DecodedJointStates, source: LogSource, options: ReadOptions) -> JointLog:
     """The `JointLog` of a whole topic's decoded messages, normalised as ``options`` ask (time
     source, angle unit), counting the messages that needed the full deserializer."""
-    return normalise(
-        decoded.batches,
-        source,
-        time_source=options.time_source,
-        angle_unit=options.angle_unit, linear_joints=options.linear_joints,
-            required_joints=options.required_joints,
-        counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path),
-    )
+    return normalise(decoded.batches, source, **options.normalising(),
+                     counts=NormalisationCounts(skipped_layout_fallbacks=decoded.slow_path))
 
 
 @dataclass(frozen=True)

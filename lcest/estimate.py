@@ -65,6 +65,10 @@ class EstimateOptions:
         return None if self.joint_noise is None else JointNoiseStd.from_deg_mm(self.joint_noise)
     # estimate --force: the joint torques and force error per contact (lcest.impact)
     impact: ImpactRequest | None = None
+    # the efficient closed form (lcest.weights): environment points and planes weighted by each
+    # sample's residual covariance from joint noise, with the Cramer-Rao bound (crlb_std);
+    # False: the paper's unweighted closed form (as before; the benchmark's baseline)
+    weighted: bool = True
 
 
 #: ``ContactEstimate.bias_note`` when `EstimateOptions.correct_bias` is off.
@@ -102,8 +106,18 @@ def feed_accumulator(
     The one way poses reach the running sums, for the whole-log and the streamed estimate
     alike: with the default ``chunk`` (= the reading chunk) both sum the same blocks."""
     robot = geometry.require_robot()
+    weighted = accumulator.weighted
+    columns = robot.moving_columns(contact.link)  # the other joints' Jacobian columns are zero
+    kinds = tuple(robot.joint_kinds[c] for c in columns)
     for start in range(0, len(q), chunk):
         block = q[start:start + chunk]
+        if weighted:  # the efficient closed form weighs each sample by its residual covariance
+            rotations, translations, jacobians = robot.frame_jacobians(contact.link, block, columns)
+            accumulator.update(
+                rotations, translations, configurations=block if with_configurations else None,
+                jacobians=jacobians, joint_kinds=kinds,
+            )
+            continue
         rotations, translations = robot.frame_poses(contact.link, block)
         accumulator.update(
             rotations, translations, configurations=block if with_configurations else None
@@ -162,7 +176,7 @@ def load_window(path: str | os.PathLike[str], options: EstimateOptions) -> Joint
     if len(windowed) == 0:
         raise LcestError(
             path,
-            ["no samples between ", *_window_words(options),
+            ["no samples between ", *window_words(options),
              f" (the log spans 0 to {joint_log.duration_s:.3f} s)"],
         )
     return windowed
@@ -221,7 +235,8 @@ def estimate_joint_log(
         try:
             if is_linear(contact) and options.loss == "linear" and not options.keep_residuals:
                 # The closed forms need only running sums: stream the poses through them.
-                accumulator = LinearAccumulator(contact)
+                accumulator = LinearAccumulator(contact, joint_noise=options.stated_joint_noise,
+                                                weighted=options.weighted)
                 feed_accumulator(
                     accumulator, q, geometry, contact, with_configurations=True
                 )
@@ -358,7 +373,8 @@ def _estimate_streaming(
     from lcest.linear import LinearAccumulator
 
     geometry.require_robot()  # load the model before the first chunk
-    accumulators = [LinearAccumulator(contact) for contact in contacts]
+    accumulators = [LinearAccumulator(contact, joint_noise=options.stated_joint_noise,
+                                      weighted=options.weighted) for contact in contacts]
     first_ns: int | None = None
     last: JointLog | None = None
     low: NDArray[np.float64] | None = None
@@ -392,7 +408,7 @@ def _estimate_streaming(
         span = float(int(last.stamps_ns[-1]) - first_ns) * 1e-9
         raise LcestError(
             path,
-            ["no samples between ", *_window_words(options), f" (the log spans 0 to {span:.3f} s)"],
+            ["no samples between ", *window_words(options), f" (the log spans 0 to {span:.3f} s)"],
         )
     ranges = {name: float(high[i] - low[i]) for i, name in enumerate(last.joint_names)}
     results = []
@@ -534,11 +550,15 @@ def estimate_many(
 
     context = multiprocessing.get_context("spawn" if os.name == "nt" else "forkserver")
     tasks = [(os.fspath(p), os.fspath(geometry.path), options) for p in paths]
-    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context) as pool:
+    from lcest.errors import current_spelling, use_spelling
+
+    # the workers' warnings name settings as this process does (a CLI: its flags)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), mp_context=context,
+                             initializer=use_spelling, initargs=(current_spelling(),)) as pool:
         yield from pool.map(_worker_estimate, tasks)
 
 
-def _window_words(options: EstimateOptions) -> list[MessagePart]:
+def window_words(options: EstimateOptions) -> list[MessagePart]:
     """``start_s=50 s and the end of the log`` for messages about an empty window."""
     start: list[MessagePart] = (["the start of the log"] if options.start_s is None
                                 else [Setting("start_s", options.start_s), " s"])

@@ -54,6 +54,19 @@ them are in contact.  A log mostly in free motion would inflate it, so it is cap
 `SIGMA_CAP` times the same quartile of `SIGMA_WINDOW`-sample blocks fitted with a linearly
 drifting point, which fit free motion about as well as contact.
 
+Contact-like motion
+-------------------
+Free motion can keep the contact shape within the noise of one point for a whole leg (the PUMA
+forearm turned in one plane about the joint-3 axis, its edge within 0.2 mm of one point), and
+the search above takes it for an episode.  Its residuals are smooth in time, which the misfit
+test of its estimate (`lcest.fit`, lag-1 whiteness) sees: z 5-12 against 3.09.  So every
+episode's estimate is tested, and when the test decides (`misfit_decides`: the geometry is taken
+as exact or is calibrated) a piece that fails is free motion, recorded as `ContactLike` with a
+warning.  When the geometry file states the shape was measured (a ``prior:`` without
+calibrate's covariance) a wrong shape makes every real episode fail the test the same way, so
+the piece stays an episode marked not confirmed (`Episode.confirmed`): ``lcest calibrate``
+needs its boundaries.
+
 The search
 ----------
 `ruptures` offers PELT with custom costs, but its interface calls a Python ``error(start, end)``
@@ -94,7 +107,7 @@ from lcest.common import (
     rotate_vectors,
     transform_points,
 )
-from lcest.errors import LcestError, Setting, SolverError
+from lcest.errors import LcestError, Setting, SolverError, spell
 from lcest.linear import is_linear, validate_poses
 from lcest.results import EpisodeSpan, LogEstimate
 from lcest.shapes import ContactSpec, Edge, Face, Point, Sphere
@@ -645,6 +658,62 @@ def _check_pieces(problem: _Problem, pieces: list[tuple[int, int, Kind]],
 
 
 # ----------------------------------------------------------------------------------------------
+# Which contact-like stretches are episodes
+
+
+def misfit_decides(geometry_source: str) -> bool:
+    """Whether a failed misfit test makes a contact-like stretch free motion.
+
+    ``geometry_source`` is the contact's `lcest.geometry_std` source.  Yes, unless the geometry
+    file states the shape is a measurement not yet fitted (``prior:`` and no calibrated
+    ``covariance:``, `GEOMETRY_PRIOR`): with the shape taken as exact, or calibrated (its fit
+    passed the same test on contact logs), residuals smooth in time mean motion that only kept
+    the shape near one point; with a shape known to centimetres they are what every real episode
+    shows, and its boundaries are what ``lcest calibrate`` needs.
+    """
+    from lcest.geometry_std import GEOMETRY_PRIOR
+
+    return geometry_source != GEOMETRY_PRIOR
+
+
+def _geometry_source(spec: ContactSpec) -> str:
+    """``spec``'s geometry uncertainty source: prior, calibrated or exact."""
+    from lcest.geometry_std import GEOMETRY_EXACT, geometry_uncertainty
+
+    uncertainty = geometry_uncertainty(spec)
+    return GEOMETRY_EXACT if uncertainty is None else uncertainty.source
+
+
+def _reject_unconfirmed(
+    pieces: list[tuple[int, int, Kind]],
+    estimates: list[LogEstimate | None],
+    times: FloatArray,
+    geometry_source: str,
+) -> tuple[list[tuple[int, int, Kind]], list[LogEstimate | None], list[ContactLike]]:
+    """Contact pieces whose residuals fail the misfit test become free motion when the test
+    decides (`misfit_decides`); returns the pieces, their estimates (None for free ones) and
+    the stretches rejected."""
+    if not misfit_decides(geometry_source):
+        return pieces, estimates, []
+    kept: list[tuple[int, int, Kind]] = []
+    kept_estimates: list[LogEstimate | None] = []
+    rejected: list[ContactLike] = []
+    for (start, stop, piece_kind), piece_estimate in zip(pieces, estimates, strict=True):
+        kind, result = piece_kind, piece_estimate
+        fit = None if result is None else result.contacts[0].fit
+        if kind == "contact" and fit is not None and not fit.consistent:
+            rejected.append(ContactLike(start, stop, float(times[start]), float(times[stop - 1]),
+                                        fit.statistic, fit.smooth_rms, geometry_source))
+            kind, result = "free", None
+        if kind == "free" and kept and kept[-1][2] == "free":
+            kept[-1] = (kept[-1][0], stop, "free")
+            continue
+        kept.append((start, stop, kind))
+        kept_estimates.append(result)
+    return kept, kept_estimates, rejected
+
+
+# ----------------------------------------------------------------------------------------------
 # Results
 
 
@@ -662,15 +731,47 @@ class Segment:
     episode: int | None
 
     def to_json(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "start": self.start_s,
-            "end": self.end_s,
-            "start_index": self.start_index,
-            "stop_index": self.stop_index,
-            "samples": self.stop_index - self.start_index,
-            "episode": self.episode,
-        }
+        return {"kind": self.kind, **_span_json(self), "episode": self.episode}
+
+
+def _span_json(span: Segment | ContactLike) -> dict[str, Any]:
+    """The JSON of a stretch's times (s) and samples ``[start_index, stop_index)``."""
+    return {"start": span.start_s, "end": span.end_s, "start_index": span.start_index,
+            "stop_index": span.stop_index, "samples": span.stop_index - span.start_index}
+
+
+@dataclass(frozen=True)
+class ContactLike:
+    """A stretch the search took for a contact whose residuals failed the misfit test with a
+    geometry the test decides for (`misfit_decides`): free motion, not an episode.  Samples
+    ``[start_index, stop_index)``, times in seconds as `Segment`'s, the test's ``statistic``
+    (standard-normal z) and ``smooth_rms`` (m), and the contact's ``geometry_source`` (exact or
+    calibrated)."""
+
+    start_index: int
+    stop_index: int
+    start_s: float
+    end_s: float
+    statistic: float
+    smooth_rms: float
+    geometry_source: str
+
+    def note(self) -> str:
+        """The warning that says what was set aside and why."""
+        from lcest.geometry_std import GEOMETRY_EXACT
+
+        why = ("the geometry states no uncertainty; if it was measured by hand, give the "
+               "contact a prior: (as for lcest calibrate) to keep such stretches as unconfirmed "
+               "episodes" if self.geometry_source == GEOMETRY_EXACT else "the geometry is "
+               "calibrated")
+        return (f"contact-like motion at {self.start_s:.3f}-{self.end_s:.3f} s "
+                f"({self.stop_index - self.start_index} samples), residuals not white "
+                f"(misfit z {self.statistic:.1f}, smooth part {self.smooth_rms * 1e3:.2g} mm): "
+                f"not an episode ({why})")
+
+    def to_json(self) -> dict[str, Any]:
+        return {**_span_json(self), "statistic": float(self.statistic),
+                "smooth_rms": float(self.smooth_rms)}
 
 
 @dataclass(frozen=True)
@@ -689,9 +790,10 @@ class Episode:
         """Whether the episode's own residuals pass the misfit test of its estimate
         (`lcest.fit`, the lag-1 whiteness test): True for a stationary contact with the right
         geometry (false alarms at the test's ``ALPHA``); False for *contact-like motion, not
-        confirmed*: free motion that kept the contact shape near one point leaves smooth
-        residuals, and so does every real episode with a geometry that does not fit (see
-        `unconfirmed_warning`); None when the test did not run."""
+        confirmed*, kept only with a geometry stated as measured (`misfit_decides`; otherwise
+        the stretch is free motion, `ContactLike`): every real episode with a geometry that
+        does not fit leaves smooth residuals, and so does free motion that kept the contact
+        shape near one point (see `unconfirmed_warning`); None when the test did not run."""
         fit = self.estimate.contacts[0].fit
         return None if fit is None else fit.consistent
 
@@ -708,12 +810,12 @@ def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
     """The warning for episodes whose residuals fail the misfit test (`Episode.confirmed`), or
     None when there are none.
 
-    Such an episode is kept, not dropped: with the wrong (say ruler-measured) geometry every real
-    episode fails the test, and its boundaries are what ``lcest calibrate`` needs.  With the right
-    geometry a real episode fails at the test's false-alarm rate (0.1 %), while free motion that
-    only looks stationary (the PUMA forearm turned in one plane about the joint-3 axis, its edge
-    within the noise of one point) fails it by far (z around 10): so when only some episodes
-    fail, they are most likely not contacts; when all do, the geometry is the likely cause.
+    Only a geometry stated as measured, not fitted (`misfit_decides` false) keeps such episodes:
+    with it every real episode fails the test, and its boundaries are what ``lcest calibrate``
+    needs.  Free motion that only looks stationary (the PUMA forearm turned in one plane about
+    the joint-3 axis, its edge within the noise of one point) fails it too, so when only some
+    episodes fail they are most likely not contacts; when all do, the geometry is the likely
+    cause.
     """
     failed = [e.span.index for e in episodes if e.confirmed is False]
     if not failed:
@@ -724,9 +826,11 @@ def unconfirmed_warning(episodes: Sequence[Episode]) -> str | None:
         cause = ("every episode fails it, so the geometry most likely does not fit: run "
                  "lcest calibrate on the episodes")
     else:
-        cause = ("either free motion that kept the contact shape near one point (not a contact) "
-                 "or a geometry that does not fit (then every real episode fails: run lcest "
-                 "calibrate)")
+        kept = "they stay episodes" if plural else "it stays an episode"
+        cause = (f"the geometry file gives the contact a prior (a measured shape), so {kept}: "
+                 "either the geometry does not fit (then every real episode fails: run lcest "
+                 "calibrate) or free motion kept the contact shape near one point (not a "
+                 "contact)")
     return (f"episode{'s' * plural} {names}: contact-like motion, not confirmed: "
             f"{'their' if plural else 'its'} residuals fail the misfit test "
             f"(smooth in time); {cause}")
@@ -749,6 +853,10 @@ class Segmentation:
     window: int
     segments: tuple[Segment, ...]
     episodes: tuple[Episode, ...]
+    # the contact's geometry uncertainty source (`lcest.geometry_std`): decides whether a failed
+    # misfit test rejects a stretch (`misfit_decides`)
+    geometry_source: str = "exact"
+    rejected: tuple[ContactLike, ...] = ()  # contact-like stretches that are free motion
     warnings: tuple[str, ...] = ()
 
     def groups(self) -> list[list[int]]:
@@ -774,6 +882,9 @@ class Segmentation:
             "segments": [s.to_json() for s in self.segments],
             "episodes": [e.to_json() for e in self.episodes],
             "groups": [{"index": i, "episodes": g} for i, g in enumerate(self.groups())],
+            "geometry_uncertainty": self.geometry_source,
+            "misfit_decides": misfit_decides(self.geometry_source),
+            "rejected": [r.to_json() for r in self.rejected],
             "warnings": list(self.warnings),
         }
 
@@ -947,6 +1058,9 @@ def segment_contact(
                                   estimate_options)
 
     pieces, piece_estimates = _merge_same_feature(pieces, estimate_piece, costs.centroid)
+    geometry_source = _geometry_source(contact)
+    pieces, piece_estimates, rejected = _reject_unconfirmed(pieces, piece_estimates, times,
+                                                            geometry_source)
     estimates: list[LogEstimate] = []
     spans: list[tuple[int, int, float]] = []
     for (start, stop, _), result in zip(pieces, piece_estimates, strict=True):
@@ -965,6 +1079,7 @@ def segment_contact(
                            samples=stop - start, group=group)
         episodes.append(Episode(span, contact.name, start, stop,
                                 replace(result, episode=span), ratio))
+    warnings.extend(stretch.note() for stretch in rejected)
     unconfirmed = unconfirmed_warning(episodes)
     if unconfirmed is not None:
         warnings.append(unconfirmed)
@@ -990,6 +1105,8 @@ def segment_contact(
         window=window,
         segments=tuple(segments),
         episodes=tuple(episodes),
+        geometry_source=geometry_source,
+        rejected=tuple(rejected),
         warnings=tuple(warnings),
     )
 
@@ -1021,7 +1138,7 @@ def segment_joint_log(
 def read_for_segmenting(path: str, options: SegmentOptions | None = None) -> tuple[JointLog, int]:
     """The log at ``path`` cut to ``options.estimate``'s --start/--end, and the stamp (ns) of
     the whole log's first sample, from which episode times are measured."""
-    from lcest.estimate import EstimateOptions, load_window
+    from lcest.estimate import EstimateOptions, load_window, window_words
     from lcest.formats import read_log
 
     estimate_options = (options or SegmentOptions()).estimate or EstimateOptions()
@@ -1030,9 +1147,8 @@ def read_for_segmenting(path: str, options: SegmentOptions | None = None) -> tup
         return load_window(path, estimate_options), 0  # raises its "no samples" error
     joint_log = whole.window(estimate_options.start_s, estimate_options.end_s)
     if len(joint_log) == 0:
-        raise LcestError(path, f"no samples between --start {estimate_options.start_s} s and "
-                         f"--end {estimate_options.end_s} s (the log spans 0 to "
-                         f"{whole.duration_s:.3f} s)")
+        raise LcestError(path, ["no samples between ", *window_words(estimate_options),
+                                f" (the log spans 0 to {whole.duration_s:.3f} s)"])
     return joint_log, int(whole.stamps_ns[0])
 
 
@@ -1076,10 +1192,14 @@ def episode_estimates(
         if not found:
             first = segmentations[0]
             names = ", ".join(s.contact for s in segmentations)
+            rejected = sum(len(s.rejected) for s in segmentations)
+            aside = "" if not rejected else (
+                f"; {rejected} contact-like stretch{'es' * (rejected != 1)} failed the misfit "
+                "test (see the notes)")
             yield LogEstimate(
                 log=path, topic=first.topic, samples_used=first.samples, contacts=(),
                 warnings=(*first.warnings, f"{NO_EPISODE}: no stretch of the log is consistent "
-                          f"with one stationary contact ({names})"),
+                          f"with one stationary contact ({names}){aside}"),
             )
 
 
@@ -1102,7 +1222,11 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
             f"group{'s' * (groups != 1)}"
         ]
         for segment in result.segments:
-            what = "free motion" if segment.episode is None else (
+            inside = [r for r in result.rejected
+                      if segment.start_index <= r.start_index and r.stop_index <= segment.stop_index]
+            what = "free motion" + "".join(
+                f", contact-like at {r.start_s:.3f}-{r.end_s:.3f} s (not an episode)"
+                for r in inside) if segment.episode is None else (
                 f"episode {segment.episode} (group "
                 f"{result.episodes[segment.episode].span.group})"
                 + (", contact-like motion, not confirmed"
@@ -1112,8 +1236,10 @@ def format_segmentations(results: Sequence[Segmentation]) -> str:
         for episode in result.episodes:
             span = episode.span
             lines.append("")
-            lines.append(f"  episode {span.index}: --start {_floor_us(span.start_s)} --end "
-                         f"{_ceil_us(span.end_s)} "
+            lines.append(f"  episode {span.index}: "
+                         + spell(Setting("start_s", float(_floor_us(span.start_s))), " ",
+                                 Setting("end_s", float(_ceil_us(span.end_s))))
+                         + " "
                          f"({span.samples} samples, group {span.group}, rms residual "
                          f"{episode.rms_ratio:.2f} sigma)")
             lines.extend("  " + line for line in format_contact(episode.estimate.contacts[0]))
