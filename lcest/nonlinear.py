@@ -107,25 +107,31 @@ def capsule_distance(shape: Capsule, q: FloatArray) -> tuple[FloatArray, FloatAr
 
 def box_distance(shape: Box, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Signed distance, gradient and nearest point for a box (link frame, metres)."""
-    half = 0.5 * np.asarray(shape.size, dtype=np.float64)
     local = (q - shape.translation) @ shape.rotation  # box frame
-    excess = np.abs(local) - half
-    outside = np.maximum(excess, 0.0)
-    out_dist = np.linalg.norm(outside, axis=1)
+    distance, grad_local = _box_frame_distance(0.5 * np.asarray(shape.size, dtype=np.float64), local)
+    return distance, grad_local @ shape.rotation.T, q - distance[:, None] * (grad_local @ shape.rotation.T)
+
+
+def _box_frame_distance(half: FloatArray, local: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Signed distance (m) of box-frame points ``local`` (n, 3) to the box of half sides ``half``,
+    and its unit gradient in the box frame (the nearest point is ``local - distance * gradient``).
+
+    Outside: the distance to the clamped point.  Inside: the depth below the nearest face, the
+    gradient that face's normal.
+    """
+    excess = np.abs(local)
+    excess -= half
+    direction = np.maximum(excess, 0.0)  # the outside part, made the gradient in place
+    out_dist = np.sqrt(np.einsum("ni,ni->n", direction, direction))
     inside = out_dist <= 0.0
-    sign = np.where(local >= 0.0, 1.0, -1.0)
-    grad_local = sign * outside / np.where(out_dist > 0, out_dist, 1.0)[:, None]
-    nearest_local = np.clip(local, -half, half)
-    if inside.any():
-        deepest = np.argmax(excess[inside], axis=1)
-        rows = np.flatnonzero(inside)
-        grad_in = np.zeros((len(rows), 3))
-        grad_in[np.arange(len(rows)), deepest] = sign[rows, deepest]
-        grad_local[rows] = grad_in
-        nearest_local[rows, deepest] = sign[rows, deepest] * half[deepest]
-    distance = np.where(inside, np.max(excess, axis=1), out_dist)
-    grad = grad_local @ shape.rotation.T
-    return distance, grad, nearest_local @ shape.rotation.T + shape.translation
+    direction /= np.where(inside, 1.0, out_dist)[:, None]
+    # inside: the deepest face's normal, first on ties (as argmax), from column comparisons (a
+    # per-row argmax or fancy indexing over the inside rows costs several times more)
+    along_x = (excess[:, 0] >= excess[:, 1]) & (excess[:, 0] >= excess[:, 2])
+    along_y = ~along_x & (excess[:, 1] >= excess[:, 2])
+    direction += np.column_stack([along_x, along_y, ~(along_x | along_y)]) & inside[:, None]
+    depth = np.maximum(np.maximum(excess[:, 0], excess[:, 1]), excess[:, 2])
+    return np.where(inside, depth, out_dist), np.copysign(direction, local, out=direction)
 
 
 def shape_distance(shape: Shape, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -230,6 +236,48 @@ class _Fit:
     robust: bool = False
 
 
+#: Gauss-Newton stops once its next step is shorter than this many standard deviations of the
+#: estimate (in the isotropic metric ``J^T J / sigma^2``); the step is then applied and the
+#: residuals moved with it to first order.  What is left (the next step, of the order of this one
+#: squared over the curvature radius) is far below anything the std could show.
+NEWTON_STEP_STDS = 1e-2
+
+#: Gauss-Newton passes over the samples before trust-region least squares takes over.
+NEWTON_MAX_PASSES = 6
+
+
+def _gauss_newton(problem: _Problem, start: FloatArray) -> tuple[_Fit | None, FloatArray]:
+    """Undamped Gauss-Newton from a start already in the basin: one residual and Jacobian pass
+    over the samples per step, steps solved on the 3x3 normal equations.
+
+    Returns the fit, or None with the best point reached when a step fails to lower the cost or
+    `NEWTON_MAX_PASSES` are not enough (far start, unidentified direction, a kink of a mesh or box
+    surface between the samples' nearest features): the trust region then finishes from there.
+    """
+    theta = np.asarray(start, dtype=np.float64)
+    residuals, jacobian = problem._get(theta)
+    cost = float(residuals @ residuals)
+    dof = max(len(residuals) - problem.size, 1)
+    for passes in range(1, NEWTON_MAX_PASSES + 1):
+        gradient = jacobian.T @ residuals
+        step = -pseudo_inverse(jacobian.T @ jacobian) @ gradient
+        decrement = -float(gradient @ step)  # |J step|^2: the cost decrease the step predicts
+        if not np.all(np.isfinite(step)):
+            return None, theta
+        if decrement <= NEWTON_STEP_STDS**2 * cost / dof:
+            moved = residuals + jacobian @ step
+            fit = _Fit(theta + step, moved, jacobian, np.ones(len(moved)), True, passes,
+                       "Gauss-Newton step below 0.01 std", 1.0)
+            return fit, fit.theta
+        trial = theta + step
+        trial_residuals, trial_jacobian = problem._get(trial)
+        trial_cost = float(trial_residuals @ trial_residuals)
+        if not trial_cost < cost:
+            return None, theta
+        theta, residuals, jacobian, cost = trial, trial_residuals, trial_jacobian, trial_cost
+    return None, theta
+
+
 def _run(
     problem: _Problem,
     start: FloatArray,
@@ -237,8 +285,13 @@ def _run(
     f_scale: float | None,
     sigma: float | None,
     max_nfev: int = 200,
+    newton: bool = False,
 ) -> _Fit:
-    """least_squares (trf) from ``start``; a robust loss is run after a plain fit sets its scale."""
+    """least_squares (trf) from ``start``; a robust loss is run after a plain fit sets its scale.
+
+    With ``newton`` the plain fit is first tried by `_gauss_newton` (a start already polished in
+    its basin), least_squares taking over from where it stopped when it does not converge.
+    """
     from scipy.optimize import least_squares
 
     def fit(theta0: FloatArray, kind: Loss, scale: float) -> tuple[FloatArray, bool, int, str]:
@@ -257,7 +310,15 @@ def _run(
         )
         return np.asarray(result.x), bool(result.status > 0), int(result.nfev), str(result.message)
 
-    theta, converged, iterations, message = fit(start, "linear", 1.0)
+    newton_fit, start = _gauss_newton(problem, start) if newton else (None, start)
+    if newton_fit is not None and loss == "linear":
+        return newton_fit
+    if newton_fit is not None:
+        theta, converged, iterations, message = (
+            newton_fit.theta, True, newton_fit.iterations, newton_fit.message
+        )
+    else:
+        theta, converged, iterations, message = fit(start, "linear", 1.0)
     scale = 1.0
     if loss != "linear":
         if f_scale is None:
@@ -334,6 +395,50 @@ def _geometry_covariance(
 
 
 def _point_problem(shape: Shape, rot: FloatArray, shifted: FloatArray, reference: FloatArray) -> _Problem:
+    """Signed distances of the environment point ``reference + theta`` (shifted world frame) to
+    the shape in every link pose, and their gradients (unit surface normals, world frame).
+
+    A sphere, a capsule and a box are placed in the world once per problem (centre; axis point and
+    direction; centre and axes), so that an evaluation is a few row-wise products over the
+    samples rather than a rotation of every query into its link frame and of every gradient back.
+    """
+    if isinstance(shape, Sphere):
+        centres = transform_points(rot, shifted, shape.center) - reference
+
+        def sphere(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+            offset = theta - centres
+            norm = np.sqrt(np.einsum("ni,ni->n", offset, offset))
+            return norm - shape.radius, offset / np.where(norm > EPS, norm, 1.0)[:, None]
+
+        return _Problem(sphere, 3)
+    if isinstance(shape, Capsule):
+        starts = transform_points(rot, shifted, shape.point) - reference
+        axes = rotate_vectors(rot, shape.direction)
+
+        def capsule(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+            offset = theta - starts
+            along = np.clip(np.einsum("ni,ni->n", offset, axes), 0.0, shape.length)
+            offset -= along[:, None] * axes
+            norm = np.sqrt(np.einsum("ni,ni->n", offset, offset))
+            return norm - shape.radius, offset / np.where(norm > EPS, norm, 1.0)[:, None]
+
+        return _Problem(capsule, 3)
+    if isinstance(shape, Box):
+        half = 0.5 * np.asarray(shape.size, dtype=np.float64)
+        centres = transform_points(rot, shifted, shape.translation) - reference
+        box_axes = [rotate_vectors(rot, shape.rotation[:, k]) for k in range(3)]  # world, per pose
+
+        def box(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+            offset = theta - centres
+            local = np.column_stack([np.einsum("ni,ni->n", offset, axis) for axis in box_axes])
+            distance, grad_local = _box_frame_distance(half, local)
+            grad = grad_local[:, :1] * box_axes[0]
+            grad += grad_local[:, 1:2] * box_axes[1]
+            grad += grad_local[:, 2:] * box_axes[2]
+            return distance, grad
+
+        return _Problem(box, 3)
+
     def evaluate(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
         q = np.einsum("nji,nj->ni", rot, reference + theta - shifted)
         distance, grad_link, _ = shape_distance(shape, q)
@@ -415,6 +520,12 @@ START_PROBE_EVALUATIONS = 8
 START_FINALISTS = 3
 START_EVALUATIONS = 30
 
+#: A box's candidates are the exact solutions of its own faces and edges: a contact that stays on
+#: one feature is solved by that feature's candidate, whose cost on the start samples is then the
+#: lowest.  Only the candidates this low in that ranking are probed (a mesh's bounding-box
+#: candidates are not on its surface, and are all probed).
+BOX_PROBED = 6
+
 
 def _polished_start(
     spec: ContactSpec, rot: FloatArray, shifted: FloatArray, sigma: float | None
@@ -436,6 +547,9 @@ def _polished_start(
     def cost(fit: _Fit) -> float:
         return float(np.sum(fit.residuals**2))
 
+    if isinstance(spec.shape, Box):
+        start_costs = [float(np.sum(problem.residuals(start) ** 2)) for start in starts]
+        starts = [starts[k] for k in np.argsort(start_costs)[:BOX_PROBED]]
     probed = sorted(
         (_run(problem, start, "linear", None, sigma, max_nfev=START_PROBE_EVALUATIONS)
          for start in starts),
@@ -446,6 +560,17 @@ def _polished_start(
         for fit in probed[:START_FINALISTS]
     ]
     return min(finalists, key=cost).theta
+
+
+def _mean_nearest(shape: Shape, rot: FloatArray, shifted: FloatArray, fit: _Fit) -> FloatArray:
+    """Mean over the samples of the shape's surface point nearest the fitted environment point
+    (link frame).  For a sphere, capsule or box that point is the query moved back along the
+    gradient by the distance, ``q_i - d_i R_i^T g_i`` with ``q_i = R_i^T (p - t_i)``: its mean is
+    one reduction over the samples, with no second distance pass."""
+    if isinstance(shape, Mesh):
+        return shape_distance(shape, np.einsum("nji,nj->ni", rot, fit.theta - shifted))[2].mean(axis=0)
+    moved = fit.theta - shifted - fit.residuals[:, None] * fit.jacobian
+    return np.asarray(np.tensordot(rot, moved, axes=([0, 1], [0, 1])) / len(rot), dtype=np.float64)
 
 
 def _solve_point(
@@ -462,7 +587,7 @@ def _solve_point(
     check_samples(n, 3, spec.name)
     problem = _point_problem(spec.shape, rot, shifted, np.zeros(3))
     start = _polished_start(spec, rot, shifted, sigma)
-    fit = _run(problem, start, loss, f_scale, sigma)
+    fit = _run(problem, start, loss, f_scale, sigma, newton=True)
     covariance, isotropic, sigma_used, source, bread, weight = _uncertainty(fit, sigma, spec.name)
     spread = Spread.of(bread, weight)
     weak: list[FloatArray] = []
@@ -482,9 +607,8 @@ def _solve_point(
         spec, fit, bread,
         lambda shape: _point_problem(shape, rot, shifted, np.zeros(3)).evaluate(fit.theta)[0],
     )
-    q = np.einsum("nji,nj->ni", rot, fit.theta - shifted)
     # a rolling contact wanders over the surface: report the surface point nearest its mean
-    _, _, nearest = shape_distance(spec.shape, q)
+    link_point = shape_distance(spec.shape, _mean_nearest(spec.shape, rot, shifted, fit)[None, :])[2][0]
     return contact_estimate(
         spec,
         samples_used=n,
@@ -502,7 +626,7 @@ def _solve_point(
         sigma=sigma_used,
         sigma_source=source,
         position=fit.theta + origin,
-        link_point=shape_distance(spec.shape, nearest.mean(axis=0)[None, :])[2][0],
+        link_point=link_point,
         downweighted=int(np.sum(fit.weights < DOWNWEIGHT_LIMIT)),
         converged=fit.converged,
         iterations=fit.iterations,
