@@ -886,6 +886,7 @@ def _loo_std(
     full: CalibrationResult,
     poses: BlockPoses,
     source: str | None,
+    env: EnvironmentModel,
 ) -> float:
     """Std (m) of ``loo_shift``: the distance between a log's leave-one-out prediction and its
     feature ``baseline`` solved the same way with the geometry calibrated on every log.
@@ -896,7 +897,8 @@ def _loo_std(
     Cov(theta_full)`` (Hausman); carried to the distance by the feature's sensitivity to each
     shape parameter (the log's feature re-solved with that parameter moved by its std).  The
     log's own noise, ``sigma^2 (J^T J)^-1`` of its feature, is added as a floor (it is common to
-    both and mostly cancels).  Infinite when a parameter's std is."""
+    both and mostly cancels).  Infinite when a parameter's std is.  ``env``: the log's feature
+    solved with the geometry calibrated without it (``predicted``), where the sensitivities start."""
     kind = item.environment
     nominal = shape_model(spec, source=source)
     labels = [p.label for p in sub.parameters if p.contact == spec.name and p.free]
@@ -915,7 +917,6 @@ def _loo_std(
         along = baseline[3:] / np.linalg.norm(baseline[3:])
         step = step - (step @ along) * along
     u = step / max(float(np.linalg.norm(step)), 1e-300)
-    env = nominal_environment(nominal, spec.environment, poses, log=item.log)
     here = _env_vector(env, np.zeros(env.size))
 
     def along_distance(vector: FloatArray) -> float:
@@ -932,7 +933,7 @@ def _loo_std(
         x = np.zeros(nominal.size)
         x[nominal.names.index(sub.parameter(label).name)] = scale
         moved = shape_model(replace(spec, shape=nominal.shape_at(x)), source=source)
-        shifted = nominal_environment(moved, spec.environment, poses, log=item.log)
+        shifted = nominal_environment(moved, spec.environment, poses, log=item.log, near=env)
         sensitivity[k] = along_distance(_env_vector(shifted, np.zeros(shifted.size))) / scale
     geometry = max(float(sensitivity @ difference @ sensitivity), 0.0)
     res = block_residual(nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses,
@@ -1030,12 +1031,12 @@ def _leave_one_out(
                 # the same solve with the calibrated geometry: both without the joint-noise
                 # bias correction, so only the geometries differ
                 with_all = nominal_environment(shape_model(mine[0], source=source),
-                                               spec.environment, poses, log=session.log)
+                                               spec.environment, poses, log=session.log, near=env)
                 baseline = _env_vector(with_all, np.zeros(with_all.size))
                 shift = feature_change(spec.environment, baseline, predicted)
                 out[index] = replace(
                     out[index], loo_shift=abs(shift.distance),
                     loo_std=_loo_std(out[index], predicted, baseline, spec, sub, full, poses,
-                                     source),
+                                     source, env),
                 )
     return out

@@ -72,16 +72,16 @@ def closed_form(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentM
 def _estimated(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentModel:
     """The environment estimate finds with the nominal shape (world frame, metres).
 
-    A mesh is solved as its bounding box (placed like the mesh), the stand-in estimate itself
-    starts a mesh from: estimate's polish of 18 candidate starts costs some 600 coal passes over
-    the log, while the box is closed form; `nominal_environment` then polishes the environment
-    against the mesh itself.
+    A mesh is solved as itself: its bounding box's solution (the candidate starts estimate tries
+    first) lies off the surface wherever the mesh does not fill its box, centimetres on a robot
+    link, and a trust region polishing it against the mesh lands on the wrong part of the surface
+    (3 x 1000 samples of the UR5 forearm: 1.5 mm rms after calibrating, 36 s).  Estimate's
+    candidates are probed on 64 samples and finished by Gauss-Newton, a few coal passes over
+    the log.
     """
-    from lcest.nonlinear import mesh_bounding_box, solve_nonlinear
+    from lcest.nonlinear import solve_nonlinear
 
-    nominal = shape.nominal
-    stand_in = mesh_bounding_box(nominal) if isinstance(nominal, Mesh) else nominal
-    spec = ContactSpec(name=shape.contact, link=shape.link, shape=stand_in,
+    spec = ContactSpec(name=shape.contact, link=shape.link, shape=shape.nominal,
                        environment=cast(Environment, kind))
     estimate = solve_nonlinear(spec, poses.rotations, poses.translations)
     if estimate.position is not None:
@@ -92,13 +92,17 @@ def _estimated(shape: ShapeModel, kind: str, poses: BlockPoses) -> EnvironmentMo
 
 
 def nominal_environment(
-    shape: ShapeModel, kind: str, poses: BlockPoses, *, log: str, max_nfev: int = 50
+    shape: ShapeModel, kind: str, poses: BlockPoses, *, log: str, max_nfev: int = 50,
+    near: EnvironmentModel | None = None,
 ) -> EnvironmentModel:
     """The environment feature that best fits this log with the nominal shape.
 
-    Returned re-centred so that its offsets are zero at the optimum.
+    ``near``: a feature known to be close to the answer (this log's, solved with a slightly
+    different shape), polished from directly instead of from `closed_form`, which for a mesh
+    costs a search over its candidate starts.  Returned re-centred so that its offsets are zero
+    at the optimum.
     """
-    env = closed_form(shape, kind, poses)
+    env = near if near is not None else closed_form(shape, kind, poses)
     x = np.zeros(shape.size)
 
     def fun(y: FloatArray) -> FloatArray:

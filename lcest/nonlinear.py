@@ -556,7 +556,7 @@ def _polished_start(
         key=cost,
     )
     finalists = [
-        _run(problem, fit.theta, "linear", None, sigma, max_nfev=START_EVALUATIONS)
+        _run(problem, fit.theta, "linear", None, sigma, max_nfev=START_EVALUATIONS, newton=True)
         for fit in probed[:START_FINALISTS]
     ]
     return min(finalists, key=cost).theta
