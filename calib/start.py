@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from lcest.errors import SolverError
-from lcest.shapes import ContactSpec, Environment, Mesh
+from lcest.shapes import ContactSpec, Environment
 
 FloatArray = NDArray[np.float64]
 
