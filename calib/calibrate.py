@@ -49,7 +49,14 @@ from lcest.calib.identifiability import (
     correlated_pairs,
     describe_slot,
 )
-from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, matches_free, shape_model
+from lcest.calib.params import (
+    EnvironmentModel,
+    Parameter,
+    ShapeModel,
+    environment_model,
+    matches_free,
+    shape_model,
+)
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
@@ -521,12 +528,15 @@ def calibrate(
     *,
     source: str | None = None,
     joint_names: Sequence[str] = (),
+    near_starts: Mapping[tuple[str, str], EnvironmentModel] | None = None,
 ) -> CalibrationResult:
     """Refine the shapes of ``specs`` and every log's environment jointly (see module docstring).
 
     ``sessions`` carry the link poses per contact (world frame); ``joint_names`` lists the joints
     whose encoder offsets are calibrated when ``options.joint_offsets`` is on (then every session
-    needs its ``kinematics``).  Raises SolverError for an unsupported shape/environment pair or
+    needs its ``kinematics``).  ``near_starts``: per (log, contact), a feature close to its
+    nominal-geometry start, which is then polished from there (leave-one-out passes the full
+    run's starts).  Raises SolverError for an unsupported shape/environment pair or
     too few samples; non-convergence is reported in the result, not raised.
     """
     options = options or CalibrationOptions()
@@ -537,7 +547,8 @@ def calibrate(
     sessions, motionless = _without_motionless(specs, sessions, references, source)
     if options.check_fit:
         return replace(
-            _calibrate_checked(specs, sessions, references, options, source, joint_names),
+            _calibrate_checked(specs, sessions, references, options, source, joint_names,
+                               near_starts),
             motionless=motionless,
         )
     shapes = build_shapes(specs, options.free, source)
@@ -559,7 +570,8 @@ def calibrate(
             poses = BlockPoses.from_poses(*session.poses[spec.name])
             if poses.count < 3:
                 raise SolverError(session.log, f"contact {spec.name}: {poses.count} samples; need more")
-    starts = ordered_map(_session_starts, sessions, options.dask, specs=specs, shapes=shapes)
+    starts = ordered_map(_session_starts, sessions, options.dask, specs=specs, shapes=shapes,
+                         near=near_starts or {})
     for j, found in enumerate(starts):
         if isinstance(found, _Failure):
             raise SolverError(found.path, found.message)
@@ -748,7 +760,9 @@ def _at_prior(theta: FloatArray, ident: Identifiability, held: Sequence[int]) ->
 
 def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session],
                        references: Sequence[ReferencePoint], options: CalibrationOptions,
-                       source: str | None, joint_names: Sequence[str]) -> CalibrationResult:
+                       source: str | None, joint_names: Sequence[str],
+                       near_starts: Mapping[tuple[str, str], EnvironmentModel] | None = None,
+                       ) -> CalibrationResult:
     """`calibrate`, then the misfit test (`lcest.fit`) on every log's residuals; while the logs
     that fail are fewer than half of all logs, the one that fails worst (largest statistic) is
     left out and the rest refitted.  The logs left out are in ``excluded``; failing logs that are
@@ -762,7 +776,7 @@ def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session]
         names = {s.log for s in chosen}
         return calibrate(specs, chosen, [r for r in references if r.log in names],
                          replace(options, leave_one_out=False), source=source,
-                         joint_names=joint_names)
+                         joint_names=joint_names, near_starts=near_starts)
 
     result = run(kept)
     while True:
@@ -791,14 +805,17 @@ class _Failure:
 
 
 def _session_starts(
-    session: Session, specs: Sequence[ContactSpec], shapes: Sequence[ShapeModel]
+    session: Session, specs: Sequence[ContactSpec], shapes: Sequence[ShapeModel],
+    near: Mapping[tuple[str, str], EnvironmentModel],
 ) -> list[EnvironmentModel] | _Failure:
-    """The paper's start of one log: each contact's environment with the nominal shape."""
+    """The paper's start of one log: each contact's environment with the nominal shape
+    (polished from ``near[(log, contact)]`` where given: `nominal_environment`)."""
     out = []
     for spec, shape in zip(specs, shapes):
         poses = BlockPoses.from_poses(*session.poses[spec.name])
         try:
-            out.append(nominal_environment(shape, spec.environment, poses, log=session.log))
+            out.append(nominal_environment(shape, spec.environment, poses, log=session.log,
+                                           near=near.get((session.log, spec.name))))
         except SolverError as exc:
             return _Failure(exc.path, exc.message)
     return out
@@ -834,6 +851,16 @@ def _env_vector(env: EnvironmentModel, y: FloatArray) -> FloatArray:
     if env.kind == "plane":
         return np.concatenate([direction, [offset]])
     return np.concatenate([point, direction])
+
+
+def _env_model(kind: str, vector: FloatArray) -> EnvironmentModel:
+    """The environment model of a feature vector of `_env_vector` (a point; a plane's normal and
+    offset; a line's point and direction)."""
+    if kind == "point":
+        return environment_model("point", vector[:3])
+    if kind == "plane":
+        return environment_model("plane", vector[:3] * vector[3], vector[:3], float(vector[3]))
+    return environment_model("line", vector[:3], vector[3:])
 
 
 def _rms(r: FloatArray) -> float:
@@ -971,12 +998,14 @@ def _calibrate_without(
     options: CalibrationOptions,
     source: str | None,
     joint_names: Sequence[str],
+    near_starts: Mapping[tuple[str, str], EnvironmentModel],
 ) -> CalibrationResult | _Failure:
     """Leave-one-out task: the calibration on every log but the ``j``-th."""
     others = [s for k, s in enumerate(sessions) if k != j]
     refs = [r for r in references if r.log != sessions[j].log]
     try:
-        return calibrate(specs, others, refs, options, source=source, joint_names=joint_names)
+        return calibrate(specs, others, refs, options, source=source, joint_names=joint_names,
+                         near_starts=near_starts)
     except SolverError as exc:
         return _Failure(exc.path, exc.message)
 
@@ -999,9 +1028,15 @@ def _leave_one_out(
 
     sub_options = replace(options, leave_one_out=False, explicit_free=(), dask=None)
     out = list(logs)
+    # the other logs' starts are the full run's (same logs, same nominal geometry): a box's or a
+    # mesh's is a search over candidate starts, redone only as a polish from there
+    searched = {spec.name for spec in specs if spec.shape.type in ("box", "mesh")}
+    near_starts = {(item.log, item.contact): _env_model(item.environment, item.before)
+                   for item in logs if item.contact in searched}
     solves = ordered_map(
         _calibrate_without, range(len(sessions)), options.dask, specs=specs, sessions=sessions,
         references=references, options=sub_options, source=source, joint_names=joint_names,
+        near_starts=near_starts,
     )
     for session, sub in zip(sessions, solves):
         if isinstance(sub, _Failure):
@@ -1015,13 +1050,16 @@ def _leave_one_out(
                 poses = BlockPoses.from_poses(*session.kinematics.poses(spec.link, values))
             else:
                 poses = BlockPoses.from_poses(*session.poses[spec.name])
-            env = nominal_environment(nominal, spec.environment, poses, log=session.log)
-            r = block_residual(
-                nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses, jacobian=False
-            ).residuals
             index = next(
                 k for k, item in enumerate(out) if item.log == session.log and item.contact == specs[c].name
             )
+            # polished from the log's feature with the geometry calibrated on every log: the two
+            # geometries differ by about their std
+            env = nominal_environment(nominal, spec.environment, poses, log=session.log,
+                                      near=_env_model(spec.environment, out[index].after))
+            r = block_residual(
+                nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses, jacobian=False
+            ).residuals
             predicted = _env_vector(env, np.zeros(env.size))
             out[index] = replace(out[index], loo=predicted, loo_rms=_rms(r))
             mine = [s for s in (full.contacts if full else ()) if s.name == spec.name]
