@@ -113,61 +113,35 @@ print(json.dumps({"seconds": seconds, "converged": bool(result.converged),
                   "rms_after_mm": [item.rms_after * 1e3 for item in result.logs]}))
 """
 
-# The forearm STL's three touched sides (mesh frame, metres), the stage joints swept (offsets)
-# and the one solved to keep the contact, and the stage start: the tube's side at 20 cm, the elbow
-# housing's side and the wrist housing's far side.
-FOREARM_SIDES = [
-    ((0.038, 0.0, 0.2), {"y": [-0.01, 0.01], "z": [-0.03, 0.03], "ry": [-0.1, 0.1],
-                         "rz": [-0.1, 0.1]}, "x", {"x": 0.1}),
-    ((0.0, 0.054, 0.0), {"x": [-0.01, 0.01], "z": [-0.01, 0.01], "rx": [-0.1, 0.1],
-                         "rz": [-0.1, 0.1]}, "y", {"x": -0.1}),
-    ((0.0, -0.057, 0.4), {"x": [-0.01, 0.01], "z": [-0.01, 0.01], "rx": [-0.1, 0.1],
-                          "rz": [-0.1, 0.1]}, "y", {"y": 0.1}),
-]
 CALIBRATE_SAMPLES = 1000
 
 
 def calibration_cases(folder: Path, forearm: Path) -> dict[str, tuple[Path, list[str]]]:
-    """Per case, the ruler geometry file and the three simulated CSV logs (written in ``folder``)."""
+    """Per case, the ruler geometry file and the three simulated CSV logs (written in ``folder``):
+    the scenarios of ``tests/calib/test_mesh_box.py`` and ``tests/calib/test_mesh_starts.py``."""
     sys.path.insert(0, str(REPO))
-    import numpy as np
-
-    from lcest.geometry import load_geometry
-    from lcest.simulate import SimulationOptions, simulate, truth_from_dict, write_simulated
+    from lcest.simulate import write_simulated
     from tests.calib import test_mesh_box as stage
+    from tests.calib.test_mesh_starts import forearm_logs, write_forearm_geometry
     from tests.conftest import STAGE_URDF
 
     (folder / "stage.urdf").write_text(STAGE_URDF)
     stage.write_box_stl(folder / "box.stl", stage.HALF)
-    for kind in ("box", "mesh"):
-        stage.write_geometry(folder, f"{kind}_true.yaml", kind, stage.TRUE_XYZ, stage.TRUE_RPY)
-        stage.write_geometry(folder, f"{kind}_ruler.yaml", kind, stage.RULER_XYZ, stage.RULER_RPY)
-    for name, xyz, rpy in (("forearm_true.yaml", stage.TRUE_XYZ, stage.TRUE_RPY),
-                           ("forearm_ruler.yaml", stage.RULER_XYZ, stage.RULER_RPY)):
-        origin = f"origin: {{xyz: {list(map(float, xyz))}, rpy: {list(map(float, rpy))}}}"
-        (folder / name).write_text(
-            "lcest: 1\nrobot: stage.urdf\ncontacts:\n  - name: tool\n    link: tool\n"
-            f"    shape: {{type: mesh, file: {forearm}, {origin}}}\n    environment: point\n"
-            "    prior: {point: 0.01, direction_deg: 3}\n"
-        )
     stage.SAMPLES = CALIBRATE_SAMPLES
     cases: dict[str, tuple[Path, list[str]]] = {}
     for kind in ("box", "mesh"):
+        stage.write_geometry(folder, f"{kind}_true.yaml", kind, stage.TRUE_XYZ, stage.TRUE_RPY)
+        ruler = stage.write_geometry(folder, f"{kind}_ruler.yaml", kind, stage.RULER_XYZ,
+                                     stage.RULER_RPY)
         logs = stage.simulated_logs(folder, kind, stage.THREE_FACES)
-        cases[kind] = (folder / f"{kind}_ruler.yaml",
-                       [str(write_simulated(sim, folder / f"{kind}{k}.csv")) for k, sim in enumerate(logs)])
-    true = load_geometry(folder / "forearm_true.yaml")
-    paths = []
-    for k, (side, sweep, solve, start) in enumerate(FOREARM_SIDES):
-        point = np.array(side) + stage.TRUE_XYZ + [start.get(axis, 0.0) for axis in "xyz"]
-        truth = truth_from_dict({"lcest": 1, "sessions": [{
-            "name": f"side{k}", "environment": {"point": point.tolist()},
-            "motion": {"start": start, "sweep": sweep, "solve": [solve], "cycles": 2},
-        }]})
-        sim = simulate(true, truth, SimulationOptions(samples=CALIBRATE_SAMPLES,
-                                                      noise_deg=stage.NOISE_DEG, seed=40 + k))
-        paths.append(str(write_simulated(sim, folder / f"forearm{k}.csv")))
-    cases["forearm"] = (folder / "forearm_ruler.yaml", paths)
+        cases[kind] = (ruler, [str(write_simulated(sim, folder / f"{kind}{k}.csv"))
+                               for k, sim in enumerate(logs)])
+    true = write_forearm_geometry(folder, "forearm_true.yaml", forearm, stage.TRUE_XYZ,
+                                  stage.TRUE_RPY)
+    ruler = write_forearm_geometry(folder, "forearm_ruler.yaml", forearm, stage.RULER_XYZ,
+                                   stage.RULER_RPY)
+    cases["forearm"] = (ruler, [str(write_simulated(sim, folder / f"forearm{k}.csv"))
+                                for k, sim in enumerate(forearm_logs(true, CALIBRATE_SAMPLES))])
     return cases
 
 
