@@ -13,8 +13,10 @@ Pairs solved here (shape against environment):
 Each problem is started from the nearest linear solution (a capsule's axis as an edge, the sphere
 fit ``|p - c|^2 = r^2``, a box's faces and edges, a mesh's bounding box, a plane fitted to support
 points, the Pluecker-coordinate line through all edges) and refined with scipy's ``least_squares``
-(trf, analytic Jacobians).  The covariance is the sandwich ``B^-1 M B^-1 n/(n-p)`` with the
-Jacobian at the optimum, as in `lcest.linear`.
+(trf, analytic Jacobians); against a point the polished start is finished by Gauss-Newton on all
+samples (two passes over them, typically), the trust region taking over when a step fails.  The
+covariance is the sandwich ``B^-1 M B^-1 n/(n-p)`` with the Jacobian at the optimum, as in
+`lcest.linear`.
 
 Mesh distances come from coal, signed by the pseudo-normal of the nearest feature (`lcest.mesh`).
 """
@@ -109,7 +111,8 @@ def box_distance(shape: Box, q: FloatArray) -> tuple[FloatArray, FloatArray, Flo
     """Signed distance, gradient and nearest point for a box (link frame, metres)."""
     local = (q - shape.translation) @ shape.rotation  # box frame
     distance, grad_local = _box_frame_distance(0.5 * np.asarray(shape.size, dtype=np.float64), local)
-    return distance, grad_local @ shape.rotation.T, q - distance[:, None] * (grad_local @ shape.rotation.T)
+    grad = grad_local @ shape.rotation.T
+    return distance, grad, q - distance[:, None] * grad
 
 
 def _box_frame_distance(half: FloatArray, local: FloatArray) -> tuple[FloatArray, FloatArray]:
