@@ -13,7 +13,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, Literal, Protocol
+from typing import ClassVar, Literal, Protocol, TypedDict
 
 from lcest.errors import LogReadError, Setting, TopicError
 from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
@@ -52,6 +52,15 @@ class LogInfo:
     warnings: tuple[str, ...] = ()
 
 
+class Normalising(TypedDict):
+    """`ReadOptions.normalising`: keyword arguments of `lcest.jointlog.normalise`."""
+
+    time_source: TimeSource
+    angle_unit: Literal["rad", "deg"] | None
+    linear_joints: frozenset[str]
+    required_joints: frozenset[str] | None
+
+
 @dataclass(frozen=True)
 class ReadOptions:
     """Choices the user makes when reading a log, and what the robot model says about its joints.
@@ -68,6 +77,13 @@ class ReadOptions:
     angle_unit: Literal["rad", "deg"] | None = None
     linear_joints: frozenset[str] = frozenset()
     required_joints: frozenset[str] | None = None
+
+    def normalising(self) -> Normalising:
+        """The arguments of `lcest.jointlog.normalise` these options decide, for
+        ``normalise(batches, source, **options.normalising(), ...)``: the one place a reader's
+        options become normalisation arguments (the other keywords are what the reader knows)."""
+        return Normalising(time_source=self.time_source, angle_unit=self.angle_unit,
+                           linear_joints=self.linear_joints, required_joints=self.required_joints)
 
 
 class Reader(Protocol):
