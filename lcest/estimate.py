@@ -116,22 +116,42 @@ def finish_accumulator(
     contact: ContactSpec,
     sigma: float | None,
     options: EstimateOptions,
+    *,
+    ranges: Mapping[str, float] | None = None,
+    carried_bias: Callable[[ContactEstimate], ContactEstimate] | None = None,
+    misfit_test: bool = True,
 ) -> ContactEstimate:
     """The estimate of an accumulator fed by `feed_accumulator`: ``sigma`` (m, None to estimate
     it) checked, bias-corrected unless ``options`` switch it off, NaN refused as `SolverError`,
-    with its misfit test over the accumulator's reservoir."""
+    with its misfit test over the accumulator's reservoir.
+
+    The one way running sums are finished, for the whole-log, the streamed and the followed
+    estimate (`lcest.follow`).  ``ranges`` (each logged joint's max - min, rad or m): the
+    estimate is marked not identifiable when the link did not move (`motion_note_from_ranges`).
+    ``carried_bias`` corrects the uncorrected estimate with a bias computed earlier instead of
+    recomputing it from the reservoir (a follow between recomputations); such a follow passes
+    ``misfit_test=False`` too (``fit`` None): the test costs about as much as 2000 samples and
+    is run when the bias is recomputed."""
     from lcest.motion import LinkMotion
     from lcest.solve import check_finite, check_sigma
 
     check_sigma(sigma)
-    if not options.correct_bias:
+    if carried_bias is not None:
+        estimate = carried_bias(accumulator.estimate(sigma=sigma))
+    elif not options.correct_bias:
         estimate = replace(accumulator.estimate(sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
     else:
         motion = LinkMotion(geometry.require_robot(), contact.link)
         estimate = accumulator.estimate(sigma=sigma, motion=motion)
     check_finite(estimate)
-    return with_fit_from_reservoir(estimate, accumulator, geometry, contact,
-                                   options.stated_joint_noise)
+    if misfit_test:
+        estimate = with_fit_from_reservoir(estimate, accumulator, geometry, contact,
+                                           options.stated_joint_noise)
+    if ranges is not None:
+        note = motion_note_from_ranges(ranges, geometry, contact)
+        if note is not None and estimate.identifiable:
+            estimate = mark_not_identifiable(estimate, note)
+    return estimate
 
 
 def with_fit_from_reservoir(
@@ -399,12 +419,10 @@ def _estimate_streaming(
     for contact, accumulator in zip(contacts, accumulators):
         sigma = options.sigma if options.sigma is not None else contact.sigma
         try:
-            estimate = finish_accumulator(accumulator, geometry, contact, sigma, options)
+            estimate = finish_accumulator(accumulator, geometry, contact, sigma, options,
+                                          ranges=ranges)
         except SolverError as exc:
             raise _contact_error(last.source.path, contact, exc) from None
-        note = motion_note_from_ranges(ranges, geometry, contact)
-        if note is not None and estimate.identifiable:
-            estimate = mark_not_identifiable(estimate, note)
         results.append(estimate)
     return LogEstimate(
         log=os.fspath(path),

@@ -33,6 +33,10 @@ were), plus one final update.  ``until_std`` is checked at every update: the fol
 first update where every contact is identifiable and its largest std is at most ``until_std``
 (the same test as ``lcest estimate --require-std``, on the corrected std, see below).
 
+Poses reach the running sums through `lcest.estimate.feed_accumulator` and every update is
+finished by `lcest.estimate.finish_accumulator`, as batch ``lcest estimate`` does (correction,
+misfit test over the reservoir, the robot-at-rest test on each joint's range): one way for both.
+
 Errors-in-variables correction (`lcest.eiv`), as batch ``lcest estimate``: every sample's
 configuration is offered to the accumulator's index-hashed reservoir (cheap, the same subset batch
 keeps), but computing the bias from it costs 7 x 4096 link poses (~10-15 ms per contact), too much
@@ -44,7 +48,9 @@ each update. Early in a sweep S changes fast (a carried bias *vector* was 3-4 st
 samples on the test sweep), the per-sample mean does not (0.01 std). The schedule depends on sample
 counts only, so the lines do not depend on read sizes or machine speed. ``until_std`` is tested on
 the corrected std; when a carried-over correction meets the target, the bias is recomputed and the
-test repeated, so the follow stops on a recomputed correction. The final answer equals the batch
+test repeated, so the follow stops on a recomputed correction.  The misfit test (`lcest.fit`,
+part of the ``until_std`` test as of ``--require-std``) is run with every recomputation and
+skipped on carried-over updates. The final answer equals the batch
 estimate with the correction. Each JSON line says per contact whether it is corrected
 (``bias_corrected``), the sample count its bias was computed at (``bias_samples``) and
 ``bias_note``.
@@ -75,15 +81,9 @@ from lcest.errors import LogReadError, SolverError
 from lcest.formats.base import IncrementalReader, ReadOptions, describe_topics
 from lcest.formats.incremental import CsvIncremental, StreamNormaliser, open_incremental
 from lcest.jointlog import JointBatch, JointLog, LogSource, NormalisationCounts, TimeSource
-from lcest.linear import (
-    LinearAccumulator,
-    column_sums,
-    is_linear,
-)
-from lcest.motion import LinkMotion
+from lcest.linear import LinearAccumulator, is_linear
 from lcest.pairs import pair_names
 from lcest.results import ContactEstimate, LogEstimate
-from lcest.shapes import Edge, Face
 
 if TYPE_CHECKING:
     from lcest.geometry import Geometry
@@ -281,9 +281,6 @@ class OnlineEstimator:
         self._robot: RobotModel = geometry.require_robot()
         self._accumulators = {c.name: LinearAccumulator(c) for c in self.contacts}
         self._links = tuple(dict.fromkeys(c.link for c in self.contacts))
-        self._motions = {link: LinkMotion(self._robot, link) for link in self._links}
-        # sum of the link rotations R_i (world from link): moves a carried-over link point
-        self._rotation_sums = {link: np.zeros((3, 3)) for link in self._links}
         self._carried: dict[str, _CarriedBias] = {}
         # configurations not yet in the sums: a pipe delivers a few hundred rows per read, and
         # the poses, the sums and the reservoir cost less per sample in larger blocks
@@ -334,40 +331,28 @@ class OnlineEstimator:
         self.last_ns = int(stamps_ns[-1])
 
     def _flush(self) -> None:
-        """Add the pending configurations' link poses to the sums (and the bias reservoirs)."""
+        """Add the pending configurations' link poses to the sums (and the bias reservoirs),
+        through `lcest.estimate.feed_accumulator` as batch estimation does."""
+        from lcest.estimate import feed_accumulator
+
         if not self._pending:
             return
         q = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending, self._pending_samples = [], 0
-        poses = {link: self._robot.frame_poses(link, q) for link in self._links}
-        for link, (rotations, _translations) in poses.items():
-            self._rotation_sums[link] += column_sums(rotations.reshape(-1, 9)).reshape(3, 3)
         for contact in self.contacts:
-            rotations, translations = poses[contact.link]
             try:
-                self._accumulators[contact.name].update(
-                    rotations, translations, configurations=q
-                )
+                feed_accumulator(self._accumulators[contact.name], q, self.geometry, contact,
+                                 with_configurations=True)
             except SolverError as exc:
                 raise SolverError(
                     self.source.path, f"contact {contact.name}: {exc.message}"
                 ) from None
 
-    def _range_log(self) -> JointLog:
-        """Two samples holding each joint's minimum and maximum so far.
-
-        `lcest.estimate.motion_note` only looks at each joint's range (max - min), so this gives
-        it exactly what it would compute from the whole log.
-        """
+    def _ranges(self) -> dict[str, float]:
+        """Each logged joint's range (max - min) so far, for `lcest.estimate.finish_accumulator`'s
+        test of a robot at rest: exactly what it would compute from the whole log."""
         assert self._names is not None and self._low is not None and self._high is not None
-        return JointLog(
-            stamps_ns=np.array([0, 1], dtype=np.int64),
-            joint_names=self._names,
-            position=np.vstack([self._low, self._high]),
-            velocity=None,
-            effort=None,
-            source=self.source,
-        )
+        return {name: float(self._high[i] - self._low[i]) for i, name in enumerate(self._names)}
 
     def estimates(self, *, strict: bool, fresh: bool = False) -> tuple[ContactUpdate, ...]:
         """Solve every contact from the sums.
@@ -377,8 +362,6 @@ class OnlineEstimator:
         with a note.  ``fresh`` recomputes every errors-in-variables bias (the final update,
         ``until_std`` decisions); otherwise a bias is recomputed only when `_refresh_due`.
         """
-        from lcest.estimate import mark_not_identifiable, motion_note
-
         self._flush()
         out = []
         for contact in self.contacts:
@@ -394,9 +377,6 @@ class OnlineEstimator:
                     ) from None
                 out.append(ContactUpdate(contact.name, None, exc.message))
                 continue
-            note = motion_note(self._range_log(), self.geometry, contact)
-            if note is not None and estimate.identifiable:
-                estimate = mark_not_identifiable(estimate, note)
             out.append(ContactUpdate(contact.name, estimate, bias_samples=bias_samples))
         return tuple(out)
 
@@ -411,11 +391,21 @@ class OnlineEstimator:
         recompute: bool,
         carried: _CarriedBias | None,
     ) -> tuple[ContactEstimate, int | None]:
-        """The contact's estimate and the sample count its bias was computed at (None: none)."""
+        """The contact's estimate and the sample count its bias was computed at (None: none),
+        finished by `lcest.estimate.finish_accumulator` as batch estimation finishes it."""
+        from lcest.estimate import EstimateOptions, finish_accumulator
+
         accumulator = self._accumulators[contact.name]
+        options = EstimateOptions(sigma=sigma)
         if not recompute and carried is not None:
-            return self._carry(contact, accumulator.estimate(sigma=sigma), carried)
-        estimate = accumulator.estimate(sigma=sigma, motion=self._motions[contact.link])
+            estimate = finish_accumulator(
+                accumulator, self.geometry, contact, sigma, options, ranges=self._ranges(),
+                carried_bias=lambda uncorrected: self._carry(accumulator, uncorrected, carried),
+                misfit_test=False,  # as the bias: recomputed with it, at the final update too
+            )
+            return estimate, carried.samples if estimate.bias_corrected else None
+        estimate = finish_accumulator(accumulator, self.geometry, contact, sigma, options,
+                                      ranges=self._ranges())
         if not estimate.bias_corrected:
             return estimate, None
         assert estimate.bias is not None
@@ -437,8 +427,8 @@ class OnlineEstimator:
         return estimate, self.samples
 
     def _carry(
-        self, contact: ContactSpec, estimate: ContactEstimate, carried: _CarriedBias
-    ) -> tuple[ContactEstimate, int | None]:
+        self, accumulator: LinearAccumulator, estimate: ContactEstimate, carried: _CarriedBias
+    ) -> ContactEstimate:
         """``estimate`` (uncorrected) corrected with a bias computed at fewer samples.
 
         As `lcest.linear.LinearAccumulator` corrects: the position moves by minus the bias, the
@@ -451,7 +441,7 @@ class OnlineEstimator:
             or normal_inverse is None
             or not np.all(np.isfinite(estimate.std))
         ):
-            return estimate, None
+            return estimate
         # back from per-sample means to this update: bias = -S^-1 sum_i E[g_i]
         divide = self.samples * normal_inverse
         bias = divide @ carried.gradient
@@ -466,31 +456,13 @@ class OnlineEstimator:
             std=np.sqrt(np.clip(np.diag(covariance), 0.0, None)),
             weak_std=directional_std(covariance, estimate.weak_direction),
             covariance_isotropic=None if isotropic is None else isotropic + bias_covariance,
-            link_point=self._moved_link_point(contact, estimate.link_point, -bias),
+            link_point=accumulator.link_point_at(estimate.position - bias),
             bias=bias,
             bias_corrected=True,
             bias_std=np.sqrt(np.clip(np.diag(bias_covariance), 0.0, None)),
             joint_noise=carried.joint_noise,
             bias_note=BIAS_CARRIED.format(samples=carried.samples, refresh=BIAS_REFRESH_SAMPLES),
-        ), carried.samples
-
-    def _moved_link_point(
-        self, contact: ContactSpec, link_point: FloatArray | None, shift: FloatArray
-    ) -> FloatArray | None:
-        """The link point (link frame, m) after the environment point moved by ``shift`` (world).
-
-        The link point is the shape's point nearest the mean over samples of ``R_i^T (p - t_i)``,
-        so it moves with ``mean(R_i)^T shift``, projected onto the edge or the face.
-        """
-        if link_point is None or self.samples == 0:
-            return link_point
-        seen = self._rotation_sums[contact.link].T @ shift / self.samples
-        shape = contact.shape
-        if isinstance(shape, Edge):
-            return np.asarray(link_point + (shape.direction @ seen) * shape.direction)
-        if isinstance(shape, Face):
-            return np.asarray(link_point + seen - (shape.normal @ seen) * shape.normal)
-        return link_point  # a robot point is its own link point
+        )
 
 
 @dataclass(frozen=True)

@@ -611,6 +611,13 @@ class LinearAccumulator:
             joint_offsets_propagated=offsets_propagated,
         )
 
+    def link_point_at(self, position: FloatArray) -> FloatArray:
+        """The link point (link frame, m) of an environment point at ``position`` (world, m):
+        the shape's point nearest the mean over the samples so far of ``R_i^T (p - t_i)``."""
+        if self._origin is None:
+            raise SolverError(None, f"contact {self.spec.name}: no samples to estimate from")
+        return self._link_point(np.asarray(position, dtype=np.float64) - self._origin)
+
     def _link_point(self, p_shifted: FloatArray) -> FloatArray:
         shape = self.spec.shape
         seen = self._mean_link_point(p_shifted)

@@ -82,6 +82,12 @@ def _assert_same(online, batch):
     assert online.samples_used == batch.samples_used
     assert online.identifiable == batch.identifiable
     assert online.identifiability == batch.identifiability
+    # finished the one way (lcest.estimate.finish_accumulator): the misfit test too
+    assert (online.fit is None) == (batch.fit is None)
+    if batch.fit is not None:
+        assert online.fit.consistent == batch.fit.consistent
+        assert online.fit.pairs == batch.fit.pairs
+        assert online.fit.statistic == pytest.approx(batch.fit.statistic, rel=1e-6, abs=1e-9)
     np.testing.assert_allclose(online.eigenvalues, batch.eigenvalues, rtol=1e-9, atol=1e-15)
     determined = np.isfinite(batch.std)
     np.testing.assert_array_equal(np.isfinite(online.std), determined)
