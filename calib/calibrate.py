@@ -7,7 +7,11 @@
    environment point, the shape's offsets) can be solved in closed form inside it, over the
    nonlinear ones only (variable projection, :mod:`lcest.calib.varpro`), with the same optimum.
    Without a given sigma the noise is re-estimated from the residuals over a few warm-started
-   passes (it sets the weight of the data against the priors).
+   passes (it sets the weight of the data against the priors).  With ``whiten`` (the default)
+   every sample's residual is weighed by the inverse square root of its joint-noise covariance
+   (:mod:`lcest.calib.whitening`), recomputed at the current geometry after each of
+   `WHITEN_PASSES` solves (not per evaluation): the maximum-likelihood fit under joint noise.
+   Identifiability, covariance and the bias correction then all see the whitened problem.
 3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
    motion does not explore and the shared combinations the data do not determine.  The samples
    are then made blind to those directions and the problem re-solved, so references and priors
@@ -54,6 +58,7 @@ from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
 from lcest.calib.varpro import FTOL, GTOL, XTOL, blinding_projection, solve_separable
+from lcest.calib.whitening import whitening_matrices
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -80,6 +85,8 @@ LOO_DISAGREES = 3.0
 LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
+#: Solves with recomputed whitening after the plain first one (`CalibrationOptions.whiten`).
+WHITEN_PASSES = 2
 
 
 @dataclass(frozen=True)
@@ -102,6 +109,8 @@ class CalibrationOptions:
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
+    # weigh each sample by its joint-noise covariance (calib.whitening): the efficient fit
+    whiten: bool = True
     # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
     # while they are a minority (`_calibrate_checked`)
     check_fit: bool = True
@@ -265,7 +274,7 @@ def _sigma_of(
     Plain: root mean square, corrected for the fitted parameters.  ``robust`` (with a robust
     loss): from the median sample distance, so outliers do not inflate it.
     """
-    residuals = problem.block_residuals(theta)
+    residuals = problem.whitened_block_residuals(theta)
     out = []
     for c, shape in enumerate(problem.shapes):
         total, count = 0.0, 0
@@ -334,7 +343,7 @@ def _sample_weights(
     if options.loss == "linear":
         return None
     out = []
-    for b, r in zip(problem.blocks, problem.block_residuals(theta)):
+    for b, r in zip(problem.blocks, problem.whitened_block_residuals(theta)):
         distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
         out.append(curvature_weights(distance, options.loss,
                                       _robust_scale(problem, options.f_scale, b.contact)))
@@ -479,7 +488,7 @@ def _correct_bias(
     rho: list[FloatArray] | None = None
     if options.loss != "linear":
         rho = []
-        for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
+        for b, r in zip(problem.blocks, problem.whitened_block_residuals(fit.theta)):
             scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
             rho.append(loss_weights(scaled, options.loss,
                                      _robust_scale(problem, options.f_scale, b.contact)))
@@ -581,16 +590,30 @@ def calibrate(
     before = start_problem.block_residuals(theta0)
 
     columns = np.flatnonzero(free_mask)
+    whitening: list[FloatArray] | None = None
 
     def make_problem(noise: list[float]) -> CalibrationProblem:
-        return CalibrationProblem(
+        made = CalibrationProblem(
             shapes, sessions, environments, noise, references, offsets, free_mask.tolist()
         )
+        made.whiten(whitening)
+        return made
 
     # 2. the joint MAP fit; the noise estimate (it weighs the data against the priors) settles
-    # over a few warm-started passes.
+    # over a few warm-started passes.  Whitened: the weights from the plain fit's geometry, then
+    # from each whitened fit's (the sigma re-estimated from the whitened residuals each time).
     problem = make_problem(current)
     fit = _run(problem, theta0, columns, options)
+    for _ in range(WHITEN_PASSES if options.whiten else 0):
+        whitening = whitening_matrices(problem, fit.theta)
+        if whitening is None:
+            break
+        problem = make_problem(current)
+        if sigma_source == "residuals":
+            fresh = _sigma_of(problem, fit.theta, columns.size, robust=robust)
+            current = [s if s is not None else f for s, f in zip(sigmas, fresh)]
+            problem = make_problem(current)
+        fit = _run(problem, fit.theta, columns, options)
     for _ in range(SIGMA_PASSES if sigma_source == "residuals" else 0):
         fresh = _sigma_of(problem, fit.theta, columns.size, robust=robust)
         updated = [s if s is not None else f for s, f in zip(sigmas, fresh)]
@@ -851,11 +874,11 @@ def _log_results(
     after = problem.block_residuals(theta)
     refs = {(r.log, r.contact): r.point for r in references}
     out = []
-    for b, r0, r1 in zip(problem.blocks, before, after):
+    for j, (b, r0, r1) in enumerate(zip(problem.blocks, before, after)):
         shape = problem.shapes[b.contact]
         session = problem.sessions[b.session]
         env = problem.environments[(b.contact, b.session)]
-        distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
+        distance = np.linalg.norm(problem.whitened(j, r1), axis=1) / problem.sigmas[b.contact]
         weights = loss_weights(distance, options.loss,
                                 _robust_scale(problem, options.f_scale, b.contact))
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])

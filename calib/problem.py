@@ -7,7 +7,8 @@ Unknowns (all offsets from a reference, see :mod:`lcest.calib.params`):
 - optionally, per-joint encoder offsets shared across logs (radians, or metres for prismatic).
 
 Residual rows, each divided by its standard deviation so that the sum of squares is the negative
-log-posterior: every sample's distance (per contact sigma), every reference point
+log-posterior: every sample's distance (per contact sigma, after its whitening when one is set:
+`CalibrationProblem.whiten`, :mod:`lcest.calib.whitening`), every reference point
 (``(s - s_ref) / std``) and every prior (``offset / prior_std``: the ruler value and how far it may
 be off).  The Jacobian is assembled block by block from the analytic per-pair Jacobians; joint
 offsets are differentiated through the kinematics by central differences of the link poses.
@@ -179,6 +180,39 @@ class CalibrationProblem:
         self.rows = row + self.prior_index.size
         self.projection: FloatArray | None = None
         self.anchor: FloatArray | None = None
+        # per block, every sample's whitening matrix (n, k, k), dimensionless; None: none
+        self.whitening: list[FloatArray] | None = None
+
+    def whiten(self, matrices: Sequence[FloatArray] | None) -> None:
+        """Weigh every sample's residual by its own matrix ``A_i`` (one (n, k, k) array per block,
+        dimensionless: :mod:`lcest.calib.whitening` scales ``W_i^(1/2)`` to keep metres), before
+        the contact's sigma divides it: the sum of squares is then ``sum r_i^T A_i^T A_i r_i /
+        sigma^2``.  Held fixed while solving (the caller recomputes them between solves); kept
+        by `with_sessions`, so the bias correction differentiates the same objective.  None
+        switches it off."""
+        if matrices is not None:
+            matrices = [np.asarray(m, dtype=np.float64) for m in matrices]
+            for b, m in zip(self.blocks, matrices, strict=True):
+                if m.shape != (b.poses.count, b.components, b.components):
+                    raise ValueError(f"whitening of shape {m.shape} for a block of "
+                                     f"{b.poses.count} samples x {b.components} components")
+        self.whitening = None if matrices is None else list(matrices)
+
+    def whitened(self, block: int, values: FloatArray) -> FloatArray:
+        """Block ``block``'s residuals (n, k) or their derivatives (n, k, ...) times its samples'
+        whitening matrices (unchanged when there are none)."""
+        if self.whitening is None:
+            return values
+        matrices = self.whitening[block]
+        if values.ndim == 2:
+            return np.asarray(np.einsum("nij,nj->ni", matrices, values), dtype=np.float64)
+        flat = values.reshape(values.shape[0], values.shape[1], -1)
+        out = np.einsum("nij,njp->nip", matrices, flat)
+        return np.asarray(out.reshape(values.shape), dtype=np.float64)
+
+    def whitened_block_residuals(self, theta: FloatArray) -> list[FloatArray]:
+        """`block_residuals` after each sample's whitening (metres, as the sigma measures them)."""
+        return [self.whitened(j, r) for j, r in enumerate(self.block_residuals(theta))]
 
     def blind(self, projection: FloatArray | None, anchor: FloatArray | None = None) -> None:
         """Make the sample residuals blind to some parameter directions.
@@ -250,7 +284,7 @@ class CalibrationProblem:
     def residuals(self, theta: FloatArray) -> FloatArray:
         """All weighted residual rows: samples, references, priors."""
         out = np.empty(self.rows)
-        for b, r in zip(self.blocks, self.block_residuals(theta)):
+        for b, r in zip(self.blocks, self.whitened_block_residuals(theta)):
             out[b.rows] = r.ravel() / self.sigmas[b.contact]
         for rows, env_slice, env, ref in self.reference_rows:
             point, _, _ = env.value(theta[env_slice])
@@ -284,7 +318,7 @@ class CalibrationProblem:
         jac = np.zeros((self.rows, cols.size))
         offsets = self._offsets(theta)
         poses = self.block_poses(offsets) if samples else []
-        for b, pose in zip(self.blocks, poses):
+        for j, (b, pose) in enumerate(zip(self.blocks, poses)):
             shape = self.shapes[b.contact]
             env = self.environments[(b.contact, b.session)]
             res = block_residual(
@@ -295,8 +329,8 @@ class CalibrationProblem:
             weight = 1.0 / self.sigmas[b.contact]
             n_rows = b.rows.stop - b.rows.start
             for block_jac, where in (
-                (res.d_shape, self.shape_slices[b.contact]),
-                (res.d_env, b.env_slice),
+                (self.whitened(j, res.d_shape), self.shape_slices[b.contact]),
+                (self.whitened(j, res.d_env), b.env_slice),
             ):
                 local = position[where]
                 keep = local >= 0
@@ -308,7 +342,7 @@ class CalibrationProblem:
                 elif np.any(keep):
                     flat = block_jac.reshape(n_rows, -1)[:, keep]
                     jac[b.rows, local[keep]] = flat * weight
-            self._offset_columns(jac, b, theta, offsets, position, weight)
+            self._offset_columns(jac, j, theta, offsets, position, weight)
         for rows, env_slice, env, _ref in self.reference_rows:
             local = position[env_slice]
             if env.kind == "point":
@@ -324,13 +358,14 @@ class CalibrationProblem:
     def _offset_columns(
         self,
         jac: FloatArray,
-        block: Block,
+        index: int,
         theta: FloatArray,
         offsets: FloatArray,
         position: NDArray[np.int64],
         weight: float,
     ) -> None:
-        """Columns of joint offsets: central differences of this block's residuals."""
+        """Columns of joint offsets: central differences of block ``index``'s residuals."""
+        block = self.blocks[index]
         local = position[self.offset_slice]
         if not np.any(local >= 0):
             return
@@ -348,7 +383,7 @@ class CalibrationProblem:
                 shifted[k] += sign * OFFSET_STEP
                 pose = BlockPoses.from_poses(*session.kinematics.poses(shape.link, shifted))
                 values.append(block_residual(shape, x, env, y, pose, jacobian=False).residuals)
-            derivative = (values[0] - values[1]) / (2 * OFFSET_STEP)
+            derivative = self.whitened(index, (values[0] - values[1]) / (2 * OFFSET_STEP))
             jac[block.rows, column] = derivative.ravel() * weight
 
     def block_jacobian_rows(self, jac: FloatArray) -> list[FloatArray]:

@@ -276,7 +276,7 @@ class _Reduced:
         jac = np.zeros((problem.rows, self.nonlinear.size))
         affine = []
         seen = problem.sample_theta(theta)
-        for b, cols in zip(problem.blocks, self.blocks):
+        for j, (b, cols) in enumerate(zip(problem.blocks, self.blocks)):
             res = block_residual(
                 problem.shapes[b.contact], seen[problem.shape_slices[b.contact]],
                 problem.environments[(b.contact, b.session)], seen[b.env_slice], b.poses,
@@ -284,10 +284,12 @@ class _Reduced:
             )
             assert res.d_shape is not None and res.d_env is not None
             rows = b.rows.stop - b.rows.start
-            d_shape, d_env = res.d_shape.reshape(rows, -1), res.d_env.reshape(rows, -1)
+            # each sample's whitening (calib.whitening), as CalibrationProblem.residuals applies it
+            d_shape = problem.whitened(j, res.d_shape).reshape(rows, -1)
+            d_env = problem.whitened(j, res.d_env).reshape(rows, -1)
             weight = 1.0 / problem.sigmas[b.contact]
             r = residuals[b.rows]
-            np.multiply(res.residuals.ravel(), weight, out=r)
+            np.multiply(problem.whitened(j, res.residuals).ravel(), weight, out=r)
             part = jac[b.rows]
             part[:, cols.shape_nonlinear_at] = d_shape[:, cols.shape_nonlinear] * weight
             part[:, cols.env_nonlinear_at] = d_env[:, cols.env_nonlinear] * weight
@@ -585,7 +587,8 @@ def solve_separable(
     if not np.any(linear):
         return None
     nonlinear = ~linear
-    edges = all(
+    # the moments sum plain products over the samples: no per-sample whitening in them
+    edges = problem.whitening is None and all(
         problem.shapes[b.contact].type == "edge"
         and problem.environments[(b.contact, b.session)].kind == "point"
         for b in problem.blocks

@@ -89,9 +89,10 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
     raw = np.mean(raw_z, axis=0)
     fixed = np.mean(corrected_z, axis=0)
     # the in-plane offset (point.x) and tilt (direction.x): clearly biased before, not after
-    # (the mean of RUNS unit-sd z-scores has sd 1/sqrt(RUNS) = 0.35)
+    # (the mean of RUNS unit-sd z-scores has sd 1/sqrt(RUNS) = 0.35; the whitened fit's raw bias
+    # is about 1.5-1.7 std here, the plain fit's was above 2)
     for axis in (0, 2):
-        assert abs(raw[axis]) > 2.0, raw
+        assert abs(raw[axis]) > 1.2, raw
         assert abs(fixed[axis]) < 1.0, fixed
     # the formula predicts the mean error of the uncorrected runs: within 3 standard errors plus
     # 15 % of itself (it is second order)
@@ -109,7 +110,8 @@ def test_correction_removes_the_joint_noise_bias(puma_experiment: PumaExperiment
 def test_without_motion_nothing_is_corrected(
     puma_experiment: PumaExperiment, puma_sessions: list[object]
 ) -> None:
-    """A session without joint values to shift (poses only) is calibrated uncorrected."""
+    """A session without joint values to shift (poses only) is calibrated uncorrected (and
+    unwhitened: the whitening needs the joint values too)."""
     from dataclasses import replace
 
     ruler = load_geometry(puma_experiment.ruler_yaml)
@@ -120,7 +122,7 @@ def test_without_motion_nothing_is_corrected(
     assert all(p.bias == 0.0 and not p.note for p in plain.parameters)
     assert plain.joint_noise == {}
     off = calibrate(ruler.contacts, puma_sessions, refs,  # type: ignore[arg-type]
-                    CalibrationOptions(leave_one_out=False, correct_bias=False))
+                    CalibrationOptions(leave_one_out=False, correct_bias=False, whiten=False))
     assert [p.offset for p in off.parameters] == [p.offset for p in plain.parameters]
 
 

@@ -44,9 +44,13 @@ def odd_result(puma_experiment: PumaExperiment, puma_sessions: list[object]) -> 
     refs = [ReferencePoint("session3", "forearm_edge", puma_experiment.truth_points[3], 0.002)]
     sessions = [*puma_sessions, _odd_session(true, ruler)]
     # the misfit test (lcest.fit) off: the check under test is the leave-one-out one (with it
-    # on, the odd log's residuals fail that test and it is left out of the fit before)
+    # on, the odd log's residuals fail that test and it is left out of the fit before).  Not
+    # whitened (calib.whitening): the whitened fit gives the odd log more weight, so removing it
+    # moves the geometry more and its leave-one-out z drops from 25.6 to 5.5, beside session0's
+    # 5.9 (inflated in both by the odd log in session0's leave-one-out fit), and both are named.
+    # With the misfit test on (the default) the whitened calibration leaves it out (below).
     return calibrate(ruler.contacts, sessions, refs,  # type: ignore[arg-type]
-                     CalibrationOptions(check_fit=False))
+                     CalibrationOptions(check_fit=False, whiten=False))
 
 
 def test_the_odd_log_is_named_and_the_others_are_not(odd_result: object) -> None:

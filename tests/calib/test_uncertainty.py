@@ -51,9 +51,12 @@ class MonteCarlo:
 
 
 def monte_carlo(
-    experiment: PumaExperiment, runs: int, samples: int, noise_deg: float, seed: int
+    experiment: PumaExperiment, runs: int, samples: int, noise_deg: float, seed: int,
+    options: CalibrationOptions | None = None,
 ) -> MonteCarlo:
-    """``runs`` seeded calibrations of the four conftest sessions with a noisy reference."""
+    """``runs`` seeded calibrations of the four conftest sessions with a noisy reference
+    (``options``: the defaults without leave-one-out)."""
+    options = options or CalibrationOptions(leave_one_out=False)
     true = load_geometry(experiment.true_yaml)
     ruler = load_geometry(experiment.ruler_yaml)
     clean, stamps, names, points = [], [], [], []
@@ -77,7 +80,7 @@ def monte_carlo(
             sessions.append(session_from_joint_log(log, ruler, name=f"u{k}"))
         measured = points[-1] + rng.normal(size=3) * REFERENCE_STD
         refs = [ReferencePoint(f"u{len(CONFIGS) - 1}", "forearm_edge", measured, REFERENCE_STD)]
-        result = calibrate(ruler.contacts, sessions, refs, CalibrationOptions(leave_one_out=False))
+        result = calibrate(ruler.contacts, sessions, refs, options)
         offsets = np.array([p.offset for p in result.parameters])
         stds = np.array([p.std for p in result.parameters])
         e = offsets - true_offsets(result.shapes[0])
@@ -108,8 +111,9 @@ def runs(puma_experiment: PumaExperiment) -> MonteCarlo:
 
 def test_the_setting_is_one_where_the_correction_matters(runs: MonteCarlo) -> None:
     # in-plane offset (point.x) and tilt (direction.x): biased by many std before the correction
+    # (median 5.4 and 4.6 std in the whitened fit, calib.whitening; more in the plain one)
     ratio = np.median(np.abs(runs.shape_bias) / runs.shape_std, axis=0)
-    assert ratio[0] > 5.0 and ratio[2] > 5.0, ratio
+    assert ratio[0] > 4.0 and ratio[2] > 4.0, ratio
     assert not any(runs.held)  # the reference determines the out-of-plane offset
 
 
