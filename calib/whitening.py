@@ -16,16 +16,19 @@ size and, for an edge's two components, in shape); the maximum-likelihood fit mi
   point.  The calibration recomputes the matrices once per outer pass (after each solve, before
   the next), not per evaluation: inside a solve they are constants, so the analytic Jacobian is
   the plain one times ``A_i``.
-* ``Sigma_i`` is inverted on the residual's own subspace (its ``info`` largest eigenvalues,
-  `lcest.calib.residuals.PAIRS`): a point-against-line residual is a 3-vector in the plane normal
-  to the line, rank 2.  Eigenvalues below `WEIGHT_FLOOR` times the block's median are raised to
-  it, so a sample the joints barely move cannot take all the weight.
-* ``c`` keeps metres: it is chosen per contact so that ``A_i`` has the mean eigenvalue of
-  ``Sigma_i`` as its scale (``c^2 = mean_i tr Sigma_i / info``).  The whitened residuals then
-  have about the size of the plain ones and each contact's sigma keeps its meaning (metres,
-  estimated from the whitened residuals, or given).
-* The revolute-to-prismatic variance ratio comes from the residuals as in the bias correction
-  (`lcest.jointnoise.joint_noise_fit`); with one joint kind only the ratio does not matter.
+* ``Sigma_i`` and its floored symmetric inverse square root come from `lcest.weights`
+  (`residual_covariances`, `whitening`), as for the estimate's weighted closed forms.  The
+  residuals here are already in their own subspace (an edge's two components across it), except
+  a point against a line (a 3-vector normal to the line, rank 2): its third direction gets the
+  floor's large weight, but residual and derivatives are zero along it.
+* ``c`` keeps metres: per contact ``c^2 = mean_i tr Sigma_i / info`` (``info`` independent
+  components, `lcest.calib.residuals.PAIRS`), the plain residuals' mean variance per component.
+  The whitened residuals then have about the size of the plain ones and each contact's sigma
+  keeps its meaning (metres, estimated from the whitened residuals, or given).
+* The joint variances come from the residuals at ``theta`` as in the bias correction
+  (`lcest.jointnoise.joint_noise_fit`, per contact and joint kind; a kind it cannot resolve
+  takes the other's).  Only their ratio shapes ``A_i`` (``c`` rescales), but the absolute floor
+  of `lcest.weights` needs them in physical units; residuals without noise are not whitened.
 
 The weights depend on the noisy configurations, as the weighted closed form of ``lcest
 estimate`` evaluates them; the bias correction (`lcest.calib.bias`) differentiates the whitened
@@ -35,6 +38,7 @@ objective with the weights held at their values, the same objective the solver m
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from lcest.calib.bias import _shifted, _turns_a_link
@@ -43,15 +47,11 @@ from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
 
 from lcest.jointnoise import JOINT_STEP, joint_noise_fit
+from lcest.weights import joint_variances, kind_sensitivity, residual_covariances, whitening
 
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
-
-#: Smallest eigenvalue of a sample's covariance that is inverted, relative to the median of the
-#: block's samples (larger ones are kept as they are).
-WEIGHT_FLOOR = 1e-4
-
 
 def joint_jacobians(
     problem: CalibrationProblem, theta: FloatArray, step: float = JOINT_STEP
@@ -89,7 +89,7 @@ def whitening_matrices(problem: CalibrationProblem, theta: FloatArray) -> list[F
     if found is None:
         return None
     jacobians, revolute, _joints = found
-    kinds = np.array([0 if r else 1 for r in revolute])
+    joint_kinds = ["revolute" if r else "prismatic" for r in revolute]
     residuals = problem.block_residuals(theta)
     variances = {}
     for c, shape in enumerate(problem.shapes):
@@ -97,51 +97,31 @@ def whitening_matrices(problem: CalibrationProblem, theta: FloatArray) -> list[F
         if not mine:
             continue
         kind = problem.environments[(c, problem.blocks[mine[0]].session)].kind
-        sensitivity = np.concatenate([
-            np.stack([np.sum(jacobians[j][:, :, kinds == k] ** 2, axis=(1, 2)) for k in (0, 1)],
-                     axis=1)
-            for j in mine
-        ])
         noise = joint_noise_fit(
-            np.concatenate([np.sum(residuals[j] ** 2, axis=1) for j in mine]), sensitivity,
+            np.concatenate([np.sum(residuals[j] ** 2, axis=1) for j in mine]),
+            np.concatenate([kind_sensitivity(jacobians[j], joint_kinds) for j in mine]),
             components=PAIRS[(shape.type, kind)][1], fitted=0,
         )
-        # only the ratio matters (c rescales): one kind absent or unresolved counts as equal
-        fitted = [noise.revolute, noise.prismatic]
-        known = [v for v in fitted if v is not None and v > 0.0]
-        fill = known[0] if known else 1.0
-        variances[c] = np.array([v if v is not None and v > 0.0 else fill for v in fitted])
+        # a kind the fit could not resolve counts as the other; without any noise in the
+        # residuals (the floors of lcest.weights are absolute) there is nothing to weigh by
+        known = [v for v in (noise.revolute, noise.prismatic) if v is not None and v > 0.0]
+        if not known:
+            log.debug("contact %s: no joint noise in the residuals; not whitened", shape.contact)
+            return None
+        variances[c] = joint_variances(joint_kinds, noise.revolute or known[0],
+                                       noise.prismatic or known[0])
     out = []
+    spread: dict[int, list[FloatArray]] = {c: [] for c in variances}
     for j, b in enumerate(problem.blocks):
-        g = jacobians[j] * np.sqrt(variances[b.contact][kinds])[None, None, :]
-        covariance = np.einsum("nkj,nlj->nkl", g, g)
+        covariance = residual_covariances(jacobians[j], variances[b.contact])
         info = PAIRS[(problem.shapes[b.contact].type,
                       problem.environments[(b.contact, b.session)].kind)][1]
-        out.append(_inverse_root(covariance, info))
-    # per contact: scale to the mean residual variance per component (metres are kept)
-    for c in variances:
-        mine = [j for j, b in enumerate(problem.blocks) if b.contact == c]
-        scale = np.mean(np.concatenate([_mean_variance(out[j]) for j in mine]))
-        for j in mine:
-            out[j] = out[j] * np.sqrt(scale)
+        spread[b.contact].append(np.einsum("nkk->n", covariance) / info)
+        out.append(whitening(covariance))
+    # per contact: scaled to the mean residual variance per component (metres are kept)
+    for c, traces in spread.items():
+        scale = math.sqrt(max(float(np.mean(np.concatenate(traces))), 0.0))
+        for j, b in enumerate(problem.blocks):
+            if b.contact == c:
+                out[j] = out[j] * scale
     return out
-
-
-def _inverse_root(covariance: FloatArray, info: int) -> FloatArray:
-    """``pinv(Sigma_i)^(1/2)`` (n, k, k) on each sample's ``info`` largest eigen-directions, its
-    eigenvalues floored at `WEIGHT_FLOOR` times the median of the block's (see module doc)."""
-    values, vectors = np.linalg.eigh(covariance)  # ascending
-    kept = values[:, -info:]
-    floor = WEIGHT_FLOOR * max(float(np.median(kept)), np.finfo(float).tiny)
-    root = np.zeros_like(values)
-    root[:, -info:] = 1.0 / np.sqrt(np.maximum(kept, floor))
-    return np.asarray(np.einsum("nka,na,nla->nkl", vectors, root, vectors), dtype=np.float64)
-
-
-def _mean_variance(root: FloatArray) -> FloatArray:
-    """Per sample, the mean nonzero eigenvalue of ``Sigma_i`` that ``root`` whitens (its
-    inverse square, averaged over the kept directions)."""
-    values = np.linalg.eigvalsh(np.einsum("nkl,nml->nkm", root, root))
-    kept = values > values.max(axis=1, keepdims=True) * 1e-12
-    return np.asarray(np.sum(np.where(kept, 1.0 / np.where(kept, values, 1.0), 0.0), axis=1)
-                      / kept.sum(axis=1), dtype=np.float64)

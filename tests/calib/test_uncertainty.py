@@ -142,3 +142,26 @@ def test_reported_std_matches_the_spread(runs: MonteCarlo) -> None:
     spread = np.std(runs.shape_error, axis=0, ddof=1)
     reported = np.mean(runs.shape_std, axis=0)
     assert np.all((low < spread / reported) & (spread / reported < high)), spread / reported
+
+
+@pytest.fixture(scope="module")
+def plain_runs(puma_experiment: PumaExperiment) -> MonteCarlo:
+    """test_uncertainty's Monte Carlo (the same seed: the same noise draws) without whitening."""
+    return monte_carlo(puma_experiment, RUNS, SAMPLES, NOISE_DEG, seed=20261217,
+                       options=CalibrationOptions(leave_one_out=False, whiten=False))
+
+
+@pytest.mark.slow
+def test_whitened_spread_is_not_larger_than_the_plain_one(
+    runs: MonteCarlo, plain_runs: MonteCarlo
+) -> None:
+    """On the same 50 noise draws: the whitened estimates spread less on the parameters the
+    weighting helps (in-plane offset and tilts: measured 0.89-0.90 of the plain spread) and not
+    more on any (the out-of-plane offset is set by the reference, 1.00).  The whitened std
+    matches its spread in both directions: test_uncertainty's checks run on the default, whitened
+    calibration."""
+    white = np.std(runs.shape_error, axis=0, ddof=1)
+    plain = np.std(plain_runs.shape_error, axis=0, ddof=1)
+    ratio = white / plain
+    assert np.all(ratio < 1.03), (runs.labels, ratio)
+    assert np.sum(ratio < 0.95) >= 2, (runs.labels, ratio)
