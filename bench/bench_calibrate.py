@@ -11,7 +11,9 @@ function, start, weights, bounds and tolerances) is solved three ways:
   the nonlinear unknowns only.
 
 and the optima are compared.  The whole calibrate (sigma passes, blinding, bias, covariance;
-leave-one-out off) is timed with calibrate's solver and with the 2-point baseline.
+leave-one-out off) is timed with calibrate's solver and with the 2-point baseline, and with
+calibrate's solver on the plain (not whitened, ``whiten=False``) residuals beside the default
+whitened ones (calib.whitening), in the same run.
 
 BLAS is pinned to one thread before numpy loads: the matrices here are small (~9000 x 13), where
 threads only add overhead, and on a loaded machine they oversubscribe the cores (we measured a
@@ -184,17 +186,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         logs, ruler = sessions(Path(tmp), args.samples)
     results = {}
-    for mode in ("calibrate", "joint 2-point"):
-        jacobian, solver = MODES[mode]
+    for mode in ("calibrate", "calibrate, plain", "joint 2-point"):
+        jacobian, solver = MODES[mode.split(",")[0]]
         options = CalibrationOptions(leave_one_out=False, jacobian=jacobian,  # type: ignore[arg-type]
-                                     solver=solver)  # type: ignore[arg-type]
+                                     solver=solver, whiten=not mode.endswith("plain"))  # type: ignore[arg-type]
         times = []
         for _ in range(args.repeat):
             start = time.perf_counter()
             result = calibrate(ruler.contacts, logs, [], options)  # type: ignore[arg-type, attr-defined]
             times.append(time.perf_counter() - start)
         results[mode] = result
-        print(f"  {mode:>14}: best {min(times) * 1000:8.1f} ms  median "
+        print(f"  {mode:>16}: best {min(times) * 1000:8.1f} ms  median "
               f"{statistics.median(times) * 1000:8.1f} ms  converged {result.converged}")
     a = np.concatenate([[p.offset for p in results["calibrate"].parameters]]
                        + [log.after for log in results["calibrate"].logs])
@@ -214,14 +216,15 @@ def whole_at(count: int, samples: int, leave_one_out: bool) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         logs, ruler = sessions(Path(tmp), samples, count)
     line = []
-    for solver in ("separable", "joint"):
-        options = CalibrationOptions(leave_one_out=leave_one_out, solver=solver)  # type: ignore[arg-type]
+    for solver, whiten in (("separable", True), ("joint", True), ("separable", False)):
+        options = CalibrationOptions(leave_one_out=leave_one_out, solver=solver,  # type: ignore[arg-type]
+                                     whiten=whiten)
         start = time.perf_counter()
         calibrate(ruler.contacts, logs, [], options)  # type: ignore[arg-type, attr-defined]
         line.append(time.perf_counter() - start)
     print(f"  whole calibrate, {count} logs x {samples}{', leave-one-out' if leave_one_out else ''}:"
           f" calibrate's solver {line[0]:.2f} s, joint analytic {line[1]:.2f} s:"
-          f" {line[1] / line[0]:.1f}x")
+          f" {line[1] / line[0]:.1f}x; not whitened {line[2]:.2f} s")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,11 @@ Two sets of sessions:
 With ``--reference`` the first (``samples``) or last (``tests``) log gets a reference point: the
 true point plus seeded noise of its 2 mm std, redrawn per set.
 
-Run: ``python bench/bench_calibrate_std.py --set samples --runs 100 [--no-reference]``
+Calibrate whitens every sample's residual by its joint-noise covariance by default
+(calib.whitening); ``--plain`` switches that off, and ``--compare`` calibrates every set both ways
+(the same simulated logs) and prints the whitened spread over the plain one per parameter.
+
+Run: ``python bench/bench_calibrate_std.py --set samples --runs 100 [--no-reference] [--compare]``
 """
 
 from __future__ import annotations
@@ -83,7 +87,10 @@ def _setup(which: str, folder: Path) -> tuple[Any, Any, list[tuple[str, Any]]]:
 
 
 def monte_carlo(which: str, runs: int, samples: int, noise_deg: float, reference: bool,
-                seed: int, correct_bias: bool = True) -> dict[str, Any]:
+                seed: int, correct_bias: bool = True, whiten: bool = True,
+                plain: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The Monte Carlo (see the module docstring); with ``plain`` (an empty dict) the same sets
+    calibrated without whitening too, filled in like the returned one."""
     from lcest.calib.calibrate import CalibrationOptions, calibrate
     from lcest.calib.problem import ReferencePoint
     from lcest.calib.sessions import session_from_joint_log
@@ -97,6 +104,8 @@ def monte_carlo(which: str, runs: int, samples: int, noise_deg: float, reference
     z, error, std, bias, point_z = [], [], [], [], []
     labels: list[str] = []
     held: list[bool] = []
+    plain_error: list[np.ndarray] = []
+    plain_std: list[np.ndarray] = []
     for run in range(runs):
         sessions, points = [], []
         for k, (name, truth) in enumerate(logs):
@@ -112,7 +121,15 @@ def monte_carlo(which: str, runs: int, samples: int, noise_deg: float, reference
             refs = [ReferencePoint(logs[ref_index][0], "forearm_edge", points[ref_index] + noise,
                                    REFERENCE_STD)]
         result = calibrate(ruler.contacts, sessions, refs,
-                           CalibrationOptions(leave_one_out=False, correct_bias=correct_bias))
+                           CalibrationOptions(leave_one_out=False, correct_bias=correct_bias,
+                                              whiten=whiten))
+        if plain is not None:
+            other = calibrate(ruler.contacts, sessions, refs,
+                              CalibrationOptions(leave_one_out=False, correct_bias=correct_bias,
+                                                 whiten=False))
+            plain_error.append(np.array([p.offset for p in other.parameters])
+                               - true_offsets(other.shapes[0]))
+            plain_std.append(np.array([p.std for p in other.parameters]))
         e = np.array([p.offset for p in result.parameters]) - true_offsets(result.shapes[0])
         s = np.array([p.std for p in result.parameters])
         error.append(e)
@@ -122,6 +139,8 @@ def monte_carlo(which: str, runs: int, samples: int, noise_deg: float, reference
         point_z.append([(lg.after - p) / lg.after_std for lg, p in zip(result.logs, points)])
         labels = [p.label.split(".", 1)[1] for p in result.parameters]
         held = [p.held for p in result.parameters]
+    if plain is not None:
+        plain.update({"error": np.array(plain_error), "std": np.array(plain_std)})
     return {"labels": labels, "held": held, "z": np.array(z), "error": np.array(error),
             "std": np.array(std), "bias": np.array(bias), "point_z": np.array(point_z)}
 
@@ -135,16 +154,20 @@ def main() -> None:
     parser.add_argument("--reference", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--no-correction", action="store_true", help="correct_bias=False")
     parser.add_argument("--seed", type=int, default=30000)
+    parser.add_argument("--plain", action="store_true", help="whiten=False (plain residuals)")
+    parser.add_argument("--compare", action="store_true",
+                        help="every set also calibrated plain: spread whitened / plain")
     args = parser.parse_args()
     logging.disable(logging.WARNING)
     samples = args.samples or (1200 if args.set == "samples" else 1000)
     start = time.perf_counter()
+    plain: dict[str, Any] | None = {} if args.compare else None
     mc = monte_carlo(args.set, args.runs, samples, args.noise_deg, args.reference, args.seed,
-                     not args.no_correction)
+                     not args.no_correction, not args.plain, plain)
     elapsed = time.perf_counter() - start
     print(f"{args.set}: {args.runs} sets x {len(mc['point_z'][0])} logs x {samples} samples at "
           f"{args.noise_deg} deg, reference {'on' if args.reference else 'off'}, "
-          f"{elapsed:.0f} s")
+          f"{'plain' if args.plain else 'whitened'}, {elapsed:.0f} s")
     print(f"{'parameter':<14}{'held':>5}{'mean z':>8}{'sd z':>7}{'spread':>10}{'mean std':>10}"
           f"{'ratio':>7}{'bias/std':>9}   (spread and std in mm or mrad)")
     spread = np.std(mc["error"], axis=0, ddof=1)
@@ -161,6 +184,14 @@ def main() -> None:
         text = f"{finite.min():.2f}..{finite.max():.2f}" if finite.size else "-"
         print(f"contact points world {name}: mean z {np.mean(pz[:, :, axis], axis=0).min():+.2f}.."
               f"{np.mean(pz[:, :, axis], axis=0).max():+.2f}, sd z {text}")
+    if plain is not None:
+        other = np.std(plain["error"], axis=0, ddof=1)
+        print(f"{'plain':<14}{'':>5}{'':>8}{'':>7}{'spread':>10}{'mean std':>10}{'ratio':>7}"
+              f"{'white/plain':>12}")
+        for k, label in enumerate(mc["labels"]):
+            print(f"{label:<14}{'':>5}{'':>8}{'':>7}{other[k] * 1e3:10.3f}"
+                  f"{np.mean(plain['std'][:, k]) * 1e3:10.3f}"
+                  f"{other[k] / np.mean(plain['std'][:, k]):7.2f}{spread[k] / other[k]:12.3f}")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,10 @@ taken out for the steady-state figure.  Peak resident memory of the consumer is 
 1000-sample and the full run (constant memory: they must match).  The machine's load average is
 printed too: on a shared machine wall time includes waiting for a core, CPU time does not.
 
-Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000]``.
+With ``--baseline PATH`` another ``lcest`` entry point (an older checkout, say) is timed the same
+way in the same run, as the row ``baseline``: a before/after figure on the same machine load.
+
+Run: ``python bench/bench_follow.py [--samples 1000000] [--naive-samples 20000] [--baseline PATH]``.
 """
 
 from __future__ import annotations
@@ -180,6 +183,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=1_000_000)
     parser.add_argument("--naive-samples", type=int, default=20_000)
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="another lcest entry point to time the same way (row 'baseline')")
     args = parser.parse_args()
     lcest = Path(sys.executable).with_name("lcest")
     with tempfile.TemporaryDirectory() as tmp:
@@ -192,15 +197,21 @@ def main() -> None:
                        folder, args.samples)
         naive = measure("naive", [sys.executable, "-c", NAIVE, str(geometry)], folder,
                         args.naive_samples)
+        rows = [("lcest", ours), ("naive", naive)]
+        if args.baseline is not None:
+            rows.append(("baseline", measure(
+                "baseline", [str(args.baseline), "estimate", "--follow", "-", "-g", str(geometry),
+                             "--contact", "forearm_edge", "--every", "100000"],
+                folder, args.samples)))
         truth = write_session(folder / "truth.csv", 1000)
         load_after = os.getloadavg()
     final = json.loads(ours["last_line"])  # type: ignore[arg-type]
     position = np.array(final["contacts"][0]["position"])
-    figures = {"lcest": ours, "naive": naive,
+    figures = {**dict(rows),
                "load_average_1min": [load_before[0], load_after[0]], "cpus": os.cpu_count()}
     print(f"{'consumer':8} {'samples':>9} {'wall s':>8} {'cpu s':>7} {'startup s':>9} "
           f"{'samples/s wall':>15} {'steady wall':>12} {'steady cpu':>11} {'peak MB':>13}")
-    for name, row in (("lcest", ours), ("naive", naive)):
+    for name, row in rows:
         print(f"{name:8} {row['samples']:9d} {row['wall_s']:8.2f} {row['cpu_s']:7.2f} "
               f"{row['startup_wall_s']:9.2f} {row['samples_per_s_wall']:15,.0f} "
               f"{row['samples_per_s_steady_wall']:12,.0f} {row['samples_per_s_steady_cpu']:11,.0f} "

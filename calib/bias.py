@@ -107,6 +107,21 @@ def _shifted(session: Session, links: Mapping[str, str], joint: str, step: float
     return replace(session, poses=poses, kinematics=kinematics)
 
 
+def joints_to_shift(problem: CalibrationProblem) -> tuple[dict[str, str], list[str]] | None:
+    """Contact -> link, and the joints that move a contact link in some session (robot order),
+    for shifting them in every sample; None when a session has no joint motion or none moves."""
+    sessions = problem.sessions
+    if not sessions or any(s.motion is None for s in sessions):
+        return None
+    links = {shape.contact: shape.link for shape in problem.shapes}
+    joints: list[str] = []
+    for s in sessions:
+        assert s.motion is not None
+        for link in links.values():
+            joints += [n for n in s.motion.moving(link) if n not in joints]
+    return (links, joints) if joints else None
+
+
 def _block_terms(
     problem: CalibrationProblem,
     theta: FloatArray,
@@ -141,16 +156,10 @@ def eiv_bias(
     held fixed in the gradient.  None when a session has no joint motion to shift.
     """
     sessions = problem.sessions
-    if not sessions or any(s.motion is None for s in sessions) or columns.size == 0:
+    moving = joints_to_shift(problem)
+    if moving is None or columns.size == 0:
         return None
-    links = {shape.contact: shape.link for shape in problem.shapes}
-    joints: list[str] = []
-    for s in sessions:
-        assert s.motion is not None
-        for link in links.values():
-            joints += [n for n in s.motion.moving(link) if n not in joints]
-    if not joints:
-        return None
+    links, joints = moving
     r0, g0 = _block_terms(problem, theta, columns, loss_weights)
     n_blocks = len(problem.blocks)
     # per block and joint kind (0 revolute, 1 prismatic): the curvature sum and the sensitivities

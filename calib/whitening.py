@@ -41,7 +41,7 @@ import logging
 import math
 
 import numpy as np
-from lcest.calib.bias import _shifted, _turns_a_link
+from lcest.calib.bias import _shifted, _turns_a_link, joints_to_shift
 from lcest.calib.problem import CalibrationProblem
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
@@ -59,16 +59,10 @@ def joint_jacobians(
     """Per block, ``d r_i / d q_k`` (n, k, joints) at ``theta`` (unweighted residuals, metres per
     rad or m), which joints are revolute, and the joints; None without joint motions."""
     sessions = problem.sessions
-    if not sessions or any(s.motion is None for s in sessions):
+    moving = joints_to_shift(problem)
+    if moving is None:
         return None
-    links = {shape.contact: shape.link for shape in problem.shapes}
-    joints: list[str] = []
-    for s in sessions:
-        assert s.motion is not None
-        for link in links.values():
-            joints += [n for n in s.motion.moving(link) if n not in joints]
-    if not joints:
-        return None
+    links, joints = moving
     columns: list[list[FloatArray]] = [[] for _ in problem.blocks]
     revolute: list[bool] = []
     for joint in joints:
