@@ -143,3 +143,26 @@ def test_joint_jacobians_need_joint_values(
     problem = _problem(puma_experiment, bare)
     assert joint_jacobians(problem, np.zeros(problem.size)) is None
     assert whitening_matrices(problem, np.zeros(problem.size)) is None
+
+
+def test_identifiability_reads_the_whitened_jacobian(
+    puma_experiment: PumaExperiment, puma_sessions: list[object]
+) -> None:
+    """The singular values calibrate judges identifiability by are those of the whitened
+    (weighted) data Jacobian, not of the plain one."""
+    from lcest.calib.identifiability import analyse
+
+    problem = _problem(puma_experiment, puma_sessions)
+    columns = np.arange(problem.size)
+    theta = _run(problem, np.zeros(problem.size), columns, CalibrationOptions()).theta
+    plain = analyse(problem, theta, columns)
+    matrices = whitening_matrices(problem, theta)
+    assert matrices is not None
+    problem.whiten(matrices)
+    white = analyse(problem, theta, columns)
+    scales = np.array([problem.slots[i].parameter.scale for i in columns])
+    expected = np.linalg.svd((problem.jacobian(theta, columns) * scales)[: problem.data_rows],
+                             compute_uv=False)
+    np.testing.assert_allclose(white.singular_values, expected, rtol=1e-9)
+    assert not np.allclose(white.singular_values, plain.singular_values, rtol=1e-3)
+    assert white.hold == plain.hold  # the same verdicts on this well-posed problem
