@@ -204,11 +204,10 @@ class CalibrationProblem:
         if self.whitening is None:
             return values
         matrices = self.whitening[block]
-        if values.ndim == 2:
-            return np.asarray(np.einsum("nij,nj->ni", matrices, values), dtype=np.float64)
+        if values.ndim == 2:  # batched matmul: several times faster than einsum here
+            return np.asarray(np.matmul(matrices, values[:, :, None])[:, :, 0], dtype=np.float64)
         flat = values.reshape(values.shape[0], values.shape[1], -1)
-        out = np.einsum("nij,njp->nip", matrices, flat)
-        return np.asarray(out.reshape(values.shape), dtype=np.float64)
+        return np.asarray(np.matmul(matrices, flat).reshape(values.shape), dtype=np.float64)
 
     def whitened_block_residuals(self, theta: FloatArray) -> list[FloatArray]:
         """`block_residuals` after each sample's whitening (metres, as the sigma measures them)."""
