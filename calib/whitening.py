@@ -31,8 +31,17 @@ size and, for an edge's two components, in shape); the maximum-likelihood fit mi
   of `lcest.weights` needs them in physical units; residuals without noise are not whitened.
 
 The weights depend on the noisy configurations, as the weighted closed form of ``lcest
-estimate`` evaluates them; the bias correction (`lcest.calib.bias`) differentiates the whitened
-objective with the weights held at their values, the same objective the solver minimised.
+estimate`` evaluates them.  The errors-in-variables correction (`lcest.calib.bias`) carries over
+to the whitened objective as it stands: its gradient ``g = J^T A^T A r`` and the residuals it fits
+the joint noise to are the whitened ones (`CalibrationProblem.residuals` and ``jacobian`` apply
+``A_i``, and `CalibrationProblem.with_sessions` keeps them while the joints are shifted), so
+``E[g] = 1/2 sum_k sigma_k^2 d^2 g / d q_k^2`` is taken with the weights held at their values.
+Left out: the weights' own dependence on the same joint noise (``A_i`` is evaluated at the noisy
+configurations), a term ``sum_k sigma_k^2 J^T (d A^T A / d q_k)(d r / d q_k)`` of the same order.
+Measured (tests/calib/test_bias.py, test_uncertainty.py; BENCHMARKS.md): the corrected whitened
+estimate is as unbiased as the corrected plain one (mean z 0.47 / -0.61 against 0.55 / -0.66 on
+the in-plane offset and tilt at 0.15 deg, where the bias before the correction is 5 std), and the
+correction still predicts the uncorrected whitened fit's mean error within its tolerance.
 """
 
 from __future__ import annotations
