@@ -9,8 +9,9 @@
    Without a given sigma the noise is re-estimated from the residuals over a few warm-started
    passes (it sets the weight of the data against the priors).  With ``whiten`` (the default)
    every sample's residual is weighed by the inverse square root of its joint-noise covariance
-   (:mod:`lcest.calib.whitening`), recomputed at the current geometry after each of
-   `WHITEN_PASSES` solves (not per evaluation): the maximum-likelihood fit under joint noise.
+   (:mod:`lcest.calib.whitening`), computed at the plain fit's geometry and recomputed before
+   each of `WHITEN_PASSES` solves (not per evaluation): the maximum-likelihood fit under joint
+   noise.
    Identifiability, covariance and the bias correction then all see the whitened problem.
 3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
    motion does not explore and the shared combinations the data do not determine.  The samples
@@ -86,7 +87,9 @@ LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
 #: Solves with recomputed whitening after the plain first one (`CalibrationOptions.whiten`).
-WHITEN_PASSES = 2
+#: One: the plain fit is consistent, so its weights are already efficient (a second pass moved
+#: the Monte Carlo spread of tests/calib/test_uncertainty.py by under 1 % and cost a solve).
+WHITEN_PASSES = 1
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,9 @@ size and, for an edge's two components, in shape); the maximum-likelihood fit mi
 
 * ``G_i`` by central differences of the block residuals in each moving joint, every sample at
   once (`lcest.calib.bias` shifts the joints the same way), at the current geometry and contact
-  point.  The calibration recomputes the matrices once per outer pass (after each solve, before
-  the next), not per evaluation: inside a solve they are constants, so the analytic Jacobian is
-  the plain one times ``A_i``.
+  point.  The calibration computes the matrices per outer pass (at the plain fit, then before
+  each whitened re-solve: `lcest.calib.calibrate.WHITEN_PASSES`), not per evaluation: inside a
+  solve they are constants, so the analytic Jacobian is the plain one times ``A_i``.
 * ``Sigma_i`` and its floored symmetric inverse square root come from `lcest.weights`
   (`residual_covariances`, `whitening`), as for the estimate's weighted closed forms.  The
   residuals here are already in their own subspace (an edge's two components across it), except
