@@ -30,6 +30,12 @@ size and, for an edge's two components, in shape); the maximum-likelihood fit mi
   takes the other's).  Only their ratio shapes ``A_i`` (``c`` rescales), but the absolute floor
   of `lcest.weights` needs them in physical units; residuals without noise are not whitened.
 
+What reads the whitened residuals: the solve, each contact's sigma, identifiability (singular
+values of the whitened Jacobian), the sandwich covariance, the robust-loss weights and the bias
+correction.  The per-log misfit test (`lcest.fit.series_check`) and the reported rms stay on the
+plain residuals: they are in metres for the user, and the test looks for a smooth part in the
+time series, which a per-sample scale would not remove.
+
 The weights depend on the noisy configurations, as the weighted closed form of ``lcest
 estimate`` evaluates them.  The errors-in-variables correction (`lcest.calib.bias`) carries over
 to the whitened objective as it stands: its gradient ``g = J^T A^T A r`` and the residuals it fits
