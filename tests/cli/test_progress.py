@@ -55,6 +55,7 @@ def test_progress_and_the_written_line_only_on_a_terminal(tmp_path: Path) -> Non
 
 
 def test_calibrate_reports_logs_read_and_solver_evaluations() -> None:
+    from lcest.calib.calibrate import CalibrationOptions
     from lcest.calib.run import calibrate_logs
 
     calls: list[tuple[str, int, int | None]] = []
@@ -64,7 +65,10 @@ def test_calibrate_reports_logs_read_and_solver_evaluations() -> None:
     reads = [c for c in calls if c[0] == "reading logs"]
     assert [done for _, done, _ in reads] == [0, 1, 2] and reads[0][2] == 2
     evaluations = [done for stage, done, _ in calls if stage == "solver evaluations"]
-    assert evaluations and max(evaluations) <= result.nfev + 2 * len(result.logs) + 10
+    # the count restarts with each solve and is bounded by a solve's budget (the whitened
+    # re-solve from the plain optimum takes about 25 evaluations, the final one 5)
+    assert evaluations and max(evaluations) <= CalibrationOptions().max_nfev + 2
+    assert max(evaluations) >= result.nfev
     assert all(done != END for _, done, _ in reads)
     # without a reporter nothing is recorded and nothing printed
     calls.clear()
