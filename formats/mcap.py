@@ -148,15 +148,9 @@ class McapReader:
         notes = _read_notes(notes, read_notes)
         _count_note(notes, chosen.name, usable, len(messages.log_ns))
         batches, slow = decode_joint_messages(path, chosen.name, usable, messages)
-        return normalise(
-            batches,
-            _source(path, chosen.name, usable),
-            time_source=options.time_source,
-            angle_unit=options.angle_unit, linear_joints=options.linear_joints,
-            required_joints=options.required_joints,
-            counts=NormalisationCounts(skipped_layout_fallbacks=slow),
-            warnings=notes,
-        )
+        return normalise(batches, _source(path, chosen.name, usable), **options.normalising(),
+                         counts=NormalisationCounts(skipped_layout_fallbacks=slow),
+                         warnings=notes)
 
     def read_chunks(
         self, path: Path, options: ReadOptions, chunk_messages: int

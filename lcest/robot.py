@@ -535,7 +535,8 @@ class RobotModel:
                 block[1] += scale * (axis[2] * lever[0] - axis[0] * lever[2])
                 block[2] += scale * (axis[0] * lever[1] - axis[1] * lever[0])
                 block[3:] += scale * axis
-        return rotations, translations, np.ascontiguousarray(jacobians.transpose(2, 0, 1))
+        # an (n, 6, nv) view of rows over samples (what lcest.weights computes on)
+        return rotations, translations, jacobians.transpose(2, 0, 1)
 
     def moving_columns(self, frame: str) -> tuple[int, ...]:
         """The columns of ``joint_names`` (and of the Jacobian's velocity coordinates) whose
@@ -550,16 +551,11 @@ class RobotModel:
         pin = self._pin
         fid = self.frame_id(frame)
         q = np.asarray(q, dtype=np.float64)
-        n = q.shape[0]
-        rotations = np.empty((n, 3, 3), dtype=np.float64)
-        translations = np.empty((n, 3), dtype=np.float64)
-        jacobians = np.empty((n, 6, int(self._model.nv)), dtype=np.float64)
-        for i in range(n):
+        jacobians = np.empty((q.shape[0], 6, int(self._model.nv)), dtype=np.float64)
+        for i in range(q.shape[0]):  # also places every frame (oMf), read below
             jacobians[i] = pin.computeFrameJacobian(
                 self._model, self._data, q[i], fid, pin.LOCAL_WORLD_ALIGNED)
-            pose = self._data.oMf[fid]
-            rotations[i] = pose.rotation
-            translations[i] = pose.translation
+        rotations, translations = self.frame_poses_reference(frame, q)
         return rotations, translations, jacobians
 
     def frame_poses_reference(self, frame: str, q: FloatArray) -> tuple[FloatArray, FloatArray]:
