@@ -87,9 +87,11 @@ LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
 #: Solves with recomputed whitening after the plain first one (`CalibrationOptions.whiten`).
-#: One: the plain fit is consistent, so its weights are already efficient (a second pass moved
-#: the Monte Carlo spread of tests/calib/test_uncertainty.py by under 1 % and cost a solve).
-WHITEN_PASSES = 1
+#: Two: on the PUMA edge one pass gives the same Monte Carlo spread (within 1 %), but where the
+#: plain fit lands far off (a box on a stage with joint offsets, tests/calib/
+#: test_report_confounds.py) weights from there leave the identifiability analysis finding
+#: three confounds where there is one; weights from the first whitened fit find it.
+WHITEN_PASSES = 2
 
 
 @dataclass(frozen=True)
