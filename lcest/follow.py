@@ -172,10 +172,11 @@ class ContactUpdate:
     bias_samples: int | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """``{"name", "position" | "plane" | "line", "std", "identifiable", "bias",
+        """``{"name", "position" | "plane" | "line", "std", "crlb_std", "identifiable", "bias",
         "bias_corrected", "bias_samples", "bias_note"}`` (plus ``note`` without an estimate)."""
         if self.estimate is None:
-            return {"name": self.name, "std": None, "identifiable": False, "bias": None,
+            return {"name": self.name, "std": None, "crlb_std": None, "identifiable": False,
+                    "bias": None,
                     "bias_corrected": False, "bias_samples": None,
                     "bias_note": "no estimate yet", "note": self.note}
         full = self.estimate.to_json()
@@ -184,6 +185,7 @@ class ContactUpdate:
             if key in full:
                 out[key] = full[key]
         out["std"] = full["std"]
+        out["crlb_std"] = full.get("crlb_std")  # the efficient closed form's bound (lcest.weights)
         out["identifiable"] = full["identifiable"]
         out["bias"] = full["bias"]
         out["bias_corrected"] = full["bias_corrected"]

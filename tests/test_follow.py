@@ -445,7 +445,8 @@ def test_too_few_samples_is_a_note_then_an_error(geometry, simulated):
     online.add(simulated.joint_names, simulated.stamps_ns[:2], simulated.position[:2])
     update = online.estimates(strict=False)[0]
     assert update.estimate is None and "at least 4" in update.note
-    assert update.to_json() == {"name": "forearm_edge", "std": None, "identifiable": False,
+    assert update.to_json() == {"name": "forearm_edge", "std": None, "crlb_std": None,
+                                "identifiable": False,
                                 "bias": None, "bias_corrected": False, "bias_samples": None,
                                 "bias_note": "no estimate yet", "note": update.note}
     with pytest.raises(SolverError, match="forearm_edge"):
@@ -614,8 +615,8 @@ def test_update_json_layout(geometry, logs):
     bias_keys = {"bias", "bias_corrected", "bias_samples", "bias_note"}
     for line in (first, last):
         edge, _face, probe = line["contacts"]
-        assert set(edge) == {"name", "position", "std", "identifiable"} | bias_keys
-        assert set(probe) == {"name", "plane", "std", "identifiable"} | bias_keys
+        assert set(edge) == {"name", "position", "std", "crlb_std", "identifiable"} | bias_keys
+        assert set(probe) == {"name", "plane", "std", "crlb_std", "identifiable"} | bias_keys
         assert edge["bias_corrected"] is True and len(edge["bias"]) == 3
         assert probe["bias_corrected"] is False and probe["bias"] is None
         assert probe["bias_samples"] is None

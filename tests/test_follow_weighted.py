@@ -94,9 +94,12 @@ def test_follow_ends_at_the_weighted_batch_estimate(session_log: tuple[object, P
                          EstimateOptions(contact=contact, weighted=False)).contacts[0]
     assert online.identifiable and weighted.identifiable
     assert result.final.samples == SAMPLES and len(updates) == SAMPLES // 777 + 1
-    # the efficient closed form in both, with its Cramer-Rao bound
+    # the efficient closed form in both, with its Cramer-Rao bound (in the JSON lines too)
     assert online.crlb_std is not None and weighted.crlb_std is not None
     assert plain.crlb_std is None
+    np.testing.assert_allclose(online.crlb_std, weighted.crlb_std, rtol=1e-6)
+    line = updates[-1].to_json()["contacts"][0]
+    np.testing.assert_allclose(line["crlb_std"], online.crlb_std, rtol=1e-12)
     online_off = _off(online, weighted)
     plain_off = _off(plain, weighted)
     assert np.all(online_off < TOLERANCE), online_off

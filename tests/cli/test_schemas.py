@@ -128,7 +128,10 @@ def test_follow_lines_validate_before_and_after_the_first_estimate(run_cli, geom
         _valid("estimate", line)
     first, last = lines[0]["contacts"][0], lines[-1]["contacts"][0]
     assert first["std"] is None and first["note"]  # too few samples for a plane yet
+    assert first["crlb_std"] is None
     assert last["std"] is not None and "plane" in last
+    # the weighted plane's bound beside its std, as batch gives it
+    assert last["crlb_std"] is not None and len(last["crlb_std"]) == len(last["std"])
     assert lines[-1]["final"] is True and "dropped" in lines[-1]
     # the same null semantics as batch: no note is null, not ""
     assert last["bias_note"] is None or last["bias_note"]
