@@ -156,7 +156,7 @@ def test_whitened_spread_is_not_larger_than_the_plain_one(
     runs: MonteCarlo, plain_runs: MonteCarlo
 ) -> None:
     """On the same 50 noise draws: the whitened estimates spread less on the parameters the
-    weighting helps (in-plane offset and tilts: measured 0.89-0.90 of the plain spread) and not
+    weighting helps (in-plane offset and tilts: measured 0.87-0.91 of the plain spread) and not
     more on any (the out-of-plane offset is set by the reference, 1.00).  The whitened std
     matches its spread in both directions: test_uncertainty's checks run on the default, whitened
     calibration."""
