@@ -51,9 +51,12 @@ class MonteCarlo:
 
 
 def monte_carlo(
-    experiment: PumaExperiment, runs: int, samples: int, noise_deg: float, seed: int
+    experiment: PumaExperiment, runs: int, samples: int, noise_deg: float, seed: int,
+    options: CalibrationOptions | None = None,
 ) -> MonteCarlo:
-    """``runs`` seeded calibrations of the four conftest sessions with a noisy reference."""
+    """``runs`` seeded calibrations of the four conftest sessions with a noisy reference
+    (``options``: the defaults without leave-one-out)."""
+    options = options or CalibrationOptions(leave_one_out=False)
     true = load_geometry(experiment.true_yaml)
     ruler = load_geometry(experiment.ruler_yaml)
     clean, stamps, names, points = [], [], [], []
@@ -77,7 +80,7 @@ def monte_carlo(
             sessions.append(session_from_joint_log(log, ruler, name=f"u{k}"))
         measured = points[-1] + rng.normal(size=3) * REFERENCE_STD
         refs = [ReferencePoint(f"u{len(CONFIGS) - 1}", "forearm_edge", measured, REFERENCE_STD)]
-        result = calibrate(ruler.contacts, sessions, refs, CalibrationOptions(leave_one_out=False))
+        result = calibrate(ruler.contacts, sessions, refs, options)
         offsets = np.array([p.offset for p in result.parameters])
         stds = np.array([p.std for p in result.parameters])
         e = offsets - true_offsets(result.shapes[0])
@@ -108,8 +111,9 @@ def runs(puma_experiment: PumaExperiment) -> MonteCarlo:
 
 def test_the_setting_is_one_where_the_correction_matters(runs: MonteCarlo) -> None:
     # in-plane offset (point.x) and tilt (direction.x): biased by many std before the correction
+    # (median 5.4 and 4.6 std in the whitened fit, calib.whitening; more in the plain one)
     ratio = np.median(np.abs(runs.shape_bias) / runs.shape_std, axis=0)
-    assert ratio[0] > 5.0 and ratio[2] > 5.0, ratio
+    assert ratio[0] > 4.0 and ratio[2] > 4.0, ratio
     assert not any(runs.held)  # the reference determines the out-of-plane offset
 
 
@@ -138,3 +142,26 @@ def test_reported_std_matches_the_spread(runs: MonteCarlo) -> None:
     spread = np.std(runs.shape_error, axis=0, ddof=1)
     reported = np.mean(runs.shape_std, axis=0)
     assert np.all((low < spread / reported) & (spread / reported < high)), spread / reported
+
+
+@pytest.fixture(scope="module")
+def plain_runs(puma_experiment: PumaExperiment) -> MonteCarlo:
+    """test_uncertainty's Monte Carlo (the same seed: the same noise draws) without whitening."""
+    return monte_carlo(puma_experiment, RUNS, SAMPLES, NOISE_DEG, seed=20261217,
+                       options=CalibrationOptions(leave_one_out=False, whiten=False))
+
+
+@pytest.mark.slow
+def test_whitened_spread_is_not_larger_than_the_plain_one(
+    runs: MonteCarlo, plain_runs: MonteCarlo
+) -> None:
+    """On the same 50 noise draws: the whitened estimates spread less on the parameters the
+    weighting helps (in-plane offset and tilts: measured 0.87-0.91 of the plain spread) and not
+    more on any (the out-of-plane offset is set by the reference, 1.00).  The whitened std
+    matches its spread in both directions: test_uncertainty's checks run on the default, whitened
+    calibration."""
+    white = np.std(runs.shape_error, axis=0, ddof=1)
+    plain = np.std(plain_runs.shape_error, axis=0, ddof=1)
+    ratio = white / plain
+    assert np.all(ratio < 1.03), (runs.labels, ratio)
+    assert np.sum(ratio < 0.95) >= 2, (runs.labels, ratio)
