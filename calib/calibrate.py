@@ -7,7 +7,12 @@
    environment point, the shape's offsets) can be solved in closed form inside it, over the
    nonlinear ones only (variable projection, :mod:`lcest.calib.varpro`), with the same optimum.
    Without a given sigma the noise is re-estimated from the residuals over a few warm-started
-   passes (it sets the weight of the data against the priors).
+   passes (it sets the weight of the data against the priors).  With ``whiten`` (the default)
+   every sample's residual is weighed by the inverse square root of its joint-noise covariance
+   (:mod:`lcest.calib.whitening`), computed at the plain fit's geometry and recomputed before
+   each of `WHITEN_PASSES` solves (not per evaluation): the maximum-likelihood fit under joint
+   noise.
+   Identifiability, covariance and the bias correction then all see the whitened problem.
 3. The identifiability analysis (:mod:`lcest.calib.identifiability`) finds the directions the
    motion does not explore and the shared combinations the data do not determine.  The samples
    are then made blind to those directions and the problem re-solved, so references and priors
@@ -49,11 +54,19 @@ from lcest.calib.identifiability import (
     correlated_pairs,
     describe_slot,
 )
-from lcest.calib.params import EnvironmentModel, Parameter, ShapeModel, matches_free, shape_model
+from lcest.calib.params import (
+    EnvironmentModel,
+    Parameter,
+    ShapeModel,
+    environment_model,
+    matches_free,
+    shape_model,
+)
 from lcest.calib.problem import CalibrationProblem, ReferencePoint, Session
 from lcest.calib.residuals import PAIRS, BlockPoses, block_residual, check_pair
 from lcest.calib.start import nominal_environment
 from lcest.calib.varpro import FTOL, GTOL, XTOL, blinding_projection, solve_separable
+from lcest.calib.whitening import whitening_matrices
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
@@ -80,6 +93,12 @@ LOO_DISAGREES = 3.0
 LOO_WORST = 0.5
 #: Default joint-offset prior (deg) when ``--joint-offsets`` is on.
 JOINT_OFFSET_PRIOR_DEG = 0.5
+#: Solves with recomputed whitening after the plain first one (`CalibrationOptions.whiten`).
+#: Two: on the PUMA edge one pass gives the same Monte Carlo spread (within 1 %), but where the
+#: plain fit lands far off (a box on a stage with joint offsets, tests/calib/
+#: test_report_confounds.py) weights from there leave the identifiability analysis finding
+#: three confounds where there is one; weights from the first whitened fit find it.
+WHITEN_PASSES = 2
 
 
 @dataclass(frozen=True)
@@ -102,6 +121,8 @@ class CalibrationOptions:
     leave_one_out: bool = True
     explicit_free: tuple[str, ...] = ()  # names the user gave: undetermined -> quality gate
     correct_bias: bool = True  # remove the errors-in-variables bias of the optimum (calib.bias)
+    # weigh each sample by its joint-noise covariance (calib.whitening): the efficient fit
+    whiten: bool = True
     # test every log's residuals after the fit (lcest.fit) and refit without the logs that fail
     # while they are a minority (`_calibrate_checked`)
     check_fit: bool = True
@@ -265,7 +286,7 @@ def _sigma_of(
     Plain: root mean square, corrected for the fitted parameters.  ``robust`` (with a robust
     loss): from the median sample distance, so outliers do not inflate it.
     """
-    residuals = problem.block_residuals(theta)
+    residuals = problem.whitened_block_residuals(theta)
     out = []
     for c, shape in enumerate(problem.shapes):
         total, count = 0.0, 0
@@ -334,7 +355,7 @@ def _sample_weights(
     if options.loss == "linear":
         return None
     out = []
-    for b, r in zip(problem.blocks, problem.block_residuals(theta)):
+    for b, r in zip(problem.blocks, problem.whitened_block_residuals(theta)):
         distance = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
         out.append(curvature_weights(distance, options.loss,
                                       _robust_scale(problem, options.f_scale, b.contact)))
@@ -479,7 +500,7 @@ def _correct_bias(
     rho: list[FloatArray] | None = None
     if options.loss != "linear":
         rho = []
-        for b, r in zip(problem.blocks, problem.block_residuals(fit.theta)):
+        for b, r in zip(problem.blocks, problem.whitened_block_residuals(fit.theta)):
             scaled = np.linalg.norm(r, axis=1) / problem.sigmas[b.contact]
             rho.append(loss_weights(scaled, options.loss,
                                      _robust_scale(problem, options.f_scale, b.contact)))
@@ -521,12 +542,15 @@ def calibrate(
     *,
     source: str | None = None,
     joint_names: Sequence[str] = (),
+    near_starts: Mapping[tuple[str, str], EnvironmentModel] | None = None,
 ) -> CalibrationResult:
     """Refine the shapes of ``specs`` and every log's environment jointly (see module docstring).
 
     ``sessions`` carry the link poses per contact (world frame); ``joint_names`` lists the joints
     whose encoder offsets are calibrated when ``options.joint_offsets`` is on (then every session
-    needs its ``kinematics``).  Raises SolverError for an unsupported shape/environment pair or
+    needs its ``kinematics``).  ``near_starts``: per (log, contact), a feature close to its
+    nominal-geometry start, which is then polished from there (leave-one-out passes the full
+    run's starts).  Raises SolverError for an unsupported shape/environment pair or
     too few samples; non-convergence is reported in the result, not raised.
     """
     options = options or CalibrationOptions()
@@ -537,7 +561,8 @@ def calibrate(
     sessions, motionless = _without_motionless(specs, sessions, references, source)
     if options.check_fit:
         return replace(
-            _calibrate_checked(specs, sessions, references, options, source, joint_names),
+            _calibrate_checked(specs, sessions, references, options, source, joint_names,
+                               near_starts),
             motionless=motionless,
         )
     shapes = build_shapes(specs, options.free, source)
@@ -560,7 +585,8 @@ def calibrate(
             poses = BlockPoses.from_poses(*session.poses[spec.name])
             if poses.count < 3:
                 raise SolverError(session.log, f"contact {spec.name}: {poses.count} samples; need more")
-    starts = ordered_map(_session_starts, sessions, options.dask, specs=specs, shapes=shapes)
+    starts = ordered_map(_session_starts, sessions, options.dask, specs=specs, shapes=shapes,
+                         near=near_starts or {})
     for j, found in enumerate(starts):
         if isinstance(found, _Failure):
             raise SolverError(found.path, found.message)
@@ -582,16 +608,30 @@ def calibrate(
     before = start_problem.block_residuals(theta0)
 
     columns = np.flatnonzero(free_mask)
+    whitening: list[FloatArray] | None = None
 
     def make_problem(noise: list[float]) -> CalibrationProblem:
-        return CalibrationProblem(
+        made = CalibrationProblem(
             shapes, sessions, environments, noise, references, offsets, free_mask.tolist()
         )
+        made.whiten(whitening)
+        return made
 
     # 2. the joint MAP fit; the noise estimate (it weighs the data against the priors) settles
-    # over a few warm-started passes.
+    # over a few warm-started passes.  Whitened: the weights from the plain fit's geometry, then
+    # from each whitened fit's (the sigma re-estimated from the whitened residuals each time).
     problem = make_problem(current)
     fit = _run(problem, theta0, columns, options)
+    for _ in range(WHITEN_PASSES if options.whiten else 0):
+        whitening = whitening_matrices(problem, fit.theta)
+        if whitening is None:
+            break
+        problem = make_problem(current)
+        if sigma_source == "residuals":
+            fresh = _sigma_of(problem, fit.theta, columns.size, robust=robust)
+            current = [s if s is not None else f for s, f in zip(sigmas, fresh)]
+            problem = make_problem(current)
+        fit = _run(problem, fit.theta, columns, options)
     for _ in range(SIGMA_PASSES if sigma_source == "residuals" else 0):
         fresh = _sigma_of(problem, fit.theta, columns.size, robust=robust)
         updated = [s if s is not None else f for s, f in zip(sigmas, fresh)]
@@ -749,7 +789,9 @@ def _at_prior(theta: FloatArray, ident: Identifiability, held: Sequence[int]) ->
 
 def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session],
                        references: Sequence[ReferencePoint], options: CalibrationOptions,
-                       source: str | None, joint_names: Sequence[str]) -> CalibrationResult:
+                       source: str | None, joint_names: Sequence[str],
+                       near_starts: Mapping[tuple[str, str], EnvironmentModel] | None = None,
+                       ) -> CalibrationResult:
     """`calibrate`, then the misfit test (`lcest.fit`) on every log's residuals; while the logs
     that fail are fewer than half of all logs, the one that fails worst (largest statistic) is
     left out and the rest refitted.  The logs left out are in ``excluded``; failing logs that are
@@ -763,7 +805,7 @@ def _calibrate_checked(specs: Sequence[ContactSpec], sessions: Sequence[Session]
         names = {s.log for s in chosen}
         return calibrate(specs, chosen, [r for r in references if r.log in names],
                          replace(options, leave_one_out=False), source=source,
-                         joint_names=joint_names)
+                         joint_names=joint_names, near_starts=near_starts)
 
     result = run(kept)
     while True:
@@ -792,14 +834,17 @@ class _Failure:
 
 
 def _session_starts(
-    session: Session, specs: Sequence[ContactSpec], shapes: Sequence[ShapeModel]
+    session: Session, specs: Sequence[ContactSpec], shapes: Sequence[ShapeModel],
+    near: Mapping[tuple[str, str], EnvironmentModel],
 ) -> list[EnvironmentModel] | _Failure:
-    """The paper's start of one log: each contact's environment with the nominal shape."""
+    """The paper's start of one log: each contact's environment with the nominal shape
+    (polished from ``near[(log, contact)]`` where given: `nominal_environment`)."""
     out = []
     for spec, shape in zip(specs, shapes):
         poses = BlockPoses.from_poses(*session.poses[spec.name])
         try:
-            out.append(nominal_environment(shape, spec.environment, poses, log=session.log))
+            out.append(nominal_environment(shape, spec.environment, poses, log=session.log,
+                                           near=near.get((session.log, spec.name))))
         except SolverError as exc:
             return _Failure(exc.path, exc.message)
     return out
@@ -837,6 +882,16 @@ def _env_vector(env: EnvironmentModel, y: FloatArray) -> FloatArray:
     return np.concatenate([point, direction])
 
 
+def _env_model(kind: str, vector: FloatArray) -> EnvironmentModel:
+    """The environment model of a feature vector of `_env_vector` (a point; a plane's normal and
+    offset; a line's point and direction)."""
+    if kind == "point":
+        return environment_model("point", vector[:3])
+    if kind == "plane":
+        return environment_model("plane", vector[:3] * vector[3], vector[:3], float(vector[3]))
+    return environment_model("line", vector[:3], vector[3:])
+
+
 def _rms(r: FloatArray) -> float:
     return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
 
@@ -852,11 +907,11 @@ def _log_results(
     after = problem.block_residuals(theta)
     refs = {(r.log, r.contact): r.point for r in references}
     out = []
-    for b, r0, r1 in zip(problem.blocks, before, after):
+    for j, (b, r0, r1) in enumerate(zip(problem.blocks, before, after)):
         shape = problem.shapes[b.contact]
         session = problem.sessions[b.session]
         env = problem.environments[(b.contact, b.session)]
-        distance = np.linalg.norm(r1, axis=1) / problem.sigmas[b.contact]
+        distance = np.linalg.norm(problem.whitened(j, r1), axis=1) / problem.sigmas[b.contact]
         weights = loss_weights(distance, options.loss,
                                 _robust_scale(problem, options.f_scale, b.contact))
         std = np.array([std_of.get(i, math.inf) for i in range(b.env_slice.start, b.env_slice.stop)])
@@ -887,6 +942,7 @@ def _loo_std(
     full: CalibrationResult,
     poses: BlockPoses,
     source: str | None,
+    env: EnvironmentModel,
 ) -> float:
     """Std (m) of ``loo_shift``: the distance between a log's leave-one-out prediction and its
     feature ``baseline`` solved the same way with the geometry calibrated on every log.
@@ -897,7 +953,8 @@ def _loo_std(
     Cov(theta_full)`` (Hausman); carried to the distance by the feature's sensitivity to each
     shape parameter (the log's feature re-solved with that parameter moved by its std).  The
     log's own noise, ``sigma^2 (J^T J)^-1`` of its feature, is added as a floor (it is common to
-    both and mostly cancels).  Infinite when a parameter's std is."""
+    both and mostly cancels).  Infinite when a parameter's std is.  ``env``: the log's feature
+    solved with the geometry calibrated without it (``predicted``), where the sensitivities start."""
     kind = item.environment
     nominal = shape_model(spec, source=source)
     labels = [p.label for p in sub.parameters if p.contact == spec.name and p.free]
@@ -916,7 +973,6 @@ def _loo_std(
         along = baseline[3:] / np.linalg.norm(baseline[3:])
         step = step - (step @ along) * along
     u = step / max(float(np.linalg.norm(step)), 1e-300)
-    env = nominal_environment(nominal, spec.environment, poses, log=item.log)
     here = _env_vector(env, np.zeros(env.size))
 
     def along_distance(vector: FloatArray) -> float:
@@ -933,7 +989,7 @@ def _loo_std(
         x = np.zeros(nominal.size)
         x[nominal.names.index(sub.parameter(label).name)] = scale
         moved = shape_model(replace(spec, shape=nominal.shape_at(x)), source=source)
-        shifted = nominal_environment(moved, spec.environment, poses, log=item.log)
+        shifted = nominal_environment(moved, spec.environment, poses, log=item.log, near=env)
         sensitivity[k] = along_distance(_env_vector(shifted, np.zeros(shifted.size))) / scale
     geometry = max(float(sensitivity @ difference @ sensitivity), 0.0)
     res = block_residual(nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses,
@@ -971,12 +1027,14 @@ def _calibrate_without(
     options: CalibrationOptions,
     source: str | None,
     joint_names: Sequence[str],
+    near_starts: Mapping[tuple[str, str], EnvironmentModel],
 ) -> CalibrationResult | _Failure:
     """Leave-one-out task: the calibration on every log but the ``j``-th."""
     others = [s for k, s in enumerate(sessions) if k != j]
     refs = [r for r in references if r.log != sessions[j].log]
     try:
-        return calibrate(specs, others, refs, options, source=source, joint_names=joint_names)
+        return calibrate(specs, others, refs, options, source=source, joint_names=joint_names,
+                         near_starts=near_starts)
     except SolverError as exc:
         return _Failure(exc.path, exc.message)
 
@@ -999,9 +1057,15 @@ def _leave_one_out(
 
     sub_options = replace(options, leave_one_out=False, explicit_free=(), dask=None)
     out = list(logs)
+    # the other logs' starts are the full run's (same logs, same nominal geometry): a box's or a
+    # mesh's is a search over candidate starts, redone only as a polish from there
+    searched = {spec.name for spec in specs if spec.shape.type in ("box", "mesh")}
+    near_starts = {(item.log, item.contact): _env_model(item.environment, item.before)
+                   for item in logs if item.contact in searched}
     solves = ordered_map(
         _calibrate_without, range(len(sessions)), options.dask, specs=specs, sessions=sessions,
         references=references, options=sub_options, source=source, joint_names=joint_names,
+        near_starts=near_starts,
     )
     for session, sub in zip(sessions, solves):
         if isinstance(sub, _Failure):
@@ -1015,13 +1079,16 @@ def _leave_one_out(
                 poses = BlockPoses.from_poses(*session.kinematics.poses(spec.link, values))
             else:
                 poses = BlockPoses.from_poses(*session.poses[spec.name])
-            env = nominal_environment(nominal, spec.environment, poses, log=session.log)
-            r = block_residual(
-                nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses, jacobian=False
-            ).residuals
             index = next(
                 k for k, item in enumerate(out) if item.log == session.log and item.contact == specs[c].name
             )
+            # polished from the log's feature with the geometry calibrated on every log: the two
+            # geometries differ by about their std
+            env = nominal_environment(nominal, spec.environment, poses, log=session.log,
+                                      near=_env_model(spec.environment, out[index].after))
+            r = block_residual(
+                nominal, np.zeros(nominal.size), env, np.zeros(env.size), poses, jacobian=False
+            ).residuals
             predicted = _env_vector(env, np.zeros(env.size))
             out[index] = replace(out[index], loo=predicted, loo_rms=_rms(r))
             mine = [s for s in (full.contacts if full else ()) if s.name == spec.name]
@@ -1031,12 +1098,12 @@ def _leave_one_out(
                 # the same solve with the calibrated geometry: both without the joint-noise
                 # bias correction, so only the geometries differ
                 with_all = nominal_environment(shape_model(mine[0], source=source),
-                                               spec.environment, poses, log=session.log)
+                                               spec.environment, poses, log=session.log, near=env)
                 baseline = _env_vector(with_all, np.zeros(with_all.size))
                 shift = feature_change(spec.environment, baseline, predicted)
                 out[index] = replace(
                     out[index], loo_shift=abs(shift.distance),
                     loo_std=_loo_std(out[index], predicted, baseline, spec, sub, full, poses,
-                                     source),
+                                     source, env),
                 )
     return out

@@ -82,6 +82,12 @@ def _assert_same(online, batch):
     assert online.samples_used == batch.samples_used
     assert online.identifiable == batch.identifiable
     assert online.identifiability == batch.identifiability
+    # finished the one way (lcest.estimate.finish_accumulator): the misfit test too
+    assert (online.fit is None) == (batch.fit is None)
+    if batch.fit is not None:
+        assert online.fit.consistent == batch.fit.consistent
+        assert online.fit.pairs == batch.fit.pairs
+        assert online.fit.statistic == pytest.approx(batch.fit.statistic, rel=1e-6, abs=1e-9)
     np.testing.assert_allclose(online.eigenvalues, batch.eigenvalues, rtol=1e-9, atol=1e-15)
     determined = np.isfinite(batch.std)
     np.testing.assert_array_equal(np.isfinite(online.std), determined)
@@ -439,7 +445,8 @@ def test_too_few_samples_is_a_note_then_an_error(geometry, simulated):
     online.add(simulated.joint_names, simulated.stamps_ns[:2], simulated.position[:2])
     update = online.estimates(strict=False)[0]
     assert update.estimate is None and "at least 4" in update.note
-    assert update.to_json() == {"name": "forearm_edge", "std": None, "identifiable": False,
+    assert update.to_json() == {"name": "forearm_edge", "std": None, "crlb_std": None,
+                                "identifiable": False,
                                 "bias": None, "bias_corrected": False, "bias_samples": None,
                                 "bias_note": "no estimate yet", "note": update.note}
     with pytest.raises(SolverError, match="forearm_edge"):
@@ -608,8 +615,8 @@ def test_update_json_layout(geometry, logs):
     bias_keys = {"bias", "bias_corrected", "bias_samples", "bias_note"}
     for line in (first, last):
         edge, _face, probe = line["contacts"]
-        assert set(edge) == {"name", "position", "std", "identifiable"} | bias_keys
-        assert set(probe) == {"name", "plane", "std", "identifiable"} | bias_keys
+        assert set(edge) == {"name", "position", "std", "crlb_std", "identifiable"} | bias_keys
+        assert set(probe) == {"name", "plane", "std", "crlb_std", "identifiable"} | bias_keys
         assert edge["bias_corrected"] is True and len(edge["bias"]) == 3
         assert probe["bias_corrected"] is False and probe["bias"] is None
         assert probe["bias_samples"] is None
