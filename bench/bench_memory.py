@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown formats {sorted(unknown)}")
 
-    folder = args.keep or Path(tempfile.mkdtemp(prefix="lcest-mem-"))
+    # resolved: the children run inside the folder, so a relative log path would miss
+    folder = (args.keep or Path(tempfile.mkdtemp(prefix="lcest-mem-"))).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     rows = []
     try:
