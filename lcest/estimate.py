@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from lcest.errors import LcestError, MessagePart, Setting, SolverError
 from lcest.formats import CHUNK_SAMPLES, ReadOptions, WholeReadRequired, read_log
-from lcest.jointlog import JointLog
+from lcest.jointlog import JointLog, column_extremes
 from lcest.losses import Loss
 from lcest.progress import advance
 from lcest.results import ContactEstimate, LogEstimate
@@ -418,7 +418,7 @@ def _estimate_streaming(
                 )
             except SolverError as exc:
                 raise _contact_error(used.source.path, contact, exc) from None
-        chunk_low, chunk_high = used.position.min(axis=0), used.position.max(axis=0)
+        chunk_low, chunk_high = column_extremes(used.position)
         low = chunk_low if low is None else np.minimum(low, chunk_low)
         high = chunk_high if high is None else np.maximum(high, chunk_high)
         samples += len(used)
