@@ -112,7 +112,13 @@ def feed_accumulator(
     for start in range(0, len(q), chunk):
         block = q[start:start + chunk]
         if weighted:  # the efficient closed form weighs each sample by its residual covariance
-            rotations, translations, jacobians = robot.frame_jacobians(contact.link, block, columns)
+            rows = accumulator.jacobian_rows(len(block))
+            if len(rows) == len(block):
+                rotations, translations, jacobians = robot.frame_jacobians(contact.link, block,
+                                                                           columns)
+            else:  # after the first epoch: Jacobians at the stride samples only
+                rotations, translations = robot.frame_poses(contact.link, block)
+                jacobians = robot.frame_jacobians(contact.link, block[rows], columns)[2]
             accumulator.update(
                 rotations, translations, configurations=block if with_configurations else None,
                 jacobians=jacobians, joint_kinds=kinds,

@@ -73,6 +73,7 @@ from lcest.weights import (
     joint_variances,
     plane_subspace,
     point_subspace,
+    residual_base_rows,
     residual_covariances,
     residual_jacobians,
     world_weights,
@@ -99,6 +100,13 @@ NO_BIAS_UNDETERMINED = "errors-in-variables bias not estimated: the contact is n
 #: first epoch at its own unweighted estimate (kept in memory until it is complete).  Fixed by
 #: sample index, never by how the samples arrive, so chunked and whole-log sums are the same.
 WEIGHT_EPOCH = CHUNK_SAMPLES
+#: Stride of the weights after the first epoch: there ``W_i`` is evaluated at every
+#: ``WEIGHT_STRIDE``-th sample (counted from the epoch's start, so every epoch starts on one)
+#: and held, in the residual's own basis (which still turns with each sample's link), for the
+#: ``WEIGHT_STRIDE - 1`` samples after it; the first epoch (every log of up to `WEIGHT_EPOCH`
+#: samples) is weighted exactly.  The frame Jacobians are only needed at those samples
+#: (`LinearAccumulator.jacobian_rows`).
+WEIGHT_STRIDE = 16
 #: Environments whose closed form is weighted by the residual covariance (`lcest.weights`).
 WEIGHTED_ENVIRONMENTS = ("point", "plane")
 
@@ -213,27 +221,35 @@ class WeightedPointSums:
         """Add samples: residual bases (n, 3, k), their weights (n, k, k) and reference points
         (n, 3); the world weight ``B W B^T`` (`lcest.weights.world_weights`) is only formed as
         its 6 unique entries."""
-        k = basis.shape[2]
-        rows = np.ascontiguousarray(basis.transpose(1, 2, 0))  # (3, k, n): rows over samples
-        entries = {(c, d): np.ascontiguousarray(weights[:, c, d]) for c in range(k)
-                   for d in range(c, k)}
-        w6 = np.zeros((6, len(basis)))  # the unique entries of B W B^T, rows over samples
+        self.add_rows(np.ascontiguousarray(basis.transpose(1, 2, 0)),
+                      np.ascontiguousarray(weights.transpose(1, 2, 0)),
+                      np.ascontiguousarray(anchors.T))
+
+    def add_rows(self, rows: FloatArray, w: FloatArray, anchor_rows: FloatArray) -> None:
+        """`add` with rows over samples: bases (3, k, n), weights (k, k, n), points (3, n)."""
+        k, n = rows.shape[1], rows.shape[2]
+        # B W, rows over samples, then its products with B: the unique entries of B W B^T
+        bw = np.empty((3, k, n))
+        scratch = np.empty(n)
+        for r in range(3):
+            for d in range(k):
+                np.multiply(rows[r, 0], w[0, d], out=bw[r, d])
+                for c in range(1, k):
+                    bw[r, d] += np.multiply(rows[r, c], w[c, d], out=scratch)
+        w6 = np.empty((6, n))
         for m, (row, col) in enumerate(_PAIRS3):
-            for (c, d), w in entries.items():
-                if c == d:
-                    w6[m] += w * rows[row, c] * rows[col, c]
-                else:
-                    w6[m] += w * (rows[row, c] * rows[col, d] + rows[row, d] * rows[col, c])
-        anchor_rows = np.ascontiguousarray(anchors.T)
-        g_rows = np.zeros((3, len(basis)))  # g = W_world A
+            np.multiply(bw[row, 0], rows[col, 0], out=w6[m])
+            for d in range(1, k):
+                w6[m] += np.multiply(bw[row, d], rows[col, d], out=scratch)
+        g_rows = np.empty((3, n))  # g = W_world A
         for a in range(3):
-            for b in range(3):
-                g_rows[a] += w6[_INDEX3[a, b]] * anchor_rows[b]
-        g = g_rows.T
+            np.multiply(w6[_INDEX3[a, 0]], anchor_rows[0], out=g_rows[a])
+            for b in range(1, 3):
+                g_rows[a] += np.multiply(w6[_INDEX3[a, b]], anchor_rows[b], out=scratch)
         self.S += w6.sum(axis=1)[_INDEX3]
         self.v4 += w6 @ w6.T
-        self.vg += w6 @ g
-        self.gg += g_rows @ g
+        self.vg += w6 @ g_rows.T
+        self.gg += g_rows @ g_rows.T
         self.b += g_rows.sum(axis=1)
         self.c += float(np.vdot(anchor_rows, g_rows))
 
@@ -367,6 +383,7 @@ class LinearAccumulator:
         self._plane_sums = WeightedMoments.empty()
         self._reference: FloatArray | None = None  # the current epoch's point or plane normal
         self._reference_epoch = -1
+        self._held: FloatArray | None = None  # W of the last stride sample seen (k, k)
 
     @property
     def count(self) -> int:
@@ -416,18 +433,33 @@ class LinearAccumulator:
             self._add(rot, trans, weights, configurations)
             return
         jac = np.asarray(jacobians, dtype=np.float64)
-        if jac.ndim != 3 or jac.shape[:2] != (len(rot), 6) or jac.shape[2] != len(joint_kinds):
+        rows = self.jacobian_rows(len(rot))
+        if jac.ndim != 3 or len(jac) not in (len(rot), len(rows)) or jac.shape[1] != 6 \
+                or jac.shape[2] != len(joint_kinds):
             raise SolverError(None, f"frame Jacobians must be ({len(rot)}, 6, {len(joint_kinds)}) "
-                                    f"(one column per joint kind given); got {jac.shape}")
+                                    f"or ({len(rows)}, 6, {len(joint_kinds)}) (the rows "
+                                    f"`jacobian_rows` names; one column per joint kind given); "
+                                    f"got {jac.shape}")
+        if len(jac) != len(rows):  # every sample's Jacobian given: keep those the weights use
+            jac = jac[rows]
         self._joint_kinds = tuple(joint_kinds)
         start = 0
         while start < len(rot):  # pieces that never straddle a weighting epoch
             stop = min(len(rot), start + WEIGHT_EPOCH - self._count % WEIGHT_EPOCH)
             piece = slice(start, stop)
+            first, last = np.searchsorted(rows, [start, stop])
             self._add(rot[piece], trans[piece], None,
                       None if configurations is None else configurations[piece])
-            self._weigh(rot[piece], trans[piece], jac[piece])
+            self._weigh(rot[piece], trans[piece], jac[first:last])
             start = stop
+
+    def jacobian_rows(self, n: int) -> NDArray[np.intp]:
+        """Which of the next ``n`` samples (indices into the coming chunk) the weights need frame
+        Jacobians of: all of them within the first `WEIGHT_EPOCH`, every `WEIGHT_STRIDE`-th
+        sample of each later epoch (counted from the epoch's start).  `update` takes the Jacobians of these rows only, or
+        of every sample."""
+        index = self._count + np.arange(n)
+        return np.flatnonzero((index < WEIGHT_EPOCH) | (index % WEIGHT_EPOCH % WEIGHT_STRIDE == 0))
 
     # -------------------------------------------------------------- the efficient closed form
     def _weigh(self, rot: FloatArray, trans: FloatArray, jac: FloatArray) -> None:
@@ -446,8 +478,34 @@ class LinearAccumulator:
             self._reference = self._weighted_reference(self._point_sums, self._plane_sums)
             self._reference_epoch = epoch
         assert self._reference is not None
-        self._add_weighted(chunk, self._reference, self._variances, self._point_sums,
-                           self._plane_sums)
+        self._add_strided(chunk, self._reference, self._variances)
+
+    def _add_strided(self, chunk: ChunkKinematics, reference: FloatArray, variances: FloatArray) -> None:
+        """Add a piece of a later epoch (``chunk.jacobians`` at its stride samples only) to the
+        weighted sums: ``W`` from each stride sample, held in the residual's basis for the
+        samples up to the next one (across pieces: the last one is carried)."""
+        n = len(chunk.rotations)
+        start = (self._count - n) % WEIGHT_EPOCH  # the piece's first sample, within its epoch
+        stride_rows = np.flatnonzero((start + np.arange(n)) % WEIGHT_STRIDE == 0)
+        at = ChunkKinematics(chunk.rotations[stride_rows], chunk.shifted[stride_rows],
+                             chunk.jacobians)
+        subspace = self._subspace(at, reference)
+        g = residual_jacobians(subspace, at.jacobians, at.shifted)
+        weights = information_weights(residual_covariances(g, variances))
+        if start % WEIGHT_STRIDE:  # the piece starts inside a stride: the held weight before it
+            assert self._held is not None
+            weights = np.concatenate([self._held[None], weights])
+        self._held = weights[-1]
+        blocks = (start + np.arange(n)) // WEIGHT_STRIDE
+        blocks -= blocks[0]
+        if self._swept:
+            points = plane_subspace(self.spec.shape, chunk.rotations, chunk.shifted,
+                                    reference).link_points
+            self._plane_sums.add(points, weights[blocks, 0, 0])
+            return
+        rows, anchor_rows = residual_base_rows(self.spec.shape, chunk.rotations, chunk.shifted)
+        held = np.ascontiguousarray(weights.transpose(1, 2, 0))[:, :, blocks]  # (k, k, n)
+        self._point_sums.add_rows(rows, held, anchor_rows)
 
     def _first_epoch(self) -> tuple[WeightedPointSums, WeightedMoments, FloatArray, bool]:
         """The weighted sums of the pending first epoch, weighted at its unweighted estimate,

@@ -32,6 +32,7 @@ accumulator, calibrate's whitened residuals):
   environment point), `plane_subspace` (robot point or sphere centre against a plane),
   `line_subspace` (robot point against a line), `normal_subspace` (any scalar distance along
   given normals, e.g. a capsule's or a mesh's contact normal);
+* `residual_base_rows`: a point subspace's basis and the shape's reference points alone;
 * `residual_jacobians` (``G_i``, n x k x nv, from `lcest.robot.RobotModel.frame_jacobians`);
 * `joint_variances` (``Sigma_q`` diagonal per joint from the per-kind noise) and
   `fit_joint_noise` (the per-kind noise from the successive differences of the residuals);
@@ -135,10 +136,7 @@ def point_subspace(
         anchor = _rotate(rotations, shape.point) + translations
         direction = _rotate(rotations, shape.direction)
         along = np.einsum("na,na->n", direction, point - anchor)
-        # the plane normal to the edge turns with the link: a fixed link-frame basis, rotated
-        link_basis = normal_plane_basis(np.asarray(shape.direction, dtype=np.float64)[None])[0]
-        basis = np.stack([_rotate(rotations, link_basis[:, 0]), _rotate(rotations, link_basis[:, 1])],
-                         axis=2)
+        basis = _edge_basis(shape, rotations)
         return ResidualSubspace(basis, anchor + direction * along[:, None], -1.0)
     if isinstance(shape, Face):
         anchor = _rotate(rotations, shape.point) + translations
@@ -149,6 +147,42 @@ def point_subspace(
         raise TypeError(f"no closed-form residual subspace for a {shape.type} against a point")
     anchor = _rotate(rotations, shape.point) + translations
     return ResidualSubspace(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), anchor, -1.0)
+
+
+def _edge_basis(shape: Edge, rotations: FloatArray) -> FloatArray:
+    """The plane normal to the edge (n, 3, 2): it turns with the link, a fixed link-frame basis
+    rotated."""
+    link_basis = normal_plane_basis(np.asarray(shape.direction, dtype=np.float64)[None])[0]
+    return np.stack([_rotate(rotations, link_basis[:, 0]), _rotate(rotations, link_basis[:, 1])],
+                    axis=2)
+
+
+def residual_base_rows(
+    shape: Shape, rotations: FloatArray, translations: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """`point_subspace`'s basis and the shape's reference point ``A_i`` of an edge, face or
+    robot point, as rows over samples: (3, k, n) and (3, n), without the link point.
+    ``B_i^T (p - A_i)`` equals ``B_i^T (p - X_i)`` (the two differ only outside the residual's
+    subspace), so the weighted sums need no more: the cheap half of `point_subspace`, for the
+    samples whose ``G_i`` is not evaluated (`lcest.linear.WEIGHT_STRIDE`).  All link-frame
+    vectors are rotated in one matrix product (rounding differs from `point_subspace` by an ulp)."""
+    n = len(rotations)
+    if isinstance(shape, Edge):
+        link_basis = normal_plane_basis(np.asarray(shape.direction, dtype=np.float64)[None])[0]
+        vectors = np.column_stack([np.asarray(shape.point, dtype=np.float64), link_basis])
+    elif isinstance(shape, Face):
+        vectors = np.column_stack([shape.point, shape.normal]).astype(np.float64)
+    elif isinstance(shape, Point):
+        vectors = np.asarray(shape.point, dtype=np.float64)[:, None]
+    else:
+        raise TypeError(f"no closed-form residual subspace for a {shape.type} against a point")
+    # (m, 3, n): [m, r, i] = (R_i v_m)_r, from the rotations laid out (a, r, i)
+    turned = (vectors.T @ np.ascontiguousarray(rotations.transpose(2, 1, 0)).reshape(3, -1))
+    turned = turned.reshape(len(vectors[0]), 3, n)
+    anchor_rows = turned[0] + translations.T
+    if isinstance(shape, Point):
+        return np.broadcast_to(np.eye(3)[:, :, None], (3, 3, n)), anchor_rows
+    return np.ascontiguousarray(turned[1:].transpose(1, 0, 2)), anchor_rows
 
 
 def swept_point(shape: Shape) -> FloatArray:
