@@ -587,20 +587,49 @@ class LinearAccumulator:
     ) -> Callable[[FloatArray], FloatArray]:
         """Per sample the weighted closed form's gradient ``W_i(q) (p - A_i(q))`` (m, 3) at
         configurations q (m, nq), ``point`` world metres: what `lcest.eiv.point_bias`
-        differentiates for the weighted estimating equation."""
+        differentiates for the weighted estimating equation.
+
+        A sample whose weight is held from an earlier stride sample (`WEIGHT_STRIDE`) has
+        ``B_i(q) W_j B_i(q)^T (p - A_i(q))`` with ``W_j`` independent of its own noise, so no
+        ``2 W' r'`` term: the gradient returned is the mix ``f g_exact + (1 - f) g_held`` (``f``
+        the share of samples weighted at their own configuration, `exact_weight_share`), the
+        held one with ``W`` fixed at the reservoir's configurations (the rows `point_bias` passes,
+        shifted or not)."""
         shape = self.spec.shape
         # the columns the accumulator was fed: every joint, or those moving the link
         columns = None if len(variances) == len(motion.robot.joint_names) else motion.moving
+        share = self.exact_weight_share()
 
-        def gradient(q: FloatArray) -> FloatArray:
+        def exact(q: FloatArray) -> tuple[ResidualSubspace, FloatArray]:
             rot, trans, jac = motion.robot.frame_jacobians(motion.link, q, columns)
             subspace = point_subspace(shape, rot, trans, point)
             g = residual_jacobians(subspace, jac, trans)
-            world = world_weights(subspace, information_weights(residual_covariances(g, variances)))
-            return np.asarray(np.einsum("nab,nb->na", world, point - subspace.link_points),
+            return subspace, information_weights(residual_covariances(g, variances))
+
+        held: list[FloatArray] = []
+        if share < 1.0 and self._reservoir is not None:
+            held.append(exact(self._reservoir.pairs()[1])[1])
+
+        def gradient(q: FloatArray) -> FloatArray:
+            subspace, weights = exact(q)
+            mixed = world_weights(subspace, weights)
+            if held and len(held[0]) == len(q):
+                mixed = share * mixed + (1.0 - share) * world_weights(subspace, held[0])
+            return np.asarray(np.einsum("nab,nb->na", mixed, point - subspace.link_points),
                               dtype=np.float64)
 
         return gradient
+
+    def exact_weight_share(self) -> float:
+        """The share of the samples so far weighted at their own configuration: all of the first
+        `WEIGHT_EPOCH`, one in `WEIGHT_STRIDE` of each later epoch."""
+        n = self._count
+        if n <= WEIGHT_EPOCH:
+            return 1.0
+        later, per_epoch = n - WEIGHT_EPOCH, -(-WEIGHT_EPOCH // WEIGHT_STRIDE)
+        exact = (WEIGHT_EPOCH + later // WEIGHT_EPOCH * per_epoch
+                 + -(-(later % WEIGHT_EPOCH) // WEIGHT_STRIDE))
+        return exact / n
 
     def _add(
         self,
