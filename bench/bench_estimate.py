@@ -143,14 +143,16 @@ def _median(values: list[float]) -> float:
     return ordered[mid] if len(ordered) % 2 else 0.5 * (ordered[mid - 1] + ordered[mid])
 
 
-def _ratios(path: Path, geometry_path: Path, repeat: int, other: Path | None) -> None:
+def _ratios(path: Path, geometry_path: Path, repeat: int, other: Path | None,
+            differ_ok: bool = False) -> None:
     """Alternate read / estimate_log (/ ``other``'s estimate_log) ``repeat`` times; print the
     ratios.
 
     On a shared machine consecutive runs differ by more than the effect measured, so each
     estimate is divided by the read measured right before it, and the medians are printed.
     ``other``: a folder holding another version's importable ``lcest`` package (say, main's),
-    measured in the same alternation; both must find the same point, bit for bit.
+    measured in the same alternation; both must find the same point, bit for bit, unless
+    ``differ_ok`` (a version that changes the numbers on purpose): then the gap is printed.
     """
     rows = []
     for run in range(repeat):
@@ -164,7 +166,10 @@ def _ratios(path: Path, geometry_path: Path, repeat: int, other: Path | None) ->
         if theirs is not None:
             if not str(theirs["module"]).startswith(str(other)):
                 raise SystemExit(f"--other-tree: lcest came from {theirs['module']}, not {other}")
-            if theirs["position"] != ours["position"]:
+            gap = max(abs(a - b) for a, b in zip(ours["position"], theirs["position"]))
+            if differ_ok and gap:
+                line += f"; points {gap:.1e} m apart"
+            elif gap:
                 raise SystemExit(f"the two versions differ: {ours['position']} != "
                                  f"{theirs['position']}")
             line += (f"; {other}: {theirs['seconds']:.2f} / {theirs['cpu']:.2f} "
@@ -194,10 +199,13 @@ def main() -> None:
     parser.add_argument("--other-tree", type=Path, default=None,
                         help="with --ratio-only: also time estimate_log from the lcest package in "
                         "this folder (another version, e.g. main's), in the same alternation")
+    parser.add_argument("--differ-ok", action="store_true",
+                        help="with --other-tree: the versions may find different points (print "
+                        "the gap instead of failing)")
     args = parser.parse_args()
     path, geometry_path = _generate(args.out, args.samples)
     if args.ratio_only:
-        _ratios(path, geometry_path, args.repeat, args.other_tree)
+        _ratios(path, geometry_path, args.repeat, args.other_tree, args.differ_ok)
         return
     baseline = _run(BASELINE, str(path), str(geometry_path))
     ours = min((_run(LCEST, str(path), str(geometry_path)) for _ in range(args.repeat)),

@@ -104,7 +104,10 @@ class ContactEstimate:
     def crlb_std(self) -> FloatArray | None:
         """The Cramer-Rao bound on the std (units of ``std``): joint noise only, without the
         geometry term or the bias correction's uncertainty; infinite wherever ``std`` is, None
-        when not computed."""
+        when not computed.  Beyond the first `lcest.linear.WEIGHT_EPOCH` samples the weights are
+        held over `lcest.linear.WEIGHT_STRIDE` samples, and this is the bound of the model with
+        each sample's residual covariance held likewise (docs/efficiency.md: within 1e-4 of the
+        exact bound on smooth sweeps)."""
         if self.covariance_bound is None:
             return None
         with np.errstate(invalid="ignore"):
