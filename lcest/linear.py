@@ -236,21 +236,23 @@ class WeightedPointSums:
                 np.multiply(rows[r, 0], w[0, d], out=bw[r, d])
                 for c in range(1, k):
                     bw[r, d] += np.multiply(rows[r, c], w[c, d], out=scratch)
-        w6 = np.empty((6, n))
+        stacked = np.empty((9, n))  # the unique entries w6 of B W B^T, then g = W_world A
+        w6, g_rows = stacked[:6], stacked[6:]
         for m, (row, col) in enumerate(_PAIRS3):
             np.multiply(bw[row, 0], rows[col, 0], out=w6[m])
             for d in range(1, k):
                 w6[m] += np.multiply(bw[row, d], rows[col, d], out=scratch)
-        g_rows = np.empty((3, n))  # g = W_world A
         for a in range(3):
             np.multiply(w6[_INDEX3[a, 0]], anchor_rows[0], out=g_rows[a])
             for b in range(1, 3):
                 g_rows[a] += np.multiply(w6[_INDEX3[a, b]], anchor_rows[b], out=scratch)
-        self.S += w6.sum(axis=1)[_INDEX3]
-        self.v4 += w6 @ w6.T
-        self.vg += w6 @ g_rows.T
-        self.gg += g_rows @ g_rows.T
-        self.b += g_rows.sum(axis=1)
+        products = stacked @ stacked.T  # w6 w6^T, w6 g^T and g g^T in one product
+        totals = column_sums(stacked.T)
+        self.S += totals[:6][_INDEX3]
+        self.v4 += products[:6, :6]
+        self.vg += products[:6, 6:]
+        self.gg += products[6:, 6:]
+        self.b += totals[6:]
         self.c += float(np.vdot(anchor_rows, g_rows))
 
     def meat(self, p: FloatArray) -> FloatArray:
@@ -458,8 +460,15 @@ class LinearAccumulator:
         Jacobians of: all of them within the first `WEIGHT_EPOCH`, every `WEIGHT_STRIDE`-th
         sample of each later epoch (counted from the epoch's start).  `update` takes the Jacobians of these rows only, or
         of every sample."""
-        index = self._count + np.arange(n)
-        return np.flatnonzero((index < WEIGHT_EPOCH) | (index % WEIGHT_EPOCH % WEIGHT_STRIDE == 0))
+        pieces, start = [], 0
+        while start < n:  # per epoch met: all rows in the first, every stride-th in the others
+            within = (self._count + start) % WEIGHT_EPOCH
+            stop = min(n, start + WEIGHT_EPOCH - within)
+            first = self._count + start < WEIGHT_EPOCH
+            pieces.append(np.arange(start if first else start + (-within) % WEIGHT_STRIDE, stop,
+                                    1 if first else WEIGHT_STRIDE))
+            start = stop
+        return np.concatenate(pieces) if pieces else np.zeros(0, dtype=np.intp)
 
     # -------------------------------------------------------------- the efficient closed form
     def _weigh(self, rot: FloatArray, trans: FloatArray, jac: FloatArray) -> None:
