@@ -30,11 +30,12 @@ from __future__ import annotations
 import functools
 import logging
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Generator, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+from lcest.formats.base import RawChunk
 from numpy.typing import NDArray
 
 from lcest.errors import LogReadError
@@ -491,6 +492,27 @@ def decode_joint_states(
                       for i in sorted(slow))
     batches = _join_by_names(pieces, log_ns)
     return DecodedJointStates(batches=batches, slow_path=len(slow))
+
+def decoded_chunks(
+    groups: Iterable[tuple[NDArray[np.int64], Sequence[bytes | memoryview]]],
+    encoding: Literal["cdr", "ros1"],
+    path: str,
+    topic: str,
+    source: LogSource,
+) -> Generator[RawChunk, None, int]:
+    """Decode a bag reader's groups of raw JointState messages into `RawChunk` objects, one per
+    group, in order, and return the number of messages decoded (``got = yield from ...``: the
+    caller checks it against the bag's index).  The one chunk-decoding loop of the ROS 1 and
+    ROS 2 bag readers."""
+    got = 0
+    for log_ns, blobs in groups:
+        decoded = decode_joint_states(blobs, log_ns, encoding, path, topic, first_index=got)
+        got += len(blobs)
+        del blobs
+        yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
+            skipped_layout_fallbacks=decoded.slow_path))
+    return got
+
 
 
 def collect_raw(

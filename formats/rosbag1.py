@@ -31,11 +31,11 @@ from lcest.formats.base import (
     describe_damage,
     is_joint_state,
 )
-from lcest.formats.jointstate import decode_joint_states, normalise_decoded
+from lcest.formats.jointstate import decode_joint_states, decoded_chunks, normalise_decoded
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
-from lcest.jointlog import JointLog, LogSource, NormalisationCounts
+from lcest.jointlog import JointLog, LogSource
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -449,14 +449,8 @@ class Rosbag1Reader:
         """
         with _opened(path) as bag:
             chosen, connections, source = _choose(path, bag, options)
-            got = 0
-            for log_ns, blobs in raw_message_groups(bag, connections, chunk_messages):
-                decoded = decode_joint_states(blobs, log_ns, "ros1", str(path), chosen.name,
-                                              first_index=got)
-                got += len(blobs)
-                del blobs
-                yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
-                    skipped_layout_fallbacks=decoded.slow_path))
+            got = yield from decoded_chunks(raw_message_groups(bag, connections, chunk_messages), "ros1",
+                                            str(path), chosen.name, source)
         _check_count(path, chosen, got)
 
 

@@ -39,11 +39,11 @@ from lcest.formats.base import (
     describe_damage,
     is_joint_state,
 )
-from lcest.formats.jointstate import collect_raw, decode_joint_states, normalise_decoded
+from lcest.formats.jointstate import collect_raw, decode_joint_states, decoded_chunks, normalise_decoded
 from numpy.typing import NDArray
 
 from lcest.errors import LcestError, LogReadError
-from lcest.jointlog import JointLog, LogSource, NormalisationCounts
+from lcest.jointlog import JointLog, LogSource
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -605,14 +605,8 @@ class Rosbag2Reader:
             chosen, source = _choose(path, bag, options)
             for warning in bag.warnings:
                 log.info("%s: %s", path, warning)
-            got = 0
-            for log_ns, blobs in bag.raw_message_groups(chosen.name, chunk_messages):
-                decoded = decode_joint_states(blobs, log_ns, "cdr", str(path), chosen.name,
-                                              first_index=got)
-                got += len(blobs)
-                del blobs
-                yield RawChunk(decoded.batches, source, counts=NormalisationCounts(
-                    skipped_layout_fallbacks=decoded.slow_path))
+            got = yield from decoded_chunks(bag.raw_message_groups(chosen.name, chunk_messages), "cdr",
+                                            str(path), chosen.name, source)
         _check_count(path, chosen, got)
 
 
