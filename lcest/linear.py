@@ -463,8 +463,8 @@ class LinearAccumulator:
     def jacobian_rows(self, n: int) -> NDArray[np.intp]:
         """Which of the next ``n`` samples (indices into the coming chunk) the weights need frame
         Jacobians of: all of them within the first `WEIGHT_EPOCH`, every `WEIGHT_STRIDE`-th
-        sample of each later epoch (counted from the epoch's start).  `update` takes the Jacobians of these rows only, or
-        of every sample."""
+        sample of each later epoch (counted from the epoch's start).  `update` takes the
+        Jacobians of these rows only, or of every sample."""
         pieces, start = [], 0
         while start < n:  # per epoch met: all rows in the first, every stride-th in the others
             within = (self._count + start) % WEIGHT_EPOCH
