@@ -15,9 +15,8 @@ import lcest.linear
 from lcest.demo import samples_dir
 from lcest.estimate import EstimateOptions, estimate_joint_log, feed_accumulator
 from lcest.geometry import Geometry, load_geometry
-from lcest.jointlog import JointLog, LogSource
 from lcest.linear import LinearAccumulator
-from lcest.simulate import SimulatedLog, SimulationOptions, load_truth, simulate
+from tests.test_weighted import _joint_log, _session
 
 RUNS = 40
 SAMPLES = 2000
@@ -28,16 +27,6 @@ NOISE_DEG = 0.02
 @pytest.fixture(scope="module")
 def geometry() -> Geometry:
     return load_geometry(samples_dir() / "puma_true.yaml")
-
-
-def _session(geometry: Geometry, name: str, samples: int) -> SimulatedLog:
-    truth = load_truth(samples_dir() / "puma_truth.yaml")
-    return simulate(geometry, truth, SimulationOptions(samples=samples, noise_deg=0.0), session=name)
-
-
-def _joint_log(sim: SimulatedLog, position: np.ndarray) -> JointLog:
-    return JointLog(stamps_ns=sim.stamps_ns, joint_names=sim.joint_names, position=position,
-                    velocity=None, effort=None, source=LogSource(path="mc", format="csv"))
 
 
 def test_strided_weights_keep_the_spread_the_bound_and_an_honest_std(
