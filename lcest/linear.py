@@ -422,6 +422,14 @@ class LinearAccumulator:
         self._joint_kinds = tuple(joint_kinds)
         start = 0
         while start < len(rot):  # pieces that never straddle a weighting epoch
+            if self._count and self._count % WEIGHT_EPOCH == 0 and not self._determined():
+                # the epochs so far leave the contact's place undetermined: the next epoch's
+                # weights would sit at a wrong link point (biased, less efficient than none)
+                self._weighting = False
+                self._pending = []
+                self._add(rot[start:], trans[start:], None,
+                          None if configurations is None else configurations[start:])
+                return
             stop = min(len(rot), start + WEIGHT_EPOCH - self._count % WEIGHT_EPOCH)
             piece = slice(start, stop)
             self._add(rot[piece], trans[piece], None,
@@ -430,6 +438,16 @@ class LinearAccumulator:
             start = stop
 
     # -------------------------------------------------------------- the efficient closed form
+    def _determined(self) -> bool:
+        """Whether the (unweighted) sums so far place the contact in every direction, by the
+        identifiability verdict's test: each sample's weight hangs on its epoch's estimate
+        through the link point (an edge's foot, a face's foot), wrong along a direction the
+        motion has not explored.  A robot point's link point is fixed, a plane's weight needs
+        only the normal: always determined."""
+        if self._swept or self.spec.shape.type == "point":
+            return True
+        return bool(np.all(Spread.of(self._S, self._weight).values >= MIN_DIRECTION_SPREAD))
+
     def _weigh(self, rot: FloatArray, trans: FloatArray, jac: FloatArray) -> None:
         """Add a piece of one epoch (already in the unweighted sums) to the weighted sums."""
         assert self._origin is not None
@@ -520,8 +538,8 @@ class LinearAccumulator:
         None when the closed form is not weighted."""
         if not self._weighting or self._count == 0 or (self._variances is None and not self._pending):
             return None
-        if self._variances is None:
-            return self._first_epoch()
+        if self._variances is None:  # a short log: weighted at its own estimate, if it has one
+            return self._first_epoch() if self._determined() else None
         return self._point_sums, self._plane_sums, self._variances, self._bound_known
 
     def weighted_gradient(

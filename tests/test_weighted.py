@@ -87,3 +87,43 @@ def test_weighted_bias_correction_is_unbiased_at_a_million_samples(geometry: Geo
     z_raw = (raw.position - truth) / raw.std
     assert np.max(np.abs(z_corrected)) < 4.0, z_corrected
     assert np.max(np.abs(z_raw)) > 8.0, z_raw
+
+
+def test_a_first_epoch_that_does_not_determine_the_point_leaves_the_estimate_unbiased(
+    geometry: Geometry, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A log that rests for its whole first weighting epoch, then sweeps: the rest cannot place
+    the contact along the edge, so weights taken at that epoch's estimate sit at the wrong link
+    point.  Measured before the fix (40 runs, epoch 2000 at rest + 2000 moving, 0.02 deg): the
+    weighted estimate's spread 2.7x its reported bound, 1.28x the unweighted spread, and after the
+    errors-in-variables correction 17 standard errors (-120 um along x) off the truth.  The
+    estimate must stay unbiased and no less efficient than the unweighted form."""
+    import lcest.linear
+
+    epoch = 2000
+    monkeypatch.setattr(lcest.linear, "WEIGHT_EPOCH", epoch)
+    sim = _session(geometry, "b", 2000)
+    truth = np.asarray(sim.environment.point)
+    clean = np.vstack([np.repeat(sim.clean_position[:1], epoch, axis=0), sim.clean_position])
+    stamps = np.arange(len(clean), dtype=np.int64) * 1_000_000 + sim.stamps_ns[0]
+    rng = np.random.default_rng(9)
+    errors: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    bounds = []
+    for _ in range(RUNS):
+        q = clean + rng.normal(size=clean.shape) * math.radians(NOISE_DEG)
+        log = JointLog(stamps_ns=stamps, joint_names=sim.joint_names, position=q, velocity=None,
+                       effort=None, source=LogSource(path="mc", format="csv"))
+        for weighted in (True, False):
+            contact = estimate_joint_log(log, geometry,
+                                         EstimateOptions(weighted=weighted)).contacts[0]
+            assert contact.position is not None
+            errors[weighted].append(contact.position - truth)
+            if weighted and contact.crlb_std is not None:
+                bounds.append(contact.crlb_std)
+    spread = {w: np.array(e).std(axis=0, ddof=1) for w, e in errors.items()}
+    mean = np.array(errors[True]).mean(axis=0)
+    assert np.all(np.abs(mean) < 4.0 * spread[True] / math.sqrt(RUNS)), mean
+    tolerance = 3.0 / math.sqrt(2.0 * (RUNS - 1))
+    assert np.all(spread[True] <= spread[False] * (1.0 + tolerance)), (spread[True], spread[False])
+    if bounds:  # a bound reported is a bound this estimate reaches
+        assert np.all(np.abs(spread[True] / np.mean(bounds, axis=0) - 1.0) < tolerance)
