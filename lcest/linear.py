@@ -490,7 +490,11 @@ class LinearAccumulator:
         kinds = self._joint_kinds
         if self._stated_noise is not None:
             stated = self._stated_noise
-            return joint_variances(kinds, stated.revolute**2, stated.prismatic**2), True
+            variances = joint_variances(kinds, stated.revolute**2, stated.prismatic**2)
+            if np.any(variances > 0.0):
+                return variances, True
+            # stated as none: every Sigma_i would be its floor, a bound of nanometres
+            return joint_variances(kinds, 1.0, 1.0), False
         subspace = self._subspace(chunk, reference)
         g = residual_jacobians(subspace, chunk.jacobians, chunk.shifted)
         if self._swept:

@@ -127,3 +127,18 @@ def test_a_first_epoch_that_does_not_determine_the_point_leaves_the_estimate_unb
     assert np.all(spread[True] <= spread[False] * (1.0 + tolerance)), (spread[True], spread[False])
     if bounds:  # a bound reported is a bound this estimate reaches
         assert np.all(np.abs(spread[True] / np.mean(bounds, axis=0) - 1.0) < tolerance)
+
+
+def test_a_stated_joint_noise_of_zero_reports_no_bound(geometry: Geometry) -> None:
+    """Joint noise stated as zero (the library allows it; the CLI's --joint-noise refuses it)
+    gives every sample the floor's weight: relative weights only, so no Cramer-Rao bound (it
+    would claim nanometres), the same estimate as with no weights; a stated noise keeps its bound."""
+    sim = _session(geometry, "b", 500)
+    q = sim.clean_position + np.random.default_rng(4).normal(
+        size=sim.clean_position.shape) * math.radians(NOISE_DEG)
+    log = _joint_log(sim, q)
+    zero = estimate_joint_log(log, geometry, EstimateOptions(joint_noise=0.0)).contacts[0]
+    stated = estimate_joint_log(log, geometry, EstimateOptions(joint_noise=NOISE_DEG)).contacts[0]
+    assert zero.crlb_std is None
+    assert stated.crlb_std is not None and np.all(stated.crlb_std > 0.5 * stated.std)
+    assert zero.position is not None and np.all(np.isfinite(zero.position))
