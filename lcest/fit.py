@@ -188,8 +188,10 @@ class FitCheck:
             return f"{self.jump.words()} ({self.evidence()})"
         white_failed = self.p_value < self.alpha and self.smooth_rms >= MISFIT_FLOOR
         if self.rms is not None and not self.rms.consistent and not white_failed:
+            times = (f"{self.rms.rms / self.rms.expected_rms:.2g} times"
+                     if self.rms.expected_rms > 0 else "larger than")
             return (
-                f"the residuals are {self.rms.rms / self.rms.expected_rms:.2g} times the rms the "
+                f"the residuals are {times} the rms the "
                 f"stated joint noise makes ({units.mm(self.rms.rms, digits=2, significant=True)} "
                 f"against {units.mm(self.rms.expected_rms, digits=2, significant=True)}; "
                 f"{self.evidence()}): the geometry does not "

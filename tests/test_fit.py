@@ -373,3 +373,20 @@ def test_normal_tail_equals_scipys_ndtr() -> None:
         expected = float(ndtr(-z))
         assert normal_sf(float(z)) == pytest.approx(expected, rel=1e-12, abs=0.0), z
     assert normal_sf(1.959963984540054) == pytest.approx(0.025, rel=1e-15)
+
+
+def test_a_stated_noise_of_zero_fails_the_size_test_with_a_verdict_not_a_crash() -> None:
+    """Library callers may state zero joint noise: any residual is then too large, and the
+    verdict says so in words (it divided by the expected rms of zero before)."""
+    from lcest.fit import JointNoiseStd, rms_check
+
+    rng = np.random.default_rng(5)
+    series = _white(rng, 600)
+    white = whiteness_check(series[1:], series[:-1])
+    assert white is not None and white.consistent
+    check = rms_check(white, series, np.ones((600, 2)), JointNoiseStd(0.0, 0.0))
+    assert check.rms is not None and check.rms.expected_rms == 0.0
+    assert not check.consistent
+    assert "larger than the rms the stated joint noise makes" in check.verdict()
+    noisy = rms_check(white, series, np.ones((600, 2)), JointNoiseStd(1e-6, 1e-6))
+    assert "times the rms" in noisy.verdict()
