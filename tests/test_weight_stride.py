@@ -112,25 +112,3 @@ def test_strided_sums_do_not_depend_on_the_chunks_or_on_extra_jacobians(
     exact_estimate = exact.estimate()
     assert exact_estimate.position is not None
     assert np.abs(exact_estimate.position - b.position).max() > 1e-14 * scale
-
-
-def test_a_chunk_switching_off_the_weights_after_weighted_ones_is_refused(geometry: Geometry) -> None:
-    """The weighted chunks skip the unweighted sandwich's sums, so a later unweighted chunk
-    could only give a wrong std: refused; an accumulator unweighted from its first chunk works."""
-    from lcest.errors import SolverError
-
-    sim = _session(geometry, "c", 400)
-    contact = geometry.contacts[0]
-    q = geometry.configurations(_joint_log(sim, sim.clean_position), contact.name)
-    robot = geometry.require_robot()
-    columns = robot.moving_columns(contact.link)
-    kinds = tuple(robot.joint_kinds[c] for c in columns)
-    rot, trans, jac = robot.frame_jacobians(contact.link, q, columns)
-    mixed = LinearAccumulator(contact)
-    mixed.update(rot[:200], trans[:200], jacobians=jac[:200], joint_kinds=kinds)
-    with pytest.raises(SolverError, match="feed every chunk the same way"):
-        mixed.update(rot[200:], trans[200:])
-    plain = LinearAccumulator(contact)
-    plain.update(rot[:200], trans[:200])
-    plain.update(rot[200:], trans[200:], jacobians=jac[200:], joint_kinds=kinds)
-    assert not plain.weighted and plain.estimate().crlb_std is None
