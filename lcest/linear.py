@@ -430,11 +430,6 @@ class LinearAccumulator:
         """
         rot, trans = validate_poses(rotations, translations)
         if jacobians is None or weights is not None or not self._weighting:
-            if self._weighting and self._count and not self._swept:
-                # the weighted chunks skipped the unweighted sandwich's meat sums
-                raise SolverError(None, f"contact {self.spec.name}: a chunk without frame "
-                                        "Jacobians (or with sample weights) after weighted ones; "
-                                        "feed every chunk the same way")
             self._weighting = False
             self._pending = []
             self._add(rot, trans, weights, configurations)
@@ -880,8 +875,6 @@ class LinearAccumulator:
         self._c += float(w @ hh)
         self._b0 += column_sums(g)
         self._c0 += float(hh.sum())
-        if self._weighting:  # the weighted form's own sandwich (WeightedPointSums) replaces this
-            return
         gw = g if unit else g * w2[:, None]
         self._m0 += float(w2.sum())
         self._g1 += column_sums(gw)
