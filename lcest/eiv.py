@@ -269,7 +269,10 @@ def point_bias(
     noisy configuration); ``W'' r`` vanishes at the true point to this order.  The weights also
     depend on the environment point through the link point, but they are evaluated at the
     estimate from the samples before their epoch (`lcest.linear.WEIGHT_EPOCH`), independent of
-    the samples they weigh, so that adds no term.  The second differences of ``g_i`` in each joint
+    the samples they weigh, so that adds no term.  A weight held from an earlier stride sample
+    (`lcest.linear.WEIGHT_STRIDE`) has no ``2 W' r'`` term: the accumulator's ``gradient`` mixes
+    the two kinds of sample by their share (`LinearAccumulator.weighted_gradient`).  The second
+    differences of ``g_i`` in each joint
     are taken numerically, as for the unweighted form (docs/efficiency.md derives it in full).
     """
     previous, configurations = reservoir.pairs()
