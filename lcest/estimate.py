@@ -140,6 +140,7 @@ def finish_accumulator(
     ranges: Mapping[str, float] | None = None,
     carried_bias: Callable[[ContactEstimate], ContactEstimate] | None = None,
     misfit_test: bool = True,
+    reweigh: bool = True,
 ) -> ContactEstimate:
     """The estimate of an accumulator fed by `feed_accumulator`: ``sigma`` (m, None to estimate
     it) checked, bias-corrected unless ``options`` switch it off, NaN refused as `SolverError`,
@@ -151,18 +152,20 @@ def finish_accumulator(
     ``carried_bias`` corrects the uncorrected estimate with a bias computed earlier instead of
     recomputing it from the reservoir (a follow between recomputations); such a follow passes
     ``misfit_test=False`` too (``fit`` None): the test costs about as much as 2000 samples and
-    is run when the bias is recomputed."""
+    is run when the bias is recomputed.  ``reweigh=False`` (a follow between its re-weighings)
+    does not weigh the pending first weighting epoch afresh (`LinearAccumulator.estimate`)."""
     from lcest.motion import LinkMotion
     from lcest.solve import check_finite, check_sigma
 
     check_sigma(sigma)
     if carried_bias is not None:
-        estimate = carried_bias(accumulator.estimate(sigma=sigma))
+        estimate = carried_bias(accumulator.estimate(sigma=sigma, reweigh=reweigh))
     elif not options.correct_bias:
-        estimate = replace(accumulator.estimate(sigma=sigma), bias_note=BIAS_CORRECTION_OFF)
+        estimate = replace(accumulator.estimate(sigma=sigma, reweigh=reweigh),
+                           bias_note=BIAS_CORRECTION_OFF)
     else:
         motion = LinkMotion(geometry.require_robot(), contact.link)
-        estimate = accumulator.estimate(sigma=sigma, motion=motion)
+        estimate = accumulator.estimate(sigma=sigma, motion=motion, reweigh=reweigh)
     check_finite(estimate)
     if misfit_test:
         estimate = with_fit_from_reservoir(estimate, accumulator, geometry, contact,

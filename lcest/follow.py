@@ -284,6 +284,7 @@ class OnlineEstimator:
         self._accumulators = {c.name: LinearAccumulator(c) for c in self.contacts}
         self._links = tuple(dict.fromkeys(c.link for c in self.contacts))
         self._carried: dict[str, _CarriedBias] = {}
+        self._weighed_at: dict[str, int] = {}  # samples when each first epoch was last weighed
         # configurations not yet in the sums: a pipe delivers a few hundred rows per read, and
         # the poses, the sums and the reservoir cost less per sample in larger blocks
         self._pending: list[FloatArray] = []
@@ -371,8 +372,14 @@ class OnlineEstimator:
             sigma = self.sigma if self.sigma is not None else contact.sigma
             carried = self._carried.get(contact.name)
             recompute = fresh or carried is None or self._refresh_due(carried.samples)
+            # the pending first weighting epoch is weighted afresh on the bias's schedule
+            weighed = self._weighed_at.get(contact.name)
+            reweigh = fresh or weighed is None or self._refresh_due(weighed)
+            if reweigh:
+                self._weighed_at[contact.name] = self.samples
             try:
-                estimate, bias_samples = self._estimate(contact, sigma, recompute, carried)
+                estimate, bias_samples = self._estimate(contact, sigma, recompute, carried,
+                                                        reweigh)
             except SolverError as exc:
                 if strict:
                     raise SolverError(
@@ -393,6 +400,7 @@ class OnlineEstimator:
         sigma: float | None,
         recompute: bool,
         carried: _CarriedBias | None,
+        reweigh: bool = True,
     ) -> tuple[ContactEstimate, int | None]:
         """The contact's estimate and the sample count its bias was computed at (None: none),
         finished by `lcest.estimate.finish_accumulator` as batch estimation finishes it."""
@@ -405,14 +413,15 @@ class OnlineEstimator:
                 accumulator, self.geometry, contact, sigma, options, ranges=self._ranges(),
                 carried_bias=lambda uncorrected: self._carry(accumulator, uncorrected, carried),
                 misfit_test=False,  # as the bias: recomputed with it, at the final update too
+                reweigh=reweigh,
             )
             return estimate, carried.samples if estimate.bias_corrected else None
         estimate = finish_accumulator(accumulator, self.geometry, contact, sigma, options,
-                                      ranges=self._ranges())
+                                      ranges=self._ranges(), reweigh=reweigh)
         if not estimate.bias_corrected:
             return estimate, None
         assert estimate.bias is not None
-        uncorrected = accumulator.estimate(sigma=sigma)
+        uncorrected = accumulator.estimate(sigma=sigma, reweigh=False)  # as just weighed
         normal_inverse = _normal_inverse(uncorrected)
         if normal_inverse is None:
             return estimate, self.samples  # no residual scatter: nothing to carry

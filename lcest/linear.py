@@ -300,6 +300,21 @@ class ChunkKinematics:
     jacobians: FloatArray
 
 
+@dataclass
+class _Provisional:
+    """The pending first epoch's weighted sums, as last weighted: at ``count`` samples (its
+    first ``chunks`` pending pieces) at ``reference`` with joint ``variances``; later pieces
+    join it at the same reference (``chunks`` grows) until it is weighted afresh."""
+
+    count: int
+    chunks: int
+    reference: FloatArray
+    variances: FloatArray
+    known: bool
+    point_sums: WeightedPointSums
+    plane_sums: WeightedMoments
+
+
 # ----------------------------------------------------------------------------------------------
 # The accumulator
 
@@ -379,6 +394,9 @@ class LinearAccumulator:
         self._weighting = weighted and spec.environment in WEIGHTED_ENVIRONMENTS
         self._joint_kinds: tuple[str, ...] = ()
         self._pending: list[ChunkKinematics] = []
+        # the pending first epoch weighted at a provisional estimate, for updates that do not
+        # re-weigh it (`estimate(reweigh=False)`: a follow between its recomputations)
+        self._provisional: _Provisional | None = None
         self._variances: FloatArray | None = None  # Sigma_q diagonal, fixed by the first epoch
         self._bound_known = False
         self._point_sums = WeightedPointSums.empty()
@@ -431,7 +449,7 @@ class LinearAccumulator:
         rot, trans = validate_poses(rotations, translations)
         if jacobians is None or weights is not None or not self._weighting:
             self._weighting = False
-            self._pending = []
+            self._pending, self._provisional = [], None
             self._add(rot, trans, weights, configurations)
             return
         jac = np.asarray(jacobians, dtype=np.float64)
@@ -451,7 +469,7 @@ class LinearAccumulator:
                 # the epochs so far leave the contact's place undetermined: the next epoch's
                 # weights would sit at a wrong link point (biased, less efficient than none)
                 self._weighting = False
-                self._pending = []
+                self._pending, self._provisional = [], None
                 self._add(rot[start:], trans[start:], None,
                           None if configurations is None else configurations[start:])
                 return
@@ -498,7 +516,7 @@ class LinearAccumulator:
             if self._count >= WEIGHT_EPOCH:
                 self._point_sums, self._plane_sums, self._variances, self._bound_known = (
                     self._first_epoch())
-                self._pending = []
+                self._pending, self._provisional = [], None
             return
         epoch = (self._count - 1) // WEIGHT_EPOCH
         if epoch != self._reference_epoch:
@@ -538,6 +556,11 @@ class LinearAccumulator:
         """The weighted sums of the pending first epoch, weighted at its unweighted estimate,
         the joint variances (stated, or fitted to its successive residual differences) and
         whether they describe real noise (False: none found, the weights are relative only)."""
+        weighed = self._weigh_first_epoch()
+        return weighed.point_sums, weighed.plane_sums, weighed.variances, weighed.known
+
+    def _weigh_first_epoch(self) -> _Provisional:
+        """`_first_epoch`, with the estimate it weighted at, for later pieces to join it."""
         chunk = ChunkKinematics(
             np.concatenate([c.rotations for c in self._pending]),
             np.concatenate([c.shifted for c in self._pending]),
@@ -551,7 +574,8 @@ class LinearAccumulator:
         variances, known = self._joint_variances(chunk, reference)
         point_sums, plane_sums = WeightedPointSums.empty(), WeightedMoments.empty()
         self._add_weighted(chunk, reference, variances, point_sums, plane_sums)
-        return point_sums, plane_sums, variances, known
+        return _Provisional(self._count, len(self._pending), reference, variances, known,
+                            point_sums, plane_sums)
 
     def _joint_variances(self, chunk: ChunkKinematics, reference: FloatArray) -> tuple[FloatArray, bool]:
         kinds = self._joint_kinds
@@ -603,14 +627,30 @@ class LinearAccumulator:
         scatter = moment[:3, :3] / moment[3, 3] - np.outer(centroid, centroid)
         return np.asarray(np.linalg.eigh(0.5 * (scatter + scatter.T))[1][:, 0], dtype=np.float64)
 
-    def _weighted_totals(self) -> tuple[WeightedPointSums, WeightedMoments, FloatArray, bool] | None:
+    def _weighted_totals(
+        self, reweigh: bool = True
+    ) -> tuple[WeightedPointSums, WeightedMoments, FloatArray, bool] | None:
         """The weighted sums over every sample so far (the pending first epoch weighted at its
         own estimate, without committing it), the joint variances and whether the bound holds;
-        None when the closed form is not weighted."""
+        None when the closed form is not weighted.
+
+        Without ``reweigh`` the pending first epoch is not weighted afresh: the samples that
+        came since it last was join it at that estimate and joint noise (constant work per new
+        sample, for a follow's frequent updates; the samples before are not re-weighted)."""
         if not self._weighting or self._count == 0 or (self._variances is None and not self._pending):
             return None
         if self._variances is None:  # a short log: weighted at its own estimate, if it has one
-            return self._first_epoch() if self._determined() else None
+            if not self._determined():
+                return None
+            weighed = self._provisional
+            if weighed is None or (reweigh and weighed.count != self._count):
+                weighed = self._provisional = self._weigh_first_epoch()
+            else:
+                for chunk in self._pending[weighed.chunks:]:
+                    self._add_weighted(chunk, weighed.reference, weighed.variances,
+                                       weighed.point_sums, weighed.plane_sums)
+                weighed.chunks = len(self._pending)
+            return weighed.point_sums, weighed.plane_sums, weighed.variances, weighed.known
         return self._point_sums, self._plane_sums, self._variances, self._bound_known
 
     def weighted_gradient(
@@ -938,9 +978,14 @@ class LinearAccumulator:
     # ------------------------------------------------------------------------------------------
 
     def estimate(
-        self, *, sigma: float | None = None, motion: LinkMotion | None = None
+        self, *, sigma: float | None = None, motion: LinkMotion | None = None,
+        reweigh: bool = True,
     ) -> ContactEstimate:
         """Solve from the sums.  ``sigma`` (m): given noise, or None to estimate from residuals.
+
+        ``reweigh=False`` (a follow between recomputations) does not weigh the pending first
+        weighting epoch afresh at its current estimate: new samples join it at the estimate it
+        was last weighted at (see `_weighted_totals`); the default weighs it as batch does.
 
         With ``motion`` (the link's kinematics) and configurations given with every chunk, an
         identifiable environment point is corrected for its errors-in-variables bias
@@ -950,22 +995,24 @@ class LinearAccumulator:
         if self._origin is None or self._count == 0:
             raise SolverError(None, f"contact {self.spec.name}: no samples to estimate from")
         if self.spec.environment == "point":
-            return self._estimate_point(sigma, motion)
+            return self._estimate_point(sigma, motion, reweigh)
         note = NO_BIAS_FOR_ENVIRONMENT.format(environment=self.spec.environment)
         if self.spec.environment == "plane":
-            return replace(self._estimate_plane(sigma), bias_note=note)
+            return replace(self._estimate_plane(sigma, reweigh), bias_note=note)
         return replace(self._estimate_line(sigma), bias_note=note)
 
     def _mean_link_point(self, world_point_shifted: FloatArray) -> FloatArray:
         """Mean over samples of ``R_i^T (p - t_i)``: a world point seen from the link frame."""
         return (self._rot_sum @ world_point_shifted - self._rot_trans) / self._count
 
-    def _estimate_point(self, sigma: float | None, motion: LinkMotion | None) -> ContactEstimate:
+    def _estimate_point(
+        self, sigma: float | None, motion: LinkMotion | None, reweigh: bool = True
+    ) -> ContactEstimate:
         spec, n, origin = self.spec, self._count, self._origin
         assert origin is not None
         check_samples(n, 3, spec.name)
         S_inv = pseudo_inverse(self._S)
-        weighted = self._weighted_totals()
+        weighted = self._weighted_totals(reweigh)
         bound: FloatArray | None = None
         gradient: Callable[[FloatArray], FloatArray] | None = None
         if weighted is None:
@@ -1077,11 +1124,11 @@ class LinearAccumulator:
         scatter = self._moment2[:3, :3] / W - np.outer(centroid, centroid)
         return centroid, 0.5 * (scatter + scatter.T)
 
-    def _estimate_plane(self, sigma: float | None) -> ContactEstimate:
+    def _estimate_plane(self, sigma: float | None, reweigh: bool = True) -> ContactEstimate:
         spec, n, origin = self.spec, self._count, self._origin
         assert origin is not None
         check_samples(n, 3, spec.name)
-        weighted = self._weighted_totals()
+        weighted = self._weighted_totals(reweigh)
         if weighted is None:
             moment2, moment4 = self._moment2, self._moment4
             centroid, scatter = self._centroid_scatter()

@@ -108,3 +108,42 @@ def test_follow_ends_at_the_weighted_batch_estimate(session_log: tuple[object, P
     # 0.09 std on the PUMA edge's z, 0.5 and 0.8 std on the UR5 plane's normal and offset)
     assert np.max(plain_off) > TOLERANCE, plain_off
 
+
+
+def test_frequent_updates_weigh_the_first_epoch_afresh_only_as_it_doubles(
+        session_log: tuple[object, Path, str], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    """A follow's updates inside the first weighting epoch (here the whole log) used to weigh
+    every pending sample afresh each time: quadratic in the samples.  Now new samples join the
+    last weighing and the epoch is weighed afresh as the samples double (and at the end), so
+    the final answer is still batch's; the updates between stay close to batch on the same
+    samples."""
+    geometry, path, contact = session_log
+    calls: list[int] = []
+    original = lcest.linear.LinearAccumulator._weigh_first_epoch
+
+    def counting(self: lcest.linear.LinearAccumulator) -> object:
+        calls.append(self.count)
+        return original(self)
+
+    monkeypatch.setattr(lcest.linear.LinearAccumulator, "_weigh_first_epoch", counting)
+    updates: list[FollowUpdate] = []
+    result = follow("-", geometry, FollowOptions(contact=contact, every_n=100),  # type: ignore[arg-type]
+                    updates.append, stdin=io.BytesIO(path.read_bytes()))
+    assert len(updates) == SAMPLES // 100 + 1
+    # afresh at 100, 200, 400, ..., 2400 samples and at the end: 7 or 8, not one per update
+    assert 5 <= len(calls) <= 9, calls
+    online = result.estimate.contacts[0]
+    weighted = estimate_log(path, geometry, EstimateOptions(contact=contact)).contacts[0]  # type: ignore[arg-type]
+    assert online.crlb_std is not None and weighted.crlb_std is not None
+    np.testing.assert_allclose(online.crlb_std, weighted.crlb_std, rtol=1e-9)
+    assert np.all(_off(online, weighted) < 1e-6)
+    # between weighings: the bound of the samples so far within 2 % of batch's on them
+    text = path.read_text().splitlines()
+    for update in updates[9:-1:5]:
+        prefix = tmp_path / f"prefix_{update.samples}.csv"
+        prefix.write_text("\n".join(text[:update.samples + 1]) + "\n")
+        batch = estimate_log(prefix, geometry, EstimateOptions(contact=contact)).contacts[0]  # type: ignore[arg-type]
+        seen = update.contacts[0].estimate
+        assert seen is not None and seen.crlb_std is not None and batch.crlb_std is not None
+        np.testing.assert_allclose(seen.crlb_std, batch.crlb_std, rtol=0.02)
