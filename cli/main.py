@@ -6,6 +6,7 @@ unless ``--debug``); 2 usage error (click); 3 the run finished but its quality g
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -160,7 +161,9 @@ def main(argv: list[str] | None = None) -> Any:
         return _exit(EXIT_ERROR)
     except KeyboardInterrupt:
         _error_line("interrupted; no partial output was left behind")
-        return _exit(130)
+        # a process of its own (argv None): no teardown after Ctrl-C; in-process callers get
+        # SystemExit as for every other outcome
+        return _exit(130) if argv is not None else _exit_now(130)
     except BrokenPipeError:
         # A closed pipe (`lcest ... | head`) is not an error of ours; keep quiet.
         sys.stderr.close()
@@ -175,6 +178,16 @@ def main(argv: list[str] | None = None) -> Any:
 
 def _exit(code: int | None) -> Any:
     sys.exit(code or 0)
+
+
+def _exit_now(code: int) -> Any:
+    """Exit at once, skipping the interpreter's teardown: after a Ctrl-C that teardown could
+    end the process by SIGINT itself (exit status -2, not 130; seen under load with
+    ``python -m``, the run's outputs already removed or complete).  The streams are flushed."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
