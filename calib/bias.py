@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -122,6 +122,38 @@ def joints_to_shift(problem: CalibrationProblem) -> tuple[dict[str, str], list[s
     return (links, joints) if joints else None
 
 
+@dataclass(frozen=True)
+class JointShift:
+    """``problem`` with one joint shifted by plus and minus the step in every sample of every
+    session (the contacts it moves only), and whether it turns a link (revolute) or not."""
+
+    joint: str
+    up: CalibrationProblem
+    down: CalibrationProblem
+    revolute: bool
+
+
+def joint_shifts(problem: CalibrationProblem, step: float) -> Iterator[JointShift] | None:
+    """One `JointShift` per joint that moves a contact link (`joints_to_shift`), one at a time
+    (each holds shifted poses of every sample), for central differences in the joints (the bias
+    here, the whitening's residual Jacobians); None when a session has no joint motion or none
+    moves."""
+    moving = joints_to_shift(problem)
+    if moving is None:
+        return None
+    links, joints = moving
+    sessions = problem.sessions
+
+    def each() -> Iterator[JointShift]:
+        for joint in joints:
+            up = [_shifted(s, links, joint, step) for s in sessions]
+            down = [_shifted(s, links, joint, -step) for s in sessions]
+            yield JointShift(joint, problem.with_sessions(up), problem.with_sessions(down),
+                             _turns_a_link(up, down, sessions, step))
+
+    return each()
+
+
 def _block_terms(
     problem: CalibrationProblem,
     theta: FloatArray,
@@ -155,27 +187,23 @@ def eiv_bias(
     one the covariance uses.  With a robust loss, ``loss_weights`` (rho' per sample and block) are
     held fixed in the gradient.  None when a session has no joint motion to shift.
     """
-    sessions = problem.sessions
-    moving = joints_to_shift(problem)
-    if moving is None or columns.size == 0:
+    shifts = joint_shifts(problem, step) if columns.size else None
+    if shifts is None:
         return None
-    links, joints = moving
+    joints: list[str] = []
     r0, g0 = _block_terms(problem, theta, columns, loss_weights)
     n_blocks = len(problem.blocks)
     # per block and joint kind (0 revolute, 1 prismatic): the curvature sum and the sensitivities
     curvature = [np.zeros((2, columns.size)) for _ in range(n_blocks)]
     sensitivity = [np.zeros((b.poses.count, 2)) for b in problem.blocks]
     revolute: list[str] = []
-    for joint in joints:
-        shifted_up = [_shifted(s, links, joint, step) for s in sessions]
-        shifted_down = [_shifted(s, links, joint, -step) for s in sessions]
-        kind = 0 if _turns_a_link(shifted_up, shifted_down, sessions, step) else 1
+    for shift in shifts:
+        joints.append(shift.joint)
+        kind = 0 if shift.revolute else 1
         if kind == 0:
-            revolute.append(joint)
-        r_plus, g_plus = _block_terms(problem.with_sessions(shifted_up), theta, columns, loss_weights)
-        r_minus, g_minus = _block_terms(
-            problem.with_sessions(shifted_down), theta, columns, loss_weights
-        )
+            revolute.append(shift.joint)
+        r_plus, g_plus = _block_terms(shift.up, theta, columns, loss_weights)
+        r_minus, g_minus = _block_terms(shift.down, theta, columns, loss_weights)
         for j in range(n_blocks):
             curve, sense = second_difference(g0[j], g_plus[j], g_minus[j], r_plus[j], r_minus[j], step)
             curvature[j][kind] += curve

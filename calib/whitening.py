@@ -56,7 +56,7 @@ import logging
 import math
 
 import numpy as np
-from lcest.calib.bias import _shifted, _turns_a_link, joints_to_shift
+from lcest.calib.bias import joint_shifts
 from lcest.calib.problem import CalibrationProblem
 from lcest.calib.residuals import PAIRS
 from numpy.typing import NDArray
@@ -68,24 +68,23 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
+
 def joint_jacobians(
     problem: CalibrationProblem, theta: FloatArray, step: float = JOINT_STEP
 ) -> tuple[list[FloatArray], list[bool], tuple[str, ...]] | None:
     """Per block, ``d r_i / d q_k`` (n, k, joints) at ``theta`` (unweighted residuals, metres per
     rad or m), which joints are revolute, and the joints; None without joint motions."""
-    sessions = problem.sessions
-    moving = joints_to_shift(problem)
-    if moving is None:
+    shifts = joint_shifts(problem, step)
+    if shifts is None:
         return None
-    links, joints = moving
     columns: list[list[FloatArray]] = [[] for _ in problem.blocks]
     revolute: list[bool] = []
-    for joint in joints:
-        up = [_shifted(s, links, joint, step) for s in sessions]
-        down = [_shifted(s, links, joint, -step) for s in sessions]
-        revolute.append(_turns_a_link(up, down, sessions, step))
-        plus = problem.with_sessions(up).block_residuals(theta)
-        minus = problem.with_sessions(down).block_residuals(theta)
+    joints: list[str] = []
+    for shift in shifts:
+        revolute.append(shift.revolute)
+        joints.append(shift.joint)
+        plus = shift.up.block_residuals(theta)
+        minus = shift.down.block_residuals(theta)
         for j, (a, b) in enumerate(zip(plus, minus, strict=True)):
             columns[j].append((a - b) / (2.0 * step))
     return [np.stack(c, axis=2) for c in columns], revolute, tuple(joints)
